@@ -48,6 +48,7 @@ __all__ = [
     "modes",
     "frequency_response",
     "sting_ratios",
+    "locked_sting_frequencies",
 ]
 
 #: standard gravity [ft/s^2]
@@ -402,3 +403,20 @@ def frequency_response(dyn: RigDynamics, omega: float) -> Response:
 def sting_ratios(resp: Response) -> tuple[complex, complex]:
     """``(eps, W_r) = (theta_s/theta_f, w/theta_f)`` (physics.md section 4)."""
     return resp.theta_s / resp.theta_f, resp.w / resp.theta_f
+
+
+def locked_sting_frequencies(dyn: RigDynamics) -> np.ndarray:
+    """Undamped natural frequencies [rad/s] of the sting carrying the model with the flexure locked.
+
+    With ``theta_f = 0`` the model rides on the sting tip: coordinates ``[theta_s, w]``, mass
+    ``[[I_y + J_t, m x_cg], [m x_cg, m + m_t]]``, stiffness ``G^-1``.  This is "the sting
+    frequency" a quasi-static sting correction needs to be well above the model's.
+    """
+    if dyn.sting is None:
+        return np.array([np.inf])
+    bd, st = dyn.body, dyn.sting
+    mx = bd.m * bd.x_cg
+    M = np.array([[bd.I_y + st.J_t, mx], [mx, bd.m + st.m_t]])
+    Ks = st.K
+    K = np.array([[Ks[1, 1], Ks[1, 0]], [Ks[0, 1], Ks[0, 0]]])
+    return np.sqrt(np.sort(scipy.linalg.eigvalsh(K, M)))

@@ -30,12 +30,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import scipy.linalg
-import scipy.optimize
 
 from .errors import InputDataError, ModelError, Problem
 from .formats import (BenchHeader, BenchSession, Flow, ModelInfo, Rig, RunHeader, RunRecord, StaticLoads,
                       write_bench, write_rig, write_run)
-from .model import Aero, Body, Flexure, RigDynamics, Sting, frequency_response, modes
+from .model import Aero, Body, Flexure, RigDynamics, Sting, frequency_response, locked_sting_frequencies
 
 __all__ = [
     "Bridges",
@@ -321,26 +320,19 @@ def simulate_record(dyn: RigDynamics, bridges: Bridges, header: RunHeader, *, du
 
 
 def place_sting_mode(dyn: RigDynamics, ratio: float) -> RigDynamics:
-    """Scale the sting compliance so its lowest sting mode sits at ``ratio`` times the model mode's frequency.
+    """Scale the sting compliance so the sting's lowest locked-flexure frequency is ``ratio`` x ``omega_nf``.
 
     The effect switch "a sting mode near the model frequency": with ``ratio`` near 1 the
     sting phase ``Gamma`` is neither 0 nor 180 deg and the quasi-static sting formulas fail.
     """
     if dyn.sting is None:
         raise ModelError("place_sting_mode needs a flexible sting")
-    omega_model = dyn.omega_nf
-
-    def gap(log_scale: float) -> float:
-        st = replace(dyn.sting, G=dyn.sting.G * math.exp(log_scale))
-        ms = modes(dyn.with_(sting=st))
-        sting_modes = [m.omega_n for m in ms if m.kind == "sting"]
-        return math.log(min(sting_modes) / omega_model) - math.log(ratio)
-
-    lo, hi = -8.0, 8.0
-    if gap(lo) * gap(hi) > 0:
-        raise ModelError(f"cannot place the sting mode at {ratio} x the model frequency with this sting")
-    s = scipy.optimize.brentq(gap, lo, hi, xtol=1e-12)
-    return dyn.with_(sting=replace(dyn.sting, G=dyn.sting.G * math.exp(s)))
+    if ratio <= 0:
+        raise ModelError(f"sting mode ratio must be positive, found {ratio}")
+    # scaling G by c scales every locked frequency by 1/sqrt(c)
+    now = locked_sting_frequencies(dyn)[0]
+    c = (now / (ratio * dyn.omega_nf)) ** 2
+    return dyn.with_(sting=replace(dyn.sting, G=dyn.sting.G * c))
 
 
 # --------------------------------------------------------------------------- bench sessions

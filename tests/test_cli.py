@@ -1,0 +1,57 @@
+"""CLI: exit codes, stdout data only, problems listed."""
+
+import json
+import shutil
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from stingcal_cli.main import app
+
+runner = CliRunner()
+SAMPLE = Path("sample_loads/paper_rig")
+
+
+def test_check_clean_exits_0():
+    r = runner.invoke(app, ["check", str(SAMPLE), "--json"])
+    assert r.exit_code == 0 and json.loads(r.stdout) == []
+
+
+def test_check_lists_problems_and_exits_1(tmp_path):
+    camp = tmp_path / "c"
+    shutil.copytree(SAMPLE, camp)
+    (camp / "runs/R-0003.json").unlink()
+    (camp / "bench/B-0003.csv").unlink()
+    r = runner.invoke(app, ["check", str(camp), "--json"])
+    assert r.exit_code == 1
+    files = sorted(Path(p["file"]).name for p in json.loads(r.stdout))
+    assert files == ["B-0003.json", "R-0003.csv"]
+
+
+def test_simulate_writes_a_clean_campaign(tmp_path):
+    spec = json.loads(json.dumps(__import__("tomllib").loads(Path("sample_loads/paper_rig.toml").read_text())))
+    spec["runs"] = spec["runs"][:1]
+    spec["bench"] = spec["bench"][:1]
+    p = tmp_path / "p.json"
+    p.write_text(json.dumps(spec))
+    r = runner.invoke(app, ["simulate", str(p), str(tmp_path / "out"), "--seed", "5"])
+    assert r.exit_code == 0, r.output
+    assert runner.invoke(app, ["check", str(tmp_path / "out")]).exit_code == 0
+
+
+def test_domain_error_is_one_line_exit_1(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text("{}")
+    r = runner.invoke(app, ["simulate", str(p), str(tmp_path / "o")])
+    assert r.exit_code == 1
+    assert "bad.json (field rig): required field is missing" in r.output and r.output.count("\n") == 1
+
+
+def test_usage_error_exits_2():
+    assert runner.invoke(app, ["check"]).exit_code == 2
+
+
+def test_every_command_has_help():
+    for cmd in ["simulate", "check", "summary", "demo"]:
+        r = runner.invoke(app, [cmd, "--help"])
+        assert r.exit_code == 0 and "Usage" in r.output
