@@ -49,6 +49,7 @@ __all__ = [
     "CampaignSpec",
     "load_spec",
     "simulate_campaign",
+    "true_constants",
 ]
 
 
@@ -604,3 +605,17 @@ def simulate_campaign(spec: CampaignSpec, out: str | Path, seed: int | None = No
         if progress:
             progress(header.run_id)
     return out
+
+
+def true_constants(spec: CampaignSpec) -> "Constants":
+    """The spec's true calibration and tare constants as a (exact, zero-covariance) constants set."""
+    from .reduction import Constants
+
+    st = spec.sting
+    kw = {}
+    if st is not None:
+        kw = dict(K_s=spec.bridges.K_s, d=st.d, dz_dF=st.dz_dF, dz_dM=st.dz_dM, dtheta_s_dF=st.dtheta_s_dF,
+                  dtheta_s_dM=st.dtheta_s_dM, J_t=st.J_t, m_t=st.m_t, sting_beta=st.beta)
+    fl = spec.flexure
+    return Constants(K_b=spec.bridges.K_b, K_f=spec.bridges.K_f, M_theta_f=fl.M_theta_f, I_y=spec.I_y,
+                     M_thetadot_f=fl.M_thetadot_f, dM_theta_f_dN=fl.dM_theta_f_dN, dM_theta_f_dA=fl.dM_theta_f_dA, **kw)
