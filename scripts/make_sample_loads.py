@@ -2,7 +2,8 @@
 
     python scripts/make_sample_loads.py
 
-Writes ``sample_loads/<name>/`` for every ``sample_loads/<name>.toml``; the same
+Writes ``sample_loads/<name>/`` and ``<name>.constants.json`` (the true constants)
+for every ``sample_loads/<name>.toml``; the same
 files and seed always give the same campaign byte for byte.
 """
 
@@ -11,7 +12,8 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from stingcal.simulator import load_spec, simulate_campaign
+from stingcal.reduction import write_constants
+from stingcal.simulator import load_spec, simulate_campaign, true_constants
 
 HERE = Path(__file__).resolve().parents[1] / "sample_loads"
 
@@ -20,5 +22,9 @@ if __name__ == "__main__":
         out = HERE / spec_path.stem
         if out.exists():
             shutil.rmtree(out)
-        simulate_campaign(load_spec(spec_path), out)
-        print(f"wrote {out.relative_to(HERE.parent)}")
+        spec = load_spec(spec_path)
+        simulate_campaign(spec, out)
+        consts = HERE / f"{spec_path.stem}.constants.json"
+        write_constants(consts, true_constants(spec),
+                        note="simulator truth for this campaign: stands in for fitted constants until bench/tare fits")
+        print(f"wrote {out.relative_to(HERE.parent)} and {consts.relative_to(HERE.parent)}")

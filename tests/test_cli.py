@@ -52,6 +52,35 @@ def test_usage_error_exits_2():
 
 
 def test_every_command_has_help():
-    for cmd in ["simulate", "check", "summary", "demo"]:
+    for cmd in ["simulate", "check", "summary", "demo", "reduce"]:
         r = runner.invoke(app, [cmd, "--help"])
         assert r.exit_code == 0 and "Usage" in r.output
+
+
+def test_reduce_json_recovers_the_sample_truth():
+    """R-0008 was simulated with Cmq + Cmalphadot = -8.4 and Cmalpha = -0.62 (sample_loads/paper_rig.toml)."""
+    r = runner.invoke(app, ["reduce", str(SAMPLE / "runs/R-0008.csv"), "--constants",
+                            "sample_loads/paper_rig.constants.json", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert abs(d["Cmq_plus_Cmalphadot"]["value"] / -8.4 - 1) < 0.005
+    assert abs(d["Cmalpha"]["value"] / -0.62 - 1) < 0.005
+    assert d["sting"]["source"] == "measured" and d["Cmalpha"]["stderr"] > 0
+
+
+def test_reduce_bad_constants_names_the_field(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text('{"constants": {"K_b_ftlb_per_V": 1.2, "K_x": 3}}')
+    r = runner.invoke(app, ["reduce", str(SAMPLE / "runs/R-0008.csv"), "--constants", str(p)])
+    assert r.exit_code == 1
+    assert "field constants.K_x" in r.output and "K_f_rad_per_V" in r.output
+
+
+def test_demo_reduces_every_sample_run():
+    r = runner.invoke(app, ["demo", "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert len(d["reductions"]) == len(d["runs"]) == 10
+    wind = [x for x in d["reductions"] if x["condition"] == "wind"]
+    assert all(x["Cmq_plus_Cmalphadot"] is not None for x in wind)
+    assert all(x["Cmalpha"] is None for x in d["reductions"] if x["condition"] != "wind")

@@ -34,7 +34,8 @@ class ForcedDemod:
     ----------
     omega : float [rad/s]            forcing frequency
     omega_se : float [rad/s]         its standard error
-    phasors : dict[str, complex] [V]  complex amplitude per channel, ``signal = Re(a e^{i omega t})``
+    phasors : dict[str, complex] [V]  complex amplitude per channel, ``signal = Re(a e^{i omega (t - t_mid)})``
+        about the fitted segment's mid time ``t_mid`` (ratios between channels do not depend on it)
     phasor_cov : dict[str, ndarray]  2x2 covariance of ``(Re a, Im a)`` [V^2] per channel
     noise_V : dict[str, float] [V]   residual standard deviation per channel
     t_start : float [s]              start of the steady part that was fitted
@@ -77,8 +78,9 @@ class FreeDemod:
 
 
 def _sine_basis(t: np.ndarray, omega: float) -> np.ndarray:
-    tc = t - t.mean()
-    return np.column_stack([np.cos(omega * t), np.sin(omega * t), np.ones_like(t), tc])
+    """``[cos, sin, 1, t]`` about the segment's mid time, where phase and frequency errors decorrelate."""
+    tc = t - 0.5 * (t[0] + t[-1])
+    return np.column_stack([np.cos(omega * tc), np.sin(omega * tc), np.ones_like(t), tc])
 
 
 def _fft_peak(t: np.ndarray, y: np.ndarray) -> float:
@@ -94,12 +96,12 @@ def _fft_peak(t: np.ndarray, y: np.ndarray) -> float:
 
 def _refine_frequency(t: np.ndarray, y: np.ndarray, omega: float, iters: int = 4) -> tuple[float, float, float]:
     """Gauss-Newton on ``y = A cos + B sin + C + D t``; returns (omega, se, residual sigma)."""
-    tc = t - t.mean()
+    tc = t - 0.5 * (t[0] + t[-1])
     for _ in range(iters):
         X = _sine_basis(t, omega)
         c, *_ = np.linalg.lstsq(X, y, rcond=None)
         A, B = c[0], c[1]
-        dom = t * (-A * np.sin(omega * t) + B * np.cos(omega * t))
+        dom = tc * (-A * np.sin(omega * tc) + B * np.cos(omega * tc))
         J = np.column_stack([X, dom])
         step, *_ = np.linalg.lstsq(J, y - X @ c, rcond=None)
         omega += step[4]
@@ -108,11 +110,10 @@ def _refine_frequency(t: np.ndarray, y: np.ndarray, omega: float, iters: int = 4
     X = _sine_basis(t, omega)
     c, *_ = np.linalg.lstsq(X, y, rcond=None)
     r = y - X @ c
-    J = np.column_stack([X, t * (-c[0] * np.sin(omega * t) + c[1] * np.cos(omega * t))])
+    J = np.column_stack([X, tc * (-c[0] * np.sin(omega * tc) + c[1] * np.cos(omega * tc))])
     dof = max(len(y) - 5, 1)
     s2 = float(r @ r) / dof
     cov = s2 * np.linalg.inv(J.T @ J)
-    del tc
     return float(omega), float(np.sqrt(cov[4, 4])), float(np.sqrt(s2))
 
 
@@ -207,6 +208,8 @@ def _pencil_poles(y: np.ndarray, dt: float, order: int) -> np.ndarray:
 
 
 def _damped_basis(t: np.ndarray, poles: list[complex]) -> np.ndarray:
+    """Damped cosines/sines of each pole about the record's mid time, then ``[1, t]``."""
+    t = t - 0.5 * (t[0] + t[-1])
     cols = []
     for p in poles:
         e = np.exp(p.real * t)
@@ -218,16 +221,16 @@ def _damped_basis(t: np.ndarray, poles: list[complex]) -> np.ndarray:
 def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iters: int = 12
                         ) -> tuple[list[complex], np.ndarray, np.ndarray, float]:
     """Refine poles of ``y = sum Re(a_k e^{p_k t}) + C + D t``; returns poles, coefs, pole covariance, sigma."""
-    m = len(poles)
+    tm = t - 0.5 * (t[0] + t[-1])
     for _ in range(iters):
         X = _damped_basis(t, poles)
         c, *_ = np.linalg.lstsq(X, y, rcond=None)
         J = [X]
         for k, p in enumerate(poles):
             A, B = c[2 * k], c[2 * k + 1]
-            e = np.exp(p.real * t)
-            co, si = np.cos(p.imag * t), np.sin(p.imag * t)
-            J.append(np.column_stack([t * e * (A * co + B * si), t * e * (-A * si + B * co)]))
+            e = np.exp(p.real * tm)
+            co, si = np.cos(p.imag * tm), np.sin(p.imag * tm)
+            J.append(np.column_stack([tm * e * (A * co + B * si), tm * e * (-A * si + B * co)]))
         Jm = np.column_stack(J)
         step, *_ = np.linalg.lstsq(Jm, y - X @ c, rcond=None)
         dp = step[X.shape[1]:]
@@ -240,15 +243,14 @@ def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iter
     J = [X]
     for k, p in enumerate(poles):
         A, B = c[2 * k], c[2 * k + 1]
-        e = np.exp(p.real * t)
-        co, si = np.cos(p.imag * t), np.sin(p.imag * t)
-        J.append(np.column_stack([t * e * (A * co + B * si), t * e * (-A * si + B * co)]))
+        e = np.exp(p.real * tm)
+        co, si = np.cos(p.imag * tm), np.sin(p.imag * tm)
+        J.append(np.column_stack([tm * e * (A * co + B * si), tm * e * (-A * si + B * co)]))
     Jm = np.column_stack(J)
     dof = max(len(y) - Jm.shape[1], 1)
     s2 = float(r @ r) / dof
     cov = s2 * np.linalg.inv(Jm.T @ Jm)
     nlin = X.shape[1]
-    del m
     return poles, c, cov[nlin:, nlin:], float(np.sqrt(s2))
 
 

@@ -48,6 +48,7 @@ __all__ = [
     "reduce_demod",
     "reduce_record",
     "load_constants",
+    "write_constants",
     "coefficients",
 ]
 
@@ -155,6 +156,9 @@ def load_constants(path: str | Path) -> Constants:
     se: dict[str, float] = {}
     problems = []
     for key, v in raw.get("constants", {}).items():
+        if isinstance(v, dict) and "value" not in v:
+            problems.append(Problem(str(path), f"field constants.{key}", "expected a number or {\"value\": ..., \"stderr\": ...}"))
+            continue
         if key not in by_file:
             problems.append(Problem(str(path), f"field constants.{key}",
                                     f"unknown constant; expected one of {', '.join(CONSTANT_FIELDS.values())}"))
@@ -179,6 +183,20 @@ def load_constants(path: str | Path) -> Constants:
         cov_names = tuple(se)
         cov = np.diag([se[n] ** 2 for n in cov_names])
     return Constants(**vals, cov=cov, cov_names=cov_names)
+
+
+def write_constants(path: str | Path, constants: Constants, note: str = "") -> Path:
+    """Write constants in the format :func:`load_constants` reads."""
+    path = Path(path)
+    body: dict[str, Any] = {"format": "stingcal-constants/1", "note": note,
+                            "constants": {CONSTANT_FIELDS[n]: {"value": getattr(constants, n),
+                                                               "stderr": constants.stderr(n)}
+                                          for n in CONSTANT_FIELDS}}
+    if constants.cov is not None:
+        body["covariance"] = {"names": [CONSTANT_FIELDS[n] for n in constants.cov_names],
+                              "matrix": np.asarray(constants.cov).tolist()}
+    path.write_text(json.dumps(body, indent=2) + "\n", encoding="utf-8")
+    return path
 
 
 @dataclass(frozen=True)
