@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
+from scipy.stats import f as f_dist
 
 from .errors import FitError
 
@@ -77,6 +78,13 @@ class FreeDemod:
     extra: dict[str, float] = field(default_factory=dict)
 
 
+def _ls(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """Least squares by Cholesky on the normal equations: the bases here are centred and well conditioned,
+    and this is several times faster than an SVD-based solver on long records."""
+    G = X.T @ X
+    return scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), X.T @ Y)
+
+
 def _sine_basis(t: np.ndarray, omega: float) -> np.ndarray:
     """``[cos, sin, 1, t]`` about the segment's mid time, where phase and frequency errors decorrelate."""
     tc = t - 0.5 * (t[0] + t[-1])
@@ -99,16 +107,16 @@ def _refine_frequency(t: np.ndarray, y: np.ndarray, omega: float, iters: int = 4
     tc = t - 0.5 * (t[0] + t[-1])
     for _ in range(iters):
         X = _sine_basis(t, omega)
-        c, *_ = np.linalg.lstsq(X, y, rcond=None)
+        c = _ls(X, y)
         A, B = c[0], c[1]
         dom = tc * (-A * np.sin(omega * tc) + B * np.cos(omega * tc))
         J = np.column_stack([X, dom])
-        step, *_ = np.linalg.lstsq(J, y - X @ c, rcond=None)
+        step = _ls(J, y - X @ c)
         omega += step[4]
         if abs(step[4]) < 1e-12 * omega:
             break
     X = _sine_basis(t, omega)
-    c, *_ = np.linalg.lstsq(X, y, rcond=None)
+    c = _ls(X, y)
     r = y - X @ c
     J = np.column_stack([X, tc * (-c[0] * np.sin(omega * tc) + c[1] * np.cos(omega * tc))])
     dof = max(len(y) - 5, 1)
@@ -134,7 +142,7 @@ def detect_transient(t: np.ndarray, y: np.ndarray, omega: float, tol: float = 0.
     for k in range(n_cyc):
         sl = slice(k * per, (k + 1) * per)
         X = _sine_basis(t[sl], omega)
-        c, *_ = np.linalg.lstsq(X, y[sl], rcond=None)
+        c = _ls(X, y[sl])
         amps[k] = np.hypot(c[0], c[1])
         r = y[sl] - X @ c
         resid[k] = np.sqrt(r @ r / max(per - 4, 1))
@@ -153,7 +161,7 @@ def _linear_phasors(t: np.ndarray, channels: dict[str, np.ndarray], X: np.ndarra
                     ) -> tuple[dict[str, complex], dict[str, np.ndarray], dict[str, float]]:
     """Fit every channel on basis ``X`` (first two columns the phasor's real/imag parts)."""
     Y = np.column_stack(list(channels.values()))
-    C, *_ = np.linalg.lstsq(X, Y, rcond=None)
+    C = _ls(X, Y)
     R = Y - X @ C
     dof = max(len(t) - X.shape[1], 1)
     XtX_inv = np.linalg.inv(X.T @ X)
@@ -224,7 +232,7 @@ def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iter
     tm = t - 0.5 * (t[0] + t[-1])
     for _ in range(iters):
         X = _damped_basis(t, poles)
-        c, *_ = np.linalg.lstsq(X, y, rcond=None)
+        c = _ls(X, y)
         J = [X]
         for k, p in enumerate(poles):
             A, B = c[2 * k], c[2 * k + 1]
@@ -232,13 +240,13 @@ def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iter
             co, si = np.cos(p.imag * tm), np.sin(p.imag * tm)
             J.append(np.column_stack([tm * e * (A * co + B * si), tm * e * (-A * si + B * co)]))
         Jm = np.column_stack(J)
-        step, *_ = np.linalg.lstsq(Jm, y - X @ c, rcond=None)
+        step = _ls(Jm, y - X @ c)
         dp = step[X.shape[1]:]
         poles = [complex(p.real + dp[2 * k], p.imag + dp[2 * k + 1]) for k, p in enumerate(poles)]
         if np.max(np.abs(dp)) < 1e-10 * max(abs(p) for p in poles):
             break
     X = _damped_basis(t, poles)
-    c, *_ = np.linalg.lstsq(X, y, rcond=None)
+    c = _ls(X, y)
     r = y - X @ c
     J = [X]
     for k, p in enumerate(poles):
@@ -255,7 +263,7 @@ def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iter
 
 
 def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str = "flexure_V",
-               max_points_for_start: int = 1500) -> FreeDemod:
+               start_points: int = 600, start_rate_hz: float = 250.0) -> FreeDemod:
     """Demodulate a free-oscillation (release) record.
 
     The model mode is the pole of largest amplitude on ``reference``; a second pole
@@ -266,9 +274,11 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
     y = channels[reference]
     n = len(t)
     dt = t[1] - t[0]
-    step = max(1, n // max_points_for_start)
+    # starting poles from the opening of the record, decimated no lower than start_rate_hz
+    step = max(1, int(1.0 / (dt * start_rate_hz)))
+    seg = y[: start_points * step : step]
     omega_peak = _fft_peak(t, y)
-    cands = _pencil_poles(y[::step] - np.mean(y[::step]), dt * step, order=8)
+    cands = _pencil_poles(seg - np.mean(seg), dt * step, order=8)
     cands = [p for p in cands if abs(p.imag) < np.pi / (dt * step) * 0.95 and p.real < 5.0]
     if not cands:
         raise FitError("free record: no oscillatory mode found in flexure_V")
@@ -284,13 +294,11 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
         X = _damped_basis(t, [poles1[0]] + others)
         cc, *_ = np.linalg.lstsq(X, probe, rcond=None)
         amps = [np.hypot(cc[2 + 2 * k], cc[3 + 2 * k]) for k in range(len(others))]
-        from scipy.stats import f as f_dist
-
         rss1 = sig1**2 * (n - 6)
         for k in np.argsort(amps)[::-1]:
             try:
                 poles2, c2, cov2, sig2 = _gauss_newton_poles(t, y, [poles1[0], others[k]])
-            except np.linalg.LinAlgError:
+            except (np.linalg.LinAlgError, ValueError):  # a diverging candidate: not the sting mode
                 continue
             if not (all(np.isfinite([p.real for p in poles2])) and abs(poles2[1].imag - poles2[0].imag) > 1.0):
                 continue
