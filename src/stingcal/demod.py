@@ -1,17 +1,26 @@
 """Demodulation of oscillation records into phasors, frequencies and decay rates.
 
-A physical signal is written ``Re(a e^{s t})`` with complex amplitude ``a`` (volts
-here; the reduction applies the bridge constants) and ``s = i omega`` (forced) or
+A physical signal is written ``Re(a e^{s (t - t_mid)})`` with complex amplitude
+``a`` (volts here; the reduction applies the bridge constants), ``t_mid`` the
+mid time of the fitted segment, and ``s = i omega`` (forced) or
 ``s = lambda + i omega_d`` (free).  Every channel is fitted with a DC offset and a
 linear drift, so bridge zeros and slow zero drift do not bias the phasors.
 
-Forced records: the frequency is estimated on ``flexure_V`` (FFT peak, then
-Gauss-Newton on the full sine model), the start transient is detected from the
-per-cycle amplitude history and skipped, and every channel is fitted by linear
-least squares at that frequency.  Free records: poles from a matrix pencil, then
-Gauss-Newton on a sum of damped sinusoids (the model mode and, when the release
-excited it above the noise, the sting mode).  Standard errors come from the
-residual variance and the Jacobian of each fit (white-noise assumption).
+Decimation: records are block-averaged (``k`` samples to one) down to a rate that
+stays at least 16 times the oscillation frequency and at least 250 Hz.  The block
+mean of ``e^{s t}`` is ``e^{s t_c} sinh(k s dt/2) / (k sinh(s dt/2))`` about the
+block centre ``t_c``: the pole is unchanged and the amplitude gains a known
+factor, which is divided out.  White noise becomes white noise of variance
+``sigma^2 / k``, so the fits lose no information in the signal band and run on
+``k`` times fewer samples.
+
+Forced records: frequency from the FFT peak, then Gauss-Newton on the full sine
+model of ``flexure_V``; the start transient is found from windowed amplitudes and
+skipped; every channel is fitted by linear least squares at that frequency.  Free
+records: starting poles by a matrix pencil on the opening of the record, then
+Gauss-Newton on a sum of damped sinusoids (the model mode and, when an F test says
+the release excited it above the noise, the sting mode).  Standard errors come
+from the residual variance and each fit's Jacobian (white-noise assumption).
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ from scipy.stats import f as f_dist
 
 from .errors import FitError
 
-__all__ = ["ForcedDemod", "FreeDemod", "demod_forced", "demod_free", "detect_transient"]
+__all__ = ["ForcedDemod", "FreeDemod", "demod_forced", "demod_free", "detect_transient", "decimation_factor"]
 
 
 @dataclass(frozen=True)
@@ -35,12 +44,13 @@ class ForcedDemod:
     ----------
     omega : float [rad/s]            forcing frequency
     omega_se : float [rad/s]         its standard error
-    phasors : dict[str, complex] [V]  complex amplitude per channel, ``signal = Re(a e^{i omega (t - t_mid)})``
-        about the fitted segment's mid time ``t_mid`` (ratios between channels do not depend on it)
+    phasors : dict[str, complex] [V]  complex amplitude per channel about the fitted segment's mid time
+        (ratios between channels do not depend on the time origin)
     phasor_cov : dict[str, ndarray]  2x2 covariance of ``(Re a, Im a)`` [V^2] per channel
-    noise_V : dict[str, float] [V]   residual standard deviation per channel
+    noise_V : dict[str, float] [V]   residual standard deviation per channel, at the full sample rate
     t_start : float [s]              start of the steady part that was fitted
-    n_samples : int
+    n_samples : int                  samples fitted (full rate)
+    decimation : int                 block-averaging factor used
     """
 
     omega: float
@@ -50,6 +60,7 @@ class ForcedDemod:
     noise_V: dict[str, float]
     t_start: float
     n_samples: int
+    decimation: int = 1
 
 
 @dataclass(frozen=True)
@@ -75,20 +86,51 @@ class FreeDemod:
     sting_mode: tuple[float, float] | None
     sting_mode_status: str
     n_samples: int
+    decimation: int = 1
     extra: dict[str, float] = field(default_factory=dict)
 
 
+# --------------------------------------------------------------------------- shared helpers
 def _ls(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
-    """Least squares by Cholesky on the normal equations: the bases here are centred and well conditioned,
-    and this is several times faster than an SVD-based solver on long records."""
-    G = X.T @ X
-    return scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), X.T @ Y)
+    """Least squares by Cholesky on the normal equations (the bases here are centred and well conditioned)."""
+    return scipy.linalg.cho_solve(scipy.linalg.cho_factor(X.T @ X), X.T @ Y)
+
+
+def decimation_factor(fs_hz: float, omega_max: float, min_rate_hz: float = 250.0, per_cycle: float = 16.0) -> int:
+    """Block size ``k`` so that ``fs/k`` stays >= ``min_rate_hz`` and >= ``per_cycle`` samples per cycle."""
+    need = max(min_rate_hz, per_cycle * omega_max / (2 * np.pi))
+    return max(1, int(fs_hz // need))
+
+
+def _decimate(t: np.ndarray, channels: dict[str, np.ndarray], k: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Block means of ``k`` samples (a trailing partial block is dropped)."""
+    if k == 1:
+        return t, channels
+    n = (len(t) // k) * k
+    return (t[:n].reshape(-1, k).mean(axis=1),
+            {c: v[:n].reshape(-1, k).mean(axis=1) for c, v in channels.items()})
+
+
+def _block_gain(s: complex, k: int, dt: float) -> complex:
+    """Gain of a ``k``-sample block mean on ``e^{s t}`` about the block centre."""
+    if k == 1:
+        return 1.0 + 0j
+    x = s * dt / 2
+    return complex(np.sinh(k * x) / (k * np.sinh(x)))
+
+
+def _rescale(a: complex, cov: np.ndarray, g: complex) -> tuple[complex, np.ndarray]:
+    """``a / g`` and the covariance of its real and imaginary parts."""
+    h = 1 / g
+    M = np.array([[h.real, -h.imag], [h.imag, h.real]])
+    return a * h, M @ cov @ M.T
 
 
 def _sine_basis(t: np.ndarray, omega: float) -> np.ndarray:
     """``[cos, sin, 1, t]`` about the segment's mid time, where phase and frequency errors decorrelate."""
     tc = t - 0.5 * (t[0] + t[-1])
-    return np.column_stack([np.cos(omega * tc), np.sin(omega * tc), np.ones_like(t), tc])
+    ph = omega * tc
+    return np.column_stack([np.cos(ph), np.sin(ph), np.ones_like(t), tc])
 
 
 def _fft_peak(t: np.ndarray, y: np.ndarray) -> float:
@@ -102,103 +144,149 @@ def _fft_peak(t: np.ndarray, y: np.ndarray) -> float:
     return 2 * np.pi * k / (n * (t[1] - t[0]))
 
 
-def _refine_frequency(t: np.ndarray, y: np.ndarray, omega: float, iters: int = 4) -> tuple[float, float, float]:
-    """Gauss-Newton on ``y = A cos + B sin + C + D t``; returns (omega, se, residual sigma)."""
+def _fit_phasors(t: np.ndarray, channels: dict[str, np.ndarray], X: np.ndarray, n_nonlinear: int
+                 ) -> tuple[dict[str, complex], dict[str, np.ndarray], dict[str, float]]:
+    """Fit every channel on basis ``X``; its first two columns carry the phasor.
+
+    ``Re(a e^{s t}) = Re(a) Re(e^{st}) - Im(a) Im(e^{st})``: column 0 gives ``Re a``, column 1 ``-Im a``.
+    ``n_nonlinear`` parameters estimated on the reference channel are charged to the degrees of freedom.
+    """
+    Y = np.column_stack(list(channels.values()))
+    C = _ls(X, Y)
+    R = Y - X @ C
+    dof = max(len(t) - X.shape[1] - n_nonlinear, 1)
+    XtX_inv = np.linalg.inv(X.T @ X)
+    T = np.diag([1.0, -1.0])
+    ph, cov, sig = {}, {}, {}
+    for j, name in enumerate(channels):
+        s2 = float(R[:, j] @ R[:, j]) / dof
+        ph[name] = complex(C[0, j], -C[1, j])
+        cov[name] = T @ (s2 * XtX_inv[:2, :2]) @ T
+        sig[name] = float(np.sqrt(s2))
+    return ph, cov, sig
+
+
+# --------------------------------------------------------------------------- forced records
+def _refine_frequency(t: np.ndarray, y: np.ndarray, omega: float, iters: int = 6,
+                      extra: np.ndarray | None = None) -> tuple[float, float]:
+    """Gauss-Newton on ``y = A cos + B sin + C + D t (+ extra columns)`` over ``omega``.
+
+    Returns ``(omega, its standard error)``.
+    """
     tc = t - 0.5 * (t[0] + t[-1])
-    for _ in range(iters):
+    for _ in range(iters + 1):
         X = _sine_basis(t, omega)
+        if extra is not None:
+            X = np.column_stack([X, extra])
         c = _ls(X, y)
-        A, B = c[0], c[1]
-        dom = tc * (-A * np.sin(omega * tc) + B * np.cos(omega * tc))
-        J = np.column_stack([X, dom])
-        step = _ls(J, y - X @ c)
-        omega += step[4]
-        if abs(step[4]) < 1e-12 * omega:
+        ph = omega * tc
+        J = np.column_stack([X, tc * (-c[0] * np.sin(ph) + c[1] * np.cos(ph))])
+        r = y - X @ c
+        G = J.T @ J
+        step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), J.T @ r)
+        if abs(step[-1]) < 1e-10 * omega:
             break
+        omega += step[-1]
+    s2 = float(r @ r) / max(len(y) - J.shape[1], 1)
+    return float(omega), float(np.sqrt(s2 * np.linalg.inv(G)[-1, -1]))
+
+
+def _transient_columns(t: np.ndarray, y: np.ndarray, omega: float, t_start: float) -> np.ndarray | None:
+    """Damped-sinusoid columns of the start transient (the free response), or None if none is found.
+
+    The steady sine is fitted on the second half, the residual's dominant lightly damped pole is
+    found by a matrix pencil on the opening and refined by Gauss-Newton; its columns (referenced
+    to the record's mid time, as every basis here) are returned for the fit.
+    """
+    half = t >= 0.5 * (t[0] + t[-1])
     X = _sine_basis(t, omega)
-    c = _ls(X, y)
-    r = y - X @ c
-    J = np.column_stack([X, tc * (-c[0] * np.sin(omega * tc) + c[1] * np.cos(omega * tc))])
-    dof = max(len(y) - 5, 1)
-    s2 = float(r @ r) / dof
-    cov = s2 * np.linalg.inv(J.T @ J)
-    return float(omega), float(np.sqrt(cov[4, 4])), float(np.sqrt(s2))
+    r = y - X @ _ls(X[half], y[half])
+    early = r[t < max(t_start, t[0] + 8 * np.pi / omega)]
+    if len(early) < 24:
+        return None
+    cands = [p for p in _pencil_poles(early[:600] - early[:600].mean(), t[1] - t[0], order=6)
+             if -0.3 * abs(p) < p.real < 0 and abs(p.imag - omega) > 1e-3 * omega]
+    if not cands:
+        return None
+    p0 = max(cands, key=lambda p: -abs(p.real))  # the slowest-decaying one dominates after t_start
+    try:
+        with np.errstate(all="ignore"):
+            (p,), _, _, _ = _gauss_newton_poles(t, r, [p0])
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    if not (p.real < 0 and abs(p.real) * 0.5 * (t[-1] - t[0]) < 30):
+        return None
+    return _damped_basis(t, [p])[:, :2]
 
 
 def detect_transient(t: np.ndarray, y: np.ndarray, omega: float, tol: float = 0.005) -> float:
     """Start time [s] of the steady part of a forced record.
 
-    Per-cycle amplitudes are fitted at ``omega``; the steady part starts at the first
-    cycle after which every amplitude stays within ``tol`` (relative) of the median of
-    the last third, or within 4 noise standard errors, whichever is larger.
+    Amplitudes are taken over windows of whole cycles (the record demodulated once at
+    ``omega``); the steady part starts after the last window whose amplitude is off the
+    median of the last third by more than ``tol`` (relative) or 4 standard errors of a
+    window's amplitude, whichever is larger.
     """
     dt = t[1] - t[0]
     per = max(int(round(2 * np.pi / omega / dt)), 4)
-    n_cyc = len(t) // per
-    if n_cyc < 6:
+    n_win = len(t) // per
+    if n_win < 6:
         return float(t[0])
-    amps = np.empty(n_cyc)
-    resid = np.empty(n_cyc)
-    for k in range(n_cyc):
-        sl = slice(k * per, (k + 1) * per)
-        X = _sine_basis(t[sl], omega)
-        c = _ls(X, y[sl])
-        amps[k] = np.hypot(c[0], c[1])
-        r = y[sl] - X @ c
-        resid[k] = np.sqrt(r @ r / max(per - 4, 1))
-    ref = np.median(amps[-max(n_cyc // 3, 2):])
-    band = max(tol * ref, 4 * np.median(resid) * np.sqrt(2.0 / per))
+    n = n_win * per
+    y0 = y[:n] - y[:n].mean()
+    z = (y0 * np.exp(-1j * omega * (t[:n] - t[0]))).reshape(n_win, per)
+    amps = 2 * np.abs(z.mean(axis=1))
+    ref = np.median(amps[-max(n_win // 3, 2):])
+    # noise of a window amplitude from the record's high-frequency residual (first differences)
+    sigma = np.std(np.diff(y0)) / np.sqrt(2) if len(y0) > 2 else 0.0
+    jitter = np.std(amps[-max(n_win // 3, 2):])
+    band = max(tol * ref, 4 * sigma * np.sqrt(2.0 / per), 4 * jitter)
     bad = np.abs(amps - ref) > band
     if not bad.any():
         return float(t[0])
     last_bad = int(np.nonzero(bad)[0][-1])
-    if last_bad >= n_cyc - 3:
+    if last_bad >= n_win - 3:
         raise FitError("forced record never reaches a steady amplitude: the start transient lasts the whole record")
     return float(t[(last_bad + 1) * per])
 
 
-def _linear_phasors(t: np.ndarray, channels: dict[str, np.ndarray], X: np.ndarray, cols: int
-                    ) -> tuple[dict[str, complex], dict[str, np.ndarray], dict[str, float]]:
-    """Fit every channel on basis ``X`` (first two columns the phasor's real/imag parts)."""
-    Y = np.column_stack(list(channels.values()))
-    C = _ls(X, Y)
-    R = Y - X @ C
-    dof = max(len(t) - X.shape[1], 1)
-    XtX_inv = np.linalg.inv(X.T @ X)
-    ph, cov, sig = {}, {}, {}
-    for j, name in enumerate(channels):
-        s2 = float(R[:, j] @ R[:, j]) / dof
-        # Re(a e^{st}) = Re(a) Re(e^{st}) - Im(a) Im(e^{st}): column 0 -> Re a, column 1 -> -Im a
-        ph[name] = complex(C[0, j], -C[1, j])
-        T = np.diag([1.0, -1.0])
-        cov[name] = T @ (s2 * XtX_inv[:2, :2]) @ T
-        sig[name] = float(np.sqrt(s2))
-    del cols
-    return ph, cov, sig
-
-
 def demod_forced(t: np.ndarray, channels: dict[str, np.ndarray], *, skip_transient: bool = True,
-                 reference: str = "flexure_V") -> ForcedDemod:
+                 reference: str = "flexure_V", decimate: bool = True) -> ForcedDemod:
     """Demodulate a forced record.
 
     Parameters
     ----------
-    t : ndarray [s]
+    t : ndarray [s], evenly spaced
     channels : dict of ndarray [V]; must include ``reference``
     skip_transient : bool
         Detect the start transient on ``reference`` and fit only the steady part.
+    decimate : bool
+        Block-average before fitting (see the module docstring); off fits every sample.
     """
-    y = channels[reference]
-    omega0 = _fft_peak(t, y)
-    omega, _, _ = _refine_frequency(t, y, omega0)
-    t_start = detect_transient(t, y, omega) if skip_transient else float(t[0])
-    keep = t >= t_start
-    ts = t[keep]
-    chs = {k: v[keep] for k, v in channels.items()}
-    omega, omega_se, _ = _refine_frequency(ts, chs[reference], omega)
-    ph, cov, sig = _linear_phasors(ts, chs, _sine_basis(ts, omega), 2)
+    dt = float(t[1] - t[0])
+    omega0 = _fft_peak(t[:: max(1, len(t) // 16384)], channels[reference][:: max(1, len(t) // 16384)])
+    k = decimation_factor(1 / dt, omega0) if decimate else 1
+    td, chd = _decimate(t, channels, k)
+    y = chd[reference]
+    omega, _ = _refine_frequency(td, y, omega0)
+    t_start = detect_transient(td, y, omega) if skip_transient else float(td[0])
+    keep = td >= t_start - 0.5 * k * dt
+    ts = td[keep]
+    chs = {c: v[keep] for c, v in chd.items()}
+    # what is left of the start transient after t_start is modelled, not ignored: it is the free response
+    extra = _transient_columns(td, y, omega, t_start) if t_start > td[0] else None
+    if extra is not None:
+        extra = extra[keep]
+    omega, omega_se = _refine_frequency(ts, chs[reference], omega, extra=extra)
+    X = _sine_basis(ts, omega) if extra is None else np.column_stack([_sine_basis(ts, omega), extra])
+    ph, cov, sig = _fit_phasors(ts, chs, X, 1)
+    g = _block_gain(1j * omega, k, dt)
+    for c in ph:
+        ph[c], cov[c] = _rescale(ph[c], cov[c], g)
+        sig[c] *= np.sqrt(k)
     return ForcedDemod(omega=omega, omega_se=omega_se, phasors=ph, phasor_cov=cov, noise_V=sig,
-                       t_start=t_start, n_samples=int(keep.sum()))
+                       t_start=max(float(t_start - 0.5 * (k - 1) * dt), float(t[0])), n_samples=int(keep.sum()) * k,
+                       decimation=k)
 
 
 # --------------------------------------------------------------------------- free records
@@ -207,111 +295,136 @@ def _pencil_poles(y: np.ndarray, dt: float, order: int) -> np.ndarray:
     n = len(y)
     L = n // 3
     H = scipy.linalg.hankel(y[: n - L], y[n - L - 1:])
-    U, S, Vh = np.linalg.svd(H, full_matrices=False)
+    _, _, Vh = np.linalg.svd(H, full_matrices=False)
     V = Vh[:order].conj().T
-    V1, V2 = V[:-1], V[1:]
-    z = np.linalg.eigvals(np.linalg.pinv(V1) @ V2)
+    z = np.linalg.eigvals(np.linalg.pinv(V[:-1]) @ V[1:])
     s = np.log(z.astype(complex)) / dt
     return s[s.imag > 0]
 
 
+def _damped_columns(tm: np.ndarray, poles: list[complex]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Per pole: ``e^{sigma t} cos``, ``e^{sigma t} sin`` (about mid time ``tm``)."""
+    cs, ss = [], []
+    for p in poles:
+        e = np.exp(p.real * tm)
+        cs.append(e * np.cos(p.imag * tm))
+        ss.append(e * np.sin(p.imag * tm))
+    return cs, ss
+
+
 def _damped_basis(t: np.ndarray, poles: list[complex]) -> np.ndarray:
     """Damped cosines/sines of each pole about the record's mid time, then ``[1, t]``."""
-    t = t - 0.5 * (t[0] + t[-1])
-    cols = []
-    for p in poles:
-        e = np.exp(p.real * t)
-        cols += [e * np.cos(p.imag * t), e * np.sin(p.imag * t)]
-    tc = t - t.mean()
-    return np.column_stack(cols + [np.ones_like(t), tc])
+    tm = t - 0.5 * (t[0] + t[-1])
+    cs, ss = _damped_columns(tm, poles)
+    cols = [c for pair in zip(cs, ss) for c in pair]
+    return np.column_stack(cols + [np.ones_like(t), tm])
 
 
 def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iters: int = 12
                         ) -> tuple[list[complex], np.ndarray, np.ndarray, float]:
     """Refine poles of ``y = sum Re(a_k e^{p_k t}) + C + D t``; returns poles, coefs, pole covariance, sigma."""
     tm = t - 0.5 * (t[0] + t[-1])
-    for _ in range(iters):
-        X = _damped_basis(t, poles)
+    for it in range(iters + 1):
+        cs, ss = _damped_columns(tm, poles)
+        X = np.column_stack([c for pair in zip(cs, ss) for c in pair] + [np.ones_like(t), tm])
         c = _ls(X, y)
         J = [X]
-        for k, p in enumerate(poles):
-            A, B = c[2 * k], c[2 * k + 1]
-            e = np.exp(p.real * tm)
-            co, si = np.cos(p.imag * tm), np.sin(p.imag * tm)
-            J.append(np.column_stack([tm * e * (A * co + B * si), tm * e * (-A * si + B * co)]))
+        for j in range(len(poles)):
+            A, B = c[2 * j], c[2 * j + 1]
+            J.append(np.column_stack([tm * (A * cs[j] + B * ss[j]), tm * (-A * ss[j] + B * cs[j])]))
         Jm = np.column_stack(J)
-        step = _ls(Jm, y - X @ c)
+        r = y - X @ c
+        G = Jm.T @ Jm
+        step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), Jm.T @ r)
         dp = step[X.shape[1]:]
-        poles = [complex(p.real + dp[2 * k], p.imag + dp[2 * k + 1]) for k, p in enumerate(poles)]
-        if np.max(np.abs(dp)) < 1e-10 * max(abs(p) for p in poles):
+        if not np.all(np.isfinite(dp)):
+            raise np.linalg.LinAlgError("Gauss-Newton diverged")
+        if np.max(np.abs(dp)) < 1e-9 * max(abs(p) for p in poles) or it == iters:
             break
-    X = _damped_basis(t, poles)
-    c = _ls(X, y)
-    r = y - X @ c
-    J = [X]
-    for k, p in enumerate(poles):
-        A, B = c[2 * k], c[2 * k + 1]
-        e = np.exp(p.real * tm)
-        co, si = np.cos(p.imag * tm), np.sin(p.imag * tm)
-        J.append(np.column_stack([tm * e * (A * co + B * si), tm * e * (-A * si + B * co)]))
-    Jm = np.column_stack(J)
-    dof = max(len(y) - Jm.shape[1], 1)
-    s2 = float(r @ r) / dof
-    cov = s2 * np.linalg.inv(Jm.T @ Jm)
+        poles = [complex(p.real + dp[2 * j], p.imag + dp[2 * j + 1]) for j, p in enumerate(poles)]
+    s2 = float(r @ r) / max(len(y) - Jm.shape[1], 1)
     nlin = X.shape[1]
-    return poles, c, cov[nlin:, nlin:], float(np.sqrt(s2))
+    return poles, c, s2 * np.linalg.inv(G)[nlin:, nlin:], float(np.sqrt(s2))
+
+
+def _settled_start(t: np.ndarray, channels: dict[str, np.ndarray], poles: list[complex], period: float,
+                   max_fraction: float = 0.1) -> int:
+    """First sample after which every channel's residual, in windows of a quarter model period, stays
+    within 3 times its median window RMS (at most ``max_fraction`` of the record is cut)."""
+    X = _damped_basis(t, poles)
+    Y = np.column_stack(list(channels.values()))
+    R = Y - X @ _ls(X, Y)
+    w = max(int(round(0.25 * period / (t[1] - t[0]))), 2)
+    n_win = len(t) // w
+    if n_win < 8:
+        return 0
+    rms = np.sqrt((R[: n_win * w] ** 2).reshape(n_win, w, -1).mean(axis=1))  # (n_win, channels)
+    loud = (rms > 3 * np.median(rms, axis=0)).any(axis=1)
+    if not loud.any():
+        return 0
+    last = int(np.nonzero(loud[: max(int(max_fraction * n_win), 1)])[0].max(initial=-1))
+    return (last + 1) * w
 
 
 def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str = "flexure_V",
-               start_points: int = 600, start_rate_hz: float = 250.0) -> FreeDemod:
+               start_points: int = 600, decimate: bool = True, alpha_sting: float = 1e-3) -> FreeDemod:
     """Demodulate a free-oscillation (release) record.
 
-    The model mode is the pole of largest amplitude on ``reference``; a second pole
-    (the sting mode the release excites) is fitted when it lowers the residual of
-    ``reference`` or of ``sting_V`` significantly (an F test at 0.1 %), else it is
+    The model mode is the pencil pole nearest the spectral peak of ``reference``.  The
+    sting mode the release excites is fitted as a second pole when an F test on
+    ``reference`` rejects the one-pole model at level ``alpha_sting``; otherwise it is
     reported as not detected.
     """
-    y = channels[reference]
-    n = len(t)
-    dt = t[1] - t[0]
-    # starting poles from the opening of the record, decimated no lower than start_rate_hz
-    step = max(1, int(1.0 / (dt * start_rate_hz)))
-    seg = y[: start_points * step : step]
-    omega_peak = _fft_peak(t, y)
-    cands = _pencil_poles(seg - np.mean(seg), dt * step, order=8)
-    cands = [p for p in cands if abs(p.imag) < np.pi / (dt * step) * 0.95 and p.real < 5.0]
+    dt = float(t[1] - t[0])
+    stride = max(1, len(t) // 16384)
+    omega_peak = _fft_peak(t[::stride], channels[reference][::stride])
+    k = decimation_factor(1 / dt, 3 * omega_peak) if decimate else 1
+    td, chd = _decimate(t, channels, k)
+    y = chd[reference]
+    n = len(td)
+    dtd = dt * k
+    seg = y[:start_points]
+    # lightly damped, decaying, below Nyquist, and not dying out within the record (its basis about the
+    # mid time must stay finite): what is left are the model and sting modes
+    half = 0.5 * (td[-1] - td[0])
+    cands = [p for p in _pencil_poles(seg - seg.mean(), dtd, order=8)
+             if p.imag < 0.95 * np.pi / dtd and -0.2 * abs(p) < p.real < 0.02 * abs(p) and abs(p.real) * half < 30]
     if not cands:
-        raise FitError("free record: no oscillatory mode found in flexure_V")
+        raise FitError("free record: no lightly damped oscillatory mode found in flexure_V")
     model = min(cands, key=lambda p: abs(p.imag - omega_peak))
-    probe = channels.get("sting_V", y)
-    others = [p for p in cands if abs(p.imag - model.imag) > 0.2 * model.imag]
-    poles1, c1, cov1, sig1 = _gauss_newton_poles(t, y, [model])
-    status, sting_pole = "not detected", None
-    # lightly damped candidates only (zeta < 0.3): heavily damped pencil poles are noise or aliases
-    others = [p for p in others if -p.real < 0.3 * abs(p)]
+    poles, _, cov_p, sig1 = _gauss_newton_poles(td, y, [model])
+    others = [p for p in cands if abs(p.imag - poles[0].imag) > 0.2 * poles[0].imag]
+    status = "not detected"
     if others:
-        # try the other poles, strongest on the sting channel first; keep the first that is significant
-        X = _damped_basis(t, [poles1[0]] + others)
-        cc, *_ = np.linalg.lstsq(X, probe, rcond=None)
-        amps = [np.hypot(cc[2 + 2 * k], cc[3 + 2 * k]) for k in range(len(others))]
+        probe = chd.get("sting_V", y)
+        cc = _ls(_damped_basis(td, poles + others), probe)
+        amps = [np.hypot(cc[2 + 2 * j], cc[3 + 2 * j]) for j in range(len(others))]
         rss1 = sig1**2 * (n - 6)
-        for k in np.argsort(amps)[::-1]:
+        crit = f_dist.isf(alpha_sting, 4, n - 10)
+        for j in np.argsort(amps)[::-1]:
             try:
-                poles2, c2, cov2, sig2 = _gauss_newton_poles(t, y, [poles1[0], others[k]])
+                with np.errstate(all="ignore"):
+                    p2, _, cov2, sig2 = _gauss_newton_poles(td, y, [poles[0], others[j]])
             except (np.linalg.LinAlgError, ValueError):  # a diverging candidate: not the sting mode
                 continue
-            if not (all(np.isfinite([p.real for p in poles2])) and abs(poles2[1].imag - poles2[0].imag) > 1.0):
+            if abs(p2[1].imag - p2[0].imag) < 1.0 or p2[1].real > 0:
                 continue
             rss2 = sig2**2 * (n - 10)
-            F = ((rss1 - rss2) / 4) / (rss2 / (n - 10)) if rss2 > 0 else np.inf
-            if F > f_dist.isf(1e-3, 4, n - 10):
-                status, sting_pole = "fitted", poles2[1]
-                poles1, cov1 = [poles2[0]], cov2
+            if rss2 > 0 and ((rss1 - rss2) / 4) / (rss2 / (n - 10)) > crit:
+                status, poles, cov_p = "fitted", p2, cov2
                 break
-    poles = poles1 + ([sting_pole] if sting_pole is not None else [])
-    X = _damped_basis(t, poles)
-    ph, cov, sig = _linear_phasors(t, channels, X, 2 * len(poles))
+    # fast, heavily damped balance modes ring for a few ms after release: fit from where they have died
+    i0 = _settled_start(td, chd, poles, period=2 * np.pi / poles[0].imag)
+    if i0 > 0:
+        td, chd = td[i0:], {c: v[i0:] for c, v in chd.items()}
+        poles, _, cov_p, _ = _gauss_newton_poles(td, chd[reference], poles)
+    X = _damped_basis(td, poles)
+    ph, cov, sig = _fit_phasors(td, chd, X, 2 * len(poles))
+    g = _block_gain(poles[0], k, dt)
+    for c in ph:
+        ph[c], cov[c] = _rescale(ph[c], cov[c], g)
+        sig[c] *= np.sqrt(k)
     p = poles[0]
-    return FreeDemod(lam=p.real, omega_d=p.imag, cov_s=np.asarray(cov1[:2, :2]), phasors=ph, phasor_cov=cov,
-                     noise_V=sig, sting_mode=None if sting_pole is None else (sting_pole.real, sting_pole.imag),
-                     sting_mode_status=status, n_samples=n)
+    sting = None if status != "fitted" else (poles[1].real, poles[1].imag)
+    return FreeDemod(lam=p.real, omega_d=p.imag, cov_s=np.asarray(cov_p[:2, :2]), phasors=ph, phasor_cov=cov,
+                     noise_V=sig, sting_mode=sting, sting_mode_status=status, n_samples=n * k, decimation=k)
