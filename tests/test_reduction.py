@@ -182,3 +182,28 @@ def test_95_percent_intervals_cover_truth(paper_dyn, t0):
     for k, h in hits.items():
         assert lo <= h <= n, (k, h)
         assert h <= n - 1 or n < 100, (k, h)  # not grossly over-covering either
+
+
+@pytest.mark.parametrize("technique", ["forced", "free"])
+def test_decimated_fit_equals_full_rate_fit(paper_dyn, t0, technique):
+    """Block averaging keeps the poles and a known gain: noise-free, the two fits agree to 1e-7."""
+    dyn, ctx = wind(paper_dyn.with_(sting=paper_sting(beta=1.5e-4)))
+    h = RunHeader("R-1", "VKF-1B", technique, "wind", t0, 2000.0)
+    rec, _ = simulate_record(dyn, BR, h, duration_s=6.0, omega=2 * math.pi * 9.0, steady=True)
+    fn = demod_forced if technique == "forced" else demod_free
+    fast, full = fn(rec.t_s, rec.channels), fn(rec.t_s, rec.channels, decimate=False)
+    assert fast.decimation > 4 and full.decimation == 1
+    a, b = reduce_demod(fast, consts(dyn), ctx), reduce_demod(full, consts(dyn), ctx)
+    for k in ("D", "M_alpha"):
+        assert a.values[k] == pytest.approx(b.values[k], rel=1e-7)
+    assert a.values["D"] == pytest.approx(dyn.aero.D, rel=1e-6)
+
+
+def test_long_free_record_that_decays_into_noise(paper_dyn, t0):
+    dyn, ctx = wind(paper_dyn.with_(sting=paper_sting(beta=1.5e-4)))
+    h = RunHeader("R-1", "VKF-1B", "free", "wind", t0, 2000.0)
+    rec, _ = simulate_record(dyn, BR, h, duration_s=60.0, noise_V=2e-3, rng=np.random.default_rng(4),
+                             amplitude_rad=math.radians(2.0))
+    red = reduce_demod(demod_free(rec.t_s, rec.channels), consts(dyn), ctx)
+    assert abs(red.values["D"] - dyn.aero.D) < 4 * red.stderr["D"]
+    assert red.demod.n_samples < 0.5 * len(rec.t_s)  # the dead tail was left out

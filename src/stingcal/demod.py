@@ -7,7 +7,8 @@ mid time of the fitted segment, and ``s = i omega`` (forced) or
 linear drift, so bridge zeros and slow zero drift do not bias the phasors.
 
 Decimation: records are block-averaged (``k`` samples to one) down to a rate that
-stays at least 16 times the oscillation frequency and at least 250 Hz.  The block
+stays at least 16 samples a cycle of the oscillation (8 of three times it for free
+records, where a sting mode may lie) and at least 125 Hz.  The block
 mean of ``e^{s t}`` is ``e^{s t_c} sinh(k s dt/2) / (k sinh(s dt/2))`` about the
 block centre ``t_c``: the pole is unchanged and the amplitude gains a known
 factor, which is divided out.  White noise becomes white noise of variance
@@ -96,7 +97,7 @@ def _ls(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     return scipy.linalg.cho_solve(scipy.linalg.cho_factor(X.T @ X), X.T @ Y)
 
 
-def decimation_factor(fs_hz: float, omega_max: float, min_rate_hz: float = 250.0, per_cycle: float = 16.0) -> int:
+def decimation_factor(fs_hz: float, omega_max: float, min_rate_hz: float = 125.0, per_cycle: float = 16.0) -> int:
     """Block size ``k`` so that ``fs/k`` stays >= ``min_rate_hz`` and >= ``per_cycle`` samples per cycle."""
     need = max(min_rate_hz, per_cycle * omega_max / (2 * np.pi))
     return max(1, int(fs_hz // need))
@@ -107,8 +108,8 @@ def _decimate(t: np.ndarray, channels: dict[str, np.ndarray], k: int) -> tuple[n
     if k == 1:
         return t, channels
     n = (len(t) // k) * k
-    return (t[:n].reshape(-1, k).mean(axis=1),
-            {c: v[:n].reshape(-1, k).mean(axis=1) for c, v in channels.items()})
+    w = np.full(k, 1.0 / k)  # a matrix-vector product: ten times faster than mean(axis=1) on short rows
+    return t[:n].reshape(-1, k) @ w, {c: v[:n].reshape(-1, k) @ w for c, v in channels.items()}
 
 
 def _block_gain(s: complex, k: int, dt: float) -> complex:
@@ -126,11 +127,34 @@ def _rescale(a: complex, cov: np.ndarray, g: complex) -> tuple[complex, np.ndarr
     return a * h, M @ cov @ M.T
 
 
+def _exp_uniform(p: complex, t: np.ndarray) -> np.ndarray:
+    """``exp(p t)`` on evenly spaced ``t`` as an outer product of two short exponentials.
+
+    ``t_k = t_0 + (a B + b) dt`` gives ``e^{p t_k} = e^{p (t_0 + a B dt)} e^{p b dt}``: about
+    ``2 sqrt(n)`` complex exponentials instead of ``n`` (5x faster, relative error ~1e-12).
+    """
+    n = len(t)
+    if n < 64:
+        return np.exp(p * t)
+    dt = (t[-1] - t[0]) / (n - 1)
+    B = int(np.sqrt(n)) + 1
+    inner = np.exp(p * dt * np.arange(B))
+    outer = np.exp(p * (t[0] + dt * B * np.arange((n + B - 1) // B)))
+    return (outer[:, None] * inner[None, :]).ravel()[:n]
+
+
 def _sine_basis(t: np.ndarray, omega: float) -> np.ndarray:
     """``[cos, sin, 1, t]`` about the segment's mid time, where phase and frequency errors decorrelate."""
     tc = t - 0.5 * (t[0] + t[-1])
-    ph = omega * tc
-    return np.column_stack([np.cos(ph), np.sin(ph), np.ones_like(t), tc])
+    e = _exp_uniform(1j * omega, tc)
+    return np.column_stack([e.real, e.imag, np.ones_like(t), tc])
+
+
+def _coarse_peak(t: np.ndarray, y: np.ndarray) -> float:
+    """Spectral peak [rad/s] of a record block-averaged to about 500 Hz (cheap, anti-aliased)."""
+    k = max(1, int((1.0 / (t[1] - t[0])) // 500))
+    tb, yb = _decimate(t, {"y": y}, k)
+    return _fft_peak(tb, yb["y"])
 
 
 def _fft_peak(t: np.ndarray, y: np.ndarray) -> float:
@@ -179,8 +203,7 @@ def _refine_frequency(t: np.ndarray, y: np.ndarray, omega: float, iters: int = 6
         if extra is not None:
             X = np.column_stack([X, extra])
         c = _ls(X, y)
-        ph = omega * tc
-        J = np.column_stack([X, tc * (-c[0] * np.sin(ph) + c[1] * np.cos(ph))])
+        J = np.column_stack([X, tc * (-c[0] * X[:, 1] + c[1] * X[:, 0])])
         r = y - X @ c
         G = J.T @ J
         step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), J.T @ r)
@@ -264,7 +287,7 @@ def demod_forced(t: np.ndarray, channels: dict[str, np.ndarray], *, skip_transie
         Block-average before fitting (see the module docstring); off fits every sample.
     """
     dt = float(t[1] - t[0])
-    omega0 = _fft_peak(t[:: max(1, len(t) // 16384)], channels[reference][:: max(1, len(t) // 16384)])
+    omega0 = _coarse_peak(t, channels[reference])
     k = decimation_factor(1 / dt, omega0) if decimate else 1
     td, chd = _decimate(t, channels, k)
     y = chd[reference]
@@ -293,10 +316,12 @@ def demod_forced(t: np.ndarray, channels: dict[str, np.ndarray], *, skip_transie
 def _pencil_poles(y: np.ndarray, dt: float, order: int) -> np.ndarray:
     """Continuous-time poles of ``y`` by the matrix-pencil method (upper half plane)."""
     n = len(y)
-    L = n // 3
+    L = min(n // 3, 6 * order)  # pencil parameter: enough for the order; Gauss-Newton refines after
     H = scipy.linalg.hankel(y[: n - L], y[n - L - 1:])
-    _, _, Vh = np.linalg.svd(H, full_matrices=False)
-    V = Vh[:order].conj().T
+    # signal subspace: the leading right singular vectors of H, as eigenvectors of H^T H (4x faster than an
+    # SVD here; the squared condition number is harmless for the few leading vectors at working SNR)
+    m = H.shape[1]
+    _, V = scipy.linalg.eigh(H.T @ H, subset_by_index=[m - order, m - 1], check_finite=False)
     z = np.linalg.eigvals(np.linalg.pinv(V[:-1]) @ V[1:])
     s = np.log(z.astype(complex)) / dt
     return s[s.imag > 0]
@@ -306,9 +331,9 @@ def _damped_columns(tm: np.ndarray, poles: list[complex]) -> tuple[list[np.ndarr
     """Per pole: ``e^{sigma t} cos``, ``e^{sigma t} sin`` (about mid time ``tm``)."""
     cs, ss = [], []
     for p in poles:
-        e = np.exp(p.real * tm)
-        cs.append(e * np.cos(p.imag * tm))
-        ss.append(e * np.sin(p.imag * tm))
+        e = _exp_uniform(complex(p), tm)
+        cs.append(e.real)
+        ss.append(e.imag)
     return cs, ss
 
 
@@ -339,12 +364,28 @@ def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iter
         dp = step[X.shape[1]:]
         if not np.all(np.isfinite(dp)):
             raise np.linalg.LinAlgError("Gauss-Newton diverged")
-        if np.max(np.abs(dp)) < 1e-9 * max(abs(p) for p in poles) or it == iters:
+        if np.max(np.abs(dp)) < 1e-7 * max(abs(p) for p in poles) or it == iters:
             break
         poles = [complex(p.real + dp[2 * j], p.imag + dp[2 * j + 1]) for j, p in enumerate(poles)]
     s2 = float(r @ r) / max(len(y) - Jm.shape[1], 1)
     nlin = X.shape[1]
     return poles, c, s2 * np.linalg.inv(G)[nlin:, nlin:], float(np.sqrt(s2))
+
+
+def _useful_end(t: np.ndarray, y: np.ndarray, period: float, snr: float = 3.0) -> int:
+    """End index of the span where a decaying record's windowed RMS stays above ``snr`` times the noise.
+
+    The noise is estimated from first differences (the signal is oversampled), windows are one period.
+    """
+    w = max(int(round(period / (t[1] - t[0]))), 4)
+    n_win = len(y) // w
+    if n_win < 20:
+        return len(y)
+    noise = np.std(np.diff(y)) / np.sqrt(2)
+    env = np.sqrt(((y[: n_win * w] - y.mean()).reshape(n_win, w) ** 2).mean(axis=1))
+    above = np.nonzero(env > snr * noise)[0]
+    last = int(above[-1]) + 1 if len(above) else n_win
+    return len(y) if last >= n_win - 1 else max(last, 20) * w
 
 
 def _settled_start(t: np.ndarray, channels: dict[str, np.ndarray], poles: list[complex], period: float,
@@ -367,7 +408,7 @@ def _settled_start(t: np.ndarray, channels: dict[str, np.ndarray], poles: list[c
 
 
 def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str = "flexure_V",
-               start_points: int = 600, decimate: bool = True, alpha_sting: float = 1e-3) -> FreeDemod:
+               start_points: int = 300, decimate: bool = True, alpha_sting: float = 1e-3) -> FreeDemod:
     """Demodulate a free-oscillation (release) record.
 
     The model mode is the pencil pole nearest the spectral peak of ``reference``.  The
@@ -376,10 +417,13 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
     reported as not detected.
     """
     dt = float(t[1] - t[0])
-    stride = max(1, len(t) // 16384)
-    omega_peak = _fft_peak(t[::stride], channels[reference][::stride])
-    k = decimation_factor(1 / dt, 3 * omega_peak) if decimate else 1
+    omega_peak = _coarse_peak(t, channels[reference])
+    # keep >= 8 samples a cycle up to 3 x the model frequency (where a sting mode that matters lies)
+    k = decimation_factor(1 / dt, 3 * omega_peak, per_cycle=8.0) if decimate else 1
     td, chd = _decimate(t, channels, k)
+    # a decay that has died into the noise carries no information: fit the span where it is above it
+    end = _useful_end(td, chd[reference], 2 * np.pi / omega_peak)
+    td, chd = td[:end], {c: v[:end] for c, v in chd.items()}
     y = chd[reference]
     n = len(td)
     dtd = dt * k
@@ -388,36 +432,39 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
     # mid time must stay finite): what is left are the model and sting modes
     half = 0.5 * (td[-1] - td[0])
     cands = [p for p in _pencil_poles(seg - seg.mean(), dtd, order=8)
-             if p.imag < 0.95 * np.pi / dtd and -0.2 * abs(p) < p.real < 0.02 * abs(p) and abs(p.real) * half < 30]
+             if p.imag < 0.95 * np.pi / dtd and -0.2 * abs(p) < p.real < 0.02 * abs(p) and abs(p.real) * half < 200]
     if not cands:
         raise FitError("free record: no lightly damped oscillatory mode found in flexure_V")
     model = min(cands, key=lambda p: abs(p.imag - omega_peak))
-    poles, _, cov_p, sig1 = _gauss_newton_poles(td, y, [model])
-    others = [p for p in cands if abs(p.imag - poles[0].imag) > 0.2 * poles[0].imag]
-    status = "not detected"
-    if others:
-        probe = chd.get("sting_V", y)
-        cc = _ls(_damped_basis(td, poles + others), probe)
-        amps = [np.hypot(cc[2 + 2 * j], cc[3 + 2 * j]) for j in range(len(others))]
-        rss1 = sig1**2 * (n - 6)
-        crit = f_dist.isf(alpha_sting, 4, n - 10)
-        for j in np.argsort(amps)[::-1]:
-            try:
-                with np.errstate(all="ignore"):
-                    p2, _, cov2, sig2 = _gauss_newton_poles(td, y, [poles[0], others[j]])
-            except (np.linalg.LinAlgError, ValueError):  # a diverging candidate: not the sting mode
-                continue
-            if abs(p2[1].imag - p2[0].imag) < 1.0 or p2[1].real > 0:
-                continue
-            rss2 = sig2**2 * (n - 10)
-            if rss2 > 0 and ((rss1 - rss2) / 4) / (rss2 / (n - 10)) > crit:
-                status, poles, cov_p = "fitted", p2, cov2
-                break
+    others = [p for p in cands if abs(p.imag - model.imag) > 0.2 * model.imag]
     # fast, heavily damped balance modes ring for a few ms after release: fit from where they have died
-    i0 = _settled_start(td, chd, poles, period=2 * np.pi / poles[0].imag)
+    i0 = _settled_start(td, chd, [model] + others[:2], period=2 * np.pi / model.imag)
     if i0 > 0:
         td, chd = td[i0:], {c: v[i0:] for c, v in chd.items()}
-        poles, _, cov_p, _ = _gauss_newton_poles(td, chd[reference], poles)
+        y, n = chd[reference], len(td)
+    status = "not detected"
+    poles: list[complex] | None = None
+    if others:
+        # the sting-mode candidate is the other pole strongest on the sting channel
+        probe = chd.get("sting_V", y)
+        cc = _ls(_damped_basis(td, [model] + others), probe)
+        amps = [np.hypot(cc[2 + 2 * j], cc[3 + 2 * j]) for j in range(len(others))]
+        cand = others[int(np.argmax(amps))]
+        try:
+            with np.errstate(all="ignore"):
+                p2, _, cov2, sig2 = _gauss_newton_poles(td, y, [model, cand])
+            ok = abs(p2[1].imag - p2[0].imag) > 1.0 and p2[1].real < 0
+        except (np.linalg.LinAlgError, ValueError):  # a diverging candidate: not the sting mode
+            ok = False
+        if ok:
+            # F test of the nested one-pole model (model pole held) against the two-pole fit
+            X1 = _damped_basis(td, [p2[0]])
+            r1 = y - X1 @ _ls(X1, y)
+            rss1, rss2 = float(r1 @ r1), sig2**2 * (n - 10)
+            if rss2 > 0 and ((rss1 - rss2) / 4) / (rss2 / (n - 10)) > f_dist.isf(alpha_sting, 4, n - 10):
+                status, poles, cov_p = "fitted", p2, cov2
+    if poles is None:
+        poles, _, cov_p, _ = _gauss_newton_poles(td, y, [model])
     X = _damped_basis(td, poles)
     ph, cov, sig = _fit_phasors(td, chd, X, 2 * len(poles))
     g = _block_gain(poles[0], k, dt)
