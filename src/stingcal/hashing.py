@@ -1,0 +1,74 @@
+"""Content hashes of raw inputs and resolved constants (SHA-256 over canonical data in base units).
+
+Canonical form: JSON with sorted keys and compact separators, floats written as the
+shortest repr that round-trips (``-0.0`` as ``0.0``), times in UTC ISO 8601; numeric
+arrays as their little-endian float64 bytes, in column-name order.  Two files that
+hold the same data in different units or column orders hash the same.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, is_dataclass
+from datetime import datetime, timezone
+from typing import Any
+
+import numpy as np
+
+from .formats import BenchSession, RunRecord
+
+__all__ = ["canonical_json", "content_hash", "session_hash", "record_hash"]
+
+
+def _normalise(obj: Any) -> Any:
+    if is_dataclass(obj) and not isinstance(obj, type):
+        return _normalise(asdict(obj))
+    if isinstance(obj, dict):
+        return {str(k): _normalise(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_normalise(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return [_normalise(v) for v in obj.tolist()]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        x = float(obj)
+        if not math.isfinite(x):
+            raise ValueError(f"cannot hash a non-finite number ({x!r})")
+        return 0.0 if x == 0.0 else x
+    if isinstance(obj, datetime):
+        return obj.astimezone(timezone.utc).isoformat().replace("+00:00", "Z")
+    return obj
+
+
+def canonical_json(obj: Any) -> str:
+    """Canonical JSON text of ``obj`` (dataclasses, dicts, lists, numbers, datetimes)."""
+    return json.dumps(_normalise(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def content_hash(obj: Any, arrays: dict[str, np.ndarray] | None = None) -> str:
+    """SHA-256 hex digest of ``obj``'s canonical JSON followed by ``arrays`` (name-sorted float64 LE bytes)."""
+    h = hashlib.sha256(canonical_json(obj).encode("utf-8"))
+    for name in sorted(arrays or {}):
+        a = np.ascontiguousarray(np.asarray(arrays[name], dtype="<f8"))
+        a = np.where(a == 0.0, 0.0, a)  # -0.0 and 0.0 hash the same
+        h.update(name.encode("utf-8"))
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def session_hash(session: BenchSession) -> str:
+    """Hash of a bench session: header and load points in base units (direction as text)."""
+    pts = session.points
+    numeric = {c: pts[c].to_numpy(dtype=float) for c in pts.columns if c != "direction"}
+    extra = {"direction": list(pts["direction"])} if "direction" in pts else {}
+    return content_hash({"header": session.header, **extra}, numeric)
+
+
+def record_hash(record: RunRecord) -> str:
+    """Hash of an oscillation record: header and sampled channels in base units."""
+    return content_hash({"header": record.header}, {"t_s": record.t_s, **record.channels})
