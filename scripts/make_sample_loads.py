@@ -2,7 +2,7 @@
 
     python scripts/make_sample_loads.py
 
-Writes ``sample_loads/<name>/`` and ``<name>.constants.json`` (the true constants)
+Writes ``sample_loads/<name>/`` and ``<name>.true-constants.json`` (the true constants)
 for every ``sample_loads/<name>.toml``; the same
 files and seed always give the same campaign byte for byte.
 """
@@ -24,7 +24,7 @@ if __name__ == "__main__":
             shutil.rmtree(out)
         spec = load_spec(spec_path)
         simulate_campaign(spec, out)
-        consts = HERE / f"{spec_path.stem}.constants.json"
+        consts = HERE / f"{spec_path.stem}.true-constants.json"
         write_constants(consts, true_constants(spec),
                         note="simulator truth for this campaign: stands in for fitted constants until bench/tare fits")
         print(f"wrote {out.relative_to(HERE.parent)} and {consts.relative_to(HERE.parent)}")

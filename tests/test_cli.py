@@ -52,7 +52,7 @@ def test_usage_error_exits_2():
 
 
 def test_every_command_has_help():
-    for cmd in ["simulate", "check", "summary", "demo", "reduce"]:
+    for cmd in ["simulate", "check", "summary", "demo", "reduce", "bench", "tare"]:
         r = runner.invoke(app, [cmd, "--help"])
         assert r.exit_code == 0 and "Usage" in r.output
 
@@ -60,7 +60,7 @@ def test_every_command_has_help():
 def test_reduce_json_recovers_the_sample_truth():
     """R-0008 was simulated with Cmq + Cmalphadot = -8.4 and Cmalpha = -0.62 (sample_loads/paper_rig.toml)."""
     r = runner.invoke(app, ["reduce", str(SAMPLE / "runs/R-0008.csv"), "--constants",
-                            "sample_loads/paper_rig.constants.json", "--json"])
+                            "sample_loads/paper_rig.true-constants.json", "--json"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert abs(d["Cmq_plus_Cmalphadot"]["value"] / -8.4 - 1) < 0.005
@@ -76,11 +76,45 @@ def test_reduce_bad_constants_names_the_field(tmp_path):
     assert "field constants.K_x" in r.output and "K_f_rad_per_V" in r.output
 
 
-def test_demo_reduces_every_sample_run():
-    r = runner.invoke(app, ["demo", "--json"])
+def test_demo_reduces_every_sample_run(tmp_path):
+    r = runner.invoke(app, ["demo", "--json", "--reports", str(tmp_path / "rep")])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert len(d["reductions"]) == len(d["runs"]) == 10
     wind = [x for x in d["reductions"] if x["condition"] == "wind"]
     assert all(x["Cmq_plus_Cmalphadot"] is not None for x in wind)
     assert all(x["Cmalpha"] is None for x in d["reductions"] if x["condition"] != "wind")
+
+    # fitted, not true, constants: the sample's truth is in sample_loads/paper_rig.toml
+    assert abs(d["tare"]["omega_nf_rad_per_s"]["value"] - 53.92) < 0.05
+    assert len(list((tmp_path / "rep").glob("*.png"))) == 7
+
+
+def test_bench_fit_json_and_plots(tmp_path):
+    r = runner.invoke(app, ["bench", "fit", str(SAMPLE), "--json", "--plots", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert abs(d["constants"]["K_b"]["value"] - 1.2) < 4 * d["constants"]["K_b"]["stderr"]
+    assert d["constants"]["M_theta_f"]["unit"] == "ft-lb/rad"
+    assert d["reciprocity"]["ci95"][0] <= 0 <= d["reciprocity"]["ci95"][1]
+    assert len(list(tmp_path.glob("bench_*.png"))) == 6
+
+
+def test_tare_fit_writes_constants_the_reduction_reads(tmp_path):
+    out_file = tmp_path / "c.json"
+    r = runner.invoke(app, ["tare", "fit", str(SAMPLE), "--out", str(out_file), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["tare"]["rigid_sting"]["omega_nf_rad_per_s"]["value"] < 0.95 * 53.92
+    r = runner.invoke(app, ["reduce", str(SAMPLE / "runs/R-0008.csv"), "-c", str(out_file), "--json"])
+    assert r.exit_code == 0, r.output
+    assert abs(json.loads(r.stdout)["Cmalpha"]["value"] / -0.62 - 1) < 0.01
+
+
+def test_bench_fit_add_term_reports_f_test():
+    r = runner.invoke(app, ["bench", "fit", str(SAMPLE), "--json", "--add", "beam:unload"])
+    assert r.exit_code == 0, r.output
+    row = json.loads(r.stdout)["added_terms"][0]
+    assert row["kind"] == "beam" and row["p_value"] > 0.001  # the sample has no hysteresis
+    bad = runner.invoke(app, ["bench", "fit", str(SAMPLE), "--add", "beam:wobble"])
+    assert bad.exit_code == 1 and "term 'wobble'" in bad.output

@@ -59,6 +59,8 @@ __all__ = [
     "fit_kind",
     "calibrate",
     "compare_models",
+    "extend_models",
+    "compare_extensions",
 ]
 
 
@@ -221,6 +223,13 @@ def check_design(kind: str, df: pd.DataFrame, terms: tuple[str, ...], file: str 
     if n < p + 2:
         raise RankDeficientError(f"{where}: {kind} fit has {n} points for {p} terms ({', '.join(terms)}); "
                                  f"it needs at least {p + 2}: take more load points")
+    for c in {c for t in terms for c in TERMS[t].columns if c != "direction"}:
+        v = df[c].to_numpy(dtype=float)
+        if not np.isfinite(v).all():
+            i = int(np.argmax(~np.isfinite(v)))
+            pt = df["point"].iloc[i] if "point" in df else i + 1
+            raise InputDataError(Problem(where, f"point {pt}, column {c!r}",
+                                         f"value {v[i]!r} is not finite: fix or remove the point (nothing is dropped silently)"))
     X = np.column_stack([TERMS[t].build(df) for t in terms])
     warns: list[str] = []
     for j, t in enumerate(terms):
@@ -250,6 +259,22 @@ def check_design(kind: str, df: pd.DataFrame, terms: tuple[str, ...], file: str 
                 const, how = _IDENTIFIES.get(terms[j], (terms[j], f"vary {terms[j]} independently"))
                 raise RankDeficientError(f"{where}: the {kind} design cannot identify {const}: {terms[j]} is "
                                          f"collinear with {', '.join(terms[:j])}; {how} independently of the others")
+    # near-collinearity: a term almost fully explained by the others (VIF = 1 / (1 - R^2))
+    for j, t in enumerate(terms):
+        if t == "const" or p < 3:
+            continue
+        others = np.delete(Xs, j, axis=1)
+        coef, *_ = np.linalg.lstsq(others, Xs[:, j], rcond=None)
+        resid = Xs[:, j] - others @ coef
+        tss = float(np.sum((Xs[:, j] - Xs[:, j].mean()) ** 2)) if "const" in terms else float(Xs[:, j] @ Xs[:, j])
+        vif = tss / max(float(resid @ resid), 1e-300)
+        if vif > 1e6:
+            const, how = _IDENTIFIES.get(t, (t, f"vary {t} independently"))
+            raise RankDeficientError(f"{where}: the {kind} design cannot separate {const}: {t} is almost a linear "
+                                     f"combination of the other terms (variance inflation {vif:.2g}); {how} "
+                                     "independently of them (a drift term needs the load order randomised in time)")
+        if vif > 30:
+            warns.append(f"{t} is strongly collinear with the other terms (variance inflation {vif:.3g})")
     cond = float(np.linalg.cond(Xs))
     if cond > 1e8:
         raise RankDeficientError(f"{where}: the {kind} design is nearly singular (condition number {cond:.2g}); "
@@ -368,11 +393,14 @@ class CalibrationSet:
     sources: list[tuple[str, str, str]]
     reciprocity: Estimate | None
     warnings: tuple[str, ...]
+    dof: tuple[int, ...] = ()
 
     def estimate(self, name: str) -> Estimate:
+        """The constant with its 95 % interval from the t distribution of its regression's residual dof."""
         i = self.names.index(name)
         v, se = float(self.values[i]), float(np.sqrt(self.cov[i, i]))
-        return Estimate(name, v, se, (v - 1.96 * se, v + 1.96 * se), _UNITS.get(name, ""))
+        q = float(scipy.stats.t.ppf(0.975, self.dof[i])) if self.dof else 1.96
+        return Estimate(name, v, se, (v - q * se, v + q * se), _UNITS.get(name, ""))
 
     @property
     def estimates(self) -> dict[str, Estimate]:
@@ -380,6 +408,31 @@ class CalibrationSet:
 
     def value(self, name: str, default: float = 0.0) -> float:
         return float(self.values[self.names.index(name)]) if name in self.names else default
+
+    def to_dict(self) -> dict:
+        """JSON-ready form: constants with stderr, 95 % interval and unit; each fit's statistics."""
+        def est(e: Estimate) -> dict:
+            return {"value": e.value, "stderr": e.stderr, "ci95": list(e.ci95), "unit": e.unit}
+
+        fits = []
+        for kind, fl in self.fits.items():
+            for f in fl:
+                d = f.diagnostics
+                fits.append({
+                    "kind": kind, "response": f.response, "n": f.n, "dof": f.dof, "r2": f.r2,
+                    "resid_std": f.resid_std, "press": f.press,
+                    "terms": {t: {"value": float(v), "stderr": float(se)} for t, v, se in zip(f.terms, f.params, f.stderr)},
+                    "diagnostics": {"condition_number": d.condition_number, "outliers": d.outliers,
+                                    "influential": d.influential, "reset_p": d.reset_p,
+                                    "breusch_pagan_p": d.bp_p, "vif": d.vif,
+                                    "max_abs_studentized": float(np.max(np.abs(d.studentized)))},
+                    "warnings": list(f.warnings)})
+        return {"constants": {n: est(e) for n, e in self.estimates.items()},
+                "covariance": {"names": list(self.names), "matrix": self.cov.tolist()},
+                "reciprocity": None if self.reciprocity is None else {"name": self.reciprocity.name,
+                                                                      **est(self.reciprocity)},
+                "fits": fits, "sources": [{"session_id": s, "kind": k, "sha256": h} for s, k, h in self.sources],
+                "warnings": list(self.warnings)}
 
 
 def _stack(fits: dict[str, list[RegressionFit]]) -> tuple[dict[tuple[str, str, str], int], np.ndarray, np.ndarray]:
@@ -495,16 +548,57 @@ def calibrate(sessions: list[BenchSession],
     values = fn(p)
     J = _jacobian(fn, p)
     cov = J @ cov_p @ J.T
+    dof_of = {f"{k}:{f.response}": f.dof for k, fl in fits.items() for f in fl}
+    source_of = {"K_b": ["beam:beam_V"], "zero_b": ["beam:beam_V"], "K_f": ["flexure_angle:flexure_V"],
+                 "zero_f": ["flexure_angle:flexure_V"], "K_s": ["sting:sting_V"], "d": ["sting:sting_V"],
+                 "zero_s": ["sting:sting_V"], "dz_dF": ["sting:z_ft"], "dz_dM": ["sting:z_ft"],
+                 "dtheta_s_dF": ["sting:theta_s_rad"], "dtheta_s_dM": ["sting:theta_s_rad"]}
+    for n in ("M_theta_f", "dM_theta_f_dN", "dM_theta_f_dA"):
+        source_of[n] = ["flexure_stiffness:applied_moment_ftlb", "flexure_angle:flexure_V"]
+    dof = tuple(min(dof_of[k] for k in source_of[n]) for n in names)
     reciprocity = None
     if "dz_dF" in names:
         i, j = names.index("dtheta_s_dF"), names.index("dz_dM")
         v = float(values[i] + values[j])
         se = float(math.sqrt(max(cov[i, i] + cov[j, j] + 2 * cov[i, j], 0.0)))
-        reciprocity = Estimate("dtheta_s_dF + dz_dM", v, se, (v - 1.96 * se, v + 1.96 * se), "rad/lb")
+        q = float(scipy.stats.t.ppf(0.975, min(dof[i], dof[j])))
+        reciprocity = Estimate("dtheta_s_dF + dz_dM", v, se, (v - q * se, v + q * se), "rad/lb")
     warns = [f"{f.kind} ({f.response}): {w}" for fl in fits.values() for f in fl for w in f.warnings]
     if reciprocity is not None and not (reciprocity.ci95[0] <= 0.0 <= reciprocity.ci95[1]):
         warns.append(f"reciprocity check fails: dtheta_s/dF + dz/dM = {reciprocity.value:.3g} +- {reciprocity.stderr:.2g}"
                      " rad/lb (should be 0): check the dial gage and inclinometer signs and zeros")
     sources = [(s.header.session_id, s.header.kind, session_hash(s)) for s in sessions]
     return CalibrationSet(names=names, values=values, cov=cov, fits=fits, sources=sources,
-                          reciprocity=reciprocity, warnings=tuple(warns))
+                          reciprocity=reciprocity, warnings=tuple(warns), dof=dof)
+
+
+def extend_models(extra: dict[str, list[str]]) -> dict[str, list[tuple[str, tuple[str, ...]]]]:
+    """Default models with ``extra`` terms appended to every regression of a kind, e.g. ``{"beam": ["unload"]}``."""
+    out = {}
+    for kind, regs in DEFAULT_MODELS.items():
+        add = tuple(t for t in extra.get(kind, ()))
+        for t in add:
+            if t not in TERMS:
+                raise InputDataError(Problem("--add", f"term {t!r}", f"unknown term; known: {', '.join(TERMS)}"))
+        out[kind] = [(resp, terms + tuple(t for t in add if t not in terms)) for resp, terms in regs]
+    return out
+
+
+def compare_extensions(sessions: list[BenchSession], extra: dict[str, list[str]]) -> list[dict]:
+    """F test of each extended regression against the default one: which extra physics the data support."""
+    rows = []
+    by_kind: dict[str, list[BenchSession]] = {}
+    for s in sessions:
+        by_kind.setdefault(s.header.kind, []).append(s)
+    ext = extend_models(extra)
+    for kind, add in extra.items():
+        if kind not in by_kind:
+            raise FitError(f"--add {kind}:...: the campaign has no {kind} session")
+        df, _ = _pool(by_kind[kind])
+        for (resp, base), (_, terms) in zip(DEFAULT_MODELS[kind], ext[kind]):
+            F, p = compare_models(kind, df, resp, base, terms)
+            fit = fit_regression(kind, df, resp, terms)
+            rows.append({"kind": kind, "response": resp, "added": list(add), "F": F, "p_value": p,
+                         "coefficients": {t: {"value": fit.param(t), "stderr": float(fit.stderr[fit.terms.index(t)])}
+                                          for t in add}})
+    return rows

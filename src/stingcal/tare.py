@@ -37,7 +37,8 @@ from .formats import ModelInfo, RunRecord
 from .hashing import record_hash
 from .reduction import CONSTANT_FIELDS, Constants, RunContext, _demod_vector, sting_calculated, sting_measured
 
-__all__ = ["TareRecord", "TareFit", "fit_tare", "tare_from_records", "combine_constants"]
+__all__ = ["TareRecord", "TareFit", "fit_tare", "tare_from_records", "tare_campaign", "combine_constants",
+           "default_sting_source"]
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,29 @@ class TareFit:
     J_t: float | None = None
     J_t_se: float | None = None
     rigid: "TareFit | None" = None
+
+    def to_dict(self) -> dict:
+        """JSON-ready form with units in the keys."""
+        def rec(r: TareRecord) -> dict:
+            return {"run_id": r.run_id, "technique": r.technique, "condition": r.condition,
+                    "frequency_rad_per_s": abs(r.s.imag), "decay_rate_per_s": r.s.real,
+                    "I_y_slugft2": {"value": r.I_y, "stderr": r.I_y_se},
+                    "eps_abs": abs(r.eps), "Gamma_deg": math.degrees(np.angle(r.eps)) if r.eps else 0.0,
+                    "damper_known_ftlbs_per_rad": r.damper_known,
+                    "damper_fit_ftlbs_per_rad": None if r.damper_fit is None else
+                    {"value": r.damper_fit, "stderr": r.damper_se}}
+
+        out = {"sting_source": self.sting_source,
+               "omega_nf_rad_per_s": {"value": self.omega_nf, "stderr": self.omega_nf_se},
+               "I_y_slugft2": {"value": self.I_y, "stderr": self.I_y_se},
+               "M_thetadot_f_ftlbs_per_rad": {"value": self.M_thetadot_f, "stderr": self.M_thetadot_f_se},
+               "J_t_slugft2": None if self.J_t is None else {"value": self.J_t, "stderr": self.J_t_se},
+               "one_I_y": {"consistent": self.one_I_y, "chi2": self.chi2, "dof": self.dof, "p_value": self.p_one_I_y},
+               "records": [rec(r) for r in self.records],
+               "sources": [{"run_id": a, "sha256": b} for a, b in self.sources]}
+        if self.rigid is not None:
+            out["rigid_sting"] = self.rigid.to_dict()
+        return out
 
     @property
     def one_I_y(self) -> bool:
@@ -385,3 +409,22 @@ def combine_constants(calset: CalibrationSet, tare: TareFit) -> Constants:
     names = tare.names
     extra = {"J_t": tare.J_t} if tare.J_t is not None else {}
     return replace(c, I_y=tare.I_y, M_thetadot_f=tare.M_thetadot_f, **extra, cov=tare.cov, cov_names=names)
+
+
+def default_sting_source(sting_gage_instrumented: bool, record: RunRecord) -> str:
+    """``measured`` when the sting bridge is instrumented and recorded, else ``calculated``."""
+    return "measured" if sting_gage_instrumented and "sting_V" in record.channels else "calculated"
+
+
+def tare_campaign(campaign, calset: CalibrationSet, sting: str | None = None) -> TareFit:
+    """Tare from every vacuum and bench record of a campaign (one assembly)."""
+    recs = [r for r in campaign.runs if r.header.condition in ("vacuum", "bench")]
+    if not recs:
+        raise FitError(f"{campaign.root}: no vacuum or bench runs to fit a tare to")
+    if campaign.rig is None:
+        raise FitError(f"{campaign.root}: no rig.json")
+    if sting is None:
+        srcs = {default_sting_source(campaign.rig.sting_gage_instrumented, r) for r in recs}
+        sting = "measured" if srcs == {"measured"} else "calculated"
+    return tare_from_records(recs, [campaign.model_for(r) for r in recs], calset, plane=campaign.rig.plane,
+                             sting=sting)
