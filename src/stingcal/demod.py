@@ -52,6 +52,7 @@ class ForcedDemod:
     t_start : float [s]              start of the steady part that was fitted
     n_samples : int                  samples fitted (full rate)
     decimation : int                 block-averaging factor used
+    t_ref : float [s]                time the phasors refer to (the fitted segment's mid time)
     """
 
     omega: float
@@ -62,6 +63,7 @@ class ForcedDemod:
     t_start: float
     n_samples: int
     decimation: int = 1
+    t_ref: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,8 @@ class FreeDemod:
     sting_mode_status: str
     n_samples: int
     decimation: int = 1
+    t_ref: float = 0.0
+    t_span: tuple[float, float] = (0.0, 0.0)
     extra: dict[str, float] = field(default_factory=dict)
 
 
@@ -309,7 +313,7 @@ def demod_forced(t: np.ndarray, channels: dict[str, np.ndarray], *, skip_transie
         sig[c] *= np.sqrt(k)
     return ForcedDemod(omega=omega, omega_se=omega_se, phasors=ph, phasor_cov=cov, noise_V=sig,
                        t_start=max(float(t_start - 0.5 * (k - 1) * dt), float(t[0])), n_samples=int(keep.sum()) * k,
-                       decimation=k)
+                       decimation=k, t_ref=float(0.5 * (ts[0] + ts[-1])))
 
 
 # --------------------------------------------------------------------------- free records
@@ -474,4 +478,5 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
     p = poles[0]
     sting = None if status != "fitted" else (poles[1].real, poles[1].imag)
     return FreeDemod(lam=p.real, omega_d=p.imag, cov_s=np.asarray(cov_p[:2, :2]), phasors=ph, phasor_cov=cov,
-                     noise_V=sig, sting_mode=sting, sting_mode_status=status, n_samples=n * k, decimation=k)
+                     noise_V=sig, sting_mode=sting, sting_mode_status=status, n_samples=n * k, decimation=k,
+                     t_ref=float(0.5 * (td[0] + td[-1])), t_span=(float(td[0]), float(td[-1])))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import html
 import math
 import textwrap
 from pathlib import Path
@@ -11,7 +12,8 @@ import numpy as np
 
 from .formats import Campaign
 
-__all__ = ["campaign_summary", "plot_calibration", "plot_tare"]
+__all__ = ["campaign_summary", "plot_calibration", "plot_tare", "plot_record", "plot_campaign", "audit_html",
+           "campaign_html"]
 
 
 def _pyplot():
@@ -61,27 +63,240 @@ def plot_calibration(calset, folder: str | Path) -> list[Path]:
 
 
 def plot_tare(tare, path: str | Path) -> Path:
-    """Per-record I_y against frequency, sting-corrected and rigid, with 2-sigma bars."""
+    """Per-record I_y against frequency, sting-corrected and rigid, with 2-sigma bars.
+
+    ``tare`` is a :class:`~stingcal.tare.TareFit` or its ``to_dict()`` form (as stored in a tare version).
+    """
+    d = tare if isinstance(tare, dict) else tare.to_dict()
     plt = _pyplot()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(7, 4))
-    for fit, label, mk in [(tare, f"sting-corrected ({tare.sting_source})", "o"), (tare.rigid, "rigid sting", "s")]:
-        if fit is None:
+    rigid = d.get("rigid_sting")
+    for fit, label, mk in [(d, f"sting-corrected ({d.get('sting_source', '')})", "o"), (rigid, "rigid sting", "s")]:
+        if not fit:
             continue
-        w = [abs(r.s.imag) for r in fit.records]
-        ax.errorbar(w, [r.I_y for r in fit.records], yerr=[2 * r.I_y_se for r in fit.records], fmt=mk,
-                    capsize=3, label=f"{label}: I_y = {fit.I_y:.5g} slug-ft^2, p(one I_y) = {fit.p_one_I_y:.2g}")
-        ax.axhline(fit.I_y, lw=0.8, ls="--")
+        recs = fit["records"]
+        w = [r["frequency_rad_per_s"] for r in recs]
+        ax.errorbar(w, [r["I_y_slugft2"]["value"] for r in recs], yerr=[2 * r["I_y_slugft2"]["stderr"] for r in recs],
+                    fmt=mk, capsize=3, label=f"{label}: I_y = {fit['I_y_slugft2']['value']:.5g} slug-ft^2, "
+                                             f"p(one I_y) = {fit['one_I_y']['p_value']:.2g}")
+        ax.axhline(fit["I_y_slugft2"]["value"], lw=0.8, ls="--")
     ax.set_xlabel("frequency [rad/s]")
     ax.set_ylabel("I_y from each record [slug-ft^2]")
-    ax.set_title(f"vacuum tare: omega_nf = {tare.omega_nf:.4f} +- {tare.omega_nf_se:.2g} rad/s"
-                 + (f" (rigid sting: {tare.rigid.omega_nf:.4f})" if tare.rigid else ""), fontsize=9)
+    om = d["omega_nf_rad_per_s"]
+    ax.set_title(f"vacuum tare: omega_nf = {om['value']:.4f} +- {om['stderr']:.2g} rad/s"
+                 + (f" (rigid sting: {rigid['omega_nf_rad_per_s']['value']:.4f})" if rigid else ""), fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_record(record, demod, path: str | Path, cycles: float = 4.0) -> Path:
+    """The record's channels (mean removed) over a few cycles with the demodulated model on top.
+
+    ``demod`` is the record's :class:`~stingcal.demod.ForcedDemod` or :class:`~stingcal.demod.FreeDemod`.
+    """
+    plt = _pyplot()
+    path = Path(path)
+    dm = demod
+    s = complex(dm.lam, dm.omega_d) if hasattr(dm, "lam") else complex(0.0, dm.omega)
+    t = record.t_s
+    period = 2 * math.pi / abs(s.imag)
+    t0 = max(t[0], min(dm.t_ref - cycles * period / 2, t[-1] - cycles * period))
+    sel = (t >= t0) & (t <= t0 + cycles * period)
+    chans = list(record.channels)
+    fig, axes = plt.subplots(len(chans), 1, figsize=(8, 2.1 * len(chans)), sharex=True, squeeze=False)
+    for ax, ch in zip(axes[:, 0], chans):
+        y = record.channels[ch][sel]
+        ax.plot(t[sel], y - y.mean(), ".", ms=2, label=f"{ch} (mean removed)")
+        a = dm.phasors.get(ch)
+        if a is not None:
+            ax.plot(t[sel], np.real(a * np.exp(s * (t[sel] - dm.t_ref))), "-", lw=1, label="demodulated model")
+        ax.set_ylabel("V")
+        ax.legend(fontsize=7, loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(f"{record.header.run_id}: {record.header.technique} {record.header.condition}, "
+                 f"s = {s.real:.4g} + i {s.imag:.5g} 1/s", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_campaign(rows: list[dict], path: str | Path) -> Path:
+    """Coefficients against alpha_m, sting-corrected and uncorrected, for the wind runs."""
+    plt = _pyplot()
+    wind = [r for r in rows if r.get("Cmalpha") is not None and r.get("alpha_m_deg") is not None]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    if wind:
+        al = [r["alpha_m_deg"] for r in wind]
+        a1.errorbar(al, [r["Cmq_plus_Cmalphadot"]["value"] for r in wind],
+                    yerr=[2 * r["Cmq_plus_Cmalphadot"]["stderr"] for r in wind], fmt="o", label="sting-corrected")
+        a1.plot(al, [r["uncorrected"]["Cmq_plus_Cmalphadot"] for r in wind], "s", mfc="none", label="uncorrected")
+        a2.errorbar(al, [r["Cmalpha"]["value"] for r in wind], yerr=[2 * r["Cmalpha"]["stderr"] for r in wind],
+                    fmt="o", label="sting-corrected")
+        a2.plot(al, [r["uncorrected"]["Cmalpha"] for r in wind], "s", mfc="none", label="uncorrected")
+    a1.set_xlabel("alpha_m [deg]")
+    a1.set_ylabel("Cmq + Cmalphadot [1/rad]")
+    a2.set_xlabel("alpha_m [deg]")
+    a2.set_ylabel("Cmalpha [1/rad]")
+    for a in (a1, a2):
+        a.axhline(0, color="k", lw=0.5)
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------- HTML
+_CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
+        "table{border-collapse:collapse;margin:0.6em 0}td,th{border:1px solid #bbb;padding:3px 8px;"
+        "font-size:13px;text-align:right}th{background:#eee}td.l,th.l{text-align:left}"
+        "code{font-size:12px}.warn{color:#a40}img{max-width:100%}h2{border-bottom:1px solid #999}")
+
+
+def _img(path: Path) -> str:
+    import base64
+
+    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
+    return f'<img alt="{html.escape(Path(path).stem)}" src="data:image/png;base64,{data}">'
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> str:
+    th = "".join(f'<th class="l">{html.escape(str(h))}</th>' if i == 0 else f"<th>{html.escape(str(h))}</th>"
+                 for i, h in enumerate(header))
+    body = "".join("<tr>" + "".join(f'<td class="l">{html.escape(_fmt(c))}</td>' if i == 0 else
+                                    f"<td>{html.escape(_fmt(c))}</td>" for i, c in enumerate(r)) + "</tr>" for r in rows)
+    return f"<table><tr>{th}</tr>{body}</table>"
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    if isinstance(v, dict) and "value" in v:
+        return f"{v['value']:.6g} ± {v['stderr']:.2g}"
+    return str(v)
+
+
+def audit_html(data: dict, demod, calset=None) -> str:
+    """A self-contained HTML audit of one run: what was used, from which sessions, with what uncertainty.
+
+    Parameters
+    ----------
+    data : :meth:`Store.audit_data` output
+    demod : the record's demodulation (for the demodulated-signal plot)
+    calset : the calibration refitted from the stored sessions (plots and the reproduction check)
+    """
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        return _audit_html(data, demod, calset, Path(tmp))
+
+
+def _audit_html(data: dict, demod, calset, tmp: Path) -> str:
+    from . import __version__
+
+    run, cal, tare, red = data["run"], data["calibration"], data["tare"], data["reduction"]
+    res = red["results"]
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>audit {html.escape(run['run_id'])}</title>"
+             f"<style>{_CSS}</style></head><body>",
+             f"<h1>Audit of run {html.escape(run['run_id'])}</h1>",
+             _table(["field", "value"], [["rig", run["rig_id"]], ["technique", run["technique"]],
+                                         ["condition", run["condition"]], ["recorded at (UTC)", run["recorded_at"]],
+                                         ["record file", run["source_path"]], ["record SHA-256", run["record_sha256"]],
+                                         ["reduced at", red["created_at"]], ["reduced by", red["created_by"]],
+                                         ["software (reduction)", red["software_version"]],
+                                         ["software (this report)", __version__]]),
+             "<h2>Versions used and why</h2><ul>" +
+             "".join(f"<li>{html.escape(line)}</li>" for line in red["lookup"]["explanation"]) + "</ul>",
+             "<h2>Result</h2>",
+             _table(["quantity", "sting-corrected", "uncorrected (rigid sting)", "change from the correction"],
+                    [[k, res.get(n), res["uncorrected"].get(u), res["correction"].get(u)] for k, n, u in [
+                        ("D = M_q + M_alphadot [ft-lb-s/rad]", "D_ftlbs_per_rad", "D"),
+                        ("M_alpha [ft-lb/rad]", "M_alpha_ftlb_per_rad", "M_alpha"),
+                        ("Cmq + Cmalphadot [1/rad]", "Cmq_plus_Cmalphadot", "Cmq_plus_Cmalphadot"),
+                        ("Cmalpha [1/rad]", "Cmalpha", "Cmalpha")] if n in res]),
+             "<h2>Sting correction</h2>",
+             _table(["quantity", "value"], [["sting motion from", res["sting"]["source"]],
+                                            ["|eps| = |theta_s/theta_f|", res["sting"]["eps_abs"]],
+                                            ["Gamma (theta_s phase ahead of theta_f) [deg]", res["sting"]["Gamma_deg"]],
+                                            ["W_r = w/theta_f, real [ft/rad]", res["sting"]["W_r_re_ft_per_rad"]],
+                                            ["W_r, imaginary [ft/rad]", res["sting"]["W_r_im_ft_per_rad"]],
+                                            ["frequency [rad/s]", res["frequency_rad_per_s"]],
+                                            ["decay rate [1/s]", res["decay_rate_per_s"]]]),
+             "".join(f"<p>note: {html.escape(n)}</p>" for n in res.get("notes", []))]
+    parts.append("<h2>Demodulated signals</h2>" + _img(plot_record(data["record"], demod, tmp / "record.png")))
+    parts.append(f"<h2>Calibration {html.escape(cal['version'])} ({html.escape(cal['state'])})</h2>")
+    parts.append(_table(["field", "value"], [["effective from", cal["effective_from"]], ["created", cal["created_at"]],
+                                             ["created by", cal["created_by"]], ["SHA-256", cal["sha256"]],
+                                             ["software", cal["software_version"]]]))
+    parts.append(_table(["constant", "value ± stderr", "95 % interval", "unit"],
+                        [[n, e, f"[{e['ci95'][0]:.6g}, {e['ci95'][1]:.6g}]", e["unit"]]
+                         for n, e in cal["constants"].items()]))
+    parts.append("<h3>Source sessions</h3>" + _table(["session", "kind", "SHA-256", "file"],
+                                                     [[s["session_id"], s["kind"], s["sha256"], s["source_path"]]
+                                                      for s in cal["sources"]]))
+    parts.append("<h3>Fit statistics</h3>" + _table(
+        ["kind", "response", "n", "resid sd", "PRESS", "cond", "RESET p", "BP p", "outliers"],
+        [[f["kind"], f["response"], f["n"], f["resid_std"], f["press"], f["diagnostics"]["condition_number"],
+          f["diagnostics"]["reset_p"], f["diagnostics"]["breusch_pagan_p"],
+          ", ".join(map(str, f["diagnostics"]["outliers"]))] for f in cal["diagnostics"]["fits"]]))
+    rec = cal["diagnostics"].get("reciprocity")
+    if rec:
+        parts.append(f"<p>reciprocity check dtheta_s/dF + dz/dM = {rec['value']:.3g} ± {rec['stderr']:.2g} rad/lb "
+                     f"(95 % interval [{rec['ci95'][0]:.3g}, {rec['ci95'][1]:.3g}], 0 expected)</p>")
+    parts += [f'<p class="warn">warning: {html.escape(w)}</p>' for w in cal["diagnostics"].get("warnings", [])]
+    if calset is not None:
+        same = all(abs(calset.estimate(n).value - e["value"]) <= 1e-9 * max(abs(e["value"]), 1e-300)
+                   for n, e in cal["constants"].items())
+        parts.append(f"<p>refit from the stored session points: constants {'reproduced' if same else 'NOT reproduced'}"
+                     "</p>")
+        parts += [_img(p) for p in plot_calibration(calset, tmp / "bench")]
+    parts.append(f"<h2>Tare {html.escape(tare['version'])} ({html.escape(tare['state'])}), "
+                 f"sting motion {html.escape(tare['sting_source'])}</h2>")
+    tv = tare["values"]
+    parts.append(_table(["quantity", "value ± stderr"],
+                        [["omega_nf [rad/s]", tv["omega_nf_rad_per_s"]], ["I_y [slug-ft^2]", tv["I_y_slugft2"]],
+                         ["M_thetadot_f [ft-lb-s/rad]", tv["M_thetadot_f_ftlbs_per_rad"]],
+                         ["J_t sting tip [slug-ft^2]", tv.get("J_t_slugft2")],
+                         ["effective from", tare["effective_from"]], ["SHA-256", tare["sha256"]]]))
+    one = tare["diagnostics"]["one_I_y"]
+    parts.append(f"<p>records {'consistent' if one['consistent'] else '<b>not consistent</b>'} with one I_y: "
+                 f"chi2 = {one['chi2']:.3g} on {one['dof']} dof, p = {one['p_value']:.3g}</p>")
+    parts.append("<h3>Source runs</h3>" + _table(["run", "SHA-256"], [[s["run_id"], s["sha256"]] for s in tare["sources"]]))
+    tare_plot = {**tv, **tare["diagnostics"], "sting_source": tare["sting_source"]}
+    parts.append(_img(plot_tare(tare_plot, tmp / "tare.png")))
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def campaign_html(rows: list[dict], title: str) -> str:
+    """All runs with their coefficients against alpha_m and Mach, sting-corrected beside uncorrected."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        return _campaign_html(rows, title, Path(tmp))
+
+
+def _campaign_html(rows: list[dict], title: str, tmp: Path) -> str:
+    table = _table(["run", "technique", "condition", "Mach", "alpha_m [deg]", "Gamma [deg]",
+                    "Cmq+Cmalphadot corrected", "uncorrected", "Cmalpha corrected", "uncorrected", "versions"],
+                   [[r["run_id"], r["technique"], r["condition"], r.get("mach"), r.get("alpha_m_deg"),
+                     r["sting"]["Gamma_deg"], r.get("Cmq_plus_Cmalphadot"), r["uncorrected"].get("Cmq_plus_Cmalphadot"),
+                     r.get("Cmalpha"), r["uncorrected"].get("Cmalpha"), r.get("versions", "")] for r in rows])
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>{table}"
+            f"{_img(plot_campaign(rows, tmp / 'campaign.png'))}"
+            "<p>Cmalpha from oscillation against the slope of static Cm: this campaign holds no static "
+            "pitching-moment data, so that comparison is not made.</p></body></html>")
 
 
 def campaign_summary(campaign: Campaign) -> dict[str, Any]:

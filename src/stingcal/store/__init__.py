@@ -1,0 +1,1 @@
+"""The stingcal store: versioned calibrations and tares, runs, reductions and the audit log."""

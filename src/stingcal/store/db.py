@@ -1,0 +1,125 @@
+"""Engines, sessions and schema migrations of the store.
+
+``--db`` takes a file path (SQLite, the embedded default) or a SQLAlchemy URL
+(``postgresql+psycopg://...`` for a shared lab database).  SQLite connections run
+in WAL mode with a busy timeout and foreign keys on, so several processes can read
+and write one file without corrupting it or losing a write; a writer that still
+finds the database locked retries its whole transaction.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator, TypeVar
+
+from alembic import command
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session, sessionmaker
+
+__all__ = ["DEFAULT_DB", "make_engine", "upgrade", "downgrade", "current_revision", "head_revision",
+           "session_scope", "migrations_dir", "retry_locked"]
+
+DEFAULT_DB = "stingcal.sqlite"
+T = TypeVar("T")
+
+
+def _url(db: str | Path) -> str:
+    s = str(db)
+    return s if "://" in s else f"sqlite:///{Path(s).resolve()}"
+
+
+def make_engine(db: str | Path = DEFAULT_DB, busy_timeout_s: float = 30.0) -> Engine:
+    """Engine for a path or URL; SQLite gets WAL, ``busy_timeout`` and ``foreign_keys``."""
+    url = _url(db)
+    if url.startswith("sqlite"):
+        engine = create_engine(url, connect_args={"timeout": busy_timeout_s})
+
+        @event.listens_for(engine, "connect")
+        def _pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute(f"PRAGMA busy_timeout={int(busy_timeout_s * 1000)}")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.close()
+
+        # let SQLAlchemy's BEGIN take the write lock up front (no lock upgrades that deadlock)
+        @event.listens_for(engine, "connect")
+        def _no_autobegin(dbapi_conn, _record) -> None:  # noqa: ANN001
+            dbapi_conn.isolation_level = None
+
+        @event.listens_for(engine, "begin")
+        def _begin(conn) -> None:  # noqa: ANN001
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
+
+        return engine
+    return create_engine(url, pool_pre_ping=True)
+
+
+def migrations_dir() -> Path:
+    """The Alembic script folder (top-level ``migrations/``, installed as ``stingcal_migrations``)."""
+    import stingcal_migrations
+
+    return Path(stingcal_migrations.__file__).parent
+
+
+def _config() -> Config:
+    cfg = Config()
+    cfg.set_main_option("script_location", str(migrations_dir()))
+    return cfg
+
+
+def upgrade(engine: Engine, revision: str = "head") -> None:
+    """Bring the schema to ``revision`` (a fresh database or an old one)."""
+    cfg = _config()
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, revision)
+
+
+def downgrade(engine: Engine, revision: str) -> None:
+    cfg = _config()
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.downgrade(cfg, revision)
+
+
+def current_revision(engine: Engine) -> str | None:
+    with engine.connect() as conn:
+        return MigrationContext.configure(conn).get_current_revision()
+
+
+def head_revision() -> str:
+    return ScriptDirectory.from_config(_config()).get_current_head()
+
+
+@contextmanager
+def session_scope(engine: Engine) -> Iterator[Session]:
+    """One transaction: commit on success, roll back everything on any error."""
+    session = sessionmaker(bind=engine, expire_on_commit=False)()
+    try:
+        yield session
+        session.commit()
+    except BaseException:
+        session.rollback()
+        raise
+    finally:
+        session.close()
+
+
+def retry_locked(fn: Callable[[], T], attempts: int = 8, wait_s: float = 0.25) -> T:
+    """Run a whole transaction again when SQLite reports the database locked past its busy timeout."""
+    for i in range(attempts):
+        try:
+            return fn()
+        except OperationalError as exc:
+            if "locked" not in str(exc) or i == attempts - 1:
+                raise
+            time.sleep(wait_s * (i + 1))
+    raise AssertionError("unreachable")
