@@ -2,7 +2,8 @@
 
 stdout carries data only (tables or ``--json``); messages and progress go to
 stderr.  Exit codes: 0 success, 1 a domain error (one line naming the file,
-field and value), 2 usage.
+field and value), 2 usage.  ``--db`` takes a SQLite path or a SQLAlchemy URL
+(default ``stingcal.sqlite`` in the working folder, or ``$STINGCAL_DB``).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import cmath
 import functools
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -27,6 +29,12 @@ out = Console(highlight=False, soft_wrap=True)
 if not out.is_terminal or out.width < 160:
     out = Console(highlight=False, soft_wrap=True, width=170)  # wide tables stay readable when piped
 err = Console(stderr=True, highlight=False, soft_wrap=True)
+
+DB_HELP = "SQLite file or SQLAlchemy URL (default: $STINGCAL_DB or stingcal.sqlite)"
+
+
+def _db_default() -> str:
+    return os.environ.get("STINGCAL_DB", "stingcal.sqlite")
 
 
 def domain_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -56,6 +64,13 @@ def default_sample() -> Path:
     return Path(__file__).resolve().parents[1] / "sample_loads" / "paper_rig"
 
 
+def _store(db: str | None):
+    from stingcal.store.repository import Store
+
+    return Store(db or _db_default())
+
+
+# ============================================================================ campaign files
 @app.command()
 @domain_errors
 def simulate(params: Path = typer.Argument(..., help="campaign parameter file (.toml or .json)"),
@@ -126,33 +141,62 @@ def _print_summary(s: dict[str, Any]) -> None:
     out.print(t)
 
 
-def _reduce_table(rows: list[dict[str, Any]]) -> Table:
-    t = Table(title="reduction (sting-corrected | uncorrected)")
-    for col in ("run", "tech", "cond", "sting", "Gamma [deg]", "D [ft-lb-s/rad]", "D uncorr",
-                "M_alpha [ft-lb/rad]", "M_alpha uncorr", "Cmq+Cmalphadot", "Cmalpha"):
-        t.add_column(col)
-
-    def f(v: Any, fmt: str = ".4g") -> str:
-        return "" if v is None else format(v["value"] if isinstance(v, dict) else v, fmt)
-
-    def pm(v: Any) -> str:
-        return "" if v is None else f"{v['value']:.4g} +- {v['stderr']:.2g}"
-
-    for r in rows:
-        damp = r.get("Cmq_plus_Cmalphadot", r.get("Cnr_minus_Cnbetadot_cos_alpha"))
-        stiff = r.get("Cmalpha", r.get("Cnbeta_cos_alpha"))
-        t.add_row(r["run_id"], r["technique"], r["condition"], r["sting"]["source"], f(r["sting"]["Gamma_deg"], ".3f"),
-                  pm(r["D_ftlbs_per_rad"]), f(r["uncorrected"]["D"]), pm(r["M_alpha_ftlb_per_rad"]),
-                  f(r["uncorrected"]["M_alpha"]), pm(damp), pm(stiff))
-    return t
+# ============================================================================ the store
+db_app = typer.Typer(help="Database schema.", no_args_is_help=True, rich_markup_mode=None)
+app.add_typer(db_app, name="db")
 
 
-def _default_sting(rig: Any, record: Any) -> str:
-    from stingcal.tare import default_sting_source
+@app.command()
+@domain_errors
+def init(db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """Create a new store (or bring an existing one to the current schema)."""
+    rev = _store(db).upgrade()
+    err.print(f"store {db or _db_default()} at schema revision {rev}")
 
-    return default_sting_source(rig.sting_gage_instrumented, record)
+
+@db_app.command("upgrade")
+@domain_errors
+def db_upgrade(db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """Migrate the schema to the newest revision (fresh or old database)."""
+    from stingcal.store.db import current_revision
+
+    st = _store(db)
+    before = current_revision(st.engine)
+    rev = st.upgrade()
+    err.print(f"schema {before or 'empty'} -> {rev}")
 
 
+@db_app.command("current")
+@domain_errors
+def db_current(db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
+    """Print the schema revision of the database and the one this stingcal needs."""
+    from stingcal.store.db import current_revision, head_revision
+
+    d = {"current": current_revision(_store(db).engine), "head": head_revision()}
+    emit_json(d) if as_json else out.print(f"current {d['current']}, head {d['head']}")
+
+
+@app.command("import")
+@domain_errors
+def import_(campaign: Path = typer.Argument(..., help="campaign folder"),
+            db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
+    """Import a campaign: validated whole first; what is already stored (same content hash) is skipped."""
+    from rich.progress import Progress
+
+    st = _store(db)
+    with Progress(console=err, transient=True) as prog:
+        task = prog.add_task("importing", total=None)
+        rep = st.import_campaign(campaign, progress=lambda label: prog.update(task, description=f"stored {label}"))
+    d = {"rig_id": rep.rig_id, "sessions_added": rep.sessions_added, "sessions_already_stored": rep.sessions_skipped,
+         "runs_added": rep.runs_added, "runs_already_stored": rep.runs_skipped}
+    if as_json:
+        emit_json(d)
+    else:
+        for k, v in d.items():
+            out.print(f"{k}: {', '.join(v) if isinstance(v, tuple) else v}")
+
+
+# ---------------------------------------------------------------------------- bench and tare
 bench_app = typer.Typer(help="Bench calibration: known-load sessions to constants.", no_args_is_help=True,
                         rich_markup_mode=None)
 tare_app = typer.Typer(help="Vacuum tare: I_y, omega_nf and M_thetadot_f with the sting correction.",
@@ -202,28 +246,49 @@ def _report_calset(cs: Any) -> None:
         err.print(f"warning: {w}")
 
 
-@bench_app.command("fit")
-@domain_errors
-def bench_fit(campaign: Path = typer.Argument(..., help="campaign folder"),
-              as_json: bool = typer.Option(False, "--json"),
-              plots: Path = typer.Option(None, help="folder for PNG plots of each fit with its residuals"),
-              out_file: Path = typer.Option(None, "--out", help="write the bench constants (JSON)"),
-              add: list[str] = typer.Option([], "--add", help="KIND:TERM to add to that kind's model and test "
-                                            "(e.g. beam:unload, beam:applied_moment_ftlb^2, flexure_angle:time_s)")
-              ) -> None:
-    """Fit every bench session of a campaign (statsmodels OLS) and report constants and diagnostics."""
-    from stingcal.calibration import calibrate, compare_extensions, extend_models
-    from stingcal.formats import load_campaign
-
+def _parse_add(add: list[str]) -> dict[str, list[str]]:
     extra: dict[str, list[str]] = {}
     for item in add:
         kind, _, term = item.partition(":")
         if not term:
             raise InputDataError(Problem("--add", item, "expected KIND:TERM, e.g. beam:unload"))
         extra.setdefault(kind, []).append(term)
-    sessions = load_campaign(campaign).bench
-    cs = calibrate(sessions, extend_models(extra) if extra else None)
-    comparisons = compare_extensions(sessions, extra) if extra else []
+    return extra
+
+
+@bench_app.command("fit")
+@domain_errors
+def bench_fit(campaign: Path = typer.Argument(None, help="campaign folder (folder mode: nothing is stored)"),
+              rig: str = typer.Option(None, help="store mode: fit this rig's stored sessions into a new version"),
+              sessions: list[str] = typer.Option([], "--session", help="store mode: only these session ids"),
+              db: str = typer.Option(None, "--db", help=DB_HELP),
+              as_json: bool = typer.Option(False, "--json"),
+              plots: Path = typer.Option(None, help="folder for PNG plots of each fit with its residuals"),
+              out_file: Path = typer.Option(None, "--out", help="folder mode: write the bench constants (JSON)"),
+              add: list[str] = typer.Option([], "--add", help="KIND:TERM to add to that kind's model and test "
+                                            "(e.g. beam:unload, beam:applied_moment_ftlb^2, flexure_angle:time_s)")
+              ) -> None:
+    """Fit bench sessions (statsmodels OLS): constants, uncertainty, diagnostics.
+
+    Folder mode (CAMPAIGN given) fits a campaign's sessions and stores nothing; store mode (--rig) fits the
+    stored sessions of a rig into a new draft calibration version.
+    """
+    from stingcal.calibration import calibrate, compare_extensions, extend_models
+    from stingcal.formats import load_campaign
+
+    extra = _parse_add(add)
+    models = extend_models(extra) if extra else None
+    label = None
+    if rig:
+        label, cs = _store(db).fit_bench(rig, sessions or None, models=models)
+        err.print(f"stored calibration {label} (draft): approve it with 'stingcal approve {label}'")
+        comparisons: list[dict] = []
+    elif campaign:
+        bench = load_campaign(campaign).bench
+        cs = calibrate(bench, models)
+        comparisons = compare_extensions(bench, extra) if extra else []
+    else:
+        raise InputDataError(Problem("bench fit", "arguments", "give a CAMPAIGN folder or --rig RIG_ID"))
     if out_file:
         from stingcal.reduction import write_constants
         from stingcal.tare import calibration_constants
@@ -232,7 +297,7 @@ def bench_fit(campaign: Path = typer.Argument(..., help="campaign folder"),
         err.print(f"wrote {out_file}")
     _write_bench_plots(cs, plots)
     if as_json:
-        emit_json({**cs.to_dict(), "added_terms": comparisons})
+        emit_json({**({"version": label} if label else {}), **cs.to_dict(), "added_terms": comparisons})
         return
     _report_calset(cs)
     for row in comparisons:
@@ -243,32 +308,48 @@ def bench_fit(campaign: Path = typer.Argument(..., help="campaign folder"),
 
 @tare_app.command("fit")
 @domain_errors
-def tare_fit(campaign: Path = typer.Argument(..., help="campaign folder (bench sessions and vacuum/bench runs)"),
+def tare_fit(campaign: Path = typer.Argument(None, help="campaign folder (folder mode: nothing is stored)"),
+             rig: str = typer.Option(None, help="store mode: fit this rig's stored vacuum/bench runs"),
+             calibration: str = typer.Option(None, help="store mode: calibration version (default: the newest)"),
+             runs: list[str] = typer.Option([], "--run", help="store mode: only these run ids"),
              sting: str = typer.Option(None, help="sting motion: measured, calculated or none"),
+             db: str = typer.Option(None, "--db", help=DB_HELP),
              as_json: bool = typer.Option(False, "--json"),
              plots: Path = typer.Option(None, help="folder for the tare plot (PNG)"),
-             out_file: Path = typer.Option(None, "--out", help="write calibration + tare constants (JSON)")) -> None:
-    """Fit the bench sessions, then the tare from the vacuum and damper runs, corrected and rigid side by side."""
+             out_file: Path = typer.Option(None, "--out", help="folder mode: write calibration + tare constants")) -> None:
+    """Fit the tare from vacuum and damper runs, sting-corrected and rigid side by side."""
     from stingcal.calibration import calibrate
     from stingcal.formats import load_campaign
     from stingcal.tare import combine_constants, tare_campaign
 
-    camp = load_campaign(campaign)
-    cs = calibrate(camp.bench)
-    with err.status("fitting the tare"):
-        tf = tare_campaign(camp, cs, sting)
-    if out_file:
-        from stingcal.reduction import write_constants
+    label = None
+    if rig:
+        with err.status("fitting the tare"):
+            label, tf = _store(db).fit_tare(rig, calibration, runs or None, sting)
+        err.print(f"stored tare {label} (draft): approve it with 'stingcal approve {label}'")
+    elif campaign:
+        camp = load_campaign(campaign)
+        cs = calibrate(camp.bench)
+        with err.status("fitting the tare"):
+            tf = tare_campaign(camp, cs, sting)
+        if out_file:
+            from stingcal.reduction import write_constants
 
-        write_constants(out_file, combine_constants(cs, tf), note=f"bench + tare ({tf.sting_source} sting)")
-        err.print(f"wrote {out_file}")
+            write_constants(out_file, combine_constants(cs, tf), note=f"bench + tare ({tf.sting_source} sting)")
+            err.print(f"wrote {out_file}")
+    else:
+        raise InputDataError(Problem("tare fit", "arguments", "give a CAMPAIGN folder or --rig RIG_ID"))
     if plots:
         from stingcal.reports import plot_tare
 
         err.print(f"plot: {plot_tare(tf, plots / 'tare.png')}")
     if as_json:
-        emit_json({"calibration": cs.to_dict(), "tare": tf.to_dict()})
+        emit_json({**({"version": label} if label else {}), "tare": tf.to_dict()})
         return
+    _tare_tables(tf)
+
+
+def _tare_tables(tf: Any) -> None:
     t = Table(title="vacuum tare (sting-corrected | rigid sting)")
     for col in ("quantity", "corrected", "rigid sting", "unit"):
         t.add_column(col)
@@ -292,57 +373,282 @@ def tare_fit(campaign: Path = typer.Argument(..., help="campaign folder (bench s
                   "" if r.damper_fit is None else f"{r.damper_fit:.4g} +- {r.damper_se:.1g}")
     out.print(t)
     verdict = "consistent with one I_y" if tf.one_I_y else "NOT consistent with one I_y"
-    out.print(f"records {verdict} (chi2 = {tf.chi2:.3g} on {tf.dof} dof, p = {tf.p_one_I_y:.3g}); "
-              f"rigid sting: p = {rg.p_one_I_y:.3g}" if rg else "")
+    out.print(f"records {verdict} (chi2 = {tf.chi2:.3g} on {tf.dof} dof, p = {tf.p_one_I_y:.3g})"
+              + (f"; rigid sting: p = {rg.p_one_I_y:.3g}" if rg else ""))
 
 
 @app.command()
 @domain_errors
-def reduce(record: Path = typer.Argument(..., help="oscillation record runs/NAME.csv (header beside it)"),
-           constants: Path = typer.Option(..., "--constants", "-c", help="constants JSON (calibration + tare)"),
-           rig: Path = typer.Option(None, help="rig.json (default: the record's campaign folder)"),
+def approve(version: str = typer.Argument(..., help="CAL-nnnn or TARE-nnnn"),
+            reason: str = typer.Option("", help="why (goes to the audit log)"),
+            db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """Approve a draft calibration or tare version (the version itself never changes)."""
+    _store(db).approve(version, reason)
+    err.print(f"{version} approved")
+
+
+@app.command()
+@domain_errors
+def retire(version: str = typer.Argument(..., help="CAL-nnnn or TARE-nnnn"),
+           reason: str = typer.Option("", help="why (goes to the audit log)"),
+           db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """Retire a version: lookups stop choosing it."""
+    _store(db).retire(version, reason)
+    err.print(f"{version} retired")
+
+
+# ---------------------------------------------------------------------------- reduction
+def _reduce_table(rows: list[dict[str, Any]]) -> Table:
+    t = Table(title="reduction (sting-corrected | uncorrected)")
+    for col in ("run", "tech", "cond", "sting", "Gamma [deg]", "D [ft-lb-s/rad]", "D uncorr",
+                "M_alpha [ft-lb/rad]", "M_alpha uncorr", "Cmq+Cmalphadot", "uncorr", "Cmalpha", "uncorr"):
+        t.add_column(col)
+
+    def f(v: Any, fmt: str = ".4g") -> str:
+        return "" if v is None else format(v["value"] if isinstance(v, dict) else v, fmt)
+
+    def pm(v: Any) -> str:
+        return "" if v is None else f"{v['value']:.4g} +- {v['stderr']:.2g}"
+
+    for r in rows:
+        dk = "Cmq_plus_Cmalphadot" if "Cmq_plus_Cmalphadot" in r else "Cnr_minus_Cnbetadot_cos_alpha"
+        sk = "Cmalpha" if "Cmalpha" in r else "Cnbeta_cos_alpha"
+        u = r["uncorrected"]
+        t.add_row(r["run_id"], r["technique"], r["condition"], r["sting"]["source"], f(r["sting"]["Gamma_deg"], ".3f"),
+                  pm(r["D_ftlbs_per_rad"]), f(u["D"]), pm(r["M_alpha_ftlb_per_rad"]), f(u["M_alpha"]),
+                  pm(r[dk]), f(u.get(dk)), pm(r[sk]), f(u.get(sk)))
+    return t
+
+
+def _default_sting(rig: Any, record: Any) -> str:
+    from stingcal.tare import default_sting_source
+
+    return default_sting_source(rig.sting_gage_instrumented, record)
+
+
+@app.command()
+@domain_errors
+def reduce(target: str = typer.Argument(None, help="a run id in the store, or a record file runs/NAME.csv"),
+           all_runs: bool = typer.Option(False, "--all", help="reduce every stored run"),
+           constants: Path = typer.Option(None, "--constants", "-c", help="file mode: constants JSON"),
+           rig: Path = typer.Option(None, help="file mode: rig.json (default: the record's campaign folder)"),
+           calibration: str = typer.Option(None, help="pin a calibration version"),
+           tare: str = typer.Option(None, help="pin a tare version"),
            sting: str = typer.Option(None, help="sting motion: measured, calculated or none "
                                                 "(default: measured when the sting bridge is recorded)"),
+           db: str = typer.Option(None, "--db", help=DB_HELP),
            as_json: bool = typer.Option(False, "--json")) -> None:
-    """Reduce one record to D, M_alpha and coefficients, with the sting correction and uncertainty."""
+    """Reduce runs to D, M_alpha and coefficients, with the sting correction and uncertainty.
+
+    A run id is reduced with the versions in effect at its recorded time (or pinned ones) and the result
+    stored; a record file is reduced with constants from a file and nothing is stored.
+    """
+    from rich.progress import track
+
+    if target and (target.endswith(".csv") or Path(target).is_file()):
+        rows = [_reduce_file(Path(target), constants, rig, sting)]
+    elif all_runs or target:
+        st = _store(db)
+        ids = st.run_ids() if all_runs else [target]
+        rows = []
+        for rid in track(ids, description="reducing", console=err, transient=True, disable=len(ids) < 2):
+            red, lk = st.reduce(rid, calibration, tare, sting)
+            rows.append({**red.to_dict(), "calibration_version": lk.calibration, "tare_version": lk.tare,
+                         "lookup": list(lk.explanation)})
+    else:
+        raise InputDataError(Problem("reduce", "arguments", "give a RUN_ID, a record file or --all"))
+    if as_json:
+        emit_json(rows[0] if target and not all_runs else rows)
+    else:
+        out.print(_reduce_table(rows))
+        for r in rows:
+            for n in r.get("notes", []):
+                err.print(f"note ({r['run_id']}): {n}")
+
+
+def _reduce_file(record: Path, constants: Path | None, rig: Path | None, sting: str | None) -> dict[str, Any]:
     from dataclasses import replace as dc_replace
 
     from stingcal.formats import read_rig, read_run
     from stingcal.reduction import load_constants, reduce_record
 
+    if constants is None:
+        raise InputDataError(Problem("reduce", "--constants", "a record file needs --constants FILE"))
     rec = read_run(record)
     rig_obj = read_rig(rig or record.resolve().parent.parent / "rig.json")
     if rec.header.rig_id != rig_obj.rig_id:
         raise InputDataError(Problem(str(record.with_suffix(".json")), "field rig_id",
                                      f"rig {rec.header.rig_id!r} is not the rig in rig.json ({rig_obj.rig_id!r})"))
     model = dc_replace(rig_obj.model, **rec.header.model_overrides)
-    red = reduce_record(rec, model, load_constants(constants), plane=rig_obj.plane,
-                        sting=sting or _default_sting(rig_obj, rec))
-    d = red.to_dict()
+    return reduce_record(rec, model, load_constants(constants), plane=rig_obj.plane,
+                         sting=sting or _default_sting(rig_obj, rec)).to_dict()
+
+
+# ---------------------------------------------------------------------------- reading the store
+show_app = typer.Typer(help="Show one run or version.", no_args_is_help=True, rich_markup_mode=None)
+list_app = typer.Typer(help="List stored runs or versions.", no_args_is_help=True, rich_markup_mode=None)
+app.add_typer(show_app, name="show")
+app.add_typer(list_app, name="list")
+
+
+@show_app.command("run")
+@domain_errors
+def show_run(run_id: str, db: str = typer.Option(None, "--db", help=DB_HELP),
+             as_json: bool = typer.Option(False, "--json")) -> None:
+    """A run, its record hash, the versions it is reduced with and why, and its latest result."""
+    d = _store(db).show_run(run_id)
     if as_json:
         emit_json(d)
+        return
+    out.print(f"run {d['run_id']} (rig {d['rig_id']}, {d['technique']} {d['condition']}), recorded {d['recorded_at']}")
+    out.print(f"record {d['source_path']}, sha256 {d['record_sha256']}")
+    out.print(f"versions: {d['lookup']['calibration']} + {d['lookup']['tare']}")
+    for line in d["lookup"]["explanation"]:
+        out.print(f"  - {line}")
+    if d["latest_reduction"]:
+        r = d["latest_reduction"]
+        out.print(f"latest reduction {r['created_at']} with {r['calibration']} + {r['tare']}")
+        out.print(_reduce_table([r["results"]]))
+
+
+@show_app.command("version")
+@domain_errors
+def show_version(version: str, db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """One version's row of the version list (JSON)."""
+    rows = [v for v in _store(db).list_versions() if v["version"] == version]
+    if not rows:
+        raise InputDataError(Problem("show version", version, "no such version"))
+    emit_json(rows[0])
+
+
+@list_app.command("runs")
+@domain_errors
+def list_runs(db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
+    """Stored runs with how often each was reduced."""
+    rows = _store(db).list_runs()
+    if as_json:
+        emit_json(rows)
+        return
+    t = Table(title="runs")
+    for c in ("run", "rig", "technique", "condition", "recorded (UTC)", "duration [s]", "reductions"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(r["run_id"], r["rig_id"], r["technique"], r["condition"], r["recorded_at"],
+                  f"{r['duration_s']:.3g}", str(r["reductions"]))
+    out.print(t)
+
+
+@list_app.command("versions")
+@domain_errors
+def list_versions(db: str = typer.Option(None, "--db", help=DB_HELP),
+                  as_json: bool = typer.Option(False, "--json")) -> None:
+    """Calibration and tare versions with their state and effective time."""
+    rows = _store(db).list_versions()
+    if as_json:
+        emit_json(rows)
+        return
+    t = Table(title="versions")
+    for c in ("version", "rig", "state", "effective from (UTC)", "created", "by", "supersedes", "calibration"):
+        t.add_column(c)
+    for v in rows:
+        t.add_row(v["version"], v["rig_id"], v["state"], v["effective_from"], v["created_at"], v["created_by"],
+                  v["supersedes"] or "", v.get("calibration", ""))
+    out.print(t)
+
+
+@app.command()
+@domain_errors
+def diff(a: str, b: str, db: str = typer.Option(None, "--db", help=DB_HELP),
+         as_json: bool = typer.Option(False, "--json")) -> None:
+    """Constants of two versions side by side: change, relative change, change in standard errors."""
+    rows = _store(db).diff(a, b)
+    if as_json:
+        emit_json(rows)
+        return
+    t = Table(title=f"{a} -> {b}")
+    for c in ("constant", a, b, "change", "relative", "sigmas"):
+        t.add_column(c)
+    for r in rows:
+        t.add_row(r["constant"], *["" if r.get(k) is None else f"{r[k]:.6g}" for k in (a, b, "change", "relative",
+                                                                                        "sigmas")])
+    out.print(t)
+
+
+@app.command()
+@domain_errors
+def audit(run_id: str, out_file: Path = typer.Option(None, "--out", help="HTML file (default audit_RUN.html)"),
+          db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
+    """Write the self-contained HTML audit report of a reduced run (--json: the audit log entries)."""
+    from stingcal.workflow import write_audit
+
+    st = _store(db)
+    if as_json:
+        emit_json(st.audit_log(run_id))
+        return
+    with err.status("writing the audit report"):
+        p = write_audit(st, run_id, out_file or Path(f"audit_{run_id}.html"))
+    out.print(str(p))
+
+
+# ---------------------------------------------------------------------------- whole workflow
+@app.command()
+@domain_errors
+def process(campaign: Path = typer.Argument(..., help="campaign folder"),
+            db: str = typer.Option(None, "--db", help=DB_HELP),
+            reports: Path = typer.Option(Path("stingcal-reports"), help="folder for the HTML reports"),
+            as_json: bool = typer.Option(False, "--json")) -> None:
+    """The whole workflow for one campaign: import, bench fit, tare fit, approve, reduce every run, reports."""
+    st = _store(db)
+    st.upgrade()
+    result = _process(st, campaign, reports)
+    if as_json:
+        emit_json(result)
     else:
-        out.print(_reduce_table([d]))
-        for n in red.notes:
-            err.print(f"note: {n}")
+        _print_process(result)
+
+
+def _process(st: Any, campaign: Path, reports: Path | None) -> dict[str, Any]:
+    from rich.progress import Progress
+
+    from stingcal.formats import load_campaign
+    from stingcal.workflow import process_campaign
+
+    n = len(load_campaign(campaign).runs)
+    with Progress(console=err, transient=True) as prog:
+        task = prog.add_task("processing", total=4 + 2 * n)
+        return process_campaign(st, campaign, reports,
+                                progress=lambda label: prog.update(task, advance=1, description=label))
+
+
+def _print_process(r: dict[str, Any]) -> None:
+    cal, tare = r["calibration"], r["tare"]
+    t = Table(title=f"calibration {cal['version']}")
+    for c in ("constant", "value", "stderr"):
+        t.add_column(c)
+    for k, v in cal["constants"].items():
+        t.add_row(k, f"{v['value']:.7g}", f"{v['stderr']:.2g}")
+    out.print(t)
+    out.print(f"tare {tare['version']} ({tare['sting_source']} sting): omega_nf = "
+              f"{tare['omega_nf_rad_per_s']['value']:.5g} +- {tare['omega_nf_rad_per_s']['stderr']:.2g} rad/s "
+              f"(rigid sting: {tare['rigid_sting_omega_nf_rad_per_s']:.5g}), I_y = {tare['I_y_slugft2']['value']:.6g} "
+              f"+- {tare['I_y_slugft2']['stderr']:.2g} slug-ft^2, M_thetadot_f = "
+              f"{tare['M_thetadot_f_ftlbs_per_rad']['value']:.4g} ft-lb-s/rad; records "
+              f"{'consistent' if tare['one_I_y']['consistent'] else 'NOT consistent'} with one I_y "
+              f"(p = {tare['one_I_y']['p_value']:.2g})")
+    out.print(_reduce_table(r["runs"]))
+    if r.get("reports"):
+        err.print(f"reports: {Path(r['reports'][0]).parent}/ (campaign.html and one audit_RUN.html per run)")
 
 
 @app.command()
 @domain_errors
 def demo(campaign: Path = typer.Option(None, help="campaign folder (default: the shipped sample)"),
-         reports: Path = typer.Option(Path("stingcal-reports"), help="folder for plots"),
+         db: Path = typer.Option(Path("stingcal-demo.sqlite"), "--db", help="the demo's own SQLite file (recreated)"),
+         reports: Path = typer.Option(Path("stingcal-reports"), help="folder for the HTML reports"),
          as_json: bool = typer.Option(False, "--json")) -> None:
-    """The main job on the shipped sample campaign: check, bench fits, tare, reduce every run.
-
-    Prints the constants and each run's coefficients, sting-corrected beside uncorrected.
-    """
-    from rich.progress import track
-
-    from stingcal.calibration import calibrate
-    from stingcal.formats import check_campaign, load_campaign
-    from stingcal.reduction import reduce_record
-    from stingcal.reports import campaign_summary, plot_calibration, plot_tare
-    from stingcal.tare import combine_constants, tare_campaign
+    """The main job on the shipped sample campaign: 'process' into a fresh local SQLite store, then a summary."""
+    from stingcal.formats import check_campaign
+    from stingcal.store.repository import Store
 
     folder = campaign or default_sample()
     problems = check_campaign(folder)
@@ -351,29 +657,16 @@ def demo(campaign: Path = typer.Option(None, help="campaign folder (default: the
             err.print(str(p), markup=False)
         raise typer.Exit(1)
     err.print(f"{folder}: format check clean")
-    camp = load_campaign(folder)
-    s = campaign_summary(camp)
-    cs = calibrate(camp.bench)
-    with err.status("fitting the tare"):
-        tf = tare_campaign(camp, cs)
-    consts = combine_constants(cs, tf)
-    rows = []
-    for r in track(camp.runs, description="reducing", console=err, transient=True):
-        rows.append(reduce_record(r, camp.model_for(r), consts, plane=camp.rig.plane,
-                                  sting=_default_sting(camp.rig, r)).to_dict())
-    s.update(calibration=cs.to_dict(), tare=tf.to_dict(), reductions=rows)
-    plots = plot_calibration(cs, reports) + [plot_tare(tf, reports / "tare.png")]
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{db}{suffix}").unlink(missing_ok=True)
+    st = Store(db)
+    st.upgrade()
+    result = _process(st, folder, reports)
     if as_json:
-        emit_json(s)
+        emit_json(result)
         return
-    _print_summary(s)
-    _report_calset(cs)
-    out.print(f"tare ({tf.sting_source} sting): omega_nf = {tf.omega_nf:.5g} +- {tf.omega_nf_se:.2g} rad/s, "
-              f"I_y = {tf.I_y:.6g} +- {tf.I_y_se:.2g} slug-ft^2, M_thetadot_f = {tf.M_thetadot_f:.4g} +- "
-              f"{tf.M_thetadot_f_se:.2g} ft-lb-s/rad; rigid-sting omega_nf would be {tf.rigid.omega_nf:.5g} rad/s; "
-              f"records {'consistent' if tf.one_I_y else 'NOT consistent'} with one I_y (p = {tf.p_one_I_y:.2g})")
-    out.print(_reduce_table(rows))
-    err.print(f"plots: {reports}/ ({len(plots)} PNG files)")
+    _print_process(result)
+    err.print(f"store: {db}; open {reports}/campaign.html, or an audit such as {reports}/audit_R-0008.html")
 
 
 def main() -> None:

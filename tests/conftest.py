@@ -36,3 +36,54 @@ def fit_sine(t: np.ndarray, y: np.ndarray, omega: float) -> complex:
     X = np.column_stack([np.cos(omega * t), np.sin(omega * t), np.ones_like(t)])
     c, *_ = np.linalg.lstsq(X, y, rcond=None)
     return complex(c[0], -c[1])
+
+
+# ----------------------------------------------------------------- store backends
+import copy
+import os
+import tomllib
+import uuid
+from pathlib import Path
+
+SAMPLE_SPEC = tomllib.loads(Path("sample_loads/paper_rig.toml").read_text())
+
+
+def small_campaign(folder, seed=1, rig_id="VKF-1B", prefix="", bench_day=1, keep_wind=True, duration=2.0):
+    """A short simulated campaign of the paper's rig (truth: sample_loads/paper_rig.toml) with renamed ids."""
+    from stingcal.simulator import simulate_campaign, spec_from_dict
+
+    raw = copy.deepcopy(SAMPLE_SPEC)
+    raw["rig"]["rig_id"] = rig_id
+    for b in raw["bench"]:
+        b["session_id"] = prefix + b["session_id"]
+        b["started_at"] = b["started_at"].replace("2026-12-01", f"2026-12-{bench_day:02d}")
+    runs = []
+    for r in raw["runs"]:
+        if r["condition"] == "wind" and not keep_wind:
+            continue
+        r = dict(r, run_id=prefix + r["run_id"], duration_s=min(r.get("duration_s", duration), duration))
+        runs.append(r)
+    raw["runs"] = runs
+    return simulate_campaign(spec_from_dict(raw), folder, seed=seed)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request, tmp_path):
+    """A fresh empty database: a SQLite file, or a new database on the test PostgreSQL server."""
+    if request.param == "sqlite":
+        yield str(tmp_path / "store.sqlite")
+        return
+    admin = os.environ.get("STINGCAL_TEST_PG_URL")
+    if not admin:
+        if os.environ.get("CI"):
+            pytest.fail("STINGCAL_TEST_PG_URL is not set in CI: .ci/run must start PostgreSQL")
+        pytest.skip("no PostgreSQL server (set STINGCAL_TEST_PG_URL, see .ci/postgres.sh)")
+    import psycopg
+
+    plain = admin.replace("postgresql+psycopg://", "postgresql://")
+    name = f"stingcal_t_{uuid.uuid4().hex[:12]}"
+    with psycopg.connect(plain, autocommit=True) as conn:
+        conn.execute(f"CREATE DATABASE {name}")
+    yield admin.rsplit("/", 1)[0] + "/" + name
+    with psycopg.connect(plain, autocommit=True) as conn:
+        conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")

@@ -52,7 +52,8 @@ def test_usage_error_exits_2():
 
 
 def test_every_command_has_help():
-    for cmd in ["simulate", "check", "summary", "demo", "reduce", "bench", "tare"]:
+    for cmd in ["simulate", "check", "summary", "demo", "reduce", "bench", "tare", "init", "db", "import",
+                "approve", "retire", "show", "list", "diff", "audit", "process"]:
         r = runner.invoke(app, [cmd, "--help"])
         assert r.exit_code == 0 and "Usage" in r.output
 
@@ -76,18 +77,21 @@ def test_reduce_bad_constants_names_the_field(tmp_path):
     assert "field constants.K_x" in r.output and "K_f_rad_per_V" in r.output
 
 
-def test_demo_reduces_every_sample_run(tmp_path):
-    r = runner.invoke(app, ["demo", "--json", "--reports", str(tmp_path / "rep")])
+def test_demo_processes_the_sample_into_a_fresh_store(tmp_path):
+    r = runner.invoke(app, ["demo", "--json", "--reports", str(tmp_path / "rep"), "--db", str(tmp_path / "d.sqlite")])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
-    assert len(d["reductions"]) == len(d["runs"]) == 10
-    wind = [x for x in d["reductions"] if x["condition"] == "wind"]
+    assert len(d["runs"]) == 10
+    wind = [x for x in d["runs"] if x["condition"] == "wind"]
     assert all(x["Cmq_plus_Cmalphadot"] is not None for x in wind)
-    assert all(x["Cmalpha"] is None for x in d["reductions"] if x["condition"] != "wind")
-
+    assert all(x["Cmalpha"] is None for x in d["runs"] if x["condition"] != "wind")
     # fitted, not true, constants: the sample's truth is in sample_loads/paper_rig.toml
     assert abs(d["tare"]["omega_nf_rad_per_s"]["value"] - 53.92) < 0.05
-    assert len(list((tmp_path / "rep").glob("*.png"))) == 7
+    assert (tmp_path / "rep" / "campaign.html").exists()
+    assert len(list((tmp_path / "rep").glob("audit_R-*.html"))) == 10
+    # run twice: the demo's store is recreated, not appended to
+    r2 = runner.invoke(app, ["demo", "--json", "--reports", str(tmp_path / "rep"), "--db", str(tmp_path / "d.sqlite")])
+    assert json.loads(r2.stdout)["calibration"]["version"] == "CAL-0001"
 
 
 def test_bench_fit_json_and_plots(tmp_path):

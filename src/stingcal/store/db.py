@@ -99,10 +99,25 @@ def head_revision() -> str:
     return ScriptDirectory.from_config(_config()).get_current_head()
 
 
+def _guard_immutable(session: Session, _ctx, _instances) -> None:  # noqa: ANN001
+    """Refuse, before SQL is sent, to change or delete a row of an immutable table."""
+    from ..errors import ImmutableRecordError
+    from .schema import IMMUTABLE_TABLES
+
+    for obj in list(session.dirty) + list(session.deleted):
+        table = getattr(obj, "__tablename__", None)
+        if table in IMMUTABLE_TABLES and (obj in session.deleted or session.is_modified(obj)):
+            what = "delete" if obj in session.deleted else "change"
+            label = getattr(obj, "label", None) or getattr(obj, "run_id", None) or getattr(obj, "session_id", None)
+            raise ImmutableRecordError(f"cannot {what} {table} row {label or obj.id}: versioned records are "
+                                       "immutable; fit or import a new version instead")
+
+
 @contextmanager
 def session_scope(engine: Engine) -> Iterator[Session]:
     """One transaction: commit on success, roll back everything on any error."""
     session = sessionmaker(bind=engine, expire_on_commit=False)()
+    event.listen(session, "before_flush", _guard_immutable)
     try:
         yield session
         session.commit()

@@ -1,0 +1,324 @@
+"""The versioned store on SQLite and PostgreSQL: migrations, immutability, provenance, lookup, reliability."""
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import sqlalchemy as sa
+
+from stingcal.errors import ImmutableRecordError, InputDataError, RecordNotFound, StingcalError
+from stingcal.store.db import current_revision, downgrade, head_revision, make_engine, session_scope, upgrade
+from stingcal.store.repository import Store
+from stingcal.store.schema import CalibrationVersion
+from stingcal.workflow import process_campaign
+from conftest import SAMPLE_SPEC, small_campaign
+
+TRUTH = SAMPLE_SPEC["truth"]
+
+
+def dump(engine) -> dict:
+    """Every row of every table, for exact before/after comparisons."""
+    out = {}
+    insp = sa.inspect(engine)
+    with engine.connect() as c:
+        for t in sorted(insp.get_table_names()):
+            out[t] = sorted(map(str, c.execute(sa.text(f"SELECT * FROM {t}")).all()))
+    return out
+
+
+@pytest.fixture
+def store(db_url):
+    st = Store(db_url, actor="tester")
+    st.upgrade()
+    yield st
+    st.engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def camp(tmp_path_factory):
+    return small_campaign(tmp_path_factory.mktemp("c") / "camp", seed=11)
+
+
+# ----------------------------------------------------------------- migrations
+def test_upgrade_from_empty_and_round_trip(db_url):
+    e = make_engine(db_url)
+    assert current_revision(e) is None
+    upgrade(e)
+    assert current_revision(e) == head_revision() == "0002"
+    tables = set(sa.inspect(e).get_table_names())
+    assert {"rigs", "runs", "calibration_versions", "tare_versions", "reductions", "audit_log"} <= tables
+    downgrade(e, "base")
+    assert current_revision(e) is None
+    assert set(sa.inspect(e).get_table_names()) <= {"alembic_version"}
+    upgrade(e)
+    assert current_revision(e) == "0002"
+    e.dispose()
+
+
+def test_migration_carries_data(db_url):
+    """0002 adds runs.duration_s and fills it for runs stored under 0001."""
+    e = make_engine(db_url)
+    upgrade(e, "0001")
+    with e.begin() as c:
+        c.execute(sa.text("INSERT INTO rigs (id, rig_id, plane, description, model, sting_gage_instrumented, "
+                          "content_hash, imported_at) VALUES (1, 'R', 'pitch', '', '{}', true, 'h', :t)"),
+                  {"t": "2026-12-01 00:00:00"})
+        c.execute(sa.text("INSERT INTO runs (id, run_id, rig_pk, technique, condition, recorded_at, header, n_samples, "
+                          "record_hash, source_path, imported_at) VALUES (1, 'R-1', 1, 'free', 'vacuum', :t, :h, 4001, "
+                          "'x', '/nowhere', :t)"), {"t": "2026-12-01 00:00:00", "h": json.dumps({"sample_rate_hz": 2000.0})})
+    upgrade(e)
+    with e.connect() as c:
+        assert c.execute(sa.text("SELECT duration_s FROM runs WHERE run_id = 'R-1'")).scalar() == pytest.approx(2.0)
+    # and the re-protected table is immutable again
+    with pytest.raises(sa.exc.DBAPIError, match="immutable"):
+        with e.begin() as c:
+            c.execute(sa.text("UPDATE runs SET duration_s = 1.0"))
+    e.dispose()
+
+
+def test_old_schema_is_refused_until_upgraded(db_url, camp):
+    e = make_engine(db_url)
+    upgrade(e, "0001")
+    st = Store(db_url, engine=e)
+    with pytest.raises(StingcalError, match="revision 0001.*stingcal db upgrade"):
+        st.import_campaign(camp)
+    st.upgrade()
+    assert st.import_campaign(camp).runs_added
+    e.dispose()
+
+
+# ----------------------------------------------------------------- provenance and immutability
+def test_import_twice_is_detected_and_not_duplicated(store, camp):
+    first = store.import_campaign(camp)
+    assert len(first.sessions_added) == 4 and len(first.runs_added) == 10
+    before = dump(store.engine)
+    second = store.import_campaign(camp)
+    assert second.sessions_added == () and second.runs_added == ()
+    assert len(second.sessions_skipped) == 4 and len(second.runs_skipped) == 10
+    assert dump(store.engine) == before
+
+
+def test_failed_import_leaves_database_exactly_as_it_was(store, camp, tmp_path):
+    store.import_campaign(camp)
+    before = dump(store.engine)
+    bad = tmp_path / "bad"
+    small_campaign(bad, seed=12, rig_id="VKF-2", prefix="X")
+    lines = (bad / "runs/XR-0005.csv").read_text().splitlines()
+    lines[400] = lines[400].replace(lines[400].split(",")[1], "oops", 1)  # a bad value in the middle
+    (bad / "runs/XR-0005.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputDataError, match=r"XR-0005.csv \(line 401, column 'flexure_V'\): 'oops'"):
+        store.import_campaign(bad)
+    assert dump(store.engine) == before
+    # a conflict found while writing (a run id already stored with another record) rolls back the rest too
+    other = tmp_path / "other"
+    small_campaign(other, seed=13, rig_id="VKF-2", prefix="Y")
+    shutil.copy(camp / "runs/R-0001.json", other / "runs/YR-0009.json")  # header says R-0001, data differ
+    data = json.loads((other / "runs/YR-0009.json").read_text())
+    data["rig_id"] = "VKF-2"
+    (other / "runs/YR-0009.json").write_text(json.dumps(data))
+    with pytest.raises(InputDataError, match="run 'R-0001' is already stored with another record"):
+        store.import_campaign(other)
+    assert dump(store.engine) == before
+
+
+def test_versions_cannot_be_changed_through_the_library_or_raw_sql(store, camp):
+    store.import_campaign(camp)
+    label, _ = store.fit_bench("VKF-1B")
+    with pytest.raises(ImmutableRecordError, match="cannot change calibration_versions row CAL-0001"):
+        with session_scope(store.engine) as s:
+            v = s.get(CalibrationVersion, 1)
+            v.effective_from = v.effective_from.replace(year=2020)
+    with pytest.raises(ImmutableRecordError, match="cannot delete"):
+        with session_scope(store.engine) as s:
+            s.delete(s.get(CalibrationVersion, 1))
+    for sql in ["UPDATE calibration_versions SET created_by = 'mallory'", "DELETE FROM calibration_versions",
+                "DELETE FROM audit_log", "UPDATE runs SET source_path = '/elsewhere'",
+                "DELETE FROM version_states"]:
+        with pytest.raises(sa.exc.DBAPIError, match="immutable"):
+            with store.engine.begin() as c:
+                c.execute(sa.text(sql))
+    assert store.list_versions()[0]["created_by"] == "tester"
+
+
+def test_hashes_identify_inputs_and_constants(store, camp):
+    store.import_campaign(camp)
+    a, _ = store.fit_bench("VKF-1B")
+    b, _ = store.fit_bench("VKF-1B")
+    va, vb = store.list_versions()
+    assert (va["version"], vb["version"]) == (a, b) == ("CAL-0001", "CAL-0002")
+    assert va["sha256"] == vb["sha256"]  # the same data fit to the same constants
+    assert vb["supersedes"] == "CAL-0001"
+    run = store.show_run("R-0001")
+    assert len(run["record_sha256"]) == 64
+
+
+# ----------------------------------------------------------------- lookup
+def _fit_and_approve(store, rig="VKF-1B"):
+    cal, _ = store.fit_bench(rig)
+    tare, _ = store.fit_tare(rig, cal)
+    store.approve(cal)
+    store.approve(tare)
+    return cal, tare
+
+
+def test_lookup_needs_approved_versions(store, camp):
+    store.import_campaign(camp)
+    cal, _ = store.fit_bench("VKF-1B")
+    with pytest.raises(RecordNotFound, match="no approved calibration version in effect.*CAL-0001 not used: it is draft"):
+        store.lookup("R-0008")
+    store.approve(cal)
+    with pytest.raises(StingcalError, match="CAL-0001 is approved: it cannot become approved"):
+        store.approve(cal)
+    store.retire(cal)
+    with pytest.raises(StingcalError, match="CAL-0001 is retired: it cannot become approved"):
+        store.approve(cal)
+
+
+def test_newer_calibration_with_later_effective_time_is_not_used_for_older_runs(store, camp, tmp_path):
+    store.import_campaign(camp)
+    cal1, tare1 = _fit_and_approve(store)
+    later = tmp_path / "later"
+    small_campaign(later, seed=14, prefix="L", bench_day=10, keep_wind=False)  # a recalibration on 10 December
+    shutil.rmtree(later / "runs")
+    store.import_campaign(later)
+    cal2, _ = store.fit_bench("VKF-1B", [f"LB-000{i}" for i in range(1, 5)])
+    store.approve(cal2)
+    red, lk = store.reduce("R-0008")
+    assert (lk.calibration, lk.tare) == (cal1, tare1)
+    assert any(f"{cal2} not used: effective from 2026-12-10" in line for line in lk.explanation)
+    shown = store.show_run("R-0008")
+    assert shown["latest_reduction"]["calibration"] == cal1
+    assert any("after the run" in line for line in shown["lookup"]["explanation"])
+
+
+def test_pinned_versions_and_retired_ones(store, camp):
+    store.import_campaign(camp)
+    cal1, tare1 = _fit_and_approve(store)
+    cal2, tare2 = _fit_and_approve(store)
+    assert store.lookup("R-0008").calibration == cal2  # same effective time: the newest
+    lk = store.lookup("R-0008", calibration=cal1, tare=tare1)
+    assert lk.pinned and (lk.calibration, lk.tare) == (cal1, tare1)
+    store.retire(cal2, "bad weights")
+    lk = store.lookup("R-0008")
+    assert lk.calibration == cal1 and any(f"{cal2} not used: it is retired" in line for line in lk.explanation)
+    with pytest.raises(StingcalError, match="fitted with CAL-0002, not CAL-0001"):
+        store.reduce("R-0008", calibration=cal1, tare=tare2)
+
+
+def test_audit_log_records_who_did_what(store, camp):
+    store.import_campaign(camp)
+    cal, tare = _fit_and_approve(store)
+    store.reduce("R-0008")
+    actions = [(e["action"], e["entity_id"]) for e in store.audit_log()]
+    assert ("import", "R-0008") in actions and ("fit", cal) in actions and ("approve", tare) in actions
+    assert ("reduce", "R-0008") in actions
+    assert all(e["actor"] == "tester" for e in store.audit_log())
+
+
+def test_record_changed_on_disk_is_refused(store, camp, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(camp, copy)
+    store.import_campaign(copy)
+    _fit_and_approve(store)
+    lines = (copy / "runs/R-0008.csv").read_text().splitlines()
+    lines[10] = lines[10][:-1] + ("1" if lines[10][-1] != "1" else "2")
+    (copy / "runs/R-0008.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputDataError, match="record changed since import"):
+        store.reduce("R-0008")
+
+
+# ----------------------------------------------------------------- the whole workflow
+def test_process_recovers_the_truth(store, tmp_path):
+    folder = small_campaign(tmp_path / "p", seed=21, duration=4.0)
+    res = process_campaign(store, folder)
+    c = res["calibration"]["constants"]
+    truth = {"K_b_ftlb_per_V": TRUTH["K_b_ftlb_per_V"], "K_f_rad_per_V": TRUTH["K_f_rad_per_V"],
+             "K_s_ftlb_per_V": TRUTH["K_s_ftlb_per_V"], "M_theta_f_ftlb_per_rad": TRUTH["flexure"]["M_theta_f_ftlb_per_rad"]}
+    L, EI = TRUTH["sting"]["length_ft"], TRUTH["sting"]["EI_lbft2"]
+    truth.update({"dz_dF_ft_per_lb": -L**3 / (3 * EI), "dz_dM_ft_per_ftlb": -L**2 / (2 * EI),
+                  "dtheta_s_dF_rad_per_lb": L**2 / (2 * EI), "dtheta_s_dM_rad_per_ftlb": L / EI})
+    for k, v in truth.items():
+        assert abs(c[k]["value"] - v) < 3 * c[k]["stderr"], k
+    wind = {r["run_id"]: r for r in res["runs"] if r["condition"] == "wind"}
+    for spec_run in SAMPLE_SPEC["runs"]:
+        if spec_run["condition"] != "wind" or spec_run["technique"] != "forced":
+            continue
+        r = wind[spec_run["run_id"]]
+        assert r["Cmq_plus_Cmalphadot"]["value"] == pytest.approx(spec_run["aero"]["Cmq_plus_Cmalphadot"], rel=0.02)
+        assert r["Cmalpha"]["value"] == pytest.approx(spec_run["aero"]["Cm_alpha"], rel=0.01)
+        assert r["sting"]["source"] == "measured"
+    assert all(r["Cmalpha"] is None for r in res["runs"] if r["condition"] != "wind")
+
+
+# ----------------------------------------------------------------- reliability with real processes
+SCRIPT = """
+import sys, time
+from stingcal.store.repository import Store
+from stingcal.workflow import process_campaign
+st = Store(sys.argv[1], actor=sys.argv[3])
+print("start", flush=True)
+process_campaign(st, sys.argv[2])
+print("done", flush=True)
+"""
+
+
+def test_two_processes_import_and_reduce_at_once(db_url, tmp_path):
+    st = Store(db_url)
+    st.upgrade()
+    a = small_campaign(tmp_path / "a", seed=31, rig_id="RIG-A", prefix="A")
+    b = small_campaign(tmp_path / "b", seed=32, rig_id="RIG-B", prefix="B")
+    env = {**os.environ, "PYTHONPATH": str(Path("tests").resolve())}
+    procs = [subprocess.Popen([sys.executable, "-c", SCRIPT, db_url, str(c), f"proc-{c.name}"], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for c in (a, b)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (o, e) in zip(procs, outs):
+        assert p.returncode == 0, e
+    runs = st.list_runs()
+    assert len(runs) == 20 and all(r["reductions"] == 1 for r in runs)  # no write was lost
+    assert {v["rig_id"] for v in st.list_versions()} == {"RIG-A", "RIG-B"}
+    if db_url.endswith(".sqlite"):
+        with st.engine.connect() as c:
+            assert c.execute(sa.text("PRAGMA integrity_check")).scalar() == "ok"
+    st.engine.dispose()
+
+
+KILL_SCRIPT = """
+import sys, time
+from stingcal.store.repository import Store
+st = Store(sys.argv[1])
+def slow(label):
+    print("stored", label, flush=True)
+    time.sleep(0.5)
+st.import_campaign(sys.argv[2], progress=slow)
+print("finished", flush=True)
+"""
+
+
+def test_process_killed_during_import_leaves_a_consistent_database(db_url, tmp_path):
+    st = Store(db_url)
+    st.upgrade()
+    before = dump(st.engine)
+    folder = small_campaign(tmp_path / "k", seed=41, rig_id="RIG-K", prefix="K")
+    p = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, db_url, str(folder)], stdout=subprocess.PIPE, text=True)
+    first = p.stdout.readline()
+    assert first.startswith("stored")  # it is inside the import transaction
+    time.sleep(0.3)
+    p.send_signal(signal.SIGKILL)
+    p.wait(timeout=30)
+    assert p.returncode == -signal.SIGKILL
+    if not db_url.endswith(".sqlite"):
+        time.sleep(1.0)  # the server notices the dropped connection and rolls back
+    assert dump(st.engine) == before  # nothing of the killed import is visible
+    if db_url.endswith(".sqlite"):
+        with st.engine.connect() as c:
+            assert c.execute(sa.text("PRAGMA integrity_check")).scalar() == "ok"
+    rep = st.import_campaign(folder)  # and the same import now goes through
+    assert len(rep.runs_added) == 10
+    st.engine.dispose()
