@@ -26,8 +26,8 @@ from stingcal.errors import InputDataError, Problem, StingcalError
 app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_show_locals=False,
                   no_args_is_help=True, help="Calibrate, tare and reduce dynamic-stability rig data.")
 out = Console(highlight=False, soft_wrap=True)
-if not out.is_terminal or out.width < 160:
-    out = Console(highlight=False, soft_wrap=True, width=170)  # wide tables stay readable when piped
+if not out.is_terminal or out.width < 220:
+    out = Console(highlight=False, soft_wrap=True, width=220)  # wide tables stay readable when piped
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 
 DB_HELP = "SQLite file or SQLAlchemy URL (default: $STINGCAL_DB or stingcal.sqlite)"
