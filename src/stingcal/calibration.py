@@ -472,7 +472,8 @@ def _derive(fits: dict[str, list[RegressionFit]]) -> tuple[tuple[str, ...], Call
     index, p, cov = _stack(fits)
 
     def g(key: tuple[str, str, str], v: np.ndarray) -> float:
-        return float(v[index[key]])
+        # a term the model leaves out contributes nothing (e.g. no load-dependent stiffness terms)
+        return float(v[index[key]]) if key in index else 0.0
 
     names: list[str] = []
     if "beam" in fits:

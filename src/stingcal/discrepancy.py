@@ -1,0 +1,715 @@
+"""Missing-physics finder: locate where a campaign's model and its recordings disagree, name the physics
+left out, add it, refit, and show the improvement.
+
+Two scopes, each a nested-model test against the physics assumed present (the *baseline*):
+
+* **Bench sessions.** The session kind's regression (statsmodels OLS, :mod:`stingcal.calibration`) is
+  extended by the terms a hypothesis adds (a quadratic term for bridge nonlinearity, an unload offset
+  for hysteresis, time for zero drift, the load couplings for load-dependent stiffness and crosstalk)
+  and compared by an F test.
+* **Oscillation records.** The vacuum and bench records of one assembly obey the tare equation
+  (physics.md section 4 with no aerodynamic load), two real equations per record, whitened by each
+  record's demodulation covariance.  A hypothesis adds parameters to that equation (sting motion,
+  an undeclared unbalance, a pendulum stiffness, a channel delay, sting-bridge crosstalk, sting
+  damping, sting-tip inertia, dry friction); the fit's residual sum of squares before and after gives
+  an F test that does not depend on the noise level being right.  A 2nd-harmonic test on each
+  record channel catches a bridge nonlinearity in the records.
+
+Deciding: forward selection, one effect at a time, the best candidate accepted only when its p value
+beats a Bonferroni bound over all candidates of the step (false alarms controlled across candidates),
+when it still improves the records or points held out of its fit (leave-one-out), and when its size is
+stable across them; a significant but unstable term is reported as *unresolved*.  When the residual
+stays above the noise and no candidate explains it, an *unexplained mismatch* is reported with where
+it is largest: never a forced guess.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable
+
+import numpy as np
+import scipy.optimize
+import scipy.stats
+
+from .calibration import DEFAULT_MODELS, TERMS, check_design, fit_regression
+from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
+from .errors import FitError, RankDeficientError, StingcalError
+from .formats import Campaign, RunRecord
+from .model import G_ACCEL_FPS2
+from .reduction import Constants, RunContext, _demod_vector, sting_calculated, sting_measured
+
+__all__ = ["Hypothesis", "CATALOGUE", "Finding", "Diagnosis", "diagnose_campaign"]
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One named piece of physics a model may leave out.
+
+    Attributes
+    ----------
+    id : str             identifier used verbatim in the output
+    explanation : str    what it is, why rigs have it, what it does to the derivatives
+    terms : str          the model term(s) it adds to the simulator and the fits
+    signature : str      what in the residuals points to it
+    scope : str          ``bench``, ``records`` or ``both``
+    """
+
+    id: str
+    explanation: str
+    terms: str
+    signature: str
+    scope: str
+
+
+CATALOGUE: dict[str, Hypothesis] = {h.id: h for h in [
+    Hypothesis("sting_motion",
+               "The sting bends and plunges under the oscillating loads, so the model's angle is not the flexure "
+               "angle and the plunge adds moments. Ignoring it reads too much dynamic stability and too little "
+               "static stability (the paper's effect), worst with unbalance and lifting configurations.",
+               "eps = theta_s/theta_f and W_r = w/theta_f from the sting bridge (or the sting's equations of motion) "
+               "in the general phasor reduction", "the inertia I_y fitted per record drifts with frequency; a vacuum "
+               "run shows aerodynamic-looking damping and stiffness", "records"),
+    Hypothesis("load_dependent_stiffness",
+               "The cross-flexure stiffens or softens under static normal and axial load. Left out, M_alpha is off by "
+               "dM_theta_f(N, A), differently at each angle of attack.",
+               "dM_theta_f = dM/dN N + dM/dA A (terms N*theta and A*theta in the flexure-stiffness fit)",
+               "flexure-stiffness residuals ordered by normal or axial load show a slope", "bench"),
+    Hypothesis("unbalance",
+               "The model's centre of gravity is forward or aft of the pivot (an unbalance weight, or a shift not in "
+               "rig.json). With a flexible sting the term m x_cg wddot couples plunge into pitch and biases damping "
+               "and stiffness.", "m x_cg s^2 W_r in the model moment and m x_cg s^2 (1 + eps) in the sting force",
+               "after the sting correction the records still disagree on I_y, more where the plunge W_r is larger",
+               "records"),
+    Hypothesis("gravity_pendulum",
+               "A centre of gravity below (or above) the sting axis makes the model a pendulum with stiffness m g z_cg "
+               "on theta_m. It looks like extra flexure stiffness in the oscillation but not on the bench, and biases "
+               "M_alpha and omega_nf.", "+ m g z_cg (1 + eps) in the model moment",
+               "I_y per record drifts as 1/omega^2 (a constant stiffness offset)", "records"),
+    Hypothesis("dry_friction",
+               "Coulomb (dry) friction or amplitude-dependent damping in the flexure or the moment-beam linkage. "
+               "Its equivalent viscous damping falls with amplitude, so damping measured at one amplitude is wrong "
+               "at another.", "equivalent damping -4 M_c / (pi omega A) added to M_thetadot_f for a record of "
+               "amplitude A", "the damping residual of a record grows as its amplitude falls; free decays are more "
+               "linear than exponential", "records"),
+    Hypothesis("channel_delay",
+               "A time or phase lag on one instrument channel (a bandpass filter, a slow amplifier). The damping "
+               "comes from the small quadrature part of the balance, so a lag of a few samples moves it a lot.",
+               "the channel's phasor times e^{s tau} (tau its delay)", "the damping residual grows with frequency "
+               "and with the size of that channel's signal; only one channel's phase is off", "records"),
+    Hypothesis("bridge_crosstalk",
+               "One bridge's output picks up a fraction of another load (the beam bridge feels normal load, the "
+               "sting bridge feels the forcing moment). It corrupts the constants and the sting correction.",
+               "a term c x (the other load or channel) added to the bridge output", "bench residuals of one bridge "
+               "ordered by another load show a slope; in records the sting phasor carries the beam's phase",
+               "both"),
+    Hypothesis("bridge_nonlinearity",
+               "A quadratic bridge response (gage or amplifier nonlinearity). The calibration constant depends on the "
+               "load range; in the records the channel carries a second harmonic.",
+               "a term k x^2 in the bridge's calibration; a 2 omega harmonic in the record channel",
+               "curvature in the calibration residuals (RESET); a 2nd-harmonic line in a record's residual spectrum",
+               "both"),
+    Hypothesis("hysteresis",
+               "The bridge reads differently loading and unloading (friction in the load train, gage creep). It "
+               "shows as a scatter that no single line removes.", "an offset on unloading points (the 'unload' term)",
+               "bench residuals split by load direction", "bench"),
+    Hypothesis("zero_drift",
+               "The bridge zero drifts over a bench session (temperature). It biases the constants when the loads "
+               "were not taken in a random order.", "a term linear in the read time", "bench residuals trend with "
+               "time (CUSUM)", "bench"),
+    Hypothesis("sting_mode",
+               "A sting mode near the model frequency: the sting's own inertia matters and the quasi-static sting "
+               "formulas (the paper's eqs. 6, 7, 11, 12) fail because Gamma is neither 0 nor 180 deg.",
+               "the sting-tip rotary inertia J_t in the sting equations (dynamic rather than quasi-static sting)",
+               "after the sting correction the records' I_y still drifts, growing as omega^4", "records"),
+    Hypothesis("sting_damping",
+               "The sting's own structural damping. The sting bridge reads only the elastic moment, so the measured "
+               "sting phase lags; on the paper's rig 1 % sting damping moves the damping sum by 2 to 5 %. The decay "
+               "of the sting mode in free records measures it.", "stiffness-proportional sting damping C_t = beta K "
+               "in the sting equations (elastic moment = M_p / (1 + beta s))", "vacuum runs show a damping residual "
+               "whose sign changes across frequency; the tare's M_thetadot_f disagrees between forced and free",
+               "records"),
+]}
+
+
+# --------------------------------------------------------------------------- results
+@dataclass
+class Finding:
+    """One accepted (or unresolved) effect with its evidence."""
+
+    effect: str
+    where: dict[str, Any]
+    explanation: str
+    parameters: dict[str, dict[str, Any]]
+    statistic: float
+    p_value: float
+    rms_before: float
+    rms_after: float
+    held_out: dict[str, float] = field(default_factory=dict)
+    bias: dict[str, float] = field(default_factory=dict)
+    status: str = "accepted"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"effect": self.effect, "where": self.where, "explanation": self.explanation,
+                "parameters": self.parameters, "statistic": self.statistic, "p_value": self.p_value,
+                "rms_before": self.rms_before, "rms_after": self.rms_after, "held_out": self.held_out,
+                "bias": self.bias, "status": self.status}
+
+
+@dataclass
+class Diagnosis:
+    """What :func:`diagnose_campaign` found."""
+
+    findings: list[Finding]
+    unresolved: list[Finding]
+    unexplained: list[dict[str, Any]]
+    baseline: tuple[str, ...]
+    candidates_tested: list[dict[str, Any]]
+    residuals: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def mismatch_found(self) -> bool:
+        return bool(self.findings or self.unresolved or self.unexplained)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"mismatch_found": self.mismatch_found, "baseline": list(self.baseline),
+                "findings": [f.to_dict() for f in self.findings],
+                "unresolved": [f.to_dict() for f in self.unresolved],
+                "unexplained": self.unexplained, "candidates_tested": self.candidates_tested}
+
+
+# --------------------------------------------------------------------------- bench scope
+_BENCH_TESTS: list[tuple[str, str, Callable[[str, Any], list[str]]]] = []
+
+
+def _bench_candidates(kind: str, df, baseline: set[str]) -> list[tuple[str, list[str], str]]:
+    """(effect, extra terms, detail) candidates for one session kind."""
+    cands = []
+    primary = {"beam": "applied_moment_ftlb", "flexure_angle": "applied_angle_rad",
+               "flexure_stiffness": "flexure_V", "sting": "pivot_moment_ftlb"}[kind]
+    if "bridge_nonlinearity" not in baseline:
+        cands.append(("bridge_nonlinearity", [f"{primary}^2"], f"curvature in {primary}"))
+    if "hysteresis" not in baseline and "direction" in df and (df["direction"] == "unload").any():
+        cands.append(("hysteresis", ["unload"], "offset on unloading points"))
+    if "zero_drift" not in baseline and "time_s" in df:
+        cands.append(("zero_drift", ["time_s"], "trend with read time"))
+    if kind == "beam" and "normal_load_lb" in df and "bridge_crosstalk" not in baseline:
+        cands.append(("bridge_crosstalk", ["normal_load_lb"], "beam bridge responds to normal load"))
+    if kind == "flexure_stiffness" and "load_dependent_stiffness" not in baseline:
+        cands.append(("load_dependent_stiffness", ["normal_load_lb*flexure_V", "axial_load_lb*flexure_V",
+                                                   "normal_load_lb", "axial_load_lb"],
+                      "stiffness changes with normal and axial load"))
+    return cands
+
+
+def _baseline_terms(kind: str, response: str, baseline: set[str]) -> tuple[str, ...]:
+    terms = dict(DEFAULT_MODELS[kind])[response]
+    if kind == "flexure_stiffness" and "load_dependent_stiffness" not in baseline:
+        terms = ("flexure_V", "const")
+    return terms
+
+
+def _holdout_gain(kind: str, df, response: str, base: tuple[str, ...], ext: tuple[str, ...]) -> float:
+    """Leave-one-out prediction: PRESS of the base model over PRESS of the extended one (> 1: it predicts better)."""
+    b = fit_regression(kind, df, response, base)
+    e = fit_regression(kind, df, response, ext)
+    return b.press / e.press if e.press > 0 else math.inf
+
+
+def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[list[Finding], list[Finding],
+                                                                                 list[dict], list[dict]]:
+    findings, unresolved, tested, unexplained = [], [], [], []
+    for s in campaign.bench:
+        kind = s.header.kind
+        df = s.points
+        for response, _ in DEFAULT_MODELS[kind]:
+            if kind == "sting" and response != "sting_V":
+                continue
+            terms = list(_baseline_terms(kind, response, baseline))
+            cands = _bench_candidates(kind, df, baseline)
+            accepted: set[str] = set()
+            while True:
+                try:
+                    base_fit = fit_regression(kind, df, response, tuple(terms))
+                except (RankDeficientError, FitError):
+                    break
+                step = []
+                for eff, extra, detail in cands:
+                    if eff in accepted:
+                        continue
+                    ext = tuple(terms + [t for t in extra if t not in terms])
+                    try:
+                        check_design(kind, df, ext)
+                        e_fit = fit_regression(kind, df, response, ext)
+                    except (RankDeficientError, FitError):
+                        tested.append({"effect": eff, "session": s.header.session_id, "testable": False,
+                                       "detail": "the design cannot separate it (e.g. loads taken in time order)"})
+                        continue
+                    F, p, _ = e_fit.result.compare_f_test(base_fit.result)
+                    step.append((float(p), float(F), eff, extra, detail, e_fit))
+                    tested.append({"effect": eff, "session": s.header.session_id, "F": float(F), "p_value": float(p)})
+                if not step:
+                    break
+                step.sort(key=lambda r: r[0])
+                p, F, eff, extra, detail, e_fit = step[0]
+                bound = alpha / max(len(step), 1)
+                if p >= bound:
+                    break
+                gain = _holdout_gain(kind, df, response, tuple(terms), e_fit.terms)
+                params = {t: {"value": float(e_fit.params[e_fit.terms.index(t)]),
+                              "stderr": float(e_fit.stderr[e_fit.terms.index(t)]), "unit": f"{response} per {t}"}
+                          for t in extra}
+                f = Finding(effect=eff, where={"records": [], "sessions": [s.header.session_id], "channel": response,
+                                               "detail": f"{kind} session: {detail}"},
+                            explanation=CATALOGUE[eff].explanation, parameters=params, statistic=F, p_value=p,
+                            rms_before=base_fit.resid_std, rms_after=e_fit.resid_std,
+                            held_out={"press_ratio": gain},
+                            bias=_bench_bias(kind, base_fit, e_fit))
+                accepted.add(eff)
+                terms = list(e_fit.terms)
+                if gain > 1.0:
+                    findings.append(f)
+                else:
+                    f.status = "unresolved: does not predict held-out points better"
+                    unresolved.append(f)
+            final = fit_regression(kind, df, response, tuple(terms))
+            if final.diagnostics.outliers:
+                unexplained.append({"where": {"records": [], "sessions": [s.header.session_id], "channel": response,
+                                              "detail": f"points {final.diagnostics.outliers} lie off every model"},
+                                    "detail": "outlying bench points that no catalogue term explains"})
+    return findings, unresolved, tested, unexplained
+
+
+def _bench_bias(kind: str, base, ext) -> dict[str, float]:
+    """Relative change of the kind's main constant when the effect is modelled."""
+    key = {"beam": "applied_moment_ftlb", "flexure_angle": "applied_angle_rad", "flexure_stiffness": "flexure_V",
+           "sting": "pivot_moment_ftlb"}[kind]
+    name = {"beam": "K_b", "flexure_angle": "K_f", "flexure_stiffness": "M_theta_f", "sting": "K_s"}[kind]
+    if key not in base.terms or key not in ext.terms:
+        return {}
+    b, e = base.param(key), ext.param(key)
+    return {f"{name}_relative_bias_if_omitted": (b - e) / e if e else math.nan}
+
+
+# --------------------------------------------------------------------------- records scope
+#: record effects and their parameters (name, unit, initial value, scale)
+_REC_PARAMS: dict[str, list[tuple[str, str, float]]] = {
+    "sting_motion": [],
+    "unbalance": [("delta_x_cg", "ft", 0.0)],
+    "gravity_pendulum": [("m_g_z_cg", "ft-lb/rad", 0.0)],
+    "dry_friction": [("M_c", "ft-lb", 0.0)],
+    "sting_damping": [("sting_beta", "s", 0.0)],
+    "sting_mode": [("J_t", "slug-ft^2", 0.0)],
+}
+_DELAY_CHANNELS = ("beam_V", "sting_V")
+
+
+@dataclass(frozen=True)
+class _Rec:
+    run_id: str
+    technique: str
+    dm: Any
+    ctx: RunContext
+    channels: tuple[str, ...]
+    xd: np.ndarray
+    cov: np.ndarray
+    damper: float | None
+    amplitude_rad: float
+
+
+def _record_items(campaign: Campaign, c: Constants) -> list[_Rec]:
+    items = []
+    for r in campaign.runs:
+        h = r.header
+        if h.condition not in ("vacuum", "bench"):
+            continue
+        dm = demod_forced(r.t_s, r.channels) if h.technique == "forced" else demod_free(r.t_s, r.channels)
+        chans = tuple(ch for ch in ("flexure_V", "beam_V", "sting_V") if ch in dm.phasors
+                      and (ch != "beam_V" or h.technique == "forced"))
+        xd, cov = _demod_vector(dm, list(chans))
+        damper = (h.damper_ftlbs_per_rad or 0.0) if h.condition == "bench" else None
+        amp = abs(c.K_f * dm.phasors["flexure_V"])
+        items.append(_Rec(h.run_id, h.technique, dm, RunContext.from_record(r, campaign.model_for(r),
+                                                                            campaign.rig.plane),
+                          chans, xd, cov, damper, amp))
+    return items
+
+
+def _layout(effects: tuple[str, ...], items: list[_Rec]) -> list[tuple[str, str, float]]:
+    """Parameter vector layout: I_y, M_thetadot_f, one damping per damper run, then the effects'."""
+    lay = [("I_y", "slug-ft^2", 0.3), ("M_thetadot_f", "ft-lb-s/rad", 0.0)]
+    lay += [(f"C_{it.run_id}", "ft-lb-s/rad", it.damper) for it in items if it.damper is not None]
+    for e in effects:
+        if e.startswith("channel_delay:"):
+            lay.append((f"tau_{e.split(':')[1]}", "s", 0.0))
+        elif e.startswith("bridge_crosstalk:"):
+            lay.append((f"k_{e.split(':')[1]}", "V/V", 0.0))
+        else:
+            lay += _REC_PARAMS.get(e, [])
+    return lay
+
+
+def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
+               whiten: list[np.ndarray] | None) -> np.ndarray:
+    lay = _layout(effects, items)
+    p = {name: float(v) for (name, _, _), v in zip(lay, x)}
+    cc = replace(c, I_y=p["I_y"], M_thetadot_f=p["M_thetadot_f"], sting_beta=p.get("sting_beta", 0.0),
+                 J_t=p.get("J_t", 0.0))
+    out = []
+    for k, it in enumerate(items):
+        s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
+        ph = {ch: complex(it.xd[2 + 2 * i], it.xd[3 + 2 * i]) for i, ch in enumerate(it.channels)}
+        for ch in _DELAY_CHANNELS:
+            if f"tau_{ch}" in p and ch in ph:
+                ph[ch] = ph[ch] * np.exp(s * p[f"tau_{ch}"])  # undo the lag
+        if "k_sting_V" in p and "sting_V" in ph and "beam_V" in ph:
+            ph["sting_V"] = ph["sting_V"] - p["k_sting_V"] * ph["beam_V"]
+        theta_f = cc.K_f * ph["flexure_V"]
+        B = cc.K_b * ph["beam_V"] / theta_f if "beam_V" in ph else 0j
+        ctx = replace(it.ctx, x_cg=it.ctx.x_cg + p.get("delta_x_cg", 0.0))
+        Mtd = cc.M_thetadot_f
+        if "M_c" in p:
+            Mtd = Mtd - 4 * p["M_c"] / (math.pi * abs(s.imag) * max(it.amplitude_rad, 1e-9))
+        ck = replace(cc, M_thetadot_f=Mtd)
+        if "sting_motion" in effects and sting_src == "measured" and "sting_V" in ph:
+            eps, W_r = sting_measured(s, B, ck.K_s * ph["sting_V"] / theta_f, ck, ctx)
+        elif "sting_motion" in effects:
+            eps, W_r = sting_calculated(s, B, ck, ctx)
+        else:
+            eps, W_r = 0j, 0j
+        M_eff = ck.M_theta_f + ck.dM_theta_f_dN * ctx.normal_load + ck.dM_theta_f_dA * ctx.axial_load
+        e = (s**2 * ck.I_y * (1 + eps) + s**2 * ctx.m * ctx.x_cg * W_r - M_eff - s * Mtd - B
+             + p.get("m_g_z_cg", 0.0) * (1 + eps)
+             - (s * (1 + eps) * p[f"C_{it.run_id}"] if it.damper is not None else 0.0))
+        r = np.array([e.real, e.imag])
+        out.append(whiten[k] @ r if whiten is not None else r)
+    return np.concatenate(out)
+
+
+@dataclass
+class _RecFit:
+    effects: tuple[str, ...]
+    x: np.ndarray
+    cov: np.ndarray
+    rss: float
+    n: int
+    k: int
+    per_record: np.ndarray
+
+
+def _whitening(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str, x: np.ndarray
+               ) -> list[np.ndarray]:
+    """Per record, the inverse Cholesky factor of its two equations' covariance from the demodulation."""
+    W = []
+    for k, it in enumerate(items):
+        J = _num_jac(lambda v, k=k: _one(x, items, k, v, c, effects, sting_src), it.xd)
+        S = J @ it.cov @ J.T + np.eye(2) * 1e-30
+        W.append(np.linalg.inv(np.linalg.cholesky(S)))
+    return W
+
+
+def _one(x: np.ndarray, items: list[_Rec], k: int, xd: np.ndarray, c: Constants, effects: tuple[str, ...],
+         sting_src: str) -> np.ndarray:
+    """Residual of record k alone with its demodulation vector replaced (for the whitening Jacobian)."""
+    lay = _layout(effects, items)
+    sub = [replace(items[k], xd=xd)]
+    # keep the parameter layout of the full problem: damper parameters of other runs are carried along
+    names = [n for n, _, _ in lay]
+    keep_damp = {f"C_{items[k].run_id}"} if items[k].damper is not None else set()
+    xs = np.array([v for n, v in zip(names, x) if not n.startswith("C_") or n in keep_damp])
+    return _residuals(xs, sub, c, effects, sting_src, None)
+
+
+def _num_jac(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray) -> np.ndarray:
+    f0 = fn(x)
+    J = np.zeros((len(f0), len(x)))
+    for i in range(len(x)):
+        h = 1e-6 * max(abs(x[i]), 1e-9)
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        J[:, i] = (fn(xp) - fn(xm)) / (2 * h)
+    return J
+
+
+def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
+                 whiten: list[np.ndarray]) -> _RecFit:
+    lay = _layout(effects, items)
+    x0 = np.array([v if v is not None else 0.0 for _, _, v in lay], dtype=float)
+    x0[0] = c.I_y if c.I_y > 0 else 0.3
+    x0[1] = c.M_thetadot_f
+    scale = np.array([{"I_y": 0.3, "M_thetadot_f": 0.05, "delta_x_cg": 0.1, "m_g_z_cg": 1.0, "M_c": 0.01,
+                       "sting_beta": 1e-4, "J_t": 0.01}.get(n, 1e-4 if n.startswith("tau") else
+                                                           (0.01 if n.startswith("k_") else 0.1))
+                      for n, _, _ in lay])
+    fit = scipy.optimize.least_squares(lambda v: _residuals(v, items, c, effects, sting_src, whiten), x0,
+                                       x_scale=scale, method="lm", xtol=1e-13, ftol=1e-13, max_nfev=4000)
+    r = fit.fun
+    n, k = len(r), len(x0)
+    try:
+        cov = np.linalg.inv(fit.jac.T @ fit.jac) * max(float(r @ r) / max(n - k, 1), 1.0)
+    except np.linalg.LinAlgError:
+        cov = np.full((k, k), np.inf)
+    per = (r.reshape(-1, 2) ** 2).sum(axis=1)
+    return _RecFit(effects, fit.x, cov, float(r @ r), n, k, per)
+
+
+def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: float, sting_src: str
+                   ) -> tuple[list[Finding], list[Finding], list[dict], list[dict], dict]:
+    items = _record_items(campaign, c)
+    if len(items) < 3:
+        return [], [], [], [], {}
+    effects: tuple[str, ...] = tuple(e for e in baseline if e in _REC_PARAMS)
+    cand_names = [e for e in _REC_PARAMS if e not in effects]
+    chans = {ch for it in items for ch in it.channels}
+    cand_names += [f"channel_delay:{ch}" for ch in _DELAY_CHANNELS if ch in chans and "channel_delay" not in baseline]
+    if "sting_V" in chans and "beam_V" in chans and "bridge_crosstalk" not in baseline:
+        cand_names.append("bridge_crosstalk:sting_V")
+    # whiten with the baseline fit (a fixed weighting for every candidate: comparable RSS)
+    x_guess = np.array([v if v is not None else 0.0 for _, _, v in _layout(effects, items)], dtype=float)
+    x_guess[0] = c.I_y if c.I_y > 0 else 0.3
+    base = _fit_records(items, c, effects, sting_src, [np.eye(2) * 1.0 for _ in items])
+    whiten = _whitening(items, c, effects, sting_src, base.x)
+    cur = _fit_records(items, c, effects, sting_src, whiten)
+    start = cur
+    findings, unresolved, tested = [], [], []
+    while True:
+        step = []
+        for e in cand_names:
+            if e in cur.effects or _needs_sting(e) and "sting_motion" not in cur.effects:
+                continue
+            try:
+                f = _fit_records(items, c, cur.effects + (e,), sting_src, whiten)
+            except (np.linalg.LinAlgError, ValueError, StingcalError):
+                continue
+            p_add = f.k - cur.k
+            dof = f.n - f.k
+            if dof <= 0 or p_add <= 0 and e != "sting_motion":
+                continue
+            p_add = max(p_add, 1)
+            F = ((cur.rss - f.rss) / p_add) / (f.rss / dof) if f.rss > 0 else math.inf
+            p = float(scipy.stats.f.sf(F, p_add, dof)) if math.isfinite(F) else 0.0
+            step.append((p, F, e, f))
+            tested.append({"effect": e.split(":")[0], "channel": e.split(":")[1] if ":" in e else None,
+                           "step": len(findings) + len(unresolved) + 1, "F": F, "p_value": p})
+        if not step:
+            break
+        step.sort(key=lambda r: (r[0], -r[1]))
+        p, F, e, f = step[0]
+        if p >= alpha / len(step):
+            break
+        loo = _leave_one_out(items, c, cur.effects, e, sting_src, whiten)
+        finding = _record_finding(e, cur, f, items, F, p, loo)
+        # re-weight at the new model (the equations' sensitivity to the demodulation depends on it);
+        # within a step the weighting stays fixed so that the candidates' RSS are comparable
+        whiten = _whitening(items, c, f.effects, sting_src, f.x)
+        cur = _fit_records(items, c, f.effects, sting_src, whiten)
+        finding.rms_after = math.sqrt(cur.rss / cur.n)
+        if loo["held_out_improved"] and loo["stable"]:
+            findings.append(finding)
+        else:
+            finding.status = "unresolved: " + ("not stable across records" if not loo["stable"]
+                                               else "does not improve the held-out records")
+            unresolved.append(finding)
+    unexplained = []
+    dof = cur.n - cur.k
+    if dof > 0:
+        chi2_p = float(scipy.stats.chi2.sf(cur.rss, dof))
+        if chi2_p < alpha:
+            worst = items[int(np.argmax(cur.per_record))].run_id
+            unexplained.append({"where": {"records": [worst], "sessions": [], "channel": "",
+                                          "detail": f"tare-equation residual chi2 = {cur.rss:.3g} on {dof} dof "
+                                                    f"(p = {chi2_p:.2g}); largest in {worst}"},
+                                "detail": "the oscillation records disagree with the model beyond their noise and "
+                                          "no catalogue effect explains it"})
+    summary = {"rms_start": math.sqrt(start.rss / start.n), "rms_end": math.sqrt(cur.rss / cur.n),
+               "noise_floor": 1.0, "records": [it.run_id for it in items], "effects": list(cur.effects)}
+    return findings, unresolved, tested, unexplained, summary
+
+
+def _needs_sting(e: str) -> bool:
+    return e in ("unbalance", "sting_damping", "sting_mode") or e.startswith("bridge_crosstalk:sting")
+
+
+def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e: str, sting_src: str,
+                   whiten: list[np.ndarray]) -> dict[str, Any]:
+    """Fit without each record in turn; predict it with and without the effect; sizes of the effect."""
+    gain_base, gain_ext, sizes, ses = 0.0, 0.0, [], []
+    for k in range(len(items)):
+        rest = [it for j, it in enumerate(items) if j != k]
+        wrest = [w for j, w in enumerate(whiten) if j != k]
+        if len(rest) < 2 or (e.startswith("C_")):
+            continue
+        try:
+            fb = _fit_records(rest, c, effects, sting_src, wrest)
+            fe = _fit_records(rest, c, effects + (e,), sting_src, wrest)
+        except (np.linalg.LinAlgError, ValueError, StingcalError):
+            continue
+        held = [items[k]]
+        # predict the held-out record: its own damper damping is refitted (a nuisance), everything else fixed
+        gain_base += _predict(held, c, effects, sting_src, [whiten[k]], fb, rest)
+        gain_ext += _predict(held, c, effects + (e,), sting_src, [whiten[k]], fe, rest)
+        lay = _layout(effects + (e,), rest)
+        names = [n for n, _, _ in lay]
+        own = [n for n, _, _ in _layout((e,), [])][2:]
+        for n in own:
+            i = names.index(n)
+            sizes.append(fe.x[i])
+            ses.append(math.sqrt(max(fe.cov[i, i], 1e-300)))
+    stable = True
+    if len(sizes) >= 2:
+        sz, se = np.array(sizes), np.array(ses)
+        mean = float(np.average(sz, weights=1 / se**2))
+        stable = bool(np.all(np.abs(sz - mean) < 5 * np.maximum(se, 1e-300) + 0.2 * abs(mean)))
+    return {"held_out_rss_without": gain_base, "held_out_rss_with": gain_ext,
+            "held_out_improved": gain_ext < gain_base, "stable": stable}
+
+
+def _predict(held: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str, whiten: list[np.ndarray],
+             fit: _RecFit, rest: list[_Rec]) -> float:
+    lay_rest = [n for n, _, _ in _layout(effects, rest)]
+    vals = dict(zip(lay_rest, fit.x))
+    lay = _layout(effects, held)
+    x = np.array([vals.get(n, v if v is not None else 0.0) for n, _, v in lay])
+    free = [i for i, (n, _, _) in enumerate(lay) if n.startswith("C_")]
+    if free:
+        def f(z: np.ndarray) -> np.ndarray:
+            xx = x.copy()
+            xx[free] = z
+            return _residuals(xx, held, c, effects, sting_src, whiten)
+        z = scipy.optimize.least_squares(f, x[free], method="lm").x
+        x[free] = z
+    r = _residuals(x, held, c, effects, sting_src, whiten)
+    return float(r @ r)
+
+
+def _record_finding(e: str, before: _RecFit, after: _RecFit, items: list[_Rec], F: float, p: float,
+                    loo: dict[str, Any]) -> Finding:
+    eff, _, ch = e.partition(":")
+    lay = _layout(after.effects, items)
+    names = [n for n, _, _ in lay]
+    own = [(n, u) for n, u, _ in _layout((e,), [])][2:]
+    params = {}
+    for n, u in own:
+        i = names.index(n)
+        params[n] = {"value": float(after.x[i]), "stderr": float(math.sqrt(max(after.cov[i, i], 0.0))), "unit": u}
+    drop = before.per_record - after.per_record
+    worst = [items[i].run_id for i in np.argsort(drop)[::-1][:3] if drop[i] > 0]
+    bias = {"I_y_relative_bias_if_omitted": float((before.x[0] - after.x[0]) / after.x[0]),
+            "M_thetadot_f_bias_if_omitted_ftlbs_per_rad": float(before.x[1] - after.x[1])}
+    detail = f"tare equations of {len(items)} vacuum/bench records; largest improvement in {', '.join(worst)}"
+    return Finding(effect=eff, where={"records": worst, "sessions": [], "channel": ch or "flexure_V",
+                                      "detail": detail},
+                   explanation=CATALOGUE[eff].explanation, parameters=params, statistic=float(F), p_value=float(p),
+                   rms_before=math.sqrt(before.rss / before.n), rms_after=math.sqrt(after.rss / after.n),
+                   held_out={k: v for k, v in loo.items() if isinstance(v, float)}, bias=bias)
+
+
+# --------------------------------------------------------------------------- record harmonics
+def _harmonic_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[list[Finding], list[dict]]:
+    """A 2nd harmonic of the oscillation in one channel: a bridge nonlinearity seen in the records."""
+    if "bridge_nonlinearity" in baseline:
+        return [], []
+    tests, hits = [], {}
+    for r in campaign.runs:
+        if r.header.technique != "forced":
+            continue
+        dm = demod_forced(r.t_s, r.channels)
+        t = r.t_s[r.t_s >= dm.t_start]
+        w = dm.omega
+        tc = t - 0.5 * (t[0] + t[-1])
+        X0 = np.column_stack([np.cos(w * tc), np.sin(w * tc), np.ones_like(t), tc])
+        X1 = np.column_stack([X0, np.cos(2 * w * tc), np.sin(2 * w * tc)])
+        for ch, y_all in r.channels.items():
+            y = y_all[r.t_s >= dm.t_start]
+            r0 = y - X0 @ np.linalg.lstsq(X0, y, rcond=None)[0]
+            c1 = np.linalg.lstsq(X1, y, rcond=None)[0]
+            r1 = y - X1 @ c1
+            dof = len(y) - X1.shape[1]
+            F = ((r0 @ r0 - r1 @ r1) / 2) / (r1 @ r1 / dof)
+            p = float(scipy.stats.f.sf(F, 2, dof))
+            tests.append((p, float(F), r.header.run_id, ch, math.hypot(c1[4], c1[5]) / math.hypot(c1[0], c1[1]),
+                          float(math.sqrt(r0 @ r0 / len(y))), float(math.sqrt(r1 @ r1 / len(y)))))
+    if not tests:
+        return [], []
+    bound = alpha / len(tests)
+    for p, F, run, ch, ratio, rb, ra in tests:
+        if p < bound:
+            hits.setdefault(ch, []).append((p, F, run, ratio, rb, ra))
+    findings = []
+    for ch, hs in hits.items():
+        n_runs = len({t[2] for t in tests if t[3] == ch})
+        if len(hs) < max(2, n_runs // 2):  # must be common to the channel's records, not one odd record
+            continue
+        p = min(h[0] for h in hs)
+        ratios = np.array([h[3] for h in hs])
+        findings.append(Finding(
+            effect="bridge_nonlinearity",
+            where={"records": [h[2] for h in hs], "sessions": [], "channel": ch,
+                   "detail": f"2nd harmonic (2 omega) in {ch} of {len(hs)} of {n_runs} forced records"},
+            explanation=CATALOGUE["bridge_nonlinearity"].explanation,
+            parameters={"second_harmonic_ratio": {"value": float(ratios.mean()),
+                                                  "stderr": float(ratios.std(ddof=1) / math.sqrt(len(ratios)))
+                                                  if len(ratios) > 1 else 0.0, "unit": "1"}},
+            statistic=max(h[1] for h in hs), p_value=p, rms_before=float(np.mean([h[4] for h in hs])),
+            rms_after=float(np.mean([h[5] for h in hs])), held_out={"records_with_it": float(len(hs))}))
+    tested = [{"effect": "bridge_nonlinearity", "record": t[2], "channel": t[3], "F": t[1], "p_value": t[0]}
+              for t in tests]
+    return findings, tested
+
+
+# --------------------------------------------------------------------------- entry point
+def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha: float = 0.01) -> Diagnosis:
+    """Find the physics a campaign's model leaves out.
+
+    Parameters
+    ----------
+    campaign : a loaded campaign (bench sessions and/or oscillation records)
+    baseline : catalogue identifiers assumed present (default: none of the catalogue)
+    alpha : false-alarm level of each scope (Bonferroni across the candidates of every step)
+    """
+    unknown = [b for b in baseline if b not in CATALOGUE]
+    if unknown:
+        raise StingcalError(f"unknown baseline effect(s) {', '.join(unknown)}; known: {', '.join(CATALOGUE)}")
+    base = set(baseline)
+    findings, unresolved, unexplained, tested = [], [], [], []
+    f_b, u_b, t_b, x_b = _bench_scope(campaign, base, alpha)
+    findings += f_b
+    unresolved += u_b
+    tested += t_b
+    unexplained += x_b
+    residuals: dict[str, Any] = {}
+    if campaign.runs and campaign.rig is not None:
+        # the records are fitted with bench constants that already carry what the bench scope found
+        c = _constants(campaign, base | {f.effect for f in f_b})
+        if c is not None:
+            src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
+            f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src)
+            findings += f_r
+            unresolved += u_r
+            tested += t_r
+            unexplained += x_r
+        f_h, t_h = _harmonic_scope(campaign, base, alpha)
+        findings += f_h
+        tested += t_h
+    # the biggest improvement first among the scopes; within a scope the order of acceptance is kept
+    return Diagnosis(findings=findings, unresolved=unresolved, unexplained=unexplained, baseline=tuple(baseline),
+                     candidates_tested=tested, residuals=residuals)
+
+
+def _constants(campaign: Campaign, baseline: set[str]) -> Constants | None:
+    """Bench constants with the baseline's physics (for the records scope)."""
+    from .calibration import calibrate
+    from .tare import calibration_constants
+
+    if not campaign.bench:
+        return None
+    models = {k: list(v) for k, v in DEFAULT_MODELS.items()}
+    if "load_dependent_stiffness" not in baseline:
+        models["flexure_stiffness"] = [("applied_moment_ftlb", ("flexure_V", "const"))]
+    try:
+        cs = calibrate(campaign.bench, models)
+    except (FitError, RankDeficientError):
+        return None
+    return replace(calibration_constants(cs), cov=None, cov_names=())
