@@ -590,6 +590,66 @@ def audit(run_id: str, out_file: Path = typer.Option(None, "--out", help="HTML f
     out.print(str(p))
 
 
+# ---------------------------------------------------------------------------- missing physics
+@app.command()
+@domain_errors
+def diagnose(campaign: Path = typer.Argument(..., help="campaign folder"),
+             baseline: str = typer.Option("", help="comma-separated catalogue effects assumed present "
+                                                   "(default: none), e.g. sting_motion,load_dependent_stiffness"),
+             alpha: float = typer.Option(0.01, help="false-alarm level of each scope"),
+             plots: Path = typer.Option(None, help="folder for PNG plots of the residuals before and after"),
+             as_json: bool = typer.Option(False, "--json"),
+             catalogue: bool = typer.Option(False, "--catalogue", help="list the catalogue and exit")) -> None:
+    """Find the physics a campaign's model leaves out: locate, name, model, refit, show the improvement."""
+    from stingcal.discrepancy import CATALOGUE, diagnose_campaign
+    from stingcal.formats import load_campaign
+
+    if catalogue:
+        rows = [{"effect": h.id, "scope": h.scope, "explanation": h.explanation, "terms": h.terms,
+                 "signature": h.signature} for h in CATALOGUE.values()]
+        if as_json:
+            emit_json(rows)
+        else:
+            for r in rows:
+                out.print(f"{r['effect']} ({r['scope']}): {r['explanation']}\n  adds: {r['terms']}\n  "
+                          f"signature: {r['signature']}")
+        return
+    camp = load_campaign(campaign)
+    base = tuple(b.strip() for b in baseline.split(",") if b.strip())
+    with err.status("diagnosing"):
+        d = diagnose_campaign(camp, base, alpha)
+    if plots:
+        from stingcal.reports import plot_diagnosis
+
+        for p in plot_diagnosis(d, camp, plots):
+            err.print(f"plot: {p}")
+    if as_json:
+        emit_json(d.to_dict())
+        return
+    if not d.mismatch_found:
+        out.print(f"no mismatch beyond the noise: the model (baseline: {', '.join(base) or 'none'}) explains "
+                  "the campaign")
+    t = Table(title="findings, in the order accepted")
+    for col in ("effect", "where", "channel", "parameters", "F", "p", "RMS before", "RMS after", "status"):
+        t.add_column(col)
+    for f in d.findings + d.unresolved:
+        where = ", ".join(f.where["sessions"] + f.where["records"])
+        pars = "; ".join(f"{k} = {v['value']:.4g} +- {v['stderr']:.2g} {v['unit']}" for k, v in f.parameters.items())
+        t.add_row(f.effect, where, f.where["channel"], pars, f"{f.statistic:.3g}", f"{f.p_value:.2g}",
+                  f"{f.rms_before:.3g}", f"{f.rms_after:.3g}", f.status)
+    if d.findings or d.unresolved:
+        out.print(t)
+    for f in d.findings:
+        out.print(f"{f.effect}: {f.where['detail']}. {f.explanation}")
+        for k, v in f.bias.items():
+            out.print(f"    omitting it: {k} = {v:.4g}")
+    for u in d.unexplained:
+        out.print(f"UNEXPLAINED: {u['where']['detail']} ({u['detail']})")
+    if d.residuals:
+        r = d.residuals
+        out.print(f"records: residual RMS {r['rms_start']:.4g} -> {r['rms_end']:.4g} ({r['units']})")
+
+
 # ---------------------------------------------------------------------------- whole workflow
 @app.command()
 @domain_errors

@@ -224,3 +224,24 @@ def test_shipped_sample_is_what_its_spec_generates(tmp_path):
 
 
 from pathlib import Path  # noqa: E402
+
+
+def test_hidden_unbalance_and_pendulum_change_the_dynamics_not_the_headers(tmp_path):
+    import copy
+    import tomllib
+
+    from stingcal.simulator import run_dynamics, spec_from_dict
+
+    raw = tomllib.loads(Path("sample_loads/paper_rig.toml").read_text())
+    raw["runs"] = raw["runs"][:1]
+    hidden = copy.deepcopy(raw)
+    hidden["truth"]["hidden"] = {"x_cg_offset_ft": 0.05, "z_cg_ft": 0.02}
+    plain, conc = spec_from_dict(raw), spec_from_dict(hidden)
+    d0, h0 = run_dynamics(plain, raw["runs"][0])
+    d1, h1 = run_dynamics(conc, hidden["runs"][0])
+    assert d1.body.x_cg == pytest.approx(d0.body.x_cg + 0.05) and d1.body.z_cg == pytest.approx(0.02)
+    assert h0 == h1  # nothing in the header hints at it
+    a = simulate_campaign(plain, tmp_path / "a")
+    b = simulate_campaign(conc, tmp_path / "b")
+    assert (a / "rig.json").read_bytes() == (b / "rig.json").read_bytes()
+    assert (a / "runs/R-0001.json").read_bytes() == (b / "runs/R-0001.json").read_bytes()

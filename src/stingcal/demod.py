@@ -76,7 +76,7 @@ class FreeDemod:
     omega_d : float [rad/s]    damped frequency of the model mode
     cov_s : ndarray            2x2 covariance of ``(lambda, omega_d)``
     phasors, phasor_cov, noise_V : as :class:`ForcedDemod`, for the model mode
-    sting_mode : tuple or None ``(lambda_s, omega_s)`` [1/s, rad/s] when fitted
+    sting_mode : tuple or None ``(lambda_s, omega_s)`` [1/s, rad/s] when fitted (``sting_cov`` its 2x2 covariance)
     sting_mode_status : str    ``"fitted"`` or ``"not detected"``
     """
 
@@ -92,6 +92,7 @@ class FreeDemod:
     decimation: int = 1
     t_ref: float = 0.0
     t_span: tuple[float, float] = (0.0, 0.0)
+    sting_cov: np.ndarray | None = None
     extra: dict[str, float] = field(default_factory=dict)
 
 
@@ -479,4 +480,5 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
     sting = None if status != "fitted" else (poles[1].real, poles[1].imag)
     return FreeDemod(lam=p.real, omega_d=p.imag, cov_s=np.asarray(cov_p[:2, :2]), phasors=ph, phasor_cov=cov,
                      noise_V=sig, sting_mode=sting, sting_mode_status=status, n_samples=n * k, decimation=k,
-                     t_ref=float(0.5 * (td[0] + td[-1])), t_span=(float(td[0]), float(td[-1])))
+                     t_ref=float(0.5 * (td[0] + td[-1])), t_span=(float(td[0]), float(td[-1])),
+                     sting_cov=np.asarray(cov_p[2:4, 2:4]) if sting is not None else None)

@@ -220,6 +220,9 @@ def _holdout_gain(kind: str, df, response: str, base: tuple[str, ...], ext: tupl
 def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[list[Finding], list[Finding],
                                                                                  list[dict], list[dict]]:
     findings, unresolved, tested, unexplained = [], [], [], []
+    finals: list[tuple[str, str, Any]] = []
+    # false alarms controlled over the whole campaign: Bonferroni over every bench candidate
+    m_total = max(sum(len(_bench_candidates(s.header.kind, s.points, baseline)) for s in campaign.bench), 1)
     for s in campaign.bench:
         kind = s.header.kind
         df = s.points
@@ -253,7 +256,7 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                     break
                 step.sort(key=lambda r: r[0])
                 p, F, eff, extra, detail, e_fit = step[0]
-                bound = alpha / max(len(step), 1)
+                bound = alpha / m_total
                 if p >= bound:
                     break
                 gain = _holdout_gain(kind, df, response, tuple(terms), e_fit.terms)
@@ -273,11 +276,17 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                 else:
                     f.status = "unresolved: does not predict held-out points better"
                     unresolved.append(f)
-            final = fit_regression(kind, df, response, tuple(terms))
-            if final.diagnostics.outliers:
-                unexplained.append({"where": {"records": [], "sessions": [s.header.session_id], "channel": response,
-                                              "detail": f"points {final.diagnostics.outliers} lie off every model"},
-                                    "detail": "outlying bench points that no catalogue term explains"})
+            finals.append((s.header.session_id, response, fit_regression(kind, df, response, tuple(terms))))
+    # outlying points no term explains: Bonferroni over every bench point of the campaign
+    n_all = sum(f.n for _, _, f in finals)
+    for sid, response, f in finals:
+        crit = scipy.stats.t.isf(alpha / (2 * max(n_all, 1)), max(f.dof - 1, 1))
+        out = [int(pt) for pt, t in zip(f.points, f.diagnostics.studentized) if abs(t) > crit]
+        if out:
+            unexplained.append({"where": {"records": [], "sessions": [sid], "channel": response,
+                                          "detail": f"points {out} lie off every model (studentized residual "
+                                                    f"beyond {crit:.2f})"},
+                                "detail": "outlying bench points that no catalogue term explains"})
     return findings, unresolved, tested, unexplained
 
 
@@ -316,6 +325,8 @@ class _Rec:
     cov: np.ndarray
     damper: float | None
     amplitude_rad: float
+    sting_pole: complex | None = None
+    sting_L: np.ndarray | None = None
 
 
 def _record_items(campaign: Campaign, c: Constants) -> list[_Rec]:
@@ -330,16 +341,26 @@ def _record_items(campaign: Campaign, c: Constants) -> list[_Rec]:
         xd, cov = _demod_vector(dm, list(chans))
         damper = (h.damper_ftlbs_per_rad or 0.0) if h.condition == "bench" else None
         amp = abs(c.K_f * dm.phasors["flexure_V"])
+        pole, L = None, None
+        if isinstance(dm, FreeDemod) and dm.sting_mode is not None and dm.sting_cov is not None:
+            pole = complex(*dm.sting_mode)
+            L = np.linalg.inv(np.linalg.cholesky(dm.sting_cov + np.eye(2) * 1e-30))
         items.append(_Rec(h.run_id, h.technique, dm, RunContext.from_record(r, campaign.model_for(r),
                                                                             campaign.rig.plane),
-                          chans, xd, cov, damper, amp))
+                          chans, xd, cov, damper, amp, pole, L))
     return items
 
 
-def _layout(effects: tuple[str, ...], items: list[_Rec]) -> list[tuple[str, str, float]]:
-    """Parameter vector layout: I_y, M_thetadot_f, one damping per damper run, then the effects'."""
+def _layout(effects: tuple[str, ...], items: list[_Rec], cal: tuple[str, ...] = (), sting_rows: bool = False
+            ) -> list[tuple[str, str, float]]:
+    """Parameter vector layout: I_y, M_thetadot_f, one damping per damper run, the calibration constants
+    (free within their bench covariance), the sting-tip mass when sting-mode poles are fitted, then the
+    effects'."""
     lay = [("I_y", "slug-ft^2", 0.3), ("M_thetadot_f", "ft-lb-s/rad", 0.0)]
+    if sting_rows:
+        lay.append(("m_t", "slug", 0.3))
     lay += [(f"C_{it.run_id}", "ft-lb-s/rad", it.damper) for it in items if it.damper is not None]
+    lay += [(f"cal:{n}", "", None) for n in cal]
     for e in effects:
         if e.startswith("channel_delay:"):
             lay.append((f"tau_{e.split(':')[1]}", "s", 0.0))
@@ -350,12 +371,67 @@ def _layout(effects: tuple[str, ...], items: list[_Rec]) -> list[tuple[str, str,
     return lay
 
 
+def _light(c: Any, cal: dict[str, float], **kw: float) -> Any:
+    """A cheap stand-in for ``dataclasses.replace(constants, ...)`` in the fit's inner loop."""
+    from types import SimpleNamespace
+
+    names = ("K_b", "K_f", "K_s", "d", "M_theta_f", "dM_theta_f_dN", "dM_theta_f_dA", "dz_dF", "dz_dM",
+             "dtheta_s_dF", "dtheta_s_dM", "M_thetadot_f", "I_y", "J_t", "m_t", "sting_beta")
+    v = {n: getattr(c, n) for n in names}
+    v.update(cal)
+    v.update(kw)
+    ns = SimpleNamespace(**v)
+    ns.G = np.array([[-v["dz_dF"], -v["dz_dM"]], [v["dtheta_s_dF"], v["dtheta_s_dM"]]])
+    return ns
+
+
+@dataclass(frozen=True)
+class _Prior:
+    """The bench constants as a prior: names, values and the inverse Cholesky factor of their covariance."""
+
+    names: tuple[str, ...]
+    c0: np.ndarray
+    L_inv: np.ndarray
+
+
+def _prior(c: Constants) -> _Prior:
+    if c.cov is None or not c.cov_names:
+        return _Prior((), np.zeros(0), np.zeros((0, 0)))
+    names = tuple(c.cov_names)
+    cov = np.asarray(c.cov)
+    d = np.sqrt(np.diag(cov))
+    keep = [i for i, v in enumerate(d) if v > 0]
+    names = tuple(names[i] for i in keep)
+    cov = cov[np.ix_(keep, keep)]
+    L = np.linalg.cholesky(cov + np.eye(len(keep)) * 1e-30 * np.max(np.diag(cov)))
+    return _Prior(names, np.array([getattr(c, n) for n in names]), np.linalg.inv(L))
+
+
+_PRIORS: dict[int, _Prior] = {}
+
+
+def _prior_of(c: Constants) -> _Prior:
+    key = id(c)
+    if key not in _PRIORS:
+        _PRIORS[key] = _prior(c)
+    return _PRIORS[key]
+
+
 def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
-               whiten: list[np.ndarray] | None) -> np.ndarray:
-    lay = _layout(effects, items)
+               whiten: list[np.ndarray] | None, with_prior: bool = True, sting_rows: bool = False,
+               emit_sting: bool | None = None) -> np.ndarray:
+    """Whitened tare-equation residuals of ``items`` (then sting-pole rows, then the calibration prior).
+
+    ``sting_rows`` sets the parameter layout (the tip-mass nuisance); ``emit_sting`` whether the sting-pole
+    rows are returned (default: as ``sting_rows``).
+    """
+    emit = sting_rows if emit_sting is None else emit_sting
+    pr = _prior_of(c)
+    lay = _layout(effects, items, pr.names, sting_rows)
     p = {name: float(v) for (name, _, _), v in zip(lay, x)}
-    cc = replace(c, I_y=p["I_y"], M_thetadot_f=p["M_thetadot_f"], sting_beta=p.get("sting_beta", 0.0),
-                 J_t=p.get("J_t", 0.0))
+    cal = {n: p[f"cal:{n}"] for n in pr.names}
+    cc = _light(c, cal, I_y=p["I_y"], M_thetadot_f=p["M_thetadot_f"], sting_beta=p.get("sting_beta", 0.0),
+                J_t=p.get("J_t", 0.0))
     out = []
     for k, it in enumerate(items):
         s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
@@ -367,11 +443,11 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
             ph["sting_V"] = ph["sting_V"] - p["k_sting_V"] * ph["beam_V"]
         theta_f = cc.K_f * ph["flexure_V"]
         B = cc.K_b * ph["beam_V"] / theta_f if "beam_V" in ph else 0j
-        ctx = replace(it.ctx, x_cg=it.ctx.x_cg + p.get("delta_x_cg", 0.0))
+        ctx = it.ctx if "delta_x_cg" not in p else replace(it.ctx, x_cg=it.ctx.x_cg + p["delta_x_cg"])
         Mtd = cc.M_thetadot_f
         if "M_c" in p:
             Mtd = Mtd - 4 * p["M_c"] / (math.pi * abs(s.imag) * max(it.amplitude_rad, 1e-9))
-        ck = replace(cc, M_thetadot_f=Mtd)
+        ck = cc if Mtd == cc.M_thetadot_f else _light(cc, {}, M_thetadot_f=Mtd)
         if "sting_motion" in effects and sting_src == "measured" and "sting_V" in ph:
             eps, W_r = sting_measured(s, B, ck.K_s * ph["sting_V"] / theta_f, ck, ctx)
         elif "sting_motion" in effects:
@@ -384,7 +460,59 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
              - (s * (1 + eps) * p[f"C_{it.run_id}"] if it.damper is not None else 0.0))
         r = np.array([e.real, e.imag])
         out.append(whiten[k] @ r if whiten is not None else r)
+    if emit:
+        for it in items:
+            if it.sting_pole is not None:
+                out.append(it.sting_L @ _sting_pole_residual(it, cc, p))
+    if with_prior and pr.names:
+        out.append(pr.L_inv @ (np.array([cal[n] for n in pr.names]) - pr.c0))
     return np.concatenate(out)
+
+
+def _det3(Z: list[list[complex]]) -> complex:
+    return (Z[0][0] * (Z[1][1] * Z[2][2] - Z[1][2] * Z[2][1]) - Z[0][1] * (Z[1][0] * Z[2][2] - Z[1][2] * Z[2][0])
+            + Z[0][2] * (Z[1][0] * Z[2][1] - Z[1][1] * Z[2][0]))
+
+
+def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float]) -> np.ndarray:
+    """Measured minus modelled sting-mode pole of a free record [1/s, rad/s].
+
+    The modelled pole is the root of det(s^2 M + s C + K) of the 3-DOF model (physics.md section 3) nearest
+    the measured one, found by Newton's method from it (the matrices are written out as in
+    :meth:`stingcal.model.RigDynamics.matrices`, without aerodynamics).
+    """
+    G = cc.G
+    g12 = 0.5 * (G[0][1] + G[1][0])
+    det = G[0][0] * G[1][1] - g12 * g12
+    if det <= 0:
+        return np.array([1e3, 1e3])
+    kww, ktt, kwt = G[1][1] / det, G[0][0] / det, -g12 / det  # K = G^-1, [w, theta_s] order
+    beta = cc.sting_beta
+    m, x = it.ctx.m, it.ctx.x_cg + p.get("delta_x_cg", 0.0)
+    mx = m * x
+    I, Jt, mt = cc.I_y, max(cc.J_t, 1e-6), max(p.get("m_t", 0.3), 1e-6)
+    k_eff = cc.M_theta_f + cc.dM_theta_f_dN * it.ctx.normal_load + cc.dM_theta_f_dA * it.ctx.axial_load
+    Md = cc.M_thetadot_f
+    Cm = p.get(f"C_{it.run_id}", 0.0) if it.damper is not None else 0.0
+    Kg = p.get("m_g_z_cg", 0.0)
+
+    def f(s: complex) -> complex:
+        s2 = s * s
+        return _det3([[s2 * I + s * (-Md - Cm) - k_eff + Kg, s2 * I - s * Cm + Kg, s2 * mx],
+                      [s * Md + k_eff, s2 * Jt + (1 + beta * s) * ktt, (1 + beta * s) * kwt],
+                      [s2 * mx, s2 * mx + (1 + beta * s) * kwt, s2 * (m + mt) + (1 + beta * s) * kww]])
+
+    z = complex(it.sting_pole)
+    for _ in range(8):
+        h = 1e-7 * abs(z)
+        d = (f(z + h) - f(z - h)) / (2 * h)
+        if d == 0:
+            break
+        step = f(z) / d
+        z -= step
+        if abs(step) < 1e-12 * abs(z):
+            break
+    return np.array([it.sting_pole.real - z.real, it.sting_pole.imag - z.imag])
 
 
 @dataclass
@@ -396,29 +524,32 @@ class _RecFit:
     n: int
     k: int
     per_record: np.ndarray
+    sting_rows: bool = False
+    params: dict[str, float] = field(default_factory=dict)
 
 
-def _whitening(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str, x: np.ndarray
-               ) -> list[np.ndarray]:
+def _whitening(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str, x: np.ndarray,
+               sting_rows: bool = False) -> list[np.ndarray]:
     """Per record, the inverse Cholesky factor of its two equations' covariance from the demodulation."""
     W = []
     for k, it in enumerate(items):
-        J = _num_jac(lambda v, k=k: _one(x, items, k, v, c, effects, sting_src), it.xd)
+        J = _num_jac(lambda v, k=k: _one(x, items, k, v, c, effects, sting_src, sting_rows), it.xd)
         S = J @ it.cov @ J.T + np.eye(2) * 1e-30
         W.append(np.linalg.inv(np.linalg.cholesky(S)))
     return W
 
 
 def _one(x: np.ndarray, items: list[_Rec], k: int, xd: np.ndarray, c: Constants, effects: tuple[str, ...],
-         sting_src: str) -> np.ndarray:
+         sting_src: str, sting_rows: bool = False) -> np.ndarray:
     """Residual of record k alone with its demodulation vector replaced (for the whitening Jacobian)."""
-    lay = _layout(effects, items)
+    lay = _layout(effects, items, _prior_of(c).names, sting_rows)
     sub = [replace(items[k], xd=xd)]
     # keep the parameter layout of the full problem: damper parameters of other runs are carried along
     names = [n for n, _, _ in lay]
     keep_damp = {f"C_{items[k].run_id}"} if items[k].damper is not None else set()
     xs = np.array([v for n, v in zip(names, x) if not n.startswith("C_") or n in keep_damp])
-    return _residuals(xs, sub, c, effects, sting_src, None)
+    return _residuals(xs, sub, c, effects, sting_src, None, with_prior=False, sting_rows=sting_rows,
+                      emit_sting=False)
 
 
 def _num_jac(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray) -> np.ndarray:
@@ -434,29 +565,41 @@ def _num_jac(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray) -> np.ndarra
 
 
 def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
-                 whiten: list[np.ndarray]) -> _RecFit:
-    lay = _layout(effects, items)
+                 whiten: list[np.ndarray], sting_rows: bool = False, start: dict[str, float] | None = None
+                 ) -> _RecFit:
+    """Least-squares fit of the records' tare equations with ``effects``; ``start`` warm-starts named parameters."""
+    pr = _prior_of(c)
+    lay = _layout(effects, items, pr.names, sting_rows)
     x0 = np.array([v if v is not None else 0.0 for _, _, v in lay], dtype=float)
     x0[0] = c.I_y if c.I_y > 0 else 0.3
     x0[1] = c.M_thetadot_f
-    scale = np.array([{"I_y": 0.3, "M_thetadot_f": 0.05, "delta_x_cg": 0.1, "m_g_z_cg": 1.0, "M_c": 0.01,
-                       "sting_beta": 1e-4, "J_t": 0.01}.get(n, 1e-4 if n.startswith("tau") else
-                                                           (0.01 if n.startswith("k_") else 0.1))
-                      for n, _, _ in lay])
-    fit = scipy.optimize.least_squares(lambda v: _residuals(v, items, c, effects, sting_src, whiten), x0,
-                                       x_scale=scale, method="lm", xtol=1e-13, ftol=1e-13, max_nfev=4000)
+    for i, (n, _, _) in enumerate(lay):
+        if n.startswith("cal:"):
+            x0[i] = getattr(c, n[4:])
+        if start and n in start:
+            x0[i] = start[n]
+    fit = scipy.optimize.least_squares(lambda v: _residuals(v, items, c, effects, sting_src, whiten,
+                                                            sting_rows=sting_rows), x0,
+                                       x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12, max_nfev=1500)
     r = fit.fun
     n, k = len(r), len(x0)
     try:
         cov = np.linalg.inv(fit.jac.T @ fit.jac) * max(float(r @ r) / max(n - k, 1), 1.0)
     except np.linalg.LinAlgError:
         cov = np.full((k, k), np.inf)
-    per = (r.reshape(-1, 2) ** 2).sum(axis=1)
-    return _RecFit(effects, fit.x, cov, float(r @ r), n, k, per)
+    n_cal = len(pr.names)
+    per = (r[: 2 * len(items)].reshape(-1, 2) ** 2).sum(axis=1)
+    # the prior rows and the calibration parameters cancel in the degrees of freedom
+    return _RecFit(effects, fit.x, cov, float(r @ r), n - n_cal, k - n_cal, per, sting_rows,
+                   {name: float(v) for (name, _, _), v in zip(lay, fit.x)})
+
+
+_CURRENT_C: list[Constants] = []
 
 
 def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: float, sting_src: str
                    ) -> tuple[list[Finding], list[Finding], list[dict], list[dict], dict]:
+    _CURRENT_C[:] = [c]
     items = _record_items(campaign, c)
     if len(items) < 3:
         return [], [], [], [], {}
@@ -467,20 +610,20 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
     if "sting_V" in chans and "beam_V" in chans and "bridge_crosstalk" not in baseline:
         cand_names.append("bridge_crosstalk:sting_V")
     # whiten with the baseline fit (a fixed weighting for every candidate: comparable RSS)
-    x_guess = np.array([v if v is not None else 0.0 for _, _, v in _layout(effects, items)], dtype=float)
-    x_guess[0] = c.I_y if c.I_y > 0 else 0.3
-    base = _fit_records(items, c, effects, sting_src, [np.eye(2) * 1.0 for _ in items])
-    whiten = _whitening(items, c, effects, sting_src, base.x)
-    cur = _fit_records(items, c, effects, sting_src, whiten)
+    rows = "sting_motion" in effects
+    base = _fit_records(items, c, effects, sting_src, [np.eye(2) * 1.0 for _ in items], rows)
+    whiten = _whitening(items, c, effects, sting_src, base.x, rows)
+    cur = _fit_records(items, c, effects, sting_src, whiten, rows, base.params)
     start = cur
     findings, unresolved, tested = [], [], []
     while True:
         step = []
+        rows = cur.sting_rows  # every candidate of a step is fitted to the same rows
         for e in cand_names:
             if e in cur.effects or _needs_sting(e) and "sting_motion" not in cur.effects:
                 continue
             try:
-                f = _fit_records(items, c, cur.effects + (e,), sting_src, whiten)
+                f = _fit_records(items, c, cur.effects + (e,), sting_src, whiten, rows, cur.params)
             except (np.linalg.LinAlgError, ValueError, StingcalError):
                 continue
             p_add = f.k - cur.k
@@ -499,12 +642,16 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         p, F, e, f = step[0]
         if p >= alpha / len(step):
             break
-        loo = _leave_one_out(items, c, cur.effects, e, sting_src, whiten)
+        loo = _leave_one_out(items, c, cur.effects, e, sting_src, whiten, rows, cur.params, f.params)
         finding = _record_finding(e, cur, f, items, F, p, loo)
         # re-weight at the new model (the equations' sensitivity to the demodulation depends on it);
-        # within a step the weighting stays fixed so that the candidates' RSS are comparable
-        whiten = _whitening(items, c, f.effects, sting_src, f.x)
-        cur = _fit_records(items, c, f.effects, sting_src, whiten)
+        # within a step the weighting stays fixed so that the candidates' RSS are comparable.  Once the
+        # sting moves, the free records' sting-mode poles join the evidence.
+        new_rows = "sting_motion" in f.effects
+        if new_rows != rows:
+            f = _fit_records(items, c, f.effects, sting_src, whiten, new_rows, f.params)
+        whiten = _whitening(items, c, f.effects, sting_src, f.x, new_rows)
+        cur = _fit_records(items, c, f.effects, sting_src, whiten, new_rows, f.params)
         finding.rms_after = math.sqrt(cur.rss / cur.n)
         if loo["held_out_improved"] and loo["stable"]:
             findings.append(finding)
@@ -524,7 +671,10 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                                 "detail": "the oscillation records disagree with the model beyond their noise and "
                                           "no catalogue effect explains it"})
     summary = {"rms_start": math.sqrt(start.rss / start.n), "rms_end": math.sqrt(cur.rss / cur.n),
-               "noise_floor": 1.0, "records": [it.run_id for it in items], "effects": list(cur.effects)}
+               "noise_floor": 1.0, "records": [it.run_id for it in items], "effects": list(cur.effects),
+               "per_record_start": [float(v) for v in start.per_record],
+               "per_record_end": [float(v) for v in cur.per_record],
+               "units": "whitened tare-equation residual (1 = the records' own noise)"}
     return findings, unresolved, tested, unexplained, summary
 
 
@@ -533,24 +683,27 @@ def _needs_sting(e: str) -> bool:
 
 
 def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e: str, sting_src: str,
-                   whiten: list[np.ndarray]) -> dict[str, Any]:
+                   whiten: list[np.ndarray], rows: bool = False, start: dict[str, float] | None = None,
+                   start_e: dict[str, float] | None = None) -> dict[str, Any]:
     """Fit without each record in turn; predict it with and without the effect; sizes of the effect."""
     gain_base, gain_ext, sizes, ses = 0.0, 0.0, [], []
-    for k in range(len(items)):
+    folds = np.unique(np.linspace(0, len(items) - 1, min(len(items), 6)).round().astype(int))
+    start = start or {}
+    for k in folds:
         rest = [it for j, it in enumerate(items) if j != k]
         wrest = [w for j, w in enumerate(whiten) if j != k]
         if len(rest) < 2 or (e.startswith("C_")):
             continue
         try:
-            fb = _fit_records(rest, c, effects, sting_src, wrest)
-            fe = _fit_records(rest, c, effects + (e,), sting_src, wrest)
+            fb = _fit_records(rest, c, effects, sting_src, wrest, rows, start)
+            fe = _fit_records(rest, c, effects + (e,), sting_src, wrest, rows, {**start, **(start_e or {})})
         except (np.linalg.LinAlgError, ValueError, StingcalError):
             continue
         held = [items[k]]
         # predict the held-out record: its own damper damping is refitted (a nuisance), everything else fixed
         gain_base += _predict(held, c, effects, sting_src, [whiten[k]], fb, rest)
         gain_ext += _predict(held, c, effects + (e,), sting_src, [whiten[k]], fe, rest)
-        lay = _layout(effects + (e,), rest)
+        lay = _layout(effects + (e,), rest, _prior_of(c).names, rows)
         names = [n for n, _, _ in lay]
         own = [n for n, _, _ in _layout((e,), [])][2:]
         for n in own:
@@ -568,26 +721,28 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
 
 def _predict(held: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str, whiten: list[np.ndarray],
              fit: _RecFit, rest: list[_Rec]) -> float:
-    lay_rest = [n for n, _, _ in _layout(effects, rest)]
+    names_cal = _prior_of(c).names
+    rows = fit.sting_rows
+    lay_rest = [n for n, _, _ in _layout(effects, rest, names_cal, rows)]
     vals = dict(zip(lay_rest, fit.x))
-    lay = _layout(effects, held)
+    lay = _layout(effects, held, names_cal, rows)
     x = np.array([vals.get(n, v if v is not None else 0.0) for n, _, v in lay])
     free = [i for i, (n, _, _) in enumerate(lay) if n.startswith("C_")]
     if free:
         def f(z: np.ndarray) -> np.ndarray:
             xx = x.copy()
             xx[free] = z
-            return _residuals(xx, held, c, effects, sting_src, whiten)
+            return _residuals(xx, held, c, effects, sting_src, whiten, with_prior=False, sting_rows=rows)
         z = scipy.optimize.least_squares(f, x[free], method="lm").x
         x[free] = z
-    r = _residuals(x, held, c, effects, sting_src, whiten)
+    r = _residuals(x, held, c, effects, sting_src, whiten, with_prior=False, sting_rows=rows)
     return float(r @ r)
 
 
 def _record_finding(e: str, before: _RecFit, after: _RecFit, items: list[_Rec], F: float, p: float,
                     loo: dict[str, Any]) -> Finding:
     eff, _, ch = e.partition(":")
-    lay = _layout(after.effects, items)
+    lay = _layout(after.effects, items, _prior_of(_CURRENT_C[0]).names if _CURRENT_C else (), after.sting_rows)
     names = [n for n, _, _ in lay]
     own = [(n, u) for n, u, _ in _layout((e,), [])][2:]
     params = {}
@@ -712,4 +867,46 @@ def _constants(campaign: Campaign, baseline: set[str]) -> Constants | None:
         cs = calibrate(campaign.bench, models)
     except (FitError, RankDeficientError):
         return None
-    return replace(calibration_constants(cs), cov=None, cov_names=())
+    return calibration_constants(cs)
+
+
+def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, alpha: float = 0.01) -> float:
+    """How strong a *known* effect is in a campaign: sqrt(F / F_critical) of adding it to the baseline alone.
+
+    1 is the detection threshold of the finder's first step (Bonferroni over the step's candidates);
+    used to score blind cases, never by :func:`diagnose_campaign` itself.
+    """
+    base = set(baseline)
+    if CATALOGUE[effect].scope in ("bench", "both") and effect != "bridge_crosstalk" or effect == "load_dependent_stiffness":
+        best = 0.0
+        for s in campaign.bench:
+            kind, df = s.header.kind, s.points
+            for eff, extra, _ in _bench_candidates(kind, df, base):
+                if eff != effect:
+                    continue
+                response = DEFAULT_MODELS[kind][0][0]
+                terms = _baseline_terms(kind, response, base)
+                try:
+                    b = fit_regression(kind, df, response, terms)
+                    e = fit_regression(kind, df, response, tuple(list(terms) + extra))
+                except (RankDeficientError, FitError):
+                    continue
+                F, _, _ = e.result.compare_f_test(b.result)
+                crit = scipy.stats.f.isf(alpha / max(len(_bench_candidates(kind, df, base)), 1), len(extra),
+                                         e.dof)
+                best = max(best, math.sqrt(max(F, 0.0) / crit))
+        return best
+    c = _constants(campaign, base | ({"load_dependent_stiffness"} if effect != "load_dependent_stiffness" else set()))
+    items = _record_items(campaign, c)
+    src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
+    effects = tuple(e for e in baseline if e in _REC_PARAMS)
+    name = {"channel_delay": "channel_delay:beam_V", "bridge_crosstalk": "bridge_crosstalk:sting_V"}.get(effect, effect)
+    rows = "sting_motion" in effects
+    b0 = _fit_records(items, c, effects, src, [np.eye(2)] * len(items), rows)
+    W = _whitening(items, c, effects, src, b0.x, rows)
+    b = _fit_records(items, c, effects, src, W, rows, b0.params)
+    e = _fit_records(items, c, effects + (name,), src, W, rows, b.params)
+    p_add, dof = max(e.k - b.k, 1), e.n - e.k
+    F = ((b.rss - e.rss) / p_add) / (e.rss / dof)
+    crit = scipy.stats.f.isf(alpha / 8, p_add, dof)
+    return math.sqrt(max(F, 0.0) / crit)

@@ -13,7 +13,7 @@ import numpy as np
 from .formats import Campaign
 
 __all__ = ["campaign_summary", "plot_calibration", "plot_tare", "plot_record", "plot_campaign", "audit_html",
-           "campaign_html"]
+           "campaign_html", "plot_diagnosis"]
 
 
 def _pyplot():
@@ -152,6 +152,89 @@ def plot_campaign(rows: list[dict], path: str | Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def plot_diagnosis(diagnosis, campaign, folder: str | Path) -> list[Path]:
+    """Residuals before and after the accepted model: per record, per bench session, and spectra.
+
+    Returns the PNG files written into ``folder``.
+    """
+    from .calibration import DEFAULT_MODELS, fit_regression
+
+    plt = _pyplot()
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    res = diagnosis.residuals
+    if res.get("records"):
+        fig, ax = plt.subplots(figsize=(8, 3.5))
+        x = np.arange(len(res["records"]))
+        ax.bar(x - 0.2, np.sqrt(res["per_record_start"]), 0.4, label="baseline model")
+        ax.bar(x + 0.2, np.sqrt(res["per_record_end"]), 0.4, label="with the accepted effects")
+        ax.axhline(math.sqrt(2), color="k", lw=0.8, ls="--", label="noise (2 equations a record)")
+        ax.set_yscale("log")
+        ax.set_xticks(x, res["records"], rotation=45, fontsize=7)
+        ax.set_ylabel("whitened residual a record")
+        ax.set_title("oscillation records: tare-equation residual, before and after " +
+                     ", ".join(res.get("effects", [])), fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = folder / "diagnose_records.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        paths.append(p)
+    sessions = {s.header.session_id: s for s in campaign.bench}
+    for f in diagnosis.findings + diagnosis.unresolved:
+        if f.where.get("sessions"):
+            s = sessions[f.where["sessions"][0]]
+            kind, response = s.header.kind, f.where["channel"]
+            base = dict(DEFAULT_MODELS[kind])[response]
+            if kind == "flexure_stiffness" and f.effect == "load_dependent_stiffness":
+                base = ("flexure_V", "const")
+            extra = [t for t in f.parameters if t not in base]
+            b = fit_regression(kind, s.points, response, tuple(base))
+            e = fit_regression(kind, s.points, response, tuple(base) + tuple(extra))
+            order_by = "time_s" if f.effect == "zero_drift" and "time_s" in s.points else None
+            xs = s.points[order_by].to_numpy() if order_by else b.x_load
+            fig, ax = plt.subplots(figsize=(7, 3.5))
+            ax.plot(xs, b.resid, "o", ms=4, label="baseline model")
+            ax.plot(xs, e.resid, "s", ms=3, label=f"with {f.effect}")
+            ax.axhline(0, color="k", lw=0.5)
+            ax.set_xlabel(order_by or next(t for t in b.terms if t != "const"))
+            ax.set_ylabel(f"residual of {response}")
+            ax.set_title(f"{s.header.session_id}: {f.effect} (F = {f.statistic:.3g}, p = {f.p_value:.2g})", fontsize=9)
+            ax.legend(fontsize=7)
+            fig.tight_layout()
+            p = folder / f"diagnose_{s.header.session_id}_{f.effect}.png"
+            fig.savefig(p, dpi=100)
+            plt.close(fig)
+            paths.append(p)
+        elif f.effect == "bridge_nonlinearity" and f.where.get("records"):
+            run = next(r for r in campaign.runs if r.header.run_id == f.where["records"][0])
+            y = run.channels[f.where["channel"]]
+            t = run.t_s
+            tc = t - t.mean()
+            spec = np.abs(np.fft.rfft((y - y.mean()) * np.hanning(len(y))))
+            w0 = 2 * math.pi * np.fft.rfftfreq(len(y), t[1] - t[0])[np.argmax(spec)]
+            X0 = np.column_stack([np.cos(w0 * tc), np.sin(w0 * tc), np.ones_like(t), tc])
+            X1 = np.column_stack([X0, np.cos(2 * w0 * tc), np.sin(2 * w0 * tc)])
+            f_hz = np.fft.rfftfreq(len(y), t[1] - t[0])
+            fig, ax = plt.subplots(figsize=(7, 3.5))
+            for X, label in ((X0, "residual of the baseline model"), (X1, "with the 2nd harmonic")):
+                r_ = y - X @ np.linalg.lstsq(X, y, rcond=None)[0]
+                ax.semilogy(f_hz, np.abs(np.fft.rfft(r_ * np.hanning(len(r_)))) + 1e-12, lw=0.8, label=label)
+            ax.axvline(2 * w0 / (2 * math.pi), color="r", lw=0.6, ls=":", label="2 x oscillation frequency")
+            ax.set_xlim(0, 6 * w0 / (2 * math.pi))
+            ax.set_xlabel("frequency [Hz]")
+            ax.set_ylabel("residual spectrum [V]")
+            ax.set_title(f"{run.header.run_id} {f.where['channel']}: residual spectrum", fontsize=9)
+            ax.legend(fontsize=7)
+            fig.tight_layout()
+            p = folder / f"diagnose_{run.header.run_id}_spectrum.png"
+            fig.savefig(p, dpi=100)
+            plt.close(fig)
+            paths.append(p)
+    return paths
 
 
 # --------------------------------------------------------------------------- HTML

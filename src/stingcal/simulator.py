@@ -258,7 +258,9 @@ def _finish_channel(name: str, clean: np.ndarray, t: np.ndarray, sources: dict[s
         v = v + k2 * v**2
     for src, c in eff.crosstalk.get(name, {}).items():
         if src not in sources:
-            raise ModelError(f"crosstalk source {src!r} for {name!r} is not a channel of this record")
+            if src in CHANNELS:  # a bridge this record does not carry (no beam in a free record): no signal
+                continue
+            raise ModelError(f"crosstalk source {src!r} for {name!r} is neither a channel nor a bench load")
         v = v + c * sources[src]
     v = v + zero + eff.zero_drift_V_per_s.get(name, 0.0) * (t - t[0])
     if noise_V:
@@ -550,7 +552,9 @@ def run_dynamics(spec: CampaignSpec, run: dict[str, Any]) -> tuple[RigDynamics, 
     """The true dynamics and the header of one run of a spec."""
     m = {**{"mass_slug": spec.rig.model.mass_slug, "x_cg_ft": spec.rig.model.x_cg_ft,
             "z_cg_ft": spec.rig.model.z_cg_ft or 0.0, "I_y_slugft2": spec.I_y}, **run.get("model", {})}
-    body = Body(I_y=m["I_y_slugft2"], m=m["mass_slug"], x_cg=m["x_cg_ft"], z_cg=m.get("z_cg_ft") or 0.0)
+    hidden = spec.raw.get("truth", {}).get("hidden", {})  # true, but in no header: concealed physics
+    body = Body(I_y=m["I_y_slugft2"], m=m["mass_slug"], x_cg=m["x_cg_ft"] + hidden.get("x_cg_offset_ft", 0.0),
+                z_cg=(m.get("z_cg_ft") or 0.0) + hidden.get("z_cg_ft", 0.0))
     overrides = {k: v for k, v in run.get("model", {}).items() if k in ("mass_slug", "x_cg_ft")}
     sl = run.get("static_loads", {})
     static = StaticLoads(normal_force_lb=sl.get("normal_force_lb", 0.0), axial_force_lb=sl.get("axial_force_lb", 0.0),

@@ -1,0 +1,139 @@
+"""Blind test cases for the missing-physics finder: simulated campaigns with one concealed effect.
+
+A case is a random rig (flexure stiffness, inertia, sting, bridges, noise all drawn
+at random), the base physics every case has (a flexible sting and load-dependent
+flexure stiffness), and at most one concealed effect of a chosen physical size.
+Nothing in the written headers hints at the effect.  The finder is run with the base
+physics as its baseline, less the concealed effect when that is one of them.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["BASE_PHYSICS", "EFFECT_SIZES", "case_spec", "baseline_for", "write_case"]
+
+#: physics every generated rig has (and the finder's baseline holds, unless it is the concealed effect)
+BASE_PHYSICS = ("sting_motion", "load_dependent_stiffness")
+
+
+@dataclass(frozen=True)
+class EffectSize:
+    """Range of a concealed effect's size (log-uniform) and its unit."""
+
+    low: float
+    high: float
+    unit: str
+    apply: Callable[[dict, float], None]
+
+
+def _effects(raw: dict) -> dict:
+    return raw.setdefault("effects", {})
+
+
+def _set_sting_scale(raw: dict, s: float) -> None:
+    raw["truth"]["sting"]["EI_lbft2"] /= s  # compliance times s
+
+
+def _set_ldm(raw: dict, s: float) -> None:
+    raw["truth"]["flexure"]["dM_theta_f_dN_ftlb_per_rad_per_lb"] = -s
+    raw["truth"]["flexure"]["dM_theta_f_dA_ftlb_per_rad_per_lb"] = s / 4
+
+
+EFFECT_SIZES: dict[str, EffectSize] = {
+    "sting_motion": EffectSize(2e-4, 0.3, "x reference compliance", _set_sting_scale),
+    "load_dependent_stiffness": EffectSize(1e-3, 0.3, "ft-lb/rad per lb", _set_ldm),
+    "unbalance": EffectSize(2e-3, 0.3, "ft", lambda r, s: r["truth"].setdefault("hidden", {}).update(x_cg_offset_ft=s)),
+    "gravity_pendulum": EffectSize(3e-3, 0.3, "ft", lambda r, s: r["truth"].setdefault("hidden", {}).update(z_cg_ft=s)),
+    "dry_friction": EffectSize(5e-4, 0.05, "ft-lb", lambda r, s: _effects(r).update(coulomb_friction_ftlb=s)),
+    "channel_delay": EffectSize(5e-7, 2e-4, "s", lambda r, s: _effects(r).update(channel_delay_s={"beam_V": s})),
+    "bridge_crosstalk": EffectSize(1e-4, 0.1, "V/V",
+                                   lambda r, s: _effects(r).update(crosstalk={"sting_V": {"beam_V": s}})),
+    "bridge_nonlinearity": EffectSize(1e-6, 3e-3, "1/V",
+                                      lambda r, s: _effects(r).update(bridge_nonlinearity_per_V={"beam_V": s})),
+    "hysteresis": EffectSize(1e-4, 1e-2, "V", lambda r, s: _effects(r).update(hysteresis_V={"beam_V": s})),
+    "zero_drift": EffectSize(1e-7, 3e-5, "V/s", lambda r, s: _effects(r).update(zero_drift_V_per_s={"beam_V": s})),
+    "sting_mode": EffectSize(2e-3, 0.2, "slug-ft^2",
+                             lambda r, s: r["truth"]["sting"].update(tip_inertia_slugft2=s)),
+    "sting_damping": EffectSize(2e-6, 5e-4, "s", lambda r, s: r["truth"]["sting"].update(beta_s=s)),
+}
+
+
+def baseline_for(effect: str | None) -> tuple[str, ...]:
+    """The finder's baseline for a case concealing ``effect`` (None: a clean case)."""
+    return tuple(b for b in BASE_PHYSICS if b != effect)
+
+
+def _base_spec() -> dict:
+    here = Path(__file__).resolve()
+    for p in (here.parents[2] / "sample_loads" / "paper_rig.toml",):
+        if p.exists():
+            return tomllib.loads(p.read_text())
+    raise FileNotFoundError("sample_loads/paper_rig.toml (the base rig of the blind cases) is missing")
+
+
+def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, duration_s: float = 2.0) -> dict:
+    """The simulator spec of one blind case (a plain dict, for :func:`stingcal.simulator.spec_from_dict`)."""
+    rng = np.random.default_rng(seed)
+    raw = copy.deepcopy(_base_spec())
+    raw["seed"] = seed
+    t = raw["truth"]
+    t["I_y_slugft2"] = float(rng.uniform(0.2, 0.45))
+    t["flexure"]["M_theta_f_ftlb_per_rad"] = float(-rng.uniform(700, 1200))
+    t["flexure"]["M_thetadot_f_ftlbs_per_rad"] = float(-rng.uniform(0.02, 0.08))
+    t["flexure"]["dM_theta_f_dN_ftlb_per_rad_per_lb"] = -0.2
+    t["flexure"]["dM_theta_f_dA_ftlb_per_rad_per_lb"] = 0.05
+    t["sting"]["EI_lbft2"] = float(rng.uniform(0.7, 1.4) * 50046.0)
+    t["sting"]["tip_inertia_slugft2"] = 1e-4
+    t["sting"]["beta_s"] = 0.0
+    for k in ("K_b_ftlb_per_V", "K_f_rad_per_V", "K_s_ftlb_per_V"):
+        t[k] = float(t[k] * rng.uniform(0.8, 1.25))
+    m = raw["rig"]["model"]
+    m["mass_slug"] = float(rng.uniform(0.4, 0.8))
+    m["x_cg_ft"] = float(rng.uniform(0.1, 0.3) / m["mass_slug"])
+    noise = float(rng.uniform(1e-3, 3e-3))
+    f_n = math.sqrt(-t["flexure"]["M_theta_f_ftlb_per_rad"] / t["I_y_slugft2"]) / (2 * math.pi)
+    for b in raw["bench"]:
+        b["noise_V"] = float(noise / 10)
+        if b["kind"] == "beam":
+            b["read_interval_s"] = 30.0
+    runs = []
+    plans = [("forced", 0.72, 0.6), ("forced", 0.72, 1.5), ("forced", 0.9, 1.0), ("forced", 1.1, 0.6),
+             ("forced", 1.1, 1.5), ("forced", 1.25, 1.0), ("free", None, 1.2), ("free", None, 2.0),
+             ("forced", 0.9, 1.0, -0.3), ("free", None, 2.0, -0.3)]
+    extra_i = 0
+    while len(plans) < n_runs:  # more records: forced runs spread over frequency
+        plans.append(("forced", 0.7 + 0.05 * (extra_i % 12), 0.6 + 0.3 * (extra_i % 4)))
+        extra_i += 1
+    for i, p in enumerate(plans[:n_runs]):
+        tech, fr, amp = p[0], p[1], p[2]
+        damper = p[3] if len(p) > 3 else None
+        r: dict[str, Any] = {"run_id": f"R-{i + 1:04d}", "technique": tech,
+                             "condition": "bench" if damper is not None else "vacuum",
+                             "recorded_at": f"2026-12-02T{9 + i // 6:02d}:{(i % 6) * 10:02d}:00Z",
+                             "amplitude_deg": amp, "duration_s": duration_s, "sample_rate_hz": 1000.0,
+                             "steady": True, "noise_V": noise, "adc_bits": 16}
+        if fr is not None:
+            r["frequency_hz"] = float(fr * f_n)
+        if damper is not None:
+            r["damper"] = {"damping_ftlbs_per_rad": damper}
+        runs.append(r)
+    raw["runs"] = runs
+    raw["effects"] = {}
+    if effect is not None:
+        EFFECT_SIZES[effect].apply(raw, size)
+    return raw
+
+
+def write_case(folder: str | Path, effect: str | None, size: float, seed: int, **kw: Any) -> Path:
+    """Simulate one blind case into ``folder`` (the label is not written into it)."""
+    from .simulator import simulate_campaign, spec_from_dict
+
+    return simulate_campaign(spec_from_dict(case_spec(effect, size, seed, **kw)), folder, seed=seed)
