@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stingcal.concealed import EFFECT_SIZES, baseline_for, write_case
+from stingcal.concealed import EFFECT_SIZES, baseline_for, case_spec, write_case
 from stingcal.discrepancy import diagnose_campaign, oracle_strength
 from stingcal.formats import load_campaign
 
@@ -44,10 +44,19 @@ def one_case(args: tuple) -> dict:
     t2 = time.perf_counter()
     strength = oracle_strength(camp, base, effect) if effect else None
     top = d.findings[0] if d.findings else None
+    # residual against the noise floor of the scope the top finding lives in
+    rms_ratio = d.residuals.get("rms_end")  # records: whitened, 1 = noise
+    if top is not None and top.where.get("sessions"):
+        spec = case_spec(effect, size, seed)
+        noise_V = spec["bench"][0]["noise_V"]
+        t = spec["truth"]
+        floor = noise_V if top.where["channel"].endswith("_V") else (
+            abs(t["flexure"]["M_theta_f_ftlb_per_rad"]) * t["K_f_rad_per_V"] * noise_V)
+        rms_ratio = top.rms_after / floor
     return {"case": Path(folder).name, "effect": effect, "size": size, "seed": seed, "strength": strength,
             "top": top.effect if top else None, "top_where": top.where if top else None,
             "findings": [f.effect for f in d.findings], "unresolved": [f.effect for f in d.unresolved],
-            "unexplained": len(d.unexplained), "rms_end": d.residuals.get("rms_end"),
+            "unexplained": len(d.unexplained), "rms_end": d.residuals.get("rms_end"), "rms_ratio": rms_ratio,
             "diagnose_s": t2 - t1, "simulate_s": t1 - t0}
 
 
@@ -94,15 +103,16 @@ def summarise(results: list[dict], wall: float) -> str:
     hits = [r for r in strong if r["top"] == r["effect"]]
     fa = [r for r in clean if r["findings"] or r["unexplained"]]
     loc = [r for r in hits if _located(r)]
-    rms_ok = [r for r in hits if r["rms_end"] is None or abs(r["rms_end"] - 1.0) <= 0.1 or r["rms_end"] < 1.0]
+    rms_ok = [r for r in hits if r["rms_ratio"] is None or r["rms_ratio"] <= 1.1]
     lines.append(f"cases: {len(eff_cases)} with a concealed effect, {len(clean)} clean; wall time {wall:.0f} s "
                  f"(diagnose median {np.median([r['diagnose_s'] for r in results]):.2f} s a case)")
     lines.append(f"top finding = concealed effect, strength >= 3x threshold: {len(hits)}/{len(strong)} "
                  f"({100 * len(hits) / max(len(strong), 1):.0f} %)")
     lines.append(f"false alarms on clean cases: {len(fa)}/{len(clean)} ({100 * len(fa) / max(len(clean), 1):.0f} %)")
     lines.append(f"localised (right channel/session) among hits: {len(loc)}/{len(hits)}")
-    lines.append(f"residual RMS after the accepted model within 10 % of the noise floor (or below) on hits: "
-                 f"{len(rms_ok)}/{len(hits)}")
+    lines.append(f"residual RMS after the accepted model at most 10 % above the noise floor on hits: "
+                 f"{len(rms_ok)}/{len(hits)} (median ratio "
+                 f"{np.median([r['rms_ratio'] for r in hits if r['rms_ratio'] is not None]):.2f})")
     lines.append("")
     lines.append(f"{'effect':26s} {'cases':>5s} {'>=3x':>5s} {'hits':>5s} {'any size hit':>12s}  strengths")
     for eff in EFFECT_SIZES:
@@ -113,6 +123,11 @@ def summarise(results: list[dict], wall: float) -> str:
         lines.append(f"{eff:26s} {len(rs):5d} {len(st):5d} {len(h):5d} {len(anyh):12d}  "
                      + " ".join(f"{(r['strength'] or 0):.1f}{'*' if r['top'] == eff else ''}" for r in
                                 sorted(rs, key=lambda r: r['strength'] or 0)))
+    high = [r for r in hits if r["rms_ratio"] is not None and r["rms_ratio"] > 1.1]
+    if high:
+        lines.append("")
+        lines.append("hits with residual above 1.1 x noise: " + "; ".join(
+            f"{r['case']} {r['effect']} {r['rms_ratio']:.2f}" for r in high))
     misses = [r for r in strong if r["top"] != r["effect"]]
     if misses:
         lines.append("")

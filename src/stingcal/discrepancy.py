@@ -407,12 +407,16 @@ def _prior(c: Constants) -> _Prior:
     return _Prior(names, np.array([getattr(c, n) for n in names]), np.linalg.inv(L))
 
 
-_PRIORS: dict[int, _Prior] = {}
+_PRIORS: dict[tuple, _Prior] = {}
 
 
 def _prior_of(c: Constants) -> _Prior:
-    key = id(c)
+    """The prior of a constants set, cached by content (an id() key goes stale when objects are freed)."""
+    key = (tuple(c.cov_names), tuple(float(getattr(c, n)) for n in c.cov_names),
+           None if c.cov is None else np.asarray(c.cov).tobytes())
     if key not in _PRIORS:
+        if len(_PRIORS) > 64:
+            _PRIORS.clear()
         _PRIORS[key] = _prior(c)
     return _PRIORS[key]
 
@@ -564,6 +568,25 @@ def _num_jac(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray) -> np.ndarra
     return J
 
 
+def _initial_tip_mass(items: list[_Rec], c: Constants, x0: np.ndarray, names: list[str]) -> float:
+    """Sting-tip mass [slug] that puts the modelled sting mode at the measured one (a grid search): a start
+    from which Newton's method on the sting pole follows the right root."""
+    p = dict(zip(names, x0))
+    cal = {n[4:]: v for n, v in p.items() if n.startswith("cal:")}
+    cc = _light(c, cal, I_y=p["I_y"], M_thetadot_f=p["M_thetadot_f"], sting_beta=p.get("sting_beta", 0.0),
+                J_t=p.get("J_t", 0.0))
+    free = [it for it in items if it.sting_pole is not None]
+    if not free:
+        return 0.3
+    best, best_m = math.inf, 0.3
+    for m_t in np.geomspace(0.005, 5.0, 40):
+        q = {**p, "m_t": float(m_t)}
+        err = sum(abs(_sting_pole_residual(it, cc, q)[1]) for it in free)
+        if err < best:
+            best, best_m = err, float(m_t)
+    return best_m
+
+
 def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
                  whiten: list[np.ndarray], sting_rows: bool = False, start: dict[str, float] | None = None
                  ) -> _RecFit:
@@ -578,9 +601,26 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
             x0[i] = getattr(c, n[4:])
         if start and n in start:
             x0[i] = start[n]
-    fit = scipy.optimize.least_squares(lambda v: _residuals(v, items, c, effects, sting_src, whiten,
-                                                            sting_rows=sting_rows), x0,
-                                       x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12, max_nfev=1500)
+    fun = lambda v: _residuals(v, items, c, effects, sting_src, whiten, sting_rows=sting_rows)  # noqa: E731
+    names = [n for n, _, _ in lay]
+    if sting_rows and not (start and "m_t" in start):
+        x0[names.index("m_t")] = _initial_tip_mass(items, c, x0, names)
+    fit = scipy.optimize.least_squares(fun, x0, x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12, max_nfev=1500)
+    dof = max(len(fit.fun) - len(x0), 1)
+    if start and float(fit.fun @ fit.fun) / dof > 4.0:
+        # a warm start can sit in a local minimum: try the cold start too and keep the better fit
+        cold = np.array([v if v is not None else 0.0 for _, _, v in lay], dtype=float)
+        cold[0] = c.I_y if c.I_y > 0 else 0.3
+        cold[1] = c.M_thetadot_f
+        for i, n in enumerate(names):
+            if n.startswith("cal:"):
+                cold[i] = getattr(c, n[4:])
+        if sting_rows:
+            cold[names.index("m_t")] = _initial_tip_mass(items, c, cold, names)
+        fit2 = scipy.optimize.least_squares(fun, cold, x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12,
+                                            max_nfev=1500)
+        if float(fit2.fun @ fit2.fun) < float(fit.fun @ fit.fun):
+            fit = fit2
     r = fit.fun
     n, k = len(r), len(x0)
     try:
@@ -615,6 +655,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
     whiten = _whitening(items, c, effects, sting_src, base.x, rows)
     cur = _fit_records(items, c, effects, sting_src, whiten, rows, base.params)
     start = cur
+    poles_unusable = False
     findings, unresolved, tested = [], [], []
     while True:
         step = []
@@ -647,12 +688,18 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         # re-weight at the new model (the equations' sensitivity to the demodulation depends on it);
         # within a step the weighting stays fixed so that the candidates' RSS are comparable.  Once the
         # sting moves, the free records' sting-mode poles join the evidence.
-        new_rows = "sting_motion" in f.effects
+        new_rows = "sting_motion" in f.effects and not poles_unusable
         if new_rows != rows:
-            f = _fit_records(items, c, f.effects, sting_src, whiten, new_rows, f.params)
+            with_rows = _fit_records(items, c, f.effects, sting_src, whiten, new_rows, f.params)
+            if with_rows.rss / max(with_rows.n - with_rows.k, 1) > 10 and f.rss / max(f.n - f.k, 1) < 4:
+                # the free records' second pole is not a sting mode the model can reproduce (e.g. a
+                # nearly rigid sting whose mode lies far above the band): leave the pole rows out
+                poles_unusable, new_rows = True, False
+            else:
+                f = with_rows
         whiten = _whitening(items, c, f.effects, sting_src, f.x, new_rows)
         cur = _fit_records(items, c, f.effects, sting_src, whiten, new_rows, f.params)
-        finding.rms_after = math.sqrt(cur.rss / cur.n)
+        # rms_before/rms_after stay those of this step's fits (same rows, same weights): comparable
         if loo["held_out_improved"] and loo["stable"]:
             findings.append(finding)
         else:
@@ -674,6 +721,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                "noise_floor": 1.0, "records": [it.run_id for it in items], "effects": list(cur.effects),
                "per_record_start": [float(v) for v in start.per_record],
                "per_record_end": [float(v) for v in cur.per_record],
+               "sting_poles_used": cur.sting_rows,
                "units": "whitened tare-equation residual (1 = the records' own noise)"}
     return findings, unresolved, tested, unexplained, summary
 
@@ -828,9 +876,10 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
     if unknown:
         raise StingcalError(f"unknown baseline effect(s) {', '.join(unknown)}; known: {', '.join(CATALOGUE)}")
     base = set(baseline)
-    findings, unresolved, unexplained, tested = [], [], [], []
+    unresolved, unexplained, tested = [], [], []
+    f_r: list[Finding] = []
+    f_h: list[Finding] = []
     f_b, u_b, t_b, x_b = _bench_scope(campaign, base, alpha)
-    findings += f_b
     unresolved += u_b
     tested += t_b
     unexplained += x_b
@@ -841,16 +890,26 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
         if c is not None:
             src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
             f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src)
-            findings += f_r
             unresolved += u_r
             tested += t_r
             unexplained += x_r
         f_h, t_h = _harmonic_scope(campaign, base, alpha)
-        findings += f_h
         tested += t_h
-    # the biggest improvement first among the scopes; within a scope the order of acceptance is kept
-    return Diagnosis(findings=findings, unresolved=unresolved, unexplained=unexplained, baseline=tuple(baseline),
+    # one list over the scopes: the most significant scope head first, each scope's acceptance order kept
+    return Diagnosis(findings=_merge_by_p([f_b, f_r, f_h]),
+                     unresolved=unresolved, unexplained=unexplained, baseline=tuple(baseline),
                      candidates_tested=tested, residuals=residuals)
+
+
+def _merge_by_p(scopes: list[list[Finding]]) -> list[Finding]:
+    """Merge per-scope finding lists: repeatedly take the scope head with the smallest p value."""
+    queues = [list(q) for q in scopes if q]
+    out = []
+    while queues:
+        i = min(range(len(queues)), key=lambda k: queues[k][0].p_value)
+        out.append(queues[i].pop(0))
+        queues = [q for q in queues if q]
+    return out
 
 
 def _constants(campaign: Campaign, baseline: set[str]) -> Constants | None:

@@ -1,0 +1,117 @@
+"""The missing-physics finder on concealed effects, look-alikes, clean data and unexplained mismatches."""
+
+import json
+import math
+import time
+
+import pytest
+from typer.testing import CliRunner
+
+from stingcal.concealed import EFFECT_SIZES, baseline_for, write_case
+from stingcal.discrepancy import CATALOGUE, diagnose_campaign
+from stingcal.formats import load_campaign
+from stingcal_cli.main import app
+
+IDS = ["sting_motion", "load_dependent_stiffness", "unbalance", "gravity_pendulum", "dry_friction", "channel_delay",
+       "bridge_crosstalk", "bridge_nonlinearity", "hysteresis", "zero_drift", "sting_mode", "sting_damping"]
+
+
+def size_at(effect: str, frac: float) -> float:
+    es = EFFECT_SIZES[effect]
+    return math.exp(math.log(es.low) + frac * (math.log(es.high) - math.log(es.low)))
+
+
+def diagnose_case(tmp_path, effect, frac, seed):
+    folder = write_case(tmp_path / "c", effect, size_at(effect, frac) if effect else 0.0, seed)
+    return diagnose_campaign(load_campaign(folder), baseline_for(effect))
+
+
+def test_catalogue_names_every_effect_with_explanation_terms_and_signature():
+    assert set(IDS) <= set(CATALOGUE)
+    for h in CATALOGUE.values():
+        assert len(h.explanation) > 80 and h.terms and h.signature and h.scope in ("bench", "records", "both")
+
+
+# the effect, a look-alike it must not be taken for, a size (fraction up its log range) and a seed
+CASES = [
+    ("sting_motion", "unbalance", 0.6, 11),
+    ("load_dependent_stiffness", "bridge_nonlinearity", 0.6, 12),
+    ("unbalance", "gravity_pendulum", 0.8, 13),
+    ("gravity_pendulum", "unbalance", 0.85, 14),
+    ("dry_friction", "channel_delay", 0.55, 15),  # stronger friction also damps the sting mode: see the note
+    ("channel_delay", "dry_friction", 0.7, 16),
+    ("bridge_crosstalk", "channel_delay", 0.85, 17),
+    ("bridge_nonlinearity", "hysteresis", 0.6, 18),
+    ("hysteresis", "zero_drift", 0.8, 19),
+    ("zero_drift", "hysteresis", 0.8, 20),
+    ("sting_mode", "unbalance", 0.8, 21),
+    ("sting_damping", "channel_delay", 0.7, 22),
+]
+
+
+@pytest.mark.parametrize("effect, look_alike, frac, seed", CASES, ids=[c[0] for c in CASES])
+def test_concealed_effect_is_found_and_not_confused(tmp_path, effect, look_alike, frac, seed):
+    d = diagnose_case(tmp_path, effect, frac, seed)
+    assert d.findings, (effect, d.to_dict())
+    top = d.findings[0]
+    assert top.effect == effect, [f.effect for f in d.findings]
+    assert look_alike not in [f.effect for f in d.findings]
+    assert top.p_value < 1e-3 and top.rms_after < top.rms_before
+    assert top.where["records"] or top.where["sessions"]
+
+
+@pytest.mark.parametrize("seed", [31, 32, 33])
+def test_clean_campaign_comes_out_clean(tmp_path, seed):
+    d = diagnose_case(tmp_path, None, 0.0, seed)
+    assert not d.mismatch_found, d.to_dict()
+    assert d.residuals["rms_end"] < 1.5  # at the noise floor (whitened units)
+
+
+def test_sting_damping_size_is_recovered(tmp_path):
+    beta = size_at("sting_damping", 0.7)
+    d = diagnose_case(tmp_path, "sting_damping", 0.7, 22)
+    par = next(f for f in d.findings if f.effect == "sting_damping").parameters["sting_beta"]
+    assert abs(par["value"] - beta) < 4 * par["stderr"] + 0.02 * beta
+
+
+def test_an_outlying_point_is_an_unexplained_mismatch_not_a_guess(tmp_path):
+    folder = write_case(tmp_path / "c", None, 0.0, 41)
+    import pandas as pd
+
+    p = folder / "bench" / "B-0001.csv"
+    df = pd.read_csv(p)
+    df.loc[7, "beam_V"] += 0.02  # a misread point, 100 times the bench noise
+    df.to_csv(p, index=False)
+    d = diagnose_campaign(load_campaign(folder), baseline_for(None))
+    assert d.mismatch_found and not d.findings
+    (u,) = d.unexplained
+    assert u["where"]["sessions"] == ["B-0001"] and "points [8]" in u["where"]["detail"]
+
+
+def test_diagnose_on_a_20_record_campaign_within_a_minute(tmp_path):
+    folder = write_case(tmp_path / "c", "sting_damping", size_at("sting_damping", 0.6), 51, n_runs=20)
+    camp = load_campaign(folder)
+    assert len(camp.runs) == 20
+    t0 = time.perf_counter()
+    d = diagnose_campaign(camp, baseline_for("sting_damping"))
+    assert time.perf_counter() - t0 < 60
+    assert d.findings and d.findings[0].effect == "sting_damping"
+
+
+def test_diagnose_cli_json_shape_on_the_sample(tmp_path):
+    r = CliRunner().invoke(app, ["diagnose", "sample_loads/paper_rig", "--json", "--plots", str(tmp_path)])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    assert d["mismatch_found"] is True
+    effects = [f["effect"] for f in d["findings"]]
+    # the sample hides 1 % sting damping (and has the paper's sting motion and load-dependent stiffness)
+    assert effects[:3] == ["load_dependent_stiffness", "sting_motion", "sting_damping"]
+    f = d["findings"][2]
+    assert set(f) >= {"effect", "where", "explanation", "parameters", "statistic", "p_value", "rms_before",
+                      "rms_after"}
+    assert set(f["where"]) >= {"records", "sessions", "channel", "detail"}
+    assert f["parameters"]["sting_beta"]["unit"] == "s"
+    assert abs(f["parameters"]["sting_beta"]["value"] - 1.5e-4) < 1e-5  # sample_loads/paper_rig.toml: beta_s
+    assert (tmp_path / "diagnose_records.png").exists()
+    bad = CliRunner().invoke(app, ["diagnose", "sample_loads/paper_rig", "--baseline", "wobble"])
+    assert bad.exit_code == 1 and "unknown baseline effect" in bad.output
