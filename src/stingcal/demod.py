@@ -155,9 +155,10 @@ def _sine_basis(t: np.ndarray, omega: float) -> np.ndarray:
     return np.column_stack([e.real, e.imag, np.ones_like(t), tc])
 
 
-def _coarse_peak(t: np.ndarray, y: np.ndarray) -> float:
-    """Spectral peak [rad/s] of a record block-averaged to about 500 Hz (cheap, anti-aliased)."""
-    k = max(1, int((1.0 / (t[1] - t[0])) // 500))
+def _coarse_peak(t: np.ndarray, y: np.ndarray, rate_hz: float = 250.0) -> float:
+    """Spectral peak [rad/s] of a record block-averaged to about ``rate_hz`` (cheap, anti-aliased; the
+    rigs oscillate at 2 to 20 Hz, far below its Nyquist frequency)."""
+    k = max(1, int((1.0 / (t[1] - t[0])) // rate_hz))
     tb, yb = _decimate(t, {"y": y}, k)
     return _fft_peak(tb, yb["y"])
 
@@ -296,7 +297,7 @@ def demod_forced(t: np.ndarray, channels: dict[str, np.ndarray], *, skip_transie
     k = decimation_factor(1 / dt, omega0) if decimate else 1
     td, chd = _decimate(t, channels, k)
     y = chd[reference]
-    omega, _ = _refine_frequency(td, y, omega0)
+    omega, omega_se = _refine_frequency(td, y, omega0)
     t_start = detect_transient(td, y, omega) if skip_transient else float(td[0])
     keep = td >= t_start - 0.5 * k * dt
     ts = td[keep]
@@ -305,7 +306,8 @@ def demod_forced(t: np.ndarray, channels: dict[str, np.ndarray], *, skip_transie
     extra = _transient_columns(td, y, omega, t_start) if t_start > td[0] else None
     if extra is not None:
         extra = extra[keep]
-    omega, omega_se = _refine_frequency(ts, chs[reference], omega, extra=extra)
+    if t_start > td[0] or extra is not None:  # the steady part differs from the whole: refine on it
+        omega, omega_se = _refine_frequency(ts, chs[reference], omega, extra=extra)
     X = _sine_basis(ts, omega) if extra is None else np.column_stack([_sine_basis(ts, omega), extra])
     ph, cov, sig = _fit_phasors(ts, chs, X, 1)
     g = _block_gain(1j * omega, k, dt)

@@ -32,7 +32,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
-from .errors import InputDataError, Problem
+from .errors import FitError, InputDataError, Problem
 from .formats import ModelInfo, RunRecord
 
 __all__ = [
@@ -249,8 +249,12 @@ def solve_general(s: complex, eps: complex, W_r: complex, B: complex, c: Constan
     alpha_hat = (1 + eps) - (s * W_r / Vc if math.isfinite(Vc) else 0.0)
     rhs = s**2 * c.I_y * (1 + eps) + s**2 * ctx.m * ctx.x_cg * W_r - M_eff - s * c.M_thetadot_f - B
     a1, a2 = alpha_hat, s * (1 + eps)
-    A = np.array([[a1.real, a2.real], [a1.imag, a2.imag]])
-    M_alpha, D = np.linalg.solve(A, np.array([rhs.real, rhs.imag]))
+    # [[Re a1, Re a2], [Im a1, Im a2]] [M_alpha, D] = [Re rhs, Im rhs], by Cramer's rule
+    det = a1.real * a2.imag - a2.real * a1.imag
+    if det == 0:
+        raise FitError("the reduction's 2x2 system is singular (no oscillation in the record?)")
+    M_alpha = (rhs.real * a2.imag - a2.real * rhs.imag) / det
+    D = (a1.real * rhs.imag - rhs.real * a1.imag) / det
     return float(D), float(M_alpha)
 
 
@@ -425,9 +429,10 @@ def _demod_vector(dm: ForcedDemod | FreeDemod, channels: list[str]) -> tuple[np.
 
 
 def _reduce_point(xc: np.ndarray, xd: np.ndarray, channels: list[str], base: Constants, ctx: RunContext,
-                  sting: str, technique: str) -> tuple[np.ndarray, complex, complex, complex]:
+                  sting: str, technique: str, base_vector: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, complex, complex, complex]:
     """Outputs ``[D, M_alpha]`` from flat constant and demod vectors (the function the Jacobian is taken of)."""
-    c = base.with_vector(xc)
+    c = base if base_vector is not None and np.array_equal(xc, base_vector) else base.with_vector(xc)
     s = complex(xd[0], xd[1]) if technique == "free" else complex(0.0, xd[1])
     ph = {ch: complex(xd[2 + 2 * i], xd[3 + 2 * i]) for i, ch in enumerate(channels)}
     theta_f = c.K_f * ph["flexure_V"]
@@ -442,16 +447,20 @@ def _reduce_point(xc: np.ndarray, xd: np.ndarray, channels: list[str], base: Con
     return np.array([D, M_alpha]), s, eps, W_r
 
 
-def _jacobian(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray, active: np.ndarray) -> np.ndarray:
-    """Central-difference Jacobian over the ``active`` entries of ``x`` (others get zero columns)."""
-    f0 = fn(x)
+def _jacobian(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray, active: np.ndarray,
+              f0: np.ndarray | None = None) -> np.ndarray:
+    """Forward-difference Jacobian over the ``active`` entries of ``x`` (others get zero columns).
+
+    A relative step of 1e-7 leaves a truncation error of that order in each derivative, far below what
+    first-order uncertainty propagation can resolve.
+    """
+    f0 = fn(x) if f0 is None else f0
     J = np.zeros((len(f0), len(x)))
     for i in np.nonzero(active)[0]:
-        h = 1e-6 * max(abs(x[i]), 1e-12) if x[i] != 0 else 1e-9
-        xp, xm = x.copy(), x.copy()
+        h = 1e-7 * max(abs(x[i]), 1e-12) if x[i] != 0 else 1e-9
+        xp = x.copy()
         xp[i] += h
-        xm[i] -= h
-        J[:, i] = (fn(xp) - fn(xm)) / (2 * h)
+        J[:, i] = (fn(xp) - f0) / h
     return J
 
 
@@ -484,16 +493,16 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
     cov[nc:, nc:] = cov_d
 
     def out_fn(v: np.ndarray, mode: str = sting) -> np.ndarray:
-        y, *_ = _reduce_point(v[:nc], v[nc:], channels, constants, ctx, mode, technique)
+        y, *_ = _reduce_point(v[:nc], v[nc:], channels, constants, ctx, mode, technique, xc)
         c1, c2 = coefficients(y[0], y[1], ctx)
         return np.array([y[0], y[1], c1 if c1 is not None else 0.0, c2 if c2 is not None else 0.0])
 
     vals, s, eps, W_r = _reduce_point(xc, xd, channels, constants, ctx, sting, technique)
     active = np.diag(cov) > 0
-    J = _jacobian(out_fn, x, active)
+    cur = out_fn(x)
+    J = _jacobian(out_fn, x, active, cur)
     se = np.sqrt(np.maximum(np.diag(J @ cov @ J.T), 0.0))
     raw = out_fn(x, "none")
-    cur = out_fn(x)
     has_coef = coefficients(vals[0], vals[1], ctx)[0] is not None
     names = ["D", "M_alpha"] + (["Cmq_plus_Cmalphadot", "Cmalpha"] if ctx.plane == "pitch"
                                 else ["Cnr_minus_Cnbetadot_cos_alpha", "Cnbeta_cos_alpha"])
