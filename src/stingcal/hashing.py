@@ -19,18 +19,23 @@ import numpy as np
 
 from .formats import BenchSession, RunRecord
 
-__all__ = ["canonical_json", "content_hash", "session_hash", "record_hash"]
+__all__ = ["canonical_json", "content_hash", "session_hash", "record_hash", "to_plain"]
 
 
-def _normalise(obj: Any) -> Any:
+def to_plain(obj: Any, nonfinite: str = "raise") -> Any:
+    """Plain JSON types from dataclasses, numpy values and datetimes (UTC ISO 8601).
+
+    ``nonfinite``: ``"raise"`` (for hashing: a NaN has no canonical form) or ``"null"`` (for storage).
+    ``-0.0`` becomes ``0.0``.
+    """
     if is_dataclass(obj) and not isinstance(obj, type):
-        return _normalise(asdict(obj))
+        return to_plain(asdict(obj), nonfinite)
     if isinstance(obj, dict):
-        return {str(k): _normalise(v) for k, v in obj.items()}
+        return {str(k): to_plain(v, nonfinite) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_normalise(v) for v in obj]
+        return [to_plain(v, nonfinite) for v in obj]
     if isinstance(obj, np.ndarray):
-        return [_normalise(v) for v in obj.tolist()]
+        return [to_plain(v, nonfinite) for v in obj.tolist()]
     if isinstance(obj, (bool, np.bool_)):
         return bool(obj)
     if isinstance(obj, (int, np.integer)):
@@ -38,11 +43,16 @@ def _normalise(obj: Any) -> Any:
     if isinstance(obj, (float, np.floating)):
         x = float(obj)
         if not math.isfinite(x):
+            if nonfinite == "null":
+                return None
             raise ValueError(f"cannot hash a non-finite number ({x!r})")
         return 0.0 if x == 0.0 else x
     if isinstance(obj, datetime):
         return obj.astimezone(timezone.utc).isoformat().replace("+00:00", "Z")
     return obj
+
+
+_normalise = to_plain
 
 
 def canonical_json(obj: Any) -> str:

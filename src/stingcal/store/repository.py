@@ -25,7 +25,7 @@ from .. import __version__
 from ..calibration import DEFAULT_MODELS, CalibrationSet, calibrate
 from ..errors import FitError, InputDataError, Problem, RecordNotFound, StingcalError
 from ..formats import BenchHeader, BenchSession, Campaign, ModelInfo, RunRecord, load_campaign, read_run
-from ..hashing import content_hash, record_hash, session_hash
+from ..hashing import content_hash, record_hash, session_hash, to_plain
 from ..reduction import CONSTANT_FIELDS, Constants, Reduction, reduce_record
 from ..tare import TareFit, calibration_constants, default_sting_source, tare_from_records
 from .db import DEFAULT_DB, current_revision, head_revision, make_engine, retry_locked, session_scope, upgrade
@@ -247,13 +247,8 @@ class Store:
                 software_version=__version__, created_at=utcnow(),
                 effective_from=effective_from or min(r.started_at for r in rows), created_by=self.actor,
                 supersedes_pk=prev.id if prev else None)
-            s.add(v)
-            s.flush()
-            for r in rows:
-                s.add(CalibrationSource(calibration_pk=v.id, session_pk=r.id))
-            s.add(VersionState(calibration_pk=v.id, state="draft", at=utcnow(), actor=self.actor, reason="fitted"))
-            self._log(s, "fit", "calibration", v.label, sessions=[r.session_id for r in rows],
-                      sha256=v.content_hash, warnings=list(cs.warnings))
+            self._add_version(s, v, [CalibrationSource(session_pk=r.id) for r in rows], "calibration",
+                              sessions=[r.session_id for r in rows], warnings=list(cs.warnings))
             return v.label, cs
 
         return self._tx(work)
@@ -293,16 +288,24 @@ class Store:
                 software_version=__version__, created_at=utcnow(),
                 effective_from=effective_from or min(r.recorded_at for r in rows), created_by=self.actor,
                 supersedes_pk=prev.id if prev else None)
-            s.add(v)
-            s.flush()
-            for r in rows:
-                s.add(TareSource(tare_pk=v.id, run_pk=r.id))
-            s.add(VersionState(tare_pk=v.id, state="draft", at=utcnow(), actor=self.actor, reason="fitted"))
-            self._log(s, "fit", "tare", v.label, calibration=cal.label, runs=[r.run_id for r in rows],
-                      sha256=v.content_hash, one_I_y=d["one_I_y"])
+            self._add_version(s, v, [TareSource(run_pk=r.id) for r in rows], "tare", calibration=cal.label,
+                              runs=[r.run_id for r in rows], one_I_y=d["one_I_y"])
             return v.label, tf
 
         return self._tx(work)
+
+    def _add_version(self, s: Session, v: CalibrationVersion | TareVersion, sources: list, kind: str,
+                     **detail: Any) -> None:
+        """Store a new version with its sources, its first state event (draft) and an audit entry."""
+        s.add(v)
+        s.flush()
+        owner = {"calibration_pk": v.id} if kind == "calibration" else {"tare_pk": v.id}
+        for src in sources:
+            for key, value in owner.items():
+                setattr(src, key, value)
+            s.add(src)
+        s.add(VersionState(**owner, state="draft", at=utcnow(), actor=self.actor, reason="fitted"))
+        self._log(s, "fit", kind, v.label, sha256=v.content_hash, **detail)
 
     def _version(self, s: Session, label: str) -> CalibrationVersion | TareVersion:
         kind, num = _parse_label(label)
@@ -558,19 +561,5 @@ def _points_json(df: pd.DataFrame) -> dict[str, list]:
 
 
 def _jsonable(obj: Any) -> Any:
-    """Plain JSON types (dataclasses, datetimes, numpy scalars) for JSON columns."""
-    from dataclasses import asdict, is_dataclass
-
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return _jsonable(asdict(obj))
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, datetime):
-        return obj.isoformat()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+    """Plain JSON types for JSON columns (non-finite numbers stored as null)."""
+    return to_plain(obj, nonfinite="null")
