@@ -38,7 +38,7 @@ CASES = [
     ("load_dependent_stiffness", "bridge_nonlinearity", 0.6, 12),
     ("unbalance", "gravity_pendulum", 0.8, 13),
     ("gravity_pendulum", "unbalance", 0.85, 14),
-    ("dry_friction", "channel_delay", 0.55, 15),  # stronger friction also damps the sting mode: see the note
+    ("dry_friction", "channel_delay", 0.8, 15),
     ("channel_delay", "dry_friction", 0.7, 16),
     ("bridge_crosstalk", "channel_delay", 0.85, 17),
     ("bridge_nonlinearity", "hysteresis", 0.6, 18),

@@ -307,7 +307,7 @@ _REC_PARAMS: dict[str, list[tuple[str, str, float]]] = {
     "sting_motion": [],
     "unbalance": [("delta_x_cg", "ft", 0.0)],
     "gravity_pendulum": [("m_g_z_cg", "ft-lb/rad", 0.0)],
-    "dry_friction": [("M_c", "ft-lb", 0.0)],
+    "dry_friction": [("M_c", "ft-lb", 0.0)],  # model mode: -4 M_c/(pi w A); sting mode: -2 M_c/(pi w A)
     "sting_damping": [("sting_beta", "s", 0.0)],
     "sting_mode": [("J_t", "slug-ft^2", 0.0)],
 }
@@ -341,6 +341,13 @@ def _record_items(campaign: Campaign, c: Constants) -> list[_Rec]:
         xd, cov = _demod_vector(dm, list(chans))
         damper = (h.damper_ftlbs_per_rad or 0.0) if h.condition == "bench" else None
         amp = abs(c.K_f * dm.phasors["flexure_V"])
+        if isinstance(dm, FreeDemod) and dm.lam < 0 and dm.t_span[1] > dm.t_span[0]:
+            # a least-squares exponential averages 1/A over the decay, weighted by the signal's energy:
+            # the amplitude that carries an amplitude-dependent damping is 1 / <1/A> = int A^2 / int A
+            a0, a1 = (dm.t_span[0] - dm.t_ref) * dm.lam, (dm.t_span[1] - dm.t_ref) * dm.lam
+            int_a = (math.exp(a1) - math.exp(a0)) / dm.lam
+            int_a2 = (math.exp(2 * a1) - math.exp(2 * a0)) / (2 * dm.lam)
+            amp = amp * int_a2 / int_a
         pole, L = None, None
         if isinstance(dm, FreeDemod) and dm.sting_mode is not None and dm.sting_cov is not None:
             pole = complex(*dm.sting_mode)
@@ -497,6 +504,10 @@ def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float]) -> np.ndarray:
     I, Jt, mt = cc.I_y, max(cc.J_t, 1e-6), max(p.get("m_t", 0.3), 1e-6)
     k_eff = cc.M_theta_f + cc.dM_theta_f_dN * it.ctx.normal_load + cc.dM_theta_f_dA * it.ctx.axial_load
     Md = cc.M_thetadot_f
+    if "M_c" in p:
+        # dry friction seen by a small sting-mode velocity riding on the dominant model-mode motion of
+        # flexure-rate amplitude V = omega A: the relay's mean incremental gain is 2 M_c / (pi V)
+        Md = Md - 2 * p["M_c"] / (math.pi * abs(it.xd[1]) * max(it.amplitude_rad, 1e-9))
     Cm = p.get(f"C_{it.run_id}", 0.0) if it.damper is not None else 0.0
     Kg = p.get("m_g_z_cg", 0.0)
 
