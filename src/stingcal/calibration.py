@@ -45,6 +45,7 @@ from statsmodels.stats.outliers_influence import OLSInfluence, variance_inflatio
 from .errors import FitError, InputDataError, Problem, RankDeficientError
 from .formats import BenchSession
 from .hashing import session_hash
+from .numerics import jacobian
 
 __all__ = [
     "Term",
@@ -518,18 +519,6 @@ def _derive(fits: dict[str, list[RegressionFit]]) -> tuple[tuple[str, ...], Call
     return tuple(names), fn, index, p, cov
 
 
-def _jacobian(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray) -> np.ndarray:
-    f0 = fn(x)
-    J = np.zeros((len(f0), len(x)))
-    for i in range(len(x)):
-        h = 1e-7 * max(abs(x[i]), 1e-12)
-        xp, xm = x.copy(), x.copy()
-        xp[i] += h
-        xm[i] -= h
-        J[:, i] = (fn(xp) - fn(xm)) / (2 * h)
-    return J
-
-
 def calibrate(sessions: list[BenchSession],
               models: dict[str, list[tuple[str, tuple[str, ...]]]] | None = None) -> CalibrationSet:
     """Fit every bench session kind present and combine them into one calibration set.
@@ -547,7 +536,7 @@ def calibrate(sessions: list[BenchSession],
     fits = {kind: fit_kind(kind, ss, models) for kind, ss in by_kind.items()}
     names, fn, _, p, cov_p = _derive(fits)
     values = fn(p)
-    J = _jacobian(fn, p)
+    J = jacobian(fn, p, rel=1e-7)
     cov = J @ cov_p @ J.T
     dof_of = {f"{k}:{f.response}": f.dof for k, fl in fits.items() for f in fl}
     source_of = {"K_b": ["beam:beam_V"], "zero_b": ["beam:beam_V"], "K_f": ["flexure_angle:flexure_V"],

@@ -38,6 +38,7 @@ from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
 from .errors import FitError, RankDeficientError, StingcalError
 from .formats import Campaign, RunRecord
 from .model import G_ACCEL_FPS2
+from .numerics import jacobian
 from .reduction import Constants, RunContext, _demod_vector, sting_calculated, sting_measured
 
 __all__ = ["Hypothesis", "CATALOGUE", "Finding", "Diagnosis", "diagnose_campaign"]
@@ -548,7 +549,7 @@ def _whitening(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_
     """Per record, the inverse Cholesky factor of its two equations' covariance from the demodulation."""
     W = []
     for k, it in enumerate(items):
-        J = _num_jac(lambda v, k=k: _one(x, items, k, v, c, effects, sting_src, sting_rows), it.xd)
+        J = jacobian(lambda v, k=k: _one(x, items, k, v, c, effects, sting_src, sting_rows), it.xd, floor=1e-9)
         S = J @ it.cov @ J.T + np.eye(2) * 1e-30
         W.append(np.linalg.inv(np.linalg.cholesky(S)))
     return W
@@ -565,18 +566,6 @@ def _one(x: np.ndarray, items: list[_Rec], k: int, xd: np.ndarray, c: Constants,
     xs = np.array([v for n, v in zip(names, x) if not n.startswith("C_") or n in keep_damp])
     return _residuals(xs, sub, c, effects, sting_src, None, with_prior=False, sting_rows=sting_rows,
                       emit_sting=False)
-
-
-def _num_jac(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray) -> np.ndarray:
-    f0 = fn(x)
-    J = np.zeros((len(f0), len(x)))
-    for i in range(len(x)):
-        h = 1e-6 * max(abs(x[i]), 1e-9)
-        xp, xm = x.copy(), x.copy()
-        xp[i] += h
-        xm[i] -= h
-        J[:, i] = (fn(xp) - fn(xm)) / (2 * h)
-    return J
 
 
 def _initial_tip_mass(items: list[_Rec], c: Constants, x0: np.ndarray, names: list[str]) -> float:

@@ -34,6 +34,7 @@ import numpy as np
 from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
 from .errors import FitError, InputDataError, Problem
 from .formats import ModelInfo, RunRecord
+from .numerics import jacobian
 
 __all__ = [
     "CONSTANT_FIELDS",
@@ -447,23 +448,6 @@ def _reduce_point(xc: np.ndarray, xd: np.ndarray, channels: list[str], base: Con
     return np.array([D, M_alpha]), s, eps, W_r
 
 
-def _jacobian(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray, active: np.ndarray,
-              f0: np.ndarray | None = None) -> np.ndarray:
-    """Forward-difference Jacobian over the ``active`` entries of ``x`` (others get zero columns).
-
-    A relative step of 1e-7 leaves a truncation error of that order in each derivative, far below what
-    first-order uncertainty propagation can resolve.
-    """
-    f0 = fn(x) if f0 is None else f0
-    J = np.zeros((len(f0), len(x)))
-    for i in np.nonzero(active)[0]:
-        h = 1e-7 * max(abs(x[i]), 1e-12) if x[i] != 0 else 1e-9
-        xp = x.copy()
-        xp[i] += h
-        J[:, i] = (fn(xp) - f0) / h
-    return J
-
-
 def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunContext, *, sting: str = "measured",
                  run_id: str = "", technique: str | None = None, condition: str = "wind") -> Reduction:
     """Reduce a demodulated record to derivatives and coefficients with uncertainty.
@@ -500,7 +484,7 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
     vals, s, eps, W_r = _reduce_point(xc, xd, channels, constants, ctx, sting, technique)
     active = np.diag(cov) > 0
     cur = out_fn(x)
-    J = _jacobian(out_fn, x, active, cur)
+    J = jacobian(out_fn, x, rel=1e-7, floor=1e-12, zero_step=1e-9, active=active, central=False, f0=cur)
     se = np.sqrt(np.maximum(np.diag(J @ cov @ J.T), 0.0))
     raw = out_fn(x, "none")
     has_coef = coefficients(vals[0], vals[1], ctx)[0] is not None

@@ -35,6 +35,7 @@ from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
 from .errors import FitError
 from .formats import ModelInfo, RunRecord
 from .hashing import record_hash
+from .numerics import jacobian
 from .reduction import CONSTANT_FIELDS, Constants, RunContext, _demod_vector, sting_calculated, sting_measured
 
 __all__ = ["TareRecord", "TareFit", "fit_tare", "tare_from_records", "tare_campaign", "combine_constants",
@@ -182,18 +183,6 @@ def _whitened(x: np.ndarray, items: list[_Item], xds: list[np.ndarray], c: Const
     return np.concatenate(out)
 
 
-def _num_jac(fn, x: np.ndarray, rel: float = 1e-6) -> np.ndarray:
-    f0 = fn(x)
-    J = np.zeros((len(f0), len(x)))
-    for i in range(len(x)):
-        h = rel * max(abs(x[i]), 1e-9)
-        xp, xm = x.copy(), x.copy()
-        xp[i] += h
-        xm[i] -= h
-        J[:, i] = (fn(xp) - fn(xm)) / (2 * h)
-    return J
-
-
 def _solve(items: list[_Item], xds: list[np.ndarray], covs: list[np.ndarray], c: Constants, sting: str,
            x0: np.ndarray, fit_J: bool = False) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
     """Weighted least squares; returns the estimate, its demodulation covariance and the whitening matrices."""
@@ -209,7 +198,7 @@ def _solve(items: list[_Item], xds: list[np.ndarray], covs: list[np.ndarray], c:
         def e_of(v: np.ndarray, k=k, it=it) -> np.ndarray:
             e, _ = _residual(it, v, c, I_y, Mtd, C[k], sting)
             return np.array([e.real, e.imag])
-        Jd = _num_jac(e_of, xd)
+        Jd = jacobian(e_of, xd, floor=1e-9)
         S = Jd @ cv @ Jd.T + np.eye(2) * 1e-30
         L_inv.append(np.linalg.inv(np.linalg.cholesky(S)))
     fit = scipy.optimize.least_squares(lambda v: _whitened(v, items, xds, c, sting, L_inv, fit_J), x,

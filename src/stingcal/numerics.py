@@ -1,0 +1,40 @@
+"""Small numerical helpers shared by the fits (no physics here)."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["jacobian"]
+
+
+def jacobian(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray, *, rel: float = 1e-6, floor: float = 1e-12,
+             zero_step: float | None = None, active: np.ndarray | None = None, central: bool = True,
+             f0: np.ndarray | None = None) -> np.ndarray:
+    """Finite-difference Jacobian of ``fn`` at ``x``.
+
+    Parameters
+    ----------
+    rel, floor : step ``h = rel * max(|x_i|, floor)``
+    zero_step : step where ``x_i == 0`` (default ``rel * floor``)
+    active : boolean mask of the columns to compute (others are zero)
+    central : central differences (error O(h^2)), else forward (O(h), half the calls)
+    f0 : ``fn(x)`` when already known (forward differences)
+    """
+    x = np.asarray(x, dtype=float)
+    base = fn(x) if (f0 is None and not central) else f0
+    n_out = len(base) if base is not None else len(fn(x))
+    J = np.zeros((n_out, len(x)))
+    cols = range(len(x)) if active is None else np.nonzero(active)[0]
+    for i in cols:
+        h = zero_step if (zero_step is not None and x[i] == 0) else rel * max(abs(x[i]), floor)
+        xp = x.copy()
+        xp[i] += h
+        if central:
+            xm = x.copy()
+            xm[i] -= h
+            J[:, i] = (fn(xp) - fn(xm)) / (2 * h)
+        else:
+            J[:, i] = (fn(xp) - base) / h
+    return J
