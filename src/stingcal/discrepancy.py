@@ -27,17 +27,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import scipy.optimize
 import scipy.stats
 
-from .calibration import DEFAULT_MODELS, TERMS, check_design, fit_regression
-from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
+from .calibration import DEFAULT_MODELS, check_design, fit_regression
+from .demod import FreeDemod, demod_forced, demod_free
 from .errors import FitError, RankDeficientError, StingcalError
-from .formats import Campaign, RunRecord
-from .model import G_ACCEL_FPS2
+from .formats import Campaign
 from .numerics import jacobian
 from .reduction import Constants, RunContext, _demod_vector, sting_calculated, sting_measured
 
@@ -181,9 +180,6 @@ class Diagnosis:
 
 
 # --------------------------------------------------------------------------- bench scope
-_BENCH_TESTS: list[tuple[str, str, Callable[[str, Any], list[str]]]] = []
-
-
 def _bench_candidates(kind: str, df, baseline: set[str]) -> list[tuple[str, list[str], str]]:
     """(effect, extra terms, detail) candidates for one session kind."""
     cands = []
@@ -634,12 +630,8 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
                    {name: float(v) for (name, _, _), v in zip(lay, fit.x)})
 
 
-_CURRENT_C: list[Constants] = []
-
-
 def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: float, sting_src: str
                    ) -> tuple[list[Finding], list[Finding], list[dict], list[dict], dict]:
-    _CURRENT_C[:] = [c]
     items = _record_items(campaign, c)
     if len(items) < 3:
         return [], [], [], [], {}
@@ -684,7 +676,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         if p >= alpha / len(step):
             break
         loo = _leave_one_out(items, c, cur.effects, e, sting_src, whiten, rows, cur.params, f.params)
-        finding = _record_finding(e, cur, f, items, F, p, loo)
+        finding = _record_finding(e, cur, f, items, F, p, loo, _prior_of(c).names)
         # re-weight at the new model (the equations' sensitivity to the demodulation depends on it);
         # within a step the weighting stays fixed so that the candidates' RSS are comparable.  Once the
         # sting moves, the free records' sting-mode poles join the evidence.
@@ -788,9 +780,9 @@ def _predict(held: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src
 
 
 def _record_finding(e: str, before: _RecFit, after: _RecFit, items: list[_Rec], F: float, p: float,
-                    loo: dict[str, Any]) -> Finding:
+                    loo: dict[str, Any], cal_names: tuple[str, ...]) -> Finding:
     eff, _, ch = e.partition(":")
-    lay = _layout(after.effects, items, _prior_of(_CURRENT_C[0]).names if _CURRENT_C else (), after.sting_rows)
+    lay = _layout(after.effects, items, cal_names, after.sting_rows)
     names = [n for n, _, _ in lay]
     own = [(n, u) for n, u, _ in _layout((e,), [])][2:]
     params = {}

@@ -52,12 +52,10 @@ def to_plain(obj: Any, nonfinite: str = "raise") -> Any:
     return obj
 
 
-_normalise = to_plain
-
 
 def canonical_json(obj: Any) -> str:
     """Canonical JSON text of ``obj`` (dataclasses, dicts, lists, numbers, datetimes)."""
-    return json.dumps(_normalise(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return json.dumps(to_plain(obj), sort_keys=True, separators=(",", ":"), allow_nan=False)
 
 
 def content_hash(obj: Any, arrays: dict[str, np.ndarray] | None = None) -> str:

@@ -25,6 +25,14 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path: Path, dpi: int) -> Path:
+    """Lay out, write and close one figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return Path(path)
+
+
 def plot_calibration(calset, folder: str | Path) -> list[Path]:
     """One PNG per regression: data and fit against the primary load, and studentized residuals.
 
@@ -54,11 +62,7 @@ def plot_calibration(calset, folder: str | Path) -> list[Path]:
             ax2.plot(x[out], stud[out], "o", ms=10, mfc="none", mec="r", label="outlier")
             ax2.set_xlabel(primary)
             ax2.set_ylabel("studentized residual")
-            fig.tight_layout()
-            p = folder / f"bench_{kind}_{f.response}.png"
-            fig.savefig(p, dpi=110)
-            plt.close(fig)
-            paths.append(p)
+            paths.append(_save(plt, fig, folder / f"bench_{kind}_{f.response}.png", 110))
     return paths
 
 
@@ -88,10 +92,7 @@ def plot_tare(tare, path: str | Path) -> Path:
     ax.set_title(f"vacuum tare: omega_nf = {om['value']:.4f} +- {om['stderr']:.2g} rad/s"
                  + (f" (rigid sting: {rigid['omega_nf_rad_per_s']['value']:.4f})" if rigid else ""), fontsize=9)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, 110)
 
 
 def plot_record(record, demod, path: str | Path, cycles: float = 4.0) -> Path:
@@ -120,10 +121,7 @@ def plot_record(record, demod, path: str | Path, cycles: float = 4.0) -> Path:
     axes[-1, 0].set_xlabel("t [s]")
     fig.suptitle(f"{record.header.run_id}: {record.header.technique} {record.header.condition}, "
                  f"s = {s.real:.4g} + i {s.imag:.5g} 1/s", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, 100)
 
 
 def plot_campaign(rows: list[dict], path: str | Path) -> Path:
@@ -146,12 +144,9 @@ def plot_campaign(rows: list[dict], path: str | Path) -> Path:
     for a in (a1, a2):
         a.axhline(0, color="k", lw=0.5)
         a.legend(fontsize=8)
-    fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path, 100)
 
 
 def plot_diagnosis(diagnosis, campaign, folder: str | Path) -> list[Path]:
@@ -178,11 +173,7 @@ def plot_diagnosis(diagnosis, campaign, folder: str | Path) -> list[Path]:
         ax.set_title("oscillation records: tare-equation residual, before and after " +
                      ", ".join(res.get("effects", [])), fontsize=9)
         ax.legend(fontsize=7)
-        fig.tight_layout()
-        p = folder / "diagnose_records.png"
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(_save(plt, fig, folder / "diagnose_records.png", 100))
     sessions = {s.header.session_id: s for s in campaign.bench}
     for f in diagnosis.findings + diagnosis.unresolved:
         if f.where.get("sessions"):
@@ -204,11 +195,7 @@ def plot_diagnosis(diagnosis, campaign, folder: str | Path) -> list[Path]:
             ax.set_ylabel(f"residual of {response}")
             ax.set_title(f"{s.header.session_id}: {f.effect} (F = {f.statistic:.3g}, p = {f.p_value:.2g})", fontsize=9)
             ax.legend(fontsize=7)
-            fig.tight_layout()
-            p = folder / f"diagnose_{s.header.session_id}_{f.effect}.png"
-            fig.savefig(p, dpi=100)
-            plt.close(fig)
-            paths.append(p)
+            paths.append(_save(plt, fig, folder / f"diagnose_{s.header.session_id}_{f.effect}.png", 100))
         elif f.effect == "bridge_nonlinearity" and f.where.get("records"):
             run = next(r for r in campaign.runs if r.header.run_id == f.where["records"][0])
             y = run.channels[f.where["channel"]]
@@ -229,11 +216,7 @@ def plot_diagnosis(diagnosis, campaign, folder: str | Path) -> list[Path]:
             ax.set_ylabel("residual spectrum [V]")
             ax.set_title(f"{run.header.run_id} {f.where['channel']}: residual spectrum", fontsize=9)
             ax.legend(fontsize=7)
-            fig.tight_layout()
-            p = folder / f"diagnose_{run.header.run_id}_spectrum.png"
-            fig.savefig(p, dpi=100)
-            plt.close(fig)
-            paths.append(p)
+            paths.append(_save(plt, fig, folder / f"diagnose_{run.header.run_id}_spectrum.png", 100))
     return paths
 
 

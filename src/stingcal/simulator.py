@@ -23,9 +23,9 @@ import json
 import math
 import tomllib
 from dataclasses import dataclass, field, replace
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
@@ -35,6 +35,9 @@ from .errors import InputDataError, ModelError, Problem
 from .formats import (BenchHeader, BenchSession, Flow, ModelInfo, Rig, RunHeader, RunRecord, StaticLoads,
                       write_bench, write_rig, write_run)
 from .model import Aero, Body, Flexure, RigDynamics, Sting, frequency_response, locked_sting_frequencies
+
+if TYPE_CHECKING:  # the reduction's constants, only named in an annotation
+    from .reduction import Constants
 
 __all__ = [
     "Bridges",

@@ -23,11 +23,11 @@ from sqlalchemy.orm import Session
 
 from .. import __version__
 from ..calibration import DEFAULT_MODELS, CalibrationSet, calibrate
-from ..errors import FitError, InputDataError, Problem, RecordNotFound, StingcalError
+from ..errors import InputDataError, Problem, RecordNotFound, StingcalError
 from ..formats import BenchHeader, BenchSession, Campaign, ModelInfo, RunRecord, load_campaign, read_run
 from ..hashing import content_hash, record_hash, session_hash, to_plain
 from ..reduction import CONSTANT_FIELDS, Constants, Reduction, reduce_record
-from ..tare import TareFit, calibration_constants, default_sting_source, tare_from_records
+from ..tare import TareFit, default_sting_source, tare_from_records
 from .db import DEFAULT_DB, current_revision, head_revision, make_engine, retry_locked, session_scope, upgrade
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, ReductionRow, Rig,
                      RunRow, TareSource, TareVersion, VersionState, utcnow)
@@ -402,7 +402,7 @@ class Store:
             hint = " fitted with the chosen calibration" if extra is not None else ""
             raise RecordNotFound(f"no approved {kind} version{hint} in effect for run {run.run_id} at "
                                  f"{run.recorded_at.isoformat()}: " + "; ".join(why[1:]) +
-                                 f" (fit one and run 'stingcal approve')")
+                                 " (fit one and run 'stingcal approve')")
         why.append(f"{chosen.label} chosen: approved, effective from {chosen.effective_from.isoformat()}, "
                    f"the latest {kind} in effect at the run's time")
         return chosen
