@@ -27,10 +27,12 @@ from the residual variance and each fit's Jacobian (white-noise assumption).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 import scipy.linalg
-from scipy.stats import f as f_dist
+from scipy.linalg import lapack
+from scipy.special import fdtri
 
 from .errors import FitError
 
@@ -97,9 +99,18 @@ class FreeDemod:
 
 
 # --------------------------------------------------------------------------- shared helpers
+def _spd_solve(G: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve ``G x = b`` for symmetric positive definite ``G`` (LAPACK ``dposv`` called directly: the
+    matrices here are at most 12 x 12, where the checking wrappers cost ten times the solve)."""
+    _, x, info = lapack.dposv(G, b)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"normal equations not positive definite (LAPACK dposv info={info})")
+    return x
+
+
 def _ls(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """Least squares by Cholesky on the normal equations (the bases here are centred and well conditioned)."""
-    return scipy.linalg.cho_solve(scipy.linalg.cho_factor(X.T @ X), X.T @ Y)
+    return _spd_solve(X.T @ X, X.T @ Y)
 
 
 def decimation_factor(fs_hz: float, omega_max: float, min_rate_hz: float = 125.0, per_cycle: float = 16.0) -> int:
@@ -163,10 +174,18 @@ def _coarse_peak(t: np.ndarray, y: np.ndarray, rate_hz: float = 250.0) -> float:
     return _fft_peak(tb, yb["y"])
 
 
+@lru_cache(maxsize=16)
+def _hann(n: int) -> np.ndarray:
+    """Hann window of ``n`` points (cached: a campaign's records share a few lengths)."""
+    w = np.hanning(n)
+    w.flags.writeable = False
+    return w
+
+
 def _fft_peak(t: np.ndarray, y: np.ndarray) -> float:
     """Frequency [rad/s] of the largest spectral peak, refined by parabolic interpolation."""
     n = len(y)
-    spec = np.abs(np.fft.rfft((y - y.mean()) * np.hanning(n)))
+    spec = np.abs(np.fft.rfft((y - y.mean()) * _hann(n)))
     k = int(np.argmax(spec[1:])) + 1
     if 1 <= k < len(spec) - 1:
         a, b, c = np.log(spec[k - 1:k + 2] + 1e-300)
@@ -212,7 +231,7 @@ def _refine_frequency(t: np.ndarray, y: np.ndarray, omega: float, iters: int = 6
         J = np.column_stack([X, tc * (-c[0] * X[:, 1] + c[1] * X[:, 0])])
         r = y - X @ c
         G = J.T @ J
-        step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), J.T @ r)
+        step = _spd_solve(G, J.T @ r)
         if abs(step[-1]) < 1e-10 * omega:
             break
         omega += step[-1]
@@ -367,7 +386,7 @@ def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iter
         Jm = np.column_stack(J)
         r = y - X @ c
         G = Jm.T @ Jm
-        step = scipy.linalg.cho_solve(scipy.linalg.cho_factor(G), Jm.T @ r)
+        step = _spd_solve(G, Jm.T @ r)
         dp = step[X.shape[1]:]
         if not np.all(np.isfinite(dp)):
             raise np.linalg.LinAlgError("Gauss-Newton diverged")
@@ -468,7 +487,7 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
             X1 = _damped_basis(td, [p2[0]])
             r1 = y - X1 @ _ls(X1, y)
             rss1, rss2 = float(r1 @ r1), sig2**2 * (n - 10)
-            if rss2 > 0 and ((rss1 - rss2) / 4) / (rss2 / (n - 10)) > f_dist.isf(alpha_sting, 4, n - 10):
+            if rss2 > 0 and ((rss1 - rss2) / 4) / (rss2 / (n - 10)) > fdtri(4, n - 10, 1 - alpha_sting):
                 status, poles, cov_p = "fitted", p2, cov2
     if poles is None:
         poles, _, cov_p, _ = _gauss_newton_poles(td, y, [model])
