@@ -163,7 +163,9 @@ def _sine_basis(t: np.ndarray, omega: float) -> np.ndarray:
     """``[cos, sin, 1, t]`` about the segment's mid time, where phase and frequency errors decorrelate."""
     tc = t - 0.5 * (t[0] + t[-1])
     e = _exp_uniform(1j * omega, tc)
-    return np.column_stack([e.real, e.imag, np.ones_like(t), tc])
+    X = np.empty((len(t), 4))
+    X[:, 0], X[:, 1], X[:, 2], X[:, 3] = e.real, e.imag, 1.0, tc
+    return X
 
 
 def _coarse_peak(t: np.ndarray, y: np.ndarray, rate_hz: float = 250.0) -> float:
@@ -223,12 +225,15 @@ def _refine_frequency(t: np.ndarray, y: np.ndarray, omega: float, iters: int = 6
     Returns ``(omega, its standard error)``.
     """
     tc = t - 0.5 * (t[0] + t[-1])
+    n_x = 4 + (0 if extra is None else extra.shape[1])
+    J = np.empty((len(t), n_x + 1))  # [basis | d/d omega]; the basis is its first n_x columns
+    if extra is not None:
+        J[:, 4:n_x] = extra
     for _ in range(iters + 1):
-        X = _sine_basis(t, omega)
-        if extra is not None:
-            X = np.column_stack([X, extra])
+        J[:, :4] = _sine_basis(t, omega)
+        X = J[:, :n_x]
         c = _ls(X, y)
-        J = np.column_stack([X, tc * (-c[0] * X[:, 1] + c[1] * X[:, 0])])
+        J[:, -1] = tc * (-c[0] * X[:, 1] + c[1] * X[:, 0])
         r = y - X @ c
         G = J.T @ J
         step = _spd_solve(G, J.T @ r)
@@ -366,9 +371,16 @@ def _damped_columns(tm: np.ndarray, poles: list[complex]) -> tuple[list[np.ndarr
 def _damped_basis(t: np.ndarray, poles: list[complex]) -> np.ndarray:
     """Damped cosines/sines of each pole about the record's mid time, then ``[1, t]``."""
     tm = t - 0.5 * (t[0] + t[-1])
-    cs, ss = _damped_columns(tm, poles)
-    cols = [c for pair in zip(cs, ss) for c in pair]
-    return np.column_stack(cols + [np.ones_like(t), tm])
+    return _damped_matrix(tm, *_damped_columns(tm, poles))
+
+
+def _damped_matrix(tm: np.ndarray, cs: list[np.ndarray], ss: list[np.ndarray]) -> np.ndarray:
+    """``[c_1, s_1, c_2, s_2, ..., 1, tm]`` as one array (filled in place: no intermediate copies)."""
+    X = np.empty((len(tm), 2 * len(cs) + 2))
+    for j, (c, s) in enumerate(zip(cs, ss)):
+        X[:, 2 * j], X[:, 2 * j + 1] = c, s
+    X[:, -2], X[:, -1] = 1.0, tm
+    return X
 
 
 def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iters: int = 12
@@ -377,13 +389,15 @@ def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iter
     tm = t - 0.5 * (t[0] + t[-1])
     for it in range(iters + 1):
         cs, ss = _damped_columns(tm, poles)
-        X = np.column_stack([c for pair in zip(cs, ss) for c in pair] + [np.ones_like(t), tm])
+        X = _damped_matrix(tm, cs, ss)
         c = _ls(X, y)
-        J = [X]
+        nlin = X.shape[1]
+        Jm = np.empty((len(t), nlin + 2 * len(poles)))
+        Jm[:, :nlin] = X
         for j in range(len(poles)):
             A, B = c[2 * j], c[2 * j + 1]
-            J.append(np.column_stack([tm * (A * cs[j] + B * ss[j]), tm * (-A * ss[j] + B * cs[j])]))
-        Jm = np.column_stack(J)
+            Jm[:, nlin + 2 * j] = tm * (A * cs[j] + B * ss[j])
+            Jm[:, nlin + 2 * j + 1] = tm * (-A * ss[j] + B * cs[j])
         r = y - X @ c
         G = Jm.T @ Jm
         step = _spd_solve(G, Jm.T @ r)
@@ -394,7 +408,6 @@ def _gauss_newton_poles(t: np.ndarray, y: np.ndarray, poles: list[complex], iter
             break
         poles = [complex(p.real + dp[2 * j], p.imag + dp[2 * j + 1]) for j, p in enumerate(poles)]
     s2 = float(r @ r) / max(len(y) - Jm.shape[1], 1)
-    nlin = X.shape[1]
     return poles, c, s2 * np.linalg.inv(G)[nlin:, nlin:], float(np.sqrt(s2))
 
 

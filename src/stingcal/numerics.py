@@ -26,9 +26,11 @@ def jacobian(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray, *, rel: floa
     base = fn(x) if (f0 is None and not central) else f0
     n_out = len(base) if base is not None else len(fn(x))
     J = np.zeros((n_out, len(x)))
-    cols = range(len(x)) if active is None else np.nonzero(active)[0]
-    for i in cols:
-        h = zero_step if (zero_step is not None and x[i] == 0) else rel * max(abs(x[i]), floor)
+    cols = range(len(x)) if active is None else np.nonzero(active)[0].tolist()
+    steps = rel * np.maximum(np.abs(x), floor)
+    if zero_step is not None:
+        steps[x == 0] = zero_step
+    for i, h in zip(cols, steps[cols].tolist()):
         xp = x.copy()
         xp[i] += h
         if central:

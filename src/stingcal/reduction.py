@@ -303,14 +303,15 @@ def sting_measured(s: complex, B: complex, Ms: complex, c: Constants, ctx: RunCo
     """
     if c.d == 0:
         raise InputDataError("sting gage distance d is zero: the measured sting motion needs the bridge station")
-    G = c.G
+    # the entries of G (see Constants.G) as plain floats: this runs in the Jacobian's inner loop
+    G00, G01, G10, G11 = -c.dz_dF, -c.dz_dM, c.dtheta_s_dF, c.dtheta_s_dM
     Mp = _pivot_moment(s, B, c, ctx)
     damp = 1 + c.sting_beta * s
     # eps = G21 (Ms - M_el)/d + G22 M_el, M_el = (Mp - J s^2 eps)/damp
-    k = G[1, 1] - G[1, 0] / c.d
-    eps = (G[1, 0] * Ms / c.d + k * Mp / damp) / (1 + k * c.J_t * s**2 / damp)
+    k = G11 - G10 / c.d
+    eps = (G10 * Ms / c.d + k * Mp / damp) / (1 + k * c.J_t * s**2 / damp)
     M_el = (Mp - c.J_t * s**2 * eps) / damp
-    W_r = G[0, 0] * (Ms - M_el) / c.d + G[0, 1] * M_el
+    W_r = G00 * (Ms - M_el) / c.d + G01 * M_el
     return complex(eps), complex(W_r)
 
 
@@ -433,9 +434,10 @@ def _reduce_point(xc: np.ndarray, xd: np.ndarray, channels: list[str], base: Con
                   sting: str, technique: str, base_vector: np.ndarray | None = None
                   ) -> tuple[np.ndarray, complex, complex, complex]:
     """Outputs ``[D, M_alpha]`` from flat constant and demod vectors (the function the Jacobian is taken of)."""
-    c = base if base_vector is not None and np.array_equal(xc, base_vector) else base.with_vector(xc)
-    s = complex(xd[0], xd[1]) if technique == "free" else complex(0.0, xd[1])
-    ph = {ch: complex(xd[2 + 2 * i], xd[3 + 2 * i]) for i, ch in enumerate(channels)}
+    c = base if base_vector is not None and xc.tobytes() == base_vector.tobytes() else base.with_vector(xc)
+    v = xd.tolist()  # Python floats: scalar arithmetic on them is several times faster than on numpy scalars
+    s = complex(v[0], v[1]) if technique == "free" else complex(0.0, v[1])
+    ph = {ch: complex(v[2 + 2 * i], v[3 + 2 * i]) for i, ch in enumerate(channels)}
     theta_f = c.K_f * ph["flexure_V"]
     B = c.K_b * ph["beam_V"] / theta_f if technique == "forced" else 0j
     if sting == "measured":
@@ -481,7 +483,7 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
         c1, c2 = coefficients(y[0], y[1], ctx)
         return np.array([y[0], y[1], c1 if c1 is not None else 0.0, c2 if c2 is not None else 0.0])
 
-    vals, s, eps, W_r = _reduce_point(xc, xd, channels, constants, ctx, sting, technique)
+    vals, s, eps, W_r = _reduce_point(xc, xd, channels, constants, ctx, sting, technique, xc)
     active = np.diag(cov) > 0
     cur = out_fn(x)
     J = jacobian(out_fn, x, rel=1e-7, floor=1e-12, zero_step=1e-9, active=active, central=False, f0=cur)
