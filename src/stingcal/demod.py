@@ -203,16 +203,18 @@ def _fit_phasors(t: np.ndarray, channels: dict[str, np.ndarray], X: np.ndarray, 
     ``n_nonlinear`` parameters estimated on the reference channel are charged to the degrees of freedom.
     """
     Y = np.column_stack(list(channels.values()))
-    C = _ls(X, Y)
+    XtX = X.T @ X
+    C = _spd_solve(XtX, X.T @ Y)
     R = Y - X @ C
+    rss = np.einsum("ij,ij->j", R, R).tolist()
     dof = max(len(t) - X.shape[1] - n_nonlinear, 1)
-    XtX_inv = np.linalg.inv(X.T @ X)
-    T = np.diag([1.0, -1.0])
+    V = np.linalg.inv(XtX)[:2, :2]
+    V = np.array([[V[0, 0], -V[0, 1]], [-V[1, 0], V[1, 1]]])  # (Re a, Im a) = (C0, -C1)
     ph, cov, sig = {}, {}, {}
     for j, name in enumerate(channels):
-        s2 = float(R[:, j] @ R[:, j]) / dof
+        s2 = rss[j] / dof
         ph[name] = complex(C[0, j], -C[1, j])
-        cov[name] = T @ (s2 * XtX_inv[:2, :2]) @ T
+        cov[name] = s2 * V
         sig[name] = float(np.sqrt(s2))
     return ph, cov, sig
 
@@ -222,25 +224,39 @@ def _refine_frequency(t: np.ndarray, y: np.ndarray, omega: float, iters: int = 6
                       extra: np.ndarray | None = None) -> tuple[float, float]:
     """Gauss-Newton on ``y = A cos + B sin + C + D t (+ extra columns)`` over ``omega``.
 
+    Each iteration touches the samples once: the cross products of ``[basis, tc cos, tc sin, y]``
+    hold the linear fit, the Gauss-Newton matrix (the frequency derivative column is
+    ``tc (-A sin + B cos)``, a combination of two of them) and the right-hand side.
     Returns ``(omega, its standard error)``.
     """
     tc = t - 0.5 * (t[0] + t[-1])
     n_x = 4 + (0 if extra is None else extra.shape[1])
-    J = np.empty((len(t), n_x + 1))  # [basis | d/d omega]; the basis is its first n_x columns
+    P, Q, Yc = n_x, n_x + 1, n_x + 2
+    A = np.empty((len(t), n_x + 3))
+    A[:, 2], A[:, 3], A[:, Yc] = 1.0, tc, y
     if extra is not None:
-        J[:, 4:n_x] = extra
+        A[:, 4:n_x] = extra
+    G = np.empty((n_x + 1, n_x + 1))
     for _ in range(iters + 1):
-        J[:, :4] = _sine_basis(t, omega)
-        X = J[:, :n_x]
-        c = _ls(X, y)
-        J[:, -1] = tc * (-c[0] * X[:, 1] + c[1] * X[:, 0])
-        r = y - X @ c
-        G = J.T @ J
-        step = _spd_solve(G, J.T @ r)
+        e = _exp_uniform(1j * omega, tc)
+        A[:, 0], A[:, 1] = e.real, e.imag
+        np.multiply(tc, e.real, out=A[:, P])
+        np.multiply(tc, e.imag, out=A[:, Q])
+        M = A.T @ A
+        XtX, Xty = M[:n_x, :n_x], M[:n_x, Yc]
+        c = _spd_solve(XtX, Xty)
+        a0, a1 = float(c[0]), float(c[1])
+        Xd = a1 * M[:n_x, P] - a0 * M[:n_x, Q]  # X^T d with d = tc (-a0 sin + a1 cos)
+        G[:n_x, :n_x], G[:n_x, -1], G[-1, :n_x] = XtX, Xd, Xd
+        G[-1, -1] = a1 * a1 * M[P, P] - 2 * a0 * a1 * M[P, Q] + a0 * a0 * M[Q, Q]
+        rhs = np.zeros(n_x + 1)  # X^T r = 0 at the linear optimum
+        rhs[-1] = (a1 * M[P, Yc] - a0 * M[Q, Yc]) - Xd @ c
+        step = _spd_solve(G, rhs)
         if abs(step[-1]) < 1e-10 * omega:
             break
         omega += step[-1]
-    s2 = float(r @ r) / max(len(y) - J.shape[1], 1)
+    rss = max(float(M[Yc, Yc] - c @ Xty), 0.0)  # r^T r = y^T y - c^T X^T y at the linear optimum
+    s2 = rss / max(len(y) - n_x - 1, 1)
     return float(omega), float(np.sqrt(s2 * np.linalg.inv(G)[-1, -1]))
 
 
@@ -287,7 +303,7 @@ def detect_transient(t: np.ndarray, y: np.ndarray, omega: float, tol: float = 0.
         return float(t[0])
     n = n_win * per
     y0 = y[:n] - y[:n].mean()
-    z = (y0 * np.exp(-1j * omega * (t[:n] - t[0]))).reshape(n_win, per)
+    z = (y0 * _exp_uniform(-1j * omega, t[:n] - t[0])).reshape(n_win, per)
     amps = 2 * np.abs(z.mean(axis=1))
     ref = np.median(amps[-max(n_win // 3, 2):])
     # noise of a window amplitude from the record's high-frequency residual (first differences)
