@@ -95,6 +95,8 @@ def main() -> int:
     ap.add_argument("--fs", type=float, default=2000.0)
     ap.add_argument("--parse-n", type=int, default=10, help="records written and read back for the end-to-end split")
     ap.add_argument("--crb-n", type=int, default=200, help="noisy repeats for the Cramer-Rao comparison")
+    ap.add_argument("--repeats", type=int, default=7, help="timing passes over all records (medians reported)")
+    ap.add_argument("--baseline-repeats", type=int, default=3, help="passes that also time the curve_fit baseline")
     args = ap.parse_args()
     dyn, c, ctx = rig()
     rng = np.random.default_rng(1)
@@ -116,18 +118,33 @@ def main() -> int:
         dm = (baseline_forced if rec.header.technique == "forced" else baseline_free)(rec.t_s, rec.channels)
         return reduce_demod(dm, c, ctx, sting="measured")
 
-    results = {}
-    for name, fn in (("stingcal", ours), ("curve_fit baseline", base)):
+    def timed(fn):
         t_a = time.perf_counter()
         out = [fn(r) for r in records]
-        results[name] = (time.perf_counter() - t_a, out)
-    t_ours, red_ours = results["stingcal"]
-    t_base, red_base = results["curve_fit baseline"]
-    t_a = time.perf_counter()
-    for r in records:
-        for v in (r.t_s, *r.channels.values()):
-            v.sum()
-    t_sum = time.perf_counter() - t_a
+        return time.perf_counter() - t_a, out
+
+    def sum_pass():
+        for r in records:
+            for v in (r.t_s, *r.channels.values()):
+                v.sum()
+
+    # This machine's speed wanders by up to 40 % from one pass to the next, so every measure is taken
+    # over --repeats passes, stingcal, the baseline and the sum interleaved within each pass (the same
+    # conditions for all three), and the median of the per-pass ratios is reported with its range.
+    t_ours_l, t_base_l, t_sum_l = [], [], []
+    for rep in range(args.repeats):
+        t_o, red_ours = timed(ours)
+        t_a = time.perf_counter()
+        sum_pass()
+        t_s = time.perf_counter() - t_a
+        t_ours_l.append(t_o)
+        t_sum_l.append(t_s)
+        if rep < args.baseline_repeats:
+            t_b, red_base = timed(base)
+            t_base_l.append(t_b)
+    t_ours, t_base, t_sum = (float(np.median(v)) for v in (t_ours_l, t_base_l, t_sum_l))
+    speed = [b / o for b, o in zip(t_base_l, t_ours_l)]
+    thr = [100 * s / o for s, o in zip(t_sum_l, t_ours_l)]
     D_true = dyn.aero.D
     err_ours = np.median([abs(r.values["D"] / D_true - 1) for r in red_ours])
     err_base = np.median([abs(r.values["D"] / D_true - 1) for r in red_base])
@@ -166,11 +183,12 @@ def main() -> int:
 
     n_rec = len(records)
     print(f"records: {args.n} forced + {args.n} free, {args.seconds:g} s at {args.fs:g} Hz, 3 channels, noise {NOISE} V")
-    print(f"1. whole reduction per record: stingcal {1e3 * t_ours / n_rec:.1f} ms, curve_fit baseline "
-          f"{1e3 * t_base / n_rec:.1f} ms -> {t_base / t_ours:.1f}x faster "
+    print(f"timing passes: {args.repeats} (baseline in the first {len(t_base_l)}); medians, [min, max] over passes")
+    print(f"1. whole reduction per record: stingcal {1e3 * t_ours / n_rec:.2f} ms, curve_fit baseline "
+          f"{1e3 * t_base / n_rec:.1f} ms -> {np.median(speed):.1f}x faster [{min(speed):.1f}, {max(speed):.1f}] "
           f"(median |D error|: stingcal {100 * err_ours:.3f} %, baseline {100 * err_base:.3f} %)")
     print(f"2. throughput: {n_samples / t_ours / 1e6:.2f} M samples/s; numpy sum pass {n_samples / t_sum / 1e6:.0f} "
-          f"M samples/s -> {100 * t_sum / t_ours:.2f} % of the memory-bound limit")
+          f"M samples/s -> {np.median(thr):.2f} % of the memory-bound limit [{min(thr):.2f}, {max(thr):.2f}]")
     m = len(paths)
     print(f"3. end to end per record ({m} records): parse {1e3 * t_parse / m:.1f} ms, reduce {1e3 * t_red / m:.1f} ms "
           f"({100 * t_parse / (t_parse + t_red):.0f} % parsing)")

@@ -368,8 +368,12 @@ def _pencil_poles(y: np.ndarray, dt: float, order: int) -> np.ndarray:
     # signal subspace: the leading right singular vectors of H, as eigenvectors of H^T H (4x faster than an
     # SVD here; the squared condition number is harmless for the few leading vectors at working SNR)
     m = H.shape[1]
-    _, V = scipy.linalg.eigh(H.T @ H, subset_by_index=[m - order, m - 1], check_finite=False)
-    z = np.linalg.eigvals(np.linalg.pinv(V[:-1]) @ V[1:])
+    # LAPACK dsyevr for the leading `order` eigenvectors (what scipy.linalg.eigh(subset_by_index) calls)
+    _, V, _, _, info = lapack.dsyevr(H.T @ H, compute_v=1, range="I", il=m - order + 1, iu=m)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"matrix pencil: LAPACK dsyevr info={info}")
+    V = V[:, :order]
+    z = np.linalg.eigvals(np.linalg.lstsq(V[:-1], V[1:], rcond=None)[0])
     s = np.log(z.astype(complex)) / dt
     return s[s.imag > 0]
 
