@@ -245,3 +245,22 @@ def test_hidden_unbalance_and_pendulum_change_the_dynamics_not_the_headers(tmp_p
     b = simulate_campaign(conc, tmp_path / "b")
     assert (a / "rig.json").read_bytes() == (b / "rig.json").read_bytes()
     assert (a / "runs/R-0001.json").read_bytes() == (b / "runs/R-0001.json").read_bytes()
+
+
+def test_steady_forced_record_with_dry_friction_starts_on_its_steady_state():
+    """'steady' with Coulomb friction: no start transient, so the flexure amplitude is constant from the
+    first cycle (the frictionless steady state would ring for many seconds at this light damping)."""
+    import math
+
+    from stingcal.model import Body, Flexure, RigDynamics, Sting
+    from stingcal.simulator import Effects, simulate_motion
+
+    EI = 29e6 * 144 * math.pi * (1.5 / 12) ** 4 / 64
+    dyn = RigDynamics(Body(0.3, 0.6, 0.3), Flexure(-938.0, -0.04),
+                      Sting.cantilever(2.4, EI, m_t=0.3, J_t=0.01, beta=0.0, d=0.5))
+    t = np.arange(4000) / 1000.0
+    w = 0.9 * math.sqrt(938 / 0.3)
+    m = simulate_motion(dyn, t, "forced", omega=w, Mb_bar=10.0, steady=True,
+                        effects=Effects(coulomb_friction_ftlb=0.03))
+    env = np.array([np.abs(m.q[0][i:i + 500]).max() for i in range(0, 4000, 500)])
+    assert np.ptp(env) / env.mean() < 5e-4

@@ -198,7 +198,7 @@ def simulate_motion(dyn: RigDynamics, t: np.ndarray, technique: str, *, omega: f
     if technique == "free":
         x0[0] = theta_0
     elif steady:
-        r = frequency_response(dyn, omega)
+        r = _steady_response(dyn, omega, Mb_bar, eff)
         ph = np.exp(1j * (omega * t[0] + gamma)) * Mb_bar
         amp = np.array([r.theta_f, r.theta_s, r.w][:n])
         x0[:n] = np.real(amp * ph)
@@ -218,6 +218,31 @@ def simulate_motion(dyn: RigDynamics, t: np.ndarray, technique: str, *, omega: f
         md = _motion_from_states(dyn, t, Xd, Mb_bar if technique == "forced" else 0.0)
         motion.delayed[ch] = (md.q, md.M_b, md.M_s)
     return motion
+
+
+def _steady_response(dyn: RigDynamics, omega: float, Mb_bar: float, eff: Effects):
+    """Steady forced response; with dry friction or quadratic damping, that of the describing function.
+
+    Without this a "steady" record with friction starts on the frictionless steady state and carries
+    a start transient that the light structural damping takes many seconds to remove.  The first
+    harmonic of ``-M_c sign(theta_f')`` is viscous damping ``4 M_c / (pi omega A)`` and that of
+    ``-c2 |theta_f'| theta_f'`` is ``8 c2 omega A / (3 pi)``; ``A`` (the flexure amplitude) is found by
+    fixed-point iteration.
+    """
+    r = frequency_response(dyn, omega)
+    if not eff.nonlinear_dynamics or omega <= 0 or Mb_bar == 0:
+        return r
+    Mc, c2 = eff.coulomb_friction_ftlb, eff.quadratic_damping
+    A = abs(r.theta_f) * abs(Mb_bar)
+    for _ in range(100):
+        c_eq = 4 * Mc / (math.pi * omega * max(A, 1e-12)) + 8 * c2 * omega * A / (3 * math.pi)
+        fl = replace(dyn.flexure, M_thetadot_f=dyn.flexure.M_thetadot_f - c_eq)
+        r = frequency_response(dyn.with_(flexure=fl), omega)
+        A_new = abs(r.theta_f) * abs(Mb_bar)
+        if abs(A_new - A) <= 1e-12 * max(A, 1e-300):
+            break
+        A = 0.5 * (A + A_new)  # damped: the map is steep when friction nearly stops the motion
+    return r
 
 
 def _motion_from_states(dyn: RigDynamics, t: np.ndarray, X: np.ndarray, Mb_bar: float) -> Motion:
