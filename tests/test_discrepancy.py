@@ -115,3 +115,35 @@ def test_diagnose_cli_json_shape_on_the_sample(tmp_path):
     assert (tmp_path / "diagnose_records.png").exists()
     bad = CliRunner().invoke(app, ["diagnose", "sample_loads/paper_rig", "--baseline", "wobble"])
     assert bad.exit_code == 1 and "unknown baseline effect" in bad.output
+
+
+
+def test_noise_free_case_differs_only_by_the_noise(tmp_path):
+    """The scoring's premise: noise_scale=1e-6 gives the same rig and physics, with the noise gone."""
+    a = load_campaign(write_case(tmp_path / "a", "hysteresis", 2e-3, 77))
+    b = load_campaign(write_case(tmp_path / "b", "hysteresis", 2e-3, 77, noise_scale=1e-6))
+    beam_a, beam_b = (next(s for s in c.bench if s.header.kind == "beam").points for c in (a, b))
+    diff = (beam_a["beam_V"] - beam_b["beam_V"]).to_numpy()
+    noise_V = diff.std(ddof=1)
+    assert 0.5e-4 < noise_V < 4e-4  # the bench noise of the cases is a tenth of the records' 1-3 mV
+    assert abs(diff.mean()) < 4 * noise_V / len(diff) ** 0.5  # no offset: the hysteresis is in both
+    ra, rb = a.runs[0].channels["flexure_V"], b.runs[0].channels["flexure_V"]
+    assert 1e-3 * 0.5 < (ra - rb).std() < 3e-3 * 1.5
+
+
+def test_accepted_model_leaves_only_noise(tmp_path):
+    """After the finder adds channel_delay, the same fit on the noise-free case leaves (almost) nothing:
+    the expected residual RMS is at the noise floor. Without the delay term it is far above it."""
+    from stingcal.discrepancy import records_misfit
+
+    size = size_at("channel_delay", 0.7)
+    camp = load_campaign(write_case(tmp_path / "c", "channel_delay", size, 16))
+    clean = load_campaign(write_case(tmp_path / "n", "channel_delay", size, 16, noise_scale=1e-6))
+    d = diagnose_campaign(camp, baseline_for("channel_delay"))
+    r = d.residuals
+    assert d.findings[0].effect == "channel_delay" and "channel_delay:beam_V" in r["effects"]
+    m = records_misfit(camp, clean, tuple(r["effects"]), tuple(r["bench_effects"]), r["sting_poles_used"])
+    assert m["expected_ratio"] < 1.05
+    without = tuple(e for e in r["effects"] if not e.startswith("channel_delay"))
+    m0 = records_misfit(camp, clean, without, tuple(r["bench_effects"]), r["sting_poles_used"])
+    assert m0["expected_ratio"] > 3

@@ -79,8 +79,13 @@ def _base_spec() -> dict:
     raise FileNotFoundError("sample_loads/paper_rig.toml (the base rig of the blind cases) is missing")
 
 
-def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, duration_s: float = 2.0) -> dict:
-    """The simulator spec of one blind case (a plain dict, for :func:`stingcal.simulator.spec_from_dict`)."""
+def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, duration_s: float = 2.0,
+              noise_scale: float = 1.0) -> dict:
+    """The simulator spec of one blind case (a plain dict, for :func:`stingcal.simulator.spec_from_dict`).
+
+    ``noise_scale`` multiplies every noise (bridges, dial gage, inclinometer) and, when it is not 1,
+    drops the ADC quantisation: ``noise_scale=1e-6`` gives the case as it would be without noise.
+    """
     rng = np.random.default_rng(seed)
     raw = copy.deepcopy(_base_spec())
     raw["seed"] = seed
@@ -125,6 +130,13 @@ def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, dura
         if damper is not None:
             r["damper"] = {"damping_ftlbs_per_rad": damper}
         runs.append(r)
+    if noise_scale != 1.0:
+        for b in raw["bench"]:
+            for key, default in (("noise_V", 1e-4), ("z_noise_ft", 1e-5), ("theta_noise_rad", 1e-5)):
+                b[key] = float(b.get(key, default) * noise_scale)
+        for r in runs:
+            r["noise_V"] *= noise_scale
+            r.pop("adc_bits")
     raw["runs"] = runs
     raw["effects"] = {}
     if effect is not None:

@@ -320,7 +320,7 @@ def detect_transient(t: np.ndarray, y: np.ndarray, omega: float, tol: float = 0.
 
 
 def demod_forced(t: np.ndarray, channels: dict[str, np.ndarray], *, skip_transient: bool = True,
-                 reference: str = "flexure_V", decimate: bool = True) -> ForcedDemod:
+                 reference: str = "flexure_V", decimate: bool = True, t_start: float | None = None) -> ForcedDemod:
     """Demodulate a forced record.
 
     Parameters
@@ -331,6 +331,9 @@ def demod_forced(t: np.ndarray, channels: dict[str, np.ndarray], *, skip_transie
         Detect the start transient on ``reference`` and fit only the steady part.
     decimate : bool
         Block-average before fitting (see the module docstring); off fits every sample.
+    t_start : float [s], optional
+        Fit from this time instead of detecting the transient (e.g. another demodulation's ``t_start``,
+        to fit a twin record over the same span).
     """
     dt = float(t[1] - t[0])
     omega0 = _coarse_peak(t, channels[reference])
@@ -338,7 +341,10 @@ def demod_forced(t: np.ndarray, channels: dict[str, np.ndarray], *, skip_transie
     td, chd = _decimate(t, channels, k)
     y = chd[reference]
     omega, omega_se = _refine_frequency(td, y, omega0)
-    t_start = detect_transient(td, y, omega) if skip_transient else float(td[0])
+    if t_start is not None:  # the reported start is the first fitted block's first sample
+        t_start = max(float(t_start) + 0.5 * (k - 1) * dt, float(td[0]))
+    else:
+        t_start = detect_transient(td, y, omega) if skip_transient else float(td[0])
     keep = td >= t_start - 0.5 * k * dt
     ts = td[keep]
     chs = {c: v[keep] for c, v in chd.items()}
@@ -467,13 +473,15 @@ def _settled_start(t: np.ndarray, channels: dict[str, np.ndarray], poles: list[c
 
 
 def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str = "flexure_V",
-               start_points: int = 300, decimate: bool = True, alpha_sting: float = 1e-3) -> FreeDemod:
+               start_points: int = 300, decimate: bool = True, alpha_sting: float = 1e-3,
+               span: tuple[float, float] | None = None) -> FreeDemod:
     """Demodulate a free-oscillation (release) record.
 
     The model mode is the pencil pole nearest the spectral peak of ``reference``.  The
     sting mode the release excites is fitted as a second pole when an F test on
     ``reference`` rejects the one-pole model at level ``alpha_sting``; otherwise it is
-    reported as not detected.
+    reported as not detected.  ``span`` [s] fixes the fitted span (another demodulation's
+    ``t_span``, to fit a twin record over the same samples) instead of finding it.
     """
     dt = float(t[1] - t[0])
     omega_peak = _coarse_peak(t, channels[reference])
@@ -481,8 +489,12 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
     k = decimation_factor(1 / dt, 3 * omega_peak, per_cycle=8.0) if decimate else 1
     td, chd = _decimate(t, channels, k)
     # a decay that has died into the noise carries no information: fit the span where it is above it
-    end = _useful_end(td, chd[reference], 2 * np.pi / omega_peak)
-    td, chd = td[:end], {c: v[:end] for c, v in chd.items()}
+    if span is not None:
+        sel = (td >= span[0] - 0.25 * k * dt) & (td <= span[1] + 0.25 * k * dt)
+        td, chd = td[sel], {c: v[sel] for c, v in chd.items()}
+    else:
+        end = _useful_end(td, chd[reference], 2 * np.pi / omega_peak)
+        td, chd = td[:end], {c: v[:end] for c, v in chd.items()}
     y = chd[reference]
     n = len(td)
     dtd = dt * k
@@ -497,7 +509,7 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
     model = min(cands, key=lambda p: abs(p.imag - omega_peak))
     others = [p for p in cands if abs(p.imag - model.imag) > 0.2 * model.imag]
     # fast, heavily damped balance modes ring for a few ms after release: fit from where they have died
-    i0 = _settled_start(td, chd, [model] + others[:2], period=2 * np.pi / model.imag)
+    i0 = 0 if span is not None else _settled_start(td, chd, [model] + others[:2], period=2 * np.pi / model.imag)
     if i0 > 0:
         td, chd = td[i0:], {c: v[i0:] for c, v in chd.items()}
         y, n = chd[reference], len(td)

@@ -40,7 +40,7 @@ from .formats import Campaign
 from .numerics import jacobian
 from .reduction import Constants, RunContext, _demod_vector, sting_calculated, sting_measured
 
-__all__ = ["Hypothesis", "CATALOGUE", "Finding", "Diagnosis", "diagnose_campaign"]
+__all__ = ["Hypothesis", "CATALOGUE", "Finding", "Diagnosis", "diagnose_campaign", "records_misfit"]
 
 
 @dataclass(frozen=True)
@@ -149,12 +149,16 @@ class Finding:
     held_out: dict[str, float] = field(default_factory=dict)
     bias: dict[str, float] = field(default_factory=dict)
     status: str = "accepted"
+    #: the model after this step: the bench regression's terms, or the records fit's effects
+    model: tuple[str, ...] = ()
+    #: residual degrees of freedom of that fit (what ``rms_after`` is estimated on)
+    dof_after: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return {"effect": self.effect, "where": self.where, "explanation": self.explanation,
                 "parameters": self.parameters, "statistic": self.statistic, "p_value": self.p_value,
                 "rms_before": self.rms_before, "rms_after": self.rms_after, "held_out": self.held_out,
-                "bias": self.bias, "status": self.status}
+                "bias": self.bias, "status": self.status, "model": list(self.model), "dof_after": self.dof_after}
 
 
 @dataclass
@@ -265,7 +269,7 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                             explanation=CATALOGUE[eff].explanation, parameters=params, statistic=F, p_value=p,
                             rms_before=base_fit.resid_std, rms_after=e_fit.resid_std,
                             held_out={"press_ratio": gain},
-                            bias=_bench_bias(kind, base_fit, e_fit))
+                            bias=_bench_bias(kind, base_fit, e_fit), model=tuple(e_fit.terms), dof_after=e_fit.dof)
                 accepted.add(eff)
                 terms = list(e_fit.terms)
                 if gain > 1.0:
@@ -326,13 +330,20 @@ class _Rec:
     sting_L: np.ndarray | None = None
 
 
-def _record_items(campaign: Campaign, c: Constants) -> list[_Rec]:
+def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = None) -> list[_Rec]:
+    """The vacuum and bench records as tare-equation items; ``like`` (items of a twin campaign) fixes
+    each record's fitted span to the twin's."""
     items = []
+    spans = {it.run_id: it.dm for it in like} if like else {}
     for r in campaign.runs:
         h = r.header
         if h.condition not in ("vacuum", "bench"):
             continue
-        dm = demod_forced(r.t_s, r.channels) if h.technique == "forced" else demod_free(r.t_s, r.channels)
+        ref = spans.get(h.run_id)
+        if h.technique == "forced":
+            dm = demod_forced(r.t_s, r.channels, t_start=ref.t_start if ref is not None else None)
+        else:
+            dm = demod_free(r.t_s, r.channels, span=ref.t_span if ref is not None else None)
         chans = tuple(ch for ch in ("flexure_V", "beam_V", "sting_V") if ch in dm.phasors
                       and (ch != "beam_V" or h.technique == "forced"))
         xd, cov = _demod_vector(dm, list(chans))
@@ -630,6 +641,44 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
                    {name: float(v) for (name, _, _), v in zip(lay, fit.x)})
 
 
+def _weighted_fit(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str, rows: bool
+                  ) -> tuple[_RecFit, list[np.ndarray]]:
+    """Fit with unit weights, whiten the equations at that solution and refit (the finder's first step)."""
+    b0 = _fit_records(items, c, effects, sting_src, [np.eye(2)] * len(items), rows)
+    W = _whitening(items, c, effects, sting_src, b0.x, rows)
+    return _fit_records(items, c, effects, sting_src, W, rows, b0.params), W
+
+
+def records_misfit(campaign: Campaign, noise_free: Campaign, effects: tuple[str, ...],
+                   bench_effects: tuple[str, ...] = (), sting_rows: bool | None = None) -> dict[str, float]:
+    """What the records' fit with ``effects`` leaves of the *signal*: the same fit on the noise-free twin.
+
+    ``noise_free`` is the same campaign simulated without noise.  It is fitted with the weights, the
+    calibration covariance and the fitted spans of ``campaign``, so its residual is the part of the
+    physics the model does not reproduce, in the same whitened units (1 = the records' noise).  Over
+    noise realisations the residual RMS of ``campaign``'s fit then averages
+    ``expected_ratio = sqrt(1 + rss_misfit / dof)`` times its noise floor.
+    """
+    c = _constants(campaign, set(bench_effects))
+    c0 = _constants(noise_free, set(bench_effects))
+    if c is None or c0 is None or campaign.rig is None:
+        raise StingcalError("records_misfit needs bench sessions and a rig file")
+    src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
+    rows = "sting_motion" in effects if sting_rows is None else sting_rows
+    items = _record_items(campaign, c)
+    f, _ = _weighted_fit(items, c, tuple(effects), src, rows)
+    W = _whitening(items, c, f.effects, src, f.x, rows)
+    f = _fit_records(items, c, f.effects, src, W, rows, f.params)
+    # the true constants with the campaign's calibration uncertainty; each record's span and pole weights
+    c0 = replace(c0, cov=c.cov, cov_names=c.cov_names)
+    clean = [replace(b, sting_pole=b.sting_pole if a.sting_pole is not None else None, sting_L=a.sting_L)
+             for a, b in zip(items, _record_items(noise_free, c0, like=items))]
+    f0 = _fit_records(clean, c0, f.effects, src, W, rows, f.params)
+    dof = max(f.n - f.k, 1)
+    return {"rss_misfit": f0.rss, "rss": f.rss, "dof": float(dof),
+            "expected_ratio": math.sqrt(1 + f0.rss / dof), "rms_per_dof": math.sqrt(f.rss / dof)}
+
+
 def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: float, sting_src: str
                    ) -> tuple[list[Finding], list[Finding], list[dict], list[dict], dict]:
     items = _record_items(campaign, c)
@@ -642,10 +691,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
     if "sting_V" in chans and "beam_V" in chans and "bridge_crosstalk" not in baseline:
         cand_names.append("bridge_crosstalk:sting_V")
     # whiten with the baseline fit (a fixed weighting for every candidate: comparable RSS)
-    rows = "sting_motion" in effects
-    base = _fit_records(items, c, effects, sting_src, [np.eye(2) * 1.0 for _ in items], rows)
-    whiten = _whitening(items, c, effects, sting_src, base.x, rows)
-    cur = _fit_records(items, c, effects, sting_src, whiten, rows, base.params)
+    cur, whiten = _weighted_fit(items, c, effects, sting_src, "sting_motion" in effects)
     start = cur
     poles_unusable = False
     findings, unresolved, tested = [], [], []
@@ -710,6 +756,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                                 "detail": "the oscillation records disagree with the model beyond their noise and "
                                           "no catalogue effect explains it"})
     summary = {"rms_start": math.sqrt(start.rss / start.n), "rms_end": math.sqrt(cur.rss / cur.n),
+               "rms_end_per_dof": math.sqrt(cur.rss / max(cur.n - cur.k, 1)), "dof_end": cur.n - cur.k,
                "noise_floor": 1.0, "records": [it.run_id for it in items], "effects": list(cur.effects),
                "per_record_start": [float(v) for v in start.per_record],
                "per_record_end": [float(v) for v in cur.per_record],
@@ -798,7 +845,8 @@ def _record_finding(e: str, before: _RecFit, after: _RecFit, items: list[_Rec], 
                                       "detail": detail},
                    explanation=CATALOGUE[eff].explanation, parameters=params, statistic=float(F), p_value=float(p),
                    rms_before=math.sqrt(before.rss / before.n), rms_after=math.sqrt(after.rss / after.n),
-                   held_out={k: v for k, v in loo.items() if isinstance(v, float)}, bias=bias)
+                   held_out={k: v for k, v in loo.items() if isinstance(v, float)}, bias=bias,
+                   model=tuple(after.effects), dof_after=int(after.n - after.k))
 
 
 # --------------------------------------------------------------------------- record harmonics
@@ -878,10 +926,13 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
     residuals: dict[str, Any] = {}
     if campaign.runs and campaign.rig is not None:
         # the records are fitted with bench constants that already carry what the bench scope found
-        c = _constants(campaign, base | {f.effect for f in f_b})
+        bench_effects = base | {f.effect for f in f_b}
+        c = _constants(campaign, bench_effects)
         if c is not None:
             src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
             f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src)
+            if residuals:
+                residuals["bench_effects"] = sorted(bench_effects)
             unresolved += u_r
             tested += t_r
             unexplained += x_r
@@ -952,11 +1003,8 @@ def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, 
     src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
     effects = tuple(e for e in baseline if e in _REC_PARAMS)
     name = {"channel_delay": "channel_delay:beam_V", "bridge_crosstalk": "bridge_crosstalk:sting_V"}.get(effect, effect)
-    rows = "sting_motion" in effects
-    b0 = _fit_records(items, c, effects, src, [np.eye(2)] * len(items), rows)
-    W = _whitening(items, c, effects, src, b0.x, rows)
-    b = _fit_records(items, c, effects, src, W, rows, b0.params)
-    e = _fit_records(items, c, effects + (name,), src, W, rows, b.params)
+    b, W = _weighted_fit(items, c, effects, src, "sting_motion" in effects)
+    e = _fit_records(items, c, effects + (name,), src, W, b.sting_rows, b.params)
     p_add, dof = max(e.k - b.k, 1), e.n - e.k
     F = ((b.rss - e.rss) / p_add) / (e.rss / dof)
     crit = scipy.stats.f.isf(alpha / 8, p_add, dof)
