@@ -147,3 +147,34 @@ def test_accepted_model_leaves_only_noise(tmp_path):
     without = tuple(e for e in r["effects"] if not e.startswith("channel_delay"))
     m0 = records_misfit(camp, clean, without, tuple(r["bench_effects"]), r["sting_poles_used"])
     assert m0["expected_ratio"] > 3
+
+
+@pytest.mark.parametrize("k", [0.0, 0.2, 0.5, 2.0])
+def test_dual_input_relay_gains_match_harmonic_averaging(k):
+    """Friction's equivalent damping on two modes against the fundamental of sign(x) computed directly."""
+    import numpy as np
+
+    from stingcal.discrepancy import _relay_gains
+
+    t = np.linspace(0, 600 * np.pi, 1_200_001)
+    r = np.sqrt(7.3)  # incommensurate frequencies
+    y = np.sign(np.cos(t) + k * np.cos(r * t + 0.3))
+    N_a = 2 * np.mean(y * np.cos(t))
+    N_b = 2 * np.mean(y * np.cos(r * t + 0.3)) / k if k else 2 / np.pi  # k = 0: the incremental-gain limit
+    g_a, g_b = _relay_gains(1.0, 1.0, k)
+    assert g_a == pytest.approx(N_a, rel=2e-3) and g_b == pytest.approx(N_b, rel=1e-2)
+
+
+def test_coulomb_amplitude_factor_predicts_the_fitted_decay():
+    """A decay dA/dt = lam_v A - beta fitted as one exponential: lam_fit = lam_v - beta / A_eff."""
+    import numpy as np
+    from scipy.optimize import least_squares
+
+    from stingcal.discrepancy import _coulomb_amplitude_factor
+
+    u = np.linspace(-1, 1, 2001)
+    for lam_v, beta in ((-0.5, 0.01), (-1.0, 0.05), (-0.2, 0.03)):
+        A = (1 - beta / lam_v) * np.exp(lam_v * u) + beta / lam_v  # exact envelope, A(0) = 1
+        a, lam = least_squares(lambda p: p[0] * np.exp(p[1] * u) - A, [1.0, lam_v]).x
+        pred = lam_v - beta / (a * _coulomb_amplitude_factor(lam, -1.0, 1.0))
+        assert abs(pred - lam) < 0.02 * abs(lam - lam_v)  # within 2 % of the friction's share

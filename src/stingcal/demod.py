@@ -538,6 +538,13 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
         poles, _, cov_p, _ = _gauss_newton_poles(td, y, [model])
     X = _damped_basis(td, poles)
     ph, cov, sig = _fit_phasors(td, chd, X, 2 * len(poles))
+    extra: dict[str, float] = {}
+    if status == "fitted":
+        # the sting mode's size on the reference relative to the model mode's (amplitudes about t_ref)
+        c_ref = _ls(X, y)
+        a_m = abs(complex(c_ref[0], c_ref[1]) / _block_gain(poles[0], k, dt))
+        a_s = abs(complex(c_ref[2], c_ref[3]) / _block_gain(poles[1], k, dt))
+        extra["sting_to_model_amplitude"] = float(a_s / a_m) if a_m > 0 else 0.0
     g = _block_gain(poles[0], k, dt)
     for c in ph:
         ph[c], cov[c] = _rescale(ph[c], cov[c], g)
@@ -547,4 +554,4 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
     return FreeDemod(lam=p.real, omega_d=p.imag, cov_s=np.asarray(cov_p[:2, :2]), phasors=ph, phasor_cov=cov,
                      noise_V=sig, sting_mode=sting, sting_mode_status=status, n_samples=n * k, decimation=k,
                      t_ref=float(0.5 * (td[0] + td[-1])), t_span=(float(td[0]), float(td[-1])),
-                     sting_cov=np.asarray(cov_p[2:4, 2:4]) if sting is not None else None)
+                     sting_cov=np.asarray(cov_p[2:4, 2:4]) if sting is not None else None, extra=extra)

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 import scipy.optimize
+import scipy.special
 import scipy.stats
 
 from .calibration import DEFAULT_MODELS, check_design, fit_regression
@@ -91,7 +92,8 @@ CATALOGUE: dict[str, Hypothesis] = {h.id: h for h in [
                "Coulomb (dry) friction or amplitude-dependent damping in the flexure or the moment-beam linkage. "
                "Its equivalent viscous damping falls with amplitude, so damping measured at one amplitude is wrong "
                "at another.", "equivalent damping -4 M_c / (pi omega A) added to M_thetadot_f for a record of "
-               "amplitude A", "the damping residual of a record grows as its amplitude falls; free decays are more "
+               "amplitude A; with a sting mode ringing in a free record, the two-mode (dual-input) describing "
+               "function of the relay on both modes", "the damping residual of a record grows as its amplitude falls; free decays are more "
                "linear than exponential", "records"),
     Hypothesis("channel_delay",
                "A time or phase lag on one instrument channel (a bandpass filter, a slow amplifier). The damping "
@@ -308,7 +310,7 @@ _REC_PARAMS: dict[str, list[tuple[str, str, float]]] = {
     "sting_motion": [],
     "unbalance": [("delta_x_cg", "ft", 0.0)],
     "gravity_pendulum": [("m_g_z_cg", "ft-lb/rad", 0.0)],
-    "dry_friction": [("M_c", "ft-lb", 0.0)],  # model mode: -4 M_c/(pi w A); sting mode: -2 M_c/(pi w A)
+    "dry_friction": [("M_c", "ft-lb", 0.0)],  # dual-input describing function on both modes (_relay_gains)
     "sting_damping": [("sting_beta", "s", 0.0)],
     "sting_mode": [("J_t", "slug-ft^2", 0.0)],
 }
@@ -328,6 +330,48 @@ class _Rec:
     amplitude_rad: float
     sting_pole: complex | None = None
     sting_L: np.ndarray | None = None
+    #: flexure-rate amplitude of the record's sting mode over its model mode's (0: no sting mode fitted)
+    velocity_ratio: float = 0.0
+
+
+def _relay_gains(M_c: float, V_a: float, k: float) -> tuple[float, float]:
+    """Equivalent viscous damping [ft-lb-s/rad] of dry friction ``M_c sign(theta_f')`` on each of two
+    modes in the flexure rate, of velocity amplitudes ``V_a`` and ``k V_a`` (the dual-input describing
+    function of an ideal relay; elliptic integrals of modulus ``k`` or ``1/k``).
+
+    ``k -> 0`` gives ``4 M_c / (pi V_a)`` on the large mode and the incremental gain ``2 M_c / (pi V_a)``
+    on the small one.  A second mode dithers the relay: at ``k = 0.35`` the large mode's damping is 3 %
+    below the single-input value.
+    """
+    V_a = max(V_a, 1e-12)
+    if k <= 1e-6:
+        return 4 * M_c / (math.pi * V_a), 2 * M_c / (math.pi * V_a)
+    swap = k > 1.0
+    V_big, q = (k * V_a, 1.0 / k) if swap else (V_a, k)
+    q = min(q, 0.999)
+    m = q * q
+    E, K = scipy.special.ellipe(m), scipy.special.ellipk(m)
+    N_big = 8 * M_c / (math.pi**2 * V_big) * E
+    N_small = 8 * M_c / (math.pi**2 * q * V_big) * (E - (1 - m) * K) / q
+    return (N_small, N_big) if swap else (N_big, N_small)
+
+
+def _coulomb_amplitude_factor(lam: float, u0: float, u1: float, n: int = 400) -> float:
+    """Effective amplitude (per unit amplitude at the reference time) of a free record's friction.
+
+    A constant friction moment lowers the envelope by the same amount per second whatever the
+    amplitude, ``dA/dt = lam_v A - beta``.  To first order in ``beta`` the envelope fitted as
+    ``a e^{lam u}`` (``u = t - t_ref`` over ``[u0, u1]``) is perturbed by
+    ``dE = -beta (e^{lam u} - 1) / lam``; least squares on ``[e^{lam u}, u e^{lam u}]`` turns that into a
+    decay-rate change ``-beta / A_eff``.  Returns ``A_eff / a``: 1 when the record hardly decays,
+    larger when it decays over the span (the late, small-amplitude part carries more leverage).
+    """
+    u = np.linspace(u0, u1, n)
+    E = np.exp(lam * u)
+    dE = -(E - 1) / lam if abs(lam * (u1 - u0)) > 1e-9 else -u
+    B = np.column_stack([E, u * E])
+    d_lam = np.linalg.solve(B.T @ B, B.T @ dE)[1]
+    return float(-1.0 / d_lam) if d_lam < 0 else 1.0
 
 
 def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = None) -> list[_Rec]:
@@ -350,19 +394,15 @@ def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = No
         damper = (h.damper_ftlbs_per_rad or 0.0) if h.condition == "bench" else None
         amp = abs(c.K_f * dm.phasors["flexure_V"])
         if isinstance(dm, FreeDemod) and dm.lam < 0 and dm.t_span[1] > dm.t_span[0]:
-            # a least-squares exponential averages 1/A over the decay, weighted by the signal's energy:
-            # the amplitude that carries an amplitude-dependent damping is 1 / <1/A> = int A^2 / int A
-            a0, a1 = (dm.t_span[0] - dm.t_ref) * dm.lam, (dm.t_span[1] - dm.t_ref) * dm.lam
-            int_a = (math.exp(a1) - math.exp(a0)) / dm.lam
-            int_a2 = (math.exp(2 * a1) - math.exp(2 * a0)) / (2 * dm.lam)
-            amp = amp * int_a2 / int_a
-        pole, L = None, None
+            amp = amp * _coulomb_amplitude_factor(dm.lam, dm.t_span[0] - dm.t_ref, dm.t_span[1] - dm.t_ref)
+        pole, L, k_v = None, None, 0.0
         if isinstance(dm, FreeDemod) and dm.sting_mode is not None and dm.sting_cov is not None:
             pole = complex(*dm.sting_mode)
             L = np.linalg.inv(np.linalg.cholesky(dm.sting_cov + np.eye(2) * 1e-30))
+            k_v = dm.extra.get("sting_to_model_amplitude", 0.0) * abs(pole) / abs(complex(dm.lam, dm.omega_d))
         items.append(_Rec(h.run_id, h.technique, dm, RunContext.from_record(r, campaign.model_for(r),
                                                                             campaign.rig.plane),
-                          chans, xd, cov, damper, amp, pole, L))
+                          chans, xd, cov, damper, amp, pole, L, k_v))
     return items
 
 
@@ -465,7 +505,7 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
         ctx = it.ctx if "delta_x_cg" not in p else replace(it.ctx, x_cg=it.ctx.x_cg + p["delta_x_cg"])
         Mtd = cc.M_thetadot_f
         if "M_c" in p:
-            Mtd = Mtd - 4 * p["M_c"] / (math.pi * abs(s.imag) * max(it.amplitude_rad, 1e-9))
+            Mtd = Mtd - _relay_gains(p["M_c"], abs(s.imag) * it.amplitude_rad, it.velocity_ratio)[0]
         ck = cc if Mtd == cc.M_thetadot_f else _light(cc, {}, M_thetadot_f=Mtd)
         if "sting_motion" in effects and sting_src == "measured" and "sting_V" in ph:
             eps, W_r = sting_measured(s, B, ck.K_s * ph["sting_V"] / theta_f, ck, ctx)
@@ -513,9 +553,9 @@ def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float]) -> np.ndarray:
     k_eff = cc.M_theta_f + cc.dM_theta_f_dN * it.ctx.normal_load + cc.dM_theta_f_dA * it.ctx.axial_load
     Md = cc.M_thetadot_f
     if "M_c" in p:
-        # dry friction seen by a small sting-mode velocity riding on the dominant model-mode motion of
-        # flexure-rate amplitude V = omega A: the relay's mean incremental gain is 2 M_c / (pi V)
-        Md = Md - 2 * p["M_c"] / (math.pi * abs(it.xd[1]) * max(it.amplitude_rad, 1e-9))
+        # dry friction seen by the sting mode riding on the model mode's motion (flexure-rate amplitude
+        # V = omega A): for a small sting mode, the relay's mean incremental gain 2 M_c / (pi V)
+        Md = Md - _relay_gains(p["M_c"], abs(it.xd[1]) * it.amplitude_rad, it.velocity_ratio)[1]
     Cm = p.get(f"C_{it.run_id}", 0.0) if it.damper is not None else 0.0
     Kg = p.get("m_g_z_cg", 0.0)
 
