@@ -145,12 +145,12 @@ def summarise(results: list[dict], wall: float) -> str:
                  f"({100 * len(hits) / max(len(strong), 1):.0f} %)")
     lines.append(f"false alarms on clean cases: {len(fa)}/{len(clean)} ({100 * len(fa) / max(len(clean), 1):.0f} %)")
     lines.append(f"localised (right channel/session) among hits: {len(loc)}/{len(hits)}")
-    fr = [r["expected_ratio"] for r in hits]
+    fr = [r["expected_ratio"] for r in hits] or [float("nan")]
     lines.append(f"residual RMS after the accepted model within 10 % of the noise floor (expected over noise, from "
                  f"the same fit on the noise-free case) on hits: {len(floor_ok)}/{len(hits)} (median ratio "
                  f"{np.median(fr):.3f}, max {max(fr):.3f})")
     lines.append(f"  the same against the simulated noise SD (dof-corrected): {len(rms_ok)}/{len(hits)} (median "
-                 f"{np.median([r['rms_ratio'] for r in hits]):.2f}); a perfect model would pass "
+                 f"{np.median([r['rms_ratio'] for r in hits] or [float('nan')]):.2f}); a perfect model would pass "
                  f"{expected:.1f}/{len(hits)} on these fits' degrees of freedom")
     lines.append("")
     lines.append(f"{'effect':26s} {'cases':>5s} {'>=3x':>5s} {'hits':>5s} {'any size hit':>12s}  strengths")
