@@ -523,7 +523,7 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
         cand = others[int(np.argmax(amps))]
         try:
             with np.errstate(all="ignore"):
-                p2, _, cov2, sig2 = _gauss_newton_poles(td, y, [model, cand])
+                p2, c2, cov2, sig2 = _gauss_newton_poles(td, y, [model, cand])
             ok = abs(p2[1].imag - p2[0].imag) > 1.0 and p2[1].real < 0
         except (np.linalg.LinAlgError, ValueError):  # a diverging candidate: not the sting mode
             ok = False
@@ -533,15 +533,15 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
             r1 = y - X1 @ _ls(X1, y)
             rss1, rss2 = float(r1 @ r1), sig2**2 * (n - 10)
             if rss2 > 0 and ((rss1 - rss2) / 4) / (rss2 / (n - 10)) > fdtri(4, n - 10, 1 - alpha_sting):
-                status, poles, cov_p = "fitted", p2, cov2
+                status, poles, cov_p, c_ref = "fitted", p2, cov2, c2
     if poles is None:
         poles, _, cov_p, _ = _gauss_newton_poles(td, y, [model])
     X = _damped_basis(td, poles)
     ph, cov, sig = _fit_phasors(td, chd, X, 2 * len(poles))
     extra: dict[str, float] = {}
     if status == "fitted":
-        # the sting mode's size on the reference relative to the model mode's (amplitudes about t_ref)
-        c_ref = _ls(X, y)
+        # the sting mode's size on the reference relative to the model mode's (amplitudes about t_ref,
+        # from the two-pole fit's last linear solve)
         a_m = abs(complex(c_ref[0], c_ref[1]) / _block_gain(poles[0], k, dt))
         a_s = abs(complex(c_ref[2], c_ref[3]) / _block_gain(poles[1], k, dt))
         extra["sting_to_model_amplitude"] = float(a_s / a_m) if a_m > 0 else 0.0
