@@ -8,7 +8,7 @@ import pytest
 
 from stingcal.demod import demod_forced, demod_free
 from stingcal.formats import RunHeader
-from stingcal.model import Aero, frequency_response
+from stingcal.model import Aero
 from stingcal.reduction import (Constants, RunContext, coefficients, paper_forced, paper_free, reduce_demod,
                                 solve_general)
 from stingcal.simulator import Bridges, place_sting_mode, simulate_record

@@ -1,7 +1,6 @@
 """The versioned store on SQLite and PostgreSQL: migrations, immutability, provenance, lookup, reliability."""
 
 import json
-import math
 import os
 import shutil
 import signal
