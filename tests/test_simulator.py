@@ -114,16 +114,31 @@ def test_zero_drift_is_linear_in_time(paper_dyn, t0):
     np.testing.assert_array_equal(base.channels["flexure_V"], dr.channels["flexure_V"])
 
 
-def test_coulomb_friction_gives_linear_decay_of_amplitude(paper_dyn, t0):
-    rigid = paper_dyn.with_(sting=None, flexure=Flexure(-938.0, 0.0))
-    Mc = 0.05
-    _, mo = simulate_record(rigid, BR, header(t0, "free"), duration_s=3.0, amplitude_rad=0.03,
-                            effects=Effects(coulomb_friction_ftlb=Mc, substeps=16))
-    th = mo.q[0]
-    idx = np.where((th[1:-1] > th[:-2]) & (th[1:-1] >= th[2:]))[0] + 1
-    # closed form: each full cycle loses 4 M_c / k of amplitude, k = 938 ft-lb/rad
-    per_cycle = -np.diff(th[idx])
-    assert np.median(per_cycle) == pytest.approx(4 * Mc / 938.0, rel=0.03)
+def _coulomb_release(t, theta_0, omega, delta):
+    """Exact release of an undamped oscillator with dry friction: half-cycles of frequency ``omega`` about
+    ``+-delta = M_c / k``, each ending ``2 delta`` closer to zero (until the motion sticks)."""
+    out = np.empty_like(t)
+    half, a, centre = math.pi / omega, theta_0, delta
+    for j in range(int(t[-1] / half) + 2):
+        sel = (t >= j * half) & (t < (j + 1) * half)
+        out[sel] = centre + (a - centre) * np.cos(omega * (t[sel] - j * half))
+        a, centre = 2 * centre - a, -centre
+        if abs(a) <= delta:
+            out[t >= (j + 1) * half] = a
+            break
+    return out
+
+
+def test_coulomb_friction_release_matches_the_closed_form(paper_dyn, t0):
+    """Every reversal is integrated to second order: with the default substeps the history stays within
+    2e-6 of the release angle of the exact piecewise solution over 27 cycles (holding the moment of each
+    substep's start left 3e-4: an impulse error of order M_c h at each reversal)."""
+    k, Mc, theta_0 = 938.0, 0.05, 0.03
+    rigid = paper_dyn.with_(sting=None, flexure=Flexure(-k, 0.0))
+    t = np.arange(6000) / 2000.0
+    mo = simulate_motion(rigid, t, "free", theta_0=theta_0, effects=Effects(coulomb_friction_ftlb=Mc))
+    exact = _coulomb_release(t, theta_0, math.sqrt(k / rigid.body.I_y), Mc / k)
+    assert np.max(np.abs(mo.q[0] - exact)) < 2e-6 * theta_0
 
 
 def test_quadratic_damping_decays_faster_at_large_amplitude(paper_dyn, t0):
@@ -247,20 +262,22 @@ def test_hidden_unbalance_and_pendulum_change_the_dynamics_not_the_headers(tmp_p
     assert (a / "runs/R-0001.json").read_bytes() == (b / "runs/R-0001.json").read_bytes()
 
 
-def test_steady_forced_record_with_dry_friction_starts_on_its_steady_state():
-    """'steady' with Coulomb friction: no start transient, so the flexure amplitude is constant from the
-    first cycle (the frictionless steady state would ring for many seconds at this light damping)."""
+def test_steady_forced_record_with_dry_friction_starts_on_its_periodic_orbit():
+    """'steady' with Coulomb friction is what the rig gives after running long enough for every transient
+    to die: the record matches the last 2 s of a 30 s run started from rest to 1e-5 of the amplitude
+    (the describing-function start was 1e-3 off: it rings the model mode and misses the sting's
+    response to the friction's harmonics)."""
     import math
 
     from stingcal.model import Body, Flexure, RigDynamics, Sting
     from stingcal.simulator import Effects, simulate_motion
 
     EI = 29e6 * 144 * math.pi * (1.5 / 12) ** 4 / 64
-    dyn = RigDynamics(Body(0.3, 0.6, 0.3), Flexure(-938.0, -0.04),
+    dyn = RigDynamics(Body(0.3, 0.6, 0.3), Flexure(-938.0, -0.4),  # damped: the start transient dies in 30 s
                       Sting.cantilever(2.4, EI, m_t=0.3, J_t=0.01, beta=0.0, d=0.5))
-    t = np.arange(4000) / 1000.0
-    w = 0.9 * math.sqrt(938 / 0.3)
-    m = simulate_motion(dyn, t, "forced", omega=w, Mb_bar=10.0, steady=True,
-                        effects=Effects(coulomb_friction_ftlb=0.03))
-    env = np.array([np.abs(m.q[0][i:i + 500]).max() for i in range(0, 4000, 500)])
-    assert np.ptp(env) / env.mean() < 5e-4
+    t = np.arange(30000) / 1000.0
+    w = 1.1 * math.sqrt(938 / 0.3)
+    eff = Effects(coulomb_friction_ftlb=0.03)
+    long = simulate_motion(dyn, t, "forced", omega=w, Mb_bar=2.0, steady=False, effects=eff).q[0][-2000:]
+    steady = simulate_motion(dyn, t[-2000:], "forced", omega=w, Mb_bar=2.0, steady=True, effects=eff).q[0]
+    assert np.max(np.abs(steady - long)) < 1e-5 * np.max(np.abs(long))

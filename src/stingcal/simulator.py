@@ -6,7 +6,9 @@ oscillator appended to the state, so the whole system is autonomous and linear
 and one matrix exponential propagates it exactly from sample to sample.  Only the
 (optional, off by default) dry-friction and quadratic-damping effects are
 nonlinear; they are integrated with the same exact transition over substeps,
-holding the friction moment constant within each substep.
+holding the friction moment constant within each substep (its average across a
+reversal inside one: second order in the substep), and a "steady" forced record
+with them starts on its periodic orbit (shooting).
 
 Effect switches (:class:`Effects` and the physical parameters of
 :class:`~stingcal.model.RigDynamics`) are off or ideal by default.  Physical
@@ -203,6 +205,8 @@ def simulate_motion(dyn: RigDynamics, t: np.ndarray, technique: str, *, omega: f
         amp = np.array([r.theta_f, r.theta_s, r.w][:n])
         x0[:n] = np.real(amp * ph)
         x0[n:2 * n] = np.real(1j * omega * amp * ph)
+        if eff.nonlinear_dynamics:
+            x0 = _periodic_start(dyn, Aa, x0, omega, dt, eff)
     if eff.nonlinear_dynamics:
         X = _propagate_nonlinear(dyn, Aa, x0, len(t), dt, eff)
     else:
@@ -221,11 +225,10 @@ def simulate_motion(dyn: RigDynamics, t: np.ndarray, technique: str, *, omega: f
 
 
 def _steady_response(dyn: RigDynamics, omega: float, Mb_bar: float, eff: Effects):
-    """Steady forced response; with dry friction or quadratic damping, that of the describing function.
+    """Steady forced response; with dry friction or quadratic damping, that of the describing function
+    (the estimate :func:`_periodic_start` refines to the periodic orbit).
 
-    Without this a "steady" record with friction starts on the frictionless steady state and carries
-    a start transient that the light structural damping takes many seconds to remove.  The first
-    harmonic of ``-M_c sign(theta_f')`` is viscous damping ``4 M_c / (pi omega A)`` and that of
+    The first harmonic of ``-M_c sign(theta_f')`` is viscous damping ``4 M_c / (pi omega A)`` and that of
     ``-c2 |theta_f'| theta_f'`` is ``8 c2 omega A / (3 pi)``; ``A`` (the flexure amplitude) is found by
     fixed-point iteration.
     """
@@ -253,28 +256,81 @@ def _motion_from_states(dyn: RigDynamics, t: np.ndarray, X: np.ndarray, Mb_bar: 
     return Motion(t=t, q=q, M_b=M_b, M_s=M_s)
 
 
+def _friction_transition(dyn: RigDynamics, Aa: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact transition over ``h`` [s] of ``[x, c, s]`` with a friction moment held constant: ``Phi, Gam``.
+
+    Friction acts between model and sting like the flexure moment: +1 on the model row, -1 on the
+    sting row.
+    """
+    n = dyn.n_dof
+    M, _, _, _ = dyn.matrices()
+    m = Aa.shape[0]
+    b_fric = np.zeros(m)
+    b_fric[n:2 * n] = np.linalg.solve(M, np.array([1.0, -1.0, 0.0][:n]))
+    E = scipy.linalg.expm(np.block([[Aa, b_fric[:, None]], [np.zeros((1, m + 1))]]) * h)
+    return E[:m, :m], E[:m, m]
+
+
+def _substeps(x: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, k: int, n: int, eff: Effects) -> np.ndarray:
+    """``k`` substeps from ``x`` with the friction moment held over each.
+
+    Where the flexure rate changes sign within a substep the moment is the time average of its values
+    either side of the crossing (located by linear interpolation of the rate), so the impulse is right to
+    second order in the substep: holding the start value instead leaves an error of order ``M_c h`` at
+    every reversal, which rings the lightly damped modes.
+    """
+    Mc, c2 = eff.coulomb_friction_ftlb, eff.quadratic_damping
+    for _ in range(k):
+        r0 = x[n]
+        if r0 == 0.0 and Mc:  # at rest (a release): friction opposes the motion the step starts
+            r0 = float((Phi @ x)[n])
+        u0 = -Mc * np.sign(r0) - c2 * abs(r0) * r0
+        x1 = Phi @ x + Gam * u0
+        r1 = x1[n]
+        if Mc and r0 * r1 < 0:
+            f = r0 / (r0 - r1)
+            x1 = Phi @ x + Gam * (f * u0 - (1 - f) * Mc * np.sign(r1))
+        x = x1
+    return x
+
+
 def _propagate_nonlinear(dyn: RigDynamics, Aa: np.ndarray, x0: np.ndarray, n_steps: int, dt: float,
                          eff: Effects) -> np.ndarray:
     """Substepped exact transition with the friction moment held over each substep."""
-    n = dyn.n_dof
-    M, _, _, _ = dyn.matrices()
-    # friction acts between model and sting like the flexure moment: +1 on the model row, -1 on the sting row
-    b_fric = np.zeros(len(x0))
-    b_fric[n:2 * n] = np.linalg.solve(M, np.array([1.0, -1.0, 0.0][:n]))
-    h = dt / eff.substeps
-    m = len(x0)
-    E = scipy.linalg.expm(np.block([[Aa, b_fric[:, None]], [np.zeros((1, m + 1))]]) * h)
-    Phi, Gam = E[:m, :m], E[:m, m]
-    out = np.empty((n_steps, m))
+    Phi, Gam = _friction_transition(dyn, Aa, dt / eff.substeps)
+    out = np.empty((n_steps, len(x0)))
     x = x0.copy()
-    Mc, c2 = eff.coulomb_friction_ftlb, eff.quadratic_damping
     for k in range(n_steps):
         out[k] = x
-        for _ in range(eff.substeps):
-            rate = x[n]
-            u = -Mc * np.sign(rate) - c2 * abs(rate) * rate
-            x = Phi @ x + Gam * u
+        x = _substeps(x, Phi, Gam, eff.substeps, dyn.n_dof, eff)
     return out
+
+
+def _periodic_start(dyn: RigDynamics, Aa: np.ndarray, x0: np.ndarray, omega: float, dt: float, eff: Effects,
+                    tol: float = 1e-11, max_iter: int = 60) -> np.ndarray:
+    """The start state on the forced record's periodic orbit (shooting), from the estimate ``x0``.
+
+    A rig recorded "steady" has run long enough for every transient to die, so the record starts on
+    the periodic orbit of the nonlinear system, not on its describing-function estimate: that estimate
+    leaves the model mode ringing at about 5e-4 of the amplitude (the light damping keeps it for
+    tens of seconds) and misses the sting mode the friction's odd harmonics drive.  The period map
+    ``P`` (one forcing period in substeps of at most the record's) is solved for ``P(x) = x`` by
+    iterating ``x += (I - Phi_T)^-1 (P(x) - x)`` with the frictionless period transition ``Phi_T``;
+    the forcing phase is the record's start, so only the mechanical states move.
+    """
+    n2 = 2 * dyn.n_dof
+    T = 2 * math.pi / omega
+    k = max(int(math.ceil(T / (dt / eff.substeps))), 1)
+    Phi, Gam = _friction_transition(dyn, Aa, T / k)
+    step = np.linalg.inv(np.eye(n2) - scipy.linalg.expm(Aa * T)[:n2, :n2])
+    x = x0.copy()
+    scale = max(float(np.max(np.abs(x0[:n2]))), 1e-300)
+    for _ in range(max_iter):
+        r = _substeps(x, Phi, Gam, k, dyn.n_dof, eff)[:n2] - x[:n2]
+        x[:n2] += step @ r
+        if float(np.max(np.abs(r))) <= tol * scale:
+            break
+    return x
 
 
 def _finish_channel(name: str, clean: np.ndarray, t: np.ndarray, sources: dict[str, np.ndarray], zero: float,
