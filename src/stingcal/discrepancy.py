@@ -30,6 +30,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+import scipy.integrate
 import scipy.optimize
 import scipy.special
 import scipy.stats
@@ -327,51 +328,61 @@ class _Rec:
     xd: np.ndarray
     cov: np.ndarray
     damper: float | None
-    amplitude_rad: float
+    #: dry friction's equivalent damping on the model and sting modes per unit M_c [1/(rad/s)]
+    #: (:func:`_friction_gains`)
+    friction_gains: tuple[float, float]
     sting_pole: complex | None = None
     sting_L: np.ndarray | None = None
-    #: flexure-rate amplitude of the record's sting mode over its model mode's (0: no sting mode fitted)
-    velocity_ratio: float = 0.0
 
 
-def _relay_gains(M_c: float, V_a: float, k: float) -> tuple[float, float]:
+def _relay_gains(M_c: float, V_a: Any, k: Any) -> tuple[Any, Any]:
     """Equivalent viscous damping [ft-lb-s/rad] of dry friction ``M_c sign(theta_f')`` on each of two
     modes in the flexure rate, of velocity amplitudes ``V_a`` and ``k V_a`` (the dual-input describing
-    function of an ideal relay; elliptic integrals of modulus ``k`` or ``1/k``).
+    function of an ideal relay; elliptic integrals of modulus ``k`` or ``1/k``).  Scalars or arrays.
 
     ``k -> 0`` gives ``4 M_c / (pi V_a)`` on the large mode and the incremental gain ``2 M_c / (pi V_a)``
     on the small one.  A second mode dithers the relay: at ``k = 0.35`` the large mode's damping is 3 %
     below the single-input value.
     """
-    V_a = max(V_a, 1e-12)
-    if k <= 1e-6:
-        return 4 * M_c / (math.pi * V_a), 2 * M_c / (math.pi * V_a)
+    V_a = np.maximum(np.asarray(V_a, dtype=float), 1e-12)
+    k = np.maximum(np.asarray(k, dtype=float), 0.0)
     swap = k > 1.0
-    V_big, q = (k * V_a, 1.0 / k) if swap else (V_a, k)
-    q = min(q, 0.999)
+    V_big = np.where(swap, k * V_a, V_a)
+    q = np.minimum(np.where(swap, 1.0 / np.maximum(k, 1e-300), k), 0.999)
     m = q * q
     E, K = scipy.special.ellipe(m), scipy.special.ellipk(m)
+    # (E - (1 - m) K) / m -> pi/4 (1 + m/8) as m -> 0, where the difference loses its digits
+    ratio = np.where(m > 1e-4, (E - (1 - m) * K) / np.where(m > 1e-4, m, 1.0), math.pi / 4 * (1 + m / 8))
     N_big = 8 * M_c / (math.pi**2 * V_big) * E
-    N_small = 8 * M_c / (math.pi**2 * q * V_big) * (E - (1 - m) * K) / q
-    return (N_small, N_big) if swap else (N_big, N_small)
+    N_small = 8 * M_c / (math.pi**2 * V_big) * ratio
+    a, b = np.where(swap, N_small, N_big), np.where(swap, N_big, N_small)
+    return (float(a), float(b)) if a.ndim == 0 else (a, b)
 
 
-def _coulomb_amplitude_factor(lam: float, u0: float, u1: float, n: int = 400) -> float:
-    """Effective amplitude (per unit amplitude at the reference time) of a free record's friction.
+def _friction_gains(V_a: float, k: float, lam_a: float = 0.0, lam_b: float = 0.0,
+                    u0: float = 0.0, u1: float = 0.0, n: int = 400) -> tuple[float, float]:
+    """Equivalent viscous damping per unit friction moment [ft-lb-s/rad per ft-lb] that one exponential
+    per mode, fitted over ``u = t - t_ref`` in ``[u0, u1]``, sees on a record's two modes.
 
-    A constant friction moment lowers the envelope by the same amount per second whatever the
-    amplitude, ``dA/dt = lam_v A - beta``.  To first order in ``beta`` the envelope fitted as
-    ``a e^{lam u}`` (``u = t - t_ref`` over ``[u0, u1]``) is perturbed by
-    ``dE = -beta (e^{lam u} - 1) / lam``; least squares on ``[e^{lam u}, u e^{lam u}]`` turns that into a
-    decay-rate change ``-beta / A_eff``.  Returns ``A_eff / a``: 1 when the record hardly decays,
-    larger when it decays over the span (the late, small-amplitude part carries more leverage).
+    ``V_a`` [rad/s] is the model mode's flexure-rate amplitude at ``t_ref``, ``k`` the sting mode's over
+    it; the modes' envelopes go as ``e^{lam_a u}`` and ``e^{lam_b u}`` [1/s], so the ratio drifts during
+    a free decay (a sting mode that outlives the model mode ends up the larger one and stops seeing the
+    relay's incremental gain).  Friction's instantaneous gains (:func:`_relay_gains`) lower each
+    envelope's logarithm by their running integral; the fit turns that into a decay-rate change, the
+    slope of the integral weighted by the mode's envelope squared.  A steady (forced) record, ``u1 <= u0``,
+    gets the gains at ``V_a`` and ``k``; a slowly decaying one nearly so.
     """
+    if u1 <= u0:
+        return _relay_gains(1.0, V_a, k)
     u = np.linspace(u0, u1, n)
-    E = np.exp(lam * u)
-    dE = -(E - 1) / lam if abs(lam * (u1 - u0)) > 1e-9 else -u
-    B = np.column_stack([E, u * E])
-    d_lam = np.linalg.solve(B.T @ B, B.T @ dE)[1]
-    return float(-1.0 / d_lam) if d_lam < 0 else 1.0
+    g_a, g_b = _relay_gains(1.0, V_a * np.exp(lam_a * u), k * np.exp((lam_b - lam_a) * u))
+    out = []
+    for g, lam in ((g_a, lam_a), (g_b, lam_b)):
+        Phi = scipy.integrate.cumulative_trapezoid(g, u, initial=0.0)
+        w = np.exp(2 * lam * u)
+        X = np.column_stack([np.ones_like(u), u]) * np.sqrt(w)[:, None]
+        out.append(float(np.linalg.lstsq(X, Phi * np.sqrt(w), rcond=None)[0][1]))
+    return out[0], out[1]
 
 
 def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = None) -> list[_Rec]:
@@ -392,17 +403,21 @@ def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = No
                       and (ch != "beam_V" or h.technique == "forced"))
         xd, cov = _demod_vector(dm, list(chans))
         damper = (h.damper_ftlbs_per_rad or 0.0) if h.condition == "bench" else None
-        amp = abs(c.K_f * dm.phasors["flexure_V"])
-        if isinstance(dm, FreeDemod) and dm.lam < 0 and dm.t_span[1] > dm.t_span[0]:
-            amp = amp * _coulomb_amplitude_factor(dm.lam, dm.t_span[0] - dm.t_ref, dm.t_span[1] - dm.t_ref)
-        pole, L, k_v = None, None, 0.0
-        if isinstance(dm, FreeDemod) and dm.sting_mode is not None and dm.sting_cov is not None:
-            pole = complex(*dm.sting_mode)
-            L = np.linalg.inv(np.linalg.cholesky(dm.sting_cov + np.eye(2) * 1e-30))
-            k_v = dm.extra.get("sting_to_model_amplitude", 0.0) * abs(pole) / abs(complex(dm.lam, dm.omega_d))
+        V_a = abs(xd[1]) * abs(c.K_f * dm.phasors["flexure_V"])  # flexure-rate amplitude at t_ref
+        pole, L = None, None
+        if isinstance(dm, FreeDemod):
+            k_v, lam_b = 0.0, dm.lam
+            if dm.sting_mode is not None and dm.sting_cov is not None:
+                pole = complex(*dm.sting_mode)
+                L = np.linalg.inv(np.linalg.cholesky(dm.sting_cov + np.eye(2) * 1e-30))
+                k_v = dm.extra.get("sting_to_model_amplitude", 0.0) * abs(pole) / abs(complex(dm.lam, dm.omega_d))
+                lam_b = pole.real
+            gains = _friction_gains(V_a, k_v, dm.lam, lam_b, dm.t_span[0] - dm.t_ref, dm.t_span[1] - dm.t_ref)
+        else:
+            gains = _friction_gains(V_a, 0.0)
         items.append(_Rec(h.run_id, h.technique, dm, RunContext.from_record(r, campaign.model_for(r),
                                                                             campaign.rig.plane),
-                          chans, xd, cov, damper, amp, pole, L, k_v))
+                          chans, xd, cov, damper, gains, pole, L))
     return items
 
 
@@ -505,7 +520,7 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
         ctx = it.ctx if "delta_x_cg" not in p else replace(it.ctx, x_cg=it.ctx.x_cg + p["delta_x_cg"])
         Mtd = cc.M_thetadot_f
         if "M_c" in p:
-            Mtd = Mtd - _relay_gains(p["M_c"], abs(s.imag) * it.amplitude_rad, it.velocity_ratio)[0]
+            Mtd = Mtd - p["M_c"] * it.friction_gains[0]
         ck = cc if Mtd == cc.M_thetadot_f else _light(cc, {}, M_thetadot_f=Mtd)
         if "sting_motion" in effects and sting_src == "measured" and "sting_V" in ph:
             eps, W_r = sting_measured(s, B, ck.K_s * ph["sting_V"] / theta_f, ck, ctx)
@@ -553,9 +568,9 @@ def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float]) -> np.ndarray:
     k_eff = cc.M_theta_f + cc.dM_theta_f_dN * it.ctx.normal_load + cc.dM_theta_f_dA * it.ctx.axial_load
     Md = cc.M_thetadot_f
     if "M_c" in p:
-        # dry friction seen by the sting mode riding on the model mode's motion (flexure-rate amplitude
-        # V = omega A): for a small sting mode, the relay's mean incremental gain 2 M_c / (pi V)
-        Md = Md - _relay_gains(p["M_c"], abs(it.xd[1]) * it.amplitude_rad, it.velocity_ratio)[1]
+        # dry friction seen by the sting mode riding on the model mode's motion: for a small sting mode,
+        # the relay's mean incremental gain 2 M_c / (pi V)
+        Md = Md - p["M_c"] * it.friction_gains[1]
     Cm = p.get(f"C_{it.run_id}", 0.0) if it.damper is not None else 0.0
     Kg = p.get("m_g_z_cg", 0.0)
 
