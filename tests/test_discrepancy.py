@@ -60,7 +60,8 @@ def test_concealed_effect_is_found_and_not_confused(tmp_path, effect, look_alike
     assert top.where["records"] or top.where["sessions"]
 
 
-@pytest.mark.parametrize("seed", [31, 32, 33])
+# 1646015075 and 229645474: clean blind cases whose sting-pole fit once stalled (residual 1e9 x noise)
+@pytest.mark.parametrize("seed", [31, 32, 33, 1646015075, 229645474])
 def test_clean_campaign_comes_out_clean(tmp_path, seed):
     d = diagnose_case(tmp_path, None, 0.0, seed)
     assert not d.mismatch_found, d.to_dict()

@@ -698,8 +698,15 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
 
 def _weighted_fit(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str, rows: bool
                   ) -> tuple[_RecFit, list[np.ndarray]]:
-    """Fit with unit weights, whiten the equations at that solution and refit (the finder's first step)."""
-    b0 = _fit_records(items, c, effects, sting_src, [np.eye(2)] * len(items), rows)
+    """Fit with unit weights, whiten the equations at that solution and refit (the finder's first step).
+
+    With the sting-pole rows the fit starts from the one without them: from the tare's ``I_y`` (or a
+    guess) the tip mass that puts the modelled sting mode on the measured one can be far off, and the
+    fit then stalls in a local minimum (residual 1e8 times the noise on clean cases).
+    """
+    unit = [np.eye(2)] * len(items)
+    start = _fit_records(items, c, effects, sting_src, unit, False).params if rows else None
+    b0 = _fit_records(items, c, effects, sting_src, unit, rows, start)
     W = _whitening(items, c, effects, sting_src, b0.x, rows)
     return _fit_records(items, c, effects, sting_src, W, rows, b0.params), W
 
