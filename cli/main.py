@@ -596,7 +596,7 @@ def audit(run_id: str, out_file: Path = typer.Option(None, "--out", help="HTML f
 def diagnose(campaign: Path = typer.Argument(..., help="campaign folder"),
              baseline: str = typer.Option("", help="comma-separated catalogue effects assumed present "
                                                    "(default: none), e.g. sting_motion,load_dependent_stiffness"),
-             alpha: float = typer.Option(0.01, help="false-alarm level of each scope"),
+             alpha: float = typer.Option(0.01, help="campaign-wide false-alarm level: chance that clean data gives any finding or mismatch"),
              plots: Path = typer.Option(None, help="folder for PNG plots of the residuals before and after"),
              as_json: bool = typer.Option(False, "--json"),
              catalogue: bool = typer.Option(False, "--catalogue", help="list the catalogue and exit")) -> None:

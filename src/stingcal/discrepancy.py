@@ -972,12 +972,15 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
     ----------
     campaign : a loaded campaign (bench sessions and/or oscillation records)
     baseline : catalogue identifiers assumed present (default: none of the catalogue)
-    alpha : false-alarm level of each scope (Bonferroni across the candidates of every step)
+    alpha : the campaign's false-alarm level: at most this chance that data with nothing left out
+        gives any finding or unexplained mismatch.  It is split equally (Bonferroni) over the ways
+        one can arise (:func:`_route_level`) and, within each, over the candidates of every step.
     """
     unknown = [b for b in baseline if b not in CATALOGUE]
     if unknown:
         raise StingcalError(f"unknown baseline effect(s) {', '.join(unknown)}; known: {', '.join(CATALOGUE)}")
     base = set(baseline)
+    alpha = _route_level(campaign, alpha)
     unresolved, unexplained, tested = [], [], []
     f_r: list[Finding] = []
     f_h: list[Finding] = []
@@ -1004,6 +1007,18 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
     return Diagnosis(findings=_merge_by_p([f_b, f_r, f_h]),
                      unresolved=unresolved, unexplained=unexplained, baseline=tuple(baseline),
                      candidates_tested=tested, residuals=residuals)
+
+
+def _route_level(campaign: Campaign, alpha: float) -> float:
+    """The level of each way a false alarm can arise, for a campaign-wide level ``alpha``.
+
+    Bench sessions give two (a term accepted; points off every model), oscillation records three (an
+    effect accepted in the tare equations; their residual chi-square; a second harmonic).  Each at
+    ``alpha / 5`` keeps the campaign's false-alarm rate below ``alpha``: at ``alpha`` each, clean
+    blind cases raised 3-5 % false alarms.
+    """
+    routes = 2 * bool(campaign.bench) + 3 * bool(campaign.runs and campaign.rig is not None)
+    return alpha / max(routes, 1)
 
 
 def _merge_by_p(scopes: list[list[Finding]]) -> list[Finding]:
@@ -1037,10 +1052,12 @@ def _constants(campaign: Campaign, baseline: set[str]) -> Constants | None:
 def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, alpha: float = 0.01) -> float:
     """How strong a *known* effect is in a campaign: sqrt(F / F_critical) of adding it to the baseline alone.
 
-    1 is the detection threshold of the finder's first step (Bonferroni over the step's candidates);
-    used to score blind cases, never by :func:`diagnose_campaign` itself.
+    1 is the detection threshold of the finder's first step at the same campaign-wide ``alpha``
+    (:func:`_route_level`, then Bonferroni over the step's candidates); used to score blind cases,
+    never by :func:`diagnose_campaign` itself.
     """
     base = set(baseline)
+    alpha = _route_level(campaign, alpha)
     if CATALOGUE[effect].scope in ("bench", "both") and effect != "bridge_crosstalk" or effect == "load_dependent_stiffness":
         best = 0.0
         for s in campaign.bench:
