@@ -150,6 +150,21 @@ def test_free_and_forced_agree_within_uncertainty(paper_dyn, t0):
     assert dmr.sting_mode_status == "fitted"
 
 
+def test_free_demod_does_not_fold_a_stiff_sting_mode_into_the_band(paper_dyn, t0):
+    """A sting 50 x stiffer than the paper's puts its mode at 860 rad/s, above the Nyquist frequency
+    (785 rad/s) of the 250 samples/s the model mode alone would allow: block means would fold it to
+    711 rad/s.  The fitted sting pole is the simulator's eigenvalue."""
+    from stingcal.model import modes
+
+    stiff = paper_dyn.with_(sting=replace(paper_dyn.sting, G=paper_dyn.sting.G * 0.02))
+    _, dm = run(stiff, t0, "free", condition="vacuum", noise=1e-3, rng=np.random.default_rng(5))
+    assert dm.sting_mode_status == "fitted"
+    got = complex(*dm.sting_mode)
+    want = min((m.eigenvalue for m in modes(stiff) if m.kind == "sting"), key=lambda p: abs(p - got))
+    sd = np.sqrt(np.diag(dm.sting_cov))
+    assert abs(got.imag - want.imag) < 5 * sd[1] and abs(got.real - want.real) < 5 * sd[0]
+
+
 def test_start_transient_is_detected_and_skipped(paper_dyn, t0):
     dyn, ctx = wind(paper_dyn)
     h = RunHeader("R-1", "VKF-1B", "forced", "wind", t0, 1000.0)

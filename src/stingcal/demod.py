@@ -472,9 +472,45 @@ def _settled_start(t: np.ndarray, channels: dict[str, np.ndarray], poles: list[c
     return (last + 1) * w
 
 
+def _lightly_damped(poles: np.ndarray, dt: float) -> list[complex]:
+    """Oscillatory poles below 0.95 of the Nyquist frequency, decaying or barely growing, and damped
+    lightly enough to be a structural mode (``-0.2 |p| < Re p < 0.02 |p|``)."""
+    return [complex(p) for p in poles
+            if p.imag < 0.95 * np.pi / dt and -0.2 * abs(p) < p.real < 0.02 * abs(p)]
+
+
+def _unfolded_factor(y: np.ndarray, dt: float, k: int, cand: complex) -> int:
+    """The block size at which the sting-mode candidate ``cand`` (found at block size ``k``) is not a
+    mode from above the band folded into it; ``y`` is the full-rate start of the release.
+
+    A stiff sting's mode can lie far above 3 x the model frequency; block means do not filter it out
+    but fold it into the band (an 849 rad/s mode read as 722 rad/s at 250 samples/s), and a model
+    fitted to the folded frequency is wrong.  Every frequency below the full-rate Nyquist frequency
+    that folds onto the candidate's is looked up in the windowed full-rate spectrum (zero-padded 4 x);
+    when one other than the candidate's own clearly dominates (3 x, and 5 x the spectrum's median) it is
+    the mode, and ``k`` is lowered until it lies below 0.8 of the decimated Nyquist frequency.
+    """
+    n = len(y)
+    F = np.abs(np.fft.rfft((y - y.mean()) * _hann(n), 4 * n))
+    bin_w = 2 * np.pi / (4 * n * dt)
+    nyq = np.pi / (k * dt)
+
+    def mag(w: float) -> float:
+        return float(F[min(int(round(w / bin_w)), len(F) - 1)])
+
+    pre = [m * 2 * nyq + sg * cand.imag for m in range(0, int(np.pi / dt / (2 * nyq)) + 2) for sg in (1, -1)]
+    pre = [w for w in pre if 0.0 < w < 0.95 * np.pi / dt]
+    best = max(pre, key=mag)
+    if abs(best - cand.imag) < 2 * bin_w or mag(best) < max(3 * mag(cand.imag), 5 * float(np.median(F))):
+        return k
+    while k > 1 and best > 0.8 * np.pi / (k * dt):
+        k -= 1
+    return k
+
+
 def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str = "flexure_V",
                start_points: int = 300, decimate: bool = True, alpha_sting: float = 1e-3,
-               span: tuple[float, float] | None = None) -> FreeDemod:
+               span: tuple[float, float] | None = None, decimation: int | None = None) -> FreeDemod:
     """Demodulate a free-oscillation (release) record.
 
     The model mode is the pencil pole nearest the spectral peak of ``reference``.  The
@@ -482,11 +518,16 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
     ``reference`` rejects the one-pole model at level ``alpha_sting``; otherwise it is
     reported as not detected.  ``span`` [s] fixes the fitted span (another demodulation's
     ``t_span``, to fit a twin record over the same samples) instead of finding it.
+    ``decimation`` fixes the block size (default: from the model frequency, lowered when a
+    mode from above the band would fold onto the sting mode).
     """
     dt = float(t[1] - t[0])
     omega_peak = _coarse_peak(t, channels[reference])
     # keep >= 8 samples a cycle up to 3 x the model frequency (where a sting mode that matters lies)
-    k = decimation_factor(1 / dt, 3 * omega_peak, per_cycle=8.0) if decimate else 1
+    if decimation is not None:
+        k = max(int(decimation), 1)
+    else:
+        k = decimation_factor(1 / dt, 3 * omega_peak, per_cycle=8.0) if decimate else 1
     td, chd = _decimate(t, channels, k)
     # a decay that has died into the noise carries no information: fit the span where it is above it
     if span is not None:
@@ -502,8 +543,8 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
     # lightly damped, decaying, below Nyquist, and not dying out within the record (its basis about the
     # mid time must stay finite): what is left are the model and sting modes
     half = 0.5 * (td[-1] - td[0])
-    cands = [p for p in _pencil_poles(seg - seg.mean(), dtd, order=8)
-             if p.imag < 0.95 * np.pi / dtd and -0.2 * abs(p) < p.real < 0.02 * abs(p) and abs(p.real) * half < 200]
+    cands = [p for p in _lightly_damped(_pencil_poles(seg - seg.mean(), dtd, order=8), dtd)
+             if abs(p.real) * half < 200]
     if not cands:
         raise FitError("free record: no lightly damped oscillatory mode found in flexure_V")
     model = min(cands, key=lambda p: abs(p.imag - omega_peak))
@@ -521,6 +562,11 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
         cc = _ls(_damped_basis(td, [model] + others), probe)
         amps = [np.hypot(cc[2 + 2 * j], cc[3 + 2 * j]) for j in range(len(others))]
         cand = others[int(np.argmax(amps))]
+        if k > 1 and decimation is None:
+            k_ok = _unfolded_factor(channels[reference][:start_points], dt, k, cand)
+            if k_ok < k:
+                return demod_free(t, channels, reference=reference, start_points=start_points,
+                                  alpha_sting=alpha_sting, span=span, decimation=k_ok)
         try:
             with np.errstate(all="ignore"):
                 p2, c2, cov2, sig2 = _gauss_newton_poles(td, y, [model, cand])
