@@ -462,6 +462,7 @@ class _Prior:
     names: tuple[str, ...]
     c0: np.ndarray
     L_inv: np.ndarray
+    sd: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def _prior(c: Constants) -> _Prior:
@@ -474,7 +475,7 @@ def _prior(c: Constants) -> _Prior:
     names = tuple(names[i] for i in keep)
     cov = cov[np.ix_(keep, keep)]
     L = np.linalg.cholesky(cov + np.eye(len(keep)) * 1e-30 * np.max(np.diag(cov)))
-    return _Prior(names, np.array([getattr(c, n) for n in names]), np.linalg.inv(L))
+    return _Prior(names, np.array([getattr(c, n) for n in names]), np.linalg.inv(L), np.sqrt(np.diag(cov)))
 
 
 _PRIORS: dict[tuple, _Prior] = {}
@@ -649,12 +650,25 @@ def _initial_tip_mass(items: list[_Rec], c: Constants, x0: np.ndarray, names: li
     return best_m
 
 
-def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
-                 whiten: list[np.ndarray], sting_rows: bool = False, start: dict[str, float] | None = None
-                 ) -> _RecFit:
-    """Least-squares fit of the records' tare equations with ``effects``; ``start`` warm-starts named parameters."""
-    pr = _prior_of(c)
-    lay = _layout(effects, items, pr.names, sting_rows)
+#: typical parameter sizes: the records' fit runs in these units, so that scipy's finite-difference
+#: step (absolute below 1) resolves each parameter
+_TYPICAL = {"I_y": 0.3, "M_thetadot_f": 0.05, "m_t": 0.3, "delta_x_cg": 0.01, "m_g_z_cg": 1.0, "M_c": 0.01,
+            "sting_beta": 1e-4, "J_t": 0.01}
+
+
+def _typical(name: str) -> float:
+    if name.startswith("C_"):
+        return 0.3
+    if name.startswith("tau_"):
+        return 1e-4
+    if name.startswith("k_"):
+        return 0.01
+    return _TYPICAL.get(name, 1.0)
+
+
+def _start_vector(lay: list[tuple[str, str, float]], c: Constants, start: dict[str, float] | None) -> np.ndarray:
+    """Initial parameters: the tare's I_y and M_thetadot_f, the bench constants, the layout's values,
+    then ``start``'s named values."""
     x0 = np.array([v if v is not None else 0.0 for _, _, v in lay], dtype=float)
     x0[0] = c.I_y if c.I_y > 0 else 0.3
     x0[1] = c.M_thetadot_f
@@ -663,37 +677,59 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
             x0[i] = getattr(c, n[4:])
         if start and n in start:
             x0[i] = start[n]
-    fun = lambda v: _residuals(v, items, c, effects, sting_src, whiten, sting_rows=sting_rows)  # noqa: E731
+    return x0
+
+
+def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
+                 whiten: list[np.ndarray], sting_rows: bool = False, start: dict[str, float] | None = None
+                 ) -> _RecFit:
+    """Least-squares fit of the records' tare equations with ``effects``; ``start`` warm-starts named parameters.
+
+    The fit runs in units of each parameter's typical size (a calibration constant's: its bench
+    standard deviation).  In raw units scipy's finite-difference step, absolute below 1, is 2 % of a
+    sting compliance ``dz/dF`` of 7e-7 ft/lb: the Jacobian was wrong and the fit stalled at its
+    evaluation limit.
+    """
+    pr = _prior_of(c)
+    lay = _layout(effects, items, pr.names, sting_rows)
     names = [n for n, _, _ in lay]
+    x0 = _start_vector(lay, c, start)
     if sting_rows and not (start and "m_t" in start):
         x0[names.index("m_t")] = _initial_tip_mass(items, c, x0, names)
-    fit = scipy.optimize.least_squares(fun, x0, x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12, max_nfev=1500)
+    sd = dict(zip(pr.names, pr.sd))
+    scale = np.array([sd[n[4:]] if n.startswith("cal:") and sd.get(n[4:], 0) > 0
+                      else max(abs(v), _typical(n)) for n, v in zip(names, x0)])
+
+    def fun(z: np.ndarray) -> np.ndarray:
+        return _residuals(scale * z, items, c, effects, sting_src, whiten, sting_rows=sting_rows)
+
+    def solve(z0: np.ndarray):
+        return scipy.optimize.least_squares(fun, z0, x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12,
+                                            max_nfev=1500)
+
+    fit = solve(x0 / scale)
     dof = max(len(fit.fun) - len(x0), 1)
     if start and float(fit.fun @ fit.fun) / dof > 4.0:
         # a warm start can sit in a local minimum: try the cold start too and keep the better fit
-        cold = np.array([v if v is not None else 0.0 for _, _, v in lay], dtype=float)
-        cold[0] = c.I_y if c.I_y > 0 else 0.3
-        cold[1] = c.M_thetadot_f
-        for i, n in enumerate(names):
-            if n.startswith("cal:"):
-                cold[i] = getattr(c, n[4:])
+        cold = _start_vector(lay, c, None)
         if sting_rows:
             cold[names.index("m_t")] = _initial_tip_mass(items, c, cold, names)
-        fit2 = scipy.optimize.least_squares(fun, cold, x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12,
-                                            max_nfev=1500)
+        fit2 = solve(cold / scale)
         if float(fit2.fun @ fit2.fun) < float(fit.fun @ fit.fun):
             fit = fit2
     r = fit.fun
+    x = scale * fit.x
     n, k = len(r), len(x0)
     try:
-        cov = np.linalg.inv(fit.jac.T @ fit.jac) * max(float(r @ r) / max(n - k, 1), 1.0)
+        J = fit.jac / scale  # d r / d x
+        cov = np.linalg.inv(J.T @ J) * max(float(r @ r) / max(n - k, 1), 1.0)
     except np.linalg.LinAlgError:
         cov = np.full((k, k), np.inf)
     n_cal = len(pr.names)
     per = (r[: 2 * len(items)].reshape(-1, 2) ** 2).sum(axis=1)
     # the prior rows and the calibration parameters cancel in the degrees of freedom
-    return _RecFit(effects, fit.x, cov, float(r @ r), n - n_cal, k - n_cal, per, sting_rows,
-                   {name: float(v) for (name, _, _), v in zip(lay, fit.x)})
+    return _RecFit(effects, x, cov, float(r @ r), n - n_cal, k - n_cal, per, sting_rows,
+                   {name: float(v) for name, v in zip(names, x)})
 
 
 def _weighted_fit(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str, rows: bool
