@@ -12,8 +12,9 @@ from stingcal.discrepancy import CATALOGUE, diagnose_campaign
 from stingcal.formats import load_campaign
 from stingcal_cli.main import app
 
-IDS = ["sting_motion", "load_dependent_stiffness", "unbalance", "gravity_pendulum", "dry_friction", "channel_delay",
-       "bridge_crosstalk", "bridge_nonlinearity", "hysteresis", "zero_drift", "sting_mode", "sting_damping"]
+IDS = ["sting_motion", "load_dependent_stiffness", "unbalance", "gravity_pendulum", "dry_friction", "amplitude_damping",
+       "channel_delay", "bridge_crosstalk", "bridge_nonlinearity", "hysteresis", "zero_drift", "sting_mode",
+       "sting_damping"]
 
 
 def size_at(effect: str, frac: float) -> float:
@@ -39,6 +40,7 @@ CASES = [
     ("unbalance", "gravity_pendulum", 0.8, 13),
     ("gravity_pendulum", "unbalance", 0.85, 14),
     ("dry_friction", "channel_delay", 0.8, 15),
+    ("amplitude_damping", "dry_friction", 0.6, 23),
     ("channel_delay", "dry_friction", 0.7, 16),
     ("bridge_crosstalk", "channel_delay", 0.85, 17),
     ("bridge_nonlinearity", "hysteresis", 0.6, 18),
@@ -164,6 +166,39 @@ def test_dual_input_relay_gains_match_harmonic_averaging(k):
     N_b = 2 * np.mean(y * np.cos(r * t + 0.3)) / k if k else 2 / np.pi  # k = 0: the incremental-gain limit
     g_a, g_b = _relay_gains(1.0, 1.0, k)
     assert g_a == pytest.approx(N_a, rel=2e-3) and g_b == pytest.approx(N_b, rel=1e-2)
+
+
+@pytest.mark.parametrize("k", [0.0, 0.2, 0.5, 2.0, 6.0])
+def test_two_mode_square_damping_gains_match_harmonic_averaging(k):
+    """Velocity-squared damping's equivalent damping on two modes against the fundamentals of |x| x
+    computed directly over a long incommensurate record."""
+    import numpy as np
+
+    from stingcal.discrepancy import _square_gains
+
+    t = np.linspace(0, 600 * np.pi, 1_200_001)
+    r = np.sqrt(7.3)
+    x = np.cos(t) + k * np.cos(r * t + 0.3)
+    y = np.abs(x) * x
+    N_a = 2 * np.mean(y * np.cos(t))
+    N_b = 2 * np.mean(y * np.cos(r * t + 0.3)) / k if k else 4 / np.pi  # k = 0: the incremental gain 2 <|x|>
+    g_a, g_b = _square_gains(1.0, 1.0, k)
+    assert g_a == pytest.approx(N_a, rel=3e-3) and g_b == pytest.approx(N_b, rel=1e-2)
+    if k == 0.0:
+        assert g_a == pytest.approx(8 / (3 * np.pi), rel=1e-3)  # the single-input describing function
+
+
+def test_amplitude_damping_is_not_taken_for_negative_friction(tmp_path):
+    """Velocity-squared damping: damping that grows with amplitude, which dry friction can only mimic with a
+    negative friction moment (energy fed in).  That candidate is rejected as non-physical and the
+    squared damping is found with its size."""
+    c_2 = size_at("amplitude_damping", 0.7)
+    d = diagnose_case(tmp_path, "amplitude_damping", 0.7, 24)
+    assert [f.effect for f in d.findings] == ["amplitude_damping"] and not d.unexplained
+    par = d.findings[0].parameters["c_2"]
+    assert abs(par["value"] - c_2) < 4 * par["stderr"] + 0.03 * c_2
+    rejected = [t for t in d.candidates_tested if t["effect"] == "dry_friction" and "rejected" in t]
+    assert rejected, "dry friction fits this case only with M_c < 0"
 
 
 def test_friction_gains_predict_the_fitted_decay_of_one_mode():

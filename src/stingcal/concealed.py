@@ -53,6 +53,8 @@ EFFECT_SIZES: dict[str, EffectSize] = {
     "unbalance": EffectSize(2e-3, 0.3, "ft", lambda r, s: r["truth"].setdefault("hidden", {}).update(x_cg_offset_ft=s)),
     "gravity_pendulum": EffectSize(3e-3, 0.3, "ft", lambda r, s: r["truth"].setdefault("hidden", {}).update(z_cg_ft=s)),
     "dry_friction": EffectSize(5e-4, 0.05, "ft-lb", lambda r, s: _effects(r).update(coulomb_friction_ftlb=s)),
+    "amplitude_damping": EffectSize(1e-4, 0.03, "ft-lb-s^2/rad^2",
+                                    lambda r, s: _effects(r).update(quadratic_damping_ftlbs2_per_rad2=s)),
     "channel_delay": EffectSize(5e-7, 2e-4, "s", lambda r, s: _effects(r).update(channel_delay_s={"beam_V": s})),
     "bridge_crosstalk": EffectSize(1e-4, 0.1, "V/V",
                                    lambda r, s: _effects(r).update(crosstalk={"sting_V": {"beam_V": s}})),

@@ -90,12 +90,19 @@ CATALOGUE: dict[str, Hypothesis] = {h.id: h for h in [
                "M_alpha and omega_nf.", "+ m g z_cg (1 + eps) in the model moment",
                "I_y per record drifts as 1/omega^2 (a constant stiffness offset)", "records"),
     Hypothesis("dry_friction",
-               "Coulomb (dry) friction or amplitude-dependent damping in the flexure or the moment-beam linkage. "
-               "Its equivalent viscous damping falls with amplitude, so damping measured at one amplitude is wrong "
-               "at another.", "equivalent damping -4 M_c / (pi omega A) added to M_thetadot_f for a record of "
+               "Coulomb (dry) friction in the flexure or the moment-beam linkage. Its equivalent viscous damping "
+               "falls with amplitude, so damping measured at one amplitude is wrong at another.", "equivalent damping -4 M_c / (pi omega A) added to M_thetadot_f for a record of "
                "amplitude A; with a sting mode ringing in a free record, the two-mode (dual-input) describing "
                "function of the relay on both modes", "the damping residual of a record grows as its amplitude falls; free decays are more "
                "linear than exponential", "records"),
+    Hypothesis("amplitude_damping",
+               "Damping that grows with amplitude: velocity-squared damping in the flexure or linkage (air pumped "
+               "through a gap, a fluid damper, a rubbing seal). Its equivalent viscous damping rises with the "
+               "oscillation's rate amplitude, so damping measured at one amplitude is wrong at another, the other "
+               "way from dry friction.", "equivalent damping -8 c_2 omega A / (3 pi) added to M_thetadot_f for a "
+               "record of amplitude A (moment -c_2 |theta_f'| theta_f'); with a sting mode ringing in a free "
+               "record, the two-mode describing function of |x| x on both modes", "the damping residual of a "
+               "record grows with its amplitude; free decays die faster than exponentially at first", "records"),
     Hypothesis("channel_delay",
                "A time or phase lag on one instrument channel (a bandpass filter, a slow amplifier). The damping "
                "comes from the small quadrature part of the balance, so a lag of a few samples moves it a lot.",
@@ -312,10 +319,14 @@ _REC_PARAMS: dict[str, list[tuple[str, str, float]]] = {
     "unbalance": [("delta_x_cg", "ft", 0.0)],
     "gravity_pendulum": [("m_g_z_cg", "ft-lb/rad", 0.0)],
     "dry_friction": [("M_c", "ft-lb", 0.0)],  # dual-input describing function on both modes (_relay_gains)
+    "amplitude_damping": [("c_2", "ft-lb-s^2/rad^2", 0.0)],  # the same for -c_2 |x| x (_square_gains)
     "sting_damping": [("sting_beta", "s", 0.0)],
     "sting_mode": [("J_t", "slug-ft^2", 0.0)],
 }
 _DELAY_CHANNELS = ("beam_V", "sting_V")
+#: parameters whose sign physics fixes: friction and damping remove energy, an inertia is positive.
+#: A fit that needs the other sign is some other physics, never this effect.
+_PHYSICAL_SIGN = {"M_c": 1.0, "c_2": 1.0, "sting_beta": 1.0, "J_t": 1.0}
 
 
 @dataclass(frozen=True)
@@ -331,6 +342,8 @@ class _Rec:
     #: dry friction's equivalent damping on the model and sting modes per unit M_c [1/(rad/s)]
     #: (:func:`_friction_gains`)
     friction_gains: tuple[float, float]
+    #: velocity-squared damping's per unit c_2 [ft-lb-s/rad per ft-lb-s^2/rad^2] (:func:`_square_gains`)
+    square_gains: tuple[float, float]
     sting_pole: complex | None = None
     sting_L: np.ndarray | None = None
 
@@ -359,8 +372,39 @@ def _relay_gains(M_c: float, V_a: Any, k: Any) -> tuple[Any, Any]:
     return (float(a), float(b)) if a.ndim == 0 else (a, b)
 
 
+def _square_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``h_a(k), h_b(k)`` of the two-input describing function of ``|x| x`` for ``x = cos a + k cos b``
+    (incommensurate), by harmonic averaging over both phases on a grid of ``k`` in [0, 30]."""
+    global _SQUARE
+    if _SQUARE is None:
+        k = np.concatenate([np.linspace(0.0, 3.0, 121), np.linspace(3.05, 30.0, 80)])
+        ph = (np.arange(96) + 0.5) * 2 * np.pi / 96
+        ca = np.cos(ph)[:, None, None]
+        cb = np.cos(ph)[None, :, None]
+        x = ca + k[None, None, :] * cb
+        f = np.abs(x) * x
+        h_a = 2 * (f * ca).mean(axis=(0, 1))
+        # the small mode's incremental gain at k -> 0 is the mean of d(|x| x)/dx = 2 |cos a|: 4 / pi
+        h_b = np.where(k > 0, 2 * (f * cb).mean(axis=(0, 1)) / np.where(k > 0, k, 1.0), 4 / math.pi)
+        _SQUARE = (k, h_a, h_b)
+    return _SQUARE
+
+
+_SQUARE: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+
+def _square_gains(c_2: float, V_a: Any, k: Any) -> tuple[Any, Any]:
+    """Equivalent viscous damping [ft-lb-s/rad] of ``c_2 |theta_f'| theta_f'`` on two modes of flexure-rate
+    amplitudes ``V_a`` and ``k V_a`` (``k -> 0``: ``8 c_2 V_a / (3 pi)`` and ``4 c_2 V_a / pi``)."""
+    kt, ha, hb = _square_table()
+    kk = np.minimum(np.asarray(k, dtype=float), kt[-1])
+    V = np.asarray(V_a, dtype=float)
+    a, b = c_2 * V * np.interp(kk, kt, ha), c_2 * V * np.interp(kk, kt, hb)
+    return (float(a), float(b)) if np.ndim(a) == 0 else (a, b)
+
+
 def _friction_gains(V_a: float, k: float, lam_a: float = 0.0, lam_b: float = 0.0,
-                    u0: float = 0.0, u1: float = 0.0, n: int = 400) -> tuple[float, float]:
+                    u0: float = 0.0, u1: float = 0.0, n: int = 400, law: Any = None) -> tuple[float, float]:
     """Equivalent viscous damping per unit friction moment [ft-lb-s/rad per ft-lb] that one exponential
     per mode, fitted over ``u = t - t_ref`` in ``[u0, u1]``, sees on a record's two modes.
 
@@ -370,12 +414,14 @@ def _friction_gains(V_a: float, k: float, lam_a: float = 0.0, lam_b: float = 0.0
     relay's incremental gain).  Friction's instantaneous gains (:func:`_relay_gains`) lower each
     envelope's logarithm by their running integral; the fit turns that into a decay-rate change, the
     slope of the integral weighted by the mode's envelope squared.  A steady (forced) record, ``u1 <= u0``,
-    gets the gains at ``V_a`` and ``k``; a slowly decaying one nearly so.
+    gets the gains at ``V_a`` and ``k``; a slowly decaying one nearly so.  ``law`` is the gains' function
+    of ``(1.0, V_a, k)``: the relay's (default) or :func:`_square_gains` for velocity-squared damping.
     """
+    law = law or _relay_gains
     if u1 <= u0:
-        return _relay_gains(1.0, V_a, k)
+        return law(1.0, V_a, k)
     u = np.linspace(u0, u1, n)
-    g_a, g_b = _relay_gains(1.0, V_a * np.exp(lam_a * u), k * np.exp((lam_b - lam_a) * u))
+    g_a, g_b = law(1.0, V_a * np.exp(lam_a * u), k * np.exp((lam_b - lam_a) * u))
     out = []
     for g, lam in ((g_a, lam_a), (g_b, lam_b)):
         Phi = scipy.integrate.cumulative_trapezoid(g, u, initial=0.0)
@@ -412,12 +458,14 @@ def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = No
                 L = np.linalg.inv(np.linalg.cholesky(dm.sting_cov + np.eye(2) * 1e-30))
                 k_v = dm.extra.get("sting_to_model_amplitude", 0.0) * abs(pole) / abs(complex(dm.lam, dm.omega_d))
                 lam_b = pole.real
-            gains = _friction_gains(V_a, k_v, dm.lam, lam_b, dm.t_span[0] - dm.t_ref, dm.t_span[1] - dm.t_ref)
+            span = (dm.lam, lam_b, dm.t_span[0] - dm.t_ref, dm.t_span[1] - dm.t_ref)
+            gains = _friction_gains(V_a, k_v, *span)
+            square = _friction_gains(V_a, k_v, *span, law=_square_gains)
         else:
-            gains = _friction_gains(V_a, 0.0)
+            gains, square = _friction_gains(V_a, 0.0), _friction_gains(V_a, 0.0, law=_square_gains)
         items.append(_Rec(h.run_id, h.technique, dm, RunContext.from_record(r, campaign.model_for(r),
                                                                             campaign.rig.plane),
-                          chans, xd, cov, damper, gains, pole, L))
+                          chans, xd, cov, damper, gains, square, pole, L))
     return items
 
 
@@ -522,6 +570,8 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
         Mtd = cc.M_thetadot_f
         if "M_c" in p:
             Mtd = Mtd - p["M_c"] * it.friction_gains[0]
+        if "c_2" in p:
+            Mtd = Mtd - p["c_2"] * it.square_gains[0]
         ck = cc if Mtd == cc.M_thetadot_f else _light(cc, {}, M_thetadot_f=Mtd)
         if "sting_motion" in effects and sting_src == "measured" and "sting_V" in ph:
             eps, W_r = sting_measured(s, B, ck.K_s * ph["sting_V"] / theta_f, ck, ctx)
@@ -572,6 +622,8 @@ def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float]) -> np.ndarray:
         # dry friction seen by the sting mode riding on the model mode's motion: for a small sting mode,
         # the relay's mean incremental gain 2 M_c / (pi V)
         Md = Md - p["M_c"] * it.friction_gains[1]
+    if "c_2" in p:
+        Md = Md - p["c_2"] * it.square_gains[1]
     Cm = p.get(f"C_{it.run_id}", 0.0) if it.damper is not None else 0.0
     Kg = p.get("m_g_z_cg", 0.0)
 
@@ -653,7 +705,7 @@ def _initial_tip_mass(items: list[_Rec], c: Constants, x0: np.ndarray, names: li
 #: typical parameter sizes: the records' fit runs in these units, so that scipy's finite-difference
 #: step (absolute below 1) resolves each parameter
 _TYPICAL = {"I_y": 0.3, "M_thetadot_f": 0.05, "m_t": 0.3, "delta_x_cg": 0.01, "m_g_z_cg": 1.0, "M_c": 0.01,
-            "sting_beta": 1e-4, "J_t": 0.01}
+            "c_2": 0.01, "sting_beta": 1e-4, "J_t": 0.01}
 
 
 def _typical(name: str) -> float:
@@ -664,8 +716,6 @@ def _typical(name: str) -> float:
     if name.startswith("k_"):
         return 0.01
     return _TYPICAL.get(name, 1.0)
-
-
 def _start_vector(lay: list[tuple[str, str, float]], c: Constants, start: dict[str, float] | None) -> np.ndarray:
     """Initial parameters: the tare's I_y and M_thetadot_f, the bench constants, the layout's values,
     then ``start``'s named values."""
@@ -810,9 +860,12 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
             p_add = max(p_add, 1)
             F = ((cur.rss - f.rss) / p_add) / (f.rss / dof) if f.rss > 0 else math.inf
             p = float(scipy.stats.f.sf(F, p_add, dof)) if math.isfinite(F) else 0.0
-            step.append((p, F, e, f))
+            wrong = _unphysical(f, e, items, _prior_of(c).names)
             tested.append({"effect": e.split(":")[0], "channel": e.split(":")[1] if ":" in e else None,
-                           "step": len(findings) + len(unresolved) + 1, "F": F, "p_value": p})
+                           "step": len(findings) + len(unresolved) + 1, "F": F, "p_value": p,
+                           **({"rejected": f"{', '.join(wrong)} fitted with the non-physical sign"} if wrong else {})})
+            if not wrong:
+                step.append((p, F, e, f))
         if not step:
             break
         step.sort(key=lambda r: (r[0], -r[1]))
@@ -861,6 +914,20 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                "sting_poles_used": cur.sting_rows,
                "units": "whitened tare-equation residual (1 = the records' own noise)"}
     return findings, unresolved, tested, unexplained, summary
+
+
+def _unphysical(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str, ...]) -> list[str]:
+    """The effect's parameters fitted with the sign physics rules out, by more than 2 standard errors
+    (negative friction or damping would feed energy in: that fit is some other physics)."""
+    names = [n for n, _, _ in _layout(f.effects, items, cal_names, f.sting_rows)]
+    own = [n for n, _, _ in _layout((e,), [])][2:]
+    out = []
+    for n in own:
+        if n in _PHYSICAL_SIGN:
+            i = names.index(n)
+            if _PHYSICAL_SIGN[n] * f.x[i] < -2 * math.sqrt(max(f.cov[i, i], 0.0)):
+                out.append(n)
+    return out
 
 
 def _needs_sting(e: str) -> bool:
