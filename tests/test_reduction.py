@@ -165,6 +165,27 @@ def test_free_demod_does_not_fold_a_stiff_sting_mode_into_the_band(paper_dyn, t0
     assert abs(got.imag - want.imag) < 5 * sd[1] and abs(got.real - want.real) < 5 * sd[0]
 
 
+def test_free_demod_keeps_a_folded_second_sting_mode_off_the_first(t0):
+    """A blind case's rig (tip inertia 0.032 slug-ft^2) whose sting's second mode, 1455 rad/s, folds at
+    250 samples/s to 0.5 rad/s from its first (116 rad/s): the fitted sting pole is the simulator's
+    eigenvalue within its uncertainty (folded, its decay rate was 1.5 % off: 6 standard errors)."""
+    from stingcal.concealed import case_spec
+    from stingcal.model import modes
+    from stingcal.simulator import run_dynamics, spec_from_dict
+
+    raw = case_spec("sting_mode", 0.0319002611457052, 1000785578)
+    spec = spec_from_dict(raw)
+    run_spec = next(r for r in raw["runs"] if r["technique"] == "free")
+    dyn, h = run_dynamics(spec, run_spec)
+    rec, _ = simulate_record(dyn, spec.bridges, h, duration_s=2.0, amplitude_rad=math.radians(1.2),
+                             noise_V=run_spec["noise_V"], rng=np.random.default_rng(8))
+    dm = demod_free(rec.t_s, rec.channels)
+    got = complex(*dm.sting_mode)
+    want = min((m.eigenvalue for m in modes(dyn) if m.kind == "sting"), key=lambda p: abs(p - got))
+    sd = np.sqrt(np.diag(dm.sting_cov))
+    assert abs(got.real - want.real) < 4 * sd[0] and abs(got.imag - want.imag) < 4 * sd[1]
+
+
 def test_start_transient_is_detected_and_skipped(paper_dyn, t0):
     dyn, ctx = wind(paper_dyn)
     h = RunHeader("R-1", "VKF-1B", "forced", "wind", t0, 1000.0)

@@ -479,31 +479,48 @@ def _lightly_damped(poles: np.ndarray, dt: float) -> list[complex]:
             if p.imag < 0.95 * np.pi / dt and -0.2 * abs(p) < p.real < 0.02 * abs(p)]
 
 
-def _unfolded_factor(y: np.ndarray, dt: float, k: int, cand: complex) -> int:
-    """The block size at which the sting-mode candidate ``cand`` (found at block size ``k``) is not a
-    mode from above the band folded into it; ``y`` is the full-rate start of the release.
+def _unfolded_factor(y: np.ndarray, dt: float, k: int, cand: complex, model: complex) -> int:
+    """The block size at which no mode from above the band folds onto the sting-mode candidate ``cand``
+    or the model mode (both found at block size ``k``); ``y`` is the full-rate start of the release.
 
-    A stiff sting's mode can lie far above 3 x the model frequency; block means do not filter it out
-    but fold it into the band (an 849 rad/s mode read as 722 rad/s at 250 samples/s), and a model
-    fitted to the folded frequency is wrong.  Every frequency below the full-rate Nyquist frequency
-    that folds onto the candidate's is looked up in the windowed full-rate spectrum (zero-padded 4 x);
-    when one other than the candidate's own clearly dominates (3 x, and 5 x the spectrum's median) it is
-    the mode, and ``k`` is lowered until it lies below 0.8 of the decimated Nyquist frequency.
+    Block means do not filter a mode above the decimated band out but fold it into it.  Two ways
+    that bit: a stiff sting's own mode (849 rad/s) read as 722 rad/s at 250 samples/s, and a sting's
+    second mode (1455 rad/s) folded to 0.5 rad/s from its first (116 rad/s), biasing its decay
+    rate by 1.5 %.  In the windowed full-rate spectrum (zero-padded 4 x): when one of the candidate's
+    aliases clearly dominates (3 x, and a clear peak) it is the mode; and every clear
+    peak above 0.8 of the decimated Nyquist frequency that folds to within 5 % of either mode's
+    frequency is a mode that would bias the fit.  Either way ``k`` is lowered until the mode lies
+    below 0.8 of the decimated Nyquist frequency.
     """
     n = len(y)
     F = np.abs(np.fft.rfft((y - y.mean()) * _hann(n), 4 * n))
     bin_w = 2 * np.pi / (4 * n * dt)
     nyq = np.pi / (k * dt)
+    # a clear peak: 5 x the spectrum's median (the noise) and 1e-3 of its largest (a noise-free record's
+    # window sidelobes reach 3e-4)
+    floor = max(5 * float(np.median(F)), 1e-3 * float(F.max()))
 
     def mag(w: float) -> float:
         return float(F[min(int(round(w / bin_w)), len(F) - 1)])
 
+    def fold(w: float) -> float:
+        w = w % (2 * nyq)
+        return min(w, 2 * nyq - w)
+
     pre = [m * 2 * nyq + sg * cand.imag for m in range(0, int(np.pi / dt / (2 * nyq)) + 2) for sg in (1, -1)]
     pre = [w for w in pre if 0.0 < w < 0.95 * np.pi / dt]
     best = max(pre, key=mag)
-    if abs(best - cand.imag) < 2 * bin_w or mag(best) < max(3 * mag(cand.imag), 5 * float(np.median(F))):
-        return k
-    while k > 1 and best > 0.8 * np.pi / (k * dt):
+    culprits = []
+    if abs(best - cand.imag) >= 2 * bin_w and mag(best) >= max(3 * mag(cand.imag), floor):
+        culprits.append(best)
+    i0 = int(0.8 * nyq / bin_w)
+    peaks = i0 + np.nonzero((F[i0:-1] > floor) & (F[i0:-1] >= F[i0 - 1:-2]) & (F[i0:-1] >= F[i0 + 1:]))[0]
+    for i in peaks:
+        w = i * bin_w
+        if any(abs(fold(w) - p.imag) < 0.05 * p.imag for p in (cand, model)):
+            culprits.append(w)
+    top = max(culprits, default=0.0)
+    while k > 1 and top > 0.8 * np.pi / (k * dt):
         k -= 1
     return k
 
@@ -563,7 +580,7 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
         amps = [np.hypot(cc[2 + 2 * j], cc[3 + 2 * j]) for j in range(len(others))]
         cand = others[int(np.argmax(amps))]
         if k > 1 and decimation is None:
-            k_ok = _unfolded_factor(channels[reference][:start_points], dt, k, cand)
+            k_ok = _unfolded_factor(channels[reference][:start_points], dt, k, cand, model)
             if k_ok < k:
                 return demod_free(t, channels, reference=reference, start_points=start_points,
                                   alpha_sting=alpha_sting, span=span, decimation=k_ok)
