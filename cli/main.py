@@ -593,7 +593,7 @@ def audit(run_id: str, out_file: Path = typer.Option(None, "--out", help="HTML f
 # ---------------------------------------------------------------------------- missing physics
 @app.command()
 @domain_errors
-def diagnose(campaign: Path = typer.Argument(..., help="campaign folder"),
+def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not needed with --catalogue)"),
              baseline: str = typer.Option("", help="comma-separated catalogue effects assumed present "
                                                    "(default: none), e.g. sting_motion,load_dependent_stiffness"),
              alpha: float = typer.Option(0.01, help="campaign-wide false-alarm level: chance that clean data gives any finding or mismatch"),
@@ -614,6 +614,9 @@ def diagnose(campaign: Path = typer.Argument(..., help="campaign folder"),
                 out.print(f"{r['effect']} ({r['scope']}): {r['explanation']}\n  adds: {r['terms']}\n  "
                           f"signature: {r['signature']}")
         return
+    if campaign is None:
+        raise typer.BadParameter("give a campaign folder (or --catalogue to list the effects)",
+                                 param_hint="CAMPAIGN")
     camp = load_campaign(campaign)
     base = tuple(b.strip() for b in baseline.split(",") if b.strip())
     with err.status("diagnosing"):

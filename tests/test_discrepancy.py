@@ -121,6 +121,14 @@ def test_diagnose_cli_json_shape_on_the_sample(tmp_path):
 
 
 
+def test_diagnose_catalogue_lists_every_effect_without_a_campaign():
+    r = CliRunner().invoke(app, ["diagnose", "--catalogue", "--json"])
+    assert r.exit_code == 0, r.output
+    assert [row["effect"] for row in json.loads(r.stdout)] == list(CATALOGUE)
+    missing = CliRunner().invoke(app, ["diagnose"])
+    assert missing.exit_code == 2 and "campaign folder" in missing.output
+
+
 def test_noise_free_case_differs_only_by_the_noise(tmp_path):
     """The scoring's premise: noise_scale=1e-6 gives the same rig and physics, with the noise gone."""
     a = load_campaign(write_case(tmp_path / "a", "hysteresis", 2e-3, 77))
