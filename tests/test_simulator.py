@@ -141,6 +141,25 @@ def test_coulomb_friction_release_matches_the_closed_form(paper_dyn, t0):
     assert np.max(np.abs(mo.q[0] - exact)) < 2e-6 * theta_0
 
 
+def test_strong_velocity_squared_damping_stays_stable_on_a_stiff_sting(t0):
+    """A blind case's rig released with c_2 = 0.011 ft-lb-s^2/rad^2: held at each substep's start the
+    damping moment went unstable in the stiff sting mode within 30 ms (a record of NaN); taken
+    implicit in the step's end rate, the release decays."""
+    from stingcal.concealed import case_spec
+    from stingcal.simulator import run_dynamics, spec_from_dict
+
+    raw = case_spec("amplitude_damping", 0.011379649190495802, 8019224)
+    spec = spec_from_dict(raw)
+    run = next(r for r in raw["runs"] if r["technique"] == "free" and r["amplitude_deg"] == 2.0)
+    dyn, h = run_dynamics(spec, run)
+    _, mo = simulate_record(dyn, spec.bridges, h, duration_s=2.0, amplitude_rad=math.radians(2.0),
+                            effects=spec.effects)
+    th = mo.q[0]
+    assert np.all(np.isfinite(th))
+    env = np.array([np.abs(th[i:i + 200]).max() for i in range(0, len(th), 200)])
+    assert env[0] <= math.radians(2.0) * 1.001 and env[-1] < env[0]
+
+
 def test_quadratic_damping_decays_faster_at_large_amplitude(paper_dyn, t0):
     rigid = paper_dyn.with_(sting=None, flexure=Flexure(-938.0, 0.0))
     _, mo = simulate_record(rigid, BR, header(t0, "free"), duration_s=4.0, amplitude_rad=0.05,

@@ -272,7 +272,7 @@ def _friction_transition(dyn: RigDynamics, Aa: np.ndarray, h: float) -> tuple[np
 
 
 def _substeps(x: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, k: int, n: int, eff: Effects) -> np.ndarray:
-    """``k`` substeps from ``x`` with the friction moment held over each.
+    """``k`` substeps from ``x`` with the friction and damping moments held over each.
 
     Where the flexure rate changes sign within a substep the moment is the time average of its values
     either side of the crossing (located by linear interpolation of the rate), so the impulse is right to
@@ -280,16 +280,24 @@ def _substeps(x: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, k: int, n: int, e
     every reversal, which rings the lightly damped modes.
     """
     Mc, c2 = eff.coulomb_friction_ftlb, eff.quadratic_damping
+    g = float(Gam[n])  # flexure-rate change over a substep per unit moment
     for _ in range(k):
+        free = Phi @ x
         r0 = x[n]
         if r0 == 0.0 and Mc:  # at rest (a release): friction opposes the motion the step starts
-            r0 = float((Phi @ x)[n])
-        u0 = -Mc * np.sign(r0) - c2 * abs(r0) * r0
-        x1 = Phi @ x + Gam * u0
+            r0 = float(free[n])
+        u_c = -Mc * np.sign(r0)
+        u_d = 0.0
+        if c2:
+            # velocity-squared damping -c2 |r| r taken implicit in the step's end rate: held at its start
+            # value it is unstable where a stiff sting mode makes the flexure rate large (c2 |r| h > 2 I_eff)
+            c_eq = c2 * abs(r0)
+            u_d = -c_eq * (float(free[n]) + g * u_c) / (1.0 + g * c_eq)
+        x1 = free + Gam * (u_c + u_d)
         r1 = x1[n]
         if Mc and r0 * r1 < 0:
             f = r0 / (r0 - r1)
-            x1 = Phi @ x + Gam * (f * u0 - (1 - f) * Mc * np.sign(r1))
+            x1 = free + Gam * (f * u_c - (1 - f) * Mc * np.sign(r1) + u_d)
         x = x1
     return x
 
