@@ -209,24 +209,24 @@ def test_amplitude_damping_is_not_taken_for_negative_friction(tmp_path):
     assert rejected, "dry friction fits this case only with M_c < 0"
 
 
-def test_friction_gains_predict_the_fitted_decay_of_one_mode():
+def test_damping_gains_predict_the_fitted_decay_of_one_mode():
     """A decay dA/dt = lam_v A - beta (unit frequency: the relay's gain is 4 / (pi A)) fitted as one
     exponential: lam_fit = lam_v - (pi / 4) beta g, g the gain the fit sees."""
     import numpy as np
     from scipy.optimize import least_squares
 
-    from stingcal.discrepancy import _friction_gains
+    from stingcal.discrepancy import _damping_gains
 
     u = np.linspace(-1, 1, 2001)
     for lam_v, beta in ((-0.5, 0.01), (-1.0, 0.05), (-0.2, 0.03)):
         A = (1 - beta / lam_v) * np.exp(lam_v * u) + beta / lam_v  # exact envelope, A(0) = 1
         a, lam = least_squares(lambda p: p[0] * np.exp(p[1] * u) - A, [1.0, lam_v]).x
-        pred = lam_v - math.pi / 4 * beta * _friction_gains(a, 0.0, lam, lam, -1.0, 1.0)[0]
+        pred = lam_v - math.pi / 4 * beta * _damping_gains(a, 0.0, lam, lam, -1.0, 1.0)[0]
         assert abs(pred - lam) < 0.02 * abs(lam - lam_v)  # within 2 % of the friction's share
 
 
 @pytest.mark.parametrize("EI_factor, M_thetadot_f, M_c", [(1.0, -0.04, 0.01), (1.0, -0.3, 0.01), (0.5, -0.04, 0.02)])
-def test_friction_gains_predict_both_fitted_poles_of_a_released_rig(EI_factor, M_thetadot_f, M_c):
+def test_damping_gains_predict_both_fitted_poles_of_a_released_rig(EI_factor, M_thetadot_f, M_c):
     """A flexible-sting rig released with dry friction: the shift friction gives each fitted pole (model
     and sting mode, the demodulation's two-pole fit on the flexure signal) against the frictionless
     eigenvalues moved by the gains' equivalent damping.  The heavily damped case drifts the two modes'
@@ -235,7 +235,7 @@ def test_friction_gains_predict_both_fitted_poles_of_a_released_rig(EI_factor, M
     import numpy as np
 
     from stingcal.demod import demod_free
-    from stingcal.discrepancy import _friction_gains
+    from stingcal.discrepancy import _damping_gains
     from stingcal.model import Body, Flexure, RigDynamics, Sting, modes
     from stingcal.simulator import Effects, simulate_motion
 
@@ -256,7 +256,7 @@ def test_friction_gains_predict_both_fitted_poles_of_a_released_rig(EI_factor, M
 
     V_a = d1.omega_d * abs(d1.phasors["flexure_V"])
     k = d1.extra["sting_to_model_amplitude"] * abs(pole) / abs(complex(d1.lam, d1.omega_d))
-    g = _friction_gains(V_a, k, d1.lam, pole.real, d1.t_span[0] - d1.t_ref, d1.t_span[1] - d1.t_ref)
+    g = _damping_gains(V_a, k, d1.lam, pole.real, d1.t_span[0] - d1.t_ref, d1.t_span[1] - d1.t_ref)
     fitted = [(d1.lam, complex(d0.lam, d0.omega_d), g[0]), (pole.real, complex(*d0.sting_mode), g[1])]
     for lam_friction, frictionless, gain in fitted:
         p0 = eig_near(frictionless, M_thetadot_f)

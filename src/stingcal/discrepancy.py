@@ -25,6 +25,7 @@ it is largest: never a forced guess.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -340,7 +341,7 @@ class _Rec:
     cov: np.ndarray
     damper: float | None
     #: dry friction's equivalent damping on the model and sting modes per unit M_c [1/(rad/s)]
-    #: (:func:`_friction_gains`)
+    #: (:func:`_damping_gains` with the relay's law)
     friction_gains: tuple[float, float]
     #: velocity-squared damping's per unit c_2 [ft-lb-s/rad per ft-lb-s^2/rad^2] (:func:`_square_gains`)
     square_gains: tuple[float, float]
@@ -372,25 +373,20 @@ def _relay_gains(M_c: float, V_a: Any, k: Any) -> tuple[Any, Any]:
     return (float(a), float(b)) if a.ndim == 0 else (a, b)
 
 
+@functools.lru_cache(maxsize=1)
 def _square_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``h_a(k), h_b(k)`` of the two-input describing function of ``|x| x`` for ``x = cos a + k cos b``
     (incommensurate), by harmonic averaging over both phases on a grid of ``k`` in [0, 30]."""
-    global _SQUARE
-    if _SQUARE is None:
-        k = np.concatenate([np.linspace(0.0, 3.0, 121), np.linspace(3.05, 30.0, 80)])
-        ph = (np.arange(96) + 0.5) * 2 * np.pi / 96
-        ca = np.cos(ph)[:, None, None]
-        cb = np.cos(ph)[None, :, None]
-        x = ca + k[None, None, :] * cb
-        f = np.abs(x) * x
-        h_a = 2 * (f * ca).mean(axis=(0, 1))
-        # the small mode's incremental gain at k -> 0 is the mean of d(|x| x)/dx = 2 |cos a|: 4 / pi
-        h_b = np.where(k > 0, 2 * (f * cb).mean(axis=(0, 1)) / np.where(k > 0, k, 1.0), 4 / math.pi)
-        _SQUARE = (k, h_a, h_b)
-    return _SQUARE
-
-
-_SQUARE: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    k = np.concatenate([np.linspace(0.0, 3.0, 121), np.linspace(3.05, 30.0, 80)])
+    ph = (np.arange(96) + 0.5) * 2 * np.pi / 96
+    ca = np.cos(ph)[:, None, None]
+    cb = np.cos(ph)[None, :, None]
+    x = ca + k[None, None, :] * cb
+    f = np.abs(x) * x
+    h_a = 2 * (f * ca).mean(axis=(0, 1))
+    # the small mode's incremental gain at k -> 0 is the mean of d(|x| x)/dx = 2 |cos a|: 4 / pi
+    h_b = np.where(k > 0, 2 * (f * cb).mean(axis=(0, 1)) / np.where(k > 0, k, 1.0), 4 / math.pi)
+    return k, h_a, h_b
 
 
 def _square_gains(c_2: float, V_a: Any, k: Any) -> tuple[Any, Any]:
@@ -403,17 +399,18 @@ def _square_gains(c_2: float, V_a: Any, k: Any) -> tuple[Any, Any]:
     return (float(a), float(b)) if np.ndim(a) == 0 else (a, b)
 
 
-def _friction_gains(V_a: float, k: float, lam_a: float = 0.0, lam_b: float = 0.0,
-                    u0: float = 0.0, u1: float = 0.0, n: int = 400, law: Any = None) -> tuple[float, float]:
-    """Equivalent viscous damping per unit friction moment [ft-lb-s/rad per ft-lb] that one exponential
-    per mode, fitted over ``u = t - t_ref`` in ``[u0, u1]``, sees on a record's two modes.
+def _damping_gains(V_a: float, k: float, lam_a: float = 0.0, lam_b: float = 0.0,
+                   u0: float = 0.0, u1: float = 0.0, n: int = 400, law: Any = None) -> tuple[float, float]:
+    """Equivalent viscous damping per unit size of a nonlinear damping (a friction moment M_c
+    [ft-lb] by default; ``c_2`` with ``law=_square_gains``) that one exponential per mode, fitted over
+    ``u = t - t_ref`` in ``[u0, u1]``, sees on a record's two modes [ft-lb-s/rad per unit].
 
     ``V_a`` [rad/s] is the model mode's flexure-rate amplitude at ``t_ref``, ``k`` the sting mode's over
     it; the modes' envelopes go as ``e^{lam_a u}`` and ``e^{lam_b u}`` [1/s], so the ratio drifts during
     a free decay (a sting mode that outlives the model mode ends up the larger one and stops seeing the
-    relay's incremental gain).  Friction's instantaneous gains (:func:`_relay_gains`) lower each
-    envelope's logarithm by their running integral; the fit turns that into a decay-rate change, the
-    slope of the integral weighted by the mode's envelope squared.  A steady (forced) record, ``u1 <= u0``,
+    relay's incremental gain).  The instantaneous gains (``law``) lower each envelope's logarithm by
+    their running integral; the fit turns that into a decay-rate change, the slope of the integral
+    weighted by the mode's envelope squared.  A steady (forced) record, ``u1 <= u0``,
     gets the gains at ``V_a`` and ``k``; a slowly decaying one nearly so.  ``law`` is the gains' function
     of ``(1.0, V_a, k)``: the relay's (default) or :func:`_square_gains` for velocity-squared damping.
     """
@@ -459,10 +456,10 @@ def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = No
                 k_v = dm.extra.get("sting_to_model_amplitude", 0.0) * abs(pole) / abs(complex(dm.lam, dm.omega_d))
                 lam_b = pole.real
             span = (dm.lam, lam_b, dm.t_span[0] - dm.t_ref, dm.t_span[1] - dm.t_ref)
-            gains = _friction_gains(V_a, k_v, *span)
-            square = _friction_gains(V_a, k_v, *span, law=_square_gains)
+            gains = _damping_gains(V_a, k_v, *span)
+            square = _damping_gains(V_a, k_v, *span, law=_square_gains)
         else:
-            gains, square = _friction_gains(V_a, 0.0), _friction_gains(V_a, 0.0, law=_square_gains)
+            gains, square = _damping_gains(V_a, 0.0), _damping_gains(V_a, 0.0, law=_square_gains)
         items.append(_Rec(h.run_id, h.technique, dm, RunContext.from_record(r, campaign.model_for(r),
                                                                             campaign.rig.plane),
                           chans, xd, cov, damper, gains, square, pole, L))
