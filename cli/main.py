@@ -638,7 +638,8 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
     for f in d.findings + d.unresolved:
         where = ", ".join(f.where["sessions"] + f.where["records"])
         pars = "; ".join(f"{k} = {v['value']:.4g} +- {v['stderr']:.2g} {v['unit']}" for k, v in f.parameters.items())
-        t.add_row(f.effect, where, f.where["channel"], pars, f"{f.statistic:.3g}", f"{f.p_value:.2g}",
+        chan = f.where["channel"] + "".join(f" (or {a['channel']}?)" for a in f.where.get("alternatives", []))
+        t.add_row(f.effect, where, chan, pars, f"{f.statistic:.3g}", f"{f.p_value:.2g}",
                   f"{f.rms_before:.3g}", f"{f.rms_after:.3g}", f.status)
     if d.findings or d.unresolved:
         out.print(t)

@@ -121,6 +121,20 @@ def test_diagnose_cli_json_shape_on_the_sample(tmp_path):
 
 
 
+def test_a_channel_the_data_cannot_pick_is_reported_as_uncertain(tmp_path):
+    """A 1.5 us lag on beam_V (near threshold): on this seed the sting_V lag fits slightly better, so
+    the finding names the true channel as an alternative; at 2.5 us the channel is certain."""
+    weak = diagnose_campaign(load_campaign(write_case(tmp_path / "w", "channel_delay", 1.5e-6, 41)),
+                             baseline_for("channel_delay"))
+    f = weak.findings[0]
+    assert f.effect == "channel_delay"
+    named = {f.where["channel"]} | {a["channel"] for a in f.where.get("alternatives", [])}
+    assert "beam_V" in named and len(named) == 2 and "not certain" in f.where["detail"]
+    strong = diagnose_campaign(load_campaign(write_case(tmp_path / "s", "channel_delay", 2.5e-6, 41)),
+                               baseline_for("channel_delay"))
+    assert strong.findings[0].where["channel"] == "beam_V" and "alternatives" not in strong.findings[0].where
+
+
 def test_diagnose_catalogue_lists_every_effect_without_a_campaign():
     r = CliRunner().invoke(app, ["diagnose", "--catalogue", "--json"])
     assert r.exit_code == 0, r.output

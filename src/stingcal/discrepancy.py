@@ -871,6 +871,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
             break
         loo = _leave_one_out(items, c, cur.effects, e, sting_src, whiten, rows, cur.params, f.params)
         finding = _record_finding(e, cur, f, items, F, p, loo, _prior_of(c).names)
+        _note_rival_channels(finding, e, f, step[1:])
         # re-weight at the new model (the equations' sensitivity to the demodulation depends on it);
         # within a step the weighting stays fixed so that the candidates' RSS are comparable.  Once the
         # sting moves, the free records' sting-mode poles join the evidence.
@@ -911,6 +912,24 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                "sting_poles_used": cur.sting_rows,
                "units": "whitened tare-equation residual (1 = the records' own noise)"}
     return findings, unresolved, tested, unexplained, summary
+
+
+def _note_rival_channels(finding: Finding, e: str, f: _RecFit, rivals: list[tuple]) -> None:
+    """Say so in ``finding.where`` when the same effect on another channel fits nearly as well.
+
+    The same term on two channels (a lag on ``beam_V`` or on ``sting_V``) is two non-nested models
+    with the same parameter count; their RSS difference is a likelihood ratio in whitened units.  Under
+    4 (two standard deviations' worth) the data do not say which channel it is.
+    """
+    eff, _, ch = e.partition(":")
+    if not ch:
+        return
+    close = [{"channel": r[2].partition(":")[2], "rss_excess": float(r[3].rss - f.rss)} for r in rivals
+             if r[2].partition(":")[0] == eff and r[2] != e and r[3].rss - f.rss < 4.0]
+    if close:
+        finding.where["alternatives"] = close
+        finding.where["detail"] += ("; the same effect on " + ", ".join(c["channel"] for c in close)
+                                    + " fits nearly as well (RSS within 4): the channel is not certain")
 
 
 def _unphysical(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str, ...]) -> list[str]:
