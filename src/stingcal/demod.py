@@ -486,11 +486,10 @@ def _unfolded_factor(y: np.ndarray, dt: float, k: int, cand: complex, model: com
     Block means do not filter a mode above the decimated band out but fold it into it.  Two ways
     that bit: a stiff sting's own mode (849 rad/s) read as 722 rad/s at 250 samples/s, and a sting's
     second mode (1455 rad/s) folded to 0.5 rad/s from its first (116 rad/s), biasing its decay
-    rate by 1.5 %.  In the windowed full-rate spectrum (zero-padded 4 x): when one of the candidate's
-    aliases clearly dominates (3 x, and a clear peak) it is the mode; and every clear
-    peak above 0.8 of the decimated Nyquist frequency that folds to within 5 % of either mode's
-    frequency is a mode that would bias the fit.  Either way ``k`` is lowered until the mode lies
-    below 0.8 of the decimated Nyquist frequency.
+    rate by 1.5 %.  Every clear peak of the windowed full-rate spectrum (zero-padded 4 x) above 0.8 of
+    the decimated Nyquist frequency that folds to within 5 % of either mode's frequency is a mode that
+    is, or would bias, the fitted one (the candidate's own aliases all lie there); ``k`` is lowered
+    until it lies below 0.8 of the decimated Nyquist frequency.
     """
     n = len(y)
     F = np.abs(np.fft.rfft((y - y.mean()) * _hann(n), 4 * n))
@@ -500,19 +499,11 @@ def _unfolded_factor(y: np.ndarray, dt: float, k: int, cand: complex, model: com
     # window sidelobes reach 3e-4)
     floor = max(5 * float(np.median(F)), 1e-3 * float(F.max()))
 
-    def mag(w: float) -> float:
-        return float(F[min(int(round(w / bin_w)), len(F) - 1)])
-
     def fold(w: float) -> float:
         w = w % (2 * nyq)
         return min(w, 2 * nyq - w)
 
-    pre = [m * 2 * nyq + sg * cand.imag for m in range(0, int(np.pi / dt / (2 * nyq)) + 2) for sg in (1, -1)]
-    pre = [w for w in pre if 0.0 < w < 0.95 * np.pi / dt]
-    best = max(pre, key=mag)
     culprits = []
-    if abs(best - cand.imag) >= 2 * bin_w and mag(best) >= max(3 * mag(cand.imag), floor):
-        culprits.append(best)
     i0 = int(0.8 * nyq / bin_w)
     peaks = i0 + np.nonzero((F[i0:-1] > floor) & (F[i0:-1] >= F[i0 - 1:-2]) & (F[i0:-1] >= F[i0 + 1:]))[0]
     for i in peaks:

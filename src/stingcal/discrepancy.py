@@ -400,7 +400,7 @@ def _square_gains(c_2: float, V_a: Any, k: Any) -> tuple[Any, Any]:
 
 
 def _damping_gains(V_a: float, k: float, lam_a: float = 0.0, lam_b: float = 0.0,
-                   u0: float = 0.0, u1: float = 0.0, n: int = 400, law: Any = None) -> tuple[float, float]:
+                   u0: float = 0.0, u1: float = 0.0, n: int = 400, law: Any = _relay_gains) -> tuple[float, float]:
     """Equivalent viscous damping per unit size of a nonlinear damping (a friction moment M_c
     [ft-lb] by default; ``c_2`` with ``law=_square_gains``) that one exponential per mode, fitted over
     ``u = t - t_ref`` in ``[u0, u1]``, sees on a record's two modes [ft-lb-s/rad per unit].
@@ -414,7 +414,6 @@ def _damping_gains(V_a: float, k: float, lam_a: float = 0.0, lam_b: float = 0.0,
     gets the gains at ``V_a`` and ``k``; a slowly decaying one nearly so.  ``law`` is the gains' function
     of ``(1.0, V_a, k)``: the relay's (default) or :func:`_square_gains` for velocity-squared damping.
     """
-    law = law or _relay_gains
     if u1 <= u0:
         return law(1.0, V_a, k)
     u = np.linspace(u0, u1, n)
