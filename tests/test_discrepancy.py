@@ -179,7 +179,7 @@ def test_dual_input_relay_gains_match_harmonic_averaging(k):
     """Friction's equivalent damping on two modes against the fundamental of sign(x) computed directly."""
     import numpy as np
 
-    from stingcal.discrepancy import _relay_gains
+    from stingcal.effects.structural import relay_gains as _relay_gains
 
     t = np.linspace(0, 600 * np.pi, 1_200_001)
     r = np.sqrt(7.3)  # incommensurate frequencies
@@ -196,7 +196,7 @@ def test_two_mode_square_damping_gains_match_harmonic_averaging(k):
     computed directly over a long incommensurate record."""
     import numpy as np
 
-    from stingcal.discrepancy import _square_gains
+    from stingcal.effects.structural import square_gains as _square_gains
 
     t = np.linspace(0, 600 * np.pi, 1_200_001)
     r = np.sqrt(7.3)
@@ -229,7 +229,7 @@ def test_damping_gains_predict_the_fitted_decay_of_one_mode():
     import numpy as np
     from scipy.optimize import least_squares
 
-    from stingcal.discrepancy import _damping_gains
+    from stingcal.effects.structural import damping_gains as _damping_gains
 
     u = np.linspace(-1, 1, 2001)
     for lam_v, beta in ((-0.5, 0.01), (-1.0, 0.05), (-0.2, 0.03)):
@@ -249,7 +249,7 @@ def test_damping_gains_predict_both_fitted_poles_of_a_released_rig(EI_factor, M_
     import numpy as np
 
     from stingcal.demod import demod_free
-    from stingcal.discrepancy import _damping_gains
+    from stingcal.effects.structural import damping_gains as _damping_gains
     from stingcal.model import Body, Flexure, RigDynamics, Sting, modes
     from stingcal.simulator import Effects, simulate_motion
 

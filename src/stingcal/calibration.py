@@ -108,7 +108,18 @@ TERMS: dict[str, Term] = {t.name: t for t in [
     _square("pivot_force_lb"), _square("pivot_moment_ftlb"),
 ]}
 
-#: kind -> list of (response, default terms); the physics sheet's models
+#: kind -> list of (response, terms): the physics sheet's models without any catalogue term
+BASE_MODELS: dict[str, list[tuple[str, tuple[str, ...]]]] = {
+    "beam": [("beam_V", ("const", "applied_moment_ftlb"))],
+    "flexure_angle": [("flexure_V", ("const", "applied_angle_rad"))],
+    "flexure_stiffness": [("applied_moment_ftlb", ("flexure_V", "const"))],
+    "sting": [("sting_V", ("const", "pivot_moment_ftlb", "pivot_force_lb")),
+              ("z_ft", ("const", "pivot_force_lb", "pivot_moment_ftlb")),
+              ("theta_s_rad", ("const", "pivot_force_lb", "pivot_moment_ftlb"))],
+}
+
+#: kind -> list of (response, default terms); the physics sheet's models with the default calibration
+#: terms (:data:`stingcal.effects.DEFAULT_CALIBRATION_TERMS`: the load-dependent stiffness)
 DEFAULT_MODELS: dict[str, list[tuple[str, tuple[str, ...]]]] = {
     "beam": [("beam_V", ("const", "applied_moment_ftlb"))],
     "flexure_angle": [("flexure_V", ("const", "applied_angle_rad"))],
@@ -372,6 +383,25 @@ _UNITS = {"K_b": "ft-lb/V", "zero_b": "V", "K_f": "rad/V", "zero_f": "V", "M_the
           "zero_s": "V", "dz_dF": "ft/lb", "dz_dM": "ft/ft-lb", "dtheta_s_dF": "rad/lb", "dtheta_s_dM": "rad/ft-lb"}
 
 
+def _unit(name: str) -> str:
+    if name in _UNITS:
+        return _UNITS[name]
+    from .effects import parameters_of
+
+    for ref in _term_refs_with(name):
+        for p in parameters_of(ref):
+            if p.name == name:
+                return p.unit
+    return ""
+
+
+def _term_refs_with(name: str) -> list[str]:
+    from .effects import EFFECTS
+
+    return [f"{e.id}:{w}" if w else e.id for e in EFFECTS.values() for w in (e.wheres or ("",))
+            if e.check_where(w) is None]
+
+
 @dataclass(frozen=True)
 class CalibrationSet:
     """Bench constants with their full covariance, the fits behind them and their sources.
@@ -395,13 +425,16 @@ class CalibrationSet:
     reciprocity: Estimate | None
     warnings: tuple[str, ...]
     dof: tuple[int, ...] = ()
+    #: the bench terms the calibration includes, and the regressions it fitted
+    terms: tuple[str, ...] = ()
+    models: dict[str, list[tuple[str, tuple[str, ...]]]] = field(default_factory=dict)
 
     def estimate(self, name: str) -> Estimate:
         """The constant with its 95 % interval from the t distribution of its regression's residual dof."""
         i = self.names.index(name)
         v, se = float(self.values[i]), float(np.sqrt(self.cov[i, i]))
         q = float(scipy.stats.t.ppf(0.975, self.dof[i])) if self.dof else 1.96
-        return Estimate(name, v, se, (v - q * se, v + q * se), _UNITS.get(name, ""))
+        return Estimate(name, v, se, (v - q * se, v + q * se), _unit(name))
 
     @property
     def estimates(self) -> dict[str, Estimate]:
@@ -409,6 +442,20 @@ class CalibrationSet:
 
     def value(self, name: str, default: float = 0.0) -> float:
         return float(self.values[self.names.index(name)]) if name in self.names else default
+
+    def term_parameters(self) -> list[dict]:
+        """Each term the calibration includes with its parameters: ``[{"term", "parameters": {name:
+        {"value", "stderr", "unit"}}}]`` (the load-dependent stiffness's are ``dM_theta_f_dN/dA``)."""
+        from .effects import parameters_of
+
+        out = []
+        for ref in self.terms:
+            names = (["dM_theta_f_dN", "dM_theta_f_dA"] if ref == "load_dependent_stiffness"
+                     else [p.name for p in parameters_of(ref)])
+            pars = {n: {"value": self.value(n), "stderr": self.estimate(n).stderr, "unit": _unit(n)}
+                    for n in names if n in self.names}
+            out.append({"term": ref, "parameters": pars})
+        return out
 
     def to_dict(self) -> dict:
         """JSON-ready form: constants with stderr, 95 % interval and unit; each fit's statistics."""
@@ -429,6 +476,7 @@ class CalibrationSet:
                                     "max_abs_studentized": float(np.max(np.abs(d.studentized)))},
                     "warnings": list(f.warnings)})
         return {"constants": {n: est(e) for n, e in self.estimates.items()},
+                "terms": self.term_parameters(),
                 "covariance": {"names": list(self.names), "matrix": self.cov.tolist()},
                 "reciprocity": None if self.reciprocity is None else {"name": self.reciprocity.name,
                                                                       **est(self.reciprocity)},
@@ -468,9 +516,15 @@ def _stack(fits: dict[str, list[RegressionFit]]) -> tuple[dict[tuple[str, str, s
     return index, np.array(vals), cov
 
 
-def _derive(fits: dict[str, list[RegressionFit]]) -> tuple[tuple[str, ...], Callable[[np.ndarray], np.ndarray],
-                                                           dict[tuple[str, str, str], int], np.ndarray, np.ndarray]:
+def _derive(fits: dict[str, list[RegressionFit]], refs: tuple[str, ...] = ()
+            ) -> tuple[tuple[str, ...], Callable[[np.ndarray], np.ndarray], dict[tuple[str, str, str], int],
+                       np.ndarray, np.ndarray]:
+    from .effects.bridges import KIND_CHANNEL, KIND_PRIMARY
+
     index, p, cov = _stack(fits)
+    coefs = term_coefficients(refs, fits)
+    # a nonlinear bridge's curve V - zero = b1 x (1 + q x): q and the zero of its record channel
+    curves = [(kind, resp, t) for _, kind, resp, t in coefs if kind in KIND_CHANNEL and t == f"{KIND_PRIMARY[kind]}^2"]
 
     def g(key: tuple[str, str, str], v: np.ndarray) -> float:
         # a term the model leaves out contributes nothing (e.g. no load-dependent stiffness terms)
@@ -489,6 +543,9 @@ def _derive(fits: dict[str, list[RegressionFit]]) -> tuple[tuple[str, ...], Call
             names += ["K_s", "d", "zero_s"]
         if {"z_ft", "theta_s_rad"} <= resp:
             names += ["dz_dF", "dz_dM", "dtheta_s_dF", "dtheta_s_dM"]
+    names += [c[0] for c in coefs]
+    for kind, _, _ in curves:
+        names += [f"q_{KIND_CHANNEL[kind]}", f"zero_{KIND_CHANNEL[kind]}"]
 
     def fn(v: np.ndarray) -> np.ndarray:
         out: dict[str, float] = {}
@@ -514,27 +571,52 @@ def _derive(fits: dict[str, list[RegressionFit]]) -> tuple[tuple[str, ...], Call
             out["dz_dM"] = g(("sting", "z_ft", "pivot_moment_ftlb"), v)
             out["dtheta_s_dF"] = g(("sting", "theta_s_rad", "pivot_force_lb"), v)
             out["dtheta_s_dM"] = g(("sting", "theta_s_rad", "pivot_moment_ftlb"), v)
+        for name, kind, resp, t in coefs:
+            out[name] = g((kind, resp, t), v)
+        for kind, resp, t in curves:
+            ch = KIND_CHANNEL[kind]
+            out[f"q_{ch}"] = g((kind, resp, t), v) / g((kind, resp, KIND_PRIMARY[kind]), v)
+            out[f"zero_{ch}"] = g((kind, resp, "const"), v)
         return np.array([out[n] for n in names])
 
     return tuple(names), fn, index, p, cov
 
 
 def calibrate(sessions: list[BenchSession],
-              models: dict[str, list[tuple[str, tuple[str, ...]]]] | None = None) -> CalibrationSet:
+              models: dict[str, list[tuple[str, tuple[str, ...]]]] | None = None,
+              terms: tuple[str, ...] | None = None) -> CalibrationSet:
     """Fit every bench session kind present and combine them into one calibration set.
 
     ``flexure_stiffness`` needs a ``flexure_angle`` session (its constants are per ``K_f``).
     Several sessions of one kind are pooled into one regression.
+
+    Parameters
+    ----------
+    models : the regressions per kind (default: those of ``terms``)
+    terms : the bench terms (:mod:`stingcal.effects` references: ``hysteresis:beam``,
+        ``bridge_nonlinearity:flexure_angle``...) the calibration includes; default
+        :data:`stingcal.effects.DEFAULT_CALIBRATION_TERMS`.  Their coefficients join the constants and
+        the covariance (named ``RESPONSE:REGRESSOR``, e.g. ``beam_V:unload`` [V]).
     """
+    from .effects import DEFAULT_CALIBRATION_TERMS, canonical_terms, version_for
+
     if not sessions:
         raise FitError("no bench sessions to calibrate from")
+    refs = canonical_terms(DEFAULT_CALIBRATION_TERMS if terms is None else tuple(terms))
+    bad = [t for t in refs if version_for(t) != "calibration"]
+    if bad:
+        raise InputDataError(Problem("calibration terms", ", ".join(bad), "records terms belong to the tare "
+                                     "(stingcal tare fit --with ...), not to the calibration"))
     by_kind: dict[str, list[BenchSession]] = {}
     for s in sessions:
         by_kind.setdefault(s.header.kind, []).append(s)
     if "flexure_stiffness" in by_kind and "flexure_angle" not in by_kind:
         raise FitError("flexure_stiffness sessions give M_theta_f in volts: a flexure_angle session (K_f) is needed too")
+    if models is None:
+        columns = {k: set().union(*(set(x.points.columns) for x in ss)) for k, ss in by_kind.items()}
+        models = models_for_terms(refs, columns)
     fits = {kind: fit_kind(kind, ss, models) for kind, ss in by_kind.items()}
-    names, fn, _, p, cov_p = _derive(fits)
+    names, fn, _, p, cov_p = _derive(fits, refs)
     values = fn(p)
     J = jacobian(fn, p, rel=1e-7)
     cov = J @ cov_p @ J.T
@@ -545,6 +627,10 @@ def calibrate(sessions: list[BenchSession],
                  "dtheta_s_dF": ["sting:theta_s_rad"], "dtheta_s_dM": ["sting:theta_s_rad"]}
     for n in ("M_theta_f", "dM_theta_f_dN", "dM_theta_f_dA"):
         source_of[n] = ["flexure_stiffness:applied_moment_ftlb", "flexure_angle:flexure_V"]
+    for name, kind, resp, _ in term_coefficients(refs, fits):
+        source_of[name] = [f"{kind}:{resp}"]
+    for kind, ch in (("beam", "beam_V"), ("flexure_angle", "flexure_V"), ("sting", "sting_V")):
+        source_of[f"q_{ch}"] = source_of[f"zero_{ch}"] = [f"{kind}:{ch}"]
     dof = tuple(min(dof_of[k] for k in source_of[n]) for n in names)
     reciprocity = None
     if "dz_dF" in names:
@@ -559,7 +645,52 @@ def calibrate(sessions: list[BenchSession],
                      " rad/lb (should be 0): check the dial gage and inclinometer signs and zeros")
     sources = [(s.header.session_id, s.header.kind, session_hash(s)) for s in sessions]
     return CalibrationSet(names=names, values=values, cov=cov, fits=fits, sources=sources,
-                          reciprocity=reciprocity, warnings=tuple(warns), dof=dof)
+                          reciprocity=reciprocity, warnings=tuple(warns), dof=dof, terms=refs,
+                          models={k: [(r, tuple(t)) for r, t in regs] for k, regs in models.items() if k in fits})
+
+
+def models_for_terms(refs: tuple[str, ...], columns: dict[str, set[str]] | None = None
+                     ) -> dict[str, list[tuple[str, tuple[str, ...]]]]:
+    """The regressions for a calibration that includes the bench terms ``refs`` (:mod:`stingcal.effects`).
+
+    Each term's extra regressors join its session kind's bridge regression (the bridge output, or
+    the applied moment of a stiffness session); ``columns`` (kind -> the columns its sessions have)
+    keeps a term off a kind whose sessions cannot carry it (no ``direction``, no ``time_s``).
+    """
+    from .effects import effect, split_ref
+    from .effects.bridges import KIND_RESPONSE
+
+    out = {k: [(r, tuple(t)) for r, t in regs] for k, regs in BASE_MODELS.items()}
+    for ref in refs:
+        e, (_, where) = effect(ref), split_ref(ref)
+        for kind in out:
+            cols = None if columns is None else columns.get(kind, set())
+            add = e.bench_terms(kind, cols, where)
+            out[kind] = [(r, t + tuple(a for a in add if a not in t)) if r == KIND_RESPONSE[kind] else (r, t)
+                         for r, t in out[kind]]
+    return out
+
+
+def term_coefficients(refs: tuple[str, ...], fits: dict[str, list["RegressionFit"]]) -> list[tuple[str, str, str, str]]:
+    """``(name, kind, response, regressor)`` of every bench term's coefficient present in ``fits``."""
+    from .effects import effect, split_ref
+    from .effects.bridges import KIND_RESPONSE, bench_parameter
+
+    out = []
+    for ref in refs:
+        e, (_, where) = effect(ref), split_ref(ref)
+        if e.version_for(where) != "calibration" or e.id == "load_dependent_stiffness":
+            continue  # (its coefficients are dM_theta_f_dN and dM_theta_f_dA)
+        for kind, fl in fits.items():
+            for f in fl:
+                if f.response != KIND_RESPONSE.get(kind):
+                    continue
+                for t in e.bench_terms(kind, None, where):
+                    if t in f.terms:
+                        name = bench_parameter(kind, t).name
+                        if name not in [o[0] for o in out]:
+                            out.append((name, kind, f.response, t))
+    return out
 
 
 def extend_models(extra: dict[str, list[str]]) -> dict[str, list[tuple[str, tuple[str, ...]]]]:

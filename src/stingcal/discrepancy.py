@@ -25,123 +25,56 @@ it is largest: never a forced guess.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-import scipy.integrate
 import scipy.optimize
-import scipy.special
 import scipy.stats
 
-from .calibration import DEFAULT_MODELS, check_design, fit_regression
+from .calibration import check_design, fit_regression, models_for_terms
+from .constants import CONSTANT_FIELDS, Constants
 from .demod import FreeDemod, demod_forced, demod_free
+from .effects import EFFECTS, effect, record_parameters_of, split_ref, version_for
+from .effects.base import RecordInfo
+from .effects.bridges import CHANNEL_KIND, KIND_PRIMARY, KIND_RESPONSE
+from .effects.channel import DELAY_CHANNELS
+from .effects.records import evaluate, mechanics, record_info, tare_residual
 from .errors import FitError, RankDeficientError, StingcalError
 from .formats import Campaign
 from .numerics import jacobian
-from .reduction import Constants, RunContext, _demod_vector, sting_calculated, sting_measured
+from .reduction import RunContext, channel_means, demod_vector
 
-__all__ = ["Hypothesis", "CATALOGUE", "Finding", "Diagnosis", "diagnose_campaign", "records_misfit"]
+__all__ = ["CATALOGUE", "Finding", "Diagnosis", "diagnose_campaign", "records_misfit", "oracle_strength"]
 
-
-@dataclass(frozen=True)
-class Hypothesis:
-    """One named piece of physics a model may leave out.
-
-    Attributes
-    ----------
-    id : str             identifier used verbatim in the output
-    explanation : str    what it is, why rigs have it, what it does to the derivatives
-    terms : str          the model term(s) it adds to the simulator and the fits
-    signature : str      what in the residuals points to it
-    scope : str          ``bench``, ``records`` or ``both``
-    """
-
-    id: str
-    explanation: str
-    terms: str
-    signature: str
-    scope: str
+#: the effects the finder can name (one definition each, in :mod:`stingcal.effects`)
+CATALOGUE = EFFECTS
+#: bench-regression effects, in the order a session's candidates are tried
+_BENCH_EFFECTS = ("bridge_nonlinearity", "hysteresis", "zero_drift", "bridge_crosstalk", "load_dependent_stiffness")
+#: records effects that take no qualifier, in the order a step's candidates are tried
+_RECORD_EFFECTS = ("sting_motion", "unbalance", "gravity_pendulum", "dry_friction", "amplitude_damping",
+                   "sting_damping", "sting_mode")
 
 
-CATALOGUE: dict[str, Hypothesis] = {h.id: h for h in [
-    Hypothesis("sting_motion",
-               "The sting bends and plunges under the oscillating loads, so the model's angle is not the flexure "
-               "angle and the plunge adds moments. Ignoring it reads too much dynamic stability and too little "
-               "static stability (the paper's effect), worst with unbalance and lifting configurations.",
-               "eps = theta_s/theta_f and W_r = w/theta_f from the sting bridge (or the sting's equations of motion) "
-               "in the general phasor reduction", "the inertia I_y fitted per record drifts with frequency; a vacuum "
-               "run shows aerodynamic-looking damping and stiffness", "records"),
-    Hypothesis("load_dependent_stiffness",
-               "The cross-flexure stiffens or softens under static normal and axial load. Left out, M_alpha is off by "
-               "dM_theta_f(N, A), differently at each angle of attack.",
-               "dM_theta_f = dM/dN N + dM/dA A (terms N*theta and A*theta in the flexure-stiffness fit)",
-               "flexure-stiffness residuals ordered by normal or axial load show a slope", "bench"),
-    Hypothesis("unbalance",
-               "The model's centre of gravity is forward or aft of the pivot (an unbalance weight, or a shift not in "
-               "rig.json). With a flexible sting the term m x_cg wddot couples plunge into pitch and biases damping "
-               "and stiffness.", "m x_cg s^2 W_r in the model moment and m x_cg s^2 (1 + eps) in the sting force",
-               "after the sting correction the records still disagree on I_y, more where the plunge W_r is larger",
-               "records"),
-    Hypothesis("gravity_pendulum",
-               "A centre of gravity below (or above) the sting axis makes the model a pendulum with stiffness m g z_cg "
-               "on theta_m. It looks like extra flexure stiffness in the oscillation but not on the bench, and biases "
-               "M_alpha and omega_nf.", "+ m g z_cg (1 + eps) in the model moment",
-               "I_y per record drifts as 1/omega^2 (a constant stiffness offset)", "records"),
-    Hypothesis("dry_friction",
-               "Coulomb (dry) friction in the flexure or the moment-beam linkage. Its equivalent viscous damping "
-               "falls with amplitude, so damping measured at one amplitude is wrong at another.", "equivalent damping -4 M_c / (pi omega A) added to M_thetadot_f for a record of "
-               "amplitude A; with a sting mode ringing in a free record, the two-mode (dual-input) describing "
-               "function of the relay on both modes", "the damping residual of a record grows as its amplitude falls; free decays are more "
-               "linear than exponential", "records"),
-    Hypothesis("amplitude_damping",
-               "Damping that grows with amplitude: velocity-squared damping in the flexure or linkage (air pumped "
-               "through a gap, a fluid damper, a rubbing seal). Its equivalent viscous damping rises with the "
-               "oscillation's rate amplitude, so damping measured at one amplitude is wrong at another, the other "
-               "way from dry friction.", "equivalent damping -8 c_2 omega A / (3 pi) added to M_thetadot_f for a "
-               "record of amplitude A (moment -c_2 |theta_f'| theta_f'); with a sting mode ringing in a free "
-               "record, the two-mode describing function of |x| x on both modes", "the damping residual of a "
-               "record grows with its amplitude; free decays die faster than exponentially at first", "records"),
-    Hypothesis("channel_delay",
-               "A time or phase lag on one instrument channel (a bandpass filter, a slow amplifier). The damping "
-               "comes from the small quadrature part of the balance, so a lag of a few samples moves it a lot.",
-               "the channel's phasor times e^{s tau} (tau its delay)", "the damping residual grows with frequency "
-               "and with the size of that channel's signal; only one channel's phase is off", "records"),
-    Hypothesis("bridge_crosstalk",
-               "One bridge's output picks up a fraction of another load (the beam bridge feels normal load, the "
-               "sting bridge feels the forcing moment). It corrupts the constants and the sting correction.",
-               "a term c x (the other load or channel) added to the bridge output", "bench residuals of one bridge "
-               "ordered by another load show a slope; in records the sting phasor carries the beam's phase",
-               "both"),
-    Hypothesis("bridge_nonlinearity",
-               "A quadratic bridge response (gage or amplifier nonlinearity). The calibration constant depends on the "
-               "load range; in the records the channel carries a second harmonic.",
-               "a term k x^2 in the bridge's calibration; a 2 omega harmonic in the record channel",
-               "curvature in the calibration residuals (RESET); a 2nd-harmonic line in a record's residual spectrum",
-               "both"),
-    Hypothesis("hysteresis",
-               "The bridge reads differently loading and unloading (friction in the load train, gage creep). It "
-               "shows as a scatter that no single line removes.", "an offset on unloading points (the 'unload' term)",
-               "bench residuals split by load direction", "bench"),
-    Hypothesis("zero_drift",
-               "The bridge zero drifts over a bench session (temperature). It biases the constants when the loads "
-               "were not taken in a random order.", "a term linear in the read time", "bench residuals trend with "
-               "time (CUSUM)", "bench"),
-    Hypothesis("sting_mode",
-               "A sting mode near the model frequency: the sting's own inertia matters and the quasi-static sting "
-               "formulas (the paper's eqs. 6, 7, 11, 12) fail because Gamma is neither 0 nor 180 deg.",
-               "the sting-tip rotary inertia J_t in the sting equations (dynamic rather than quasi-static sting)",
-               "after the sting correction the records' I_y still drifts, growing as omega^4", "records"),
-    Hypothesis("sting_damping",
-               "The sting's own structural damping. The sting bridge reads only the elastic moment, so the measured "
-               "sting phase lags; on the paper's rig 1 % sting damping moves the damping sum by 2 to 5 %. The decay "
-               "of the sting mode in free records measures it.", "stiffness-proportional sting damping C_t = beta K "
-               "in the sting equations (elastic moment = M_p / (1 + beta s))", "vacuum runs show a damping residual "
-               "whose sign changes across frequency; the tare's M_thetadot_f disagrees between forced and free",
-               "records"),
-]}
+def _covered(baseline: set[str], eff: str, where: str = "") -> bool:
+    """Whether the baseline already holds ``eff`` (unqualified: on every channel or kind) or ``eff:where``."""
+    return eff in baseline or (bool(where) and f"{eff}:{where}" in baseline)
+
+
+def _bench_refs(baseline: set[str]) -> tuple[str, ...]:
+    """The baseline's terms that the calibration carries (its bench regressions)."""
+    return tuple(sorted(b for b in baseline if version_for(b) == "calibration"))
+
+
+def _records_refs(baseline: set[str]) -> tuple[str, ...]:
+    """The baseline's terms the records' fit models (unqualified channel effects only exclude candidates)."""
+    out = []
+    for b in sorted(baseline):
+        e, (_, where) = effect(b), split_ref(b)
+        if e.version_for(where) == "tare" and (not e.where or where):
+            out.append(b)
+    return tuple(out)
 
 
 # --------------------------------------------------------------------------- results
@@ -164,9 +97,11 @@ class Finding:
     model: tuple[str, ...] = ()
     #: residual degrees of freedom of that fit (what ``rms_after`` is estimated on)
     dof_after: int = 0
+    #: the term reference that models it (``channel_delay:beam_V``, ``hysteresis:beam``): what ``--amend`` adds
+    term: str = ""
 
     def to_dict(self) -> dict[str, Any]:
-        return {"effect": self.effect, "where": self.where, "explanation": self.explanation,
+        return {"effect": self.effect, "term": self.term, "where": self.where, "explanation": self.explanation,
                 "parameters": self.parameters, "statistic": self.statistic, "p_value": self.p_value,
                 "rms_before": self.rms_before, "rms_after": self.rms_after, "held_out": self.held_out,
                 "bias": self.bias, "status": self.status, "model": list(self.model), "dof_after": self.dof_after}
@@ -196,30 +131,27 @@ class Diagnosis:
 
 # --------------------------------------------------------------------------- bench scope
 def _bench_candidates(kind: str, df, baseline: set[str]) -> list[tuple[str, list[str], str]]:
-    """(effect, extra terms, detail) candidates for one session kind."""
+    """(effect, extra terms, detail) candidates for one session kind, from the effects' bench terms."""
     cands = []
-    primary = {"beam": "applied_moment_ftlb", "flexure_angle": "applied_angle_rad",
-               "flexure_stiffness": "flexure_V", "sting": "pivot_moment_ftlb"}[kind]
-    if "bridge_nonlinearity" not in baseline:
-        cands.append(("bridge_nonlinearity", [f"{primary}^2"], f"curvature in {primary}"))
-    if "hysteresis" not in baseline and "direction" in df and (df["direction"] == "unload").any():
-        cands.append(("hysteresis", ["unload"], "offset on unloading points"))
-    if "zero_drift" not in baseline and "time_s" in df:
-        cands.append(("zero_drift", ["time_s"], "trend with read time"))
-    if kind == "beam" and "normal_load_lb" in df and "bridge_crosstalk" not in baseline:
-        cands.append(("bridge_crosstalk", ["normal_load_lb"], "beam bridge responds to normal load"))
-    if kind == "flexure_stiffness" and "load_dependent_stiffness" not in baseline:
-        cands.append(("load_dependent_stiffness", ["normal_load_lb*flexure_V", "axial_load_lb*flexure_V",
-                                                   "normal_load_lb", "axial_load_lb"],
-                      "stiffness changes with normal and axial load"))
+    for eid in _BENCH_EFFECTS:
+        e = EFFECTS[eid]
+        if _covered(baseline, eid, kind):
+            continue
+        extra = e.bench_terms(kind, df, kind if e.where else "")
+        if extra:
+            cands.append((eid, list(extra), e.bench_detail.format(primary=KIND_PRIMARY[kind])))
     return cands
 
 
-def _baseline_terms(kind: str, response: str, baseline: set[str]) -> tuple[str, ...]:
-    terms = dict(DEFAULT_MODELS[kind])[response]
-    if kind == "flexure_stiffness" and "load_dependent_stiffness" not in baseline:
-        terms = ("flexure_V", "const")
-    return terms
+def _baseline_terms(kind: str, response: str, baseline: set[str], df=None) -> tuple[str, ...]:
+    """The regression of ``response`` with the baseline's bench terms."""
+    cols = {kind: set(df.columns)} if df is not None else None
+    return dict(models_for_terms(_bench_refs(baseline), cols)[kind])[response]
+
+
+def _bench_term(eff: str, kind: str) -> str:
+    """The term reference of a bench finding."""
+    return eff if not EFFECTS[eff].where else f"{eff}:{kind}"
 
 
 def _holdout_gain(kind: str, df, response: str, base: tuple[str, ...], ext: tuple[str, ...]) -> float:
@@ -238,10 +170,8 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
     for s in campaign.bench:
         kind = s.header.kind
         df = s.points
-        for response, _ in DEFAULT_MODELS[kind]:
-            if kind == "sting" and response != "sting_V":
-                continue
-            terms = list(_baseline_terms(kind, response, baseline))
+        for response in (KIND_RESPONSE[kind],):
+            terms = list(_baseline_terms(kind, response, baseline, df))
             cands = _bench_candidates(kind, df, baseline)
             accepted: set[str] = set()
             while True:
@@ -280,7 +210,8 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                             explanation=CATALOGUE[eff].explanation, parameters=params, statistic=F, p_value=p,
                             rms_before=base_fit.resid_std, rms_after=e_fit.resid_std,
                             held_out={"press_ratio": gain},
-                            bias=_bench_bias(kind, base_fit, e_fit), model=tuple(e_fit.terms), dof_after=e_fit.dof)
+                            bias=_bench_bias(kind, base_fit, e_fit), model=tuple(e_fit.terms), dof_after=e_fit.dof,
+                            term=_bench_term(eff, kind))
                 accepted.add(eff)
                 terms = list(e_fit.terms)
                 if gain > 1.0:
@@ -314,22 +245,6 @@ def _bench_bias(kind: str, base, ext) -> dict[str, float]:
 
 
 # --------------------------------------------------------------------------- records scope
-#: record effects and their parameters (name, unit, initial value, scale)
-_REC_PARAMS: dict[str, list[tuple[str, str, float]]] = {
-    "sting_motion": [],
-    "unbalance": [("delta_x_cg", "ft", 0.0)],
-    "gravity_pendulum": [("m_g_z_cg", "ft-lb/rad", 0.0)],
-    "dry_friction": [("M_c", "ft-lb", 0.0)],  # dual-input describing function on both modes (_relay_gains)
-    "amplitude_damping": [("c_2", "ft-lb-s^2/rad^2", 0.0)],  # the same for -c_2 |x| x (_square_gains)
-    "sting_damping": [("sting_beta", "s", 0.0)],
-    "sting_mode": [("J_t", "slug-ft^2", 0.0)],
-}
-_DELAY_CHANNELS = ("beam_V", "sting_V")
-#: parameters whose sign physics fixes: friction and damping remove energy, an inertia is positive.
-#: A fit that needs the other sign is some other physics, never this effect.
-_PHYSICAL_SIGN = {"M_c": 1.0, "c_2": 1.0, "sting_beta": 1.0, "J_t": 1.0}
-
-
 @dataclass(frozen=True)
 class _Rec:
     run_id: str
@@ -340,91 +255,15 @@ class _Rec:
     xd: np.ndarray
     cov: np.ndarray
     damper: float | None
-    #: dry friction's equivalent damping on the model and sting modes per unit M_c [1/(rad/s)]
-    #: (:func:`_damping_gains` with the relay's law)
-    friction_gains: tuple[float, float]
-    #: velocity-squared damping's per unit c_2 [ft-lb-s/rad per ft-lb-s^2/rad^2] (:func:`_square_gains`)
-    square_gains: tuple[float, float]
+    #: the describing-function gains and channel means the terms read
+    info: RecordInfo
     sting_pole: complex | None = None
     sting_L: np.ndarray | None = None
 
 
-def _relay_gains(M_c: float, V_a: Any, k: Any) -> tuple[Any, Any]:
-    """Equivalent viscous damping [ft-lb-s/rad] of dry friction ``M_c sign(theta_f')`` on each of two
-    modes in the flexure rate, of velocity amplitudes ``V_a`` and ``k V_a`` (the dual-input describing
-    function of an ideal relay; elliptic integrals of modulus ``k`` or ``1/k``).  Scalars or arrays.
-
-    ``k -> 0`` gives ``4 M_c / (pi V_a)`` on the large mode and the incremental gain ``2 M_c / (pi V_a)``
-    on the small one.  A second mode dithers the relay: at ``k = 0.35`` the large mode's damping is 3 %
-    below the single-input value.
-    """
-    V_a = np.maximum(np.asarray(V_a, dtype=float), 1e-12)
-    k = np.maximum(np.asarray(k, dtype=float), 0.0)
-    swap = k > 1.0
-    V_big = np.where(swap, k * V_a, V_a)
-    q = np.minimum(np.where(swap, 1.0 / np.maximum(k, 1e-300), k), 0.999)
-    m = q * q
-    E, K = scipy.special.ellipe(m), scipy.special.ellipk(m)
-    # (E - (1 - m) K) / m -> pi/4 (1 + m/8) as m -> 0, where the difference loses its digits
-    ratio = np.where(m > 1e-4, (E - (1 - m) * K) / np.where(m > 1e-4, m, 1.0), math.pi / 4 * (1 + m / 8))
-    N_big = 8 * M_c / (math.pi**2 * V_big) * E
-    N_small = 8 * M_c / (math.pi**2 * V_big) * ratio
-    a, b = np.where(swap, N_small, N_big), np.where(swap, N_big, N_small)
-    return (float(a), float(b)) if a.ndim == 0 else (a, b)
-
-
-@functools.lru_cache(maxsize=1)
-def _square_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``h_a(k), h_b(k)`` of the two-input describing function of ``|x| x`` for ``x = cos a + k cos b``
-    (incommensurate), by harmonic averaging over both phases on a grid of ``k`` in [0, 30]."""
-    k = np.concatenate([np.linspace(0.0, 3.0, 121), np.linspace(3.05, 30.0, 80)])
-    ph = (np.arange(96) + 0.5) * 2 * np.pi / 96
-    ca = np.cos(ph)[:, None, None]
-    cb = np.cos(ph)[None, :, None]
-    x = ca + k[None, None, :] * cb
-    f = np.abs(x) * x
-    h_a = 2 * (f * ca).mean(axis=(0, 1))
-    # the small mode's incremental gain at k -> 0 is the mean of d(|x| x)/dx = 2 |cos a|: 4 / pi
-    h_b = np.where(k > 0, 2 * (f * cb).mean(axis=(0, 1)) / np.where(k > 0, k, 1.0), 4 / math.pi)
-    return k, h_a, h_b
-
-
-def _square_gains(c_2: float, V_a: Any, k: Any) -> tuple[Any, Any]:
-    """Equivalent viscous damping [ft-lb-s/rad] of ``c_2 |theta_f'| theta_f'`` on two modes of flexure-rate
-    amplitudes ``V_a`` and ``k V_a`` (``k -> 0``: ``8 c_2 V_a / (3 pi)`` and ``4 c_2 V_a / pi``)."""
-    kt, ha, hb = _square_table()
-    kk = np.minimum(np.asarray(k, dtype=float), kt[-1])
-    V = np.asarray(V_a, dtype=float)
-    a, b = c_2 * V * np.interp(kk, kt, ha), c_2 * V * np.interp(kk, kt, hb)
-    return (float(a), float(b)) if np.ndim(a) == 0 else (a, b)
-
-
-def _damping_gains(V_a: float, k: float, lam_a: float = 0.0, lam_b: float = 0.0,
-                   u0: float = 0.0, u1: float = 0.0, n: int = 400, law: Any = _relay_gains) -> tuple[float, float]:
-    """Equivalent viscous damping per unit size of a nonlinear damping (a friction moment M_c
-    [ft-lb] by default; ``c_2`` with ``law=_square_gains``) that one exponential per mode, fitted over
-    ``u = t - t_ref`` in ``[u0, u1]``, sees on a record's two modes [ft-lb-s/rad per unit].
-
-    ``V_a`` [rad/s] is the model mode's flexure-rate amplitude at ``t_ref``, ``k`` the sting mode's over
-    it; the modes' envelopes go as ``e^{lam_a u}`` and ``e^{lam_b u}`` [1/s], so the ratio drifts during
-    a free decay (a sting mode that outlives the model mode ends up the larger one and stops seeing the
-    relay's incremental gain).  The instantaneous gains (``law``) lower each envelope's logarithm by
-    their running integral; the fit turns that into a decay-rate change, the slope of the integral
-    weighted by the mode's envelope squared.  A steady (forced) record, ``u1 <= u0``,
-    gets the gains at ``V_a`` and ``k``; a slowly decaying one nearly so.  ``law`` is the gains' function
-    of ``(1.0, V_a, k)``: the relay's (default) or :func:`_square_gains` for velocity-squared damping.
-    """
-    if u1 <= u0:
-        return law(1.0, V_a, k)
-    u = np.linspace(u0, u1, n)
-    g_a, g_b = law(1.0, V_a * np.exp(lam_a * u), k * np.exp((lam_b - lam_a) * u))
-    out = []
-    for g, lam in ((g_a, lam_a), (g_b, lam_b)):
-        Phi = scipy.integrate.cumulative_trapezoid(g, u, initial=0.0)
-        w = np.exp(2 * lam * u)
-        X = np.column_stack([np.ones_like(u), u]) * np.sqrt(w)[:, None]
-        out.append(float(np.linalg.lstsq(X, Phi * np.sqrt(w), rcond=None)[0][1]))
-    return out[0], out[1]
+def _own(e: str) -> list[tuple[str, str]]:
+    """(name, unit) of the parameters a records term adds to the fit."""
+    return [(p.name, p.unit) for p in record_parameters_of(e)]
 
 
 def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = None) -> list[_Rec]:
@@ -443,25 +282,15 @@ def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = No
             dm = demod_free(r.t_s, r.channels, span=ref.t_span if ref is not None else None)
         chans = tuple(ch for ch in ("flexure_V", "beam_V", "sting_V") if ch in dm.phasors
                       and (ch != "beam_V" or h.technique == "forced"))
-        xd, cov = _demod_vector(dm, list(chans))
+        xd, cov = demod_vector(dm, list(chans))
         damper = (h.damper_ftlbs_per_rad or 0.0) if h.condition == "bench" else None
-        V_a = abs(xd[1]) * abs(c.K_f * dm.phasors["flexure_V"])  # flexure-rate amplitude at t_ref
         pole, L = None, None
-        if isinstance(dm, FreeDemod):
-            k_v, lam_b = 0.0, dm.lam
-            if dm.sting_mode is not None and dm.sting_cov is not None:
-                pole = complex(*dm.sting_mode)
-                L = np.linalg.inv(np.linalg.cholesky(dm.sting_cov + np.eye(2) * 1e-30))
-                k_v = dm.extra.get("sting_to_model_amplitude", 0.0) * abs(pole) / abs(complex(dm.lam, dm.omega_d))
-                lam_b = pole.real
-            span = (dm.lam, lam_b, dm.t_span[0] - dm.t_ref, dm.t_span[1] - dm.t_ref)
-            gains = _damping_gains(V_a, k_v, *span)
-            square = _damping_gains(V_a, k_v, *span, law=_square_gains)
-        else:
-            gains, square = _damping_gains(V_a, 0.0), _damping_gains(V_a, 0.0, law=_square_gains)
+        if isinstance(dm, FreeDemod) and dm.sting_mode is not None and dm.sting_cov is not None:
+            pole = complex(*dm.sting_mode)
+            L = np.linalg.inv(np.linalg.cholesky(dm.sting_cov + np.eye(2) * 1e-30))
         items.append(_Rec(h.run_id, h.technique, dm, RunContext.from_record(r, campaign.model_for(r),
                                                                             campaign.rig.plane),
-                          chans, xd, cov, damper, gains, square, pole, L))
+                          chans, xd, cov, damper, record_info(dm, c.K_f, channel_means(r)), pole, L))
     return items
 
 
@@ -476,12 +305,7 @@ def _layout(effects: tuple[str, ...], items: list[_Rec], cal: tuple[str, ...] = 
     lay += [(f"C_{it.run_id}", "ft-lb-s/rad", it.damper) for it in items if it.damper is not None]
     lay += [(f"cal:{n}", "", None) for n in cal]
     for e in effects:
-        if e.startswith("channel_delay:"):
-            lay.append((f"tau_{e.split(':')[1]}", "s", 0.0))
-        elif e.startswith("bridge_crosstalk:"):
-            lay.append((f"k_{e.split(':')[1]}", "V/V", 0.0))
-        else:
-            lay += _REC_PARAMS.get(e, [])
+        lay += [(n, u, 0.0) for n, u in _own(e)]
     return lay
 
 
@@ -489,14 +313,25 @@ def _light(c: Any, cal: dict[str, float], **kw: float) -> Any:
     """A cheap stand-in for ``dataclasses.replace(constants, ...)`` in the fit's inner loop."""
     from types import SimpleNamespace
 
-    names = ("K_b", "K_f", "K_s", "d", "M_theta_f", "dM_theta_f_dN", "dM_theta_f_dA", "dz_dF", "dz_dM",
-             "dtheta_s_dF", "dtheta_s_dM", "M_thetadot_f", "I_y", "J_t", "m_t", "sting_beta")
-    v = {n: getattr(c, n) for n in names}
-    v.update(cal)
+    v = {n: getattr(c, n) for n in CONSTANT_FIELDS}
+    v.update({n: x for n, x in cal.items() if n in CONSTANT_FIELDS})
     v.update(kw)
     ns = SimpleNamespace(**v)
     ns.G = np.array([[-v["dz_dF"], -v["dz_dM"]], [v["dtheta_s_dF"], v["dtheta_s_dM"]]])
     return ns
+
+
+def _state(x: np.ndarray, lay: list[tuple[str, str, Any]], c: Constants, effects: tuple[str, ...]
+           ) -> tuple[dict[str, float], Any, tuple[str, ...], dict[str, float]]:
+    """The fit's parameters by name, the constants they make, every term applied (the calibration's and
+    the fit's) and the parameter values the terms read."""
+    p = {name: float(v) for (name, _, _), v in zip(lay, x)}
+    cal = {n[4:]: v for n, v in p.items() if n.startswith("cal:")}
+    cc = _light(c, cal, I_y=p["I_y"], M_thetadot_f=p["M_thetadot_f"], sting_beta=p.get("sting_beta", 0.0),
+                J_t=p.get("J_t", 0.0))
+    terms = tuple(c.terms) + tuple(e for e in effects if e not in c.terms)
+    pp = {**c.params, **{n: v for n, v in cal.items() if n not in CONSTANT_FIELDS}, **p}
+    return p, cc, terms, pp
 
 
 @dataclass(frozen=True)
@@ -519,7 +354,7 @@ def _prior(c: Constants) -> _Prior:
     names = tuple(names[i] for i in keep)
     cov = cov[np.ix_(keep, keep)]
     L = np.linalg.cholesky(cov + np.eye(len(keep)) * 1e-30 * np.max(np.diag(cov)))
-    return _Prior(names, np.array([getattr(c, n) for n in names]), np.linalg.inv(L), np.sqrt(np.diag(cov)))
+    return _Prior(names, np.array([c.value(n) for n in names]), np.linalg.inv(L), np.sqrt(np.diag(cov)))
 
 
 _PRIORS: dict[tuple, _Prior] = {}
@@ -527,7 +362,7 @@ _PRIORS: dict[tuple, _Prior] = {}
 
 def _prior_of(c: Constants) -> _Prior:
     """The prior of a constants set, cached by content (an id() key goes stale when objects are freed)."""
-    key = (tuple(c.cov_names), tuple(float(getattr(c, n)) for n in c.cov_names),
+    key = (tuple(c.cov_names), tuple(c.value(n) for n in c.cov_names),
            None if c.cov is None else np.asarray(c.cov).tobytes())
     if key not in _PRIORS:
         if len(_PRIORS) > 64:
@@ -547,44 +382,21 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
     emit = sting_rows if emit_sting is None else emit_sting
     pr = _prior_of(c)
     lay = _layout(effects, items, pr.names, sting_rows)
-    p = {name: float(v) for (name, _, _), v in zip(lay, x)}
+    p, cc, terms, pp = _state(x, lay, c, effects)
     cal = {n: p[f"cal:{n}"] for n in pr.names}
-    cc = _light(c, cal, I_y=p["I_y"], M_thetadot_f=p["M_thetadot_f"], sting_beta=p.get("sting_beta", 0.0),
-                J_t=p.get("J_t", 0.0))
+    src = sting_src if "sting_motion" in effects else "none"
     out = []
     for k, it in enumerate(items):
         s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
         ph = {ch: complex(it.xd[2 + 2 * i], it.xd[3 + 2 * i]) for i, ch in enumerate(it.channels)}
-        for ch in _DELAY_CHANNELS:
-            if f"tau_{ch}" in p and ch in ph:
-                ph[ch] = ph[ch] * np.exp(s * p[f"tau_{ch}"])  # undo the lag
-        if "k_sting_V" in p and "sting_V" in ph and "beam_V" in ph:
-            ph["sting_V"] = ph["sting_V"] - p["k_sting_V"] * ph["beam_V"]
-        theta_f = cc.K_f * ph["flexure_V"]
-        B = cc.K_b * ph["beam_V"] / theta_f if "beam_V" in ph else 0j
-        ctx = it.ctx if "delta_x_cg" not in p else replace(it.ctx, x_cg=it.ctx.x_cg + p["delta_x_cg"])
-        Mtd = cc.M_thetadot_f
-        if "M_c" in p:
-            Mtd = Mtd - p["M_c"] * it.friction_gains[0]
-        if "c_2" in p:
-            Mtd = Mtd - p["c_2"] * it.square_gains[0]
-        ck = cc if Mtd == cc.M_thetadot_f else _light(cc, {}, M_thetadot_f=Mtd)
-        if "sting_motion" in effects and sting_src == "measured" and "sting_V" in ph:
-            eps, W_r = sting_measured(s, B, ck.K_s * ph["sting_V"] / theta_f, ck, ctx)
-        elif "sting_motion" in effects:
-            eps, W_r = sting_calculated(s, B, ck, ctx)
-        else:
-            eps, W_r = 0j, 0j
-        M_eff = ck.M_theta_f + ck.dM_theta_f_dN * ctx.normal_load + ck.dM_theta_f_dA * ctx.axial_load
-        e = (s**2 * ck.I_y * (1 + eps) + s**2 * ctx.m * ctx.x_cg * W_r - M_eff - s * Mtd - B
-             + p.get("m_g_z_cg", 0.0) * (1 + eps)
-             - (s * (1 + eps) * p[f"C_{it.run_id}"] if it.damper is not None else 0.0))
+        ev = evaluate(s, ph, cc, it.ctx, terms, pp, it.info, src)
+        e = tare_residual(ev, cc, p[f"C_{it.run_id}"] if it.damper is not None else 0.0)
         r = np.array([e.real, e.imag])
         out.append(whiten[k] @ r if whiten is not None else r)
     if emit:
         for it in items:
             if it.sting_pole is not None:
-                out.append(it.sting_L @ _sting_pole_residual(it, cc, p))
+                out.append(it.sting_L @ _sting_pole_residual(it, cc, p, terms, pp))
     if with_prior and pr.names:
         out.append(pr.L_inv @ (np.array([cal[n] for n in pr.names]) - pr.c0))
     return np.concatenate(out)
@@ -595,7 +407,8 @@ def _det3(Z: list[list[complex]]) -> complex:
             + Z[0][2] * (Z[1][0] * Z[2][1] - Z[1][1] * Z[2][0]))
 
 
-def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float]) -> np.ndarray:
+def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float], terms: tuple[str, ...] = (),
+                         pp: dict[str, float] | None = None) -> np.ndarray:
     """Measured minus modelled sting-mode pole of a free record [1/s, rad/s].
 
     The modelled pole is the root of det(s^2 M + s C + K) of the 3-DOF model (physics.md section 3) nearest
@@ -609,19 +422,15 @@ def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float]) -> np.ndarray:
         return np.array([1e3, 1e3])
     kww, ktt, kwt = G[1][1] / det, G[0][0] / det, -g12 / det  # K = G^-1, [w, theta_s] order
     beta = cc.sting_beta
-    m, x = it.ctx.m, it.ctx.x_cg + p.get("delta_x_cg", 0.0)
-    mx = m * x
+    # the terms' mechanics as the sting mode sees them (dry friction: for a small sting mode riding on the
+    # model mode's motion, the relay's mean incremental gain)
+    _, dM_s, Kg, ctx = mechanics(terms, pp if pp is not None else p, it.info, it.ctx)
+    m = ctx.m
+    mx = m * ctx.x_cg
     I, Jt, mt = cc.I_y, max(cc.J_t, 1e-6), max(p.get("m_t", 0.3), 1e-6)
-    k_eff = cc.M_theta_f + cc.dM_theta_f_dN * it.ctx.normal_load + cc.dM_theta_f_dA * it.ctx.axial_load
-    Md = cc.M_thetadot_f
-    if "M_c" in p:
-        # dry friction seen by the sting mode riding on the model mode's motion: for a small sting mode,
-        # the relay's mean incremental gain 2 M_c / (pi V)
-        Md = Md - p["M_c"] * it.friction_gains[1]
-    if "c_2" in p:
-        Md = Md - p["c_2"] * it.square_gains[1]
+    k_eff = cc.M_theta_f + cc.dM_theta_f_dN * ctx.normal_load + cc.dM_theta_f_dA * ctx.axial_load
+    Md = cc.M_thetadot_f + dM_s
     Cm = p.get(f"C_{it.run_id}", 0.0) if it.damper is not None else 0.0
-    Kg = p.get("m_g_z_cg", 0.0)
 
     def f(s: complex) -> complex:
         s2 = s * s
@@ -679,38 +488,49 @@ def _one(x: np.ndarray, items: list[_Rec], k: int, xd: np.ndarray, c: Constants,
                       emit_sting=False)
 
 
-def _initial_tip_mass(items: list[_Rec], c: Constants, x0: np.ndarray, names: list[str]) -> float:
+def _initial_tip_mass(items: list[_Rec], c: Constants, x0: np.ndarray, names: list[str],
+                      effects: tuple[str, ...] = ()) -> float:
     """Sting-tip mass [slug] that puts the modelled sting mode at the measured one (a grid search): a start
     from which Newton's method on the sting pole follows the right root."""
-    p = dict(zip(names, x0))
-    cal = {n[4:]: v for n, v in p.items() if n.startswith("cal:")}
-    cc = _light(c, cal, I_y=p["I_y"], M_thetadot_f=p["M_thetadot_f"], sting_beta=p.get("sting_beta", 0.0),
-                J_t=p.get("J_t", 0.0))
+    lay = [(n, "", None) for n in names]
+    p, cc, terms, pp = _state(x0, lay, c, effects)
     free = [it for it in items if it.sting_pole is not None]
     if not free:
         return 0.3
     best, best_m = math.inf, 0.3
     for m_t in np.geomspace(0.005, 5.0, 40):
         q = {**p, "m_t": float(m_t)}
-        err = sum(abs(_sting_pole_residual(it, cc, q)[1]) for it in free)
+        err = sum(abs(_sting_pole_residual(it, cc, q, terms, pp)[1]) for it in free)
         if err < best:
             best, best_m = err, float(m_t)
     return best_m
 
 
-#: typical parameter sizes: the records' fit runs in these units, so that scipy's finite-difference
-#: step (absolute below 1) resolves each parameter
-_TYPICAL = {"I_y": 0.3, "M_thetadot_f": 0.05, "m_t": 0.3, "delta_x_cg": 0.01, "m_g_z_cg": 1.0, "M_c": 0.01,
-            "c_2": 0.01, "sting_beta": 1e-4, "J_t": 0.01}
+#: typical sizes of the fit's own parameters: the records' fit runs in these units (and in each term
+#: parameter's ``Parameter.typical``), so that scipy's finite-difference step (absolute below 1)
+#: resolves each parameter
+_TYPICAL = {"I_y": 0.3, "M_thetadot_f": 0.05, "m_t": 0.3}
+
+
+def _param_info() -> dict[str, Any]:
+    from .effects import EFFECTS
+
+    out = {}
+    for e in EFFECTS.values():
+        for w in (e.wheres or ("",)):
+            for prm in e.record_parameters(w):
+                out[prm.name] = prm
+    return out
+
+
+_PARAMS = _param_info()
 
 
 def _typical(name: str) -> float:
     if name.startswith("C_"):
         return 0.3
-    if name.startswith("tau_"):
-        return 1e-4
-    if name.startswith("k_"):
-        return 0.01
+    if name in _PARAMS:
+        return _PARAMS[name].typical
     return _TYPICAL.get(name, 1.0)
 def _start_vector(lay: list[tuple[str, str, float]], c: Constants, start: dict[str, float] | None) -> np.ndarray:
     """Initial parameters: the tare's I_y and M_thetadot_f, the bench constants, the layout's values,
@@ -720,7 +540,7 @@ def _start_vector(lay: list[tuple[str, str, float]], c: Constants, start: dict[s
     x0[1] = c.M_thetadot_f
     for i, (n, _, _) in enumerate(lay):
         if n.startswith("cal:"):
-            x0[i] = getattr(c, n[4:])
+            x0[i] = c.value(n[4:])
         if start and n in start:
             x0[i] = start[n]
     return x0
@@ -741,7 +561,7 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
     names = [n for n, _, _ in lay]
     x0 = _start_vector(lay, c, start)
     if sting_rows and not (start and "m_t" in start):
-        x0[names.index("m_t")] = _initial_tip_mass(items, c, x0, names)
+        x0[names.index("m_t")] = _initial_tip_mass(items, c, x0, names, effects)
     sd = dict(zip(pr.names, pr.sd))
     scale = np.array([sd[n[4:]] if n.startswith("cal:") and sd.get(n[4:], 0) > 0
                       else max(abs(v), _typical(n)) for n, v in zip(names, x0)])
@@ -759,7 +579,7 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
         # a warm start can sit in a local minimum: try the cold start too and keep the better fit
         cold = _start_vector(lay, c, None)
         if sting_rows:
-            cold[names.index("m_t")] = _initial_tip_mass(items, c, cold, names)
+            cold[names.index("m_t")] = _initial_tip_mass(items, c, cold, names, effects)
         fit2 = solve(cold / scale)
         if float(fit2.fun @ fit2.fun) < float(fit.fun @ fit.fun):
             fit = fit2
@@ -828,11 +648,12 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
     items = _record_items(campaign, c)
     if len(items) < 3:
         return [], [], [], [], {}
-    effects: tuple[str, ...] = tuple(e for e in baseline if e in _REC_PARAMS)
-    cand_names = [e for e in _REC_PARAMS if e not in effects]
+    effects: tuple[str, ...] = _records_refs(baseline)
+    cand_names = [e for e in _RECORD_EFFECTS if not _covered(baseline, e)]
     chans = {ch for it in items for ch in it.channels}
-    cand_names += [f"channel_delay:{ch}" for ch in _DELAY_CHANNELS if ch in chans and "channel_delay" not in baseline]
-    if "sting_V" in chans and "beam_V" in chans and "bridge_crosstalk" not in baseline:
+    cand_names += [f"channel_delay:{ch}" for ch in DELAY_CHANNELS
+                   if ch in chans and not _covered(baseline, "channel_delay", ch)]
+    if "sting_V" in chans and "beam_V" in chans and not _covered(baseline, "bridge_crosstalk", "sting_V"):
         cand_names.append("bridge_crosstalk:sting_V")
     # whiten with the baseline fit (a fixed weighting for every candidate: comparable RSS)
     cur, whiten = _weighted_fit(items, c, effects, sting_src, "sting_motion" in effects)
@@ -935,18 +756,17 @@ def _unphysical(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str, ...
     """The effect's parameters fitted with the sign physics rules out, by more than 2 standard errors
     (negative friction or damping would feed energy in: that fit is some other physics)."""
     names = [n for n, _, _ in _layout(f.effects, items, cal_names, f.sting_rows)]
-    own = [n for n, _, _ in _layout((e,), [])][2:]
     out = []
-    for n in own:
-        if n in _PHYSICAL_SIGN:
-            i = names.index(n)
-            if _PHYSICAL_SIGN[n] * f.x[i] < -2 * math.sqrt(max(f.cov[i, i], 0.0)):
-                out.append(n)
+    for prm in record_parameters_of(e):
+        if prm.sign:
+            i = names.index(prm.name)
+            if prm.sign * f.x[i] < -2 * math.sqrt(max(f.cov[i, i], 0.0)):
+                out.append(prm.name)
     return out
 
 
 def _needs_sting(e: str) -> bool:
-    return e in ("unbalance", "sting_damping", "sting_mode") or e.startswith("bridge_crosstalk:sting")
+    return effect(e).requires_sting(split_ref(e)[1])
 
 
 def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e: str, sting_src: str,
@@ -972,8 +792,7 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
         gain_ext += _predict(held, c, effects + (e,), sting_src, [whiten[k]], fe, rest)
         lay = _layout(effects + (e,), rest, _prior_of(c).names, rows)
         names = [n for n, _, _ in lay]
-        own = [n for n, _, _ in _layout((e,), [])][2:]
-        for n in own:
+        for n, _ in _own(e):
             i = names.index(n)
             sizes.append(fe.x[i])
             ses.append(math.sqrt(max(fe.cov[i, i], 1e-300)))
@@ -1011,9 +830,8 @@ def _record_finding(e: str, before: _RecFit, after: _RecFit, items: list[_Rec], 
     eff, _, ch = e.partition(":")
     lay = _layout(after.effects, items, cal_names, after.sting_rows)
     names = [n for n, _, _ in lay]
-    own = [(n, u) for n, u, _ in _layout((e,), [])][2:]
     params = {}
-    for n, u in own:
+    for n, u in _own(e):
         i = names.index(n)
         params[n] = {"value": float(after.x[i]), "stderr": float(math.sqrt(max(after.cov[i, i], 0.0))), "unit": u}
     drop = before.per_record - after.per_record
@@ -1026,7 +844,7 @@ def _record_finding(e: str, before: _RecFit, after: _RecFit, items: list[_Rec], 
                    explanation=CATALOGUE[eff].explanation, parameters=params, statistic=float(F), p_value=float(p),
                    rms_before=math.sqrt(before.rss / before.n), rms_after=math.sqrt(after.rss / after.n),
                    held_out={k: v for k, v in loo.items() if isinstance(v, float)}, bias=bias,
-                   model=tuple(after.effects), dof_after=int(after.n - after.k))
+                   model=tuple(after.effects), dof_after=int(after.n - after.k), term=e)
 
 
 # --------------------------------------------------------------------------- record harmonics
@@ -1034,6 +852,7 @@ def _harmonic_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tup
     """A 2nd harmonic of the oscillation in one channel: a bridge nonlinearity seen in the records."""
     if "bridge_nonlinearity" in baseline:
         return [], []
+    covered = {ch for ch, kind in CHANNEL_KIND.items() if _covered(baseline, "bridge_nonlinearity", kind)}
     tests, hits = [], {}
     for r in campaign.runs:
         if r.header.technique != "forced":
@@ -1045,6 +864,8 @@ def _harmonic_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tup
         X0 = np.column_stack([np.cos(w * tc), np.sin(w * tc), np.ones_like(t), tc])
         X1 = np.column_stack([X0, np.cos(2 * w * tc), np.sin(2 * w * tc)])
         for ch, y_all in r.channels.items():
+            if ch in covered:
+                continue
             y = y_all[r.t_s >= dm.t_start]
             r0 = y - X0 @ np.linalg.lstsq(X0, y, rcond=None)[0]
             c1 = np.linalg.lstsq(X1, y, rcond=None)[0]
@@ -1076,27 +897,35 @@ def _harmonic_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tup
                                                   "stderr": float(ratios.std(ddof=1) / math.sqrt(len(ratios)))
                                                   if len(ratios) > 1 else 0.0, "unit": "1"}},
             statistic=max(h[1] for h in hs), p_value=p, rms_before=float(np.mean([h[4] for h in hs])),
-            rms_after=float(np.mean([h[5] for h in hs])), held_out={"records_with_it": float(len(hs))}))
+            rms_after=float(np.mean([h[5] for h in hs])), held_out={"records_with_it": float(len(hs))},
+            term=f"bridge_nonlinearity:{CHANNEL_KIND[ch]}" if ch in CHANNEL_KIND else ""))
     tested = [{"effect": "bridge_nonlinearity", "record": t[2], "channel": t[3], "F": t[1], "p_value": t[0]}
               for t in tests]
     return findings, tested
 
 
 # --------------------------------------------------------------------------- entry point
-def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha: float = 0.01) -> Diagnosis:
+def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha: float = 0.01,
+                      constants: Constants | None = None) -> Diagnosis:
     """Find the physics a campaign's model leaves out.
 
     Parameters
     ----------
     campaign : a loaded campaign (bench sessions and/or oscillation records)
-    baseline : catalogue identifiers assumed present (default: none of the catalogue)
+    baseline : term references assumed present (default: none of the catalogue): an effect id, or
+        ``id:where`` for one channel or session kind (``channel_delay:beam_V``, ``hysteresis:beam``)
     alpha : the campaign's false-alarm level: at most this chance that data with nothing left out
         gives any finding or unexplained mismatch.  It is split equally (Bonferroni) over the ways
         one can arise (:func:`_route_level`) and, within each, over the candidates of every step.
+    constants : the calibration constants to fit the records with (a stored version's, with its
+        terms); default: calibrate the campaign's bench sessions with the baseline's bench terms.
+        Either way, bench terms this diagnosis finds are added before the records are fitted.
     """
-    unknown = [b for b in baseline if b not in CATALOGUE]
+    from .effects import check_terms
+
+    unknown = check_terms(list(baseline))
     if unknown:
-        raise StingcalError(f"unknown baseline effect(s) {', '.join(unknown)}; known: {', '.join(CATALOGUE)}")
+        raise StingcalError(f"unknown baseline effect(s): {'; '.join(unknown)}")
     base = set(baseline)
     alpha = _route_level(campaign, alpha)
     unresolved, unexplained, tested = [], [], []
@@ -1109,8 +938,8 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
     residuals: dict[str, Any] = {}
     if campaign.runs and campaign.rig is not None:
         # the records are fitted with bench constants that already carry what the bench scope found
-        bench_effects = base | {f.effect for f in f_b}
-        c = _constants(campaign, bench_effects)
+        bench_effects = base | {f.term for f in f_b}
+        c = constants if constants is not None and not f_b else _constants(campaign, bench_effects)
         if c is not None:
             src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
             f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src)
@@ -1157,11 +986,8 @@ def _constants(campaign: Campaign, baseline: set[str]) -> Constants | None:
 
     if not campaign.bench:
         return None
-    models = {k: list(v) for k, v in DEFAULT_MODELS.items()}
-    if "load_dependent_stiffness" not in baseline:
-        models["flexure_stiffness"] = [("applied_moment_ftlb", ("flexure_V", "const"))]
     try:
-        cs = calibrate(campaign.bench, models)
+        cs = calibrate(campaign.bench, terms=_bench_refs(baseline))
     except (FitError, RankDeficientError):
         return None
     return calibration_constants(cs)
@@ -1183,8 +1009,8 @@ def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, 
             for eff, extra, _ in _bench_candidates(kind, df, base):
                 if eff != effect:
                     continue
-                response = DEFAULT_MODELS[kind][0][0]
-                terms = _baseline_terms(kind, response, base)
+                response = KIND_RESPONSE[kind]
+                terms = _baseline_terms(kind, response, base, df)
                 try:
                     b = fit_regression(kind, df, response, terms)
                     e = fit_regression(kind, df, response, tuple(list(terms) + extra))
@@ -1198,7 +1024,7 @@ def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, 
     c = _constants(campaign, base | ({"load_dependent_stiffness"} if effect != "load_dependent_stiffness" else set()))
     items = _record_items(campaign, c)
     src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
-    effects = tuple(e for e in baseline if e in _REC_PARAMS)
+    effects = _records_refs(base)
     name = {"channel_delay": "channel_delay:beam_V", "bridge_crosstalk": "bridge_crosstalk:sting_V"}.get(effect, effect)
     b, W = _weighted_fit(items, c, effects, src, "sting_motion" in effects)
     e = _fit_records(items, c, effects + (name,), src, W, b.sting_rows, b.params)

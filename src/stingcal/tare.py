@@ -1,19 +1,21 @@
-"""Vacuum tare: ``I_y`` (equivalently ``omega_nf``) and ``M_thetadot_f`` from records without aerodynamic load.
+"""Vacuum tare: ``I_y`` (equivalently ``omega_nf``), ``M_thetadot_f`` and the records' terms from runs
+without aerodynamic load.
 
 Each record gives, per unit ``theta_f`` at its ``s`` (physics.md section 4 with
 ``M_alpha = D = 0``)::
 
-    s^2 I_y (1 + eps) + s^2 m x_cg W_r - M_theta_f_eff - s M_thetadot_f - B - s (1 + eps) C_k = 0
+    s^2 I_y (1 + eps) + s^2 m x_cg W_r - M_theta_f_eff - s M_thetadot_f - B + K_m (1 + eps)
+        - s (1 + eps) C_k = 0
 
-a complex equation, two real ones, linear in the unknowns ``I_y``, ``M_thetadot_f``
-and, for a bench run with a magnetic damper, that run's damping ``C_k``.  The
-sting ratios ``eps`` and ``W_r`` come from the sting bridge or the sting's
-equations of motion (:mod:`stingcal.reduction`) and depend weakly on
-``M_thetadot_f``, so the fit iterates.  All records of one assembly are fitted
-together by weighted least squares (weights from each record's demodulation
-covariance); a chi-square test on per-record ``I_y`` says whether they give one
-``I_y``.  The same fit with ``sting="none"`` is what a rigid-sting reduction
-would have given.
+a complex equation, two real ones, in the unknowns ``I_y``, ``M_thetadot_f``, the
+parameters of the model terms the tare includes (:mod:`stingcal.effects`: the sting
+damping ``beta``, the tip inertia ``J_t``, a channel lag, a friction moment...) and, for
+a bench run with a magnetic damper, that run's damping ``C_k``.  The record's phasors,
+``eps``, ``W_r`` and ``B`` come through :func:`stingcal.effects.records.evaluate`, the
+same function the reduction and the finder use.  All records of one assembly are fitted
+together by weighted least squares (weights from each record's demodulation covariance);
+a chi-square test on per-record ``I_y`` says whether they give one ``I_y``.  The same
+fit with ``sting="none"`` is what a rigid-sting reduction would have given.
 
 Uncertainty: demodulation noise through the weighted fit, and the calibration
 covariance through the Jacobian of the whole fit with respect to the bench
@@ -24,31 +26,35 @@ the reduction sees every correlation.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import scipy.optimize
 import scipy.stats
 
 from .calibration import CalibrationSet
+from .constants import CONSTANT_FIELDS, Constants, RunContext
 from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
-from .errors import FitError
+from .effects import canonical_terms, effect, record_parameters_of, version_for
+from .effects.records import evaluate, needs_gains, record_info, tare_residual
+from .errors import FitError, InputDataError, Problem
 from .formats import ModelInfo, RunRecord
 from .hashing import record_hash
 from .numerics import jacobian
-from .reduction import CONSTANT_FIELDS, Constants, RunContext, _demod_vector, sting_calculated, sting_measured
+from .reduction import channel_means, demod_vector
 
 __all__ = ["TareRecord", "TareFit", "fit_tare", "tare_from_records", "tare_campaign", "combine_constants",
-           "default_sting_source"]
+           "calibration_constants", "default_sting_source", "default_tare_terms"]
 
 
 @dataclass(frozen=True)
 class TareRecord:
     """One record's part in a tare fit.
 
-    ``I_y`` [slug-ft^2] and ``I_y_se`` are this record's own estimate with ``M_thetadot_f`` held at the
-    joint value; ``damper_fit`` [ft-lb-s/rad] is the fitted damping of a bench damper run and
-    ``damper_known`` the header's value.
+    ``I_y`` [slug-ft^2] and ``I_y_se`` are this record's own estimate with ``M_thetadot_f`` and the terms
+    held at the joint values; ``damper_fit`` [ft-lb-s/rad] is the fitted damping of a bench damper run
+    and ``damper_known`` the header's value.
     """
 
     run_id: str
@@ -71,8 +77,11 @@ class TareFit:
     ----------
     sting_source : ``"measured"``, ``"calculated"`` or ``"none"``
     I_y, I_y_se : [slug-ft^2];  M_thetadot_f, M_thetadot_f_se : [ft-lb-s/rad];  omega_nf, omega_nf_se : [rad/s]
-    J_t, J_t_se : [slug-ft^2] sting-tip rotary inertia when it was fitted, else None
-    names, cov : joint covariance over the calibration constants followed by ``I_y`` and ``M_thetadot_f``
+    J_t, J_t_se : [slug-ft^2] sting-tip rotary inertia when it was fitted (the ``sting_mode`` term), else None
+    terms : the model terms of the tare (``sting_motion`` when the sting moves, then the fitted ones)
+    params, params_se : the fitted terms' parameters by name (base units, see :mod:`stingcal.effects`)
+    names, cov : joint covariance over the calibration constants, ``I_y``, ``M_thetadot_f`` and the
+        terms' parameters
     chi2, dof, p_one_I_y : homogeneity of the per-record ``I_y`` (small p: the records do not give one ``I_y``)
     records : per-record results;  sources : ``(run_id, sha256)``
     rigid : the same fit with the sting taken as rigid (``None`` when this fit is the rigid one)
@@ -96,6 +105,9 @@ class TareFit:
     J_t: float | None = None
     J_t_se: float | None = None
     rigid: "TareFit | None" = None
+    terms: tuple[str, ...] = ()
+    params: dict[str, float] = field(default_factory=dict)
+    params_se: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """JSON-ready form with units in the keys."""
@@ -113,11 +125,23 @@ class TareFit:
                "I_y_slugft2": {"value": self.I_y, "stderr": self.I_y_se},
                "M_thetadot_f_ftlbs_per_rad": {"value": self.M_thetadot_f, "stderr": self.M_thetadot_f_se},
                "J_t_slugft2": None if self.J_t is None else {"value": self.J_t, "stderr": self.J_t_se},
+               "terms": list(self.terms),
+               "parameters": self.parameters(),
                "one_I_y": {"consistent": self.one_I_y, "chi2": self.chi2, "dof": self.dof, "p_value": self.p_one_I_y},
                "records": [rec(r) for r in self.records],
                "sources": [{"run_id": a, "sha256": b} for a, b in self.sources]}
         if self.rigid is not None:
             out["rigid_sting"] = self.rigid.to_dict()
+        return out
+
+    def parameters(self) -> dict[str, dict[str, Any]]:
+        """The fitted terms' parameters: ``{name: {"value", "stderr", "unit", "term"}}``."""
+        out = {}
+        for ref in self.terms:
+            for p in record_parameters_of(ref):
+                if p.name in self.params:
+                    out[p.name] = {"value": self.params[p.name], "stderr": self.params_se[p.name], "unit": p.unit,
+                                   "term": ref}
         return out
 
     @property
@@ -136,166 +160,216 @@ class _Item:
     ctx: RunContext
     channels: tuple[str, ...]
     damper_known: float | None
+    means_V: dict[str, float] = field(default_factory=dict)
 
 
-def _residual(item: _Item, xd: np.ndarray, c: Constants, I_y: float, Mtd: float, C_k: float, sting: str
-              ) -> tuple[complex, complex]:
-    """Complex equation residual of one record [ft-lb/rad], and its eps."""
-    s = complex(xd[0], xd[1]) if item.technique == "free" else complex(0.0, xd[1])
-    ph = {ch: complex(xd[2 + 2 * i], xd[3 + 2 * i]) for i, ch in enumerate(item.channels)}
-    theta_f = c.K_f * ph["flexure_V"]
-    B = c.K_b * ph["beam_V"] / theta_f if item.technique == "forced" else 0j
-    cc = replace(c, I_y=I_y, M_thetadot_f=Mtd)
-    if sting == "measured":
-        eps, W_r = sting_measured(s, B, c.K_s * ph["sting_V"] / theta_f, cc, item.ctx)
-    elif sting == "calculated":
-        eps, W_r = sting_calculated(s, B, cc, item.ctx)
-    else:
-        eps, W_r = 0j, 0j
-    ctx = item.ctx
-    M_eff = c.M_theta_f + c.dM_theta_f_dN * ctx.normal_load + c.dM_theta_f_dA * ctx.axial_load
-    e = (s**2 * I_y * (1 + eps) + s**2 * ctx.m * ctx.x_cg * W_r - M_eff - s * Mtd - B
-         - s * (1 + eps) * C_k)
-    return e, eps
+@dataclass(frozen=True)
+class _Layout:
+    """The fit's parameter vector: ``I_y``, ``M_thetadot_f``, the terms' parameters, one damping per damper."""
+
+    params: tuple[str, ...]
+    fields: tuple[str, ...]  # the params that are fields of Constants (sting_beta, J_t)
+    n_damp: int
+
+    @property
+    def head(self) -> int:
+        return 2 + len(self.params)
+
+    def constants(self, x: np.ndarray, c: Constants) -> tuple[Constants, dict[str, float]]:
+        """The constants at ``x`` and the terms' parameter values."""
+        p = {n: float(v) for n, v in zip(self.params, x[2:self.head])}
+        kw = {n: p[n] for n in self.fields}
+        others = {n: v for n, v in p.items() if n not in CONSTANT_FIELDS}
+        return replace(c, I_y=float(x[0]), M_thetadot_f=float(x[1]), params={**c.params, **others}, **kw), p
+
+    def dampers(self, x: np.ndarray, items: list[_Item]) -> list[float]:
+        C, j = [], self.head
+        for it in items:
+            if it.damper_known is not None:
+                C.append(float(x[j]))
+                j += 1
+            else:
+                C.append(0.0)
+        return C
 
 
-def _split(x: np.ndarray, items: list[_Item], fit_J: bool = False) -> tuple[float, float, list[float], float | None]:
-    C, j = [], 3 if fit_J else 2
-    for it in items:
-        if it.damper_known is not None:
-            C.append(float(x[j]))
-            j += 1
-        else:
-            C.append(0.0)
-    return float(x[0]), float(x[1]), C, (float(x[2]) if fit_J else None)
+def _layout(terms: tuple[str, ...], items: list[_Item]) -> _Layout:
+    names = tuple(p.name for t in terms for p in record_parameters_of(t))
+    return _Layout(names, tuple(n for n in names if n in CONSTANT_FIELDS),
+                   sum(it.damper_known is not None for it in items))
 
 
-def _whitened(x: np.ndarray, items: list[_Item], xds: list[np.ndarray], c: Constants, sting: str,
-              L_inv: list[np.ndarray] | None, fit_J: bool = False) -> np.ndarray:
-    I_y, Mtd, C, J = _split(x, items, fit_J)
-    if J is not None:
-        c = replace(c, J_t=J)
-    out = []
-    for k, (it, xd) in enumerate(zip(items, xds)):
-        e, _ = _residual(it, xd, c, I_y, Mtd, C[k], sting)
-        r = np.array([e.real, e.imag])
-        out.append(L_inv[k] @ r if L_inv is not None else r)
-    return np.concatenate(out)
+class _Problem:
+    """The weighted tare problem over prepared records (phasor vectors fixed; constants may be nudged)."""
+
+    def __init__(self, items: list[_Item], c: Constants, sting: str, terms: tuple[str, ...]):
+        self.items, self.c, self.sting = items, c, sting
+        self.fit_terms = terms
+        self.all_terms = canonical_terms(tuple(c.terms) + terms)
+        self.lay = _layout(terms, items)
+        self.xds, self.covs, self.infos = [], [], []
+        gains = needs_gains(self.all_terms)
+        for it in items:
+            xd, cv = demod_vector(it.dm, list(it.channels))
+            self.xds.append(xd)
+            self.covs.append(cv)
+            self.infos.append(record_info(it.dm, c.K_f, it.means_V, gains))
+        self.L_inv: list[np.ndarray] | None = None
+
+    def residual(self, k: int, xd: np.ndarray, cx: Constants, p: dict[str, float], C_k: float) -> tuple[complex, complex]:
+        it = self.items[k]
+        s = complex(xd[0], xd[1]) if it.technique == "free" else complex(0.0, xd[1])
+        ph = {ch: complex(xd[2 + 2 * i], xd[3 + 2 * i]) for i, ch in enumerate(it.channels)}
+        ev = evaluate(s, ph, cx, it.ctx, self.all_terms, {**cx.params, **p}, self.infos[k], self.sting)
+        return tare_residual(ev, cx, C_k), ev.eps
+
+    def whitened(self, x: np.ndarray, c: Constants | None = None) -> np.ndarray:
+        cx, p = self.lay.constants(x, c or self.c)
+        C = self.lay.dampers(x, self.items)
+        out = []
+        for k in range(len(self.items)):
+            e, _ = self.residual(k, self.xds[k], cx, p, C[k])
+            r = np.array([e.real, e.imag])
+            out.append(self.L_inv[k] @ r if self.L_inv is not None else r)
+        return np.concatenate(out)
+
+    def solve(self, x0: np.ndarray, c: Constants | None = None) -> Any:
+        return scipy.optimize.least_squares(lambda z: self.whitened(z, c), x0, x_scale="jac", method="lm",
+                                            xtol=1e-14, ftol=1e-14)
+
+    def whiten_at(self, x: np.ndarray) -> None:
+        """Each record's two equations whitened by their covariance from the demodulation, at ``x``."""
+        cx, p = self.lay.constants(x, self.c)
+        C = self.lay.dampers(x, self.items)
+        L = []
+        for k, cv in enumerate(self.covs):
+            def e_of(v: np.ndarray, k=k) -> np.ndarray:
+                e, _ = self.residual(k, v, cx, p, C[k])
+                return np.array([e.real, e.imag])
+            Jd = jacobian(e_of, self.xds[k], floor=1e-9)
+            S = Jd @ cv @ Jd.T + np.eye(2) * 1e-30
+            L.append(np.linalg.inv(np.linalg.cholesky(S)))
+        self.L_inv = L
 
 
-def _solve(items: list[_Item], xds: list[np.ndarray], covs: list[np.ndarray], c: Constants, sting: str,
-           x0: np.ndarray, fit_J: bool = False) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-    """Weighted least squares; returns the estimate, its demodulation covariance and the whitening matrices."""
-    fit = scipy.optimize.least_squares(lambda x: _whitened(x, items, xds, c, sting, None, fit_J), x0,
-                                       x_scale="jac", method="lm", xtol=1e-14, ftol=1e-14)
-    x = fit.x
-    # whiten each record's two equations by their covariance from the demodulation
-    L_inv = []
-    I_y, Mtd, C, J = _split(x, items, fit_J)
-    if J is not None:
-        c = replace(c, J_t=J)
-    for k, (it, xd, cv) in enumerate(zip(items, xds, covs)):
-        def e_of(v: np.ndarray, k=k, it=it) -> np.ndarray:
-            e, _ = _residual(it, v, c, I_y, Mtd, C[k], sting)
-            return np.array([e.real, e.imag])
-        Jd = jacobian(e_of, xd, floor=1e-9)
-        S = Jd @ cv @ Jd.T + np.eye(2) * 1e-30
-        L_inv.append(np.linalg.inv(np.linalg.cholesky(S)))
-    fit = scipy.optimize.least_squares(lambda v: _whitened(v, items, xds, c, sting, L_inv, fit_J), x,
-                                       x_scale="jac", method="lm", xtol=1e-14, ftol=1e-14)
-    A = fit.jac
-    cov = np.linalg.inv(A.T @ A)
-    return fit.x, cov, L_inv
+def _nudged(c: Constants, name: str, v: float) -> Constants:
+    if name in CONSTANT_FIELDS:
+        return replace(c, **{name: v})
+    return replace(c, params={**c.params, name: v})
+
+
+def default_tare_terms(items: list[Any], c: Constants, sting: str) -> tuple[str, ...]:
+    """The terms a tare fits unless told: ``sting_mode`` (``J_t``, which no bench session measures) when the
+    sting moves and the records span more than 10 % in frequency (``J_t`` scales ``eps`` by
+    ``1/(1 + k J_t s^2)``, an ``s^4`` signature that records at two or more frequencies separate from
+    ``I_y``'s ``s^2``)."""
+    freqs = [abs(it.dm.omega if isinstance(it.dm, ForcedDemod) else it.dm.omega_d) for it in items]
+    n_d = sum(getattr(it, "damper_known", None) is not None for it in items)
+    if (sting != "none" and c.dtheta_s_dM != 0.0 and freqs and max(freqs) > 1.1 * min(freqs)
+            and 2 * len(items) >= 4 + n_d):
+        return ("sting_mode",)
+    return ()
 
 
 def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured",
              sources: tuple[tuple[str, str], ...] = (), with_rigid: bool = True,
-             fit_J_t: bool | None = None) -> TareFit:
-    """Fit ``I_y`` and ``M_thetadot_f`` (and damper dampings) to prepared records (see :func:`tare_from_records`).
+             fit_J_t: bool | None = None, terms: tuple[str, ...] | None = None) -> TareFit:
+    """Fit ``I_y``, ``M_thetadot_f``, the terms' parameters and damper dampings to prepared records.
 
-    ``fit_J_t``: also fit the sting-tip rotary inertia ``J_t`` [slug-ft^2], which no bench session
-    measures; it scales ``eps`` by ``1/(1 + k J_t s^2)``, an ``s^4`` signature that records at two or
-    more frequencies separate from ``I_y``'s ``s^2``.  Default: when the sting is flexible (and not
-    taken as rigid) and the records span more than 10 % in frequency.
+    Parameters
+    ----------
+    terms : records terms (tare-hosted :mod:`stingcal.effects` references) whose parameters are fitted;
+        default :func:`default_tare_terms`.  ``sting_motion`` is the sting source and need not be listed.
+    fit_J_t : force the ``sting_mode`` term on or off (kept for callers of the former interface)
     """
     if not items:
         raise FitError("no vacuum or bench records to fit a tare to")
     c = constants
-    xds, covs = [], []
-    for it in items:
-        xd, cv = _demod_vector(it.dm, list(it.channels))
-        xds.append(xd)
-        covs.append(cv)
-    n_d = sum(it.damper_known is not None for it in items)
-    if 2 * len(items) < 2 + n_d:
-        raise FitError("too few records for the tare: each damper run adds an unknown damping")
+    if terms is None:
+        terms = default_tare_terms(items, c, sting)
+    terms = tuple(t for t in terms if t != "sting_motion")
+    if fit_J_t is not None:
+        terms = tuple(t for t in terms if t != "sting_mode") + (("sting_mode",) if fit_J_t else ())
+    bad = [t for t in terms if version_for(t) != "tare"]
+    if bad:
+        raise InputDataError(Problem("tare terms", ", ".join(bad), "bench-regression terms belong to the calibration "
+                                     "(stingcal bench fit --with ...), not to the tare"))
+    if sting == "none":
+        dropped = [t for t in terms if effect(t).needs_sting]
+        terms = tuple(t for t in terms if t not in dropped)
+    terms = canonical_terms(terms)
+    pb = _Problem(items, c, sting, terms)
+    lay = pb.lay
+    n_d = lay.n_damp
+    if 2 * len(items) < lay.head + n_d:
+        raise FitError(f"too few records for the tare: {len(items)} records give {2 * len(items)} equations for "
+                       f"{lay.head + n_d} unknowns (I_y, M_thetadot_f, {len(lay.params)} term parameters, "
+                       f"{n_d} damper dampings); add vacuum records at other frequencies")
     I0 = c.I_y if c.I_y > 0 else 0.3
-    freqs = [abs(xd[1]) for xd in xds]
-    if fit_J_t is None:
-        fit_J_t = (sting != "none" and c.dtheta_s_dM != 0.0 and max(freqs) > 1.1 * min(freqs)
-                   and 2 * len(items) >= 4 + n_d)
-    x0 = np.concatenate([[I0, c.M_thetadot_f], [c.J_t] if fit_J_t else [],
-                         [it.damper_known for it in items if it.damper_known is not None]])
-    x, cov_d, L_inv = _solve(items, xds, covs, c, sting, x0, fit_J_t)
-    J_fit = float(x[2]) if fit_J_t else None
-    c_fit = replace(c, J_t=J_fit) if fit_J_t else c
+    p0 = []
+    for n in lay.params:
+        p0.append(c.value(n) if n in CONSTANT_FIELDS or n in c.params else 0.0)
+    x0 = np.concatenate([[I0, c.M_thetadot_f], p0, [it.damper_known for it in items if it.damper_known is not None]])
+    x = pb.solve(x0).x
+    pb.whiten_at(x)
+    fit = pb.solve(x)
+    x = fit.x
+    cov_d = np.linalg.inv(fit.jac.T @ fit.jac)
     # calibration covariance: re-solve with each uncertain constant nudged
-    cal_names = [n for n in c.cov_names] if c.cov is not None else []
+    cal_names = list(c.cov_names) if c.cov is not None else []
+    full_names = c.names()
     full_c = c.full_cov()
-    all_names = list(CONSTANT_FIELDS)
-    idx = [all_names.index(n) for n in cal_names]
+    idx = [full_names.index(n) for n in cal_names]
     Jc = np.zeros((len(x), len(cal_names)))
     for j, name in enumerate(cal_names):
-        v = getattr(c, name)
+        v = c.value(name)
         h = 1e-6 * max(abs(v), 1e-12)
-        xs = []
-        for sgn in (1, -1):
-            cj = replace(c, **{name: v + sgn * h})
-            fit = scipy.optimize.least_squares(lambda z: _whitened(z, items, xds, cj, sting, L_inv, fit_J_t), x,
-                                               x_scale="jac", method="lm", xtol=1e-14, ftol=1e-14)
-            xs.append(fit.x)
+        xs = [pb.solve(x, _nudged(c, name, v + sgn * h)).x for sgn in (1, -1)]
         Jc[:, j] = (xs[0] - xs[1]) / (2 * h)
     C_cc = full_c[np.ix_(idx, idx)] if idx else np.zeros((0, 0))
     cov_x = cov_d + (Jc @ C_cc @ Jc.T if idx else 0.0)
-    I_y, Mtd, C, _ = _split(x, items, fit_J_t)
-    c = c_fit
-    # joint covariance [calibration constants..., I_y, M_thetadot_f, (J_t)]
+    I_y, Mtd = float(x[0]), float(x[1])
+    C = lay.dampers(x, items)
+    cx, pfit = lay.constants(x, c)
+    # joint covariance [calibration constants..., I_y, M_thetadot_f, term parameters...]
     k = len(cal_names)
-    m = 3 if fit_J_t else 2
-    names = tuple(cal_names) + ("I_y", "M_thetadot_f") + (("J_t",) if fit_J_t else ())
-    values = np.array([getattr(c, n) for n in cal_names] + [I_y, Mtd] + ([J_fit] if fit_J_t else []))
+    m = lay.head
+    names = tuple(cal_names) + ("I_y", "M_thetadot_f") + lay.params
+    values = np.array([c.value(n) for n in cal_names] + list(x[:m]))
     cov = np.zeros((k + m, k + m))
     if k:
         cov[:k, :k] = C_cc
         cov[:k, k:] = (Jc[:m] @ C_cc).T
         cov[k:, :k] = Jc[:m] @ C_cc
     cov[k:, k:] = cov_x[:m, :m]
-    # per-record I_y with M_thetadot_f held at the joint value: homogeneity, with the calibration
-    # covariance (a constant's error moves every record's I_y, differently at each frequency)
-    def per_record(cx: Constants, Mtd_x: float) -> tuple[np.ndarray, np.ndarray, list[tuple]]:
-        Is, Ise, extra = [], [], []
-        for r_i, (it, xd, Li) in enumerate(zip(items, xds, L_inv)):
+
+    # per-record I_y with M_thetadot_f and the terms held at the joint values: homogeneity, with the
+    # calibration covariance (a constant's error moves every record's I_y, differently at each frequency)
+    def per_record(cc: Constants, pp: dict[str, float]) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        Is, Ise, zs = [], [], []
+        for r_i, it in enumerate(items):
             has_d = it.damper_known is not None
             z0 = np.array([I_y] + ([C[r_i]] if has_d else []))
 
-            def fun(z: np.ndarray, it=it, xd=xd, Li=Li, has_d=has_d) -> np.ndarray:
-                e, _ = _residual(it, xd, cx, z[0], Mtd_x, z[1] if has_d else 0.0, sting)
-                return Li @ np.array([e.real, e.imag])
+            def fun(z: np.ndarray, r_i=r_i, has_d=has_d) -> np.ndarray:
+                e, _ = pb.residual(r_i, pb.xds[r_i], replace(cc, I_y=float(z[0])), pp, z[1] if has_d else 0.0)
+                return pb.L_inv[r_i] @ np.array([e.real, e.imag])
 
             f = scipy.optimize.least_squares(fun, z0, method="lm", xtol=1e-14, ftol=1e-14)
             cz = np.linalg.inv(f.jac.T @ f.jac)
             Is.append(f.x[0])
             Ise.append(math.sqrt(cz[0, 0]))
-            extra.append((f.x, cz))
-        return np.array(Is), np.array(Ise), extra
+            zs.append(f.x)
+        return np.array(Is), np.array(Ise), zs
 
-    Is, Ise, extra = per_record(c, Mtd)
+    Is, Ise, zs = per_record(cx, pfit)
     recs = []
     n_damp = 0
-    for r_i, (it, xd) in enumerate(zip(items, xds)):
+    for r_i, it in enumerate(items):
         has_d = it.damper_known is not None
-        z, _ = extra[r_i]
-        _, eps = _residual(it, xd, c, z[0], Mtd, z[1] if has_d else 0.0, sting)
+        z = zs[r_i]
+        _, eps = pb.residual(r_i, pb.xds[r_i], replace(cx, I_y=float(z[0])), pfit, z[1] if has_d else 0.0)
+        xd = pb.xds[r_i]
         s = complex(xd[0], xd[1]) if it.technique == "free" else complex(0.0, xd[1])
         d_se = None
         if has_d:
@@ -304,22 +378,25 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
         recs.append(TareRecord(run_id=it.run_id, technique=it.technique, condition=it.condition, s=s, eps=eps,
                                I_y=float(z[0]), I_y_se=float(Ise[r_i]), damper_known=it.damper_known,
                                damper_fit=float(C[r_i]) if has_d else None, damper_se=d_se))
-    # covariance of the per-record I_y: demodulation (independent) + constants and M_thetadot_f (shared)
-    shared_names = cal_names + ["M_thetadot_f"]
-    shared_cov = np.zeros((len(shared_names), len(shared_names)))
-    if idx:
-        shared_cov[:-1, :-1] = C_cc
-    shared_cov[-1, -1] = cov_x[1, 1]
-    Jr = np.zeros((len(Is), len(shared_names)))
-    for j, name in enumerate(shared_names):
-        base = Mtd if name == "M_thetadot_f" else getattr(c, name)
+    # covariance of the per-record I_y: demodulation (independent) + what they share (the constants,
+    # M_thetadot_f and the terms' parameters), from the joint covariance
+    shared = [n for n in names if n != "I_y"]
+    sidx = [names.index(n) for n in shared]
+    shared_cov = cov[np.ix_(sidx, sidx)]
+    Jr = np.zeros((len(Is), len(shared)))
+    for j, name in enumerate(shared):
+        base = cx.value(name) if name != "M_thetadot_f" else Mtd
+        if name in pfit:
+            base = pfit[name]
         h = 1e-6 * max(abs(base), 1e-12)
         outs = []
         for sgn in (1, -1):
-            if name == "M_thetadot_f":
-                outs.append(per_record(c, Mtd + sgn * h)[0])
+            if name in pfit:
+                pp = {**pfit, name: base + sgn * h}
+                cc = replace(cx, **{name: base + sgn * h}) if name in CONSTANT_FIELDS else cx
+                outs.append(per_record(cc, pp)[0])
             else:
-                outs.append(per_record(replace(c, **{name: base + sgn * h}), Mtd)[0])
+                outs.append(per_record(_nudged(cx, name, base + sgn * h), pfit)[0])
         Jr[:, j] = (outs[0] - outs[1]) / (2 * h)
     S = np.diag(Ise**2) + Jr @ shared_cov @ Jr.T
     Si = np.linalg.inv(S)
@@ -340,29 +417,39 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
     om_se = math.sqrt(float(g @ cov @ g))
     rigid = None
     if with_rigid and sting != "none":
-        rigid = fit_tare(items, constants, sting="none", sources=sources, with_rigid=False, fit_J_t=False)
+        rigid = fit_tare(items, constants, sting="none", sources=sources, with_rigid=False,
+                         terms=tuple(t for t in terms if not effect(t).needs_sting and t != "sting_mode"))
     i_M = names.index("M_thetadot_f")
+    se = {n: math.sqrt(max(cov[names.index(n), names.index(n)], 0.0)) for n in lay.params}
+    J_fit = pfit.get("J_t") if "sting_mode" in terms else None
+    all_terms = (("sting_motion",) if sting != "none" else ()) + terms
     return TareFit(sting_source=sting, I_y=I_y, I_y_se=I_se, M_thetadot_f=Mtd,
                    M_thetadot_f_se=math.sqrt(cov[i_M, i_M]), J_t=J_fit,
-                   J_t_se=math.sqrt(cov[-1, -1]) if fit_J_t else None, omega_nf=om, omega_nf_se=om_se, names=names,
-                   values=values, cov=cov, chi2=chi2, dof=dof, p_one_I_y=p, records=tuple(recs), sources=sources,
-                   rigid=rigid)
+                   J_t_se=se.get("J_t") if J_fit is not None else None, omega_nf=om, omega_nf_se=om_se,
+                   names=names, values=values, cov=cov, chi2=chi2, dof=dof, p_one_I_y=p, records=tuple(recs),
+                   sources=sources, rigid=rigid, terms=all_terms, params=pfit, params_se=se)
 
 
-def calibration_constants(calset: CalibrationSet) -> Constants:
-    """The bench constants as a :class:`Constants` (``I_y`` unknown yet: set to 0) with their covariance."""
-    keep = [n for n in calset.names if n in CONSTANT_FIELDS]
+def calibration_constants(calset: CalibrationSet | Constants) -> Constants:
+    """The bench constants as a :class:`Constants` (``I_y`` unknown yet: set to 0) with their covariance,
+    including the calibration's terms and the parameters the records' model reads of them."""
+    if isinstance(calset, Constants):
+        return calset
+    terms = tuple(getattr(calset, "terms", ()))
+    rec_params = [p.name for t in terms for p in record_parameters_of(t) if p.name in calset.names]
+    keep = [n for n in calset.names if n in CONSTANT_FIELDS] + rec_params
     idx = [calset.names.index(n) for n in keep]
-    kw = {n: calset.value(n) for n in keep}
+    kw = {n: calset.value(n) for n in keep if n in CONSTANT_FIELDS}
     for need in ("K_b", "K_f", "M_theta_f"):
         if need not in kw:
             raise FitError(f"the calibration has no {need}: a tare needs beam, flexure_angle and "
                            "flexure_stiffness sessions")
-    return Constants(I_y=0.0, **kw, cov=calset.cov[np.ix_(idx, idx)], cov_names=tuple(keep))
+    return Constants(I_y=0.0, **kw, terms=terms, params={n: calset.value(n) for n in rec_params},
+                     cov=calset.cov[np.ix_(idx, idx)], cov_names=tuple(keep))
 
 
 def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset: CalibrationSet | Constants, *,
-                      plane: str = "pitch", sting: str = "measured") -> TareFit:
+                      plane: str = "pitch", sting: str = "measured", terms: tuple[str, ...] | None = None) -> TareFit:
     """Demodulate vacuum and bench records and fit the tare with the bench constants.
 
     Parameters
@@ -371,8 +458,9 @@ def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset:
     models : the model (mass properties) of each record, as :meth:`Campaign.model_for` gives them
     calset : the bench calibration (or constants with their covariance)
     sting : how the sting motion is taken (``measured`` needs ``sting_V``)
+    terms : records terms to fit (default :func:`default_tare_terms`)
     """
-    c = calibration_constants(calset) if isinstance(calset, CalibrationSet) else calset
+    c = calibration_constants(calset)
     items = []
     for rec, model in zip(records, models):
         h = rec.header
@@ -387,17 +475,19 @@ def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset:
         damper = h.damper_ftlbs_per_rad if h.condition == "bench" else None
         if h.condition == "bench" and damper is None:
             damper = 0.0
-        items.append(_Item(h.run_id, h.technique, h.condition, dm, ctx, chans, damper))
+        items.append(_Item(h.run_id, h.technique, h.condition, dm, ctx, chans, damper, channel_means(rec)))
     sources = tuple((r.header.run_id, record_hash(r)) for r in records)
-    return fit_tare(items, c, sting=sting, sources=sources)
+    return fit_tare(items, c, sting=sting, sources=sources, terms=terms)
 
 
-def combine_constants(calset: CalibrationSet, tare: TareFit) -> Constants:
-    """Calibration and tare constants in one :class:`Constants` with their joint covariance."""
+def combine_constants(calset: CalibrationSet | Constants, tare: TareFit) -> Constants:
+    """Calibration and tare constants in one :class:`Constants` with their joint covariance and terms."""
     c = calibration_constants(calset)
-    names = tare.names
-    extra = {"J_t": tare.J_t} if tare.J_t is not None else {}
-    return replace(c, I_y=tare.I_y, M_thetadot_f=tare.M_thetadot_f, **extra, cov=tare.cov, cov_names=names)
+    fields = {n: v for n, v in tare.params.items() if n in CONSTANT_FIELDS}
+    others = {n: v for n, v in tare.params.items() if n not in CONSTANT_FIELDS}
+    terms = canonical_terms(tuple(c.terms) + tuple(tare.terms))
+    return replace(c, I_y=tare.I_y, M_thetadot_f=tare.M_thetadot_f, **fields, terms=terms,
+                   params={**c.params, **others}, cov=tare.cov, cov_names=tare.names)
 
 
 def default_sting_source(sting_gage_instrumented: bool, record: RunRecord) -> str:
@@ -405,7 +495,8 @@ def default_sting_source(sting_gage_instrumented: bool, record: RunRecord) -> st
     return "measured" if sting_gage_instrumented and "sting_V" in record.channels else "calculated"
 
 
-def tare_campaign(campaign, calset: CalibrationSet, sting: str | None = None) -> TareFit:
+def tare_campaign(campaign, calset: CalibrationSet | Constants, sting: str | None = None,
+                  terms: tuple[str, ...] | None = None) -> TareFit:
     """Tare from every vacuum and bench record of a campaign (one assembly)."""
     recs = [r for r in campaign.runs if r.header.condition in ("vacuum", "bench")]
     if not recs:
@@ -416,4 +507,4 @@ def tare_campaign(campaign, calset: CalibrationSet, sting: str | None = None) ->
         srcs = {default_sting_source(campaign.rig.sting_gage_instrumented, r) for r in recs}
         sting = "measured" if srcs == {"measured"} else "calculated"
     return tare_from_records(recs, [campaign.model_for(r) for r in recs], calset, plane=campaign.rig.plane,
-                             sting=sting)
+                             sting=sting, terms=terms)

@@ -1,0 +1,283 @@
+"""Calibration and tare constants of one rig assembly, the model terms they include, and a run's context.
+
+:class:`Constants` is what a reduction needs from the versioned store: the bench
+constants, the tare's ``I_y`` and ``M_thetadot_f``, the sting's tip properties, and
+the *terms* (effects of :mod:`stingcal.effects`, e.g. ``sting_damping`` or
+``channel_delay:beam_V``) that the versions include, with the terms' own parameters
+(``tau_beam_V``, ``M_c``, ...).  One covariance covers all of them jointly, so every
+correlation reaches the reduction's uncertainty.
+
+Files: ``{"constants": {"K_b_ftlb_per_V": {"value": v, "stderr": s}, ...},
+"terms": [...], "parameters": {"tau_beam_V_s": {"value": v, "stderr": s}, ...},
+"covariance": {"names": [...], "matrix": [[...]]}}``; names carry their units.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .errors import InputDataError, Problem
+from .formats import ModelInfo, RunRecord
+
+__all__ = ["CONSTANT_FIELDS", "Constants", "RunContext", "load_constants", "write_constants"]
+
+#: constant -> unit name used in files (``K_b_ftlb_per_V`` ...)
+CONSTANT_FIELDS: dict[str, str] = {
+    "K_b": "K_b_ftlb_per_V",
+    "K_f": "K_f_rad_per_V",
+    "K_s": "K_s_ftlb_per_V",
+    "d": "sting_gage_distance_ft",
+    "M_theta_f": "M_theta_f_ftlb_per_rad",
+    "dM_theta_f_dN": "dM_theta_f_dN_ftlb_per_rad_per_lb",
+    "dM_theta_f_dA": "dM_theta_f_dA_ftlb_per_rad_per_lb",
+    "dz_dF": "dz_dF_ft_per_lb",
+    "dz_dM": "dz_dM_ft_per_ftlb",
+    "dtheta_s_dF": "dtheta_s_dF_rad_per_lb",
+    "dtheta_s_dM": "dtheta_s_dM_rad_per_ftlb",
+    "M_thetadot_f": "M_thetadot_f_ftlbs_per_rad",
+    "I_y": "I_y_slugft2",
+    "J_t": "sting_tip_inertia_slugft2",
+    "m_t": "sting_tip_mass_slug",
+    "sting_beta": "sting_beta_s",
+}
+_FIELD_LIST = list(CONSTANT_FIELDS)
+
+
+@dataclass(frozen=True)
+class Constants:
+    """Calibration and tare constants of one rig assembly, with their covariance.
+
+    Attributes (base units; signs per physics.md section 2)
+    ----------
+    K_b [ft-lb/V], K_f [rad/V], K_s [ft-lb/V] : bridge constants
+    d [ft] : sting-bridge station aft of the pivot
+    M_theta_f [ft-lb/rad] : flexure stiffness (negative)
+    dM_theta_f_dN, dM_theta_f_dA [ft-lb/rad per lb] : stiffness change with normal / axial load
+    dz_dF [ft/lb], dz_dM [ft/ft-lb], dtheta_s_dF [rad/lb], dtheta_s_dM [rad/ft-lb] : sting deflection constants
+    M_thetadot_f [ft-lb-s/rad] : flexure structural damping (negative)
+    I_y [slug-ft^2] : model inertia about the pivot (``omega_nf^2 = -M_theta_f/I_y``)
+    J_t [slug-ft^2], m_t [slug], sting_beta [s] : sting tip inertia, tip mass and damping (0 if unknown)
+    terms : tuple of str
+        Model terms the versions include (:mod:`stingcal.effects` references such as
+        ``"sting_damping"`` or ``"channel_delay:beam_V"``); the reduction applies every one.
+    params : mapping
+        The terms' own parameters that are not fields here (``tau_beam_V`` [s], ``M_c`` [ft-lb], ...).
+    cov : ndarray or None
+        Covariance over ``cov_names`` (fields and ``params``; the others are exact).
+    """
+
+    K_b: float
+    K_f: float
+    M_theta_f: float
+    I_y: float
+    K_s: float = 1.0
+    d: float = 0.0
+    dM_theta_f_dN: float = 0.0
+    dM_theta_f_dA: float = 0.0
+    dz_dF: float = 0.0
+    dz_dM: float = 0.0
+    dtheta_s_dF: float = 0.0
+    dtheta_s_dM: float = 0.0
+    M_thetadot_f: float = 0.0
+    J_t: float = 0.0
+    m_t: float = 0.0
+    sting_beta: float = 0.0
+    terms: tuple[str, ...] = ()
+    params: Mapping[str, float] = field(default_factory=dict)
+    cov: np.ndarray | None = field(default=None, compare=False)
+    cov_names: tuple[str, ...] = ()
+
+    @property
+    def G(self) -> np.ndarray:
+        """Compliance ``[w, theta_s] = G [F_p, M_p]`` from the deflection constants (``z = -w``)."""
+        return np.array([[-self.dz_dF, -self.dz_dM], [self.dtheta_s_dF, self.dtheta_s_dM]])
+
+    @property
+    def omega_nf(self) -> float:
+        """``sqrt(-M_theta_f / I_y)`` [rad/s]."""
+        return math.sqrt(-self.M_theta_f / self.I_y)
+
+    def value(self, name: str) -> float:
+        """A field or a term parameter by name."""
+        return float(getattr(self, name)) if name in CONSTANT_FIELDS else float(self.params[name])
+
+    def names(self) -> list[str]:
+        """Every constant in vector order: the fields of :data:`CONSTANT_FIELDS`, then ``params``."""
+        return list(CONSTANT_FIELDS) + list(self.params)
+
+    def stderr(self, name: str) -> float:
+        """Standard error of one constant (0 when it carries no uncertainty)."""
+        if self.cov is None or name not in self.cov_names:
+            return 0.0
+        i = self.cov_names.index(name)
+        return float(np.sqrt(self.cov[i, i]))
+
+    def vector(self) -> np.ndarray:
+        return np.array([getattr(self, n) for n in CONSTANT_FIELDS] + [float(v) for v in self.params.values()])
+
+    def full_cov(self) -> np.ndarray:
+        """Covariance over :meth:`names`."""
+        names = self.names()
+        out = np.zeros((len(names), len(names)))
+        if self.cov is not None:
+            pos = {n: i for i, n in enumerate(names)}
+            idx = [pos[n] for n in self.cov_names if n in pos]
+            keep = [i for i, n in enumerate(self.cov_names) if n in pos]
+            out[np.ix_(idx, idx)] = np.asarray(self.cov)[np.ix_(keep, keep)]
+        return out
+
+    def with_vector(self, x: np.ndarray, like: np.ndarray | None = None) -> "Constants":
+        """A copy with every constant from ``x`` (:meth:`names` order).
+
+        ``like``, this object's own :meth:`vector`, makes it set only the entries that differ (a
+        finite-difference Jacobian changes one at a time: this is its inner loop).
+        """
+        nf = len(CONSTANT_FIELDS)
+        if like is None:
+            kw: dict[str, Any] = {n: float(v) for n, v in zip(CONSTANT_FIELDS, x[:nf])}
+            if self.params:
+                kw["params"] = {n: float(v) for n, v in zip(self.params, x[nf:])}
+            return replace(self, **kw)
+        new = object.__new__(Constants)
+        new.__dict__.update(self.__dict__)
+        pnames = None
+        for i in np.flatnonzero(x != like).tolist():
+            if i < nf:
+                object.__setattr__(new, _FIELD_LIST[i], float(x[i]))
+            else:
+                if pnames is None:
+                    pnames = list(self.params)
+                    object.__setattr__(new, "params", dict(self.params))
+                new.params[pnames[i - nf]] = float(x[i])
+        return new
+
+    def with_terms(self, terms: tuple[str, ...], params: Mapping[str, float] | None = None) -> "Constants":
+        """A copy that also includes ``terms`` (and their parameter values; covariance unchanged)."""
+        new = tuple(self.terms) + tuple(t for t in terms if t not in self.terms)
+        return replace(self, terms=new, params={**self.params, **(params or {})})
+
+
+def _param_file_keys() -> dict[str, str]:
+    """Term parameter name -> its unit-suffixed file key (from the effect definitions)."""
+    from .effects import parameter_file_keys
+
+    return parameter_file_keys()
+
+
+def load_constants(path: str | Path) -> Constants:
+    """Read constants from JSON: ``{"constants": {"K_b_ftlb_per_V": {"value": v, "stderr": s}, ...},
+    "terms": [...], "parameters": {...}, "covariance": {"names": [...], "matrix": [[...]]}}`` (a bare
+    number is exact)."""
+    path = Path(path)
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputDataError(Problem(str(path), "", f"cannot read constants: {exc}")) from exc
+    by_file = {v: k for k, v in CONSTANT_FIELDS.items()}
+    par_by_file = {v: k for k, v in _param_file_keys().items()}
+    vals: dict[str, float] = {}
+    params: dict[str, float] = {}
+    se: dict[str, float] = {}
+    problems = []
+    for section, table, into in (("constants", by_file, vals), ("parameters", par_by_file, params)):
+        for key, v in (raw.get(section) or {}).items():
+            if isinstance(v, dict) and "value" not in v:
+                problems.append(Problem(str(path), f"field {section}.{key}",
+                                        "expected a number or {\"value\": ..., \"stderr\": ...}"))
+                continue
+            if key not in table:
+                problems.append(Problem(str(path), f"field {section}.{key}",
+                                        f"unknown name; expected one of {', '.join(table)}"))
+                continue
+            try:
+                x = float(v["value"] if isinstance(v, dict) else v)
+            except (TypeError, ValueError):
+                problems.append(Problem(str(path), f"field {section}.{key}", f"expected a number, found {v!r}"))
+                continue
+            into[table[key]] = x
+            if isinstance(v, dict) and v.get("stderr"):
+                se[table[key]] = float(v["stderr"])
+    for need in ("K_b", "K_f", "M_theta_f", "I_y"):
+        if need not in vals:
+            problems.append(Problem(str(path), f"field constants.{CONSTANT_FIELDS[need]}", "required constant is missing"))
+    terms = raw.get("terms", [])
+    if not isinstance(terms, list) or not all(isinstance(t, str) for t in terms):
+        problems.append(Problem(str(path), "field terms", f"expected a list of term names, found {terms!r}"))
+        terms = []
+    else:
+        from .effects import check_terms
+
+        problems += [Problem(str(path), "field terms", msg) for msg in check_terms(terms)]
+    if problems:
+        raise InputDataError(problems)
+    cov_names: tuple[str, ...] = ()
+    cov = None
+    if "covariance" in raw:
+        all_by_file = {**by_file, **par_by_file}
+        cov_names = tuple(all_by_file.get(n, n) for n in raw["covariance"]["names"])
+        cov = np.array(raw["covariance"]["matrix"], dtype=float)
+    elif se:
+        cov_names = tuple(se)
+        cov = np.diag([se[n] ** 2 for n in cov_names])
+    return Constants(**vals, terms=tuple(terms), params=params, cov=cov, cov_names=cov_names)
+
+
+def write_constants(path: str | Path, constants: Constants, note: str = "") -> Path:
+    """Write constants in the format :func:`load_constants` reads."""
+    path = Path(path)
+    keys = _param_file_keys()
+    body: dict[str, Any] = {"format": "stingcal-constants/1", "note": note,
+                            "constants": {CONSTANT_FIELDS[n]: {"value": getattr(constants, n),
+                                                               "stderr": constants.stderr(n)}
+                                          for n in CONSTANT_FIELDS},
+                            "terms": list(constants.terms),
+                            "parameters": {keys.get(n, n): {"value": float(v), "stderr": constants.stderr(n)}
+                                           for n, v in constants.params.items()}}
+    if constants.cov is not None:
+        body["covariance"] = {"names": [CONSTANT_FIELDS.get(n) or keys.get(n, n) for n in constants.cov_names],
+                              "matrix": np.asarray(constants.cov).tolist()}
+    path.write_text(json.dumps(body, indent=2) + "\n", encoding="utf-8")
+    return path
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """Per-run quantities taken as exact: model mass properties, flow, static loads.
+
+    m [slug], x_cg [ft], V [ft/s] (``inf`` without flow), alpha_m [rad], q [psf],
+    area [ft^2], length [ft] (chord for pitch, span for yaw), normal_load [lb],
+    axial_load [lb], F_N_alpha [lb/rad], plane ``pitch``/``yaw``.
+    """
+
+    m: float
+    x_cg: float
+    V: float = math.inf
+    alpha_m: float = 0.0
+    q: float = 0.0
+    area: float = 1.0
+    length: float = 1.0
+    normal_load: float = 0.0
+    axial_load: float = 0.0
+    F_N_alpha: float = 0.0
+    plane: str = "pitch"
+
+    @property
+    def V_cos(self) -> float:
+        return self.V * math.cos(self.alpha_m)
+
+    @classmethod
+    def from_record(cls, record: RunRecord, model: ModelInfo, plane: str = "pitch") -> "RunContext":
+        h = record.header
+        kw: dict[str, Any] = dict(m=model.mass_slug, x_cg=model.x_cg_ft, area=model.ref_area_ft2,
+                                  length=model.ref_chord_ft if plane == "pitch" else model.ref_span_ft,
+                                  normal_load=h.static_loads.normal_force_lb, axial_load=h.static_loads.axial_force_lb,
+                                  F_N_alpha=h.static_loads.normal_force_slope_lb_per_rad, plane=plane)
+        if h.flow is not None:
+            kw.update(V=h.flow.velocity_fps, alpha_m=h.flow.alpha_m_rad, q=h.flow.q_psf)
+        return cls(**kw)

@@ -1,0 +1,44 @@
+"""Channel terms: a time lag on one instrument channel (a bandpass filter's group delay, a slow amplifier).
+
+A lag ``tau`` multiplies the channel's phasor by ``e^{-s tau}`` at the record's own ``s`` (forced
+``i omega``, free ``lambda + i omega_d``); the records' model and the reduction undo it by ``e^{s tau}``.
+Only the phase between channels matters, so the flexure channel is the reference and a lag is
+fitted on the beam or the sting channel.
+"""
+
+from __future__ import annotations
+
+import cmath
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+from .base import Effect, Parameter, RecordInfo
+
+__all__ = ["DELAY_CHANNELS", "ChannelDelay", "EFFECTS"]
+
+#: channels a lag is fitted on (relative to flexure_V)
+DELAY_CHANNELS = ("beam_V", "sting_V")
+
+
+@dataclass(frozen=True)
+class ChannelDelay(Effect):
+    """A lag ``tau_CH`` [s] on channel ``CH`` (positive: the channel lags)."""
+
+    def parameters(self, where: str = "") -> tuple[Parameter, ...]:
+        return (Parameter(f"tau_{where}", "s", f"tau_{where}_s", 1e-4),)
+
+    def phasors(self, where: str, p: Mapping[str, float], s: complex, ph: dict[str, complex], info: RecordInfo,
+                c: Any) -> None:
+        if where in ph:
+            ph[where] = ph[where] * cmath.exp(s * p[f"tau_{where}"])
+
+
+EFFECTS = [
+    ChannelDelay(
+        "channel_delay", "channel", "records",
+        "A time or phase lag on one instrument channel (a bandpass filter, a slow amplifier). The damping "
+        "comes from the small quadrature part of the balance, so a lag of a few samples moves it a lot.",
+        "the channel's phasor times e^{s tau} (tau its delay)", "the damping residual grows with frequency "
+        "and with the size of that channel's signal; only one channel's phase is off",
+        "the channel's phasor times e^{s tau} at the record's own s", where="channel", wheres=DELAY_CHANNELS),
+]
