@@ -266,7 +266,10 @@ def bench_fit(campaign: Path = typer.Argument(None, help="campaign folder (folde
               plots: Path = typer.Option(None, help="folder for PNG plots of each fit with its residuals"),
               out_file: Path = typer.Option(None, "--out", help="folder mode: write the bench constants (JSON)"),
               add: list[str] = typer.Option([], "--add", help="KIND:TERM to add to that kind's model and test "
-                                            "(e.g. beam:unload, beam:applied_moment_ftlb^2, flexure_angle:time_s)")
+                                            "(e.g. beam:unload, beam:applied_moment_ftlb^2, flexure_angle:time_s)"),
+              with_terms: list[str] = typer.Option([], "--with", help="catalogue terms the calibration includes, "
+                                                   "comma-separated (e.g. hysteresis:beam,bridge_nonlinearity:sting); "
+                                                   "the load-dependent stiffness is always in; see diagnose --catalogue")
               ) -> None:
     """Fit bench sessions (statsmodels OLS): constants, uncertainty, diagnostics.
 
@@ -274,18 +277,23 @@ def bench_fit(campaign: Path = typer.Argument(None, help="campaign folder (folde
     stored sessions of a rig into a new draft calibration version.
     """
     from stingcal.calibration import calibrate, compare_extensions, extend_models
+    from stingcal.effects import DEFAULT_CALIBRATION_TERMS, parse_terms
     from stingcal.formats import load_campaign
 
     extra = _parse_add(add)
     models = extend_models(extra) if extra else None
+    terms = DEFAULT_CALIBRATION_TERMS + parse_terms(with_terms) if with_terms else None
+    if terms is not None and models is not None:
+        raise InputDataError(Problem("bench fit", "--add and --with", "use one: --with for catalogue terms, "
+                                     "--add to test a regression term against the default model"))
     label = None
     if rig:
-        label, cs = _store(db).fit_bench(rig, sessions or None, models=models)
+        label, cs = _store(db).fit_bench(rig, sessions or None, models=models, terms=terms)
         err.print(f"stored calibration {label} (draft): approve it with 'stingcal approve {label}'")
         comparisons: list[dict] = []
     elif campaign:
         bench = load_campaign(campaign).bench
-        cs = calibrate(bench, models)
+        cs = calibrate(bench, models, terms)
         comparisons = compare_extensions(bench, extra) if extra else []
     else:
         raise InputDataError(Problem("bench fit", "arguments", "give a CAMPAIGN folder or --rig RIG_ID"))
@@ -316,22 +324,29 @@ def tare_fit(campaign: Path = typer.Argument(None, help="campaign folder (folder
              db: str = typer.Option(None, "--db", help=DB_HELP),
              as_json: bool = typer.Option(False, "--json"),
              plots: Path = typer.Option(None, help="folder for the tare plot (PNG)"),
-             out_file: Path = typer.Option(None, "--out", help="folder mode: write calibration + tare constants")) -> None:
+             out_file: Path = typer.Option(None, "--out", help="folder mode: write calibration + tare constants"),
+             with_terms: list[str] = typer.Option([], "--with", help="records terms the tare fits, comma-separated "
+                                                  "(e.g. sting_damping,channel_delay:beam_V); default: the tip "
+                                                  "inertia sting_mode where the records can carry it"),
+             cal_terms: list[str] = typer.Option([], "--cal-with", help="folder mode: bench terms of the "
+                                                 "calibration the tare is fitted with")) -> None:
     """Fit the tare from vacuum and damper runs, sting-corrected and rigid side by side."""
     from stingcal.calibration import calibrate
+    from stingcal.effects import DEFAULT_CALIBRATION_TERMS, parse_terms
     from stingcal.formats import load_campaign
     from stingcal.tare import combine_constants, tare_campaign
 
+    terms = parse_terms(with_terms) if with_terms else None
     label = None
     if rig:
         with err.status("fitting the tare"):
-            label, tf = _store(db).fit_tare(rig, calibration, runs or None, sting)
+            label, tf = _store(db).fit_tare(rig, calibration, runs or None, sting, terms=terms)
         err.print(f"stored tare {label} (draft): approve it with 'stingcal approve {label}'")
     elif campaign:
         camp = load_campaign(campaign)
-        cs = calibrate(camp.bench)
+        cs = calibrate(camp.bench, terms=DEFAULT_CALIBRATION_TERMS + parse_terms(cal_terms) if cal_terms else None)
         with err.status("fitting the tare"):
-            tf = tare_campaign(camp, cs, sting)
+            tf = tare_campaign(camp, cs, sting, terms=terms)
         if out_file:
             from stingcal.reduction import write_constants
 
@@ -357,8 +372,8 @@ def _tare_tables(tf: Any) -> None:
     rows = [("omega_nf", tf.omega_nf, tf.omega_nf_se, rg.omega_nf if rg else None, "rad/s"),
             ("I_y", tf.I_y, tf.I_y_se, rg.I_y if rg else None, "slug-ft^2"),
             ("M_thetadot_f", tf.M_thetadot_f, tf.M_thetadot_f_se, rg.M_thetadot_f if rg else None, "ft-lb-s/rad")]
-    if tf.J_t is not None:
-        rows.append(("J_t (sting tip)", tf.J_t, tf.J_t_se, None, "slug-ft^2"))
+    for name, p in tf.parameters().items():
+        rows.append((f"{name} ({p['term']})", p["value"], p["stderr"], None, p["unit"]))
     for name, v, se, r, unit in rows:
         t.add_row(name, f"{v:.6g} +- {se:.2g}", "" if r is None else f"{r:.6g}", unit)
     out.print(t)
@@ -399,9 +414,9 @@ def retire(version: str = typer.Argument(..., help="CAL-nnnn or TARE-nnnn"),
 
 # ---------------------------------------------------------------------------- reduction
 def _reduce_table(rows: list[dict[str, Any]]) -> Table:
-    t = Table(title="reduction (sting-corrected | uncorrected)")
+    t = Table(title="reduction (sting-corrected | uncorrected); model: terms applied, ! = warnings below")
     for col in ("run", "tech", "cond", "sting", "Gamma [deg]", "D [ft-lb-s/rad]", "D uncorr",
-                "M_alpha [ft-lb/rad]", "M_alpha uncorr", "Cmq+Cmalphadot", "uncorr", "Cmalpha", "uncorr"):
+                "M_alpha [ft-lb/rad]", "M_alpha uncorr", "Cmq+Cmalphadot", "uncorr", "Cmalpha", "uncorr", "model"):
         t.add_column(col)
 
     def f(v: Any, fmt: str = ".4g") -> str:
@@ -414,9 +429,48 @@ def _reduce_table(rows: list[dict[str, Any]]) -> Table:
         dk = "Cmq_plus_Cmalphadot" if "Cmq_plus_Cmalphadot" in r else "Cnr_minus_Cnbetadot_cos_alpha"
         sk = "Cmalpha" if "Cmalpha" in r else "Cnbeta_cos_alpha"
         u = r["uncorrected"]
+        n_warn = len(r.get("warnings", []))
+        model = f"{len(r.get('terms', []))} terms" + (f" !{n_warn}" if n_warn else "")
         t.add_row(r["run_id"], r["technique"], r["condition"], r["sting"]["source"], f(r["sting"]["Gamma_deg"], ".3f"),
                   pm(r["D_ftlbs_per_rad"]), f(u["D"]), pm(r["M_alpha_ftlb_per_rad"]), f(u["M_alpha"]),
-                  pm(r[dk]), f(u.get(dk)), pm(r[sk]), f(u.get(sk)))
+                  pm(r[dk]), f(u.get(dk)), pm(r[sk]), f(u.get(sk)), model)
+    return t
+
+
+def _print_warnings(rows: list[dict[str, Any]]) -> None:
+    """Each run's warnings, once per distinct text with the runs that carry it (stderr)."""
+    seen: dict[str, list[str]] = {}
+    for r in rows:
+        for w in r.get("warnings", []):
+            seen.setdefault(w, []).append(r["run_id"])
+    for w, runs in seen.items():
+        err.print(f"warning ({', '.join(runs)}): {w}", markup=False)
+
+
+def _amended_table(rows: list[dict[str, Any]], truth: dict[str, dict[str, float]] | None = None) -> Table:
+    """First pass (unamended) beside amended, with each one's distance from the truth when it is known."""
+    t = Table(title="first pass (unamended) | amended" + (" | truth (sample_loads/README.md)" if truth else ""))
+    cols = ["run", "cond", "quantity", "unamended", "amended", "change [amended se]"]
+    if truth:
+        cols += ["truth", "unamended - truth [se]", "amended - truth [se]"]
+    for c in cols:
+        t.add_column(c)
+    for r in rows:
+        un = r.get("unamended") or {}
+        for key in ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad", "Cmq_plus_Cmalphadot", "Cmalpha",
+                    "Cnr_minus_Cnbetadot_cos_alpha", "Cnbeta_cos_alpha"):
+            a, b = un.get(key), r.get(key)
+            if not a or not b:
+                continue
+            cells = [r["run_id"], r["condition"], key, f"{a['value']:.5g} +- {a['stderr']:.2g}",
+                     f"{b['value']:.5g} +- {b['stderr']:.2g}",
+                     f"{(b['value'] - a['value']) / b['stderr']:.1f}" if b["stderr"] else ""]
+            if truth:
+                tv = truth.get(r["run_id"], {}).get(key)
+                cells += ["" if tv is None else f"{tv:.5g}",
+                          "" if tv is None or not a["stderr"] else f"{(a['value'] - tv) / a['stderr']:.1f}",
+                          "" if tv is None or not b["stderr"] else f"{(b['value'] - tv) / b['stderr']:.1f}"]
+            t.add_row(*cells)
     return t
 
 
@@ -464,6 +518,7 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
         for r in rows:
             for n in r.get("notes", []):
                 err.print(f"note ({r['run_id']}): {n}")
+        _print_warnings(rows)
 
 
 def _reduce_file(record: Path, constants: Path | None, rig: Path | None, sting: str | None) -> dict[str, Any]:
@@ -548,11 +603,12 @@ def list_versions(db: str = typer.Option(None, "--db", help=DB_HELP),
         emit_json(rows)
         return
     t = Table(title="versions")
-    for c in ("version", "rig", "state", "effective from (UTC)", "created", "by", "supersedes", "calibration"):
+    for c in ("version", "rig", "state", "effective from (UTC)", "created", "by", "supersedes", "calibration",
+              "terms", "made by"):
         t.add_column(c)
     for v in rows:
         t.add_row(v["version"], v["rig_id"], v["state"], v["effective_from"], v["created_at"], v["created_by"],
-                  v["supersedes"] or "", v.get("calibration", ""))
+                  v["supersedes"] or "", v.get("calibration", ""), ", ".join(v["terms"]), v["made_by"])
     out.print(t)
 
 
@@ -560,18 +616,35 @@ def list_versions(db: str = typer.Option(None, "--db", help=DB_HELP),
 @domain_errors
 def diff(a: str, b: str, db: str = typer.Option(None, "--db", help=DB_HELP),
          as_json: bool = typer.Option(False, "--json")) -> None:
-    """Constants of two versions side by side: change, relative change, change in standard errors."""
-    rows = _store(db).diff(a, b)
+    """Two versions side by side: constants (change, relative, in standard errors) and terms added, removed
+    or changed."""
+    d = _store(db).diff(a, b)
     if as_json:
-        emit_json(rows)
+        emit_json(d)
         return
-    t = Table(title=f"{a} -> {b}")
+    t = Table(title=f"{a} -> {b}: constants")
     for c in ("constant", a, b, "change", "relative", "sigmas"):
         t.add_column(c)
-    for r in rows:
+    for r in d["constants"]:
         t.add_row(r["constant"], *["" if r.get(k) is None else f"{r[k]:.6g}" for k in (a, b, "change", "relative",
                                                                                         "sigmas")])
     out.print(t)
+    t = Table(title=f"{a} -> {b}: model terms")
+    for c in ("term", "change", "parameters"):
+        t.add_column(c)
+    for r in d["terms"]:
+        if r["change"] in ("added", "removed"):
+            pars = "; ".join(f"{n} = {p['value']:.4g} +- {p.get('stderr', 0):.2g} {p.get('unit', '')}"
+                             for n, p in (r["parameters"] or {}).items())
+        else:
+            pars = "; ".join(f"{n}: {p[a]:.4g} -> {p[b]:.4g}" + (f" ({p['sigmas']:.1f} se)" if p.get("sigmas") else "")
+                             for n, p in r["parameters"].items() if p[a] is not None and p[b] is not None)
+        t.add_row(r["term"], r["change"], pars)
+    out.print(t)
+    for label, prov in d["made_by"].items():
+        if prov.get("diagnosis"):
+            out.print(f"{label}: amended from {prov['diagnosis']['label']} (sha256 {prov['diagnosis']['sha256'][:12]}..., "
+                      f"{prov['diagnosis']['created_at']}), superseding {prov.get('supersedes')}")
 
 
 @app.command()
@@ -599,36 +672,68 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
              alpha: float = typer.Option(0.01, help="campaign-wide false-alarm level: chance that clean data gives any finding or mismatch"),
              plots: Path = typer.Option(None, help="folder for PNG plots of the residuals before and after"),
              as_json: bool = typer.Option(False, "--json"),
-             catalogue: bool = typer.Option(False, "--catalogue", help="list the catalogue and exit")) -> None:
+             catalogue: bool = typer.Option(False, "--catalogue", help="list the catalogue and exit"),
+             db: str = typer.Option(None, "--db", help="diagnose against the versions in effect for the campaign's "
+                                    "runs in this store (their terms are the baseline) and store the diagnosis"),
+             amend: bool = typer.Option(False, "--amend", help="with --db: make draft versions that include each "
+                                        "accepted finding, superseding the ones diagnosed against"),
+             calibration: str = typer.Option(None, help="with --db: the calibration version to diagnose against"),
+             tare: str = typer.Option(None, help="with --db: the tare version to diagnose against")) -> None:
     """Find the physics a campaign's model leaves out: locate, name, model, refit, show the improvement."""
     from stingcal.discrepancy import CATALOGUE, diagnose_campaign
     from stingcal.formats import load_campaign
 
     if catalogue:
-        rows = [{"effect": h.id, "scope": h.scope, "explanation": h.explanation, "terms": h.terms,
-                 "signature": h.signature} for h in CATALOGUE.values()]
+        rows = [{"effect": h.id, "scope": h.scope, "family": h.family, "qualifier": h.where,
+                 "qualifiers": list(h.wheres), "explanation": h.explanation, "terms": h.terms,
+                 "signature": h.signature, "correction": h.correction} for h in CATALOGUE.values()]
         if as_json:
             emit_json(rows)
         else:
             for r in rows:
-                out.print(f"{r['effect']} ({r['scope']}): {r['explanation']}\n  adds: {r['terms']}\n  "
-                          f"signature: {r['signature']}")
+                q = f" ({r['effect']}:{'|'.join(r['qualifiers'])})" if r["qualifiers"] else ""
+                out.print(f"{r['effect']}{q} [{r['family']}, {r['scope']}]: {r['explanation']}\n  adds: {r['terms']}\n  "
+                          f"signature: {r['signature']}\n  the reduction: {r['correction']}")
         return
     if campaign is None:
         raise typer.BadParameter("give a campaign folder (or --catalogue to list the effects)",
                                  param_hint="CAMPAIGN")
+    if amend and not db:
+        raise typer.BadParameter("--amend needs --db: the versions to amend live in a store", param_hint="--amend")
+    if db and baseline:
+        raise typer.BadParameter("with --db the baseline is the terms of the versions in effect; drop --baseline",
+                                 param_hint="--baseline")
     camp = load_campaign(campaign)
     base = tuple(b.strip() for b in baseline.split(",") if b.strip())
+    res = None
     with err.status("diagnosing"):
-        d = diagnose_campaign(camp, base, alpha)
+        if db:
+            from stingcal.amend import amend as amend_versions
+
+            res = amend_versions(_store(db), camp, alpha, calibration, tare, approve=False) if amend else None
+            if res is None:
+                res = _diagnose_only(_store(db), camp, alpha, calibration, tare)
+            d = res.diagnosis
+            base = tuple(d.baseline)
+        else:
+            d = diagnose_campaign(camp, base, alpha)
     if plots:
         from stingcal.reports import plot_diagnosis
 
         for p in plot_diagnosis(d, camp, plots):
             err.print(f"plot: {p}")
     if as_json:
-        emit_json(d.to_dict())
+        emit_json({**d.to_dict(), **({"store": res.to_dict()} if res is not None else {})})
         return
+    if res is not None:
+        err.print(f"{res.record['label']} ({'stored' if res.record['new'] else 'already stored'}, sha256 "
+                  f"{res.record['sha256'][:12]}...) against {res.against[0]} + {res.against[1]}")
+        for a in res.amendments:
+            pars = "; ".join(f"{k} = {v['value']:.4g} +- {v['stderr']:.2g} {v.get('unit', '')}"
+                             for k, v in a.parameters.items())
+            err.print(f"amended: {a.term} ({pars}) -> {a.calibration} + {a.tare} (draft: approve both to use them)")
+        if amend and not res.amendments:
+            err.print("nothing to amend: the versions already include every accepted finding")
     if not d.mismatch_found:
         out.print(f"no mismatch beyond the noise: the model (baseline: {', '.join(base) or 'none'}) explains "
                   "the campaign")
@@ -654,37 +759,56 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
         out.print(f"records: residual RMS {r['rms_start']:.4g} -> {r['rms_end']:.4g} ({r['units']})")
 
 
+def _diagnose_only(st: Any, camp: Any, alpha: float, calibration: str | None, tare: str | None) -> Any:
+    """Diagnose against the versions in effect and store the diagnosis, amending nothing."""
+    from stingcal.amend import AmendResult, versions_in_effect
+    from stingcal.discrepancy import diagnose_campaign
+    from stingcal.effects import canonical_terms
+
+    cal, tv = versions_in_effect(st, camp, calibration, tare)
+    baseline = canonical_terms(tuple(st.version_info(cal)["terms"]) + tuple(st.version_info(tv)["terms"]))
+    d = diagnose_campaign(camp, baseline, alpha, constants=st.constants(cal))
+    rec = st.record_diagnosis(camp.rig.rig_id, cal, tv, list(baseline), d.to_dict())
+    return AmendResult(diagnosis=d, record=rec, against=(cal, tv), calibration=cal, tare=tv)
+
+
 # ---------------------------------------------------------------------------- whole workflow
 @app.command()
 @domain_errors
 def process(campaign: Path = typer.Argument(..., help="campaign folder"),
             db: str = typer.Option(None, "--db", help=DB_HELP),
             reports: Path = typer.Option(Path("stingcal-reports"), help="folder for the HTML reports"),
-            as_json: bool = typer.Option(False, "--json")) -> None:
+            as_json: bool = typer.Option(False, "--json"),
+            amend: bool = typer.Option(False, "--amend", help="close the loop: diagnose against the versions, "
+                                       "amend and approve them with each accepted finding, reduce again; "
+                                       "repeat while a new finding is accepted (at most three rounds)"),
+            alpha: float = typer.Option(0.01, help="with --amend: the diagnoses' campaign-wide false-alarm level")
+            ) -> None:
     """The whole workflow for one campaign: import, bench fit, tare fit, approve, reduce every run, reports."""
     st = _store(db)
     st.upgrade()
-    result = _process(st, campaign, reports)
+    result = _process(st, campaign, reports, amend, alpha)
     if as_json:
         emit_json(result)
     else:
         _print_process(result)
 
 
-def _process(st: Any, campaign: Path, reports: Path | None) -> dict[str, Any]:
+def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False, alpha: float = 0.01
+             ) -> dict[str, Any]:
     from rich.progress import Progress
 
     from stingcal.formats import load_campaign
-    from stingcal.workflow import process_campaign
+    from stingcal.workflow import MAX_AMEND_ROUNDS, process_campaign
 
     n = len(load_campaign(campaign).runs)
     with Progress(console=err, transient=True) as prog:
-        task = prog.add_task("processing", total=4 + 2 * n)
-        return process_campaign(st, campaign, reports,
+        task = prog.add_task("processing", total=4 + 2 * n + ((2 * MAX_AMEND_ROUNDS + n) if amend else 0))
+        return process_campaign(st, campaign, reports, amend=amend, alpha=alpha,
                                 progress=lambda label: prog.update(task, advance=1, description=label))
 
 
-def _print_process(r: dict[str, Any]) -> None:
+def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None = None) -> None:
     cal, tare = r["calibration"], r["tare"]
     t = Table(title=f"calibration {cal['version']}")
     for c in ("constant", "value", "stderr"):
@@ -699,7 +823,18 @@ def _print_process(r: dict[str, Any]) -> None:
               f"{tare['M_thetadot_f_ftlbs_per_rad']['value']:.4g} ft-lb-s/rad; records "
               f"{'consistent' if tare['one_I_y']['consistent'] else 'NOT consistent'} with one I_y "
               f"(p = {tare['one_I_y']['p_value']:.2g})")
+    if tare.get("parameters"):
+        out.print("  tare terms: " + "; ".join(f"{n} = {p['value']:.4g} +- {p['stderr']:.2g} {p['unit']} ({p['term']})"
+                                              for n, p in tare["parameters"].items()))
     out.print(_reduce_table(r["runs"]))
+    if "amendments" in r:
+        for d in r["diagnoses"]:
+            what = ", ".join(a["term"] for a in d["amendments"]) or "nothing new"
+            out.print(f"{d['diagnosis']} against {d['against']['calibration']} + {d['against']['tare']}: {what}"
+                      + (f" -> {d['calibration']} + {d['tare']}" if d["amendments"] else "")
+                      + (f"; {len(d['unexplained'])} unexplained" if d["unexplained"] else ""))
+        out.print(_amended_table(r["runs"], truth))
+    _print_warnings(r["runs"])
     if r.get("reports"):
         err.print(f"reports: {Path(r['reports'][0]).parent}/ (campaign.html and one audit_RUN.html per run)")
 
@@ -710,8 +845,10 @@ def demo(campaign: Path = typer.Option(None, help="campaign folder (default: the
          db: Path = typer.Option(Path("stingcal-demo.sqlite"), "--db", help="the demo's own SQLite file (recreated)"),
          reports: Path = typer.Option(Path("stingcal-reports"), help="folder for the HTML reports"),
          as_json: bool = typer.Option(False, "--json")) -> None:
-    """The main job on the shipped sample campaign: 'process' into a fresh local SQLite store, then a summary."""
+    """The main job on the shipped sample campaign: 'process --amend' into a fresh local SQLite store, then the
+    first-pass and amended numbers beside the sample's truth."""
     from stingcal.formats import check_campaign
+    from stingcal.simulator import load_spec, run_truth
     from stingcal.store.repository import Store
 
     folder = campaign or default_sample()
@@ -725,11 +862,15 @@ def demo(campaign: Path = typer.Option(None, help="campaign folder (default: the
         Path(f"{db}{suffix}").unlink(missing_ok=True)
     st = Store(db)
     st.upgrade()
-    result = _process(st, folder, reports)
+    result = _process(st, folder, reports, amend=True)
+    spec_file = Path(folder).with_suffix(".toml")
+    truth = run_truth(load_spec(spec_file)) if spec_file.is_file() else None
     if as_json:
-        emit_json(result)
+        emit_json({**result, **({"truth": truth} if truth else {})})
         return
-    _print_process(result)
+    _print_process(result, truth)
+    if truth:
+        err.print(f"truth: {spec_file} (the simulator's parameters; sample_loads/README.md lists them)")
     err.print(f"store: {db}; open {reports}/campaign.html, or an audit such as {reports}/audit_R-0008.html")
 
 

@@ -124,26 +124,38 @@ def plot_record(record, demod, path: str | Path, cycles: float = 4.0) -> Path:
     return _save(plt, fig, path, 100)
 
 
+def _coef_keys(rows: list[dict]) -> tuple[str, str, str, str]:
+    """(damping key, stiffness key, their axis labels) of the rows' plane."""
+    if any("Cnbeta_cos_alpha" in r for r in rows):
+        return ("Cnr_minus_Cnbetadot_cos_alpha", "Cnbeta_cos_alpha", "Cnr - Cnbetadot cos(alpha_m) [1/rad]",
+                "Cnbeta cos(alpha_m) [1/rad]")
+    return "Cmq_plus_Cmalphadot", "Cmalpha", "Cmq + Cmalphadot [1/rad]", "Cmalpha [1/rad]"
+
+
 def plot_campaign(rows: list[dict], path: str | Path) -> Path:
-    """Coefficients against alpha_m, sting-corrected and uncorrected, for the wind runs."""
+    """Coefficients against alpha_m and against Mach for the wind runs: amended (the reported numbers, with
+    2-sigma bars), the first pass before any amendment when there was one, and without the sting correction."""
     plt = _pyplot()
-    wind = [r for r in rows if r.get("Cmalpha") is not None and r.get("alpha_m_deg") is not None]
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
-    if wind:
-        al = [r["alpha_m_deg"] for r in wind]
-        a1.errorbar(al, [r["Cmq_plus_Cmalphadot"]["value"] for r in wind],
-                    yerr=[2 * r["Cmq_plus_Cmalphadot"]["stderr"] for r in wind], fmt="o", label="sting-corrected")
-        a1.plot(al, [r["uncorrected"]["Cmq_plus_Cmalphadot"] for r in wind], "s", mfc="none", label="uncorrected")
-        a2.errorbar(al, [r["Cmalpha"]["value"] for r in wind], yerr=[2 * r["Cmalpha"]["stderr"] for r in wind],
-                    fmt="o", label="sting-corrected")
-        a2.plot(al, [r["uncorrected"]["Cmalpha"] for r in wind], "s", mfc="none", label="uncorrected")
-    a1.set_xlabel("alpha_m [deg]")
-    a1.set_ylabel("Cmq + Cmalphadot [1/rad]")
-    a2.set_xlabel("alpha_m [deg]")
-    a2.set_ylabel("Cmalpha [1/rad]")
-    for a in (a1, a2):
-        a.axhline(0, color="k", lw=0.5)
-        a.legend(fontsize=8)
+    dk, sk, dlab, slab = _coef_keys(rows)
+    wind = [r for r in rows if r.get(sk) is not None and r.get("alpha_m_deg") is not None]
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    amended = any(r.get("unamended") for r in wind)
+    for col, xkey, xlab in ((0, "alpha_m_deg", "alpha_m [deg]"), (1, "mach", "Mach")):
+        for row, key, lab in ((0, dk, dlab), (1, sk, slab)):
+            a = axes[row, col]
+            if wind:
+                x = np.array([r[xkey] for r in wind], dtype=float)
+                a.errorbar(x, [r[key]["value"] for r in wind], yerr=[2 * r[key]["stderr"] for r in wind], fmt="o",
+                           label="amended (reported)" if amended else "sting-corrected")
+                if amended:
+                    un = [r["unamended"].get(key) for r in wind]
+                    a.errorbar(x + 0.02 * (np.ptp(x) or 1), [u["value"] for u in un],
+                               yerr=[2 * u["stderr"] for u in un], fmt="^", mfc="none",
+                               label="first pass (unamended)")
+                a.plot(x, [r["uncorrected"][key] for r in wind], "s", mfc="none", label="no sting correction")
+            a.set_xlabel(xlab)
+            a.set_ylabel(lab)
+            a.legend(fontsize=7)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     return _save(plt, fig, path, 100)
@@ -281,6 +293,7 @@ def _audit_html(data: dict, demod, calset, tmp: Path) -> str:
                                          ["reduced at", red["created_at"]], ["reduced by", red["created_by"]],
                                          ["software (reduction)", red["software_version"]],
                                          ["software (this report)", __version__]]),
+             _warnings_html(res.get("warnings", [])),
              "<h2>Versions used and why</h2><ul>" +
              "".join(f"<li>{html.escape(line)}</li>" for line in red["lookup"]["explanation"]) + "</ul>",
              "<h2>Result</h2>",
@@ -299,6 +312,7 @@ def _audit_html(data: dict, demod, calset, tmp: Path) -> str:
                                             ["frequency [rad/s]", res["frequency_rad_per_s"]],
                                             ["decay rate [1/s]", res["decay_rate_per_s"]]]),
              "".join(f"<p>note: {html.escape(n)}</p>" for n in res.get("notes", []))]
+    parts.append(_model_html(data.get("model"), res))
     parts.append("<h2>Demodulated signals</h2>" + _img(plot_record(data["record"], demod, tmp / "record.png")))
     parts.append(f"<h2>Calibration {html.escape(cal['version'])} ({html.escape(cal['state'])})</h2>")
     parts.append(_table(["field", "value"], [["effective from", cal["effective_from"]], ["created", cal["created_at"]],
@@ -344,6 +358,49 @@ def _audit_html(data: dict, demod, calset, tmp: Path) -> str:
     return "\n".join(parts)
 
 
+def _warnings_html(warnings: list[str]) -> str:
+    if not warnings:
+        return "<p>model: no known incompleteness (one-I_y test passed; no unexplained residual known)</p>"
+    return ('<div class="warn"><h2>Warnings: the model is known to be incomplete</h2><ul>' +
+            "".join(f"<li>{html.escape(w)}</li>" for w in warnings) + "</ul></div>")
+
+
+def _pars(pars: dict[str, Any]) -> str:
+    return "; ".join(f"{n} = {p['value']:.6g} ± {p.get('stderr', 0.0):.2g} {p.get('unit', '')}".strip()
+                     for n, p in (pars or {}).items())
+
+
+def _model_html(model: dict | None, res: dict) -> str:
+    """The audit's model section: every term applied, who found it, this run's numbers before and after."""
+    if not model:
+        return ""
+    rows = []
+    for t in model["terms"]:
+        f = t.get("found_by")
+        found = "" if f is None else (f"{f['label']} (sha256 {f['sha256'][:12]}…, {f['created_at']}): "
+                                      f"F = {f['statistic']:.3g}, p = {f['p_value']:.2g}, residual RMS "
+                                      f"{f['rms_before']:.3g} → {f['rms_after']:.3g}")
+        pars = _pars(t["parameters"]) or ("(the sting correction itself)" if t["term"] == "sting_motion" else "")
+        rows.append([t["term"], t["version"], pars, found or "plain fit (default term)"])
+    parts = ["<h2>Model</h2><p>Every term the versions include; the reduction applied each "
+             f"({', '.join(res.get('terms', [])) or 'none'}).</p>",
+             _table(["term", "version", "parameters", "found by"], rows)]
+    before, after = model.get("before"), model["after"]
+    if before:
+        keys = [k for k in after["values"] if after["values"].get(k)]
+        parts.append(f"<h3>This run before and after ({before['calibration']} + {before['tare']} → "
+                     f"{after['calibration']} + {after['tare']})</h3>")
+        body = []
+        for k in keys:
+            a, b = before["values"].get(k), after["values"][k]
+            change = (b["value"] - a["value"]) / b["stderr"] if a and b.get("stderr") else None
+            body.append([k, a, b, change])
+        parts.append(_table(["quantity", "before", "after", "change [after's stderr]"], body))
+        if before.get("warnings"):
+            parts.append("<p>before, the run carried: " + html.escape("; ".join(before["warnings"])) + "</p>")
+    return "".join(parts)
+
+
 def campaign_html(rows: list[dict], title: str) -> str:
     """All runs with their coefficients against alpha_m and Mach, sting-corrected beside uncorrected."""
     import tempfile
@@ -353,11 +410,25 @@ def campaign_html(rows: list[dict], title: str) -> str:
 
 
 def _campaign_html(rows: list[dict], title: str, tmp: Path) -> str:
-    table = _table(["run", "technique", "condition", "Mach", "alpha_m [deg]", "Gamma [deg]",
-                    "Cmq+Cmalphadot corrected", "uncorrected", "Cmalpha corrected", "uncorrected", "versions"],
-                   [[r["run_id"], r["technique"], r["condition"], r.get("mach"), r.get("alpha_m_deg"),
-                     r["sting"]["Gamma_deg"], r.get("Cmq_plus_Cmalphadot"), r["uncorrected"].get("Cmq_plus_Cmalphadot"),
-                     r.get("Cmalpha"), r["uncorrected"].get("Cmalpha"), r.get("versions", "")] for r in rows])
+    dk, sk, _, _ = _coef_keys(rows)
+    amended = any(r.get("unamended") for r in rows)
+    head = ["run", "technique", "condition", "Mach", "alpha_m [deg]", "Gamma [deg]", "D [ft-lb-s/rad]"]
+    head += ([f"{dk} amended", "first pass", f"{sk} amended", "first pass"] if amended else
+             [f"{dk} corrected", "uncorrected", f"{sk} corrected", "uncorrected"])
+    head += ["versions", "terms", "warnings"]
+    body = []
+    for r in rows:
+        un = r.get("unamended") or {}
+        pair = ([r.get(dk), un.get(dk), r.get(sk), un.get(sk)] if amended else
+                [r.get(dk), r["uncorrected"].get(dk), r.get(sk), r["uncorrected"].get(sk)])
+        body.append([r["run_id"], r["technique"], r["condition"], r.get("mach"), r.get("alpha_m_deg"),
+                     r["sting"]["Gamma_deg"], r.get("D_ftlbs_per_rad"), *pair, r.get("versions", ""),
+                     ", ".join(r.get("terms", [])), "; ".join(r.get("warnings", [])) or "none"])
+    table = _table(head, body)
+    flagged = [r["run_id"] for r in rows if r.get("warnings")]
+    if flagged:
+        table = (f'<p class="warn">{len(flagged)} run(s) carry warnings (the model is known to be incomplete): '
+                 f'{html.escape(", ".join(flagged))}</p>' + table)
     return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>{table}"
             f"{_img(plot_campaign(rows, tmp / 'campaign.png'))}"

@@ -49,6 +49,7 @@ __all__ = [
     "record_from_motion",
     "simulate_record",
     "place_sting_mode",
+    "run_truth",
     "BenchPlan",
     "simulate_bench",
     "CampaignSpec",
@@ -700,6 +701,29 @@ def simulate_campaign(spec: CampaignSpec, out: str | Path, seed: int | None = No
         write_run(out / "runs", rec)
         if progress:
             progress(header.run_id)
+    return out
+
+
+def run_truth(spec: CampaignSpec) -> dict[str, dict[str, float]]:
+    """Each run's true derivatives and coefficients, keyed as a reduction's JSON keys them.
+
+    Wind runs: ``D_ftlbs_per_rad``, ``M_alpha_ftlb_per_rad`` and the coefficients (pitch
+    ``Cmq_plus_Cmalphadot``, ``Cmalpha``; yaw ``Cnr_minus_Cnbetadot_cos_alpha`` and ``Cnbeta_cos_alpha``,
+    whose stiffness sign is flipped, physics.md section 3); bench damper runs the damper's ``D``; vacuum
+    runs zero.  ``"tare"`` holds the true ``M_thetadot_f_ftlbs_per_rad`` and ``I_y_slugft2``.
+    """
+    out: dict[str, dict[str, float]] = {}
+    for run in spec.runs:
+        dyn, h = run_dynamics(spec, run)
+        if dyn.aero is not None:
+            a = run["aero"]
+            coef = ({"Cmq_plus_Cmalphadot": a["Cmq_plus_Cmalphadot"], "Cmalpha": a["Cm_alpha"]}
+                    if spec.rig.plane == "pitch" else
+                    {"Cnr_minus_Cnbetadot_cos_alpha": a["Cmq_plus_Cmalphadot"], "Cnbeta_cos_alpha": -a["Cm_alpha"]})
+            out[h.run_id] = {"D_ftlbs_per_rad": dyn.aero.D, "M_alpha_ftlb_per_rad": dyn.aero.M_alpha, **coef}
+        else:
+            out[h.run_id] = {"D_ftlbs_per_rad": dyn.C_mag, "M_alpha_ftlb_per_rad": 0.0}
+    out["tare"] = {"M_thetadot_f_ftlbs_per_rad": spec.flexure.M_thetadot_f, "I_y_slugft2": spec.I_y}
     return out
 
 

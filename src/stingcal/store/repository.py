@@ -9,28 +9,29 @@ appends a state event, a new fit appends a new version that supersedes the last.
 from __future__ import annotations
 
 import getpass
-import math
 from dataclasses import dataclass, replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any, Callable
 
-import numpy as np
 import pandas as pd
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from .. import __version__
-from ..calibration import DEFAULT_MODELS, CalibrationSet, calibrate
+from ..calibration import CalibrationSet, calibrate
 from ..errors import InputDataError, Problem, RecordNotFound, StingcalError
 from ..formats import BenchHeader, BenchSession, Campaign, ModelInfo, RunRecord, load_campaign, read_run
 from ..hashing import content_hash, record_hash, session_hash, to_plain
-from ..reduction import CONSTANT_FIELDS, Constants, Reduction, reduce_record
+from ..constants import Constants
+from ..reduction import Reduction, reduce_record
 from ..tare import TareFit, default_sting_source, tare_from_records
 from .db import DEFAULT_DB, current_revision, head_revision, make_engine, retry_locked, session_scope, upgrade
-from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, ReductionRow, Rig,
-                     RunRow, TareSource, TareVersion, VersionState, utcnow)
+from .queries import StoreQueries, state_of
+from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow, ReductionRow,
+                     Rig, RunRow, TareSource, TareVersion, VersionState, utcnow)
+from .versions import calibration_constants, calibration_terms, constants_of, tare_terms, terms_json
 
 __all__ = ["Store", "ImportReport", "Lookup"]
 
@@ -57,11 +58,7 @@ class Lookup:
     explanation: tuple[str, ...]
 
 
-def _state(session: Session, version: CalibrationVersion | TareVersion) -> str:
-    col = VersionState.calibration_pk if isinstance(version, CalibrationVersion) else VersionState.tare_pk
-    last = session.execute(select(VersionState.state).where(col == version.id)
-                           .order_by(VersionState.id.desc()).limit(1)).scalar()
-    return last or "draft"
+_state = state_of
 
 
 def _parse_label(label: str) -> tuple[str, int]:
@@ -71,7 +68,7 @@ def _parse_label(label: str) -> tuple[str, int]:
     return kind, int(num)
 
 
-class Store:
+class Store(StoreQueries):
     """The calibration store at a SQLite path or SQLAlchemy URL.
 
     Parameters
@@ -222,9 +219,25 @@ class Store:
     def _latest(self, s: Session, cls: type, rig: Rig) -> Any:
         return s.execute(select(cls).where(cls.rig_pk == rig.id).order_by(cls.id.desc()).limit(1)).scalar()
 
+    def _existing(self, s: Session, cls: type, rig: Rig, h: str) -> Any:
+        """A version of the rig with content hash ``h`` (an amendment made twice is made once)."""
+        return s.execute(select(cls).where(cls.rig_pk == rig.id, cls.content_hash == h)
+                         .order_by(cls.id).limit(1)).scalar()
+
     def fit_bench(self, rig_id: str, session_ids: list[str] | None = None, effective_from: datetime | None = None,
-                  models: dict | None = None) -> tuple[str, CalibrationSet]:
-        """Fit the rig's bench sessions (all, or ``session_ids``) into a new draft calibration version."""
+                  models: dict | None = None, terms: tuple[str, ...] | None = None,
+                  provenance: dict | None = None, supersedes: str | None = None,
+                  reuse: bool = False) -> tuple[str, CalibrationSet]:
+        """Fit the rig's bench sessions (all, or ``session_ids``) into a new draft calibration version.
+
+        Parameters
+        ----------
+        terms : the bench terms it includes (default: the calibration's defaults, the load-dependent stiffness)
+        provenance : what made it (default ``{"kind": "fit"}``; an amendment names its diagnosis)
+        supersedes : the version it supersedes (default: the rig's newest calibration)
+        reuse : return an existing version with the same content (constants, covariance, terms) instead of
+            storing a second one (amendments: amending twice adds nothing the second time)
+        """
         def work(s: Session) -> tuple[str, CalibrationSet]:
             rig = self._rig_row(s, rig_id)
             q = select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)
@@ -236,26 +249,38 @@ class Store:
                 raise RecordNotFound(f"bench sessions not in the store for rig {rig_id}: {', '.join(sorted(missing))}")
             if not rows:
                 raise RecordNotFound(f"no bench sessions stored for rig {rig_id}")
-            cs = calibrate([self._bench(r) for r in rows], models)
+            cs = calibrate([self._bench(r) for r in rows], models, terms)
             d = cs.to_dict()
-            prev = self._latest(s, CalibrationVersion, rig)
+            h = content_hash({"values": cs.values, "names": cs.names, "cov": cs.cov, "terms": list(cs.terms)})
+            if reuse:
+                old = self._existing(s, CalibrationVersion, rig, h)
+                if old is not None:
+                    return old.label, cs
+            prev = self._version(s, supersedes) if supersedes else self._latest(s, CalibrationVersion, rig)
             v = CalibrationVersion(
                 rig_pk=rig.id, constants=d["constants"], covariance=d["covariance"],
                 diagnostics={"fits": d["fits"], "reciprocity": d["reciprocity"], "warnings": d["warnings"]},
-                fit_model={k: [[r, list(t)] for r, t in regs] for k, regs in (models or DEFAULT_MODELS).items()},
-                content_hash=content_hash({"values": cs.values, "names": cs.names, "cov": cs.cov}),
-                software_version=__version__, created_at=utcnow(),
+                fit_model={k: [[r, list(t)] for r, t in regs] for k, regs in cs.models.items()},
+                terms=_jsonable(d["terms"]), provenance=_jsonable(provenance or {"kind": "fit"}),
+                content_hash=h, software_version=__version__, created_at=utcnow(),
                 effective_from=effective_from or min(r.started_at for r in rows), created_by=self.actor,
                 supersedes_pk=prev.id if prev else None)
             self._add_version(s, v, [CalibrationSource(session_pk=r.id) for r in rows], "calibration",
-                              sessions=[r.session_id for r in rows], warnings=list(cs.warnings))
+                              sessions=[r.session_id for r in rows], warnings=list(cs.warnings),
+                              terms=list(cs.terms), made_by=(provenance or {}).get("kind", "fit"))
             return v.label, cs
 
         return self._tx(work)
 
     def fit_tare(self, rig_id: str, calibration: str | None = None, run_ids: list[str] | None = None,
-                 sting: str | None = None, effective_from: datetime | None = None) -> tuple[str, TareFit]:
-        """Fit a tare from the rig's vacuum and bench runs with a calibration version (default: the newest)."""
+                 sting: str | None = None, effective_from: datetime | None = None,
+                 terms: tuple[str, ...] | None = None, provenance: dict | None = None,
+                 supersedes: str | None = None, reuse: bool = False) -> tuple[str, TareFit]:
+        """Fit a tare from the rig's vacuum and bench runs with a calibration version (default: the newest).
+
+        ``terms``: the records terms it fits (default: :func:`stingcal.tare.default_tare_terms`);
+        ``provenance``, ``supersedes`` and ``reuse`` as :meth:`fit_bench`.
+        """
         def work(s: Session) -> tuple[str, TareFit]:
             rig = self._rig_row(s, rig_id)
             cal = self._version(s, calibration) if calibration else self._latest(s, CalibrationVersion, rig)
@@ -273,23 +298,30 @@ class Store:
                 sting_src = "measured" if srcs == {"measured"} else "calculated"
             else:
                 sting_src = sting
-            tf = tare_from_records(recs, [self._model(rig, r) for r in rows], self._cal_constants(cal),
-                                   plane=rig.plane, sting=sting_src)
+            tf = tare_from_records(recs, [self._model(rig, r) for r in rows], calibration_constants(cal),
+                                   plane=rig.plane, sting=sting_src, terms=terms)
             d = tf.to_dict()
-            prev = self._latest(s, TareVersion, rig)
+            h = content_hash({"names": tf.names, "values": tf.values, "cov": tf.cov, "terms": list(tf.terms),
+                              "calibration": cal.content_hash})
+            if reuse:
+                old = self._existing(s, TareVersion, rig, h)
+                if old is not None and old.calibration_pk == cal.id:
+                    return old.label, tf
+            prev = self._version(s, supersedes) if supersedes else self._latest(s, TareVersion, rig)
             v = TareVersion(
                 rig_pk=rig.id, calibration_pk=cal.id,
                 values={k: d[k] for k in ("omega_nf_rad_per_s", "I_y_slugft2", "M_thetadot_f_ftlbs_per_rad",
                                           "J_t_slugft2")},
                 covariance={"names": list(tf.names), "matrix": tf.cov.tolist()},
                 diagnostics={k: d[k] for k in ("one_I_y", "records", "rigid_sting") if k in d},
-                sting_source=tf.sting_source,
-                content_hash=content_hash({"names": tf.names, "values": tf.values, "cov": tf.cov}),
-                software_version=__version__, created_at=utcnow(),
+                sting_source=tf.sting_source, terms=_jsonable(terms_json(tf.parameters(), tf.terms)),
+                provenance=_jsonable(provenance or {"kind": "fit"}),
+                content_hash=h, software_version=__version__, created_at=utcnow(),
                 effective_from=effective_from or min(r.recorded_at for r in rows), created_by=self.actor,
                 supersedes_pk=prev.id if prev else None)
             self._add_version(s, v, [TareSource(run_pk=r.id) for r in rows], "tare", calibration=cal.label,
-                              runs=[r.run_id for r in rows], one_I_y=d["one_I_y"])
+                              runs=[r.run_id for r in rows], one_I_y=d["one_I_y"], terms=list(tf.terms),
+                              made_by=(provenance or {}).get("kind", "fit"))
             return v.label, tf
 
         return self._tx(work)
@@ -338,24 +370,33 @@ class Store:
         return self._set_state(label, "retired", reason)
 
     # ------------------------------------------------------------------ constants from versions
-    @staticmethod
-    def _cal_constants(cal: CalibrationVersion) -> Constants:
-        names = tuple(cal.covariance["names"])
-        keep = [n for n in names if n in CONSTANT_FIELDS]
-        idx = [names.index(n) for n in keep]
-        cov = np.array(cal.covariance["matrix"])[np.ix_(idx, idx)]
-        vals = {n: cal.constants[n]["value"] for n in keep}
-        return Constants(I_y=0.0, **vals, cov=cov, cov_names=tuple(keep))
+    def constants(self, calibration: str, tare: str | None = None) -> Constants:
+        """The constants of a calibration version (``I_y`` 0), or of a calibration and tare pair, with terms."""
+        def work(s: Session) -> Constants:
+            cal = self._version(s, calibration)
+            if tare is None:
+                return calibration_constants(cal)
+            return constants_of(cal, self._version(s, tare))
 
-    def _constants(self, cal: CalibrationVersion, tare: TareVersion) -> Constants:
-        c = self._cal_constants(cal)
-        if tare.calibration_pk != cal.id:
-            raise StingcalError(f"{tare.label} was fitted with CAL-{tare.calibration_pk:04d}, not {cal.label}: "
-                                "pin a matching pair or fit a tare with this calibration")
-        v = tare.values
-        extra = {"J_t": v["J_t_slugft2"]["value"]} if v.get("J_t_slugft2") else {}
-        return replace(c, I_y=v["I_y_slugft2"]["value"], M_thetadot_f=v["M_thetadot_f_ftlbs_per_rad"]["value"],
-                       **extra, cov=np.array(tare.covariance["matrix"]), cov_names=tuple(tare.covariance["names"]))
+        return self._tx(work)
+
+    def version_info(self, label: str) -> dict[str, Any]:
+        """A version's terms, sources, sting source, effective time and state (what an amendment refits)."""
+        def work(s: Session) -> dict[str, Any]:
+            v = self._version(s, label)
+            out = {"version": v.label, "rig_id": v.rig.rig_id, "state": _state(s, v),
+                   "effective_from": v.effective_from, "provenance": v.provenance or {"kind": "fit"}}
+            if isinstance(v, CalibrationVersion):
+                src = s.execute(select(BenchSessionRow.session_id).join(CalibrationSource)
+                                .where(CalibrationSource.calibration_pk == v.id)).scalars().all()
+                out.update(terms=calibration_terms(v), sessions=list(src))
+            else:
+                src = s.execute(select(RunRow.run_id).join(TareSource).where(TareSource.tare_pk == v.id)).scalars().all()
+                out.update(terms=tare_terms(v), runs=list(src), sting_source=v.sting_source,
+                           calibration=v.calibration.label, one_I_y=v.diagnostics.get("one_I_y"))
+            return out
+
+        return self._tx(work)
 
     # ------------------------------------------------------------------ lookup
     def lookup(self, run_id: str, calibration: str | None = None, tare: str | None = None) -> Lookup:
@@ -418,7 +459,9 @@ class Store:
             rec = self._record(run)
             rig = run.rig
             src = sting or default_sting_source(rig.sting_gage_instrumented, rec)
-            red = reduce_record(rec, self._model(rig, run), self._constants(cal, tv), plane=rig.plane, sting=src)
+            red = reduce_record(rec, self._model(rig, run), constants_of(cal, tv), plane=rig.plane, sting=src)
+            warn = self._version_warnings(s, cal, tv) + list(red.warnings)
+            red = replace(red, warnings=tuple(dict.fromkeys(warn)))
             s.add(ReductionRow(run_pk=run.id, calibration_pk=cal.id, tare_pk=tv.id, sting_source=src,
                                results=_jsonable(red.to_dict()),
                                lookup={"explanation": list(lk.explanation), "pinned": lk.pinned},
@@ -426,6 +469,73 @@ class Store:
             self._log(s, "reduce", "run", run_id, calibration=cal.label, tare=tv.label, sting=src,
                       record_sha256=run.record_hash)
             return red, lk
+
+        return self._tx(work)
+
+    def _version_warnings(self, s: Session, cal: CalibrationVersion, tv: TareVersion) -> list[str]:
+        """What is known to be incomplete about a version pair: a failed one-I_y test, and what the latest
+        diagnosis against the pair left (an unexplained residual, findings not applied)."""
+        out = []
+        one = (tv.diagnostics or {}).get("one_I_y") or {}
+        if one and not one.get("consistent", True):
+            out.append(f"{tv.label}: its vacuum/bench records are not consistent with one I_y (chi2 = "
+                       f"{one.get('chi2', float('nan')):.3g} on {one.get('dof')} dof, p = {one.get('p_value', 0):.2g}): "
+                       "the tare model leaves physics out; run 'stingcal diagnose' on the campaign")
+        d = s.execute(select(DiagnosisRow).where(DiagnosisRow.calibration_pk == cal.id, DiagnosisRow.tare_pk == tv.id)
+                      .order_by(DiagnosisRow.id.desc()).limit(1)).scalar()
+        if d is not None:
+            have = set(calibration_terms(cal)) | set(tare_terms(tv))
+            for u in d.result.get("unexplained", []):
+                out.append(f"{d.label} left an unexplained mismatch: {u['where']['detail']}")
+            for f in d.result.get("unresolved", []):
+                out.append(f"{d.label}: {f['effect']} ({f.get('term') or f['effect']}) not applied: {f['status']}")
+            for f in d.result.get("findings", []):
+                if f.get("term") and f["term"] not in have:
+                    out.append(f"{d.label} found {f['term']}, which these versions do not include "
+                               "(stingcal diagnose --amend makes versions that do)")
+                elif not f.get("term"):
+                    out.append(f"{d.label} found {f['effect']} on {f['where'].get('channel')}, which no version can "
+                               "carry: not corrected")
+        return out
+
+    # ------------------------------------------------------------------ diagnoses
+    def record_diagnosis(self, rig_id: str, calibration: str | None, tare: str | None, baseline: list[str],
+                         result: dict[str, Any]) -> dict[str, Any]:
+        """Store a diagnosis made against a version pair; returns ``{"label", "sha256", "created_at", "new"}``.
+
+        The content hash covers the versions, the baseline and the result (not the time): the same
+        diagnosis of the same data is stored once and its first label returned.
+        """
+        def work(s: Session) -> dict[str, Any]:
+            rig = self._rig_row(s, rig_id)
+            cal = self._version(s, calibration) if calibration else None
+            tv = self._version(s, tare) if tare else None
+            body = _jsonable({"calibration": cal.content_hash if cal else None, "tare": tv.content_hash if tv else None,
+                              "baseline": sorted(baseline), "result": result})
+            h = content_hash(body)
+            old = s.execute(select(DiagnosisRow).where(DiagnosisRow.content_hash == h)).scalar()
+            if old is not None:
+                return {"label": old.label, "sha256": h, "created_at": old.created_at.isoformat(), "new": False}
+            row = DiagnosisRow(rig_pk=rig.id, calibration_pk=cal.id if cal else None, tare_pk=tv.id if tv else None,
+                               baseline=sorted(baseline), result=body["result"], content_hash=h,
+                               software_version=__version__, created_at=utcnow(), created_by=self.actor)
+            s.add(row)
+            s.flush()
+            self._log(s, "diagnose", "diagnosis", row.label, sha256=h, calibration=calibration, tare=tare,
+                      findings=[f.get("term") or f["effect"] for f in result.get("findings", [])],
+                      unexplained=len(result.get("unexplained", [])))
+            return {"label": row.label, "sha256": h, "created_at": row.created_at.isoformat(), "new": True}
+
+        return self._tx(work)
+
+    def versions_for_runs(self, run_ids: list[str]) -> dict[tuple[str, str], list[str]]:
+        """The (calibration, tare) pair in effect for each run, grouped: ``{(cal, tare): [run ids]}``."""
+        def work(s: Session) -> dict[tuple[str, str], list[str]]:
+            out: dict[tuple[str, str], list[str]] = {}
+            for rid in run_ids:
+                lk = self._lookup(s, self._run_row(s, rid), None, None)
+                out.setdefault((lk.calibration, lk.tare), []).append(rid)
+            return out
 
         return self._tx(work)
 
@@ -437,123 +547,6 @@ class Store:
             return list(s.execute(q).scalars())
 
         return self._tx(work)
-
-    # ------------------------------------------------------------------ reading
-    def show_run(self, run_id: str) -> dict[str, Any]:
-        """A run, its record hash, the versions it would use and why, and its latest stored reduction."""
-        def work(s: Session) -> dict[str, Any]:
-            run = self._run_row(s, run_id)
-            try:
-                lk = self._lookup(s, run, None, None)
-                lookup = {"calibration": lk.calibration, "tare": lk.tare, "explanation": list(lk.explanation)}
-            except RecordNotFound as exc:
-                lookup = {"calibration": None, "tare": None, "explanation": [str(exc)]}
-            last = s.execute(select(ReductionRow).where(ReductionRow.run_pk == run.id)
-                             .order_by(ReductionRow.id.desc()).limit(1)).scalar()
-            return {"run_id": run.run_id, "rig_id": run.rig.rig_id, "technique": run.technique,
-                    "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
-                    "record_sha256": run.record_hash, "source_path": run.source_path, "duration_s": run.duration_s,
-                    "lookup": lookup,
-                    "latest_reduction": None if last is None else {
-                        "calibration": last.calibration.label, "tare": last.tare.label,
-                        "created_at": last.created_at.isoformat(), "results": last.results}}
-
-        return self._tx(work)
-
-    def list_versions(self) -> list[dict[str, Any]]:
-        def work(s: Session) -> list[dict[str, Any]]:
-            out = []
-            for cls in (CalibrationVersion, TareVersion):
-                for v in s.execute(select(cls).order_by(cls.id)).scalars():
-                    out.append({"version": v.label, "rig_id": v.rig.rig_id, "state": _state(s, v),
-                                "effective_from": v.effective_from.isoformat(), "created_at": v.created_at.isoformat(),
-                                "created_by": v.created_by, "sha256": v.content_hash,
-                                "supersedes": None if v.supersedes_pk is None else
-                                f"{'CAL' if cls is CalibrationVersion else 'TARE'}-{v.supersedes_pk:04d}",
-                                **({"calibration": v.calibration.label} if cls is TareVersion else {})})
-            return out
-
-        return self._tx(work)
-
-    def list_runs(self) -> list[dict[str, Any]]:
-        def work(s: Session) -> list[dict[str, Any]]:
-            n_red = dict(s.execute(select(ReductionRow.run_pk, func.count()).group_by(ReductionRow.run_pk)).all())
-            return [{"run_id": r.run_id, "rig_id": r.rig.rig_id, "technique": r.technique, "condition": r.condition,
-                     "recorded_at": r.recorded_at.isoformat(), "duration_s": r.duration_s,
-                     "reductions": n_red.get(r.id, 0), "sha256": r.record_hash}
-                    for r in s.execute(select(RunRow).order_by(RunRow.recorded_at)).scalars()]
-
-        return self._tx(work)
-
-    def diff(self, a: str, b: str) -> list[dict[str, Any]]:
-        """Constants of two calibration (or two tare) versions side by side, the change in standard errors."""
-        def work(s: Session) -> list[dict[str, Any]]:
-            va, vb = self._version(s, a), self._version(s, b)
-            if type(va) is not type(vb):
-                raise InputDataError(Problem("diff", f"{a} {b}", "compare two calibrations or two tares"))
-            ca = va.constants if isinstance(va, CalibrationVersion) else va.values
-            cb = vb.constants if isinstance(vb, CalibrationVersion) else vb.values
-            rows = []
-            for n in sorted(set(ca) | set(cb)):
-                x, y = ca.get(n), cb.get(n)
-                if not x or not y:
-                    rows.append({"constant": n, a: x and x["value"], b: y and y["value"], "change": None, "sigmas": None})
-                    continue
-                dv = y["value"] - x["value"]
-                se = math.hypot(x["stderr"], y["stderr"])
-                rows.append({"constant": n, a: x["value"], b: y["value"], "change": dv,
-                             "relative": dv / x["value"] if x["value"] else None,
-                             "sigmas": dv / se if se else None})
-            return rows
-
-        return self._tx(work)
-
-    def audit_log(self, entity_id: str | None = None) -> list[dict[str, Any]]:
-        def work(s: Session) -> list[dict[str, Any]]:
-            q = select(AuditEntry).order_by(AuditEntry.id)
-            if entity_id:
-                q = q.where(AuditEntry.entity_id == entity_id)
-            return [{"at": e.at.isoformat(), "actor": e.actor, "action": e.action, "entity": e.entity,
-                     "entity_id": e.entity_id, "detail": e.detail} for e in s.execute(q).scalars()]
-
-        return self._tx(work)
-
-    def audit_data(self, run_id: str) -> dict[str, Any]:
-        """Everything an audit report of a run needs: the run, the versions and their sources, the reduction."""
-        def work(s: Session) -> dict[str, Any]:
-            run = self._run_row(s, run_id)
-            red = s.execute(select(ReductionRow).where(ReductionRow.run_pk == run.id)
-                            .order_by(ReductionRow.id.desc()).limit(1)).scalar()
-            if red is None:
-                raise RecordNotFound(f"run {run_id} has not been reduced: run 'stingcal reduce {run_id}' first")
-            cal, tv = red.calibration, red.tare
-            cal_src = s.execute(select(BenchSessionRow).join(CalibrationSource)
-                                .where(CalibrationSource.calibration_pk == cal.id)).scalars().all()
-            tare_src = s.execute(select(RunRow).join(TareSource).where(TareSource.tare_pk == tv.id)).scalars().all()
-            return {
-                "run": {"run_id": run.run_id, "rig_id": run.rig.rig_id, "technique": run.technique,
-                        "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
-                        "record_sha256": run.record_hash, "source_path": run.source_path, "header": run.header},
-                "calibration": {"version": cal.label, "state": _state(s, cal), "effective_from": cal.effective_from.isoformat(),
-                                "created_at": cal.created_at.isoformat(), "created_by": cal.created_by,
-                                "sha256": cal.content_hash, "software_version": cal.software_version,
-                                "constants": cal.constants, "diagnostics": cal.diagnostics, "fit_model": cal.fit_model,
-                                "sources": [{"session_id": b.session_id, "kind": b.kind, "sha256": b.content_hash,
-                                             "source_path": b.source_path} for b in cal_src]},
-                "tare": {"version": tv.label, "state": _state(s, tv), "effective_from": tv.effective_from.isoformat(),
-                         "created_at": tv.created_at.isoformat(), "sha256": tv.content_hash,
-                         "sting_source": tv.sting_source, "values": tv.values, "diagnostics": tv.diagnostics,
-                         "sources": [{"run_id": r.run_id, "sha256": r.record_hash} for r in tare_src]},
-                "reduction": {"created_at": red.created_at.isoformat(), "created_by": red.created_by,
-                              "software_version": red.software_version, "sting_source": red.sting_source,
-                              "results": red.results, "lookup": red.lookup},
-                "bench_sessions": [self._bench(b) for b in cal_src],
-                "record": self._record(run),
-                "rig_model": run.rig.model,
-            }
-
-        return self._tx(work)
-
 
 def _points_json(df: pd.DataFrame) -> dict[str, list]:
     return {c: ([float(x) for x in df[c]] if pd.api.types.is_numeric_dtype(df[c]) else [str(x) for x in df[c]])

@@ -16,7 +16,7 @@ from sqlalchemy import JSON, CheckConstraint, DateTime, Float, ForeignKey, Integ
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 __all__ = ["Base", "Rig", "BenchSessionRow", "RunRow", "CalibrationVersion", "CalibrationSource", "TareVersion",
-           "TareSource", "VersionState", "ReductionRow", "AuditEntry", "IMMUTABLE_TABLES", "utcnow"]
+           "TareSource", "VersionState", "ReductionRow", "AuditEntry", "DiagnosisRow", "IMMUTABLE_TABLES", "utcnow"]
 
 NAMING = {
     "ix": "ix_%(column_0_label)s",
@@ -119,6 +119,10 @@ class CalibrationVersion(Base):
     effective_from: Mapped[datetime] = mapped_column(UTCDateTime)
     created_by: Mapped[str] = mapped_column(String(64))
     supersedes_pk: Mapped[int | None] = mapped_column(ForeignKey("calibration_versions.id"), nullable=True)
+    #: the model terms it includes with their parameters (added by migration 0003; NULL: the defaults)
+    terms: Mapped[list | None] = mapped_column(JSON, nullable=True)
+    #: what made it: ``{"kind": "fit"}`` or an amendment from a stored diagnosis (migration 0003)
+    provenance: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     rig: Mapped[Rig] = relationship()
 
     @property
@@ -150,6 +154,8 @@ class TareVersion(Base):
     effective_from: Mapped[datetime] = mapped_column(UTCDateTime)
     created_by: Mapped[str] = mapped_column(String(64))
     supersedes_pk: Mapped[int | None] = mapped_column(ForeignKey("tare_versions.id"), nullable=True)
+    terms: Mapped[list | None] = mapped_column(JSON, nullable=True)
+    provenance: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     rig: Mapped[Rig] = relationship()
     calibration: Mapped[CalibrationVersion] = relationship()
 
@@ -214,6 +220,31 @@ class AuditEntry(Base):
     detail: Mapped[dict] = mapped_column(JSON)
 
 
+class DiagnosisRow(Base):
+    """One stored diagnosis: what the finder found against a calibration and tare (migration 0003).
+
+    ``content_hash`` covers the versions it ran against, its baseline and its result, not the time:
+    the same diagnosis of the same data is stored once.
+    """
+
+    __tablename__ = "diagnoses"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    rig_pk: Mapped[int] = mapped_column(ForeignKey("rigs.id"))
+    calibration_pk: Mapped[int | None] = mapped_column(ForeignKey("calibration_versions.id"), nullable=True)
+    tare_pk: Mapped[int | None] = mapped_column(ForeignKey("tare_versions.id"), nullable=True)
+    baseline: Mapped[list] = mapped_column(JSON)
+    result: Mapped[dict] = mapped_column(JSON)
+    content_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    software_version: Mapped[str] = mapped_column(String(32))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    created_by: Mapped[str] = mapped_column(String(64))
+    rig: Mapped[Rig] = relationship()
+
+    @property
+    def label(self) -> str:
+        return f"DIAG-{self.id:04d}"
+
+
 #: tables whose rows may never be updated or deleted
 IMMUTABLE_TABLES = ("rigs", "bench_sessions", "runs", "calibration_versions", "calibration_sources",
-                    "tare_versions", "tare_sources", "version_states", "reductions", "audit_log")
+                    "tare_versions", "tare_sources", "version_states", "reductions", "audit_log", "diagnoses")

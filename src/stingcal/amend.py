@@ -1,0 +1,158 @@
+"""Amendments: what a diagnosis finds becomes part of the versioned rig model.
+
+:func:`amend` diagnoses a campaign against the calibration and tare versions in effect for its
+runs (their terms are the finder's baseline, their bench constants its prior), stores the
+diagnosis, and for each accepted finding whose term the versions do not include makes new draft
+versions that do: a bench term (``hysteresis:beam``...) a new calibration and a tare fitted with it,
+a records term (``sting_damping``, ``channel_delay:beam_V``...) a new tare.  They supersede the
+versions the diagnosis ran against, take effect from the same time, and their provenance names the
+diagnosis (its label, content hash, time, and each finding's statistic and residual before and
+after).  Versions are never changed; amending twice adds nothing the second time (the same content
+is found stored and reused).  Orchestration only: the physics is in the finder and the fits.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from .discrepancy import Diagnosis, diagnose_campaign
+from .effects import canonical_terms, version_for
+from .errors import StingcalError
+from .formats import Campaign
+
+__all__ = ["Amendment", "AmendResult", "versions_in_effect", "amend"]
+
+
+@dataclass(frozen=True)
+class Amendment:
+    """One term added to the rig model: the finding, its fitted parameters in the new versions, and those."""
+
+    effect: str
+    term: str
+    where: dict[str, Any]
+    parameters: dict[str, dict[str, float]]
+    calibration: str
+    tare: str
+    diagnosis: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"effect": self.effect, "term": self.term, "where": self.where, "parameters": self.parameters,
+                "calibration": self.calibration, "tare": self.tare, "diagnosis": self.diagnosis}
+
+
+@dataclass
+class AmendResult:
+    """A diagnosis against a version pair and what it added."""
+
+    diagnosis: Diagnosis
+    record: dict[str, Any]  # the stored diagnosis: label, sha256, created_at, new
+    against: tuple[str, str]
+    calibration: str  # the versions in effect after the amendment (the same when nothing was added)
+    tare: str
+    amendments: list[Amendment] = field(default_factory=list)
+    created: list[str] = field(default_factory=list)  # version labels stored by this call
+    not_applied: list[dict[str, Any]] = field(default_factory=list)
+    calset: Any = None  # the calibration fit behind ``calibration`` when it was (re)made here
+    tarefit: Any = None  # the tare fit behind ``tare`` when it was (re)made here
+
+    def to_dict(self) -> dict[str, Any]:
+        d = self.diagnosis
+        return {"diagnosis": self.record["label"], "sha256": self.record["sha256"],
+                "created_at": self.record["created_at"], "against": {"calibration": self.against[0],
+                                                                    "tare": self.against[1]},
+                "calibration": self.calibration, "tare": self.tare,
+                "amendments": [a.to_dict() for a in self.amendments], "versions_created": self.created,
+                "not_applied": self.not_applied, "unexplained": d.unexplained,
+                "unresolved": [{"effect": f.effect, "term": f.term, "status": f.status} for f in d.unresolved],
+                "residuals": {k: d.residuals.get(k) for k in ("rms_start", "rms_end", "rms_end_per_dof")}}
+
+
+def versions_in_effect(store: Any, campaign: Campaign, calibration: str | None = None,
+                       tare: str | None = None) -> tuple[str, str]:
+    """The one calibration and tare pair in effect for the campaign's runs (or the pinned pair)."""
+    if calibration and tare:
+        return calibration, tare
+    if calibration or tare:
+        raise StingcalError("pin both --calibration and --tare, or neither")
+    ids = [r.header.run_id for r in campaign.runs]
+    if not ids:
+        raise StingcalError(f"{campaign.root}: no runs to diagnose against versions")
+    groups = store.versions_for_runs(ids)
+    if len(groups) > 1:
+        listing = "; ".join(f"{c} + {t} for {', '.join(r[:4])}{'...' if len(r) > 4 else ''}"
+                            for (c, t), r in groups.items())
+        raise StingcalError(f"the campaign's runs are reduced with different versions ({listing}): pin the pair "
+                            "to diagnose against with --calibration and --tare")
+    return next(iter(groups))
+
+
+def _provenance(record: dict[str, Any], d: Diagnosis, against: str, terms: list[str]) -> dict[str, Any]:
+    return {"kind": "amendment", "supersedes": against,
+            "diagnosis": {"label": record["label"], "sha256": record["sha256"], "created_at": record["created_at"]},
+            "findings": [{"term": f.term, "effect": f.effect, "statistic": f.statistic, "p_value": f.p_value,
+                          "rms_before": f.rms_before, "rms_after": f.rms_after, "where": f.where}
+                         for f in d.findings if f.term in terms],
+            "unexplained": len(d.unexplained), "unresolved": [f.term or f.effect for f in d.unresolved]}
+
+
+def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str | None = None,
+          tare: str | None = None, approve: bool = False, reason: str = "") -> AmendResult:
+    """Diagnose ``campaign`` against the versions in effect and amend them with what is found.
+
+    Parameters
+    ----------
+    store : :class:`~stingcal.store.repository.Store` holding the campaign and its versions
+    alpha : the diagnosis's campaign-wide false-alarm level
+    calibration, tare : pin the pair to diagnose against (default: the pair in effect for the runs)
+    approve : approve the new versions (``process --amend``); otherwise they stay drafts
+    """
+    if campaign.rig is None:
+        raise StingcalError(f"{campaign.root}: no rig.json")
+    cal, tv = versions_in_effect(store, campaign, calibration, tare)
+    ci, ti = store.version_info(cal), store.version_info(tv)
+    baseline = canonical_terms(tuple(ci["terms"]) + tuple(ti["terms"]))
+    d = diagnose_campaign(campaign, baseline, alpha, constants=store.constants(cal))
+    rec = store.record_diagnosis(campaign.rig.rig_id, cal, tv, list(baseline), d.to_dict())
+    result = AmendResult(diagnosis=d, record=rec, against=(cal, tv), calibration=cal, tare=tv)
+    have = set(baseline)
+    new: list[str] = []
+    for f in d.findings:
+        if not f.term:
+            result.not_applied.append({"effect": f.effect, "where": f.where,
+                                       "why": "no version can carry it (no bench session of its bridge)"})
+        elif f.term not in have and f.term not in new:
+            new.append(f.term)
+    if not new:
+        return result
+    bench = [t for t in new if version_for(t) == "calibration"]
+    recs = [t for t in new if version_for(t) == "tare"]
+    cal_new = cal
+    cs = None
+    if bench:
+        cal_new, cs = store.fit_bench(campaign.rig.rig_id, ci["sessions"], effective_from=ci["effective_from"],
+                                      terms=canonical_terms(tuple(ci["terms"]) + tuple(bench)),
+                                      provenance=_provenance(rec, d, cal, bench), supersedes=cal, reuse=True)
+    sting = None if "sting_motion" in recs else ti["sting_source"]  # None: measured or calculated, by the rig
+    tare_new, tf = store.fit_tare(campaign.rig.rig_id, cal_new, ti["runs"], sting=sting,
+                                  effective_from=ti["effective_from"],
+                                  terms=canonical_terms(tuple(ti["terms"]) + tuple(recs)),
+                                  provenance=_provenance(rec, d, tv, new), supersedes=tv, reuse=True)
+    result.calibration, result.tare = cal_new, tare_new
+    result.calset, result.tarefit = cs, tf
+    result.created = [v for v in (cal_new, tare_new) if v not in (cal, tv)]
+    pars_cal = {t["term"]: t["parameters"] for t in (cs.term_parameters() if cs is not None else [])}
+    pars_tare: dict[str, dict] = {}
+    for n, p in tf.parameters().items():
+        pars_tare.setdefault(p["term"], {})[n] = {"value": p["value"], "stderr": p["stderr"], "unit": p["unit"]}
+    for f in d.findings:
+        if f.term in new:
+            pars = pars_cal.get(f.term) if f.term in bench else pars_tare.get(f.term, {})
+            result.amendments.append(Amendment(effect=f.effect, term=f.term, where=f.where, parameters=pars or {},
+                                               calibration=cal_new, tare=tare_new, diagnosis=rec["label"]))
+    if approve:
+        states = {v["version"]: v["state"] for v in store.list_versions()}
+        for label in (cal_new, tare_new):
+            if label in result.created and states.get(label) == "draft":
+                store.approve(label, reason or f"amended from {rec['label']}")
+    return result

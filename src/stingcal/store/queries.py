@@ -1,0 +1,240 @@
+"""Read-only queries of the store: show, list, diff, the audit log and everything an audit report needs.
+
+A mixin of :class:`stingcal.store.repository.Store`: it uses the store's transaction and row helpers
+and writes nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from ..effects import split_ref
+from ..errors import InputDataError, Problem, RecordNotFound
+from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow,
+                     ReductionRow, RunRow, TareSource, TareVersion, VersionState)
+from .versions import version_terms
+
+__all__ = ["StoreQueries", "state_of", "summary_values"]
+
+#: the run quantities an audit and a campaign report compare before and after an amendment
+SUMMARY_KEYS = ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad", "Cmq_plus_Cmalphadot", "Cmalpha",
+                "Cnr_minus_Cnbetadot_cos_alpha", "Cnbeta_cos_alpha")
+
+
+def state_of(session: Session, version: CalibrationVersion | TareVersion) -> str:
+    """A version's current state: its last state event (``draft`` when it has none)."""
+    col = VersionState.calibration_pk if isinstance(version, CalibrationVersion) else VersionState.tare_pk
+    last = session.execute(select(VersionState.state).where(col == version.id)
+                           .order_by(VersionState.id.desc()).limit(1)).scalar()
+    return last or "draft"
+
+
+def summary_values(results: dict[str, Any]) -> dict[str, Any]:
+    """The derivatives and coefficients of a stored reduction result (``{value, stderr}`` each)."""
+    return {k: results.get(k) for k in SUMMARY_KEYS if k in results}
+
+
+def _label(cls: type, pk: int | None) -> str | None:
+    if pk is None:
+        return None
+    return f"{'CAL' if cls is CalibrationVersion else 'TARE'}-{pk:04d}"
+
+
+class StoreQueries:
+    """Read-only operations (mixed into :class:`~stingcal.store.repository.Store`)."""
+
+    def show_run(self, run_id: str) -> dict[str, Any]:
+        """A run, its record hash, the versions it would use and why, and its latest stored reduction."""
+        def work(s: Session) -> dict[str, Any]:
+            run = self._run_row(s, run_id)
+            try:
+                lk = self._lookup(s, run, None, None)
+                lookup = {"calibration": lk.calibration, "tare": lk.tare, "explanation": list(lk.explanation)}
+            except RecordNotFound as exc:
+                lookup = {"calibration": None, "tare": None, "explanation": [str(exc)]}
+            last = s.execute(select(ReductionRow).where(ReductionRow.run_pk == run.id)
+                             .order_by(ReductionRow.id.desc()).limit(1)).scalar()
+            return {"run_id": run.run_id, "rig_id": run.rig.rig_id, "technique": run.technique,
+                    "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
+                    "record_sha256": run.record_hash, "source_path": run.source_path, "duration_s": run.duration_s,
+                    "lookup": lookup,
+                    "latest_reduction": None if last is None else {
+                        "calibration": last.calibration.label, "tare": last.tare.label,
+                        "created_at": last.created_at.isoformat(), "results": last.results}}
+
+        return self._tx(work)
+
+    def list_versions(self) -> list[dict[str, Any]]:
+        """Every calibration and tare version: state, effective time, terms, what made it."""
+        def work(s: Session) -> list[dict[str, Any]]:
+            out = []
+            for cls in (CalibrationVersion, TareVersion):
+                for v in s.execute(select(cls).order_by(cls.id)).scalars():
+                    prov = v.provenance or {"kind": "fit"}
+                    out.append({"version": v.label, "rig_id": v.rig.rig_id, "state": state_of(s, v),
+                                "effective_from": v.effective_from.isoformat(), "created_at": v.created_at.isoformat(),
+                                "created_by": v.created_by, "sha256": v.content_hash,
+                                "supersedes": _label(cls, v.supersedes_pk),
+                                "terms": [t["term"] for t in version_terms(v)],
+                                "made_by": prov.get("kind", "fit") + (f" from {prov['diagnosis']['label']}"
+                                                                      if prov.get("diagnosis") else ""),
+                                **({"calibration": v.calibration.label} if cls is TareVersion else {})})
+            return out
+
+        return self._tx(work)
+
+    def list_runs(self) -> list[dict[str, Any]]:
+        def work(s: Session) -> list[dict[str, Any]]:
+            n_red = dict(s.execute(select(ReductionRow.run_pk, func.count()).group_by(ReductionRow.run_pk)).all())
+            return [{"run_id": r.run_id, "rig_id": r.rig.rig_id, "technique": r.technique, "condition": r.condition,
+                     "recorded_at": r.recorded_at.isoformat(), "duration_s": r.duration_s,
+                     "reductions": n_red.get(r.id, 0), "sha256": r.record_hash}
+                    for r in s.execute(select(RunRow).order_by(RunRow.recorded_at)).scalars()]
+
+        return self._tx(work)
+
+    def diff(self, a: str, b: str) -> dict[str, Any]:
+        """Two calibration (or two tare) versions side by side: each constant's change (relative and in
+        standard errors), the terms added, removed or changed, and what made each version."""
+        def work(s: Session) -> dict[str, Any]:
+            va, vb = self._version(s, a), self._version(s, b)
+            if type(va) is not type(vb):
+                raise InputDataError(Problem("diff", f"{a} {b}", "compare two calibrations or two tares"))
+            ca = va.constants if isinstance(va, CalibrationVersion) else va.values
+            cb = vb.constants if isinstance(vb, CalibrationVersion) else vb.values
+            rows = []
+            for n in sorted(set(ca) | set(cb)):
+                x, y = ca.get(n), cb.get(n)
+                if not isinstance(x, dict) or not isinstance(y, dict):
+                    rows.append({"constant": n, a: x and x["value"] if isinstance(x, dict) else None,
+                                 b: y and y["value"] if isinstance(y, dict) else None, "change": None,
+                                 "relative": None, "sigmas": None})
+                    continue
+                dv = y["value"] - x["value"]
+                se = math.hypot(x["stderr"], y["stderr"])
+                rows.append({"constant": n, a: x["value"], b: y["value"], "change": dv,
+                             "relative": dv / x["value"] if x["value"] else None,
+                             "sigmas": dv / se if se else None})
+            ta = {t["term"]: t["parameters"] for t in version_terms(va)}
+            tb = {t["term"]: t["parameters"] for t in version_terms(vb)}
+            terms = []
+            for ref in sorted(set(ta) | set(tb)):
+                if ref not in ta or ref not in tb:
+                    terms.append({"term": ref, "change": "added" if ref in tb else "removed",
+                                  "parameters": tb.get(ref) or ta.get(ref)})
+                    continue
+                pars = {}
+                for n in sorted(set(ta[ref]) | set(tb[ref])):
+                    x, y = ta[ref].get(n), tb[ref].get(n)
+                    if x and y:
+                        se = math.hypot(x.get("stderr", 0.0), y.get("stderr", 0.0))
+                        pars[n] = {a: x["value"], b: y["value"], "sigmas": (y["value"] - x["value"]) / se if se else None}
+                    else:
+                        pars[n] = {a: x and x["value"], b: y and y["value"], "sigmas": None}
+                changed = any(p[a] != p[b] for p in pars.values())
+                terms.append({"term": ref, "change": "changed" if changed else "same", "parameters": pars})
+            return {"constants": rows, "terms": terms,
+                    "made_by": {a: va.provenance or {"kind": "fit"}, b: vb.provenance or {"kind": "fit"}}}
+
+        return self._tx(work)
+
+    def audit_log(self, entity_id: str | None = None) -> list[dict[str, Any]]:
+        def work(s: Session) -> list[dict[str, Any]]:
+            q = select(AuditEntry).order_by(AuditEntry.id)
+            if entity_id:
+                q = q.where(AuditEntry.entity_id == entity_id)
+            return [{"at": e.at.isoformat(), "actor": e.actor, "action": e.action, "entity": e.entity,
+                     "entity_id": e.entity_id, "detail": e.detail} for e in s.execute(q).scalars()]
+
+        return self._tx(work)
+
+    def diagnoses(self, rig_id: str | None = None) -> list[dict[str, Any]]:
+        """Stored diagnoses: what each found, against which versions."""
+        def work(s: Session) -> list[dict[str, Any]]:
+            q = select(DiagnosisRow).order_by(DiagnosisRow.id)
+            return [self._diagnosis_json(d) for d in s.execute(q).scalars()
+                    if rig_id is None or d.rig.rig_id == rig_id]
+
+        return self._tx(work)
+
+    @staticmethod
+    def _diagnosis_json(d: DiagnosisRow) -> dict[str, Any]:
+        r = d.result
+        return {"label": d.label, "sha256": d.content_hash, "created_at": d.created_at.isoformat(),
+                "created_by": d.created_by, "calibration": _label(CalibrationVersion, d.calibration_pk),
+                "tare": _label(TareVersion, d.tare_pk), "baseline": d.baseline,
+                "findings": [{k: f.get(k) for k in ("effect", "term", "where", "parameters", "statistic", "p_value",
+                                                    "rms_before", "rms_after")} for f in r.get("findings", [])],
+                "unresolved": [{k: f.get(k) for k in ("effect", "term", "status", "statistic", "p_value")}
+                               for f in r.get("unresolved", [])],
+                "unexplained": r.get("unexplained", []), "residuals": r.get("residuals", {})}
+
+    def _model_section(self, s: Session, run: RunRow, red: ReductionRow) -> dict[str, Any]:
+        """The audit's model: every term of the versions used, which diagnosis added it, and this run's
+        numbers with the versions those superseded (before) and with these (after)."""
+        cal, tv = red.calibration, red.tare
+        terms = []
+        for v in (cal, tv):
+            prov = v.provenance or {"kind": "fit"}
+            added = {f["term"]: f for f in prov.get("findings", [])}
+            for t in version_terms(v):
+                f = added.get(t["term"])
+                terms.append({"term": t["term"], "effect": split_ref(t["term"])[0], "version": v.label,
+                              "parameters": t["parameters"],
+                              "found_by": None if f is None else {**prov["diagnosis"], **f}})
+        # before: this run's latest reduction with other versions, preferring those these superseded
+        earlier = s.execute(select(ReductionRow).where(ReductionRow.run_pk == run.id, ReductionRow.id < red.id)
+                            .order_by(ReductionRow.id.desc())).scalars().all()
+        others = [e for e in earlier if (e.calibration_pk, e.tare_pk) != (red.calibration_pk, red.tare_pk)]
+        first = next((e for e in others if e.tare_pk == tv.supersedes_pk or e.calibration_pk == cal.supersedes_pk),
+                     others[-1] if others else None)
+        before = None if first is None else {"calibration": first.calibration.label, "tare": first.tare.label,
+                                             "values": summary_values(first.results),
+                                             "warnings": first.results.get("warnings", [])}
+        return {"terms": terms, "before": before,
+                "after": {"calibration": cal.label, "tare": tv.label, "values": summary_values(red.results)}}
+
+    def audit_data(self, run_id: str) -> dict[str, Any]:
+        """Everything an audit report of a run needs: the run, the versions and their sources, the model
+        terms and where they came from, the reduction."""
+        def work(s: Session) -> dict[str, Any]:
+            run = self._run_row(s, run_id)
+            red = s.execute(select(ReductionRow).where(ReductionRow.run_pk == run.id)
+                            .order_by(ReductionRow.id.desc()).limit(1)).scalar()
+            if red is None:
+                raise RecordNotFound(f"run {run_id} has not been reduced: run 'stingcal reduce {run_id}' first")
+            cal, tv = red.calibration, red.tare
+            cal_src = s.execute(select(BenchSessionRow).join(CalibrationSource)
+                                .where(CalibrationSource.calibration_pk == cal.id)).scalars().all()
+            tare_src = s.execute(select(RunRow).join(TareSource).where(TareSource.tare_pk == tv.id)).scalars().all()
+            return {
+                "run": {"run_id": run.run_id, "rig_id": run.rig.rig_id, "technique": run.technique,
+                        "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
+                        "record_sha256": run.record_hash, "source_path": run.source_path, "header": run.header},
+                "calibration": {"version": cal.label, "state": state_of(s, cal),
+                                "effective_from": cal.effective_from.isoformat(),
+                                "created_at": cal.created_at.isoformat(), "created_by": cal.created_by,
+                                "sha256": cal.content_hash, "software_version": cal.software_version,
+                                "constants": cal.constants, "diagnostics": cal.diagnostics, "fit_model": cal.fit_model,
+                                "terms": version_terms(cal), "provenance": cal.provenance or {"kind": "fit"},
+                                "sources": [{"session_id": b.session_id, "kind": b.kind, "sha256": b.content_hash,
+                                             "source_path": b.source_path} for b in cal_src]},
+                "tare": {"version": tv.label, "state": state_of(s, tv), "effective_from": tv.effective_from.isoformat(),
+                         "created_at": tv.created_at.isoformat(), "sha256": tv.content_hash,
+                         "sting_source": tv.sting_source, "values": tv.values, "diagnostics": tv.diagnostics,
+                         "terms": version_terms(tv), "provenance": tv.provenance or {"kind": "fit"},
+                         "sources": [{"run_id": r.run_id, "sha256": r.record_hash} for r in tare_src]},
+                "reduction": {"created_at": red.created_at.isoformat(), "created_by": red.created_by,
+                              "software_version": red.software_version, "sting_source": red.sting_source,
+                              "results": red.results, "lookup": red.lookup},
+                "model": self._model_section(s, run, red),
+                "bench_sessions": [self._bench(b) for b in cal_src],
+                "record": self._record(run),
+                "rig_model": run.rig.model,
+            }
+
+        return self._tx(work)
