@@ -387,6 +387,10 @@ def _tare_tables(tf: Any) -> None:
                   "" if r.damper_known is None else f"{r.damper_known:.4g}",
                   "" if r.damper_fit is None else f"{r.damper_fit:.4g} +- {r.damper_se:.1g}")
     out.print(t)
+    for w in tf.warnings:
+        err.print(f"warning: {w}", markup=False)
+    for n in tf.notes:
+        err.print(f"note: {n}", markup=False)
     verdict = "consistent with one I_y" if tf.one_I_y else "NOT consistent with one I_y"
     out.print(f"records {verdict} (chi2 = {tf.chi2:.3g} on {tf.dof} dof, p = {tf.p_one_I_y:.3g})"
               + (f"; rigid sting: p = {rg.p_one_I_y:.3g}" if rg else ""))

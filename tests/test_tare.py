@@ -111,3 +111,26 @@ def test_wind_run_is_refused(tmp_path):
     wind.header = type(wind.header)(**{**wind.header.__dict__, "condition": "wind", "run_id": "R-9"})
     with pytest.raises(FitError, match="R-9 is a wind run"):
         tare_from_records([wind], [camp.rig.model], cs)
+
+
+def test_tip_inertia_is_left_out_with_a_note_when_the_records_cannot_carry_it(tmp_path):
+    """A sting 1000 times stiffer than the reference (a blind case whose default tare once failed with a
+    singular matrix): J_t does nothing the records can see, so the default tare leaves it out and says so;
+    asking for it explicitly is an error that names it."""
+    from stingcal.concealed import write_case
+    from stingcal.tare import tare_campaign
+
+    camp = load_campaign(write_case(tmp_path / "c", "sting_motion", 7.4e-4, 56731232))
+    cs = calibrate(camp.bench)
+    tf = tare_campaign(camp, cs)
+    assert "sting_mode" not in tf.terms and tf.J_t is None
+    assert any("sting_mode left out" in n for n in tf.notes)
+    assert abs(tf.M_thetadot_f - camp_truth_Mtd(56731232)) < 3 * tf.M_thetadot_f_se
+    with pytest.raises(FitError, match="do not determine J_t"):
+        tare_campaign(camp, cs, terms=("sting_mode",))
+
+
+def camp_truth_Mtd(seed):
+    from stingcal.concealed import case_spec
+
+    return case_spec("sting_motion", 7.4e-4, seed)["truth"]["flexure"]["M_thetadot_f_ftlbs_per_rad"]

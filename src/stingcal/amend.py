@@ -125,6 +125,7 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
             new.append(f.term)
     if not new:
         return result
+    stored = {v["version"] for v in store.list_versions()}
     bench = [t for t in new if version_for(t) == "calibration"]
     recs = [t for t in new if version_for(t) == "tare"]
     cal_new = cal
@@ -140,13 +141,15 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
                                   provenance=_provenance(rec, d, tv, new), supersedes=tv, reuse=True)
     result.calibration, result.tare = cal_new, tare_new
     result.calset, result.tarefit = cs, tf
-    result.created = [v for v in (cal_new, tare_new) if v not in (cal, tv)]
+    result.created = [v for v in (cal_new, tare_new) if v not in stored]
     pars_cal = {t["term"]: t["parameters"] for t in (cs.term_parameters() if cs is not None else [])}
     pars_tare: dict[str, dict] = {}
     for n, p in tf.parameters().items():
         pars_tare.setdefault(p["term"], {})[n] = {"value": p["value"], "stderr": p["stderr"], "unit": p["unit"]}
-    for f in d.findings:
-        if f.term in new:
+    done: set[str] = set()
+    for f in d.findings:  # one amendment per term (a bench finding and a record harmonic can name one term)
+        if f.term in new and f.term not in done:
+            done.add(f.term)
             pars = pars_cal.get(f.term) if f.term in bench else pars_tare.get(f.term, {})
             result.amendments.append(Amendment(effect=f.effect, term=f.term, where=f.where, parameters=pars or {},
                                                calibration=cal_new, tare=tare_new, diagnosis=rec["label"]))

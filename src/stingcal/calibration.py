@@ -214,6 +214,8 @@ class Estimate:
     stderr: float
     ci95: tuple[float, float]
     unit: str
+    #: residual degrees of freedom of the regression(s) behind it (the fewest): how well its stderr is known
+    dof: float = math.inf
 
 
 # --------------------------------------------------------------------------- design checks
@@ -434,7 +436,8 @@ class CalibrationSet:
         i = self.names.index(name)
         v, se = float(self.values[i]), float(np.sqrt(self.cov[i, i]))
         q = float(scipy.stats.t.ppf(0.975, self.dof[i])) if self.dof else 1.96
-        return Estimate(name, v, se, (v - q * se, v + q * se), _unit(name))
+        return Estimate(name, v, se, (v - q * se, v + q * se), _unit(name),
+                        float(self.dof[i]) if self.dof else math.inf)
 
     @property
     def estimates(self) -> dict[str, Estimate]:
@@ -460,7 +463,8 @@ class CalibrationSet:
     def to_dict(self) -> dict:
         """JSON-ready form: constants with stderr, 95 % interval and unit; each fit's statistics."""
         def est(e: Estimate) -> dict:
-            return {"value": e.value, "stderr": e.stderr, "ci95": list(e.ci95), "unit": e.unit}
+            return {"value": e.value, "stderr": e.stderr, "ci95": list(e.ci95), "unit": e.unit,
+                    "dof": e.dof if math.isfinite(e.dof) else None}
 
         fits = []
         for kind, fl in self.fits.items():

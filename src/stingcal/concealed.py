@@ -82,11 +82,15 @@ def _base_spec() -> dict:
 
 
 def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, duration_s: float = 2.0,
-              noise_scale: float = 1.0) -> dict:
+              noise_scale: float = 1.0, n_wind: int = 0) -> dict:
     """The simulator spec of one blind case (a plain dict, for :func:`stingcal.simulator.spec_from_dict`).
 
     ``noise_scale`` multiplies every noise (bridges, dial gage, inclinometer) and, when it is not 1,
     drops the ADC quantisation: ``noise_scale=1e-6`` gives the case as it would be without noise.
+    ``n_wind`` adds Mach 2.5 wind runs after the vacuum and bench ones (forced at alpha_m 0, 2, 4 deg,
+    then free), with coefficients drawn at random (``Cmq + Cmalphadot`` -10 to -6, ``Cmalpha`` -0.8 to
+    -0.4); the concealed effect acts on them too.  The draws come after every other, so a case's rig
+    does not depend on ``n_wind``.
     """
     rng = np.random.default_rng(seed)
     raw = copy.deepcopy(_base_spec())
@@ -131,6 +135,19 @@ def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, dura
             r["frequency_hz"] = float(fr * f_n)
         if damper is not None:
             r["damper"] = {"damping_ftlbs_per_rad": damper}
+        runs.append(r)
+    for i in range(n_wind):
+        alpha = (0.0, 2.0, 4.0)[i % 3]
+        free = i % 4 == 3
+        r = {"run_id": f"R-{len(runs) + 1:04d}", "technique": "free" if free else "forced", "condition": "wind",
+             "recorded_at": f"2026-12-03T{14 + i // 6:02d}:{(i % 6) * 10:02d}:00Z", "amplitude_deg": 1.5 if free else 1.0,
+             "duration_s": duration_s, "sample_rate_hz": 1000.0, "steady": True, "noise_V": noise, "adc_bits": 16,
+             "flow": {"mach": 2.5, "q_psf": 410.0, "velocity_fps": 1960.0, "alpha_m_deg": alpha},
+             "aero": {"Cm_alpha": float(rng.uniform(-0.8, -0.4)), "Cmq_plus_Cmalphadot": float(rng.uniform(-10, -6))},
+             "static_loads": {"normal_force_lb": 640.0 * math.radians(alpha), "axial_force_lb": 12.0,
+                              "normal_force_slope_lb_per_rad": 640.0}}
+        if not free:
+            r["frequency_hz"] = float(1.05 * f_n)
         runs.append(r)
     if noise_scale != 1.0:
         for b in raw["bench"]:

@@ -70,6 +70,8 @@ class Constants:
         The terms' own parameters that are not fields here (``tau_beam_V`` [s], ``M_c`` [ft-lb], ...).
     cov : ndarray or None
         Covariance over ``cov_names`` (fields and ``params``; the others are exact).
+    dof : mapping
+        Degrees of freedom of the standard errors (Welch-Satterthwaite inputs of the reduction's intervals).
     """
 
     K_b: float
@@ -92,6 +94,9 @@ class Constants:
     params: Mapping[str, float] = field(default_factory=dict)
     cov: np.ndarray | None = field(default=None, compare=False)
     cov_names: tuple[str, ...] = ()
+    #: degrees of freedom of each constant's standard error (the regressions' residual dof; absent:
+    #: known as well as the demodulation noise, i.e. infinite); sets the reduction's t intervals
+    dof: Mapping[str, float] = field(default_factory=dict, compare=False)
 
     @property
     def G(self) -> np.ndarray:

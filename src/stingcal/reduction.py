@@ -21,10 +21,11 @@ forward differences).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 import numpy as np
+from scipy.special import stdtrit
 
 from .constants import CONSTANT_FIELDS, Constants, RunContext, load_constants, write_constants
 from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
@@ -84,6 +85,9 @@ class Reduction:
     notes: tuple[str, ...] = ()
     terms: tuple[str, ...] = ()
     warnings: tuple[str, ...] = ()
+    #: effective degrees of freedom of each stderr (Welch-Satterthwaite) and the 95 % interval from it
+    dof: dict[str, float] = field(default_factory=dict)
+    ci95: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def Gamma_deg(self) -> float:
@@ -92,9 +96,13 @@ class Reduction:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary with units in the keys."""
-        def vs(k: str) -> dict[str, float | None] | None:
+        def vs(k: str) -> dict[str, Any] | None:
             v = self.values[k]
-            return None if v is None else {"value": v, "stderr": self.stderr[k]}
+            if v is None:
+                return None
+            nu = self.dof.get(k, math.inf)
+            return {"value": v, "stderr": self.stderr[k], "ci95": list(self.ci95[k]) if k in self.ci95 else None,
+                    "dof": nu if math.isfinite(nu) else None}
 
         pitch = "Cmq_plus_Cmalphadot" in self.values
         damp_key, stiff_key = (("Cmq_plus_Cmalphadot", "Cmalpha") if pitch
@@ -137,6 +145,16 @@ def demod_vector(dm: ForcedDemod | FreeDemod, channels: list[str]) -> tuple[np.n
 
 
 _demod_vector = demod_vector  # the name the fits used before it was public
+
+
+def _effective_dof(J: np.ndarray, cov: np.ndarray, var: np.ndarray, nu_in: np.ndarray) -> np.ndarray:
+    """Welch-Satterthwaite: ``nu = u^4 / sum_i (J_i^2 s_i^2)^2 / nu_i`` per output, over the inputs'
+    own variances ``s_i^2`` (correlations enter ``u^2`` only); an input with infinite dof adds nothing."""
+    parts = J**2 * np.diag(cov)[None, :]
+    finite = np.isfinite(nu_in) & (nu_in > 0)
+    denom = (parts[:, finite] ** 2 / nu_in[finite][None, :]).sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(denom > 0, var**2 / np.where(denom > 0, denom, 1.0), math.inf)
 
 
 def channel_means(record: RunRecord) -> dict[str, float]:
@@ -197,7 +215,11 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
     active = np.diag(cov) > 0
     cur = out_fn(x)
     J = jacobian(out_fn, x, rel=1e-7, floor=1e-12, zero_step=1e-9, active=active, central=False, f0=cur)
-    se = np.sqrt(np.maximum(np.diag(J @ cov @ J.T), 0.0))
+    var = np.maximum(np.diag(J @ cov @ J.T), 0.0)
+    se = np.sqrt(var)
+    nu = (_effective_dof(J, cov, var, np.array([constants.dof.get(n, math.inf) for n in constants.names()]
+                                               + [math.inf] * len(xd)))
+          if constants.dof else np.full(len(var), math.inf))
     raw = out_fn(x, "none")
     has_coef = coefficients(vals[0], vals[1], ctx)[0] is not None
     names = ["D", "M_alpha"] + (["Cmq_plus_Cmalphadot", "Cmalpha"] if ctx.plane == "pitch"
@@ -206,6 +228,8 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
     stderr: dict[str, float | None] = {}
     unc: dict[str, float | None] = {}
     corr: dict[str, float | None] = {}
+    dof: dict[str, float] = {}
+    ci95: dict[str, tuple[float, float]] = {}
     for i, n in enumerate(names):
         is_coef = i >= 2
         if is_coef and not has_coef:
@@ -213,6 +237,9 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
             continue
         values[n], stderr[n], unc[n] = float(cur[i]), float(se[i]), float(raw[i])
         corr[n] = float(cur[i] - raw[i])
+        dof[n] = float(nu[i])
+        q = 1.959963984540054 if not math.isfinite(nu[i]) else float(stdtrit(max(nu[i], 1.0), 0.975))
+        ci95[n] = (float(cur[i] - q * se[i]), float(cur[i] + q * se[i]))
     notes = []
     if isinstance(dm, FreeDemod):
         notes.append(f"sting mode in the free record: {dm.sting_mode_status}")
@@ -225,7 +252,7 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
             warnings.append(f"not corrected: {msg}")
     return Reduction(run_id=run_id, technique=technique, condition=condition, sting_source=sting, s=s,
                      values=values, stderr=stderr, eps=eps, W_r=W_r, uncorrected=unc, correction=corr, demod=dm,
-                     notes=tuple(notes), terms=tuple(constants.terms), warnings=tuple(warnings))
+                     notes=tuple(notes), terms=tuple(constants.terms), warnings=tuple(warnings), dof=dof, ci95=ci95)
 
 
 def reduce_record(record: RunRecord, model: ModelInfo, constants: Constants, *, plane: str = "pitch",

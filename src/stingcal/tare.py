@@ -108,6 +108,12 @@ class TareFit:
     terms: tuple[str, ...] = ()
     params: dict[str, float] = field(default_factory=dict)
     params_se: dict[str, float] = field(default_factory=dict)
+    #: what the fit knows is wrong with its own model (a parameter fitted with the sign physics rules out)
+    warnings: tuple[str, ...] = ()
+    #: what it decided on its own (a default term left out, and why)
+    notes: tuple[str, ...] = ()
+    #: effective degrees of freedom of every quantity in ``names`` (infinite: demodulation noise only)
+    param_dof: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         """JSON-ready form with units in the keys."""
@@ -128,6 +134,7 @@ class TareFit:
                "terms": list(self.terms),
                "parameters": self.parameters(),
                "one_I_y": {"consistent": self.one_I_y, "chi2": self.chi2, "dof": self.dof, "p_value": self.p_one_I_y},
+               "warnings": list(self.warnings), "notes": list(self.notes),
                "records": [rec(r) for r in self.records],
                "sources": [{"run_id": a, "sha256": b} for a, b in self.sources]}
         if self.rigid is not None:
@@ -252,6 +259,10 @@ class _Problem:
         self.L_inv = L
 
 
+def _needs_sting(ref: str) -> bool:
+    return effect(ref).requires_sting(ref.partition(":")[2])
+
+
 def _nudged(c: Constants, name: str, v: float) -> Constants:
     if name in CONSTANT_FIELDS:
         return replace(c, **{name: v})
@@ -271,6 +282,30 @@ def default_tare_terms(items: list[Any], c: Constants, sting: str) -> tuple[str,
     return ()
 
 
+def _fit_default_tip_inertia(items: list[_Item], c: Constants, sting: str, sources: tuple, with_rigid: bool,
+                             terms: tuple[str, ...]) -> TareFit:
+    """The default tare with the tip inertia ``J_t``, unless the records cannot carry it.
+
+    Left out (``J_t`` taken as 0, and said so in the fit's notes) when the records do not determine it,
+    or when they put it below zero by more than its standard error: an inertia cannot be negative, and
+    a poorly determined one that strays there moves the linearised uncertainty of everything else.  The
+    finder can still add ``sting_mode`` when the records (and the free records' sting poles) ask for it.
+    """
+    try:
+        tf = fit_tare(items, c, sting=sting, sources=sources, with_rigid=with_rigid, terms=terms)
+    except FitError as exc:
+        note = f"sting_mode left out: {exc}; J_t taken as 0"
+    else:
+        J, se = tf.params["J_t"], tf.params_se["J_t"]
+        if J >= -se:
+            return tf
+        note = (f"sting_mode left out: the records put J_t at {J:.3g} +- {se:.2g} slug-ft^2, below zero; "
+                "J_t taken as 0")
+    tf = fit_tare(items, c, sting=sting, sources=sources, with_rigid=with_rigid,
+                  terms=tuple(t for t in terms if t != "sting_mode"))
+    return replace(tf, notes=tf.notes + (note,))
+
+
 def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured",
              sources: tuple[tuple[str, str], ...] = (), with_rigid: bool = True,
              fit_J_t: bool | None = None, terms: tuple[str, ...] | None = None) -> TareFit:
@@ -285,7 +320,11 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
     if not items:
         raise FitError("no vacuum or bench records to fit a tare to")
     c = constants
-    if terms is None:
+    if terms is None and fit_J_t is None:
+        terms = default_tare_terms(items, c, sting)
+        if "sting_mode" in terms:
+            return _fit_default_tip_inertia(items, c, sting, sources, with_rigid, terms)
+    elif terms is None:
         terms = default_tare_terms(items, c, sting)
     terms = tuple(t for t in terms if t != "sting_motion")
     if fit_J_t is not None:
@@ -294,9 +333,10 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
     if bad:
         raise InputDataError(Problem("tare terms", ", ".join(bad), "bench-regression terms belong to the calibration "
                                      "(stingcal bench fit --with ...), not to the tare"))
-    if sting == "none":
-        dropped = [t for t in terms if effect(t).needs_sting]
-        terms = tuple(t for t in terms if t not in dropped)
+    if sting == "none":  # a rigid sting: what acts through the sting's motion has nothing to act on
+        terms = tuple(t for t in terms if not _needs_sting(t))
+    elif sting == "calculated":  # no sting bridge in the fit: its crosstalk and lag cannot show
+        terms = tuple(t for t in terms if not t.endswith(":sting_V"))
     terms = canonical_terms(terms)
     pb = _Problem(items, c, sting, terms)
     lay = pb.lay
@@ -314,7 +354,15 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
     pb.whiten_at(x)
     fit = pb.solve(x)
     x = fit.x
-    cov_d = np.linalg.inv(fit.jac.T @ fit.jac)
+    A = fit.jac.T @ fit.jac
+    if np.linalg.matrix_rank(A) < A.shape[0]:
+        names_x = ["I_y", "M_thetadot_f", *lay.params] + [f"C_{it.run_id}" for it in items if it.damper_known is not None]
+        norms = np.linalg.norm(fit.jac, axis=0)
+        _, _, vt = np.linalg.svd(fit.jac / np.where(norms > 0, norms, 1.0), full_matrices=False)
+        weak = names_x[int(np.argmax(np.abs(vt[-1])))]
+        raise FitError(f"the tare records do not determine {weak} (terms {', '.join(terms) or 'none'}): "
+                       "record at more frequencies, or drop the term")
+    cov_d = np.linalg.inv(A)
     # calibration covariance: re-solve with each uncertain constant nudged
     cal_names = list(c.cov_names) if c.cov is not None else []
     full_names = c.names()
@@ -328,6 +376,13 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
         Jc[:, j] = (xs[0] - xs[1]) / (2 * h)
     C_cc = full_c[np.ix_(idx, idx)] if idx else np.zeros((0, 0))
     cov_x = cov_d + (Jc @ C_cc @ Jc.T if idx else 0.0)
+    # effective degrees of freedom of each fitted quantity (Welch-Satterthwaite): the records' noise part
+    # is known as well as the demodulation makes it, each bench constant's part as well as its regression
+    nu_c = np.array([c.dof.get(n, math.inf) for n in cal_names])
+    parts = (Jc**2) * np.diag(C_cc)[None, :] if idx else np.zeros((len(x), 0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = (parts**2 / nu_c[None, :]).sum(axis=1) if idx else np.zeros(len(x))
+        nu_x = np.where(denom > 0, np.diag(cov_x) ** 2 / np.where(denom > 0, denom, 1.0), math.inf)
     I_y, Mtd = float(x[0]), float(x[1])
     C = lay.dampers(x, items)
     cx, pfit = lay.constants(x, c)
@@ -418,16 +473,26 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
     rigid = None
     if with_rigid and sting != "none":
         rigid = fit_tare(items, constants, sting="none", sources=sources, with_rigid=False,
-                         terms=tuple(t for t in terms if not effect(t).needs_sting and t != "sting_mode"))
+                         terms=tuple(t for t in terms if not _needs_sting(t)))
     i_M = names.index("M_thetadot_f")
     se = {n: math.sqrt(max(cov[names.index(n), names.index(n)], 0.0)) for n in lay.params}
     J_fit = pfit.get("J_t") if "sting_mode" in terms else None
     all_terms = (("sting_motion",) if sting != "none" else ()) + terms
+    warns = []
+    for t in terms:
+        for prm in record_parameters_of(t):
+            if prm.sign and prm.sign * pfit[prm.name] < -2 * se[prm.name]:
+                warns.append(f"{prm.name} ({t}) fitted at {pfit[prm.name]:.3g} +- {se[prm.name]:.2g} {prm.unit}, "
+                             "a sign physics rules out: the records carry physics this tare leaves out "
+                             "(run 'stingcal diagnose')")
+    param_dof = {**{n: float(c.dof.get(n, math.inf)) for n in cal_names},
+                 **{n: float(v) for n, v in zip(("I_y", "M_thetadot_f") + lay.params, nu_x[:m])}}
     return TareFit(sting_source=sting, I_y=I_y, I_y_se=I_se, M_thetadot_f=Mtd,
                    M_thetadot_f_se=math.sqrt(cov[i_M, i_M]), J_t=J_fit,
                    J_t_se=se.get("J_t") if J_fit is not None else None, omega_nf=om, omega_nf_se=om_se,
                    names=names, values=values, cov=cov, chi2=chi2, dof=dof, p_one_I_y=p, records=tuple(recs),
-                   sources=sources, rigid=rigid, terms=all_terms, params=pfit, params_se=se)
+                   sources=sources, rigid=rigid, terms=all_terms, params=pfit, params_se=se, warnings=tuple(warns),
+                   param_dof=param_dof)
 
 
 def calibration_constants(calset: CalibrationSet | Constants) -> Constants:
@@ -444,8 +509,9 @@ def calibration_constants(calset: CalibrationSet | Constants) -> Constants:
         if need not in kw:
             raise FitError(f"the calibration has no {need}: a tare needs beam, flexure_angle and "
                            "flexure_stiffness sessions")
+    dof = {n: float(calset.dof[calset.names.index(n)]) for n in keep} if calset.dof else {}
     return Constants(I_y=0.0, **kw, terms=terms, params={n: calset.value(n) for n in rec_params},
-                     cov=calset.cov[np.ix_(idx, idx)], cov_names=tuple(keep))
+                     cov=calset.cov[np.ix_(idx, idx)], cov_names=tuple(keep), dof=dof)
 
 
 def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset: CalibrationSet | Constants, *,
@@ -487,7 +553,7 @@ def combine_constants(calset: CalibrationSet | Constants, tare: TareFit) -> Cons
     others = {n: v for n, v in tare.params.items() if n not in CONSTANT_FIELDS}
     terms = canonical_terms(tuple(c.terms) + tuple(tare.terms))
     return replace(c, I_y=tare.I_y, M_thetadot_f=tare.M_thetadot_f, **fields, terms=terms,
-                   params={**c.params, **others}, cov=tare.cov, cov_names=tare.names)
+                   params={**c.params, **others}, cov=tare.cov, cov_names=tare.names, dof={**c.dof, **tare.param_dof})
 
 
 def default_sting_source(sting_gage_instrumented: bool, record: RunRecord) -> str:

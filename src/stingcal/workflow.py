@@ -81,7 +81,8 @@ def _tare_json(label: str, tf: Any) -> dict[str, Any]:
             "sting_source": tf.sting_source,
             "one_I_y": {"consistent": tf.one_I_y, "p_value": tf.p_one_I_y},
             "rigid_sting_omega_nf_rad_per_s": tf.rigid.omega_nf if tf.rigid else None,
-            "terms": list(tf.terms), "parameters": tf.parameters()}
+            "terms": list(tf.terms), "parameters": tf.parameters(), "warnings": list(tf.warnings),
+            "notes": list(tf.notes)}
 
 
 def process_campaign(store: Store, folder: str | Path, reports: str | Path | None = None,

@@ -17,6 +17,7 @@ the calibration curve"); on top of that:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -116,10 +117,12 @@ class BridgeNonlinearity(_BenchBridgeTerm):
                 continue
             K = getattr(c, _LOAD_CONSTANT[ch])
             q = p[f"q_{ch}"]
-            amp = abs(ph[ch]) * K  # the load's oscillation amplitude
-            # mean reading = b_1 (x_0 + q (x_0^2 + amp^2 / 2)): x_0 to second order
-            x0 = (info.means_V[ch] - p[f"zero_{ch}"]) * K
-            x0 = x0 - q * (x0 * x0 + 0.5 * amp * amp)
+            m = (info.means_V[ch] - p[f"zero_{ch}"]) * K  # the mean reading in load units
+            x0, amp = m, abs(ph[ch]) * K
+            for _ in range(3):  # mean reading m = x_0 + q (x_0^2 + amp^2 / 2); phasor amplitude (1 + 2 q x_0) amp
+                disc = 1 + 4 * q * (m - 0.5 * q * amp * amp)
+                x0 = (math.sqrt(disc) - 1) / (2 * q) if q and disc > 0 else m
+                amp = abs(ph[ch]) * K / (1 + 2 * q * x0)
             ph[ch] = ph[ch] / (1 + 2 * q * x0)
 
 

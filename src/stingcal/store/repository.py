@@ -9,6 +9,7 @@ appends a state event, a new fit appends a new version that supersedes the last.
 from __future__ import annotations
 
 import getpass
+import math
 from dataclasses import dataclass, replace
 from datetime import datetime
 from pathlib import Path
@@ -312,8 +313,9 @@ class Store(StoreQueries):
                 rig_pk=rig.id, calibration_pk=cal.id,
                 values={k: d[k] for k in ("omega_nf_rad_per_s", "I_y_slugft2", "M_thetadot_f_ftlbs_per_rad",
                                           "J_t_slugft2")},
-                covariance={"names": list(tf.names), "matrix": tf.cov.tolist()},
-                diagnostics={k: d[k] for k in ("one_I_y", "records", "rigid_sting") if k in d},
+                covariance={"names": list(tf.names), "matrix": tf.cov.tolist(),
+                            "dof": {n: (v if math.isfinite(v) else None) for n, v in tf.param_dof.items()}},
+                diagnostics={k: d[k] for k in ("one_I_y", "records", "rigid_sting", "warnings", "notes") if k in d},
                 sting_source=tf.sting_source, terms=_jsonable(terms_json(tf.parameters(), tf.terms)),
                 provenance=_jsonable(provenance or {"kind": "fit"}),
                 content_hash=h, software_version=__version__, created_at=utcnow(),
@@ -481,6 +483,7 @@ class Store(StoreQueries):
             out.append(f"{tv.label}: its vacuum/bench records are not consistent with one I_y (chi2 = "
                        f"{one.get('chi2', float('nan')):.3g} on {one.get('dof')} dof, p = {one.get('p_value', 0):.2g}): "
                        "the tare model leaves physics out; run 'stingcal diagnose' on the campaign")
+        out += [f"{tv.label}: {w}" for w in (tv.diagnostics or {}).get("warnings", [])]
         d = s.execute(select(DiagnosisRow).where(DiagnosisRow.calibration_pk == cal.id, DiagnosisRow.tare_pk == tv.id)
                       .order_by(DiagnosisRow.id.desc()).limit(1)).scalar()
         if d is not None:

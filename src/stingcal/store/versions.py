@@ -73,7 +73,8 @@ def calibration_constants(cal: CalibrationVersion) -> Constants:
     cov = np.array(cal.covariance["matrix"])[np.ix_(idx, idx)]
     fields = {n: cal.constants[n]["value"] for n in keep if n in CONSTANT_FIELDS}
     params = {n: cal.constants[n]["value"] for n in keep if n not in CONSTANT_FIELDS}
-    return Constants(I_y=0.0, **fields, terms=terms, params=params, cov=cov, cov_names=tuple(keep))
+    dof = {n: float(cal.constants[n]["dof"]) for n in keep if cal.constants[n].get("dof")}
+    return Constants(I_y=0.0, **fields, terms=terms, params=params, cov=cov, cov_names=tuple(keep), dof=dof)
 
 
 def constants_of(cal: CalibrationVersion, tv: TareVersion) -> Constants:
@@ -94,4 +95,5 @@ def constants_of(cal: CalibrationVersion, tv: TareVersion) -> Constants:
     return replace(c, I_y=v["I_y_slugft2"]["value"], M_thetadot_f=v["M_thetadot_f_ftlbs_per_rad"]["value"],
                    **fields, terms=canonical_terms(tuple(c.terms) + tare_terms(tv)),
                    params={**c.params, **others}, cov=np.array(tv.covariance["matrix"]),
-                   cov_names=tuple(tv.covariance["names"]))
+                   cov_names=tuple(tv.covariance["names"]),
+                   dof={**c.dof, **{n: float(v) for n, v in (tv.covariance.get("dof") or {}).items() if v}})

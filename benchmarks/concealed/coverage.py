@@ -1,0 +1,167 @@
+"""Do the amended numbers cover the truth?  Blind cases with wind runs, processed with and without --amend.
+
+    python benchmarks/concealed/coverage.py --per-effect 5 --clean 10 --out benchmarks/concealed/coverage
+
+Each case is a blind case of ``stingcal.concealed`` (a random rig with one concealed effect of random
+size, or none) with four Mach 2.5 wind runs added (``case_spec(n_wind=4)``: forced at alpha_m 0, 2, 4
+deg and a free run, coefficients drawn at random; the concealed effect acts on them too).  Each is
+run through ``process --amend`` into a fresh store: the first pass is what ``process`` reports without
+the loop, the amended pass what it reports with it.  For every wind run the error in
+``Cmq + Cmalphadot`` (and ``Cmalpha``) is scored in its own stated standard errors, both ways, against
+the simulator's truth (``stingcal.simulator.run_truth``).
+
+Scored per effect family, over the cases where the effect was *found* (its term is in the amended
+versions: found by the finder, or among the defaults for the sting motion and the load-dependent
+stiffness): the fraction of wind-run 95 % intervals (|z| < 1.96) that cover the truth, amended and
+unamended.  Target (issue 11): amended coverage >= 90 % for every family the reduction can correct.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from stingcal.concealed import EFFECT_SIZES, case_spec
+from stingcal.effects import split_ref
+from stingcal.simulator import run_truth, simulate_campaign, spec_from_dict
+from stingcal.store.repository import Store
+from stingcal.workflow import process_campaign
+
+N_WIND = 4
+KEYS = ("Cmq_plus_Cmalphadot", "Cmalpha")
+
+
+def one_case(args: tuple) -> dict:
+    folder, effect, size, seed = args
+    t0 = time.perf_counter()
+    shutil.rmtree(folder, ignore_errors=True)  # a fresh case and a fresh store
+    spec = spec_from_dict(case_spec(effect, size, seed, n_wind=N_WIND))
+    simulate_campaign(spec, folder, seed=seed)
+    truth = run_truth(spec)
+    store = Store(str(Path(folder) / "store.sqlite"), actor="benchmark")
+    store.upgrade()
+    try:
+        out = process_campaign(store, folder, None, amend=True)
+    except Exception as exc:  # noqa: BLE001 - a benchmark records every failure and goes on
+        return {"case": Path(folder).name, "effect": effect, "size": size, "seed": seed, "error": repr(exc)}
+    finally:
+        store.engine.dispose()
+    terms = set(out["calibration"].get("terms", [])) | set(out["tare"].get("terms", []))
+    found_effects = {split_ref(t)[0] for t in terms}
+    runs = []
+    for r in out["runs"]:
+        if r["condition"] != "wind":
+            continue
+        t = truth[r["run_id"]]
+        z = {}
+        for k in KEYS:
+            a, u = r[k], r["unamended"][k]
+            z[k] = {"amended": (a["value"] - t[k]) / a["stderr"], "unamended": (u["value"] - t[k]) / u["stderr"],
+                    "rel_amended": a["value"] / t[k] - 1, "rel_unamended": u["value"] / t[k] - 1,
+                    "in_ci_amended": a["ci95"][0] <= t[k] <= a["ci95"][1],
+                    "in_ci_unamended": u["ci95"][0] <= t[k] <= u["ci95"][1], "dof_amended": a.get("dof")}
+        runs.append({"run_id": r["run_id"], "technique": r["technique"], "z": z, "warnings": len(r["warnings"])})
+    shutil.rmtree(folder, ignore_errors=True)
+    return {"case": Path(folder).name, "effect": effect, "size": size, "seed": seed,
+            "amendments": [a["term"] for a in out["amendments"]], "terms": sorted(terms),
+            "found": effect is not None and effect in found_effects, "runs": runs,
+            "unexplained": sum(len(d["unexplained"]) for d in out["diagnoses"][-1:]),
+            "seconds": time.perf_counter() - t0}
+
+
+def summarise(results: list[dict], wall: float) -> str:
+    ok = [r for r in results if "error" not in r]
+    errors = [r for r in results if "error" in r]
+    lines = [f"cases: {len(results)} ({sum(r['effect'] is not None for r in results)} with a concealed effect), "
+             f"{N_WIND} wind runs each; wall time {wall:.0f} s; failures: {len(errors)}", ""]
+    lines.append("coverage: the share of wind runs whose reported 95 % interval (ci95: t quantile at the "
+                 "Welch-Satterthwaite dof) holds the truth, over the cases where the effect was found")
+    lines.append(f"{'effect':26s} {'cases':>5s} {'found':>5s} {'runs':>5s}  {'amended 95% cover':>18s}  "
+                 f"{'unamended':>10s}  {'median |z| am/un':>17s}  {'max |rel| am':>12s}")
+
+    def cover(rs: list[dict], which: str, key: str = "Cmq_plus_Cmalphadot") -> tuple[int, int]:
+        """Runs whose reported 95 % interval (t quantile at the effective dof) holds the truth."""
+        hits = [w["z"][key][f"in_ci_{which}"] for r in rs for w in r["runs"]]
+        return sum(hits), len(hits)
+
+    groups = list(EFFECT_SIZES) + [None]
+    for eff in groups:
+        rs = [r for r in ok if r["effect"] == eff]
+        found = [r for r in rs if r["found"] or eff is None]
+        if not rs:
+            continue
+        ca, n = cover(found, "amended")
+        cu, _ = cover(found, "unamended")
+        za = [abs(w["z"]["Cmq_plus_Cmalphadot"]["amended"]) for r in found for w in r["runs"]]
+        zu = [abs(w["z"]["Cmq_plus_Cmalphadot"]["unamended"]) for r in found for w in r["runs"]]
+        rel = [abs(w["z"]["Cmq_plus_Cmalphadot"]["rel_amended"]) for r in found for w in r["runs"]]
+        name = eff or "(clean)"
+        lines.append(f"{name:26s} {len(rs):5d} {len(found):5d} {n:5d}  {ca:4d}/{n:<4d} {100 * ca / max(n, 1):5.1f} %   "
+                     f"{100 * cu / max(n, 1):7.1f} %   {np.median(za or [math.nan]):7.2f} / {np.median(zu or [math.nan]):<7.2f}"
+                     f"  {max(rel or [math.nan]):10.2e}")
+    ca, n = cover([r for r in ok if r["found"] or r["effect"] is None], "amended", "Cmalpha")
+    lines += ["", f"Cmalpha, all found and clean cases: amended 95 % intervals cover {ca}/{n} "
+                  f"({100 * ca / max(n, 1):.1f} %)"]
+    zs = [abs(w["z"]["Cmq_plus_Cmalphadot"]["amended"]) for r in ok if r["found"] or r["effect"] is None
+          for w in r["runs"]]
+    lines.append(f"Cmq + Cmalphadot, all found and clean cases: |z| < 1.96 (a normal interval) on "
+                 f"{sum(z < 1.96 for z in zs)}/{len(zs)} ({100 * np.mean(np.array(zs) < 1.96):.1f} %); "
+                 f"cases with every run covered: {sum(all(w['z']['Cmq_plus_Cmalphadot']['in_ci_amended'] for w in r['runs']) for r in ok if r['found'] or r['effect'] is None)}"
+                 f"/{sum(1 for r in ok if r['found'] or r['effect'] is None)}")
+    bad = [(r["case"], r["effect"], w["run_id"], w["z"]["Cmq_plus_Cmalphadot"]["amended"]) for r in ok
+           if r["found"] or r["effect"] is None for w in r["runs"]
+           if not w["z"]["Cmq_plus_Cmalphadot"]["in_ci_amended"]]
+    if bad:
+        lines += ["", "amended intervals that miss (case, effect, run, z): " +
+                  "; ".join(f"{c} {e} {rid} {z:+.1f}" for c, e, rid, z in bad)]
+    if errors:
+        lines += ["", "failures: " + "; ".join(f"{r['case']} {r['effect']}: {r['error'][:120]}" for r in errors)]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--per-effect", type=int, default=5)
+    ap.add_argument("--clean", type=int, default=10)
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/concealed/coverage"))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=2026)
+    ap.add_argument("--effects", default="", help="comma-separated subset of the effects")
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    cases_dir = Path("/tmp") / f"stingcal-coverage-{args.seed}"
+    cases_dir.mkdir(parents=True, exist_ok=True)
+    only = [e for e in args.effects.split(",") if e]
+    jobs, k = [], 0
+    for eff, es in EFFECT_SIZES.items():
+        for _ in range(args.per_effect):
+            size = float(math.exp(rng.uniform(math.log(es.low), math.log(es.high))))
+            seed = int(rng.integers(1, 2**31))
+            if not only or eff in only:
+                jobs.append((str(cases_dir / f"case-{k:03d}"), eff, size, seed))
+            k += 1
+    for _ in range(args.clean):
+        jobs.append((str(cases_dir / f"case-{k:03d}"), None, 0.0, int(rng.integers(1, 2**31))))
+        k += 1
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(args.workers) as ex:
+        results = list(ex.map(one_case, jobs))
+    wall = time.perf_counter() - t0
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "results.json").write_text(json.dumps(results, indent=1, default=str))
+    text = summarise(results, wall)
+    (args.out / "summary.txt").write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
