@@ -96,6 +96,18 @@ def _provenance(record: dict[str, Any], d: Diagnosis, against: str, terms: list[
             "unexplained": len(d.unexplained), "unresolved": [f.term or f.effect for f in d.unresolved]}
 
 
+def _given(d: Diagnosis, terms: list[str]) -> tuple[dict[str, float] | None, Any]:
+    """The sting's compliance, tip mass and inertia as the diagnosis fitted them (with the free records'
+    sting poles, which a tare does not use), handed to the tare with their covariance."""
+    f = next((f for f in d.findings if f.term == "sting_motion:records" and f.term in terms), None)
+    det = f.where.get("determination") if f is not None else None
+    if det is None:
+        return None, None
+    import numpy as np
+
+    return {n: f.parameters[n]["value"] for n in det["names"]}, np.array(det["covariance"])
+
+
 def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str | None = None,
           tare: str | None = None, approve: bool = False, reason: str = "") -> AmendResult:
     """Diagnose ``campaign`` against the versions in effect and amend them with what is found.
@@ -135,10 +147,13 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
                                       terms=canonical_terms(tuple(ci["terms"]) + tuple(bench)),
                                       provenance=_provenance(rec, d, cal, bench), supersedes=cal, reuse=True)
     sting = None if "sting_motion" in recs else ti["sting_source"]  # None: measured or calculated, by the rig
+    given, given_cov = _given(d, recs)
+    tare_terms = [t for t in ti["terms"] if not (t == "sting_motion" and "sting_motion:records" in recs)]
     tare_new, tf = store.fit_tare(campaign.rig.rig_id, cal_new, ti["runs"], sting=sting,
                                   effective_from=ti["effective_from"],
-                                  terms=canonical_terms(tuple(ti["terms"]) + tuple(recs)),
-                                  provenance=_provenance(rec, d, tv, new), supersedes=tv, reuse=True)
+                                  terms=canonical_terms(tuple(tare_terms) + tuple(recs)),
+                                  provenance=_provenance(rec, d, tv, new), supersedes=tv, reuse=True,
+                                  given=given, given_cov=given_cov)
     result.calibration, result.tare = cal_new, tare_new
     result.calset, result.tarefit = cs, tf
     result.created = [v for v in (cal_new, tare_new) if v not in stored]

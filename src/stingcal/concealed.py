@@ -82,7 +82,7 @@ def _base_spec() -> dict:
 
 
 def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, duration_s: float = 2.0,
-              noise_scale: float = 1.0, n_wind: int = 0) -> dict:
+              noise_scale: float = 1.0, n_wind: int = 0, uncalibrated_sting: bool = False) -> dict:
     """The simulator spec of one blind case (a plain dict, for :func:`stingcal.simulator.spec_from_dict`).
 
     ``noise_scale`` multiplies every noise (bridges, dial gage, inclinometer) and, when it is not 1,
@@ -90,7 +90,8 @@ def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, dura
     ``n_wind`` adds Mach 2.5 wind runs after the vacuum and bench ones (forced at alpha_m 0, 2, 4 deg,
     then free), with coefficients drawn at random (``Cmq + Cmalphadot`` -10 to -6, ``Cmalpha`` -0.8 to
     -0.4); the concealed effect acts on them too.  The draws come after every other, so a case's rig
-    does not depend on ``n_wind``.
+    does not depend on ``n_wind``.  ``uncalibrated_sting``: a rig whose sting has no gage and no bench
+    session (the rig the paper's calculated form is for); the sting still bends as the case draws it.
     """
     rng = np.random.default_rng(seed)
     raw = copy.deepcopy(_base_spec())
@@ -158,6 +159,9 @@ def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, dura
             r.pop("adc_bits")
     raw["runs"] = runs
     raw["effects"] = {}
+    if uncalibrated_sting:
+        raw["rig"]["sting_gage_instrumented"] = False
+        raw["bench"] = [b for b in raw["bench"] if b["kind"] != "sting"]
     if effect is not None:
         EFFECT_SIZES[effect].apply(raw, size)
     return raw

@@ -148,6 +148,7 @@ class Constants:
             kw: dict[str, Any] = {n: float(v) for n, v in zip(CONSTANT_FIELDS, x[:nf])}
             if self.params:
                 kw["params"] = {n: float(v) for n, v in zip(self.params, x[nf:])}
+                kw.update(_mapped_fields(kw["params"]))
             return replace(self, **kw)
         new = object.__new__(Constants)
         new.__dict__.update(self.__dict__)
@@ -159,13 +160,48 @@ class Constants:
                 if pnames is None:
                     pnames = list(self.params)
                     object.__setattr__(new, "params", dict(self.params))
-                new.params[pnames[i - nf]] = float(x[i])
+                name = pnames[i - nf]
+                new.params[name] = float(x[i])
+                for f, v in _mapped_fields({name: float(x[i])}).items():
+                    object.__setattr__(new, f, v)
         return new
+
+    def with_values(self, values: Mapping[str, float]) -> "Constants":
+        """A copy with constants and term parameters set by name; a term parameter that stands for fields
+        (a sting compliance with reciprocity, :class:`stingcal.effects.Parameter` ``fields``) sets them and
+        is kept in ``params`` too, so that it can carry its own covariance."""
+        from .effects import parameter
+
+        fields: dict[str, float] = {}
+        params = dict(self.params)
+        for n, v in values.items():
+            prm = parameter(n)
+            if prm is not None and prm.fields:
+                for f, k in prm.fields:
+                    fields[f] = k * float(v)
+                params[n] = float(v)
+            elif n in CONSTANT_FIELDS:
+                fields[n] = float(v)
+            else:
+                params[n] = float(v)
+        return replace(self, **fields, params=params)
 
     def with_terms(self, terms: tuple[str, ...], params: Mapping[str, float] | None = None) -> "Constants":
         """A copy that also includes ``terms`` (and their parameter values; covariance unchanged)."""
         new = tuple(self.terms) + tuple(t for t in terms if t not in self.terms)
         return replace(self, terms=new, params={**self.params, **(params or {})})
+
+
+def _mapped_fields(params: Mapping[str, float]) -> dict[str, float]:
+    """The fields that term parameters standing for them set (a compliance with reciprocity)."""
+    from .effects import parameter
+
+    out: dict[str, float] = {}
+    for n, v in params.items():
+        prm = parameter(n)
+        if prm is not None and prm.fields:
+            out.update({f: k * v for f, k in prm.fields})
+    return out
 
 
 def _param_file_keys() -> dict[str, str]:

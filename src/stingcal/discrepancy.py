@@ -36,7 +36,7 @@ import scipy.stats
 from .calibration import check_design, fit_regression, models_for_terms
 from .constants import CONSTANT_FIELDS, Constants
 from .demod import FreeDemod, demod_forced, demod_free
-from .effects import EFFECTS, effect, record_parameters_of, split_ref, version_for
+from .effects import EFFECTS, effect, field_values, moves, record_parameters_of, split_ref, version_for
 from .effects.base import RecordInfo
 from .effects.bridges import CHANNEL_KIND, KIND_PRIMARY, KIND_RESPONSE
 from .effects.channel import DELAY_CHANNELS
@@ -300,12 +300,12 @@ def _layout(effects: tuple[str, ...], items: list[_Rec], cal: tuple[str, ...] = 
     (free within their bench covariance), the sting-tip mass when sting-mode poles are fitted, then the
     effects'."""
     lay = [("I_y", "slug-ft^2", 0.3), ("M_thetadot_f", "ft-lb-s/rad", 0.0)]
-    if sting_rows:
+    if sting_rows and not any(n == "m_t" for e in effects for n, _ in _own(e)):
         lay.append(("m_t", "slug", 0.3))
     lay += [(f"C_{it.run_id}", "ft-lb-s/rad", it.damper) for it in items if it.damper is not None]
     lay += [(f"cal:{n}", "", None) for n in cal]
     for e in effects:
-        lay += [(n, u, 0.0) for n, u in _own(e)]
+        lay += [(p.name, p.unit, p.start) for p in record_parameters_of(e)]
     return lay
 
 
@@ -327,8 +327,10 @@ def _state(x: np.ndarray, lay: list[tuple[str, str, Any]], c: Constants, effects
     the fit's) and the parameter values the terms read."""
     p = {name: float(v) for (name, _, _), v in zip(lay, x)}
     cal = {n[4:]: v for n, v in p.items() if n.startswith("cal:")}
-    cc = _light(c, cal, I_y=p["I_y"], M_thetadot_f=p["M_thetadot_f"], sting_beta=p.get("sting_beta", 0.0),
-                J_t=p.get("J_t", 0.0))
+    own = {n: v for n, v in p.items() if not n.startswith(("cal:", "C_")) and n not in ("I_y", "M_thetadot_f")}
+    fields, _ = field_values(own)
+    cc = _light(c, cal, I_y=p["I_y"], M_thetadot_f=p["M_thetadot_f"],
+                **{"sting_beta": 0.0, "J_t": 0.0, **fields})
     terms = tuple(c.terms) + tuple(e for e in effects if e not in c.terms)
     pp = {**c.params, **{n: v for n, v in cal.items() if n not in CONSTANT_FIELDS}, **p}
     return p, cc, terms, pp
@@ -384,7 +386,7 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
     lay = _layout(effects, items, pr.names, sting_rows)
     p, cc, terms, pp = _state(x, lay, c, effects)
     cal = {n: p[f"cal:{n}"] for n in pr.names}
-    src = sting_src if "sting_motion" in effects else "none"
+    src = _source(sting_src, effects)
     out = []
     for k, it in enumerate(items):
         s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
@@ -547,8 +549,8 @@ def _start_vector(lay: list[tuple[str, str, float]], c: Constants, start: dict[s
 
 
 def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
-                 whiten: list[np.ndarray], sting_rows: bool = False, start: dict[str, float] | None = None
-                 ) -> _RecFit:
+                 whiten: list[np.ndarray], sting_rows: bool = False, start: dict[str, float] | None = None,
+                 max_nfev: int = 1500) -> _RecFit:
     """Least-squares fit of the records' tare equations with ``effects``; ``start`` warm-starts named parameters.
 
     The fit runs in units of each parameter's typical size (a calibration constant's: its bench
@@ -571,7 +573,7 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
 
     def solve(z0: np.ndarray):
         return scipy.optimize.least_squares(fun, z0, x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12,
-                                            max_nfev=1500)
+                                            max_nfev=max_nfev)
 
     fit = solve(x0 / scale)
     dof = max(len(fit.fun) - len(x0), 1)
@@ -627,8 +629,8 @@ def records_misfit(campaign: Campaign, noise_free: Campaign, effects: tuple[str,
     c0 = _constants(noise_free, set(bench_effects))
     if c is None or c0 is None or campaign.rig is None:
         raise StingcalError("records_misfit needs bench sessions and a rig file")
-    src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
-    rows = "sting_motion" in effects if sting_rows is None else sting_rows
+    src = _sting_source(campaign, c)
+    rows = moves(effects) if sting_rows is None else sting_rows
     items = _record_items(campaign, c)
     f, _ = _weighted_fit(items, c, tuple(effects), src, rows)
     W = _whitening(items, c, f.effects, src, f.x, rows)
@@ -650,13 +652,16 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         return [], [], [], [], {}
     effects: tuple[str, ...] = _records_refs(baseline)
     cand_names = [e for e in _RECORD_EFFECTS if not _covered(baseline, e)]
+    if not _sting_calibrated(c) and "sting_motion" in cand_names:
+        # no bench session measured the sting: its compliance, tip mass and inertia come from the records
+        cand_names[cand_names.index("sting_motion")] = "sting_motion:records"
     chans = {ch for it in items for ch in it.channels}
     cand_names += [f"channel_delay:{ch}" for ch in DELAY_CHANNELS
                    if ch in chans and not _covered(baseline, "channel_delay", ch)]
     if "sting_V" in chans and "beam_V" in chans and not _covered(baseline, "bridge_crosstalk", "sting_V"):
         cand_names.append("bridge_crosstalk:sting_V")
     # whiten with the baseline fit (a fixed weighting for every candidate: comparable RSS)
-    cur, whiten = _weighted_fit(items, c, effects, sting_src, "sting_motion" in effects)
+    cur, whiten = _weighted_fit(items, c, effects, sting_src, moves(effects))
     start = cur
     poles_unusable = False
     findings, unresolved, tested = [], [], []
@@ -664,7 +669,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         step = []
         rows = cur.sting_rows  # every candidate of a step is fitted to the same rows
         for e in cand_names:
-            if e in cur.effects or _needs_sting(e) and "sting_motion" not in cur.effects:
+            if e in cur.effects or _needs_sting(e) and not moves(cur.effects) or _redundant(e, cur.effects):
                 continue
             try:
                 f = _fit_records(items, c, cur.effects + (e,), sting_src, whiten, rows, cur.params)
@@ -672,7 +677,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                 continue
             p_add = f.k - cur.k
             dof = f.n - f.k
-            if dof <= 0 or p_add <= 0 and e != "sting_motion":
+            if dof <= 0 or p_add <= 0 and not moves((e,)):
                 continue
             p_add = max(p_add, 1)
             F = ((cur.rss - f.rss) / p_add) / (f.rss / dof) if f.rss > 0 else math.inf
@@ -695,7 +700,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         # re-weight at the new model (the equations' sensitivity to the demodulation depends on it);
         # within a step the weighting stays fixed so that the candidates' RSS are comparable.  Once the
         # sting moves, the free records' sting-mode poles join the evidence.
-        new_rows = "sting_motion" in f.effects and not poles_unusable
+        new_rows = moves(f.effects) and not poles_unusable
         if new_rows != rows:
             with_rows = _fit_records(items, c, f.effects, sting_src, whiten, new_rows, f.params)
             if with_rows.rss / max(with_rows.n - with_rows.k, 1) > 10 and f.rss / max(f.n - f.k, 1) < 4:
@@ -724,14 +729,45 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                                                     f"(p = {chi2_p:.2g}); largest in {worst}"},
                                 "detail": "the oscillation records disagree with the model beyond their noise and "
                                           "no catalogue effect explains it"})
+    joint = _joint_parameters(cur, items, _prior_of(c).names, findings + unresolved)
     summary = {"rms_start": math.sqrt(start.rss / start.n), "rms_end": math.sqrt(cur.rss / cur.n),
                "rms_end_per_dof": math.sqrt(cur.rss / max(cur.n - cur.k, 1)), "dof_end": cur.n - cur.k,
                "noise_floor": 1.0, "records": [it.run_id for it in items], "effects": list(cur.effects),
                "per_record_start": [float(v) for v in start.per_record],
                "per_record_end": [float(v) for v in cur.per_record],
-               "sting_poles_used": cur.sting_rows,
+               "sting_poles_used": cur.sting_rows, "joint": joint,
                "units": "whitened tare-equation residual (1 = the records' own noise)"}
     return findings, unresolved, tested, unexplained, summary
+
+
+def _joint_parameters(fit: _RecFit, items: list[_Rec], cal_names: tuple[str, ...], found: list[Finding]
+                      ) -> dict[str, Any]:
+    """The final model's parameters (every accepted effect refitted together, with the free records'
+    sting poles once the sting moves): each finding's parameters become its values in this fit, and
+    its ``determination`` says how well the records fix them (standard errors, correlations, the
+    condition number of their correlation matrix).  Returns the joint values and covariance."""
+    names = [n for n, _, _ in _layout(fit.effects, items, cal_names, fit.sting_rows)]
+    own = [(f, n) for f in found for n, _ in _own(f.term) if n in names]
+    idx = [names.index(n) for _, n in own]
+    cov = fit.cov[np.ix_(idx, idx)] if idx else np.zeros((0, 0))
+    for f in found:
+        ii = [k for k, (g, _) in enumerate(own) if g is f]
+        if not ii:
+            continue
+        for k in ii:
+            n = own[k][1]
+            f.parameters[n] = {**f.parameters.get(n, {}), "value": float(fit.x[idx[k]]),
+                               "stderr": float(math.sqrt(max(cov[k, k], 0.0)))}
+        if len(ii) > 1:
+            sub = cov[np.ix_(ii, ii)]
+            sd = np.sqrt(np.maximum(np.diag(sub), 1e-300))
+            corr = sub / np.outer(sd, sd)
+            f.where["determination"] = {
+                "names": [own[k][1] for k in ii], "correlation": np.round(corr, 4).tolist(),
+                "condition_number": float(np.linalg.cond(corr)) if np.all(np.isfinite(corr)) else math.inf,
+                "covariance": sub.tolist(), "from": "the final joint fit" + (" with the free records' sting poles"
+                                                                             if fit.sting_rows else "")}
+    return {"names": [n for _, n in own], "values": [float(fit.x[i]) for i in idx], "covariance": cov.tolist()}
 
 
 def _note_rival_channels(finding: Finding, e: str, f: _RecFit, rivals: list[tuple]) -> None:
@@ -769,6 +805,36 @@ def _needs_sting(e: str) -> bool:
     return effect(e).requires_sting(split_ref(e)[1])
 
 
+def _redundant(e: str, effects: tuple[str, ...]) -> bool:
+    """A candidate whose parameters a term in the model already fits (the tip inertia of
+    ``sting_motion:records``)."""
+    have = {n for f in effects for n, _ in _own(f)}
+    return bool(_own(e)) and all(n in have for n, _ in _own(e))
+
+
+def _sting_calibrated(c: Constants) -> bool:
+    """Whether a bench session measured the sting (its deflection constants are in the calibration)."""
+    return c.dtheta_s_dM != 0.0 and "dtheta_s_dM" in c.cov_names
+
+
+def _sting_source(campaign: Campaign, c: Constants) -> str:
+    """``measured`` with a sting gage whose bridge the bench calibrated, else ``calculated``."""
+    gage = campaign.rig is not None and campaign.rig.sting_gage_instrumented
+    return "measured" if gage and c.d != 0 and _sting_calibrated(c) else "calculated"
+
+
+def _source(sting_src: str, effects: tuple[str, ...]) -> str:
+    """The sting ratios a fit with ``effects`` uses: none unless the sting moves; the calculated form when
+    its compliance comes from the records."""
+    if not moves(effects):
+        return "none"
+    return "calculated" if "sting_motion:records" in effects else sting_src
+
+
+#: evaluations a leave-one-out fold's warm-started fit may take
+_LOO_NFEV = 300
+
+
 def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e: str, sting_src: str,
                    whiten: list[np.ndarray], rows: bool = False, start: dict[str, float] | None = None,
                    start_e: dict[str, float] | None = None) -> dict[str, Any]:
@@ -782,8 +848,11 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
         if len(rest) < 2 or (e.startswith("C_")):
             continue
         try:
-            fb = _fit_records(rest, c, effects, sting_src, wrest, rows, start)
-            fe = _fit_records(rest, c, effects + (e,), sting_src, wrest, rows, {**start, **(start_e or {})})
+            # warm-started from the fit to every record, a fold's optimum is near: a capped fit reaches it (an
+            # ill-conditioned sting-from-records fold crawled for 10 s toward digits the prediction never uses)
+            fb = _fit_records(rest, c, effects, sting_src, wrest, rows, start, max_nfev=_LOO_NFEV)
+            fe = _fit_records(rest, c, effects + (e,), sting_src, wrest, rows, {**start, **(start_e or {})},
+                              max_nfev=_LOO_NFEV)
         except (np.linalg.LinAlgError, ValueError, StingcalError):
             continue
         held = [items[k]]
@@ -941,7 +1010,7 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
         bench_effects = base | {f.term for f in f_b}
         c = constants if constants is not None and not f_b else _constants(campaign, bench_effects)
         if c is not None:
-            src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
+            src = _sting_source(campaign, c)
             f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src)
             if residuals:
                 residuals["bench_effects"] = sorted(bench_effects)
@@ -1023,10 +1092,10 @@ def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, 
         return best
     c = _constants(campaign, base | ({"load_dependent_stiffness"} if effect != "load_dependent_stiffness" else set()))
     items = _record_items(campaign, c)
-    src = "measured" if campaign.rig.sting_gage_instrumented else "calculated"
+    src = _sting_source(campaign, c)
     effects = _records_refs(base)
     name = {"channel_delay": "channel_delay:beam_V", "bridge_crosstalk": "bridge_crosstalk:sting_V"}.get(effect, effect)
-    b, W = _weighted_fit(items, c, effects, src, "sting_motion" in effects)
+    b, W = _weighted_fit(items, c, effects, src, moves(effects))
     e = _fit_records(items, c, effects + (name,), src, W, b.sting_rows, b.params)
     p_add, dof = max(e.k - b.k, 1), e.n - e.k
     F = ((b.rss - e.rss) / p_add) / (e.rss / dof)

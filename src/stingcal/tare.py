@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 import scipy.optimize
@@ -36,7 +36,7 @@ import scipy.stats
 from .calibration import CalibrationSet
 from .constants import CONSTANT_FIELDS, Constants, RunContext
 from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
-from .effects import canonical_terms, effect, record_parameters_of, version_for
+from .effects import canonical_terms, effect, moves, record_parameters_of, version_for
 from .effects.records import evaluate, needs_gains, record_info, tare_residual
 from .errors import FitError, InputDataError, Problem
 from .formats import ModelInfo, RunRecord
@@ -114,6 +114,8 @@ class TareFit:
     notes: tuple[str, ...] = ()
     #: effective degrees of freedom of every quantity in ``names`` (infinite: demodulation noise only)
     param_dof: dict[str, float] = field(default_factory=dict)
+    #: term parameters held at values estimated elsewhere (a diagnosis's), not fitted here
+    given: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
         """JSON-ready form with units in the keys."""
@@ -148,7 +150,7 @@ class TareFit:
             for p in record_parameters_of(ref):
                 if p.name in self.params:
                     out[p.name] = {"value": self.params[p.name], "stderr": self.params_se[p.name], "unit": p.unit,
-                                   "term": ref}
+                                   "term": ref, **({"given": True} if p.name in self.given else {})}
         return out
 
     @property
@@ -175,7 +177,6 @@ class _Layout:
     """The fit's parameter vector: ``I_y``, ``M_thetadot_f``, the terms' parameters, one damping per damper."""
 
     params: tuple[str, ...]
-    fields: tuple[str, ...]  # the params that are fields of Constants (sting_beta, J_t)
     n_damp: int
 
     @property
@@ -185,9 +186,7 @@ class _Layout:
     def constants(self, x: np.ndarray, c: Constants) -> tuple[Constants, dict[str, float]]:
         """The constants at ``x`` and the terms' parameter values."""
         p = {n: float(v) for n, v in zip(self.params, x[2:self.head])}
-        kw = {n: p[n] for n in self.fields}
-        others = {n: v for n, v in p.items() if n not in CONSTANT_FIELDS}
-        return replace(c, I_y=float(x[0]), M_thetadot_f=float(x[1]), params={**c.params, **others}, **kw), p
+        return replace(c, I_y=float(x[0]), M_thetadot_f=float(x[1])).with_values(p), p
 
     def dampers(self, x: np.ndarray, items: list[_Item]) -> list[float]:
         C, j = [], self.head
@@ -200,20 +199,20 @@ class _Layout:
         return C
 
 
-def _layout(terms: tuple[str, ...], items: list[_Item]) -> _Layout:
-    names = tuple(p.name for t in terms for p in record_parameters_of(t))
-    return _Layout(names, tuple(n for n in names if n in CONSTANT_FIELDS),
-                   sum(it.damper_known is not None for it in items))
+def _layout(terms: tuple[str, ...], items: list[_Item], exclude: tuple[str, ...] = ()) -> _Layout:
+    names = tuple(p.name for t in terms for p in record_parameters_of(t) if p.name not in exclude)
+    return _Layout(names, sum(it.damper_known is not None for it in items))
 
 
 class _Problem:
     """The weighted tare problem over prepared records (phasor vectors fixed; constants may be nudged)."""
 
-    def __init__(self, items: list[_Item], c: Constants, sting: str, terms: tuple[str, ...]):
+    def __init__(self, items: list[_Item], c: Constants, sting: str, terms: tuple[str, ...],
+                 exclude: tuple[str, ...] = ()):
         self.items, self.c, self.sting = items, c, sting
         self.fit_terms = terms
         self.all_terms = canonical_terms(tuple(c.terms) + terms)
-        self.lay = _layout(terms, items)
+        self.lay = _layout(terms, items, exclude)
         self.xds, self.covs, self.infos = [], [], []
         gains = needs_gains(self.all_terms)
         for it in items:
@@ -264,9 +263,7 @@ def _needs_sting(ref: str) -> bool:
 
 
 def _nudged(c: Constants, name: str, v: float) -> Constants:
-    if name in CONSTANT_FIELDS:
-        return replace(c, **{name: v})
-    return replace(c, params={**c.params, name: v})
+    return c.with_values({name: v})
 
 
 def default_tare_terms(items: list[Any], c: Constants, sting: str) -> tuple[str, ...]:
@@ -308,7 +305,8 @@ def _fit_default_tip_inertia(items: list[_Item], c: Constants, sting: str, sourc
 
 def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured",
              sources: tuple[tuple[str, str], ...] = (), with_rigid: bool = True,
-             fit_J_t: bool | None = None, terms: tuple[str, ...] | None = None) -> TareFit:
+             fit_J_t: bool | None = None, terms: tuple[str, ...] | None = None,
+             given: Mapping[str, float] | None = None, given_cov: np.ndarray | None = None) -> TareFit:
     """Fit ``I_y``, ``M_thetadot_f``, the terms' parameters and damper dampings to prepared records.
 
     Parameters
@@ -316,10 +314,21 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
     terms : records terms (tare-hosted :mod:`stingcal.effects` references) whose parameters are fitted;
         default :func:`default_tare_terms`.  ``sting_motion`` is the sting source and need not be listed.
     fit_J_t : force the ``sting_mode`` term on or off (kept for callers of the former interface)
+    given, given_cov : term parameters estimated elsewhere, with their covariance (the sting of a rig
+        without a sting bench, which a diagnosis fits from the records and the free records' sting
+        poles): held at these values like the bench constants, their covariance carried the same way
     """
     if not items:
         raise FitError("no vacuum or bench records to fit a tare to")
     c = constants
+    if given:
+        g = tuple(given)
+        G_cov = np.asarray(given_cov if given_cov is not None else np.zeros((len(g), len(g))), dtype=float)
+        old = np.asarray(c.cov) if c.cov is not None else np.zeros((0, 0))
+        cov = np.zeros((len(c.cov_names) + len(g),) * 2)
+        cov[:old.shape[0], :old.shape[0]] = old
+        cov[old.shape[0]:, old.shape[0]:] = G_cov
+        c = replace(c.with_values(dict(given)), cov=cov, cov_names=tuple(c.cov_names) + g)
     if terms is None and fit_J_t is None:
         terms = default_tare_terms(items, c, sting)
         if "sting_mode" in terms:
@@ -334,11 +343,11 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
         raise InputDataError(Problem("tare terms", ", ".join(bad), "bench-regression terms belong to the calibration "
                                      "(stingcal bench fit --with ...), not to the tare"))
     if sting == "none":  # a rigid sting: what acts through the sting's motion has nothing to act on
-        terms = tuple(t for t in terms if not _needs_sting(t))
+        terms = tuple(t for t in terms if not _needs_sting(t) and not moves((t,)))
     elif sting == "calculated":  # no sting bridge in the fit: its crosstalk and lag cannot show
         terms = tuple(t for t in terms if not t.endswith(":sting_V"))
     terms = canonical_terms(terms)
-    pb = _Problem(items, c, sting, terms)
+    pb = _Problem(items, c, sting, terms, exclude=tuple(given or ()))
     lay = pb.lay
     n_d = lay.n_damp
     if 2 * len(items) < lay.head + n_d:
@@ -347,8 +356,9 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
                        f"{n_d} damper dampings); add vacuum records at other frequencies")
     I0 = c.I_y if c.I_y > 0 else 0.3
     p0 = []
-    for n in lay.params:
-        p0.append(c.value(n) if n in CONSTANT_FIELDS or n in c.params else 0.0)
+    for prm in (p for t in terms for p in record_parameters_of(t) if p.name in lay.params):
+        known = prm.name in c.params or (prm.name in CONSTANT_FIELDS and not prm.fields and c.value(prm.name) != 0)
+        p0.append(c.value(prm.name) if known else prm.start)
     x0 = np.concatenate([[I0, c.M_thetadot_f], p0, [it.damper_known for it in items if it.damper_known is not None]])
     x = pb.solve(x0).x
     pb.whiten_at(x)
@@ -448,8 +458,7 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
         for sgn in (1, -1):
             if name in pfit:
                 pp = {**pfit, name: base + sgn * h}
-                cc = replace(cx, **{name: base + sgn * h}) if name in CONSTANT_FIELDS else cx
-                outs.append(per_record(cc, pp)[0])
+                outs.append(per_record(cx.with_values({name: base + sgn * h}), pp)[0])
             else:
                 outs.append(per_record(_nudged(cx, name, base + sgn * h), pfit)[0])
         Jr[:, j] = (outs[0] - outs[1]) / (2 * h)
@@ -473,11 +482,16 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
     rigid = None
     if with_rigid and sting != "none":
         rigid = fit_tare(items, constants, sting="none", sources=sources, with_rigid=False,
-                         terms=tuple(t for t in terms if not _needs_sting(t)))
+                         terms=tuple(t for t in terms if not _needs_sting(t) and not moves((t,))))
     i_M = names.index("M_thetadot_f")
     se = {n: math.sqrt(max(cov[names.index(n), names.index(n)], 0.0)) for n in lay.params}
     J_fit = pfit.get("J_t") if "sting_mode" in terms else None
-    all_terms = (("sting_motion",) if sting != "none" else ()) + terms
+    # the sting moves when it is calibrated (the bench's compliance) or fitted from the records
+    moving = sting != "none" and (c.dtheta_s_dM != 0.0 and not moves(terms))
+    all_terms = (("sting_motion",) if moving else ()) + terms
+    pfit = {**pfit, **dict(given or {})}
+    for n in given or ():
+        se[n] = c.stderr(n)
     warns = []
     for t in terms:
         for prm in record_parameters_of(t):
@@ -492,7 +506,7 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
                    J_t_se=se.get("J_t") if J_fit is not None else None, omega_nf=om, omega_nf_se=om_se,
                    names=names, values=values, cov=cov, chi2=chi2, dof=dof, p_one_I_y=p, records=tuple(recs),
                    sources=sources, rigid=rigid, terms=all_terms, params=pfit, params_se=se, warnings=tuple(warns),
-                   param_dof=param_dof)
+                   param_dof=param_dof, given=tuple(given or ()))
 
 
 def calibration_constants(calset: CalibrationSet | Constants) -> Constants:
@@ -515,7 +529,8 @@ def calibration_constants(calset: CalibrationSet | Constants) -> Constants:
 
 
 def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset: CalibrationSet | Constants, *,
-                      plane: str = "pitch", sting: str = "measured", terms: tuple[str, ...] | None = None) -> TareFit:
+                      plane: str = "pitch", sting: str = "measured", terms: tuple[str, ...] | None = None,
+                      given: Mapping[str, float] | None = None, given_cov: np.ndarray | None = None) -> TareFit:
     """Demodulate vacuum and bench records and fit the tare with the bench constants.
 
     Parameters
@@ -543,17 +558,15 @@ def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset:
             damper = 0.0
         items.append(_Item(h.run_id, h.technique, h.condition, dm, ctx, chans, damper, channel_means(rec)))
     sources = tuple((r.header.run_id, record_hash(r)) for r in records)
-    return fit_tare(items, c, sting=sting, sources=sources, terms=terms)
+    return fit_tare(items, c, sting=sting, sources=sources, terms=terms, given=given, given_cov=given_cov)
 
 
 def combine_constants(calset: CalibrationSet | Constants, tare: TareFit) -> Constants:
     """Calibration and tare constants in one :class:`Constants` with their joint covariance and terms."""
     c = calibration_constants(calset)
-    fields = {n: v for n, v in tare.params.items() if n in CONSTANT_FIELDS}
-    others = {n: v for n, v in tare.params.items() if n not in CONSTANT_FIELDS}
     terms = canonical_terms(tuple(c.terms) + tuple(tare.terms))
-    return replace(c, I_y=tare.I_y, M_thetadot_f=tare.M_thetadot_f, **fields, terms=terms,
-                   params={**c.params, **others}, cov=tare.cov, cov_names=tare.names, dof={**c.dof, **tare.param_dof})
+    return replace(c, I_y=tare.I_y, M_thetadot_f=tare.M_thetadot_f, terms=terms, cov=tare.cov,
+                   cov_names=tare.names, dof={**c.dof, **tare.param_dof}).with_values(tare.params)
 
 
 def default_sting_source(sting_gage_instrumented: bool, record: RunRecord) -> str:

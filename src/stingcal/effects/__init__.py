@@ -23,7 +23,7 @@ from .base import Effect, Parameter, RecordInfo, split_ref
 
 __all__ = ["EFFECTS", "Effect", "Parameter", "RecordInfo", "split_ref", "effect", "check_terms", "parse_terms",
            "parameters_of", "record_parameters_of", "parameter_file_keys", "version_for", "canonical_terms",
-           "DEFAULT_CALIBRATION_TERMS"]
+           "DEFAULT_CALIBRATION_TERMS", "field_values", "moves", "parameter"]
 
 _ALL = {e.id: e for e in [*bridges.EFFECTS, *channel.EFFECTS, *sting.EFFECTS, *structural.EFFECTS]}
 #: catalogue order (the finder's candidates of one step are tried in it)
@@ -87,6 +87,48 @@ def record_parameters_of(ref: str) -> tuple[Parameter, ...]:
 def version_for(ref: str) -> str:
     """``"calibration"`` or ``"tare"``: which version carries the term."""
     return effect(ref).version_for(split_ref(ref)[1])
+
+
+def field_values(values: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]:
+    """Term parameter values split into the constants' fields they set and the rest (``Constants.params``)."""
+    from ..constants import CONSTANT_FIELDS
+
+    prm = _parameter_index()
+    fields: dict[str, float] = {}
+    others: dict[str, float] = {}
+    for n, v in values.items():
+        p = prm.get(n)
+        if p is not None and p.fields:
+            for f, k in p.fields:
+                fields[f] = k * v
+        elif n in CONSTANT_FIELDS:
+            fields[n] = v
+        else:
+            others[n] = v
+    return fields, others
+
+
+def moves(terms: tuple[str, ...] | list[str] | set[str]) -> bool:
+    """Whether the terms let the sting move (``sting_motion`` in either form)."""
+    return any(split_ref(t)[0] == "sting_motion" for t in terms)
+
+
+_INDEX: dict[str, Parameter] = {}
+
+
+def _parameter_index() -> dict[str, Parameter]:
+    if not _INDEX:
+        for e in EFFECTS.values():
+            for where in (e.wheres or ()) + ("",):
+                if e.check_where(where) is None:
+                    for p in e.parameters(where) + e.record_parameters(where):
+                        _INDEX.setdefault(p.name, p)
+    return _INDEX
+
+
+def parameter(name: str) -> Parameter | None:
+    """The term parameter of that name (None for a name no term has)."""
+    return _parameter_index().get(name)
 
 
 def parameter_file_keys() -> dict[str, str]:

@@ -35,6 +35,8 @@ class Parameter:
     file_key : str   unit-suffixed name at the I/O boundary (``tau_beam_V_s``)
     typical : float  typical size: the fits run in units of it
     sign : int       +1 when physics allows only values >= 0 (friction, damping, inertia); 0 either sign
+    fields : tuple   the constants' fields it sets, as ``(field, factor)``
+    start : float    a fit's starting value
     """
 
     name: str
@@ -42,6 +44,11 @@ class Parameter:
     file_key: str
     typical: float
     sign: int = 0
+    #: the fields of :class:`~stingcal.constants.Constants` it sets, each ``(field, factor)``: field = factor *
+    #: value (a compliance with reciprocity sets two); empty: the field of its own name, if there is one
+    fields: tuple[tuple[str, float], ...] = ()
+    #: where a fit starts it (a compliance cannot start at zero: the sting would not move)
+    start: float = 0.0
 
 
 @dataclass(frozen=True)

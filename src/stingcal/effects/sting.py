@@ -12,12 +12,39 @@ from dataclasses import dataclass
 
 from .base import Effect, Parameter
 
-__all__ = ["StingMotion", "StingDamping", "StingMode", "EFFECTS"]
+__all__ = ["RECORDS_PARAMETERS", "StingMotion", "StingDamping", "StingMode", "EFFECTS"]
+
+
+#: the sting's own parameters when no bench session measured them (``sting_motion:records``): the
+#: compliance with reciprocity (``[w, theta_s] = G [F_p, M_p]``, ``G12 = G21``, physics.md section 3),
+#: the tip mass and the tip inertia
+RECORDS_PARAMETERS = (
+    Parameter("sting_G11", "ft/lb", "sting_G11_ft_per_lb", 1e-4, sign=1, fields=(("dz_dF", -1.0),), start=1e-4),
+    Parameter("sting_G12", "ft/ft-lb", "sting_G12_ft_per_ftlb", 5e-5, fields=(("dz_dM", -1.0), ("dtheta_s_dF", 1.0)),
+              start=5e-5),
+    Parameter("sting_G22", "rad/ft-lb", "sting_G22_rad_per_ftlb", 5e-5, sign=1, fields=(("dtheta_s_dM", 1.0),),
+              start=5e-5),
+    Parameter("m_t", "slug", "sting_tip_mass_slug", 0.3, sign=1, start=0.3),
+    Parameter("J_t", "slug-ft^2", "sting_tip_inertia_slugft2", 0.01, sign=1, start=0.01),
+)
 
 
 @dataclass(frozen=True)
 class StingMotion(Effect):
-    """The sting bends and plunges: ``eps`` and ``W_r`` from the sting bridge or the sting's equations."""
+    """The sting bends and plunges: ``eps`` and ``W_r`` from the sting bridge or the sting's equations.
+
+    ``sting_motion`` takes the sting's compliance from its bench session; ``sting_motion:records`` fits it
+    (with reciprocity), the tip mass and the tip inertia from the oscillation records, for a rig whose
+    sting has no bench session or no gage; the reduction then uses the calculated form.
+    """
+
+    def check_where(self, where: str) -> str | None:
+        if where not in ("", "records"):
+            return f"term 'sting_motion' takes no qualifier or 'records' (sting_motion:records), found {where!r}"
+        return None
+
+    def parameters(self, where: str = "") -> tuple[Parameter, ...]:
+        return RECORDS_PARAMETERS if where == "records" else ()
 
 
 @dataclass(frozen=True)
@@ -46,7 +73,8 @@ EFFECTS = [
         "in the general phasor reduction", "the inertia I_y fitted per record drifts with frequency; a vacuum "
         "run shows aerodynamic-looking damping and stiffness",
         "the sting correction itself: measured (sting bridge) or calculated (F_Nalpha and the sting's "
-        "equations of motion)"),
+        "equations of motion); with sting_motion:records the compliance, tip mass and tip inertia come from "
+        "the records, and the calculated form is used", wheres=("records",)),
     StingMode(
         "sting_mode", "sting", "records",
         "A sting mode near the model frequency: the sting's own inertia matters and the quasi-static sting "

@@ -276,11 +276,13 @@ class Store(StoreQueries):
     def fit_tare(self, rig_id: str, calibration: str | None = None, run_ids: list[str] | None = None,
                  sting: str | None = None, effective_from: datetime | None = None,
                  terms: tuple[str, ...] | None = None, provenance: dict | None = None,
-                 supersedes: str | None = None, reuse: bool = False) -> tuple[str, TareFit]:
+                 supersedes: str | None = None, reuse: bool = False,
+                 given: dict[str, float] | None = None, given_cov: Any = None) -> tuple[str, TareFit]:
         """Fit a tare from the rig's vacuum and bench runs with a calibration version (default: the newest).
 
         ``terms``: the records terms it fits (default: :func:`stingcal.tare.default_tare_terms`);
-        ``provenance``, ``supersedes`` and ``reuse`` as :meth:`fit_bench`.
+        ``provenance``, ``supersedes`` and ``reuse`` as :meth:`fit_bench`; ``given``/``given_cov``: term
+        parameters held at a diagnosis's estimates (:func:`stingcal.tare.fit_tare`).
         """
         def work(s: Session) -> tuple[str, TareFit]:
             rig = self._rig_row(s, rig_id)
@@ -300,7 +302,7 @@ class Store(StoreQueries):
             else:
                 sting_src = sting
             tf = tare_from_records(recs, [self._model(rig, r) for r in rows], calibration_constants(cal),
-                                   plane=rig.plane, sting=sting_src, terms=terms)
+                                   plane=rig.plane, sting=sting_src, terms=terms, given=given, given_cov=given_cov)
             d = tf.to_dict()
             h = content_hash({"names": tf.names, "values": tf.values, "cov": tf.cov, "terms": list(tf.terms),
                               "calibration": cal.content_hash})

@@ -90,10 +90,8 @@ def constants_of(cal: CalibrationVersion, tv: TareVersion) -> Constants:
             pars[n] = float(d["value"])
     if v.get("J_t_slugft2") and "J_t" not in pars:
         pars["J_t"] = v["J_t_slugft2"]["value"]
-    fields = {n: x for n, x in pars.items() if n in CONSTANT_FIELDS}
-    others = {n: x for n, x in pars.items() if n not in CONSTANT_FIELDS}
     return replace(c, I_y=v["I_y_slugft2"]["value"], M_thetadot_f=v["M_thetadot_f_ftlbs_per_rad"]["value"],
-                   **fields, terms=canonical_terms(tuple(c.terms) + tare_terms(tv)),
-                   params={**c.params, **others}, cov=np.array(tv.covariance["matrix"]),
+                   terms=canonical_terms(tuple(c.terms) + tare_terms(tv)), cov=np.array(tv.covariance["matrix"]),
                    cov_names=tuple(tv.covariance["names"]),
-                   dof={**c.dof, **{n: float(v) for n, v in (tv.covariance.get("dof") or {}).items() if v}})
+                   dof={**c.dof, **{n: float(v) for n, v in (tv.covariance.get("dof") or {}).items() if v}}
+                   ).with_values(pars)
