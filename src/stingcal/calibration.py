@@ -93,6 +93,31 @@ def _square(a: str) -> Term:
     return Term(f"{a}^2", (a,), lambda df: df[a].to_numpy(dtype=float) ** 2)
 
 
+def _cube(a: str) -> Term:
+    return Term(f"{a}^3", (a,), lambda df: df[a].to_numpy(dtype=float) ** 3)
+
+
+def _loop(a: str) -> Term:
+    """A hysteresis loop that closes at the load cycle's turning points: ``+-(1 - u^2)`` on unloading /
+    loading points, ``u`` the load over the half range about the range's centre (largest at mid-range)."""
+    def build(df: pd.DataFrame) -> np.ndarray:
+        x = df[a].to_numpy(dtype=float)
+        centre, half = 0.5 * (x.max() + x.min()), max(0.5 * (x.max() - x.min()), 1e-300)
+        sgn = np.where((df["direction"] == "unload").to_numpy(), 1.0, -1.0)
+        return sgn * (1.0 - ((x - centre) / half) ** 2)
+    return Term(f"loop({a})", (a, "direction"), build)
+
+
+def _warmup(fraction: float) -> Term:
+    """A zero that warms up exponentially over the session: ``1 - e^{-(t - t_0)/tau}``, ``tau`` a fraction of
+    the session's length."""
+    def build(df: pd.DataFrame) -> np.ndarray:
+        t = df["time_s"].to_numpy(dtype=float)
+        tau = max(fraction * float(np.ptp(t)), 1e-300)
+        return 1.0 - np.exp(-(t - t.min()) / tau)
+    return Term(f"warmup({fraction:g})", ("time_s",), build)
+
+
 CONST = Term("const", (), lambda df: np.ones(len(df)))
 UNLOAD = Term("unload", ("direction",), lambda df: (df["direction"] == "unload").to_numpy(dtype=float))
 DRIFT = Term("time_s", ("time_s",), lambda df: df["time_s"].to_numpy(dtype=float))
@@ -106,6 +131,9 @@ TERMS: dict[str, Term] = {t.name: t for t in [
     _prod("pivot_force_lb", "pivot_moment_ftlb"), _prod("normal_load_lb", "axial_load_lb"),
     _square("applied_moment_ftlb"), _square("applied_angle_rad"), _square("flexure_V"),
     _square("pivot_force_lb"), _square("pivot_moment_ftlb"),
+    _cube("applied_moment_ftlb"), _cube("applied_angle_rad"), _cube("flexure_V"), _cube("pivot_moment_ftlb"),
+    _loop("applied_moment_ftlb"), _loop("applied_angle_rad"), _loop("pivot_force_lb"),
+    _warmup(1 / 8), _warmup(1 / 3),
 ]}
 
 #: kind -> list of (response, terms): the physics sheet's models without any catalogue term
@@ -388,20 +416,10 @@ _UNITS = {"K_b": "ft-lb/V", "zero_b": "V", "K_f": "rad/V", "zero_f": "V", "M_the
 def _unit(name: str) -> str:
     if name in _UNITS:
         return _UNITS[name]
-    from .effects import parameters_of
+    from .effects import parameter
 
-    for ref in _term_refs_with(name):
-        for p in parameters_of(ref):
-            if p.name == name:
-                return p.unit
-    return ""
-
-
-def _term_refs_with(name: str) -> list[str]:
-    from .effects import EFFECTS
-
-    return [f"{e.id}:{w}" if w else e.id for e in EFFECTS.values() for w in (e.wheres or ("",))
-            if e.check_where(w) is None]
+    p = parameter(name)
+    return p.unit if p is not None else ""
 
 
 @dataclass(frozen=True)
@@ -528,7 +546,11 @@ def _derive(fits: dict[str, list[RegressionFit]], refs: tuple[str, ...] = ()
     index, p, cov = _stack(fits)
     coefs = term_coefficients(refs, fits)
     # a nonlinear bridge's curve V - zero = b1 x (1 + q x): q and the zero of its record channel
-    curves = [(kind, resp, t) for _, kind, resp, t in coefs if kind in KIND_CHANNEL and t == f"{KIND_PRIMARY[kind]}^2"]
+    curves = [(kind, resp, t) for _, kind, resp, t in coefs
+              if kind in KIND_CHANNEL and t in (f"{KIND_PRIMARY[kind]}^2", f"{KIND_PRIMARY[kind]}^3")]
+
+    def qname(kind: str, t: str) -> str:
+        return f"{'q3' if t.endswith('^3') else 'q'}_{KIND_CHANNEL[kind]}"
 
     def g(key: tuple[str, str, str], v: np.ndarray) -> float:
         # a term the model leaves out contributes nothing (e.g. no load-dependent stiffness terms)
@@ -548,8 +570,8 @@ def _derive(fits: dict[str, list[RegressionFit]], refs: tuple[str, ...] = ()
         if {"z_ft", "theta_s_rad"} <= resp:
             names += ["dz_dF", "dz_dM", "dtheta_s_dF", "dtheta_s_dM"]
     names += [c[0] for c in coefs]
-    for kind, _, _ in curves:
-        names += [f"q_{KIND_CHANNEL[kind]}", f"zero_{KIND_CHANNEL[kind]}"]
+    for kind, _, t in curves:
+        names += [qname(kind, t), f"zero_{KIND_CHANNEL[kind]}"]
 
     def fn(v: np.ndarray) -> np.ndarray:
         out: dict[str, float] = {}
@@ -579,7 +601,7 @@ def _derive(fits: dict[str, list[RegressionFit]], refs: tuple[str, ...] = ()
             out[name] = g((kind, resp, t), v)
         for kind, resp, t in curves:
             ch = KIND_CHANNEL[kind]
-            out[f"q_{ch}"] = g((kind, resp, t), v) / g((kind, resp, KIND_PRIMARY[kind]), v)
+            out[qname(kind, t)] = g((kind, resp, t), v) / g((kind, resp, KIND_PRIMARY[kind]), v)
             out[f"zero_{ch}"] = g((kind, resp, "const"), v)
         return np.array([out[n] for n in names])
 
@@ -634,7 +656,7 @@ def calibrate(sessions: list[BenchSession],
     for name, kind, resp, _ in term_coefficients(refs, fits):
         source_of[name] = [f"{kind}:{resp}"]
     for kind, ch in (("beam", "beam_V"), ("flexure_angle", "flexure_V"), ("sting", "sting_V")):
-        source_of[f"q_{ch}"] = source_of[f"zero_{ch}"] = [f"{kind}:{ch}"]
+        source_of[f"q_{ch}"] = source_of[f"q3_{ch}"] = source_of[f"zero_{ch}"] = [f"{kind}:{ch}"]
     dof = tuple(min(dof_of[k] for k in source_of[n]) for n in names)
     reciprocity = None
     if "dz_dF" in names:

@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["BASE_PHYSICS", "EFFECT_SIZES", "case_spec", "baseline_for", "write_case"]
+__all__ = ["BASE_PHYSICS", "EFFECT_SIZES", "EFFECT_SHAPES", "case_spec", "baseline_for", "write_case"]
 
 #: physics every generated rig has (and the finder's baseline holds, unless it is the concealed effect)
 BASE_PHYSICS = ("sting_motion", "load_dependent_stiffness")
@@ -68,6 +68,18 @@ EFFECT_SIZES: dict[str, EffectSize] = {
 }
 
 
+#: the second shapes of the bench families (the defaults are EFFECT_SIZES'): (effect, shape) -> size range
+EFFECT_SHAPES: dict[tuple[str, str], EffectSize] = {
+    ("hysteresis", "loop"): EffectSize(
+        2e-4, 2e-2, "V", lambda r, s: _effects(r).update(hysteresis_V={"beam_V": s}, hysteresis_shape={"beam_V": "loop"})),
+    ("bridge_nonlinearity", "cubic"): EffectSize(
+        1e-7, 3e-4, "1/V^2", lambda r, s: _effects(r).update(bridge_cubic_per_V2={"beam_V": s})),
+    # a zero warming up over a quarter of the beam session (its 28 points are read 30 s apart)
+    ("zero_drift", "warmup"): EffectSize(
+        1e-5, 3e-3, "V", lambda r, s: _effects(r).update(zero_warmup_V={"beam_V": [s, 0.25 * 27 * 30.0]})),
+}
+
+
 def baseline_for(effect: str | None) -> tuple[str, ...]:
     """The finder's baseline for a case concealing ``effect`` (None: a clean case)."""
     return tuple(b for b in BASE_PHYSICS if b != effect)
@@ -82,7 +94,8 @@ def _base_spec() -> dict:
 
 
 def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, duration_s: float = 2.0,
-              noise_scale: float = 1.0, n_wind: int = 0, uncalibrated_sting: bool = False) -> dict:
+              noise_scale: float = 1.0, n_wind: int = 0, uncalibrated_sting: bool = False, shape: str = "",
+              also: tuple[tuple[str, float, str], ...] = ()) -> dict:
     """The simulator spec of one blind case (a plain dict, for :func:`stingcal.simulator.spec_from_dict`).
 
     ``noise_scale`` multiplies every noise (bridges, dial gage, inclinometer) and, when it is not 1,
@@ -92,6 +105,8 @@ def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, dura
     -0.4); the concealed effect acts on them too.  The draws come after every other, so a case's rig
     does not depend on ``n_wind``.  ``uncalibrated_sting``: a rig whose sting has no gage and no bench
     session (the rig the paper's calculated form is for); the sting still bends as the case draws it.
+    ``shape``: a bench effect's second shape (:data:`EFFECT_SHAPES`); ``also``: more concealed effects,
+    ``(effect, size, shape)`` each (a pair of effects at once).
     """
     rng = np.random.default_rng(seed)
     raw = copy.deepcopy(_base_spec())
@@ -162,8 +177,9 @@ def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, dura
     if uncalibrated_sting:
         raw["rig"]["sting_gage_instrumented"] = False
         raw["bench"] = [b for b in raw["bench"] if b["kind"] != "sting"]
-    if effect is not None:
-        EFFECT_SIZES[effect].apply(raw, size)
+    for eff, sz, sh in ((effect, size, shape),) + tuple(also):
+        if eff is not None:
+            (EFFECT_SHAPES[(eff, sh)] if sh else EFFECT_SIZES[eff]).apply(raw, sz)
     return raw
 
 

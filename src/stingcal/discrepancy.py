@@ -41,10 +41,12 @@ from .effects.base import RecordInfo
 from .effects.bridges import CHANNEL_KIND, KIND_PRIMARY, KIND_RESPONSE
 from .effects.channel import DELAY_CHANNELS
 from .effects.records import evaluate, mechanics, record_info, tare_residual
-from .errors import FitError, RankDeficientError, StingcalError
+from .errors import FitError, InputDataError, RankDeficientError, StingcalError
 from .formats import Campaign
 from .numerics import jacobian
 from .reduction import RunContext, channel_means, demod_vector
+from .unexplained import (RecordCovariates, bench_proposal, group_of, harmonic_orders, propose, record_library,
+                          records_signature)
 
 __all__ = ["CATALOGUE", "Finding", "Diagnosis", "diagnose_campaign", "records_misfit", "oracle_strength"]
 
@@ -58,8 +60,16 @@ _RECORD_EFFECTS = ("sting_motion", "unbalance", "gravity_pendulum", "dry_frictio
 
 
 def _covered(baseline: set[str], eff: str, where: str = "") -> bool:
-    """Whether the baseline already holds ``eff`` (unqualified: on every channel or kind) or ``eff:where``."""
-    return eff in baseline or (bool(where) and f"{eff}:{where}" in baseline)
+    """Whether the baseline already holds ``eff`` (unqualified: on every channel or kind, in any shape) or
+    ``eff:where`` (in any shape)."""
+    for b in baseline:
+        e, q = split_ref(b)
+        if e != eff:
+            continue
+        kind = q.partition("/")[0]
+        if not kind or (where and kind == where):
+            return True
+    return False
 
 
 def _bench_refs(baseline: set[str]) -> tuple[str, ...]:
@@ -130,17 +140,45 @@ class Diagnosis:
 
 
 # --------------------------------------------------------------------------- bench scope
-def _bench_candidates(kind: str, df, baseline: set[str]) -> list[tuple[str, list[str], str]]:
-    """(effect, extra terms, detail) candidates for one session kind, from the effects' bench terms."""
+def _bench_candidates(kind: str, df, baseline: set[str]) -> list[tuple[str, list[tuple[str, list[str]]], str]]:
+    """(effect, [(shape, extra terms)], detail) candidates for one session kind, from the effects' bench
+    terms: one candidate a family, with every shape physics allows it that the session can carry."""
     cands = []
     for eid in _BENCH_EFFECTS:
         e = EFFECTS[eid]
         if _covered(baseline, eid, kind):
             continue
-        extra = e.bench_terms(kind, df, kind if e.where else "")
-        if extra:
-            cands.append((eid, list(extra), e.bench_detail.format(primary=KIND_PRIMARY[kind])))
+        shapes = getattr(e, "shapes", lambda: ())() or ("",)
+        opts = []
+        for sh in shapes:
+            where = (kind if e.where else "") + (f"/{sh}" if sh and sh != shapes[0] else "")
+            extra = e.bench_terms(kind, df, where)
+            if extra:
+                opts.append((sh if sh != shapes[0] else "", list(extra)))
+        if opts:
+            cands.append((eid, opts, e.bench_detail.format(primary=KIND_PRIMARY[kind])))
     return cands
+
+
+def _best_shape(kind: str, df, response: str, terms: list[str], base_fit: Any, opts: list[tuple[str, list[str]]]
+                ) -> tuple[float, float, str, list[str], Any] | None:
+    """The family's best-fitting shape and its p value corrected for choosing among the shapes
+    (Bonferroni within the family: the family spends one test's false-alarm level)."""
+    best = None
+    for shape, extra in opts:
+        ext = tuple(terms + [t for t in extra if t not in terms])
+        try:
+            check_design(kind, df, ext)
+            e_fit = fit_regression(kind, df, response, ext)
+        except (RankDeficientError, FitError, InputDataError):
+            continue
+        F, p, _ = e_fit.result.compare_f_test(base_fit.result)
+        if best is None or p < best[0]:
+            best = (float(p), float(F), shape, extra, e_fit)
+    if best is None:
+        return None
+    p, F, shape, extra, e_fit = best
+    return min(1.0, p * len(opts)), F, shape, extra, e_fit
 
 
 def _baseline_terms(kind: str, response: str, baseline: set[str], df=None) -> tuple[str, ...]:
@@ -149,9 +187,10 @@ def _baseline_terms(kind: str, response: str, baseline: set[str], df=None) -> tu
     return dict(models_for_terms(_bench_refs(baseline), cols)[kind])[response]
 
 
-def _bench_term(eff: str, kind: str) -> str:
-    """The term reference of a bench finding."""
-    return eff if not EFFECTS[eff].where else f"{eff}:{kind}"
+def _bench_term(eff: str, kind: str, shape: str = "") -> str:
+    """The term reference of a bench finding (its shape when not the family's default)."""
+    ref = eff if not EFFECTS[eff].where else f"{eff}:{kind}"
+    return f"{ref}/{shape}" if shape else ref
 
 
 def _holdout_gain(kind: str, df, response: str, base: tuple[str, ...], ext: tuple[str, ...]) -> float:
@@ -180,24 +219,23 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                 except (RankDeficientError, FitError):
                     break
                 step = []
-                for eff, extra, detail in cands:
+                for eff, opts, detail in cands:
                     if eff in accepted:
                         continue
-                    ext = tuple(terms + [t for t in extra if t not in terms])
-                    try:
-                        check_design(kind, df, ext)
-                        e_fit = fit_regression(kind, df, response, ext)
-                    except (RankDeficientError, FitError):
+                    best = _best_shape(kind, df, response, terms, base_fit, opts)
+                    if best is None:
                         tested.append({"effect": eff, "session": s.header.session_id, "testable": False,
                                        "detail": "the design cannot separate it (e.g. loads taken in time order)"})
                         continue
-                    F, p, _ = e_fit.result.compare_f_test(base_fit.result)
-                    step.append((float(p), float(F), eff, extra, detail, e_fit))
-                    tested.append({"effect": eff, "session": s.header.session_id, "F": float(F), "p_value": float(p)})
+                    p, F, shape, extra, e_fit = best
+                    step.append((p, F, eff, extra, detail, e_fit, shape))
+                    tested.append({"effect": eff, "session": s.header.session_id, "F": F, "p_value": p,
+                                   **({"shape": shape} if shape else {}),
+                                   **({"shapes_tried": [o[0] or "default" for o in opts]} if len(opts) > 1 else {})})
                 if not step:
                     break
                 step.sort(key=lambda r: r[0])
-                p, F, eff, extra, detail, e_fit = step[0]
+                p, F, eff, extra, detail, e_fit, shape = step[0]
                 bound = alpha / m_total
                 if p >= bound:
                     break
@@ -206,12 +244,14 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                               "stderr": float(e_fit.stderr[e_fit.terms.index(t)]), "unit": f"{response} per {t}"}
                           for t in extra}
                 f = Finding(effect=eff, where={"records": [], "sessions": [s.header.session_id], "channel": response,
-                                               "detail": f"{kind} session: {detail}"},
+                                               "detail": f"{kind} session: {detail}"
+                                                         + (f" (shape: {shape})" if shape else ""),
+                                               **({"shape": shape} if shape else {})},
                             explanation=CATALOGUE[eff].explanation, parameters=params, statistic=F, p_value=p,
                             rms_before=base_fit.resid_std, rms_after=e_fit.resid_std,
                             held_out={"press_ratio": gain},
                             bias=_bench_bias(kind, base_fit, e_fit), model=tuple(e_fit.terms), dof_after=e_fit.dof,
-                            term=_bench_term(eff, kind))
+                            term=_bench_term(eff, kind, shape))
                 accepted.add(eff)
                 terms = list(e_fit.terms)
                 if gain > 1.0:
@@ -219,18 +259,50 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                 else:
                     f.status = "unresolved: does not predict held-out points better"
                     unresolved.append(f)
-            finals.append((s.header.session_id, response, fit_regression(kind, df, response, tuple(terms))))
+            finals.append((s, response, fit_regression(kind, df, response, tuple(terms))))
     # outlying points no term explains: Bonferroni over every bench point of the campaign
     n_all = sum(f.n for _, _, f in finals)
-    for sid, response, f in finals:
+    for sess, response, f in finals:
+        sid = sess.header.session_id
         crit = scipy.stats.t.isf(alpha / (2 * max(n_all, 1)), max(f.dof - 1, 1))
         out = [int(pt) for pt, t in zip(f.points, f.diagnostics.studentized) if abs(t) > crit]
         if out:
+            sig, prop = _describe_bench(sess, f, out)
             unexplained.append({"where": {"records": [], "sessions": [sid], "channel": response,
                                           "detail": f"points {out} lie off every model (studentized residual "
                                                     f"beyond {crit:.2f})"},
-                                "detail": "outlying bench points that no catalogue term explains"})
+                                "detail": "outlying bench points that no catalogue term explains"
+                                          + (f"; best generic term: {prop['term']}" if prop else ""),
+                                "signature": sig, "proposal": prop})
     return findings, unresolved, tested, unexplained
+
+
+def _describe_bench(session: Any, fit: Any, outliers: list[int]) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Signature (which points, against which load, time and direction) and best generic regressors of
+    what a bench session's final regression leaves (:mod:`stingcal.unexplained`)."""
+    from .calibration import TERMS
+
+    df = session.points
+    kind = session.header.kind
+    load = KIND_PRIMARY[kind] if kind != "flexure_stiffness" else "applied_moment_ftlb"
+    y = np.asarray(fit.diagnostics.studentized)
+    cov = {"load": df[load].to_numpy(dtype=float)}
+    if "time_s" in df:
+        cov["time"] = df["time_s"].to_numpy(dtype=float)
+    if "direction" in df:
+        cov["direction (unload)"] = (df["direction"] == "unload").to_numpy(dtype=float)
+    dep = []
+    for name, x in cov.items():
+        if np.ptp(x) > 0 and len(y) > 3:
+            rho, pv = scipy.stats.spearmanr(x, np.abs(y))
+            if np.isfinite(rho):
+                dep.append({"on": name, "spearman_rho": float(rho), "p_value": float(pv)})
+    sig = {"sessions": [session.header.session_id], "points": outliers, "channel": fit.response,
+           "part": "isolated points" if len(outliers) <= max(1, len(y) // 10) else "a pattern over the session",
+           "depends_on": sorted(dep, key=lambda d: d["p_value"])}
+    X = np.column_stack([TERMS[t].build(df) for t in fit.terms])
+    unit = "V" if fit.response.endswith("_V") else fit.response.rsplit("_", 1)[-1]
+    return sig, bench_proposal(np.asarray(fit.resid), X, df, load, unit)
 
 
 def _bench_bias(kind: str, base, ext) -> dict[str, float]:
@@ -259,6 +331,12 @@ class _Rec:
     info: RecordInfo
     sting_pole: complex | None = None
     sting_L: np.ndarray | None = None
+    t_rec: float = 0.0  # recorded time [POSIX s]
+    record: Any = None  # the record itself (for the signature of an unexplained residual)
+    #: a generic stiffness [ft-lb/rad] and damping [ft-lb-s/rad] added to this record's model (the
+    #: unexplained residual's proposals are differentiated through them)
+    dK: float = 0.0
+    dC: float = 0.0
 
 
 def _own(e: str) -> list[tuple[str, str]]:
@@ -290,7 +368,8 @@ def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = No
             L = np.linalg.inv(np.linalg.cholesky(dm.sting_cov + np.eye(2) * 1e-30))
         items.append(_Rec(h.run_id, h.technique, dm, RunContext.from_record(r, campaign.model_for(r),
                                                                             campaign.rig.plane),
-                          chans, xd, cov, damper, record_info(dm, c.K_f, channel_means(r)), pole, L))
+                          chans, xd, cov, damper, record_info(dm, c.K_f, channel_means(r)), pole, L,
+                          h.recorded_at.timestamp(), r))
     return items
 
 
@@ -391,14 +470,18 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
     for k, it in enumerate(items):
         s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
         ph = {ch: complex(it.xd[2 + 2 * i], it.xd[3 + 2 * i]) for i, ch in enumerate(it.channels)}
-        ev = evaluate(s, ph, cc, it.ctx, terms, pp, it.info, src)
-        e = tare_residual(ev, cc, p[f"C_{it.run_id}"] if it.damper is not None else 0.0)
+        ck = cc if not (it.dK or it.dC) else _light(cc, {}, M_theta_f=cc.M_theta_f + it.dK,
+                                                   M_thetadot_f=cc.M_thetadot_f + it.dC)
+        ev = evaluate(s, ph, ck, it.ctx, terms, pp, it.info, src)
+        e = tare_residual(ev, ck, p[f"C_{it.run_id}"] if it.damper is not None else 0.0)
         r = np.array([e.real, e.imag])
         out.append(whiten[k] @ r if whiten is not None else r)
     if emit:
         for it in items:
             if it.sting_pole is not None:
-                out.append(it.sting_L @ _sting_pole_residual(it, cc, p, terms, pp))
+                ck = cc if not (it.dK or it.dC) else _light(cc, {}, M_theta_f=cc.M_theta_f + it.dK,
+                                                           M_thetadot_f=cc.M_thetadot_f + it.dC)
+                out.append(it.sting_L @ _sting_pole_residual(it, ck, p, terms, pp))
     if with_prior and pr.names:
         out.append(pr.L_inv @ (np.array([cal[n] for n in pr.names]) - pr.c0))
     return np.concatenate(out)
@@ -463,6 +546,8 @@ class _RecFit:
     k: int
     per_record: np.ndarray
     sting_rows: bool = False
+    r: np.ndarray | None = None  # the whitened residual: records' rows, sting-pole rows, prior rows
+    jac: np.ndarray | None = None  # its Jacobian in the parameters' own units
     params: dict[str, float] = field(default_factory=dict)
 
 
@@ -585,18 +670,33 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
         fit2 = solve(cold / scale)
         if float(fit2.fun @ fit2.fun) < float(fit.fun @ fit.fun):
             fit = fit2
+    if sting_rows and "sting_motion:records" in effects and float(fit.fun @ fit.fun) / dof > 4.0:
+        # a sting fitted from the records alone: the tare equations leave a valley of (compliance, tip
+        # mass, tip inertia) that the sting poles cut; from a point in the wrong part of it the fit stays
+        # there (residual 400 times the noise).  Start again at compliances of other sizes.
+        for factor in (0.3, 0.6, 1.5, 3.0):
+            z = _start_vector(lay, c, None)
+            for i, n in enumerate(names):
+                if n.startswith("sting_G"):
+                    z[i] *= factor
+                elif n == "J_t":
+                    z[i] = 0.01
+            z[names.index("m_t")] = _initial_tip_mass(items, c, z, names, effects)
+            fit2 = solve(z / scale)
+            if float(fit2.fun @ fit2.fun) < float(fit.fun @ fit.fun):
+                fit = fit2
     r = fit.fun
     x = scale * fit.x
     n, k = len(r), len(x0)
+    J = fit.jac / scale  # d r / d x
     try:
-        J = fit.jac / scale  # d r / d x
         cov = np.linalg.inv(J.T @ J) * max(float(r @ r) / max(n - k, 1), 1.0)
     except np.linalg.LinAlgError:
         cov = np.full((k, k), np.inf)
     n_cal = len(pr.names)
     per = (r[: 2 * len(items)].reshape(-1, 2) ** 2).sum(axis=1)
     # the prior rows and the calibration parameters cancel in the degrees of freedom
-    return _RecFit(effects, x, cov, float(r @ r), n - n_cal, k - n_cal, per, sting_rows,
+    return _RecFit(effects, x, cov, float(r @ r), n - n_cal, k - n_cal, per, sting_rows, r=r, jac=J, params=
                    {name: float(v) for name, v in zip(names, x)})
 
 
@@ -672,8 +772,9 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
             if e in cur.effects or _needs_sting(e) and not moves(cur.effects) or _redundant(e, cur.effects):
                 continue
             try:
-                f = _fit_records(items, c, cur.effects + (e,), sting_src, whiten, rows, cur.params)
-            except (np.linalg.LinAlgError, ValueError, StingcalError):
+                f = _fit_records(items, c, cur.effects + (e,), sting_src, whiten, rows, cur.params,
+                                 max_nfev=_STEP_NFEV)
+            except (np.linalg.LinAlgError, ArithmeticError, ValueError, StingcalError):
                 continue
             p_add = f.k - cur.k
             dof = f.n - f.k
@@ -695,6 +796,10 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         if p >= alpha / len(step):
             break
         loo = _leave_one_out(items, c, cur.effects, e, sting_src, whiten, rows, cur.params, f.params)
+        if moves((e,)):
+            # the sting's motion is judged by what it predicts of held-out records, not by the stability of
+            # five correlated parameters the tare equations leave in a valley until the sting poles join
+            loo["stable"] = True
         finding = _record_finding(e, cur, f, items, F, p, loo, _prior_of(c).names)
         _note_rival_channels(finding, e, f, step[1:])
         # re-weight at the new model (the equations' sensitivity to the demodulation depends on it);
@@ -714,6 +819,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         # rms_before/rms_after stay those of this step's fits (same rows, same weights): comparable
         if loo["held_out_improved"] and loo["stable"]:
             findings.append(finding)
+            _second_look(unresolved, findings, items, c, cur, whiten, sting_src, finding.term)
         else:
             finding.status = "unresolved: " + ("not stable across records" if not loo["stable"]
                                                else "does not improve the held-out records")
@@ -724,11 +830,17 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         chi2_p = float(scipy.stats.chi2.sf(cur.rss, dof))
         if chi2_p < alpha:
             worst = items[int(np.argmax(cur.per_record))].run_id
-            unexplained.append({"where": {"records": [worst], "sessions": [], "channel": "",
+            sig, prop = _describe_records(items, c, cur, whiten, sting_src)
+            unexplained.append({"where": {"records": sig.get("records", [worst]), "sessions": [],
+                                          "channel": sig.get("channel", ""),
                                           "detail": f"tare-equation residual chi2 = {cur.rss:.3g} on {dof} dof "
                                                     f"(p = {chi2_p:.2g}); largest in {worst}"},
                                 "detail": "the oscillation records disagree with the model beyond their noise and "
-                                          "no catalogue effect explains it"})
+                                          "no catalogue effect explains it"
+                                          + (f"; best generic term: {prop['term']}" if prop else ""),
+                                "signature": sig, "proposal": prop})
+            if prop is not None:
+                _second_look_against(prop, findings, unresolved, items, c, cur, whiten, sting_src, alpha)
     joint = _joint_parameters(cur, items, _prior_of(c).names, findings + unresolved)
     summary = {"rms_start": math.sqrt(start.rss / start.n), "rms_end": math.sqrt(cur.rss / cur.n),
                "rms_end_per_dof": math.sqrt(cur.rss / max(cur.n - cur.k, 1)), "dof_end": cur.n - cur.k,
@@ -738,6 +850,115 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                "sting_poles_used": cur.sting_rows, "joint": joint,
                "units": "whitened tare-equation residual (1 = the records' own noise)"}
     return findings, unresolved, tested, unexplained, summary
+
+
+def _second_look(unresolved: list[Finding], findings: list[Finding], items: list[_Rec], c: Constants,
+                 cur: _RecFit, whiten: list[np.ndarray], sting_src: str, after: str) -> None:
+    """Once another effect is accepted, test again every effect left unresolved by its held-out records:
+    with the new effect in the model (a lag beside dry friction, say) the held-out prediction it failed may
+    now improve.  Promoted effects keep their place in the model (they were never taken out of it)."""
+    for f in [u for u in unresolved if u.term in cur.effects and not u.where.get("sessions")]:
+        base = tuple(e for e in cur.effects if e != f.term)
+        loo = _leave_one_out(items, c, base, f.term, sting_src, whiten, cur.sting_rows, cur.params, cur.params)
+        if loo["held_out_improved"] and loo["stable"]:
+            f.status = f"accepted on a second look, after {after}"
+            f.held_out = {k: v for k, v in loo.items() if isinstance(v, float)}
+            unresolved.remove(f)
+            findings.append(f)
+
+
+def _covariates(items: list[_Rec], c: Constants, whiten: list[np.ndarray]) -> list[RecordCovariates]:
+    out = []
+    for it, W in zip(items, whiten):
+        s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
+        amp = abs(c.K_f * it.dm.phasors["flexure_V"])
+        out.append(RecordCovariates(it.run_id, s, amp, it.t_rec, it.ctx.normal_load, W))
+    return out
+
+
+def _generic_columns(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str
+                     ) -> dict[str, tuple[np.ndarray, str]]:
+    """The generic library as columns of the final fit's residual: each term's per-record stiffness and
+    damping differentiated through the whole records' model (tare equations and sting-pole rows), and a
+    lag of the flexure channel (the catalogue lags only the beam and sting channels against it)."""
+    cov = _covariates(items, c, whiten)
+
+    def resid(rs: list[_Rec]) -> np.ndarray:
+        return _residuals(fit.x, rs, c, fit.effects, sting_src, whiten, sting_rows=fit.sting_rows)
+
+    cols: dict[str, tuple[np.ndarray, str]] = {}
+    for name, (K, C, unit) in record_library(cov).items():
+        scale = max(float(np.max(np.abs(K))) / 10.0, float(np.max(np.abs(C))), 1e-300)
+        h = 1e-3 / scale  # a stiffness of ~1e-2 ft-lb/rad, a damping of ~1e-3 ft-lb-s/rad
+        plus = [replace(it, dK=h * K[k], dC=h * C[k]) for k, it in enumerate(items)]
+        minus = [replace(it, dK=-h * K[k], dC=-h * C[k]) for k, it in enumerate(items)]
+        cols[name] = ((resid(plus) - resid(minus)) / (2 * h), unit)
+
+    def shifted(tau: float) -> list[_Rec]:
+        out = []
+        for it in items:
+            s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
+            xd = it.xd.copy()
+            a = complex(xd[2], xd[3]) * np.exp(s * tau)
+            xd[2], xd[3] = a.real, a.imag
+            out.append(replace(it, xd=xd))
+        return out
+
+    cols["lag of the flexure channel"] = ((resid(shifted(1e-6)) - resid(shifted(-1e-6))) / 2e-6, "s")
+    return cols
+
+
+def _describe_records(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str
+                      ) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Signature and best generic term of what the records' final fit leaves (:mod:`stingcal.unexplained`)."""
+    cov = _covariates(items, c, whiten)
+    n_rec = 2 * len(items)
+    harm: dict[str, dict[int, int]] = {}
+    for it in items:
+        if it.technique != "forced" or it.record is None:
+            continue
+        rec = it.record
+        keep = rec.t_s >= it.dm.t_start
+        found = harmonic_orders(rec.t_s[keep], {ch: v[keep] for ch, v in rec.channels.items()}, it.dm.omega)
+        for ch, orders in found.items():
+            for h in orders:
+                harm.setdefault(ch, {}).setdefault(h, 0)
+                harm[ch][h] += 1
+    sig = records_signature(cov, fit.r[:n_rec], {ch: {f"order {h}": n for h, n in d.items()} for ch, d in harm.items()})
+    if harm:
+        sig["channel"] = max(harm, key=lambda ch: sum(harm[ch].values()))
+    prop = propose(fit.r, fit.jac, _generic_columns(items, c, fit, whiten, sting_src))
+    return sig, prop
+
+
+def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolved: list[Finding],
+                         items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str,
+                         alpha: float) -> None:
+    """Demote an accepted records finding that the best generic term explains as well: with the generic
+    term in the (linearised) model, dropping the finding's parameters must still worsen the fit
+    significantly, or the catalogue effect was only the nearest look-alike of physics it does not hold."""
+    lib = _generic_columns(items, c, fit, whiten, sting_src)
+    chosen = prop["term"].split(" + ")
+    G = np.column_stack([np.asarray(col, dtype=float) for name, (col, _) in lib.items() if group_of(name) in chosen])
+    names = [nm for nm, _, _ in _layout(fit.effects, items, _prior_of(c).names, fit.sting_rows)]
+    n = len(fit.r)
+    for f in [f for f in findings if f.term in fit.effects and not f.where.get("sessions")]:
+        own = [names.index(nm) for nm, _ in _own(f.term) if nm in names]
+        if not own:
+            continue
+        keep = [j for j in range(fit.jac.shape[1]) if j not in own]
+        A = np.column_stack([fit.jac, G])
+        B = np.column_stack([fit.jac[:, keep], G])
+        rA = fit.r - A @ np.linalg.lstsq(A, fit.r, rcond=None)[0]
+        rB = fit.r - B @ np.linalg.lstsq(B, fit.r, rcond=None)[0]
+        dof = max(n - A.shape[1], 1)
+        F = ((float(rB @ rB) - float(rA @ rA)) / len(own)) / max(float(rA @ rA) / dof, 1e-300)
+        p = float(scipy.stats.f.sf(F, len(own), dof))
+        if p >= alpha:
+            f.status = (f"unresolved: the best generic term ({prop['term']}) explains its signal as well "
+                        f"(F = {F:.3g}, p = {p:.2g} for keeping it beside that term)")
+            findings.remove(f)
+            unresolved.append(f)
 
 
 def _joint_parameters(fit: _RecFit, items: list[_Rec], cal_names: tuple[str, ...], found: list[Finding]
@@ -833,6 +1054,9 @@ def _source(sting_src: str, effects: tuple[str, ...]) -> str:
 
 #: evaluations a leave-one-out fold's warm-started fit may take
 _LOO_NFEV = 300
+#: evaluations a step's candidate fit, warm-started from the current model, may take (a candidate beside a
+#: sting fitted from the records crawled 13 s along the tip inertia's flat valley)
+_STEP_NFEV = 500
 
 
 def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e: str, sting_src: str,
@@ -853,7 +1077,7 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
             fb = _fit_records(rest, c, effects, sting_src, wrest, rows, start, max_nfev=_LOO_NFEV)
             fe = _fit_records(rest, c, effects + (e,), sting_src, wrest, rows, {**start, **(start_e or {})},
                               max_nfev=_LOO_NFEV)
-        except (np.linalg.LinAlgError, ValueError, StingcalError):
+        except (np.linalg.LinAlgError, ArithmeticError, ValueError, StingcalError):
             continue
         held = [items[k]]
         # predict the held-out record: its own damper damping is refitted (a nuisance), everything else fixed
@@ -868,8 +1092,13 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
     stable = True
     if len(sizes) >= 2:
         sz, se = np.array(sizes), np.array(ses)
-        mean = float(np.average(sz, weights=1 / se**2))
-        stable = bool(np.all(np.abs(sz - mean) < 5 * np.maximum(se, 1e-300) + 0.2 * abs(mean)))
+        ok = np.isfinite(sz) & np.isfinite(se) & (se > 0)
+        if ok.sum() < 2:  # the folds cannot say how big it is (a singular fit in every fold)
+            stable = False
+        else:
+            w = 1 / se[ok] ** 2
+            mean = float(np.sum(w * sz[ok]) / np.sum(w))
+            stable = bool(np.all(np.abs(sz[ok] - mean) < 5 * se[ok] + 0.2 * abs(mean)))
     return {"held_out_rss_without": gain_base, "held_out_rss_with": gain_ext,
             "held_out_improved": gain_ext < gain_base, "stable": stable}
 
@@ -1000,29 +1229,50 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
     unresolved, unexplained, tested = [], [], []
     f_r: list[Finding] = []
     f_h: list[Finding] = []
-    f_b, u_b, t_b, x_b = _bench_scope(campaign, base, alpha)
-    unresolved += u_b
-    tested += t_b
-    unexplained += x_b
+    f_b: list[Finding] = []
     residuals: dict[str, Any] = {}
+    try:
+        f_b, u_b, t_b, x_b = _bench_scope(campaign, base, alpha)
+        unresolved += u_b
+        tested += t_b
+        unexplained += x_b
+    except Exception as exc:  # noqa: BLE001 - a step that cannot proceed is reported, never a traceback
+        unexplained.append(_failed("bench sessions", exc, [s.header.session_id for s in campaign.bench]))
     if campaign.runs and campaign.rig is not None:
         # the records are fitted with bench constants that already carry what the bench scope found
         bench_effects = base | {f.term for f in f_b}
-        c = constants if constants is not None and not f_b else _constants(campaign, bench_effects)
-        if c is not None:
-            src = _sting_source(campaign, c)
-            f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src)
-            if residuals:
-                residuals["bench_effects"] = sorted(bench_effects)
-            unresolved += u_r
-            tested += t_r
-            unexplained += x_r
-        f_h, t_h = _harmonic_scope(campaign, base, alpha)
-        tested += t_h
+        try:
+            c = constants if constants is not None and not f_b else _constants(campaign, bench_effects)
+            if c is not None:
+                src = _sting_source(campaign, c)
+                f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src)
+                if residuals:
+                    residuals["bench_effects"] = sorted(bench_effects)
+                unresolved += u_r
+                tested += t_r
+                unexplained += x_r
+        except Exception as exc:  # noqa: BLE001
+            f_r = []
+            unexplained.append(_failed("oscillation records (tare equations)", exc,
+                                       [r.header.run_id for r in campaign.runs if r.header.condition != "wind"]))
+        try:
+            f_h, t_h = _harmonic_scope(campaign, base, alpha)
+            tested += t_h
+        except Exception as exc:  # noqa: BLE001
+            unexplained.append(_failed("record harmonics", exc, [r.header.run_id for r in campaign.runs]))
     # one list over the scopes: the most significant scope head first, each scope's acceptance order kept
     return Diagnosis(findings=_merge_by_p([f_b, f_r, f_h]),
                      unresolved=unresolved, unexplained=unexplained, baseline=tuple(baseline),
                      candidates_tested=tested, residuals=residuals)
+
+
+def _failed(step: str, exc: BaseException, where: list[str]) -> dict[str, Any]:
+    """An *unexplained* entry for a step that could not proceed: which step, and why."""
+    return {"where": {"records": [w for w in where if w.startswith("R")], "sessions": [w for w in where
+                                                                                     if not w.startswith("R")],
+                      "channel": "", "detail": f"the {step} step could not be completed: {type(exc).__name__}: {exc}"},
+            "detail": f"the finder could not fit the {step}; nothing is claimed about them", "failed_step": step,
+            "signature": None, "proposal": None}
 
 
 def _route_level(campaign: Campaign, alpha: float) -> float:
@@ -1062,12 +1312,19 @@ def _constants(campaign: Campaign, baseline: set[str]) -> Constants | None:
     return calibration_constants(cs)
 
 
-def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, alpha: float = 0.01) -> float:
+def _default_shape(effect: str) -> str:
+    shapes = getattr(EFFECTS[effect], "shapes", lambda: ())()
+    return shapes[0] if shapes else ""
+
+
+def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, alpha: float = 0.01,
+                    shape: str = "") -> float:
     """How strong a *known* effect is in a campaign: sqrt(F / F_critical) of adding it to the baseline alone.
 
     1 is the detection threshold of the finder's first step at the same campaign-wide ``alpha``
     (:func:`_route_level`, then Bonferroni over the step's candidates); used to score blind cases,
-    never by :func:`diagnose_campaign` itself.
+    never by :func:`diagnose_campaign` itself.  ``shape``: the true shape of a bench effect (the
+    oracle knows it; the finder spends its family's level choosing among the shapes).
     """
     base = set(baseline)
     alpha = _route_level(campaign, alpha)
@@ -1075,8 +1332,11 @@ def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, 
         best = 0.0
         for s in campaign.bench:
             kind, df = s.header.kind, s.points
-            for eff, extra, _ in _bench_candidates(kind, df, base):
+            for eff, opts, _ in _bench_candidates(kind, df, base):
                 if eff != effect:
+                    continue
+                extra = dict(opts).get(shape if shape != _default_shape(effect) else "", None)
+                if extra is None:
                     continue
                 response = KIND_RESPONSE[kind]
                 terms = _baseline_terms(kind, response, base, df)
@@ -1095,6 +1355,8 @@ def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, 
     src = _sting_source(campaign, c)
     effects = _records_refs(base)
     name = {"channel_delay": "channel_delay:beam_V", "bridge_crosstalk": "bridge_crosstalk:sting_V"}.get(effect, effect)
+    if effect == "sting_motion" and not _sting_calibrated(c):
+        name = "sting_motion:records"
     b, W = _weighted_fit(items, c, effects, src, moves(effects))
     e = _fit_records(items, c, effects + (name,), src, W, b.sting_rows, b.params)
     p_add, dof = max(e.k - b.k, 1), e.n - e.k

@@ -99,12 +99,22 @@ class Effects:
         Linear drift of a channel's zero, in runs over the record and on the bench over the session.
     hysteresis_V : dict [V]
         Bench load/unload hysteresis of a bridge: ``+h`` on unloading points, ``0`` on loading.
+    hysteresis_shape : dict
+        ``"offset"`` (default: ``+h`` on every unloading point) or ``"loop"``: a loop that closes at the
+        load cycle's turning points, ``+-h/2 (1 - u^2)`` on unloading/loading (``u`` the load over the
+        half range about the range's centre), largest at mid-range as real loops are.
+    bridge_cubic_per_V2 : dict [1/V^2]
+        Cubic bridge nonlinearity, ``V_out = V + k3 V^3`` (with the quadratic, on the zero-less output).
+    zero_warmup_V : dict
+        Exponential warm-up of a channel's zero on the bench, ``{ch: [A_V, tau_s]}``: ``A (1 - e^{-t/tau})``.
     coulomb_friction_ftlb : float [ft-lb]
         Dry friction in the flexure/linkage, moment ``-M_c sign(thetadot_f)`` on the model.
     quadratic_damping : float [ft-lb-s^2/rad^2]
         Amplitude-dependent damping, moment ``-c2 |thetadot_f| thetadot_f`` on the model.
+    cubic_stiffness : float [ft-lb/rad^3]
+        A hardening (positive) or softening flexure spring, moment ``-k3 theta_f^3`` on the model.
     substeps : int
-        Substeps per sample when a nonlinear damping effect is on.
+        Substeps per sample when a nonlinear effect is on.
     """
 
     channel_delay_s: dict[str, float] = field(default_factory=dict)
@@ -112,13 +122,17 @@ class Effects:
     bridge_nonlinearity_per_V: dict[str, float] = field(default_factory=dict)
     zero_drift_V_per_s: dict[str, float] = field(default_factory=dict)
     hysteresis_V: dict[str, float] = field(default_factory=dict)
+    hysteresis_shape: dict[str, str] = field(default_factory=dict)
+    bridge_cubic_per_V2: dict[str, float] = field(default_factory=dict)
+    zero_warmup_V: dict[str, list[float]] = field(default_factory=dict)
     coulomb_friction_ftlb: float = 0.0
     quadratic_damping: float = 0.0
+    cubic_stiffness: float = 0.0
     substeps: int = 8
 
     @property
     def nonlinear_dynamics(self) -> bool:
-        return self.coulomb_friction_ftlb != 0.0 or self.quadratic_damping != 0.0
+        return self.coulomb_friction_ftlb != 0.0 or self.quadratic_damping != 0.0 or self.cubic_stiffness != 0.0
 
 
 @dataclass
@@ -236,11 +250,12 @@ def _steady_response(dyn: RigDynamics, omega: float, Mb_bar: float, eff: Effects
     r = frequency_response(dyn, omega)
     if not eff.nonlinear_dynamics or omega <= 0 or Mb_bar == 0:
         return r
-    Mc, c2 = eff.coulomb_friction_ftlb, eff.quadratic_damping
+    Mc, c2, k3 = eff.coulomb_friction_ftlb, eff.quadratic_damping, eff.cubic_stiffness
     A = abs(r.theta_f) * abs(Mb_bar)
     for _ in range(100):
         c_eq = 4 * Mc / (math.pi * omega * max(A, 1e-12)) + 8 * c2 * omega * A / (3 * math.pi)
-        fl = replace(dyn.flexure, M_thetadot_f=dyn.flexure.M_thetadot_f - c_eq)
+        fl = replace(dyn.flexure, M_thetadot_f=dyn.flexure.M_thetadot_f - c_eq,
+                     M_theta_f=dyn.flexure.M_theta_f - 0.75 * k3 * A * A)
         r = frequency_response(dyn.with_(flexure=fl), omega)
         A_new = abs(r.theta_f) * abs(Mb_bar)
         if abs(A_new - A) <= 1e-12 * max(A, 1e-300):
@@ -280,7 +295,7 @@ def _substeps(x: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, k: int, n: int, e
     second order in the substep: holding the start value instead leaves an error of order ``M_c h`` at
     every reversal, which rings the lightly damped modes.
     """
-    Mc, c2 = eff.coulomb_friction_ftlb, eff.quadratic_damping
+    Mc, c2, k3 = eff.coulomb_friction_ftlb, eff.quadratic_damping, eff.cubic_stiffness
     g = float(Gam[n])  # flexure-rate change over a substep per unit moment
     for _ in range(k):
         free = Phi @ x
@@ -288,6 +303,9 @@ def _substeps(x: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, k: int, n: int, e
         if r0 == 0.0 and Mc:  # at rest (a release): friction opposes the motion the step starts
             r0 = float(free[n])
         u_c = -Mc * np.sign(r0)
+        if k3:  # the cubic spring's moment at the substep's mid angle (second order in the substep)
+            th = 0.5 * (x[0] + free[0])
+            u_c = u_c - k3 * th * th * th
         u_d = 0.0
         if c2:
             # velocity-squared damping -c2 |r| r taken implicit in the step's end rate: held at its start
@@ -347,8 +365,9 @@ def _finish_channel(name: str, clean: np.ndarray, t: np.ndarray, sources: dict[s
     """Linear bridge output [V] -> recorded volts: nonlinearity, crosstalk, drift, zero, noise, ADC."""
     v = clean.copy()
     k2 = eff.bridge_nonlinearity_per_V.get(name, 0.0)
-    if k2:
-        v = v + k2 * v**2
+    k3 = eff.bridge_cubic_per_V2.get(name, 0.0)
+    if k2 or k3:
+        v = v + k2 * v**2 + k3 * v**3
     for src, c in eff.crosstalk.get(name, {}).items():
         if src not in sources:
             if src in CHANNELS:  # a bridge this record does not carry (no beam in a free record): no signal
@@ -500,7 +519,14 @@ def simulate_bench(plan: BenchPlan, rig_id: str, bridges: Bridges, flexure: Flex
     if plan.read_interval_s:
         cols["time_s"] = t
     unloading = np.array([d == "unload" for d in dirs])
-    hysteresis = {ch: h * unloading for ch, h in eff.hysteresis_V.items()}
+    primary = loads[:, 0]
+    centre, half = 0.5 * (primary.max() + primary.min()), max(0.5 * (primary.max() - primary.min()), 1e-300)
+    loop = 1.0 - ((primary - centre) / half) ** 2  # 0 at the turning points, 1 at mid-range
+    hysteresis = {ch: (h * unloading if eff.hysteresis_shape.get(ch, "offset") == "offset"
+                       else 0.5 * h * loop * np.where(unloading, 1.0, -1.0))
+                  for ch, h in eff.hysteresis_V.items()}
+    for ch, (a, tau) in eff.zero_warmup_V.items():
+        hysteresis[ch] = hysteresis.get(ch, 0.0) + a * (1.0 - np.exp(-t / tau))
 
     def volts(ch: str, clean: np.ndarray, zero: float, extra_sources: dict[str, np.ndarray]) -> np.ndarray:
         v = _finish_channel(ch, clean, t, extra_sources, zero, eff, plan.noise_V, rng, None)
@@ -617,8 +643,11 @@ def spec_from_dict(raw: dict[str, Any], file: str = "<spec>") -> CampaignSpec:
     effects = Effects(channel_delay_s=e.get("channel_delay_s", {}), crosstalk=e.get("crosstalk", {}),
                       bridge_nonlinearity_per_V=e.get("bridge_nonlinearity_per_V", {}),
                       zero_drift_V_per_s=e.get("zero_drift_V_per_s", {}), hysteresis_V=e.get("hysteresis_V", {}),
+                      hysteresis_shape=e.get("hysteresis_shape", {}),
+                      bridge_cubic_per_V2=e.get("bridge_cubic_per_V2", {}), zero_warmup_V=e.get("zero_warmup_V", {}),
                       coulomb_friction_ftlb=e.get("coulomb_friction_ftlb", 0.0),
-                      quadratic_damping=e.get("quadratic_damping_ftlbs2_per_rad2", 0.0))
+                      quadratic_damping=e.get("quadratic_damping_ftlbs2_per_rad2", 0.0),
+                      cubic_stiffness=e.get("cubic_stiffness_ftlb_per_rad3", 0.0))
     bench = []
     for i, b in enumerate(raw.get("bench", [])):
         where = f"bench[{i}]."
@@ -665,7 +694,11 @@ def run_dynamics(spec: CampaignSpec, run: dict[str, Any]) -> tuple[RigDynamics, 
                                       F_N_alpha=static.normal_force_slope_lb_per_rad, alpha_m=flow.alpha_m_rad,
                                       alphadot_share=a.get("alphadot_share", 0.0))
     damper = run.get("damper", {}).get("damping_ftlbs_per_rad")
-    dyn = RigDynamics(body=body, flexure=spec.flexure, sting=spec.sting, aero=aero,
+    # a run's own flexure where the truth says it differs (temperature, a shifted clamp): never in a header
+    fl = run.get("flexure", {})
+    flexure = replace(spec.flexure, M_theta_f=fl.get("M_theta_f_ftlb_per_rad", spec.flexure.M_theta_f),
+                      M_thetadot_f=fl.get("M_thetadot_f_ftlbs_per_rad", spec.flexure.M_thetadot_f))
+    dyn = RigDynamics(body=body, flexure=flexure, sting=spec.sting, aero=aero,
                       C_mag=damper or 0.0, normal_load=static.normal_force_lb, axial_load=static.axial_force_lb)
     header = RunHeader(run_id=run["run_id"], rig_id=spec.rig.rig_id, technique=run["technique"],
                        condition=run["condition"], recorded_at=_t(run["recorded_at"]),

@@ -116,13 +116,20 @@ def moves(terms: tuple[str, ...] | list[str] | set[str]) -> bool:
 _INDEX: dict[str, Parameter] = {}
 
 
+def _qualifiers(e: Effect) -> list[str]:
+    """Every qualifier an effect accepts: none, each channel or kind, and each shape of each."""
+    out = [""] + list(e.wheres)
+    shapes = getattr(e, "shapes", lambda: ())()
+    out += [f"{w}/{sh}" for w in ("",) + tuple(e.wheres) for sh in shapes]
+    return [q for q in out if e.check_where(q) is None]
+
+
 def _parameter_index() -> dict[str, Parameter]:
     if not _INDEX:
         for e in EFFECTS.values():
-            for where in (e.wheres or ()) + ("",):
-                if e.check_where(where) is None:
-                    for p in e.parameters(where) + e.record_parameters(where):
-                        _INDEX.setdefault(p.name, p)
+            for where in _qualifiers(e):
+                for p in e.parameters(where) + e.record_parameters(where):
+                    _INDEX.setdefault(p.name, p)
     return _INDEX
 
 
@@ -133,10 +140,4 @@ def parameter(name: str) -> Parameter | None:
 
 def parameter_file_keys() -> dict[str, str]:
     """Every term parameter's name -> its unit-suffixed key in files."""
-    out: dict[str, str] = {}
-    for e in EFFECTS.values():
-        for where in (e.wheres or ("",)) + (("",) if e.wheres else ()):
-            if e.check_where(where) is None:
-                for p in e.parameters(where):
-                    out.setdefault(p.name, p.file_key)
-    return out
+    return {n: p.file_key for n, p in _parameter_index().items()}

@@ -72,7 +72,12 @@ class RecordInfo:
 
 
 def split_ref(ref: str) -> tuple[str, str]:
-    """``"channel_delay:beam_V"`` -> ``("channel_delay", "beam_V")``; ``"sting_damping"`` -> ``(.., "")``."""
+    """``"channel_delay:beam_V"`` -> ``("channel_delay", "beam_V")``; ``"sting_damping"`` -> ``(.., "")``;
+    a shape follows ``/``: ``"hysteresis:beam/loop"`` -> ``("hysteresis", "beam/loop")``,
+    ``"zero_drift/warmup3"`` -> ``("zero_drift", "/warmup3")``."""
+    i_colon, i_slash = ref.find(":"), ref.find("/")
+    if i_slash >= 0 and (i_colon < 0 or i_slash < i_colon):
+        return ref[:i_slash], ref[i_slash:]
     eff, _, where = ref.partition(":")
     return eff, where
 

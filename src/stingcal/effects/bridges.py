@@ -23,7 +23,8 @@ from typing import Any, Mapping
 
 from .base import Effect, Parameter, RecordInfo
 
-__all__ = ["KIND_RESPONSE", "KIND_PRIMARY", "KIND_CHANNEL", "CHANNEL_KIND", "bench_parameter",
+__all__ = ["KIND_RESPONSE", "KIND_PRIMARY", "KIND_CHANNEL", "CHANNEL_KIND", "LOOP_LOAD", "bench_parameter",
+           "split_qualifier",
            "BridgeNonlinearity", "Hysteresis", "ZeroDrift", "BridgeCrosstalk", "EFFECTS"]
 
 #: session kind -> the regression the bridge terms join (the bridge output, or the applied moment)
@@ -44,9 +45,12 @@ _LOAD_UNIT = {"beam_V": "ft-lb", "flexure_V": "rad", "sting_V": "ft-lb"}
 
 
 def _unit_of(term: str) -> str:
-    base, sq = (term[:-2], True) if term.endswith("^2") else (term, False)
-    u = _UNIT.get(base, "")
-    return f"({u})^2" if sq else u
+    if term.startswith(("loop(", "warmup(")):
+        return "1"  # shapes scaled to one: the coefficient is in the response's unit
+    for power in ("^2", "^3"):
+        if term.endswith(power):
+            return f"({_UNIT.get(term[:-2], '')}){power}"
+    return _UNIT.get(term, "")
 
 
 def bench_parameter(kind: str, term: str) -> Parameter:
@@ -54,100 +58,136 @@ def bench_parameter(kind: str, term: str) -> Parameter:
     resp = KIND_RESPONSE[kind]
     name = f"{resp}:{term}"
     unit = f"{_UNIT[resp]}/{_unit_of(term)}" if _unit_of(term) not in ("", "1") else _UNIT[resp]
-    key = name.replace(":", "_per_").replace("^2", "_squared").replace("*", "_times_")
+    key = (name.replace(":", "_per_").replace("^2", "_squared").replace("^3", "_cubed").replace("*", "_times_")
+           .replace("(", "_").replace(")", ""))
     return Parameter(name, unit, key, 1.0)
+
+
+#: the load a hysteresis loop runs over in each kind's session (the first load of its grid)
+LOOP_LOAD = {"beam": "applied_moment_ftlb", "flexure_angle": "applied_angle_rad",
+             "flexure_stiffness": "applied_moment_ftlb", "sting": "pivot_force_lb"}
+
+
+def split_qualifier(where: str) -> tuple[str, str]:
+    """``"beam/loop"`` -> ``("beam", "loop")``; ``"beam"`` -> ``("beam", "")``; ``"/loop"`` -> ``("", "loop")``."""
+    kind, _, shape = where.partition("/")
+    return kind, shape
 
 
 @dataclass(frozen=True)
 class _BenchBridgeTerm(Effect):
-    """A bench-regression term of one session kind (``id:KIND``) or of every kind it applies to (``id``)."""
+    """A bench-regression term of one session kind (``id:KIND``) or of every kind it applies to (``id``).
+
+    An effect with several shapes physics allows takes one as ``id:KIND/SHAPE`` (``hysteresis:beam/loop``);
+    the first of :attr:`shapes_` is the default.  The finder picks the shape by the data, spending one test
+    per family (Bonferroni over its shapes).
+    """
+
+    #: shape name -> the regressor it adds for a session kind (``{primary}`` the kind's primary load,
+    #: ``{loop}`` the load the loop runs over)
+    shapes_: tuple[tuple[str, str], ...] = ()
 
     def version_for(self, where: str = "") -> str:
         return "calibration"
 
     def check_where(self, where: str) -> str | None:
-        if where and where not in self.wheres:
-            return f"term {self.id!r}: {where!r} is not a session kind ({', '.join(self.wheres)})"
+        kind, shape = split_qualifier(where)
+        if kind and kind not in self.wheres:
+            return f"term {self.id!r}: {kind!r} is not a session kind ({', '.join(self.wheres)})"
+        if shape and shape not in dict(self.shapes_):
+            return f"term {self.id!r}: no shape {shape!r} (shapes: {', '.join(n for n, _ in self.shapes_)})"
         return None
 
-    def _term(self, kind: str, columns: Any) -> str | None:
-        raise NotImplementedError
+    def shapes(self) -> tuple[str, ...]:
+        """The shapes physics allows for this effect, the default first."""
+        return tuple(n for n, _ in self.shapes_)
+
+    def regressor(self, kind: str, shape: str = "") -> str:
+        pattern = dict(self.shapes_)[shape or self.shapes_[0][0]]
+        return pattern.format(primary=KIND_PRIMARY[kind], loop=LOOP_LOAD[kind])
+
+    def _available(self, kind: str, columns: Any, regressor: str) -> bool:
+        if columns is None:
+            return True
+        from ..calibration import TERMS
+
+        if regressor not in TERMS or any(cn not in columns for cn in TERMS[regressor].columns):
+            return False
+        if "direction" in TERMS[regressor].columns and hasattr(columns, "loc"):
+            return bool((columns["direction"] == "unload").any())  # needs unloading points to carry it
+        return True
 
     def bench_terms(self, kind: str, columns: Any, where: str = "") -> tuple[str, ...]:
-        if where and kind != where:
+        want, shape = split_qualifier(where)
+        if want and kind != want:
             return ()
-        t = self._term(kind, columns)
-        return (t,) if t else ()
+        t = self.regressor(kind, shape)
+        return (t,) if self._available(kind, columns, t) else ()
 
     def parameters(self, where: str = "") -> tuple[Parameter, ...]:
-        kinds = [where] if where else list(self.wheres)
-        out = []
-        for k in kinds:
-            t = self._term(k, None)
-            if t:
-                out.append(bench_parameter(k, t))
-        return tuple(out)
+        kind, shape = split_qualifier(where)
+        return tuple(bench_parameter(k, self.regressor(k, shape)) for k in ([kind] if kind else list(self.wheres)))
 
 
 @dataclass(frozen=True)
 class BridgeNonlinearity(_BenchBridgeTerm):
-    """``V - zero = b_1 x + b_2 x^2``: a quadratic bridge curve; ``q = b_2/b_1`` [1/load]."""
-
-    def _term(self, kind: str, columns: Any) -> str | None:
-        return f"{KIND_PRIMARY[kind]}^2"
+    """``V - zero = b_1 (x + q x^2)`` (quadratic, the default) or ``b_1 (x + q3 x^3)`` (cubic): a nonlinear
+    bridge curve in its load ``x``."""
 
     def parameters(self, where: str = "") -> tuple[Parameter, ...]:
         return super().parameters(where) + self.record_parameters(where)
 
     def record_parameters(self, where: str = "") -> tuple[Parameter, ...]:
-        """The local-slope parameters of the bridge's channel: ``q_CH`` [1/load] and ``zero_CH`` [V]."""
+        """The local-slope parameters of the bridge's channel: ``q_CH`` [1/load] (quadratic) or ``q3_CH``
+        [1/load^2] (cubic), and ``zero_CH`` [V]."""
+        kind, shape = split_qualifier(where)
         out = []
-        for k in ([where] if where else list(KIND_CHANNEL)):
+        for k in ([kind] if kind else list(KIND_CHANNEL)):
             ch = KIND_CHANNEL.get(k)
             if ch:
-                out += [Parameter(f"q_{ch}", f"1/{_LOAD_UNIT[ch]}", f"q_{ch}_per_{_LOAD_UNIT[ch].replace('-', '')}", 1.0),
-                        Parameter(f"zero_{ch}", "V", f"zero_{ch}", 1.0)]
+                u = _LOAD_UNIT[ch]
+                out.append(Parameter(f"q3_{ch}", f"1/{u}^2", f"q3_{ch}_per_{u.replace('-', '')}2", 1.0)
+                           if shape == "cubic" else
+                           Parameter(f"q_{ch}", f"1/{u}", f"q_{ch}_per_{u.replace('-', '')}", 1.0))
+                out.append(Parameter(f"zero_{ch}", "V", f"zero_{ch}", 1.0))
         return tuple(out)
 
     def phasors(self, where: str, p: Mapping[str, float], s: complex, ph: dict[str, complex], info: RecordInfo,
                 c: Any) -> None:
-        for k in ([where] if where else list(KIND_CHANNEL)):
+        kind, _ = split_qualifier(where)
+        for k in ([kind] if kind else list(KIND_CHANNEL)):
             ch = KIND_CHANNEL.get(k)
-            if ch is None or ch not in ph or f"q_{ch}" not in p or ch not in info.means_V:
+            if ch is None or ch not in ph or ch not in info.means_V or f"zero_{ch}" not in p:
                 continue
             K = getattr(c, _LOAD_CONSTANT[ch])
-            q = p[f"q_{ch}"]
             m = (info.means_V[ch] - p[f"zero_{ch}"]) * K  # the mean reading in load units
-            x0, amp = m, abs(ph[ch]) * K
-            for _ in range(3):  # mean reading m = x_0 + q (x_0^2 + amp^2 / 2); phasor amplitude (1 + 2 q x_0) amp
-                disc = 1 + 4 * q * (m - 0.5 * q * amp * amp)
-                x0 = (math.sqrt(disc) - 1) / (2 * q) if q and disc > 0 else m
-                amp = abs(ph[ch]) * K / (1 + 2 * q * x0)
-            ph[ch] = ph[ch] / (1 + 2 * q * x0)
+            if f"q_{ch}" in p:
+                q = p[f"q_{ch}"]
+                x0, amp = m, abs(ph[ch]) * K
+                for _ in range(3):  # mean m = x_0 + q (x_0^2 + amp^2 / 2); phasor (1 + 2 q x_0) amp
+                    disc = 1 + 4 * q * (m - 0.5 * q * amp * amp)
+                    x0 = (math.sqrt(disc) - 1) / (2 * q) if q and disc > 0 else m
+                    amp = abs(ph[ch]) * K / (1 + 2 * q * x0)
+                ph[ch] = ph[ch] / (1 + 2 * q * x0)
+            elif f"q3_{ch}" in p:
+                q3 = p[f"q3_{ch}"]
+                x0, amp = m, abs(ph[ch]) * K
+                for _ in range(3):  # mean m = x_0 + q3 (x_0^3 + 3 x_0 amp^2 / 2); phasor (1 + 3 q3 (x_0^2 + amp^2/4)) amp
+                    x0 = m - q3 * (x0**3 + 1.5 * x0 * amp * amp)
+                    amp = abs(ph[ch]) * K / (1 + 3 * q3 * (x0 * x0 + 0.25 * amp * amp))
+                ph[ch] = ph[ch] / (1 + 3 * q3 * (x0 * x0 + 0.25 * amp * amp))
 
 
 @dataclass(frozen=True)
 class Hysteresis(_BenchBridgeTerm):
-    """An offset on the unloading points of a load/unload session."""
-
-    def _term(self, kind: str, columns: Any) -> str | None:
-        if columns is None:
-            return "unload"
-        if "direction" not in columns:
-            return None
-        if hasattr(columns, "loc"):  # a session's points: it needs unloading points to carry the offset
-            return "unload" if (columns["direction"] == "unload").any() else None
-        return "unload"
+    """The bridge reads differently loading and unloading: an offset on the unloading points (default), or a
+    loop that closes at the turning points and is widest at mid-range (``loop``)."""
 
 
 @dataclass(frozen=True)
 class ZeroDrift(_BenchBridgeTerm):
-    """A bridge zero that drifts linearly with the read time of a session."""
-
-    def _term(self, kind: str, columns: Any) -> str | None:
-        if columns is None:
-            return "time_s"
-        return "time_s" if "time_s" in columns else None
+    """A bridge zero that moves over a session: linearly with the read time (default), or as an exponential
+    warm-up over an eighth (``warmup8``) or a third (``warmup3``) of the session."""
 
 
 @dataclass(frozen=True)
@@ -201,17 +241,20 @@ EFFECTS = [
         "a term k x^2 in the bridge's calibration; a 2 omega harmonic in the record channel",
         "curvature in the calibration residuals (RESET); a 2nd-harmonic line in a record's residual spectrum",
         "the constants fitted with the quadratic; each record's phasor at the curve's local slope at its "
-        "mean reading", where="session kind", wheres=KINDS, bench_detail="curvature in {primary}"),
+        "mean reading", where="session kind", wheres=KINDS, bench_detail="curvature in {primary}",
+        shapes_=(("quadratic", "{primary}^2"), ("cubic", "{primary}^3"))),
     Hysteresis(
         "hysteresis", "bridges", "bench",
         "The bridge reads differently loading and unloading (friction in the load train, gage creep). It "
         "shows as a scatter that no single line removes.", "an offset on unloading points (the 'unload' term)",
-        "bench residuals split by load direction", "the constants fitted with the unload offset",
-        where="session kind", wheres=KINDS, bench_detail="offset on unloading points"),
+        "bench residuals split by load direction", "the constants fitted with the unload offset (or loop)",
+        where="session kind", wheres=KINDS, bench_detail="load/unload difference",
+        shapes_=(("offset", "unload"), ("loop", "loop({loop})"))),
     ZeroDrift(
         "zero_drift", "bridges", "bench",
         "The bridge zero drifts over a bench session (temperature). It biases the constants when the loads "
         "were not taken in a random order.", "a term linear in the read time", "bench residuals trend with "
         "time (CUSUM)", "the constants fitted with the drift term (inside a record the demodulation's trend "
-        "column takes it)", where="session kind", wheres=KINDS, bench_detail="trend with read time"),
+        "column takes it)", where="session kind", wheres=KINDS, bench_detail="zero moving with read time",
+        shapes_=(("linear", "time_s"), ("warmup8", "warmup(0.125)"), ("warmup3", "warmup(0.333333)"))),
 ]
