@@ -758,6 +758,21 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
             out.print(f"    omitting it: {k} = {v:.4g}")
     for u in d.unexplained:
         out.print(f"UNEXPLAINED: {u['where']['detail']} ({u['detail']})")
+        sig = u.get("signature")
+        if sig:
+            dep = [f"{x['on']} (rho {x['spearman_rho']:+.2f}, p {x['p_value']:.2g})" for x in sig.get("depends_on", [])
+                   if x["p_value"] < 0.05]
+            harm = "; ".join(f"{ch} {', '.join(h)}" for ch, h in (sig.get("harmonics") or {}).items() if h)
+            out.print(f"    signature: {sig.get('part', '')}" + (f"; depends on {', '.join(dep)}" if dep else "")
+                      + (f"; harmonics: {harm}" if harm else ""))
+        prop = u.get("proposal")
+        if prop:
+            pars = "; ".join(f"{k} = {v['value']:.4g} +- {v['stderr']:.2g} {v['unit']}"
+                             for k, v in list(prop["parameters"].items())[:4])
+            more = len(prop["parameters"]) - 4
+            out.print(f"    best generic term (not a catalogue effect): {prop['term']}: {pars}"
+                      + (f" (+{more} more)" if more > 0 else "")
+                      + f"; residual RMS {prop['rms_before']:.3g} -> {prop['rms_after']:.3g}")
     if d.residuals:
         r = d.residuals
         out.print(f"records: residual RMS {r['rms_start']:.4g} -> {r['rms_end']:.4g} ({r['units']})")

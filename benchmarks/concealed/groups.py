@@ -72,6 +72,12 @@ def _outside(raw: dict, kind: str, size: float) -> None:
 
 
 OUTSIDE_SIZES = {"stiffness_drift": (1e-3, 2e-2), "hysteretic_loss": (3e-4, 5e-3), "cubic_spring": (50.0, 2000.0)}
+#: size ranges of the curves where the blind cases' ranges sit above the threshold (every sting damping
+#: case in them is found) or reach far below it
+CURVE_RANGES = {"sting_damping": (3e-9, 3e-6)}
+#: the shapes group's sizes: from near each shape's threshold up (their blind-case ranges start far below)
+SHAPE_RANGES = {("hysteresis", "loop"): (3e-4, 2e-2), ("bridge_nonlinearity", "cubic"): (1e-5, 1e-3),
+                ("zero_drift", "warmup"): (5e-4, 3e-2)}
 
 
 # --------------------------------------------------------------------------- one case
@@ -134,21 +140,19 @@ def jobs_for(groups: list[str], rng: np.random.Generator, root: Path, n: dict[st
             add("uncalibrated", effect="sting_motion", size=_log_uniform(rng, 0.05, es.high * 3), uncalibrated=True)
     if "pairs" in groups:
         effects = [e for e in EFFECT_SIZES if e not in ("sting_motion", "load_dependent_stiffness")]
-        seen: set[tuple[str, str]] = set()
         while len([j for j in jobs if j["group"] == "pairs"]) < n["pairs"]:
             a, b = rng.choice(effects, 2, replace=False)
             if FAMILY[a] == FAMILY[b] and not {a, b} & {"bridge_crosstalk", "bridge_nonlinearity"}:
                 continue  # pairs across families (or a bridge effect's records and bench sides)
-            seen.add(tuple(sorted((a, b))))
-            # sizes from the upper half of each range: a pair scored at >= 3x needs both effects seen
+            # sizes from the upper third of each range: a pair scored at >= 3x needs both effects seen
             sa = EFFECT_SIZES[a]
             sb = EFFECT_SIZES[b]
-            add("pairs", effect=str(a), size=_log_uniform(rng, math.sqrt(sa.low * sa.high), sa.high),
-                also=[[str(b), _log_uniform(rng, math.sqrt(sb.low * sb.high), sb.high), ""]])
+            add("pairs", effect=str(a), size=_log_uniform(rng, sa.low ** (1 / 3) * sa.high ** (2 / 3), sa.high),
+                also=[[str(b), _log_uniform(rng, sb.low ** (1 / 3) * sb.high ** (2 / 3), sb.high), ""]])
     if "shapes" in groups:
-        for (eff, shape), es in EFFECT_SHAPES.items():
+        for (eff, shape), (lo, hi) in SHAPE_RANGES.items():
             for _ in range(n["shapes"]):
-                add("shapes", effect=eff, shape=shape, size=_log_uniform(rng, es.low, es.high))
+                add("shapes", effect=eff, shape=shape, size=_log_uniform(rng, lo, hi))
     if "outside" in groups:
         for kind, (lo, hi) in OUTSIDE_SIZES.items():
             for _ in range(n["outside"]):
@@ -157,12 +161,19 @@ def jobs_for(groups: list[str], rng: np.random.Generator, root: Path, n: dict[st
         for _ in range(n["clean"]):
             add("clean", oracle=False)
     if "curves" in groups:
+        only = n.get("curve_effects") or []
         for eff, es in EFFECT_SIZES.items():
+            if only and eff not in only:
+                continue
+            lo, hi = CURVE_RANGES.get(eff, (es.low, es.high))
             for _ in range(n["curves"]):
-                add("curves", effect=eff, size=_log_uniform(rng, es.low, es.high))
+                add("curves", effect=eff, size=_log_uniform(rng, lo, hi))
         for (eff, shape), es in EFFECT_SHAPES.items():
+            if only and f"{eff}/{shape}" not in only:
+                continue
+            lo, hi = CURVE_RANGES.get(f"{eff}/{shape}", (es.low, es.high))
             for _ in range(n["curves"]):
-                add("curves", effect=eff, shape=shape, size=_log_uniform(rng, es.low, es.high))
+                add("curves", effect=eff, shape=shape, size=_log_uniform(rng, lo, hi))
     return jobs
 
 
@@ -191,8 +202,10 @@ def _logistic_s50(sizes: np.ndarray, hit: np.ndarray) -> float:
         pr = np.clip(1 / (1 + np.exp(-z)), 1e-9, 1 - 1e-9)
         return -float(np.sum(hit * np.log(pr) + (1 - hit) * np.log(1 - pr)))
 
-    res = scipy.optimize.minimize(nll, [float(np.median(x)), 0.0], method="Nelder-Mead")
-    return float(math.exp(res.x[0]))
+    with np.errstate(over="ignore"):
+        res = scipy.optimize.minimize(nll, [float(np.median(x)), 0.0], method="Nelder-Mead")
+    mu = float(np.clip(res.x[0], x.min() - 1.0, x.max() + 1.0))  # a step at the edge of the sizes drawn
+    return float(math.exp(mu))
 
 
 def summarise(results: list[dict], wall: float) -> tuple[str, dict]:
@@ -258,8 +271,10 @@ def summarise(results: list[dict], wall: float) -> tuple[str, dict]:
             name = key[0] + (f"/{key[1]}" if key[1] else "")
             curves[name] = {"sizes": sz.tolist(), "finder": finder.tolist(), "oracle": oracle.tolist(),
                             "s50_finder": s_f, "s50_oracle": s_o}
-            lines.append(f"  {name:30s} n {len(sub):3d}  finder {s_f:10.3g}  oracle {s_o:10.3g}  ratio "
-                         f"{s_f / s_o if s_o == s_o and s_f == s_f else math.nan:6.2f}")
+            ratio = s_f / s_o if s_o > 0 and math.isfinite(s_o) and math.isfinite(s_f) else math.nan
+            curves[name]["ratio"] = ratio
+            lines.append(f"  {name:30s} n {len(sub):3d}  finder {s_f:10.3g}  oracle {s_o:10.3g}  ratio {ratio:6.2f}"
+                         f"  (detected: finder {int(finder.sum())}, oracle {int(oracle.sum())})")
     return "\n".join(lines), curves
 
 
@@ -274,23 +289,35 @@ def plot_curves(curves: dict, path: Path) -> None:
     fig, axes = plt.subplots((n + cols - 1) // cols, cols, figsize=(14, 2.6 * ((n + cols - 1) // cols)), squeeze=False)
     for ax, (name, c) in zip(axes.ravel(), curves.items()):
         sz = np.array(c["sizes"])
-        order = np.argsort(sz)
-        for key, mk, lab in (("finder", "o", "finder"), ("oracle", "x", "oracle")):
-            y = np.array(c[key])[order]
-            k = max(3, len(y) // 6)
-            smooth = np.convolve(y, np.ones(k) / k, mode="same")
-            ax.semilogx(sz[order], y + (0.03 if key == "oracle" else -0.03), mk, ms=3, alpha=0.5)
-            ax.semilogx(sz[order], smooth, "-", label=f"{lab} (s50 {c[f's50_{key}']:.2g})")
+        edges = np.geomspace(sz.min(), sz.max() * 1.0001, 7)
+        mid = np.sqrt(edges[:-1] * edges[1:])
+        for key, mk, col in (("finder", "o", "C0"), ("oracle", "x", "C3")):
+            y = np.array(c[key])
+            ax.semilogx(sz, y + (0.04 if key == "oracle" else -0.04), mk, ms=3, alpha=0.4, color=col)
+            frac = [y[(sz >= a) & (sz < b)].mean() if ((sz >= a) & (sz < b)).any() else np.nan
+                    for a, b in zip(edges[:-1], edges[1:])]
+            ax.semilogx(mid, frac, "-" + mk, color=col, label=f"{key} (50 % at {c[f's50_{key}']:.2g})")
         ax.set_title(name, fontsize=9)
         ax.set_ylim(-0.1, 1.1)
         ax.legend(fontsize=6)
     for ax in axes.ravel()[n:]:
         ax.axis("off")
-    fig.suptitle("detection probability against effect size: the finder beside the oracle (true term, location, "
-                 "shape; same false-alarm level)", fontsize=10)
+    fig.suptitle("detection probability against effect size (share detected per size bin; points are cases): the "
+                 "finder beside the oracle (true term, location, shape; same false-alarm level)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
+
+
+def resummarise(out: Path) -> None:
+    """Score a finished run again from its results.json (after a change to the scoring only)."""
+    results = json.loads((out / "results.json").read_text())
+    text, curves = summarise(results, sum(r.get("seconds", 0.0) for r in results) / 2)
+    (out / "summary.txt").write_text(text + "\n")
+    if curves:
+        (out / "curves.json").write_text(json.dumps(curves, indent=1))
+        plot_curves(curves, out / "detection.png")
+    print(text)
 
 
 def main() -> int:
@@ -305,12 +332,14 @@ def main() -> int:
     ap.add_argument("--n-outside", type=int, default=8)
     ap.add_argument("--n-clean", type=int, default=200)
     ap.add_argument("--n-curves", type=int, default=24)
+    ap.add_argument("--curve-effects", default="", help="comma-separated effects (or effect/shape) for the curves")
     args = ap.parse_args()
     groups = [g for g in args.groups.split(",") if g]
     rng = np.random.default_rng(args.seed)
     root = Path("/tmp") / f"stingcal-groups-{args.seed}"
     n = {"uncalibrated": args.n_uncalibrated, "pairs": args.n_pairs, "shapes": args.n_shapes,
-         "outside": args.n_outside, "clean": args.n_clean, "curves": args.n_curves}
+         "outside": args.n_outside, "clean": args.n_clean, "curves": args.n_curves,
+         "curve_effects": [e for e in args.curve_effects.split(",") if e]}
     jobs = jobs_for(groups, rng, root, n)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as ex:

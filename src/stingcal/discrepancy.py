@@ -593,6 +593,13 @@ def _initial_tip_mass(items: list[_Rec], c: Constants, x0: np.ndarray, names: li
     return best_m
 
 
+def _physical_sting(p: dict[str, float]) -> bool:
+    """A sting the records' fit may stop at: a positive definite compliance, a tip mass and inertia that are
+    not negative (the tip inertia within rounding of zero)."""
+    g11, g12, g22 = p.get("sting_G11", 1.0), p.get("sting_G12", 0.0), p.get("sting_G22", 1.0)
+    return g11 > 0 and g22 > 0 and g11 * g22 > g12 * g12 and p.get("m_t", 0.0) >= 0 and p.get("J_t", 0.0) > -1e-6
+
+
 #: typical sizes of the fit's own parameters: the records' fit runs in these units (and in each term
 #: parameter's ``Parameter.typical``), so that scipy's finite-difference step (absolute below 1)
 #: resolves each parameter
@@ -670,10 +677,13 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
         fit2 = solve(cold / scale)
         if float(fit2.fun @ fit2.fun) < float(fit.fun @ fit.fun):
             fit = fit2
-    if sting_rows and "sting_motion:records" in effects and float(fit.fun @ fit.fun) / dof > 4.0:
+    if "sting_motion:records" in effects and (float(fit.fun @ fit.fun) / dof > 4.0
+                                              or not _physical_sting(dict(zip(names, scale * fit.x)))):
         # a sting fitted from the records alone: the tare equations leave a valley of (compliance, tip
         # mass, tip inertia) that the sting poles cut; from a point in the wrong part of it the fit stays
-        # there (residual 400 times the noise).  Start again at compliances of other sizes.
+        # there (residual 400 times the noise), or ends where no sting is (a negative tip mass).  Start
+        # again at compliances of other sizes and keep the best fit of a physical sting.
+        best = fit if _physical_sting(dict(zip(names, scale * fit.x))) else None
         for factor in (0.3, 0.6, 1.5, 3.0):
             z = _start_vector(lay, c, None)
             for i, n in enumerate(names):
@@ -681,10 +691,13 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
                     z[i] *= factor
                 elif n == "J_t":
                     z[i] = 0.01
-            z[names.index("m_t")] = _initial_tip_mass(items, c, z, names, effects)
+            if "m_t" in names:
+                z[names.index("m_t")] = _initial_tip_mass(items, c, z, names, effects) if sting_rows else 0.3
             fit2 = solve(z / scale)
-            if float(fit2.fun @ fit2.fun) < float(fit.fun @ fit.fun):
-                fit = fit2
+            if _physical_sting(dict(zip(names, scale * fit2.x))) and (
+                    best is None or float(fit2.fun @ fit2.fun) < float(best.fun @ best.fun)):
+                best = fit2
+        fit = best if best is not None else fit
     r = fit.fun
     x = scale * fit.x
     n, k = len(r), len(x0)
