@@ -117,3 +117,29 @@ def test_a_step_that_fails_is_reported_never_a_traceback(tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert all({"signature", "proposal"} <= set(x) for x in out["unexplained"])
+
+
+def test_amend_hands_the_records_sting_to_the_tare_and_the_calculated_form_corrects_the_wind_runs(tmp_path):
+    """--amend on a rig with no sting calibration: the first pass has no sting correction at all; the
+    amended tare holds the diagnosis's compliance, tip mass and inertia (with their covariance) and every
+    wind run's interval covers the truth."""
+    from stingcal.simulator import run_truth
+    from stingcal.store.repository import Store
+    from stingcal.workflow import process_campaign
+
+    raw = case_spec(None, 0.0, 5, n_wind=4, uncalibrated_sting=True)
+    folder = simulate_campaign(spec_from_dict(raw), tmp_path / "c", seed=5)
+    truth = run_truth(spec_from_dict(raw))
+    st = Store(str(tmp_path / "s.sqlite"))
+    st.upgrade()
+    out = process_campaign(st, folder, None, amend=True)
+    assert [a["term"] for a in out["amendments"]] == ["sting_motion:records"]
+    pars = out["tare"]["parameters"]
+    assert all(pars[n].get("given") for n in ("sting_G11", "sting_G12", "sting_G22", "m_t", "J_t"))
+    for r in out["runs"]:
+        if r["condition"] != "wind":
+            continue
+        t, v, u = truth[r["run_id"]]["Cmq_plus_Cmalphadot"], r["Cmq_plus_Cmalphadot"], r["unamended"]["Cmq_plus_Cmalphadot"]
+        assert v["ci95"][0] <= t <= v["ci95"][1], (r["run_id"], v, t)
+        assert abs(u["value"] - t) > 50 * u["stderr"]  # the first pass had no sting correction
+        assert r["sting"]["source"] == "calculated"
