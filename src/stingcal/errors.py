@@ -70,6 +70,9 @@ class InputDataError(StingcalError, ValueError):
             msg = f"{len(self.problems)} problems:\n" + "\n".join(f"  - {p}" for p in self.problems)
         super().__init__(msg)
 
+    def __reduce__(self):  # noqa: ANN204  (pickles with its problems, e.g. from a worker process)
+        return (type(self), (self.problems,))
+
 
 class UnitError(InputDataError):
     """A column or field carries a unit suffix stingcal does not accept."""

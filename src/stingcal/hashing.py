@@ -13,11 +13,12 @@ import json
 import math
 from dataclasses import asdict, is_dataclass
 from datetime import datetime, timezone
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .formats import BenchSession, RunRecord
+if TYPE_CHECKING:
+    from .formats import BenchSession, RunRecord
 
 __all__ = ["canonical_json", "content_hash", "session_hash", "record_hash", "to_plain"]
 
@@ -28,6 +29,19 @@ def to_plain(obj: Any, nonfinite: str = "raise") -> Any:
     ``nonfinite``: ``"raise"`` (for hashing: a NaN has no canonical form) or ``"null"`` (for storage).
     ``-0.0`` becomes ``0.0``.
     """
+    t = type(obj)
+    if t is float:  # the common cases first: a reduction's JSON is thousands of floats and short strings
+        if obj != obj or obj in (math.inf, -math.inf):
+            if nonfinite == "null":
+                return None
+            raise ValueError(f"cannot hash a non-finite number ({obj!r})")
+        return 0.0 if obj == 0.0 else obj
+    if t is str or t is int or t is bool or obj is None:
+        return obj
+    if t is dict:
+        return {str(k): to_plain(v, nonfinite) for k, v in obj.items()}
+    if t is list or t is tuple:
+        return [to_plain(v, nonfinite) for v in obj]
     if is_dataclass(obj) and not isinstance(obj, type):
         return to_plain(asdict(obj), nonfinite)
     if isinstance(obj, dict):
@@ -41,16 +55,10 @@ def to_plain(obj: Any, nonfinite: str = "raise") -> Any:
     if isinstance(obj, (int, np.integer)):
         return int(obj)
     if isinstance(obj, (float, np.floating)):
-        x = float(obj)
-        if not math.isfinite(x):
-            if nonfinite == "null":
-                return None
-            raise ValueError(f"cannot hash a non-finite number ({x!r})")
-        return 0.0 if x == 0.0 else x
+        return to_plain(float(obj), nonfinite)
     if isinstance(obj, datetime):
         return obj.astimezone(timezone.utc).isoformat().replace("+00:00", "Z")
     return obj
-
 
 
 def canonical_json(obj: Any) -> str:
@@ -71,9 +79,9 @@ def content_hash(obj: Any, arrays: dict[str, np.ndarray] | None = None) -> str:
 
 def session_hash(session: BenchSession) -> str:
     """Hash of a bench session: header and load points in base units (direction as text)."""
-    pts = session.points
-    numeric = {c: pts[c].to_numpy(dtype=float) for c in pts.columns if c != "direction"}
-    extra = {"direction": list(pts["direction"])} if "direction" in pts else {}
+    pts = session.columns
+    numeric = {c: np.asarray(v, dtype=float) for c, v in pts.items() if c != "direction"}
+    extra = {"direction": [str(d) for d in pts["direction"]]} if "direction" in pts else {}
     return content_hash({"header": session.header, **extra}, numeric)
 
 

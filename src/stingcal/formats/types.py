@@ -1,0 +1,194 @@
+"""The facility formats' contents as dataclasses, in base units (ft, lb, slug, s, rad, V, Hz)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from datetime import datetime
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ..errors import InputDataError, Problem
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+# --------------------------------------------------------------------------- data classes
+@dataclass(frozen=True)
+class ModelInfo:
+    """The model as the model shop measured it.
+
+    Attributes
+    ----------
+    name : str
+    mass_slug : float [slug]   (the paper's W)
+    x_cg_ft : float [ft]       centre of gravity, positive forward of the pivot
+    ref_area_ft2 : float [ft^2]
+    ref_chord_ft : float [ft]  reference length for pitch coefficients
+    ref_span_ft : float [ft]   reference length for yaw coefficients
+    z_cg_ft : float or None [ft]  cg offset from the sting axis, positive down
+    """
+
+    name: str
+    mass_slug: float
+    x_cg_ft: float
+    ref_area_ft2: float
+    ref_chord_ft: float
+    ref_span_ft: float
+    z_cg_ft: float | None = None
+
+
+@dataclass(frozen=True)
+class Rig:
+    """Contents of ``rig.json`` (no calibration constants)."""
+
+    rig_id: str
+    plane: str
+    model: ModelInfo
+    sting_gage_instrumented: bool
+    description: str = ""
+
+
+@dataclass(frozen=True)
+class BenchHeader:
+    """Header of one bench session (``bench/NAME.json``)."""
+
+    session_id: str
+    rig_id: str
+    kind: str
+    started_at: datetime
+    operator: str = ""
+    notes: str = ""
+
+
+class BenchSession:
+    """A bench session: header plus load points.
+
+    ``points`` has canonical base-unit columns, e.g. for ``kind="sting"``:
+    ``point, pivot_force_lb, pivot_moment_ftlb, sting_V, z_ft, theta_s_rad`` and
+    optionally ``time_s``, ``direction``.  It may be given as a DataFrame or as a
+    mapping of column name to array; the DataFrame is built on first use (so that
+    reading and checking a campaign does not import pandas).
+    """
+
+    __slots__ = ("header", "_points", "_columns", "source")
+
+    def __init__(self, header: BenchHeader, points: "pd.DataFrame | dict[str, Any]",
+                 source: Path | None = None) -> None:
+        self.header = header
+        self.source = source
+        if isinstance(points, dict):
+            self._columns: dict[str, Any] | None = dict(points)
+            self._points = None
+        else:
+            self._columns = None
+            self._points = points
+
+    @property
+    def points(self) -> "pd.DataFrame":
+        """The load points as a DataFrame (canonical base-unit columns)."""
+        if self._points is None:
+            import pandas as pd
+
+            self._points = pd.DataFrame(self._columns)
+            self._columns = None
+        return self._points
+
+    @points.setter
+    def points(self, value: "pd.DataFrame") -> None:
+        self._points, self._columns = value, None
+
+    @property
+    def columns(self) -> dict[str, np.ndarray]:
+        """Column name -> array (float64 for numbers, object for ``direction``)."""
+        if self._columns is not None:
+            return {k: np.asarray(v) for k, v in self._columns.items()}
+        return {c: self._points[c].to_numpy() for c in self._points.columns}  # type: ignore[index]
+
+    @property
+    def n_points(self) -> int:
+        """Number of load points."""
+        if self._columns is not None:
+            return len(next(iter(self._columns.values()))) if self._columns else 0
+        return len(self._points)  # type: ignore[arg-type]
+
+    def __repr__(self) -> str:
+        return f"BenchSession({self.header.session_id!r}, {self.n_points} points, source={self.source!r})"
+
+
+@dataclass(frozen=True)
+class Flow:
+    """Free-stream conditions of a wind-on run (base units)."""
+
+    mach: float
+    q_psf: float
+    velocity_fps: float
+    alpha_m_rad: float
+
+
+@dataclass(frozen=True)
+class StaticLoads:
+    """Static loads during a run; zero when the header gives none.
+
+    normal_force_lb : float [lb]
+    axial_force_lb : float [lb]
+    normal_force_slope_lb_per_rad : float [lb/rad]  (``F_Nalpha``)
+    """
+
+    normal_force_lb: float = 0.0
+    axial_force_lb: float = 0.0
+    normal_force_slope_lb_per_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class RunHeader:
+    """Header of one oscillation record (``runs/NAME.json``).
+
+    ``static_loads_given`` says whether the header had a ``static_loads`` object
+    (the audit reports when loads were taken as zero).  ``model_overrides`` holds
+    canonical names (``x_cg_ft``...) that replace ``rig.json``'s model fields.
+    """
+
+    run_id: str
+    rig_id: str
+    technique: str
+    condition: str
+    recorded_at: datetime
+    sample_rate_hz: float
+    flow: Flow | None = None
+    static_loads: StaticLoads = field(default_factory=StaticLoads)
+    static_loads_given: bool = False
+    model_overrides: dict[str, float] = field(default_factory=dict)
+    damper_ftlbs_per_rad: float | None = None
+    notes: str = ""
+
+
+@dataclass
+class RunRecord:
+    """An oscillation record: header, time base and bridge outputs.
+
+    ``channels`` maps ``flexure_V``, ``beam_V``, ``sting_V`` to arrays [V].
+    """
+
+    header: RunHeader
+    t_s: np.ndarray
+    channels: dict[str, np.ndarray]
+    source: Path | None = None
+
+
+@dataclass
+class Campaign:
+    """Everything in one campaign folder, in base units."""
+
+    root: Path
+    rig: Rig | None
+    bench: list[BenchSession]
+    runs: list[RunRecord]
+
+    def model_for(self, run: RunRecord) -> ModelInfo:
+        """The rig's model with the run header's overrides applied."""
+        if self.rig is None:
+            raise InputDataError(Problem(str(run.source), "field rig_id", "campaign has no rig.json"))
+        return replace(self.rig.model, **run.header.model_overrides)
+
