@@ -93,6 +93,24 @@ def test_old_schema_is_refused_until_upgraded(db_url, camp):
     e.dispose()
 
 
+def test_head_revision_constant_is_alembics_head():
+    """The store checks its schema against HEAD_REVISION without loading Alembic: it must be the scripts' head."""
+    from stingcal.store.db import HEAD_REVISION
+
+    assert HEAD_REVISION == head_revision()
+
+
+def test_schema_is_checked_once_per_engine_but_again_after_a_downgrade(db_url, camp):
+    e = make_engine(db_url)
+    st = Store(db_url, engine=e)
+    st.upgrade()
+    st.import_campaign(camp)
+    downgrade(e, "0001")  # a migration through the store's own module clears the process's mark
+    with pytest.raises(StingcalError, match="revision 0001"):
+        st.run_ids()
+    e.dispose()
+
+
 # ----------------------------------------------------------------- provenance and immutability
 def test_import_twice_is_detected_and_not_duplicated(store, camp):
     first = store.import_campaign(camp)

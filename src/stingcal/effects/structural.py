@@ -16,8 +16,6 @@ from dataclasses import dataclass, replace
 from typing import Any, Mapping
 
 import numpy as np
-import scipy.integrate
-import scipy.special
 
 from .base import Effect, Parameter, RecordInfo
 
@@ -41,6 +39,8 @@ def relay_gains(M_c: float, V_a: Any, k: Any) -> tuple[Any, Any]:
     V_big = np.where(swap, k * V_a, V_a)
     q = np.minimum(np.where(swap, 1.0 / np.maximum(k, 1e-300), k), 0.999)
     m = q * q
+    import scipy.special
+
     E, K = scipy.special.ellipe(m), scipy.special.ellipk(m)
     # (E - (1 - m) K) / m -> pi/4 (1 + m/8) as m -> 0, where the difference loses its digits
     ratio = np.where(m > 1e-4, (E - (1 - m) * K) / np.where(m > 1e-4, m, 1.0), math.pi / 4 * (1 + m / 8))
@@ -94,6 +94,8 @@ def damping_gains(V_a: float, k: float, lam_a: float = 0.0, lam_b: float = 0.0,
         return law(1.0, V_a, k)
     u = np.linspace(u0, u1, n)
     g_a, g_b = law(1.0, V_a * np.exp(lam_a * u), k * np.exp((lam_b - lam_a) * u))
+    import scipy.integrate
+
     out = []
     for g, lam in ((g_a, lam_a), (g_b, lam_b)):
         Phi = scipy.integrate.cumulative_trapezoid(g, u, initial=0.0)

@@ -10,22 +10,25 @@ finds the database locked retries its whole transaction.
 from __future__ import annotations
 
 import time
+import weakref
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator, TypeVar
 
-from alembic import command
-from alembic.config import Config
-from alembic.runtime.migration import MigrationContext
-from alembic.script import ScriptDirectory
-from sqlalchemy import Engine, create_engine, event
-from sqlalchemy.exc import OperationalError
+from typing import TYPE_CHECKING
+
+from sqlalchemy import Engine, create_engine, event, text
+from sqlalchemy.exc import OperationalError, ProgrammingError
 from sqlalchemy.orm import Session, sessionmaker
 
+if TYPE_CHECKING:
+    from alembic.config import Config
+
 __all__ = ["DEFAULT_DB", "make_engine", "upgrade", "downgrade", "current_revision", "head_revision",
-           "session_scope", "migrations_dir", "retry_locked"]
+           "session_scope", "migrations_dir", "retry_locked", "check_schema", "HEAD_REVISION"]
 
 DEFAULT_DB = "stingcal.sqlite"
+from stingcal_migrations import HEAD_REVISION  # noqa: E402  (the newest revision, without loading Alembic)
 T = TypeVar("T")
 
 
@@ -69,7 +72,9 @@ def migrations_dir() -> Path:
     return Path(stingcal_migrations.__file__).parent
 
 
-def _config() -> Config:
+def _config() -> "Config":
+    from alembic.config import Config
+
     cfg = Config()
     cfg.set_main_option("script_location", str(migrations_dir()))
     return cfg
@@ -77,26 +82,59 @@ def _config() -> Config:
 
 def upgrade(engine: Engine, revision: str = "head") -> None:
     """Bring the schema to ``revision`` (a fresh database or an old one)."""
+    from alembic import command
+
     cfg = _config()
     with engine.begin() as conn:
         cfg.attributes["connection"] = conn
         command.upgrade(cfg, revision)
+    _CHECKED.discard(engine)
 
 
 def downgrade(engine: Engine, revision: str) -> None:
+    from alembic import command
+
     cfg = _config()
     with engine.begin() as conn:
         cfg.attributes["connection"] = conn
         command.downgrade(cfg, revision)
+    _CHECKED.discard(engine)
 
 
 def current_revision(engine: Engine) -> str | None:
+    """The store's schema revision (None for an empty database), read with one query."""
     with engine.connect() as conn:
-        return MigrationContext.configure(conn).get_current_revision()
+        try:
+            return conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
+        except (OperationalError, ProgrammingError):  # no alembic_version table: never migrated
+            return None
 
 
 def head_revision() -> str:
+    """The newest revision of the migration scripts (read by Alembic from the script folder)."""
+    from alembic.script import ScriptDirectory
+
     return ScriptDirectory.from_config(_config()).get_current_head()
+
+
+# Engines whose schema was found current in this process (the check runs once per engine, not per transaction).
+_CHECKED: "weakref.WeakSet[Engine]" = weakref.WeakSet()
+
+
+def check_schema(engine: Engine) -> None:
+    """Raise :class:`~stingcal.errors.StingcalError` unless the store's schema is :data:`HEAD_REVISION`.
+
+    Checked once per engine and process; an upgrade or downgrade through this module clears the mark.
+    """
+    if engine in _CHECKED:
+        return
+    cur = current_revision(engine)
+    if cur != HEAD_REVISION:
+        from ..errors import StingcalError
+
+        raise StingcalError(f"database schema is at revision {cur or 'none'}, this stingcal needs {HEAD_REVISION}: "
+                            "run 'stingcal db upgrade' (or 'stingcal init' for a new database)")
+    _CHECKED.add(engine)
 
 
 def _guard_immutable(session: Session, _ctx, _instances) -> None:  # noqa: ANN001

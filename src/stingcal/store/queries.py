@@ -12,7 +12,6 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from ..effects import split_ref
 from ..errors import InputDataError, Problem, RecordNotFound
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow,
                      ReductionRow, RunRow, TareSource, TareVersion, VersionState)
@@ -183,6 +182,8 @@ class StoreQueries:
             added = {f["term"]: f for f in prov.get("findings", [])}
             for t in version_terms(v):
                 f = added.get(t["term"])
+                from ..effects import split_ref
+
                 terms.append({"term": t["term"], "effect": split_ref(t["term"])[0], "version": v.label,
                               "parameters": t["parameters"],
                               "found_by": None if f is None else {**prov["diagnosis"], **f}})

@@ -9,14 +9,13 @@ the tip inertia ``J_t`` where the tare fitted one), and read as such.
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from ..constants import CONSTANT_FIELDS, Constants
-from ..effects import DEFAULT_CALIBRATION_TERMS, canonical_terms, record_parameters_of
 from ..errors import StingcalError
 from .schema import CalibrationVersion, TareVersion
+
+if TYPE_CHECKING:  # numpy, the constants and the effect catalogue load when constants are built
+    from ..constants import Constants
 
 __all__ = ["calibration_terms", "tare_terms", "version_terms", "calibration_constants", "constants_of",
            "terms_json"]
@@ -24,6 +23,8 @@ __all__ = ["calibration_terms", "tare_terms", "version_terms", "calibration_cons
 
 def terms_json(parameters: dict[str, dict[str, Any]] | list[dict], terms: tuple[str, ...]) -> list[dict]:
     """``[{"term": ref, "parameters": {name: {"value", "stderr", "unit"}}}]`` for storing with a version."""
+    from ..effects import record_parameters_of
+
     if isinstance(parameters, list):
         return parameters
     out = []
@@ -37,6 +38,8 @@ def terms_json(parameters: dict[str, dict[str, Any]] | list[dict], terms: tuple[
 def calibration_terms(cal: CalibrationVersion) -> tuple[str, ...]:
     """The terms a calibration version includes."""
     if cal.terms is None:
+        from ..effects import DEFAULT_CALIBRATION_TERMS
+
         return DEFAULT_CALIBRATION_TERMS
     return tuple(t["term"] for t in cal.terms)
 
@@ -65,6 +68,11 @@ def version_terms(v: CalibrationVersion | TareVersion) -> list[dict]:
 
 def calibration_constants(cal: CalibrationVersion) -> Constants:
     """The bench constants of a calibration version (``I_y`` not yet known: 0), with its terms."""
+    import numpy as np
+
+    from ..constants import CONSTANT_FIELDS, Constants
+    from ..effects import record_parameters_of
+
     names = tuple(cal.covariance["names"])
     terms = calibration_terms(cal)
     rec = {p.name for t in terms for p in record_parameters_of(t)}
@@ -82,6 +90,10 @@ def constants_of(cal: CalibrationVersion, tv: TareVersion) -> Constants:
     if tv.calibration_pk != cal.id:
         raise StingcalError(f"{tv.label} was fitted with CAL-{tv.calibration_pk:04d}, not {cal.label}: "
                             "pin a matching pair or fit a tare with this calibration")
+    import numpy as np
+
+    from ..effects import canonical_terms
+
     c = calibration_constants(cal)
     v = tv.values
     pars: dict[str, float] = {}
