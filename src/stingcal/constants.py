@@ -314,7 +314,11 @@ class RunContext:
 
     @classmethod
     def from_record(cls, record: RunRecord, model: ModelInfo, plane: str = "pitch") -> "RunContext":
-        h = record.header
+        return cls.from_header(record.header, model, plane)
+
+    @classmethod
+    def from_header(cls, h: Any, model: ModelInfo, plane: str = "pitch") -> "RunContext":
+        """From a :class:`~stingcal.formats.RunHeader` (flow and static loads) and the model."""
         kw: dict[str, Any] = dict(m=model.mass_slug, x_cg=model.x_cg_ft, area=model.ref_area_ft2,
                                   length=model.ref_chord_ft if plane == "pitch" else model.ref_span_ft,
                                   normal_load=h.static_loads.normal_force_lb, axial_load=h.static_loads.axial_force_lb,

@@ -255,14 +255,33 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
                      notes=tuple(notes), terms=tuple(constants.terms), warnings=tuple(warnings), dof=dof, ci95=ci95)
 
 
+def default_sting_source(sting_gage_instrumented: bool, record: Any) -> str:
+    """``measured`` when the sting bridge is instrumented and recorded, else ``calculated``.
+
+    ``record``: a :class:`~stingcal.formats.RunRecord`, or the names of its channels."""
+    names = record.channels if hasattr(record, "channels") else record
+    return "measured" if sting_gage_instrumented and "sting_V" in names else "calculated"
+
+
 def reduce_record(record: RunRecord, model: ModelInfo, constants: Constants, *, plane: str = "pitch",
                   sting: str = "measured") -> Reduction:
     """Demodulate and reduce one oscillation record (see :func:`reduce_demod`)."""
     h = record.header
     dm = demod_forced(record.t_s, record.channels) if h.technique == "forced" else demod_free(record.t_s, record.channels)
-    ctx = RunContext.from_record(record, model, plane)
+    return reduce_demodulated(h, dm, channel_means(record), model, constants, plane=plane, sting=sting)
+
+
+def reduce_demodulated(header: Any, dm: ForcedDemod | FreeDemod, means_V: Mapping[str, float], model: ModelInfo,
+                       constants: Constants, *, plane: str = "pitch", sting: str = "measured") -> Reduction:
+    """Reduce a record already demodulated: what :func:`reduce_record` does after its demodulation.
+
+    ``header`` is the record's :class:`~stingcal.formats.RunHeader`; ``means_V`` its channel means [V]
+    (:func:`channel_means`).  Kept so that a record read once (to check and hash it) is not read again.
+    """
+    h = header
+    ctx = RunContext.from_header(h, model, plane)
     red = reduce_demod(dm, constants, ctx, sting=sting, run_id=h.run_id, technique=h.technique,
-                       condition=h.condition, means_V=channel_means(record) if constants.terms else None)
+                       condition=h.condition, means_V=means_V if constants.terms else None)
     if not h.static_loads_given:
         red = replace(red, notes=red.notes + ("no static_loads in the header: dM_theta_f and F_Nalpha taken as zero",))
     return red

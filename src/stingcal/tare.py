@@ -42,7 +42,7 @@ from .errors import FitError, InputDataError, Problem
 from .formats import ModelInfo, RunRecord
 from .hashing import record_hash
 from .numerics import jacobian
-from .reduction import channel_means, demod_vector
+from .reduction import channel_means, default_sting_source, demod_vector  # noqa: F401  (re-exported)
 
 __all__ = ["TareRecord", "TareFit", "fit_tare", "tare_from_records", "tare_campaign", "combine_constants",
            "calibration_constants", "default_sting_source", "default_tare_terms"]
@@ -567,11 +567,6 @@ def combine_constants(calset: CalibrationSet | Constants, tare: TareFit) -> Cons
     terms = canonical_terms(tuple(c.terms) + tuple(tare.terms))
     return replace(c, I_y=tare.I_y, M_thetadot_f=tare.M_thetadot_f, terms=terms, cov=tare.cov,
                    cov_names=tare.names, dof={**c.dof, **tare.param_dof}).with_values(tare.params)
-
-
-def default_sting_source(sting_gage_instrumented: bool, record: RunRecord) -> str:
-    """``measured`` when the sting bridge is instrumented and recorded, else ``calculated``."""
-    return "measured" if sting_gage_instrumented and "sting_V" in record.channels else "calculated"
 
 
 def tare_campaign(campaign, calset: CalibrationSet | Constants, sting: str | None = None,

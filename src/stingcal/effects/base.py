@@ -18,6 +18,8 @@ A *term reference* is the effect's id, or ``id:where`` for an effect that acts o
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -71,6 +73,7 @@ class RecordInfo:
     means_V: Mapping[str, float] = field(default_factory=dict)
 
 
+@functools.lru_cache(maxsize=4096)
 def split_ref(ref: str) -> tuple[str, str]:
     """``"channel_delay:beam_V"`` -> ``("channel_delay", "beam_V")``; ``"sting_damping"`` -> ``(.., "")``;
     a shape follows ``/``: ``"hysteresis:beam/loop"`` -> ``("hysteresis", "beam/loop")``,

@@ -13,26 +13,28 @@ import math
 from dataclasses import dataclass, replace
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
-import pandas as pd
-from sqlalchemy import Engine, select
+import numpy as np
+from sqlalchemy import Engine, insert, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from .. import __version__
-from ..calibration import CalibrationSet, calibrate
 from ..errors import InputDataError, Problem, RecordNotFound, StingcalError
-from ..formats import BenchHeader, BenchSession, Campaign, ModelInfo, RunRecord, load_campaign, read_run
-from ..hashing import content_hash, record_hash, session_hash, to_plain
-from ..constants import Constants
-from ..reduction import Reduction, reduce_record
-from ..tare import TareFit, default_sting_source, tare_from_records
-from .db import DEFAULT_DB, current_revision, head_revision, make_engine, retry_locked, session_scope, upgrade
+from ..formats import BenchHeader, BenchSession, Campaign, ModelInfo, RunRecord
+from ..hashing import content_hash, session_hash, to_plain
+from .db import DEFAULT_DB, check_schema, head_revision, make_engine, retry_locked, session_scope, upgrade
 from .queries import StoreQueries, state_of
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow, ReductionRow,
                      Rig, RunRow, TareSource, TareVersion, VersionState, utcnow)
 from .versions import calibration_constants, calibration_terms, constants_of, tare_terms, terms_json
+
+if TYPE_CHECKING:  # the fitting and reduction modules load when a command fits or reduces
+    from ..calibration import CalibrationSet
+    from ..constants import Constants
+    from ..reduction import Reduction
+    from ..tare import TareFit
 
 __all__ = ["Store", "ImportReport", "Lookup"]
 
@@ -57,6 +59,8 @@ class Lookup:
     tare: str
     pinned: bool
     explanation: tuple[str, ...]
+    #: what is known to be incomplete about the version pair (set by a reduction; every run reduced with it carries them)
+    version_warnings: tuple[str, ...] = ()
 
 
 _state = state_of
@@ -89,10 +93,7 @@ class Store(StoreQueries):
         return head_revision()
 
     def _check_schema(self) -> None:
-        cur, head = current_revision(self.engine), head_revision()
-        if cur != head:
-            raise StingcalError(f"database schema is at revision {cur or 'none'}, this stingcal needs {head}: "
-                                "run 'stingcal db upgrade' (or 'stingcal init' for a new database)")
+        check_schema(self.engine)
 
     def _tx(self, fn: Callable[[Session], Any]) -> Any:
         self._check_schema()
@@ -108,16 +109,25 @@ class Store(StoreQueries):
                          detail=_jsonable(detail)))
 
     # ------------------------------------------------------------------ import
-    def import_campaign(self, folder: str | Path, progress: Callable[[str], None] | None = None) -> ImportReport:
+    def import_campaign(self, folder: str | Path, progress: Callable[[str], None] | None = None,
+                        workers: int = 1, index: Any = None) -> ImportReport:
         """Import a campaign folder: rig, bench sessions and runs, skipping what is already stored.
 
-        The whole folder is validated first; nothing is written when any file has a problem.
+        The whole folder is validated first (records read and hashed in ``workers`` processes, or
+        taken from ``index``, a :class:`~stingcal.batch.CampaignIndex` already made); nothing is
+        written when any file has a problem.  Only the records' summaries are held in memory.
         """
-        camp = load_campaign(folder)
+        from ..batch import scan_campaign
+
+        if index is None:
+            index, problems = scan_campaign(folder, workers)
+            if problems:
+                raise InputDataError(problems)
+        camp = index
         if camp.rig is None:
             raise InputDataError(Problem(str(Path(folder) / "rig.json"), "", "missing: nothing to import into"))
         hashes = {id(s): session_hash(s) for s in camp.bench}
-        rhashes = {id(r): record_hash(r) for r in camp.runs}
+        rhashes = {id(r): r.record_hash for r in camp.runs}
 
         def write(s: Session) -> ImportReport:
             rig = self._rig(s, camp)
@@ -134,36 +144,50 @@ class Store(StoreQueries):
                                                  "content: a changed session needs a new session_id"))
                 s.add(BenchSessionRow(session_id=b.header.session_id, rig_pk=rig.id, kind=b.header.kind,
                                       started_at=b.header.started_at, operator=b.header.operator,
-                                      notes=b.header.notes, points=_points_json(b.points), content_hash=h,
+                                      notes=b.header.notes, points=_points_json(b.columns), content_hash=h,
                                       source_path=str(Path(b.source).resolve()), imported_at=utcnow()))
                 self._log(s, "import", "bench_session", b.header.session_id, sha256=h, source=str(b.source))
                 added.append(b.header.session_id)
                 if progress:
                     progress(b.header.session_id)
+            known_hashes = self._existing_values(s, RunRow.record_hash, [rhashes[id(r)] for r in camp.runs])
+            known_ids = self._existing_values(s, RunRow.run_id, [r.header.run_id for r in camp.runs])
+            now, rows, log = utcnow(), [], []
             for r in camp.runs:
                 h = rhashes[id(r)]
-                if s.execute(select(RunRow.id).where(RunRow.record_hash == h)).first():
+                if h in known_hashes:  # stored before, or twice in this campaign under two ids
                     rskipped.append(r.header.run_id)
                     continue
-                if s.execute(select(RunRow.id).where(RunRow.run_id == r.header.run_id)).first():
+                if r.header.run_id in known_ids:
                     raise InputDataError(Problem(str(r.source), "field run_id",
                                                  f"run {r.header.run_id!r} is already stored with another record"))
-                hdr = _jsonable(r.header)
-                s.add(RunRow(run_id=r.header.run_id, rig_pk=rig.id, technique=r.header.technique,
-                             condition=r.header.condition, recorded_at=r.header.recorded_at, header=hdr,
-                             n_samples=len(r.t_s), record_hash=h, source_path=str(Path(r.source).resolve()),
-                             imported_at=utcnow(), duration_s=float(r.t_s[-1] - r.t_s[0])))
-                self._log(s, "import", "run", r.header.run_id, sha256=h, source=str(r.source))
+                known_hashes.add(h)
+                rows.append(dict(run_id=r.header.run_id, rig_pk=rig.id, technique=r.header.technique,
+                                 condition=r.header.condition, recorded_at=r.header.recorded_at,
+                                 header=_jsonable(r.header), n_samples=r.n_samples, record_hash=h,
+                                 source_path=str(Path(r.source).resolve()), imported_at=now, duration_s=r.duration_s))
+                log.append(dict(at=now, actor=self.actor, action="import", entity="run", entity_id=r.header.run_id,
+                                detail={"sha256": h, "source": str(r.source)}))
                 radded.append(r.header.run_id)
                 if progress:
                     progress(r.header.run_id)
-                s.flush()
+            for i in range(0, len(rows), 500):  # one multi-row insert per 500 runs, inside the one transaction
+                s.execute(insert(RunRow), rows[i:i + 500])
+                s.execute(insert(AuditEntry), log[i:i + 500])
             return ImportReport(camp.rig.rig_id, tuple(added), tuple(skipped), tuple(radded), tuple(rskipped))
 
         try:
             return self._tx(write)
         except IntegrityError as exc:  # a concurrent import stored the same item first
             raise StingcalError(f"import of {folder} collided with another writer; run it again: {exc.orig}") from exc
+
+    @staticmethod
+    def _existing_values(s: Session, column: Any, values: list[str]) -> set[str]:
+        """Which of ``values`` are already stored in ``column`` (one query per 500)."""
+        found: set[str] = set()
+        for i in range(0, len(values), 500):
+            found.update(s.execute(select(column).where(column.in_(values[i:i + 500]))).scalars())
+        return found
 
     def _rig(self, s: Session, camp: Campaign) -> Rig:
         rig = camp.rig
@@ -198,19 +222,13 @@ class Store(StoreQueries):
     def _bench(row: BenchSessionRow) -> BenchSession:
         hdr = BenchHeader(session_id=row.session_id, rig_id=row.rig.rig_id, kind=row.kind, started_at=row.started_at,
                           operator=row.operator, notes=row.notes)
-        return BenchSession(header=hdr, points=pd.DataFrame(row.points), source=Path(row.source_path))
+        return BenchSession(header=hdr, points={k: np.asarray(v) if v and not isinstance(v[0], str) else np.asarray(v, dtype=object) for k, v in row.points.items()}, source=Path(row.source_path))
 
     @staticmethod
     def _record(row: RunRow) -> RunRecord:
-        try:
-            rec = read_run(row.source_path)
-        except InputDataError as exc:
-            raise InputDataError(f"run {row.run_id}: its record file cannot be read any more: {exc}") from exc
-        h = record_hash(rec)
-        if h != row.record_hash:
-            raise InputDataError(Problem(row.source_path, "", f"record changed since import (sha256 {h[:12]}..., "
-                                         f"stored {row.record_hash[:12]}...): re-import it under a new run_id"))
-        return rec
+        from ..batch import load_verified
+
+        return load_verified(row.source_path, row.run_id, row.record_hash)
 
     @staticmethod
     def _model(rig: Rig, run: RunRow) -> ModelInfo:
@@ -250,6 +268,8 @@ class Store(StoreQueries):
                 raise RecordNotFound(f"bench sessions not in the store for rig {rig_id}: {', '.join(sorted(missing))}")
             if not rows:
                 raise RecordNotFound(f"no bench sessions stored for rig {rig_id}")
+            from ..calibration import calibrate
+
             cs = calibrate([self._bench(r) for r in rows], models, terms)
             d = cs.to_dict()
             h = content_hash({"values": cs.values, "names": cs.names, "cov": cs.cov, "terms": list(cs.terms)})
@@ -284,6 +304,8 @@ class Store(StoreQueries):
         ``provenance``, ``supersedes`` and ``reuse`` as :meth:`fit_bench`; ``given``/``given_cov``: term
         parameters held at a diagnosis's estimates (:func:`stingcal.tare.fit_tare`).
         """
+        from ..tare import default_sting_source, tare_from_records
+
         def work(s: Session) -> tuple[str, TareFit]:
             rig = self._rig_row(s, rig_id)
             cal = self._version(s, calibration) if calibration else self._latest(s, CalibrationVersion, rig)
@@ -411,7 +433,8 @@ class Store(StoreQueries):
 
         return self._tx(work)
 
-    def _lookup(self, s: Session, run: RunRow, calibration: str | None, tare: str | None) -> Lookup:
+    def _lookup(self, s: Session, run: RunRow, calibration: str | None, tare: str | None,
+                cache: dict | None = None) -> Lookup:
         t = run.recorded_at
         why: list[str] = [f"run {run.run_id} of rig {run.rig.rig_id} was recorded at {t.isoformat()}"]
         if calibration or tare:
@@ -420,22 +443,33 @@ class Store(StoreQueries):
             if tv is not None and cal is None:
                 cal = tv.calibration
             if cal is not None and tv is None:
-                tv = self._pick(s, TareVersion, run, why, extra=TareVersion.calibration_pk == cal.id)
+                tv = self._pick(s, TareVersion, run, why, cal.id, cache)
             why.append(f"pinned: {cal.label} and {tv.label} as asked, whatever their state or effective time")
             return Lookup(run.run_id, cal.label, tv.label, True, tuple(why))
-        cal = self._pick(s, CalibrationVersion, run, why)
-        tv = self._pick(s, TareVersion, run, why, extra=TareVersion.calibration_pk == cal.id)
+        cal = self._pick(s, CalibrationVersion, run, why, None, cache)
+        tv = self._pick(s, TareVersion, run, why, cal.id, cache)
         return Lookup(run.run_id, cal.label, tv.label, False, tuple(why))
 
-    def _pick(self, s: Session, cls: type, run: RunRow, why: list[str], extra: Any = None) -> Any:
+    def _candidates(self, s: Session, cls: type, rig_pk: int, cal_pk: int | None, cache: dict | None) -> list:
+        """The rig's versions of one kind (a tare: fitted with ``cal_pk``) by effective time, with their states.
+
+        Versions are immutable and effective-dated: within one transaction the list may be cached."""
+        key = (cls.__name__, rig_pk, cal_pk)
+        if cache is not None and key in cache:
+            return cache[key]
+        q = select(cls).where(cls.rig_pk == rig_pk)
+        if cal_pk is not None:
+            q = q.where(TareVersion.calibration_pk == cal_pk)
+        rows = [(v, _state(s, v)) for v in s.execute(q.order_by(cls.effective_from, cls.id)).scalars().all()]
+        if cache is not None:
+            cache[key] = rows
+        return rows
+
+    def _pick(self, s: Session, cls: type, run: RunRow, why: list[str], cal_pk: int | None = None,
+              cache: dict | None = None) -> Any:
         kind = "calibration" if cls is CalibrationVersion else "tare"
-        q = select(cls).where(cls.rig_pk == run.rig_pk)
-        if extra is not None:
-            q = q.where(extra)
-        rows = s.execute(q.order_by(cls.effective_from, cls.id)).scalars().all()
         chosen = None
-        for v in rows:
-            st = _state(s, v)
+        for v, st in self._candidates(s, cls, run.rig_pk, cal_pk, cache):
             eff = v.effective_from.isoformat()
             if st != "approved":
                 why.append(f"{v.label} not used: it is {st}")
@@ -444,7 +478,7 @@ class Store(StoreQueries):
             else:
                 chosen = v
         if chosen is None:
-            hint = " fitted with the chosen calibration" if extra is not None else ""
+            hint = " fitted with the chosen calibration" if cal_pk is not None else ""
             raise RecordNotFound(f"no approved {kind} version{hint} in effect for run {run.run_id} at "
                                  f"{run.recorded_at.isoformat()}: " + "; ".join(why[1:]) +
                                  " (fit one and run 'stingcal approve')")
@@ -456,25 +490,104 @@ class Store(StoreQueries):
     def reduce(self, run_id: str, calibration: str | None = None, tare: str | None = None,
                sting: str | None = None) -> tuple[Reduction, Lookup]:
         """Reduce one run with the versions in effect (or pinned) and store the result."""
-        def work(s: Session) -> tuple[Reduction, Lookup]:
-            run = self._run_row(s, run_id)
-            lk = self._lookup(s, run, calibration, tare)
-            cal, tv = self._version(s, lk.calibration), self._version(s, lk.tare)
-            rec = self._record(run)
-            rig = run.rig
-            src = sting or default_sting_source(rig.sting_gage_instrumented, rec)
-            red = reduce_record(rec, self._model(rig, run), constants_of(cal, tv), plane=rig.plane, sting=src)
-            warn = self._version_warnings(s, cal, tv) + list(red.warnings)
-            red = replace(red, warnings=tuple(dict.fromkeys(warn)))
-            s.add(ReductionRow(run_pk=run.id, calibration_pk=cal.id, tare_pk=tv.id, sting_source=src,
-                               results=_jsonable(red.to_dict()),
-                               lookup={"explanation": list(lk.explanation), "pinned": lk.pinned},
-                               software_version=__version__, created_at=utcnow(), created_by=self.actor))
-            self._log(s, "reduce", "run", run_id, calibration=cal.label, tare=tv.label, sting=src,
-                      record_sha256=run.record_hash)
-            return red, lk
+        return self.reduce_many([run_id], calibration, tare, sting)[0]
 
-        return self._tx(work)
+    def reduce_many(self, run_ids: list[str], calibration: str | None = None, tare: str | None = None,
+                    sting: str | None = None, workers: int = 1, progress: Callable[[str], None] | None = None,
+                    batch: int = 100, prepared: dict[str, Any] | None = None) -> list[tuple[Reduction, Lookup]]:
+        """Reduce runs with the versions in effect at each one's time (or pinned ones) and store the results.
+
+        The lookups are made in one transaction (version lists cached: they are immutable and
+        effective-dated); records are read and reduced in ``workers`` processes; the results are
+        written by this process, ``batch`` runs per transaction, in ``run_ids`` order.  A run that
+        fails stops the work with its error; the runs before it stay stored, each whole.
+        ``prepared``: run id -> :class:`~stingcal.batch.RecordSummary` with its demodulation, made
+        from the very bytes whose hash the store holds (``process``: the import's read); such a
+        run is reduced from it without reading its record again.
+
+        Returns
+        -------
+        list of (Reduction, Lookup), in ``run_ids`` order
+        """
+        from ..batch import ReduceTask, run_reductions
+
+        def plan(s: Session) -> tuple[list, dict, dict, dict]:
+            cache: dict = {}
+            rows = self._run_rows(s, run_ids)
+            tasks, lookups, constants, pairs = [], {}, {}, {}
+            for rid in run_ids:
+                run = rows[rid]
+                lk = self._lookup(s, run, calibration, tare, cache)
+                pair = (lk.calibration, lk.tare)
+                if pair not in pairs:
+                    cal, tv = self._version(s, lk.calibration), self._version(s, lk.tare)
+                    pairs[pair] = (cal.id, tv.id, self._version_warnings(s, cal, tv))
+                    constants[pair] = constants_of(cal, tv)
+                rig = run.rig
+                pre = (prepared or {}).get(rid)
+                use = pre is not None and pre.demodulated is not None and pre.record_hash == run.record_hash
+                tasks.append(ReduceTask(rid, run.source_path, run.record_hash, self._model(rig, run), rig.plane,
+                                        pair, sting, rig.sting_gage_instrumented, pre.header if use else None,
+                                        pre.demodulated if use else None))
+                lookups[rid] = (lk, run.id)
+            return tasks, lookups, constants, pairs
+
+        tasks, lookups, constants, pairs = self._tx(plan)
+        results: list[tuple[Reduction, Lookup]] = []
+        pending: list[Any] = []
+
+        def flush() -> None:
+            if not pending:
+                return
+            now, items = utcnow(), list(pending)
+            reductions, log = [], []
+            for out in items:
+                task = out.task
+                lk, run_pk = lookups[task.run_id]
+                cal_pk, tare_pk, _ = pairs[task.pair]
+                reductions.append(dict(run_pk=run_pk, calibration_pk=cal_pk, tare_pk=tare_pk, sting_source=out.sting,
+                                       results=out.results_json,
+                                       lookup={"explanation": list(lk.explanation), "pinned": lk.pinned},
+                                       software_version=__version__, created_at=now, created_by=self.actor))
+                log.append(dict(at=now, actor=self.actor, action="reduce", entity="run", entity_id=task.run_id,
+                                detail={"calibration": lk.calibration, "tare": lk.tare, "sting": out.sting,
+                                        "record_sha256": task.record_hash}))
+
+            def write(s: Session) -> None:  # one transaction per batch: a killed run leaves whole batches only
+                s.execute(insert(ReductionRow), reductions)
+                s.execute(insert(AuditEntry), log)
+
+            self._tx(write)
+            pending.clear()
+
+        warnings = {pair: w for pair, (_, _, w) in pairs.items()}
+        try:
+            for out in run_reductions(tasks, constants, warnings, workers):
+                if out.error is not None:
+                    raise out.error
+                pending.append(out)
+                lk = replace(lookups[out.task.run_id][0], version_warnings=tuple(pairs[out.task.pair][2]))
+                results.append((out.reduction, lk))
+                if len(pending) >= batch:
+                    flush()
+                if progress:
+                    progress(out.task.run_id)
+        finally:
+            flush()
+        return results
+
+    def _run_rows(self, s: Session, run_ids: list[str]) -> dict[str, RunRow]:
+        """Stored runs by id, fetched in chunks; a missing one is :class:`RecordNotFound`."""
+        out: dict[str, RunRow] = {}
+        ids = list(dict.fromkeys(run_ids))
+        for i in range(0, len(ids), 500):
+            chunk = ids[i:i + 500]
+            for row in s.execute(select(RunRow).where(RunRow.run_id.in_(chunk))).scalars():
+                out[row.run_id] = row
+        for rid in ids:
+            if rid not in out:
+                raise RecordNotFound(f"no run {rid!r} in the store: import its campaign first")
+        return out
 
     def _version_warnings(self, s: Session, cal: CalibrationVersion, tv: TareVersion) -> list[str]:
         """What is known to be incomplete about a version pair: a failed one-I_y test, and what the latest
@@ -537,8 +650,10 @@ class Store(StoreQueries):
         """The (calibration, tare) pair in effect for each run, grouped: ``{(cal, tare): [run ids]}``."""
         def work(s: Session) -> dict[tuple[str, str], list[str]]:
             out: dict[tuple[str, str], list[str]] = {}
+            cache: dict = {}
+            rows = self._run_rows(s, run_ids)
             for rid in run_ids:
-                lk = self._lookup(s, self._run_row(s, rid), None, None)
+                lk = self._lookup(s, rows[rid], None, None, cache)
                 out.setdefault((lk.calibration, lk.tare), []).append(rid)
             return out
 
@@ -553,9 +668,9 @@ class Store(StoreQueries):
 
         return self._tx(work)
 
-def _points_json(df: pd.DataFrame) -> dict[str, list]:
-    return {c: ([float(x) for x in df[c]] if pd.api.types.is_numeric_dtype(df[c]) else [str(x) for x in df[c]])
-            for c in df.columns}
+def _points_json(columns: dict[str, Any]) -> dict[str, list]:
+    return {c: ([float(x) for x in v] if getattr(v, "dtype", None) is not None and v.dtype.kind in "fiub"
+                else [str(x) for x in v]) for c, v in columns.items()}
 
 
 def _jsonable(obj: Any) -> Any:

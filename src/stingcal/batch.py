@@ -1,0 +1,246 @@
+"""Work over many records, in worker processes: scanning a campaign for import, reducing runs.
+
+Nothing here touches the database: the store hands out tasks (a record's file, its stored
+hash, the model and the constants to use) and writes what comes back.  A record is read,
+checked and dropped inside one task, so memory does not grow with the campaign.  With
+``workers=1`` everything runs in the calling process, in the same order, through the same
+functions: the numbers do not depend on the number of workers.
+
+Workers are forked where the platform allows it (the parent's imports are inherited, a
+worker starts in milliseconds) and spawned elsewhere; each reads CSV files on one thread
+(one process per core already fills the machine).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from contextlib import contextmanager
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence, TypeVar
+
+from .errors import InputDataError, Problem
+from .formats import (BenchSession, Rig, RunHeader, RunRecord, check_members, read_rig_and_bench, read_run,
+                      run_files, single_threaded_reading)
+from .hashing import record_hash
+
+if TYPE_CHECKING:
+    from .constants import Constants
+    from .formats import ModelInfo
+    from .reduction import Reduction
+
+__all__ = ["Demodulated", "RecordSummary", "CampaignIndex", "scan_campaign", "ReduceTask", "ReduceOutcome", "run_reductions",
+           "default_workers", "load_verified"]
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def default_workers() -> int:
+    """The machine's cores (the ``--workers`` default)."""
+    return max(1, os.cpu_count() or 1)
+
+
+# --------------------------------------------------------------------------- pools
+_CONTEXT: dict[str, Any] = {}
+
+
+def _init_worker(context: dict[str, Any]) -> None:
+    single_threaded_reading()
+    _CONTEXT.clear()
+    _CONTEXT.update(context)
+
+
+@contextmanager
+def _mapper(workers: int, n_items: int, context: dict[str, Any]) -> Iterator[Callable[[Callable, Iterable], Iterator]]:
+    """An ordered ``map`` over ``workers`` processes (the calling process when 1 or one item)."""
+    if workers <= 1 or n_items <= 1:
+        saved = dict(_CONTEXT)
+        _CONTEXT.update(context)
+        try:
+            yield map
+        finally:
+            _CONTEXT.clear()
+            _CONTEXT.update(saved)
+        return
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    ctx = multiprocessing.get_context(method)
+    chunk = max(1, min(16, n_items // (8 * workers)))
+    with ctx.Pool(min(workers, n_items), initializer=_init_worker, initargs=(context,)) as pool:
+        yield lambda fn, items: pool.imap(fn, items, chunksize=chunk)
+
+
+# --------------------------------------------------------------------------- scanning a campaign
+@dataclass(frozen=True)
+class Demodulated:
+    """A record's demodulation and what its reduction needs besides (a few kB, not the samples)."""
+
+    demod: Any
+    means_V: dict[str, float]
+    channels: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class RecordSummary:
+    """What the store keeps of a record without its samples: header, file, hash, length; with
+    ``demodulated`` when the scan also demodulated it (from the same bytes it hashed)."""
+
+    header: RunHeader
+    source: Path
+    record_hash: str
+    n_samples: int
+    duration_s: float
+    demodulated: Demodulated | None = None
+
+
+@dataclass
+class CampaignIndex:
+    """A checked campaign folder: rig, bench sessions (small, kept whole) and record summaries."""
+
+    root: Path
+    rig: Rig | None
+    bench: list[BenchSession]
+    runs: list[RecordSummary]
+
+
+def _demodulate(rec: RunRecord) -> Demodulated:
+    from .demod import demod_forced, demod_free
+    from .reduction import channel_means
+
+    fn = demod_forced if rec.header.technique == "forced" else demod_free
+    return Demodulated(fn(rec.t_s, rec.channels), channel_means(rec), tuple(rec.channels))
+
+
+def _summarize(path: Path) -> tuple[RecordSummary | None, list[Problem]]:
+    problems: list[Problem] = []
+    rec = read_run(path, problems)
+    if rec is None:
+        return None, problems
+    dem = None
+    if _CONTEXT.get("demodulate"):
+        try:
+            dem = _demodulate(rec)
+        except Exception:  # noqa: BLE001  (the reduction demodulates it again and reports what is wrong)
+            dem = None
+    return RecordSummary(rec.header, path, record_hash(rec), len(rec.t_s), float(rec.t_s[-1] - rec.t_s[0]),
+                         dem), problems
+
+
+def scan_campaign(root: str | Path, workers: int = 1, progress: Callable[[str], None] | None = None,
+                  demodulate: bool = False) -> tuple[CampaignIndex, list[Problem]]:
+    """Read and check every file of a campaign, keeping only each record's summary.
+
+    The same checks and messages as :func:`stingcal.formats.check_campaign`; records are
+    read in ``workers`` processes.  With ``demodulate`` each record is also demodulated while
+    it is in memory (``process`` then reduces without reading it again).  Returns the index
+    and every problem found.
+    """
+    if demodulate:
+        from . import reduction  # noqa: F401  (loaded once here, so that forked workers inherit it)
+    root = Path(root)
+    problems: list[Problem] = []
+    if not root.is_dir():
+        problems.append(Problem(str(root), "", "campaign folder does not exist"))
+        return CampaignIndex(root, None, [], []), problems
+    rig, bench = read_rig_and_bench(root, problems)
+    paths = run_files(root, problems)
+    runs: list[RecordSummary] = []
+    with _mapper(workers, len(paths), {"demodulate": demodulate}) as pmap:
+        for summary, probs in pmap(_summarize, paths):
+            problems.extend(probs)
+            if summary is not None:
+                runs.append(summary)
+                if progress:
+                    progress(summary.header.run_id)
+    check_members(root, rig, bench, [(r.header, r.source) for r in runs], problems)
+    return CampaignIndex(root, rig, bench, runs), problems
+
+
+# --------------------------------------------------------------------------- reducing runs
+def load_verified(source: str | Path, run_id: str, expected_hash: str) -> RunRecord:
+    """Read a stored run's record file and check it is the record that was imported."""
+    try:
+        rec = read_run(source)
+    except InputDataError as exc:
+        raise InputDataError(f"run {run_id}: its record file cannot be read any more: {exc}") from exc
+    h = record_hash(rec)
+    if h != expected_hash:
+        raise InputDataError(Problem(str(source), "", f"record changed since import (sha256 {h[:12]}..., "
+                                     f"stored {expected_hash[:12]}...): re-import it under a new run_id"))
+    return rec
+
+
+@dataclass(frozen=True)
+class ReduceTask:
+    """One run to reduce: where its record is, what it must hash to, and what to reduce it with.
+
+    ``pair`` keys the constants handed to every worker once (a campaign has few version pairs).
+    ``sting`` is the asked-for sting source, or None for the rig's default.  ``demodulated``:
+    the record's demodulation made when it was read and hashed at import (then it is not read again).
+    """
+
+    run_id: str
+    source: str
+    record_hash: str
+    model: "ModelInfo"
+    plane: str
+    pair: tuple[str, str]
+    sting: str | None
+    sting_gage_instrumented: bool
+    header: RunHeader | None = None
+    demodulated: Demodulated | None = None
+
+
+@dataclass(frozen=True)
+class ReduceOutcome:
+    """A task's result: the reduction (its version pair's warnings first), its JSON-ready form and
+    the sting source used, or the error that stopped it."""
+
+    task: ReduceTask
+    reduction: "Reduction | None"
+    results_json: dict | None
+    sting: str
+    error: Exception | None = None
+
+
+def _reduce_one(task: ReduceTask) -> ReduceOutcome:
+    from .hashing import to_plain
+    from .reduction import default_sting_source, reduce_demodulated, reduce_record
+
+    try:
+        constants = _CONTEXT["constants"][task.pair]
+        dem = task.demodulated
+        if dem is not None and task.header is not None:
+            src = task.sting or default_sting_source(task.sting_gage_instrumented, dem.channels)
+            red = reduce_demodulated(task.header, dem.demod, dem.means_V, task.model, constants, plane=task.plane,
+                                     sting=src)
+        else:
+            rec = load_verified(task.source, task.run_id, task.record_hash)
+            src = task.sting or default_sting_source(task.sting_gage_instrumented, rec)
+            red = reduce_record(rec, task.model, constants, plane=task.plane, sting=src)
+        red = with_warnings(red, _CONTEXT["warnings"][task.pair])
+        results = to_plain(red.to_dict(), nonfinite="null")
+    except Exception as exc:  # returned to the parent, which decides (a worker never prints)
+        return ReduceOutcome(task, None, None, task.sting or "", exc)
+    return ReduceOutcome(task, red, results, src)
+
+
+def run_reductions(tasks: Sequence[ReduceTask], constants: dict[tuple[str, str], "Constants"],
+                   warnings: dict[tuple[str, str], list[str]] | None = None,
+                   workers: int = 1) -> Iterator[ReduceOutcome]:
+    """Reduce ``tasks`` in ``workers`` processes; outcomes in the tasks' order, as they finish.
+
+    ``constants`` and ``warnings`` (what is known to be incomplete about each version pair) are
+    keyed by the tasks' ``pair`` and handed to each worker once.
+    """
+    from . import reduction  # noqa: F401  (loaded once here, so that forked workers inherit it)
+
+    context = {"constants": constants, "warnings": {k: warnings.get(k, []) if warnings else [] for k in constants}}
+    with _mapper(workers, len(tasks), context) as pmap:
+        yield from pmap(_reduce_one, tasks)
+
+
+def with_warnings(red: "Reduction", version_warnings: list[str]) -> "Reduction":
+    """The reduction with its version pair's warnings first (each once)."""
+    return replace(red, warnings=tuple(dict.fromkeys(list(version_warnings) + list(red.warnings))))

@@ -1,0 +1,129 @@
+"""Campaign-scale work: worker processes give the same numbers in the same order, on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from stingcal.batch import scan_campaign
+from stingcal.formats import check_campaign
+from stingcal.store.repository import Store
+from stingcal.workflow import flagged, process_campaign
+from conftest import small_campaign
+
+
+@pytest.fixture(scope="module")
+def camp(tmp_path_factory):
+    return small_campaign(tmp_path_factory.mktemp("b") / "camp", seed=21)
+
+
+def _fitted(db_url: str, camp: Path) -> Store:
+    st = Store(db_url, actor="tester")
+    st.upgrade()
+    st.import_campaign(camp, workers=2)
+    cal, _ = st.fit_bench("VKF-1B")
+    tare, _ = st.fit_tare("VKF-1B", cal)
+    st.approve(cal)
+    st.approve(tare)
+    return st
+
+
+def test_workers_give_identical_results_in_the_same_order(db_url, camp):
+    st = _fitted(db_url, camp)
+    ids = st.run_ids()
+    seen: list[str] = []
+    one = st.reduce_many(ids, workers=1)
+    two = st.reduce_many(ids, workers=2, progress=seen.append, batch=3)
+    assert seen == ids  # the progress callback counts runs, in order
+    assert [r.run_id for r, _ in two] == ids
+    assert [r.to_dict() for r, _ in one] == [r.to_dict() for r, _ in two]  # every number, bit for bit
+    assert [lk for _, lk in one] == [lk for _, lk in two]
+    runs = {r["run_id"]: r["reductions"] for r in st.list_runs()}
+    assert set(runs.values()) == {2}  # both passes stored, nothing lost between batches
+    st.engine.dispose()
+
+
+SCRIPT = """
+import sys
+from stingcal.store.repository import Store
+st = Store(sys.argv[1], actor=sys.argv[2])
+ids = sys.argv[3].split(",")
+res = st.reduce_many(ids, workers=2, batch=2)
+print(",".join(r.run_id for r, _ in res))
+"""
+
+
+def test_two_processes_reduce_disjoint_runs_into_one_store(db_url, camp):
+    st = _fitted(db_url, camp)
+    ids = st.run_ids()
+    halves = [ids[0::2], ids[1::2]]
+    env = {**os.environ, "PYTHONPATH": str(Path("tests").resolve())}
+    procs = [subprocess.Popen([sys.executable, "-c", SCRIPT, db_url, f"proc-{i}", ",".join(h)], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i, h in enumerate(halves)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (o, e), h in zip(procs, outs, halves):
+        assert p.returncode == 0, e
+        assert o.strip().split(",") == h
+    runs = {r["run_id"]: r["reductions"] for r in st.list_runs()}
+    assert runs == {rid: 1 for rid in ids}
+    # what the two processes stored is what one process computes
+    import sqlalchemy as sa
+
+    from stingcal.store.db import session_scope
+    from stingcal.store.schema import ReductionRow, RunRow
+
+    with session_scope(st.engine) as s:
+        stored = dict(s.execute(sa.select(RunRow.run_id, ReductionRow.results).join(RunRow)).all())
+    mine = {r.run_id: r.to_dict() for r, _ in st.reduce_many(ids, workers=1)}
+    for rid in ids:
+        assert stored[rid]["D_ftlbs_per_rad"] == pytest.approx(mine[rid]["D_ftlbs_per_rad"], rel=1e-15)
+    st.engine.dispose()
+
+
+def test_scan_finds_the_same_problems_as_check(camp, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(camp, bad)
+    rec = sorted((bad / "runs").glob("*.csv"))[3]
+    lines = rec.read_text().splitlines()
+    lines[5] = lines[5].split(",")[0] + ",abc" + "," * (lines[5].count(","))
+    rec.write_text("\n".join(lines[:6] + lines[7:]) + "\n")
+    (bad / "runs" / "R-9999.json").write_text("{}")
+    expect = check_campaign(bad)
+    for workers in (1, 2):
+        _, got = scan_campaign(bad, workers)
+        assert sorted(map(str, got)) == sorted(map(str, expect)) and expect
+
+
+def test_process_writes_the_campaign_report_and_audits_as_asked(tmp_path, camp):
+    st = Store(tmp_path / "s.sqlite")
+    st.upgrade()
+    res = process_campaign(st, camp, tmp_path / "rep", workers=2, audits="none")
+    assert [Path(p).name for p in res["reports"]] == ["campaign.html"]
+    assert all("version_warnings" not in r for r in res["runs"])  # the JSON keys stay as they were
+    n_flagged = sum(flagged(r) for r in res["runs"])
+    res = process_campaign(st, camp, tmp_path / "rep2", workers=1, audits="flagged")
+    assert len(res["reports"]) == 1 + n_flagged
+    res = process_campaign(st, camp, tmp_path / "rep3", workers=2, audits="all")
+    audits = sorted((tmp_path / "rep3").glob("audit_*.html"))
+    assert len(audits) == len(res["runs"])
+    # the versions' plots are made once, in the shared folder, and every audit links them
+    cal = res["calibration"]["version"]
+    pngs = sorted((tmp_path / "rep3" / "assets" / cal).glob("*.png"))
+    assert pngs
+    for a in audits:
+        text = a.read_text()
+        assert f'src="assets/{cal}/{pngs[0].name}"' in text and "<svg" in text
+        assert len(text) < 45_000  # no embedded images
+    st.engine.dispose()
+
+
+def test_flagged_means_a_warning_of_the_runs_own():
+    base = {"warnings": ["TARE-0001: not one I_y"], "version_warnings": ["TARE-0001: not one I_y"]}
+    assert not flagged(base)
+    assert flagged({**base, "warnings": base["warnings"] + ["the record is short"]})
