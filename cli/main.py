@@ -17,11 +17,17 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
-import typer
-from rich.console import Console
-from rich.table import Table
+# The per-record linear algebra works on small matrices, where a BLAS thread pool costs more than it gives and,
+# with one worker process per core (--workers), oversubscribes the machine: 1,010 runs reduce in 4.9 s on one
+# BLAS thread against 7.5 s on two (benchmarks/README.md).  Set before numpy loads; the environment may override.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from stingcal.errors import InputDataError, Problem, StingcalError
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from stingcal.errors import InputDataError, Problem, StingcalError  # noqa: E402
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_show_locals=False,
                   no_args_is_help=True, help="Calibrate, tare and reduce dynamic-stability rig data.")
@@ -51,9 +57,15 @@ def domain_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+#: a JSON document with a list longer than this is written compactly (the C encoder; indenting 1,000 runs costs 0.3 s)
+COMPACT_JSON_ITEMS = 50
+
+
 def emit_json(obj: Any) -> None:
-    """Write one JSON document to stdout."""
-    sys.stdout.write(json.dumps(obj, indent=2, default=str) + "\n")
+    """Write one JSON document to stdout (indented, or compact when it holds a campaign's worth of runs)."""
+    long = isinstance(obj, list) and len(obj) > COMPACT_JSON_ITEMS or (
+        isinstance(obj, dict) and any(isinstance(v, list) and len(v) > COMPACT_JSON_ITEMS for v in obj.values()))
+    sys.stdout.write(json.dumps(obj, indent=None if long else 2, default=str) + "\n")
 
 
 def default_sample() -> Path:
@@ -62,6 +74,17 @@ def default_sample() -> Path:
     if here.is_dir():
         return here
     return Path(__file__).resolve().parents[1] / "sample_loads" / "paper_rig"
+
+
+WORKERS_HELP = "processes that read and reduce records (default: the machine's cores; 1: this process only)"
+
+
+def _workers(workers: int | None) -> int:
+    from stingcal.batch import default_workers
+
+    if workers is not None and workers < 1:
+        raise InputDataError(Problem("command line", "--workers", f"must be at least 1, found {workers}"))
+    return default_workers() if workers is None else workers
 
 
 def _store(db: str | None):
@@ -103,6 +126,35 @@ def check(folder: Path = typer.Argument(..., help="campaign folder"),
             out.print(str(p), markup=False)
         err.print(f"{folder}: {'clean' if not problems else f'{len(problems)} problem(s)'}")
     raise typer.Exit(1 if problems else 0)
+
+
+@app.command()
+@domain_errors
+def convert(folder: Path = typer.Argument(..., help="campaign folder"),
+            to: str = typer.Option(..., "--to", help="record format to write: parquet, tdms or csv"),
+            out_dir: Path = typer.Option(None, "--out", help="new campaign folder (default: FOLDER-FORMAT beside it)"),
+            ) -> None:
+    """Write a copy of a campaign with every record in another format (the values kept exactly).
+
+    rig.json and the bench sessions are copied as they are; headers stay the same except that a TDMS
+    record's header gains its "channels" map.  The campaign is checked first; nothing is written on a problem.
+    """
+    from rich.progress import Progress
+
+    from stingcal.formats import convert_campaign
+
+    fmt = to.lower()
+    if fmt not in ("parquet", "tdms", "csv"):
+        raise InputDataError(Problem("command line", "--to", f"{to!r} is not one of parquet, tdms, csv"))
+    target = out_dir or folder.with_name(f"{folder.name}-{fmt}")
+    with Progress(console=err, transient=True) as prog:
+        task = prog.add_task(f"writing {fmt}", total=None)
+        try:
+            written = convert_campaign(folder, target, fmt,
+                                       progress=lambda i, n: prog.update(task, completed=i, total=n))
+        except (FileExistsError, ValueError) as exc:
+            raise InputDataError(Problem(str(target), "--out", str(exc))) from None
+    out.print(f"{len(written)} records written as {fmt} in {target}/runs (rig.json and bench/ copied)")
 
 
 @app.command()
@@ -179,14 +231,16 @@ def db_current(db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool
 @app.command("import")
 @domain_errors
 def import_(campaign: Path = typer.Argument(..., help="campaign folder"),
-            db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
+            db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json"),
+            workers: int = typer.Option(None, "--workers", help=WORKERS_HELP)) -> None:
     """Import a campaign: validated whole first; what is already stored (same content hash) is skipped."""
     from rich.progress import Progress
 
     st = _store(db)
     with Progress(console=err, transient=True) as prog:
         task = prog.add_task("importing", total=None)
-        rep = st.import_campaign(campaign, progress=lambda label: prog.update(task, description=f"stored {label}"))
+        rep = st.import_campaign(campaign, progress=lambda label: prog.update(task, description=f"stored {label}"),
+                                 workers=_workers(workers))
     d = {"rig_id": rep.rig_id, "sessions_added": rep.sessions_added, "sessions_already_stored": rep.sessions_skipped,
          "runs_added": rep.runs_added, "runs_already_stored": rep.runs_skipped}
     if as_json:
@@ -441,6 +495,33 @@ def _reduce_table(rows: list[dict[str, Any]]) -> Table:
     return t
 
 
+#: above this many runs the reduction table is printed as plain fixed-width text (rich's layout costs ms a row)
+PLAIN_TABLE_ROWS = 60
+
+
+def _print_reduce_table(rows: list[dict[str, Any]]) -> None:
+    """The reduction table: a rich table for a few runs, plain aligned text for a campaign."""
+    if len(rows) <= PLAIN_TABLE_ROWS:
+        out.print(_reduce_table(rows))
+        return
+    head = (f"{'run':<12} {'tech':<6} {'cond':<6} {'sting':<10} {'Gamma[deg]':>10} {'D[ft-lb-s/rad]':>22} "
+            f"{'damping coef':>22} {'stiffness coef':>22} {'model':>10}")
+    lines = ["reduction (sting-corrected, value +- stderr); model: terms applied, ! = warnings below", head]
+    for r in rows:
+        dk = "Cmq_plus_Cmalphadot" if "Cmq_plus_Cmalphadot" in r else "Cnr_minus_Cnbetadot_cos_alpha"
+        sk = "Cmalpha" if "Cmalpha" in r else "Cnbeta_cos_alpha"
+        n_warn = len(r.get("warnings", []))
+        model = f"{len(r.get('terms', []))} terms" + (f" !{n_warn}" if n_warn else "")
+
+        def pm(v: Any) -> str:
+            return "" if v is None else f"{v['value']:.5g} +- {v['stderr']:.2g}"
+
+        lines.append(f"{r['run_id']:<12} {r['technique']:<6} {r['condition']:<6} {r['sting']['source']:<10} "
+                     f"{r['sting']['Gamma_deg']:>10.3f} {pm(r['D_ftlbs_per_rad']):>22} {pm(r.get(dk)):>22} "
+                     f"{pm(r.get(sk)):>22} {model:>10}")
+    sys.stdout.write("\n".join(lines) + "\n")
+
+
 def _print_warnings(rows: list[dict[str, Any]]) -> None:
     """Each run's warnings, once per distinct text with the runs that carry it (stderr)."""
     seen: dict[str, list[str]] = {}
@@ -448,7 +529,8 @@ def _print_warnings(rows: list[dict[str, Any]]) -> None:
         for w in r.get("warnings", []):
             seen.setdefault(w, []).append(r["run_id"])
     for w, runs in seen.items():
-        err.print(f"warning ({', '.join(runs)}): {w}", markup=False)
+        who = ", ".join(runs) if len(runs) <= 12 else f"{len(runs)} runs: {', '.join(runs[:3])} ... {runs[-1]}"
+        err.print(f"warning ({who}): {w}", markup=False)
 
 
 def _amended_table(rows: list[dict[str, Any]], truth: dict[str, dict[str, float]] | None = None) -> Table:
@@ -495,33 +577,39 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
            sting: str = typer.Option(None, help="sting motion: measured, calculated or none "
                                                 "(default: measured when the sting bridge is recorded)"),
            db: str = typer.Option(None, "--db", help=DB_HELP),
+           workers: int = typer.Option(None, "--workers", help=WORKERS_HELP),
            as_json: bool = typer.Option(False, "--json")) -> None:
     """Reduce runs to D, M_alpha and coefficients, with the sting correction and uncertainty.
 
     A run id is reduced with the versions in effect at its recorded time (or pinned ones) and the result
     stored; a record file is reduced with constants from a file and nothing is stored.
     """
-    from rich.progress import track
+    from rich.progress import Progress
 
-    if target and (target.endswith(".csv") or Path(target).is_file()):
+    if target and (Path(target).suffix.lower() in (".csv", ".parquet", ".tdms") or Path(target).is_file()):
         rows = [_reduce_file(Path(target), constants, rig, sting)]
     elif all_runs or target:
         st = _store(db)
         ids = st.run_ids() if all_runs else [target]
-        rows = []
-        for rid in track(ids, description="reducing", console=err, transient=True, disable=len(ids) < 2):
-            red, lk = st.reduce(rid, calibration, tare, sting)
-            rows.append({**red.to_dict(), "calibration_version": lk.calibration, "tare_version": lk.tare,
-                         "lookup": list(lk.explanation)})
+        with Progress(console=err, transient=True, disable=len(ids) < 2) as prog:
+            task = prog.add_task("reducing", total=len(ids))
+            results = st.reduce_many(ids, calibration, tare, sting, workers=_workers(workers),
+                                     progress=lambda _rid: prog.advance(task))
+        rows = [{**red.to_dict(), "calibration_version": lk.calibration, "tare_version": lk.tare,
+                 "lookup": list(lk.explanation)} for red, lk in results]
     else:
         raise InputDataError(Problem("reduce", "arguments", "give a RUN_ID, a record file or --all"))
     if as_json:
         emit_json(rows[0] if target and not all_runs else rows)
     else:
-        out.print(_reduce_table(rows))
+        _print_reduce_table(rows)
+        notes: dict[str, list[str]] = {}
         for r in rows:
             for n in r.get("notes", []):
-                err.print(f"note ({r['run_id']}): {n}")
+                notes.setdefault(n, []).append(r["run_id"])
+        for n, runs in notes.items():
+            who = ", ".join(runs) if len(runs) <= 12 else f"{len(runs)} runs: {', '.join(runs[:3])} ... {runs[-1]}"
+            err.print(f"note ({who}): {n}", markup=False)
         _print_warnings(rows)
 
 
@@ -801,30 +889,41 @@ def process(campaign: Path = typer.Argument(..., help="campaign folder"),
             amend: bool = typer.Option(False, "--amend", help="close the loop: diagnose against the versions, "
                                        "amend and approve them with each accepted finding, reduce again; "
                                        "repeat while a new finding is accepted (at most three rounds)"),
-            alpha: float = typer.Option(0.01, help="with --amend: the diagnoses' campaign-wide false-alarm level")
+            alpha: float = typer.Option(0.01, help="with --amend: the diagnoses' campaign-wide false-alarm level"),
+            workers: int = typer.Option(None, "--workers", help=WORKERS_HELP),
+            audits: str = typer.Option("flagged", "--audits", help="per-run HTML audits: all, flagged (runs whose "
+                                       "result carries a warning of its own) or none; campaign.html is always "
+                                       "written")
             ) -> None:
     """The whole workflow for one campaign: import, bench fit, tare fit, approve, reduce every run, reports."""
     st = _store(db)
     st.upgrade()
-    result = _process(st, campaign, reports, amend, alpha)
+    result = _process(st, campaign, reports, amend, alpha, _workers(workers), audits)
     if as_json:
         emit_json(result)
     else:
         _print_process(result)
 
 
-def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False, alpha: float = 0.01
-             ) -> dict[str, Any]:
+def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False, alpha: float = 0.01,
+             workers: int = 1, audits: str = "flagged") -> dict[str, Any]:
     from rich.progress import Progress
 
-    from stingcal.formats import load_campaign
+    from stingcal.batch import scan_campaign
     from stingcal.workflow import MAX_AMEND_ROUNDS, process_campaign
 
-    n = len(load_campaign(campaign).runs)
     with Progress(console=err, transient=True) as prog:
-        task = prog.add_task("processing", total=4 + 2 * n + ((2 * MAX_AMEND_ROUNDS + n) if amend else 0))
-        return process_campaign(st, campaign, reports, amend=amend, alpha=alpha,
-                                progress=lambda label: prog.update(task, advance=1, description=label))
+        task = prog.add_task("checking records", total=None)
+        index, problems = scan_campaign(campaign, workers, progress=lambda label: prog.update(task, advance=1),
+                                        demodulate=True)
+        if problems:
+            raise InputDataError(problems)
+        n = len(index.runs)
+        n_audits = n if audits == "all" else 0
+        prog.update(task, completed=0, total=4 + n + n_audits + ((2 * MAX_AMEND_ROUNDS + n) if amend else 0),
+                    description="processing")
+        return process_campaign(st, campaign, reports, amend=amend, alpha=alpha, workers=workers, audits=audits,
+                                index=index, progress=lambda label: prog.update(task, advance=1, description=label))
 
 
 def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None = None) -> None:
@@ -845,7 +944,7 @@ def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None 
     if tare.get("parameters"):
         out.print("  tare terms: " + "; ".join(f"{n} = {p['value']:.4g} +- {p['stderr']:.2g} {p['unit']} ({p['term']})"
                                               for n, p in tare["parameters"].items()))
-    out.print(_reduce_table(r["runs"]))
+    _print_reduce_table(r["runs"])
     if "amendments" in r:
         for d in r["diagnoses"]:
             what = ", ".join(a["term"] for a in d["amendments"]) or "nothing new"
@@ -855,7 +954,9 @@ def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None 
         out.print(_amended_table(r["runs"], truth))
     _print_warnings(r["runs"])
     if r.get("reports"):
-        err.print(f"reports: {Path(r['reports'][0]).parent}/ (campaign.html and one audit_RUN.html per run)")
+        n_aud = len(r["reports"]) - 1
+        err.print(f"reports: {Path(r['reports'][0]).parent}/ (campaign.html and {n_aud} audit_RUN.html"
+                  f"{'' if n_aud == 1 else 's'}; 'stingcal audit RUN' writes any other)")
 
 
 @app.command()
@@ -881,7 +982,7 @@ def demo(campaign: Path = typer.Option(None, help="campaign folder (default: the
         Path(f"{db}{suffix}").unlink(missing_ok=True)
     st = Store(db)
     st.upgrade()
-    result = _process(st, folder, reports, amend=True)
+    result = _process(st, folder, reports, amend=True, audits="all", workers=_workers(None))
     spec_file = Path(folder).with_suffix(".toml")
     truth = run_truth(load_spec(spec_file)) if spec_file.is_file() else None
     if as_json:

@@ -11,8 +11,9 @@ from typing import Any
 import numpy as np
 
 from .formats import Campaign
+from .svgplot import svg_campaign, svg_record
 
-__all__ = ["campaign_summary", "plot_calibration", "plot_tare", "plot_record", "plot_campaign", "audit_html",
+__all__ = ["campaign_summary", "plot_calibration", "plot_tare", "plot_record", "audit_html",
            "campaign_html", "plot_diagnosis"]
 
 
@@ -132,35 +133,6 @@ def _coef_keys(rows: list[dict]) -> tuple[str, str, str, str]:
     return "Cmq_plus_Cmalphadot", "Cmalpha", "Cmq + Cmalphadot [1/rad]", "Cmalpha [1/rad]"
 
 
-def plot_campaign(rows: list[dict], path: str | Path) -> Path:
-    """Coefficients against alpha_m and against Mach for the wind runs: amended (the reported numbers, with
-    2-sigma bars), the first pass before any amendment when there was one, and without the sting correction."""
-    plt = _pyplot()
-    dk, sk, dlab, slab = _coef_keys(rows)
-    wind = [r for r in rows if r.get(sk) is not None and r.get("alpha_m_deg") is not None]
-    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
-    amended = any(r.get("unamended") for r in wind)
-    for col, xkey, xlab in ((0, "alpha_m_deg", "alpha_m [deg]"), (1, "mach", "Mach")):
-        for row, key, lab in ((0, dk, dlab), (1, sk, slab)):
-            a = axes[row, col]
-            if wind:
-                x = np.array([r[xkey] for r in wind], dtype=float)
-                a.errorbar(x, [r[key]["value"] for r in wind], yerr=[2 * r[key]["stderr"] for r in wind], fmt="o",
-                           label="amended (reported)" if amended else "sting-corrected")
-                if amended:
-                    un = [r["unamended"].get(key) for r in wind]
-                    a.errorbar(x + 0.02 * (np.ptp(x) or 1), [u["value"] for u in un],
-                               yerr=[2 * u["stderr"] for u in un], fmt="^", mfc="none",
-                               label="first pass (unamended)")
-                a.plot(x, [r["uncorrected"][key] for r in wind], "s", mfc="none", label="no sting correction")
-            a.set_xlabel(xlab)
-            a.set_ylabel(lab)
-            a.legend(fontsize=7)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return _save(plt, fig, path, 100)
-
-
 def plot_diagnosis(diagnosis, campaign, folder: str | Path) -> list[Path]:
     """Residuals before and after the accepted model: per record, per bench session, and spectra.
 
@@ -264,22 +236,38 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def audit_html(data: dict, demod, calset=None) -> str:
-    """A self-contained HTML audit of one run: what was used, from which sessions, with what uncertainty.
+def audit_html(data: dict, demod, calset=None, assets: str | Path | None = None, assets_href: str = "assets") -> str:
+    """An HTML audit of one run: what was used, from which sessions, with what uncertainty.
 
     Parameters
     ----------
     data : :meth:`Store.audit_data` output
-    demod : the record's demodulation (for the demodulated-signal plot)
+    demod : the record's demodulation (for the demodulated-signal plot, drawn as inline SVG)
     calset : the calibration refitted from the stored sessions (plots and the reproduction check)
+    assets : a folder shared by the audits of a campaign: the calibration's and the tare's plots
+        are written there once per version (``assets/CAL-0001/...``) and linked as
+        ``assets_href/...``; None (one audit on its own) embeds them, so the file stands alone
     """
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        return _audit_html(data, demod, calset, Path(tmp))
+        return _audit_html(data, demod, calset, Path(tmp), None if assets is None else Path(assets), assets_href)
 
 
-def _audit_html(data: dict, demod, calset, tmp: Path) -> str:
+def _version_plots(label: str, make, tmp: Path, assets: Path | None, href: str) -> list[str]:
+    """Image tags for a version's plots: made once into ``assets/label/`` and linked, or embedded."""
+    if assets is None:
+        return [_img(p) for p in make(tmp / label)]
+    folder = assets / label
+    done = folder / ".complete"
+    if not done.exists():
+        make(folder)
+        done.write_text("", encoding="utf-8")
+    return [f'<img alt="{html.escape(p.stem)}" src="{html.escape(href)}/{html.escape(label)}/{html.escape(p.name)}">'
+            for p in sorted(folder.glob("*.png"))]
+
+
+def _audit_html(data: dict, demod, calset, tmp: Path, assets: Path | None = None, href: str = "assets") -> str:
     from . import __version__
 
     run, cal, tare, red = data["run"], data["calibration"], data["tare"], data["reduction"]
@@ -313,7 +301,9 @@ def _audit_html(data: dict, demod, calset, tmp: Path) -> str:
                                             ["decay rate [1/s]", res["decay_rate_per_s"]]]),
              "".join(f"<p>note: {html.escape(n)}</p>" for n in res.get("notes", []))]
     parts.append(_model_html(data.get("model"), res))
-    parts.append("<h2>Demodulated signals</h2>" + _img(plot_record(data["record"], demod, tmp / "record.png")))
+    s_ = complex(demod.lam, demod.omega_d) if hasattr(demod, "lam") else complex(0.0, demod.omega)
+    parts.append(f"<h2>Demodulated signals</h2><p>s = {s_.real:.4g} + i {s_.imag:.5g} 1/s</p>"
+                 + svg_record(data["record"], demod))
     parts.append(f"<h2>Calibration {html.escape(cal['version'])} ({html.escape(cal['state'])})</h2>")
     parts.append(_table(["field", "value"], [["effective from", cal["effective_from"]], ["created", cal["created_at"]],
                                              ["created by", cal["created_by"]], ["SHA-256", cal["sha256"]],
@@ -339,7 +329,7 @@ def _audit_html(data: dict, demod, calset, tmp: Path) -> str:
                    for n, e in cal["constants"].items())
         parts.append(f"<p>refit from the stored session points: constants {'reproduced' if same else 'NOT reproduced'}"
                      "</p>")
-        parts += [_img(p) for p in plot_calibration(calset, tmp / "bench")]
+        parts += _version_plots(cal["version"], lambda folder: plot_calibration(calset, folder), tmp, assets, href)
     parts.append(f"<h2>Tare {html.escape(tare['version'])} ({html.escape(tare['state'])}), "
                  f"sting motion {html.escape(tare['sting_source'])}</h2>")
     tv = tare["values"]
@@ -353,7 +343,8 @@ def _audit_html(data: dict, demod, calset, tmp: Path) -> str:
                  f"chi2 = {one['chi2']:.3g} on {one['dof']} dof, p = {one['p_value']:.3g}</p>")
     parts.append("<h3>Source runs</h3>" + _table(["run", "SHA-256"], [[s["run_id"], s["sha256"]] for s in tare["sources"]]))
     tare_plot = {**tv, **tare["diagnostics"], "sting_source": tare["sting_source"]}
-    parts.append(_img(plot_tare(tare_plot, tmp / "tare.png")))
+    parts += _version_plots(tare["version"], lambda folder: [plot_tare(tare_plot, folder / "tare.png")], tmp, assets,
+                            href)
     parts.append("</body></html>")
     return "\n".join(parts)
 
@@ -431,7 +422,7 @@ def _campaign_html(rows: list[dict], title: str, tmp: Path) -> str:
                  f'{html.escape(", ".join(flagged))}</p>' + table)
     return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>{table}"
-            f"{_img(plot_campaign(rows, tmp / 'campaign.png'))}"
+            f"{svg_campaign(rows, *_coef_keys(rows))}"
             "<p>Cmalpha from oscillation against the slope of static Cm: this campaign holds no static "
             "pitching-moment data, so that comparison is not made.</p></body></html>")
 
@@ -446,7 +437,7 @@ def campaign_summary(campaign: Campaign) -> dict[str, Any]:
             "mass_slug": rig.model.mass_slug, "x_cg_ft": rig.model.x_cg_ft,
             "unbalance_slugft": rig.model.mass_slug * rig.model.x_cg_ft,
             "sting_gage_instrumented": rig.sting_gage_instrumented},
-        "bench": [{"session_id": s.header.session_id, "kind": s.header.kind, "points": len(s.points),
+        "bench": [{"session_id": s.header.session_id, "kind": s.header.kind, "points": s.n_points,
                    "started_at": s.header.started_at.isoformat()} for s in campaign.bench],
         "runs": [],
     }

@@ -12,16 +12,20 @@ import math
 from pathlib import Path
 from typing import Any, Callable
 
-from .amend import amend as amend_versions
-from .calibration import calibrate
+from .batch import default_workers, scan_campaign
 from .constants import CONSTANT_FIELDS
 from .demod import demod_forced, demod_free
+from .errors import InputDataError, Problem
 from .formats import load_campaign
 from .reports import audit_html, campaign_html
 from .store.queries import summary_values
 from .store.repository import Store
 
-__all__ = ["process_campaign", "write_audit", "write_campaign_report", "constants_json", "MAX_AMEND_ROUNDS"]
+__all__ = ["process_campaign", "write_audit", "write_campaign_report", "constants_json", "MAX_AMEND_ROUNDS",
+           "AUDIT_CHOICES", "flagged"]
+
+#: ``--audits``: ``flagged`` writes an audit for each run whose result carries a warning of its own
+AUDIT_CHOICES = ("all", "flagged", "none")
 
 _EXTRA_UNITS = {"zero_b": "zero_b_V", "zero_f": "zero_f_V", "zero_s": "zero_s_V"}
 #: rounds of diagnose-amend-reduce that ``process --amend`` runs at most
@@ -36,11 +40,15 @@ def constants_json(constants: dict[str, dict]) -> dict[str, dict]:
     return {names.get(k, k): {"value": v["value"], "stderr": v["stderr"]} for k, v in constants.items()}
 
 
-def write_audit(store: Store, run_id: str, path: str | Path, calset=None) -> Path:
-    """Write the self-contained HTML audit report of a reduced run.
+def write_audit(store: Store, run_id: str, path: str | Path, calset=None, assets: str | Path | None = None) -> Path:
+    """Write the HTML audit report of a reduced run.
 
     ``calset``: the calibration refitted from the stored sessions (refitted here when not given).
+    ``assets``: a folder beside ``path`` shared by a campaign's audits (the versions' plots, made
+    once); None writes one self-contained file.
     """
+    from .calibration import calibrate
+
     data = store.audit_data(run_id)
     if calset is None:
         terms = tuple(t["term"] for t in data["calibration"]["terms"])
@@ -49,7 +57,8 @@ def write_audit(store: Store, run_id: str, path: str | Path, calset=None) -> Pat
     dm = demod_forced(rec.t_s, rec.channels) if rec.header.technique == "forced" else demod_free(rec.t_s, rec.channels)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(audit_html(data, dm, calset), encoding="utf-8")
+    href = None if assets is None else Path(assets).relative_to(path.parent).as_posix()
+    path.write_text(audit_html(data, dm, calset, assets, href or "assets"), encoding="utf-8")
     return path
 
 
@@ -60,16 +69,25 @@ def write_campaign_report(rows: list[dict], path: str | Path, title: str) -> Pat
     return path
 
 
-def _reduce_all(store: Store, camp: Any, say: Callable[[str], None]) -> list[dict]:
+def flagged(row: dict) -> bool:
+    """Whether a reduced run carries a warning of its own (beyond its versions' warnings, which the
+    campaign report states once for every run reduced with them)."""
+    shared = set(row.get("version_warnings", ()))
+    return any(w not in shared for w in row.get("warnings", []))
+
+
+def _reduce_all(store: Store, runs: list[Any], say: Callable[[str], None], workers: int) -> list[dict]:
+    """Reduce the runs (record summaries, in campaign order); rows for the JSON and the reports."""
+    results = store.reduce_many([r.header.run_id for r in runs], workers=workers, progress=say,
+                                prepared={r.header.run_id: r for r in runs})
     rows = []
-    for r in camp.runs:
-        red, lk = store.reduce(r.header.run_id)
+    for r, (red, lk) in zip(runs, results):
         d = red.to_dict()
         flow = r.header.flow
         d.update(mach=flow.mach if flow else None, alpha_m_deg=math.degrees(flow.alpha_m_rad) if flow else None,
-                 versions=f"{lk.calibration} + {lk.tare}", lookup=list(lk.explanation))
+                 versions=f"{lk.calibration} + {lk.tare}", lookup=list(lk.explanation),
+                 version_warnings=list(lk.version_warnings))
         rows.append(d)
-        say(r.header.run_id)
     return rows
 
 
@@ -87,7 +105,8 @@ def _tare_json(label: str, tf: Any) -> dict[str, Any]:
 
 def process_campaign(store: Store, folder: str | Path, reports: str | Path | None = None,
                      progress: Callable[[str], None] | None = None, amend: bool = False,
-                     alpha: float = 0.01) -> dict[str, Any]:
+                     alpha: float = 0.01, workers: int | None = None, audits: str = "flagged",
+                     index: Any = None) -> dict[str, Any]:
     """Run the whole workflow on a campaign folder; returns the JSON-ready summary.
 
     Parameters
@@ -100,10 +119,25 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         a new finding is accepted (at most :data:`MAX_AMEND_ROUNDS`); the run keys then hold the
         amended numbers and each run's ``unamended`` the first pass's
     alpha : the diagnoses' campaign-wide false-alarm level
+    workers : processes that read and reduce records (default: the machine's cores; 1: this process)
+    audits : ``all``, ``flagged`` (runs whose result carries a warning of its own; see :func:`flagged`)
+        or ``none``; the campaign report is always written when ``reports`` is given
+    index : the campaign already scanned (:func:`stingcal.batch.scan_campaign`), else scanned here
+
+    Records are streamed: each is read, checked and hashed in a worker and only its summary
+    kept, so memory does not grow with the campaign (``amend`` loads the whole campaign for
+    the diagnosis).
     """
+    if audits not in AUDIT_CHOICES:
+        raise InputDataError(Problem("process", "--audits", f"{audits!r} is not one of {', '.join(AUDIT_CHOICES)}"))
     say = progress or (lambda _label: None)
-    camp = load_campaign(folder)
-    imp = store.import_campaign(folder)
+    workers = default_workers() if workers is None else max(1, int(workers))
+    if index is None:
+        index, problems = scan_campaign(folder, workers, demodulate=True)
+        if problems:
+            raise InputDataError(problems)
+    camp = index
+    imp = store.import_campaign(folder, index=index)
     say("imported")
     rig_id = camp.rig.rig_id
     cal_label, cs = store.fit_bench(rig_id, [s.header.session_id for s in camp.bench])
@@ -113,7 +147,7 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
     say(f"tare fit {tare_label}")
     store.approve(cal_label, f"stingcal process {folder}")
     store.approve(tare_label, f"stingcal process {folder}")
-    rows = _reduce_all(store, camp, say)
+    rows = _reduce_all(store, camp.runs, say, workers)
     first = {"calibration": cal_label, "tare": tare_label}
     out: dict[str, Any] = {
         "campaign": str(folder),
@@ -128,10 +162,13 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
     }
     calsets = {cal_label: cs}  # the calibration fits behind the versions, for the audits' plots
     if amend:
+        from .amend import amend as amend_versions
+
         rounds, amendments = [], []
+        full = load_campaign(folder)  # the diagnosis works on the records themselves
         for _ in range(MAX_AMEND_ROUNDS):
             say("diagnosing")
-            res = amend_versions(store, camp, alpha, approve=True, reason=f"stingcal process --amend {folder}")
+            res = amend_versions(store, full, alpha, approve=True, reason=f"stingcal process --amend {folder}")
             rounds.append(res.to_dict())
             amendments += [a.to_dict() for a in res.amendments]
             say(f"diagnosis {res.record['label']}")
@@ -145,7 +182,7 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
                                       "warnings": list(res.calset.warnings), "terms": list(res.calset.terms)}
             out["tare"] = _tare_json(res.tare, res.tarefit)
         unamended = {r["run_id"]: summary_values(r) for r in rows}
-        rows = _reduce_all(store, camp, say)
+        rows = _reduce_all(store, camp.runs, say, workers)
         for r in rows:
             r["unamended"] = unamended[r["run_id"]]
         out.update(runs=rows, amendments=amendments, diagnoses=rounds, unamended_versions=first)
@@ -153,10 +190,13 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         rep = Path(reports)
         files = [str(write_campaign_report(rows, rep / "campaign.html", f"campaign {folder} (rig {rig_id})"))]
         for r, row in zip(camp.runs, rows):
-            files.append(str(write_audit(store, r.header.run_id, rep / f"audit_{r.header.run_id}.html",
-                                         calsets.get(row["versions"].split(" + ")[0]))))
-            say(f"report {r.header.run_id}")
+            if audits == "all" or (audits == "flagged" and flagged(row)):
+                files.append(str(write_audit(store, r.header.run_id, rep / f"audit_{r.header.run_id}.html",
+                                             calsets.get(row["versions"].split(" + ")[0]), assets=rep / "assets")))
+                say(f"report {r.header.run_id}")
         out["reports"] = files
+    for row in rows:
+        row.pop("version_warnings", None)
     return out
 
 
