@@ -40,11 +40,15 @@ class Problem:
         empty when the problem concerns the whole file.
     what : str
         What is wrong, with the value found and what was expected.
+    kind : str
+        ``"format"`` (the file cannot be taken in: nothing is imported) or ``"signal"`` (the
+        record reads but cannot be reduced: it is imported and its reduction stored as failed).
     """
 
     file: str
     where: str
     what: str
+    kind: str = "format"
 
     def __str__(self) -> str:
         loc = f" ({self.where})" if self.where else ""

@@ -15,6 +15,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from ..errors import Problem
+from .quality import SIGNAL, signal_problems
 from .records import RECORD_SUFFIXES, read_run, write_run
 from .schema import (_BENCH_COMMON, _BENCH_HEADER_SCHEMA, _RIG_SCHEMA, BENCH_FORMAT, BENCH_KINDS, RIG_FORMAT, _iso,
                      _load_json, _parse_object, _raise_if, _write_json)
@@ -167,8 +168,16 @@ def _scan(root: Path) -> tuple[Campaign, list[Problem]]:
         return Campaign(root, None, [], []), problems
     rig, bench = read_rig_and_bench(root, problems)
     runs = [r for p in run_files(root, problems) if (r := read_run(p, problems)) is not None]
+    for r in runs:
+        problems.extend(signal_problems(r.t_s, r.channels, str(r.source)))
     check_members(root, rig, bench, [(r.header, r.source) for r in runs], problems)
     return Campaign(root, rig, bench, runs), problems
+
+
+def blocking(problems: list[Problem]) -> list[Problem]:
+    """The problems that keep a campaign out of the store (format problems; a record with a signal
+    problem is imported and its reduction stored as failed)."""
+    return [p for p in problems if p.kind != SIGNAL]
 
 
 def read_rig_and_bench(root: Path, problems: list[Problem]) -> tuple[Rig | None, list[BenchSession]]:
@@ -200,14 +209,15 @@ def check_members(root: Path, rig: Rig | None, bench: list[BenchSession], runs: 
 
 
 def check_campaign(root: str | Path) -> list[Problem]:
-    """Every problem in a campaign folder (empty list when clean)."""
+    """Every problem in a campaign folder, format and signal (empty list when clean)."""
     return _scan(Path(root))[1]
 
 
 def load_campaign(root: str | Path) -> Campaign:
-    """Load a campaign folder; raises :class:`InputDataError` listing every problem."""
+    """Load a campaign folder; raises :class:`InputDataError` listing every format problem (records with
+    a signal problem are loaded: see :func:`blocking`)."""
     campaign, problems = _scan(Path(root))
-    _raise_if(problems)
+    _raise_if(blocking(problems))
     return campaign
 
 
@@ -234,8 +244,7 @@ def convert_campaign(root: str | Path, out: str | Path, fmt: str,
     root, out = Path(root), Path(out)
     if out.resolve() == root.resolve():
         raise ValueError(f"convert writes a new campaign folder; {out} is the campaign itself")
-    problems = check_campaign(root)
-    _raise_if(problems)
+    _raise_if(blocking(check_campaign(root)))
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} exists and is not empty: convert writes a new campaign folder")
     out.mkdir(parents=True, exist_ok=True)

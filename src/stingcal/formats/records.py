@@ -245,8 +245,11 @@ def run_header_json(h: RunHeader) -> dict[str, Any]:
                               "technique": h.technique, "condition": h.condition,
                               "recorded_at": _iso(h.recorded_at), "sample_rate_hz": h.sample_rate_hz}
     if h.flow is not None:
-        header["flow"] = {"mach": h.flow.mach, "q_psf": h.flow.q_psf, "velocity_fps": h.flow.velocity_fps,
-                          "alpha_m_deg": math.degrees(h.flow.alpha_m_rad)}
+        # alpha_m in degrees, the facility's custom, when that reads back to the same bits; else in radians
+        # (a header written here must give the record the same hash when read again)
+        a = h.flow.alpha_m_rad
+        alpha = ({"alpha_m_deg": math.degrees(a)} if math.radians(math.degrees(a)) == a else {"alpha_m_rad": a})
+        header["flow"] = {"mach": h.flow.mach, "q_psf": h.flow.q_psf, "velocity_fps": h.flow.velocity_fps, **alpha}
     if h.static_loads_given:
         header["static_loads"] = {"normal_force_lb": h.static_loads.normal_force_lb,
                                   "axial_force_lb": h.static_loads.axial_force_lb,

@@ -38,7 +38,7 @@ class _Field:
     sub: dict[str, "_Field"] | None = None
 
 
-_UNITLESS = {"text", "bool", "number", "datetime", "object"}
+_UNITLESS = {"text", "id", "bool", "number", "datetime", "object"}
 
 _MODEL_FIELDS = {
     "name": _Field("text", required=False),
@@ -52,7 +52,7 @@ _MODEL_FIELDS = {
 
 _RIG_SCHEMA = {
     "format": _Field("text", choices=(RIG_FORMAT,)),
-    "rig_id": _Field("text"),
+    "rig_id": _Field("id"),
     "description": _Field("text", required=False),
     "plane": _Field("text", choices=("pitch", "yaw")),
     "model": _Field("object", sub=_MODEL_FIELDS),
@@ -92,8 +92,8 @@ _BENCH_COMMON = {
 
 _BENCH_HEADER_SCHEMA = {
     "format": _Field("text", choices=(BENCH_FORMAT,)),
-    "session_id": _Field("text"),
-    "rig_id": _Field("text"),
+    "session_id": _Field("id"),
+    "rig_id": _Field("id"),
     "kind": _Field("text", choices=tuple(BENCH_KINDS)),
     "started_at": _Field("datetime"),
     "operator": _Field("text", required=False),
@@ -116,8 +116,8 @@ _DAMPER_FIELDS = {"damping": _Field("damping")}
 
 _RUN_HEADER_SCHEMA = {
     "format": _Field("text", choices=(RUN_FORMAT,)),
-    "run_id": _Field("text"),
-    "rig_id": _Field("text"),
+    "run_id": _Field("id"),
+    "rig_id": _Field("id"),
     "technique": _Field("text", choices=("forced", "free")),
     "condition": _Field("text", choices=("vacuum", "wind", "bench")),
     "recorded_at": _Field("datetime"),
@@ -220,6 +220,13 @@ def _parse_value(value: Any, spec: _Field, factor: float, file: str, where: str,
             problems.append(Problem(file, where, f"{value!r} is not one of {', '.join(spec.choices)}"))
             return _BAD
         return value
+    if kind == "id":
+        from ..paths import SAFE_ID_RULE, is_safe_id
+
+        if not is_safe_id(value):
+            problems.append(Problem(file, where, f"{value!r} is not a safe id: use {SAFE_ID_RULE}"))
+            return _BAD
+        return value
     if kind == "bool":
         if not isinstance(value, bool):
             problems.append(Problem(file, where, f"expected true or false, found {value!r}"))
@@ -256,8 +263,14 @@ def _load_json(path: Path, problems: list[Problem]) -> Any:
     except OSError as exc:
         problems.append(Problem(str(path), "", f"cannot read: {exc.strerror}"))
         return None
+    except UnicodeDecodeError as exc:
+        problems.append(Problem(str(path), f"byte {exc.start}", f"not UTF-8 text ({exc.reason}): expected a JSON header"))
+        return None
     try:
-        return json.loads(text)
+        value = json.loads(text)
+        if value is None:  # None is this function's "could not read"; a JSON null is a problem of its own
+            problems.append(Problem(str(path), "", "expected a JSON object, found null"))
+        return value
     except json.JSONDecodeError as exc:
         problems.append(Problem(str(path), f"line {exc.lineno}, column {exc.colno}", f"invalid JSON: {exc.msg}"))
         return None

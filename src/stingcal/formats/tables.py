@@ -79,13 +79,24 @@ def read_csv_table(path: Path, schema: dict[str, _Field], problems: list[Problem
     try:
         with path.open(newline="", encoding="utf-8") as fh:
             first = fh.readline()
+            fh.read()  # the whole file must be text: a binary or UTF-16 file is refused here, with its byte
     except OSError as exc:
         problems.append(Problem(file, "", f"cannot read: {exc.strerror}"))
+        return None
+    except UnicodeDecodeError as exc:
+        problems.append(Problem(file, f"byte {exc.start}", f"not UTF-8 text ({exc.reason}): expected a CSV file"))
         return None
     if not first.strip():
         problems.append(Problem(file, "line 1", "file is empty: expected a header line of column names"))
         return None
-    raw_names = next(csv.reader(io.StringIO(first)))
+    try:
+        raw_names = next(csv.reader(io.StringIO(first)))
+    except csv.Error as exc:
+        problems.append(Problem(file, "line 1", f"malformed CSV header: {exc}"))
+        return None
+    if "\x00" in first:
+        problems.append(Problem(file, "line 1", "NUL bytes in the header: not a CSV text file"))
+        return None
     names = [n.strip() for n in raw_names]
     if all(_is_number(n) for n in names):
         problems.append(Problem(file, "line 1", "no header line: the first line holds numbers; expected column "
@@ -158,7 +169,7 @@ def _read_checked(path: Path, head: _Header, problems: list[Problem]) -> Columns
     try:
         df = pd.read_csv(path, skipinitialspace=True, dtype={c: str for c in text_cols},
                          keep_default_na=False, na_values=[], engine="c")
-    except pd.errors.ParserError as exc:
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as exc:
         problems.append(Problem(file, "", f"malformed CSV: {exc}".strip()))
         return None
     df.columns = [c.strip() for c in df.columns]

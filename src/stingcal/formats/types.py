@@ -163,6 +163,18 @@ class RunHeader:
     damper_ftlbs_per_rad: float | None = None
     notes: str = ""
 
+    @classmethod
+    def from_plain(cls, d: dict[str, Any]) -> "RunHeader":
+        """The header from its plain JSON form (:func:`stingcal.hashing.to_plain`, as the store keeps it)."""
+        flow = d.get("flow")
+        stamp = datetime.fromisoformat(str(d["recorded_at"]).replace("Z", "+00:00"))
+        return cls(run_id=d["run_id"], rig_id=d["rig_id"], technique=d["technique"], condition=d["condition"],
+                   recorded_at=stamp, sample_rate_hz=float(d["sample_rate_hz"]),
+                   flow=Flow(**flow) if flow else None, static_loads=StaticLoads(**(d.get("static_loads") or {})),
+                   static_loads_given=bool(d.get("static_loads_given", False)),
+                   model_overrides=dict(d.get("model_overrides") or {}),
+                   damper_ftlbs_per_rad=d.get("damper_ftlbs_per_rad"), notes=d.get("notes", ""))
+
 
 @dataclass
 class RunRecord:
