@@ -13,6 +13,7 @@ worker starts in milliseconds) and spawned elsewhere; each reads CSV files on on
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import os
 from contextlib import contextmanager
@@ -20,7 +21,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence, TypeVar
 
-from .errors import InputDataError, Problem
+from .errors import FitError, InputDataError, Problem
 from .formats import (BenchSession, Rig, RunHeader, RunRecord, check_members, read_rig_and_bench, read_run,
                       run_files, single_threaded_reading)
 from .hashing import record_hash
@@ -30,7 +31,7 @@ if TYPE_CHECKING:
     from .formats import ModelInfo
     from .reduction import Reduction
 
-__all__ = ["Demodulated", "RecordSummary", "CampaignIndex", "scan_campaign", "ReduceTask", "ReduceOutcome", "run_reductions",
+__all__ = ["Demodulated", "RecordSummary", "Packed", "stream_records", "record_from_store", "CampaignIndex", "scan_campaign", "ReduceTask", "ReduceOutcome", "run_reductions",
            "default_workers", "load_verified"]
 
 T = TypeVar("T")
@@ -61,6 +62,8 @@ def _mapper(workers: int, n_items: int, context: dict[str, Any]) -> Iterator[Cal
         try:
             yield map
         finally:
+            if _CONTEXT.get("engine") is not None:
+                _CONTEXT["engine"].dispose()
             _CONTEXT.clear()
             _CONTEXT.update(saved)
         return
@@ -84,7 +87,8 @@ class Demodulated:
 @dataclass(frozen=True)
 class RecordSummary:
     """What the store keeps of a record without its samples: header, file, hash, length; with
-    ``demodulated`` when the scan also demodulated it (from the same bytes it hashed)."""
+    ``demodulated`` when the scan also demodulated it (from the same bytes it hashed), and the
+    record's signal problems (it reads, but cannot be reduced: see :mod:`stingcal.formats.quality`)."""
 
     header: RunHeader
     source: Path
@@ -92,6 +96,16 @@ class RecordSummary:
     n_samples: int
     duration_s: float
     demodulated: Demodulated | None = None
+    signal: tuple[Problem, ...] = ()
+
+
+@dataclass(frozen=True)
+class Packed:
+    """A record's samples packed for the store (:mod:`stingcal.store.blobs`)."""
+
+    data: bytes
+    layout: list
+    raw_bytes: int
 
 
 @dataclass
@@ -112,19 +126,40 @@ def _demodulate(rec: RunRecord) -> Demodulated:
     return Demodulated(fn(rec.t_s, rec.channels), channel_means(rec), tuple(rec.channels))
 
 
-def _summarize(path: Path) -> tuple[RecordSummary | None, list[Problem]]:
+def _summarize(path: Path) -> tuple[RecordSummary | None, list[Problem], Packed | None]:
+    from .formats import signal_problems
+
     problems: list[Problem] = []
     rec = read_run(path, problems)
     if rec is None:
-        return None, problems
+        return None, problems, None
+    signal = tuple(signal_problems(rec.t_s, rec.channels, str(path)))
     dem = None
-    if _CONTEXT.get("demodulate"):
+    if _CONTEXT.get("demodulate") and not signal:
         try:
             dem = _demodulate(rec)
-        except Exception:  # noqa: BLE001  (the reduction demodulates it again and reports what is wrong)
+        except Exception:  # noqa: BLE001  (the reduction demodulates it again and stores why it fails)
             dem = None
-    return RecordSummary(rec.header, path, record_hash(rec), len(rec.t_s), float(rec.t_s[-1] - rec.t_s[0]),
-                         dem), problems
+    packed = None
+    if _CONTEXT.get("pack"):
+        from .store.blobs import pack_columns
+
+        cols = {"t_s": rec.t_s, **rec.channels}
+        data, layout = pack_columns(cols)
+        packed = Packed(data, layout, sum(8 * len(v) for v in cols.values()))
+    summary = RecordSummary(rec.header, path, record_hash(rec), len(rec.t_s), float(rec.t_s[-1] - rec.t_s[0]),
+                            dem, signal)
+    return summary, problems + list(signal), packed
+
+
+def stream_records(paths: Sequence[Path], workers: int = 1, demodulate: bool = False, pack: bool = False
+                   ) -> Iterator[tuple[RecordSummary | None, list[Problem], Packed | None]]:
+    """Read, check and hash each record in ``workers`` processes; one ``(summary, problems, packed)`` each,
+    in ``paths`` order (``packed`` with ``pack``: the samples for the store)."""
+    if demodulate:
+        from . import reduction  # noqa: F401  (loaded once here, so that forked workers inherit it)
+    with _mapper(workers, len(paths), {"demodulate": demodulate, "pack": pack}) as pmap:
+        yield from pmap(_summarize, paths)
 
 
 def scan_campaign(root: str | Path, workers: int = 1, progress: Callable[[str], None] | None = None,
@@ -136,8 +171,6 @@ def scan_campaign(root: str | Path, workers: int = 1, progress: Callable[[str], 
     it is in memory (``process`` then reduces without reading it again).  Returns the index
     and every problem found.
     """
-    if demodulate:
-        from . import reduction  # noqa: F401  (loaded once here, so that forked workers inherit it)
     root = Path(root)
     problems: list[Problem] = []
     if not root.is_dir():
@@ -146,18 +179,61 @@ def scan_campaign(root: str | Path, workers: int = 1, progress: Callable[[str], 
     rig, bench = read_rig_and_bench(root, problems)
     paths = run_files(root, problems)
     runs: list[RecordSummary] = []
-    with _mapper(workers, len(paths), {"demodulate": demodulate}) as pmap:
-        for summary, probs in pmap(_summarize, paths):
-            problems.extend(probs)
-            if summary is not None:
-                runs.append(summary)
-                if progress:
-                    progress(summary.header.run_id)
+    for summary, probs, _ in stream_records(paths, workers, demodulate):
+        problems.extend(probs)
+        if summary is not None:
+            runs.append(summary)
+            if progress:
+                progress(summary.header.run_id)
     check_members(root, rig, bench, [(r.header, r.source) for r in runs], problems)
     return CampaignIndex(root, rig, bench, runs), problems
 
 
 # --------------------------------------------------------------------------- reducing runs
+def record_from_store(header_json: dict, expected_hash: str, data: bytes, layout: list, source: str | Path,
+                      run_id: str) -> RunRecord:
+    """A run's record from the samples the store keeps, checked against the hash taken at import."""
+    from .formats import RunHeader
+    from .hashing import content_hash
+    from .store.blobs import unpack_columns
+
+    cols = unpack_columns(data, layout)
+    h = content_hash({"header": header_json}, cols)
+    if h != expected_hash:
+        raise InputDataError(Problem("store", f"run {run_id}", f"the stored samples do not match the record's hash "
+                                     f"(sha256 {h[:12]}..., imported as {expected_hash[:12]}...): the store is "
+                                     "damaged; run 'stingcal verify'"))
+    t = cols.pop("t_s")
+    return RunRecord(header=RunHeader.from_plain(header_json), t_s=t, channels=cols, source=Path(source))
+
+
+def _worker_engine():
+    eng = _CONTEXT.get("engine")
+    if eng is None and _CONTEXT.get("db_url"):
+        from .store.db import make_engine
+
+        eng = _CONTEXT["engine"] = make_engine(_CONTEXT["db_url"])
+    return eng
+
+
+def _stored_record(task: "ReduceTask") -> RunRecord:
+    """The task's record: from the store's raw records when it holds it, else from its file."""
+    eng = _worker_engine()
+    if eng is not None and task.header_json is not None:
+        from sqlalchemy import text
+
+        with eng.connect() as conn:
+            row = conn.execute(text("SELECT data, layout FROM records WHERE sha256 = :h"),
+                               {"h": task.record_hash}).first()
+        if row is not None:
+            import json
+
+            layout = row[1] if isinstance(row[1], list) else json.loads(row[1])
+            return record_from_store(task.header_json, task.record_hash, bytes(row[0]), layout, task.source,
+                                     task.run_id)
+    return load_verified(task.source, task.run_id, task.record_hash)
+
+
 def load_verified(source: str | Path, run_id: str, expected_hash: str) -> RunRecord:
     """Read a stored run's record file and check it is the record that was imported."""
     try:
@@ -190,6 +266,8 @@ class ReduceTask:
     sting_gage_instrumented: bool
     header: RunHeader | None = None
     demodulated: Demodulated | None = None
+    header_json: dict | None = None
+    signal: tuple[Problem, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -208,17 +286,28 @@ def _reduce_one(task: ReduceTask) -> ReduceOutcome:
     from .hashing import to_plain
     from .reduction import default_sting_source, reduce_demodulated, reduce_record
 
+    from .formats import signal_problems
+
     try:
         constants = _CONTEXT["constants"][task.pair]
         dem = task.demodulated
+        if task.signal:
+            raise InputDataError(list(task.signal))
         if dem is not None and task.header is not None:
             src = task.sting or default_sting_source(task.sting_gage_instrumented, dem.channels)
             red = reduce_demodulated(task.header, dem.demod, dem.means_V, task.model, constants, plane=task.plane,
                                      sting=src)
         else:
-            rec = load_verified(task.source, task.run_id, task.record_hash)
+            rec = _stored_record(task)
+            signal = signal_problems(rec.t_s, rec.channels, str(task.source))
+            if signal:
+                raise InputDataError(signal)
             src = task.sting or default_sting_source(task.sting_gage_instrumented, rec)
             red = reduce_record(rec, task.model, constants, plane=task.plane, sting=src)
+        bad = [k for k in ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad") if not math.isfinite(red.to_dict()[k]["value"])]
+        if bad:
+            raise FitError(f"run {task.run_id}: the reduction gave a non-finite {', '.join(bad)} (the record's "
+                           "oscillation could not be demodulated)")
         red = with_warnings(red, _CONTEXT["warnings"][task.pair])
         results = to_plain(red.to_dict(), nonfinite="null")
     except Exception as exc:  # returned to the parent, which decides (a worker never prints)
@@ -228,7 +317,7 @@ def _reduce_one(task: ReduceTask) -> ReduceOutcome:
 
 def run_reductions(tasks: Sequence[ReduceTask], constants: dict[tuple[str, str], "Constants"],
                    warnings: dict[tuple[str, str], list[str]] | None = None,
-                   workers: int = 1) -> Iterator[ReduceOutcome]:
+                   workers: int = 1, db_url: str | None = None) -> Iterator[ReduceOutcome]:
     """Reduce ``tasks`` in ``workers`` processes; outcomes in the tasks' order, as they finish.
 
     ``constants`` and ``warnings`` (what is known to be incomplete about each version pair) are
@@ -236,7 +325,8 @@ def run_reductions(tasks: Sequence[ReduceTask], constants: dict[tuple[str, str],
     """
     from . import reduction  # noqa: F401  (loaded once here, so that forked workers inherit it)
 
-    context = {"constants": constants, "warnings": {k: warnings.get(k, []) if warnings else [] for k in constants}}
+    context = {"constants": constants, "warnings": {k: warnings.get(k, []) if warnings else [] for k in constants},
+               "db_url": db_url, "engine": None}
     with _mapper(workers, len(tasks), context) as pmap:
         yield from pmap(_reduce_one, tasks)
 

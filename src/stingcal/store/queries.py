@@ -234,7 +234,7 @@ class StoreQueries:
                               "results": red.results, "lookup": red.lookup},
                 "model": self._model_section(s, run, red),
                 "bench_sessions": [self._bench(b) for b in cal_src],
-                "record": self._record(run),
+                "record": self._record(s, run),
                 "rig_model": run.rig.model,
             }
 

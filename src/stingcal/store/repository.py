@@ -10,24 +10,26 @@ from __future__ import annotations
 
 import getpass
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
-from sqlalchemy import Engine, insert, select
+from sqlalchemy import Engine, func, insert, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from .. import __version__
 from ..errors import InputDataError, Problem, RecordNotFound, StingcalError
-from ..formats import BenchHeader, BenchSession, Campaign, ModelInfo, RunRecord
+from ..formats import BenchHeader, BenchSession, ModelInfo, RunRecord
 from ..hashing import content_hash, session_hash, to_plain
 from .db import DEFAULT_DB, check_schema, head_revision, make_engine, retry_locked, session_scope, upgrade
+from .evidence import EvidenceMixin
 from .queries import StoreQueries, state_of
-from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow, ReductionRow,
-                     Rig, RunRow, TareSource, TareVersion, VersionState, utcnow)
+from .blobs import CODEC
+from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow, RecordBlob,
+                     ReductionFailure, ReductionRow, Rig, RunRow, TareSource, TareVersion, VersionState, utcnow)
 from .versions import calibration_constants, calibration_terms, constants_of, tare_terms, terms_json
 
 if TYPE_CHECKING:  # the fitting and reduction modules load when a command fits or reduces
@@ -36,7 +38,7 @@ if TYPE_CHECKING:  # the fitting and reduction modules load when a command fits 
     from ..reduction import Reduction
     from ..tare import TareFit
 
-__all__ = ["Store", "ImportReport", "Lookup"]
+__all__ = ["Store", "ImportReport", "Lookup", "Reduced"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,10 @@ class ImportReport:
     sessions_skipped: tuple[str, ...]
     runs_added: tuple[str, ...]
     runs_skipped: tuple[str, ...]
+    #: the campaign's record summaries (:class:`~stingcal.batch.CampaignIndex`), for the work that follows
+    index: Any = field(default=None, compare=False, repr=False)
+    #: records that read but cannot be reduced (their reductions are stored as failed)
+    signal_problems: tuple[Problem, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -63,6 +69,29 @@ class Lookup:
     version_warnings: tuple[str, ...] = ()
 
 
+@dataclass(frozen=True)
+class Reduced:
+    """One run's outcome in :meth:`Store.reduce_many`.
+
+    ``status``: ``reduced`` (``reduction`` holds it), ``skipped`` (already reduced with the same
+    versions and software: ``results`` is the stored one) or ``failed`` (``reason`` says why; stored).
+    ``results``: the JSON-ready result (empty when failed).
+    """
+
+    run_id: str
+    reduction: Reduction | None
+    lookup: Lookup | None
+    results: dict
+    status: str
+    reason: str
+    run_pk: int = field(default=0, compare=False, repr=False)
+
+
+def _reason(exc: BaseException) -> str:
+    """One line a test engineer can act on (the type is named when it is not one of stingcal's own)."""
+    return str(exc) if isinstance(exc, StingcalError) else f"{type(exc).__name__}: {exc}"
+
+
 _state = state_of
 
 
@@ -73,7 +102,7 @@ def _parse_label(label: str) -> tuple[str, int]:
     return kind, int(num)
 
 
-class Store(StoreQueries):
+class Store(StoreQueries, EvidenceMixin):
     """The calibration store at a SQLite path or SQLAlchemy URL.
 
     Parameters
@@ -110,76 +139,125 @@ class Store(StoreQueries):
 
     # ------------------------------------------------------------------ import
     def import_campaign(self, folder: str | Path, progress: Callable[[str], None] | None = None,
-                        workers: int = 1, index: Any = None) -> ImportReport:
-        """Import a campaign folder: rig, bench sessions and runs, skipping what is already stored.
+                        workers: int = 1, demodulate: bool = False) -> ImportReport:
+        """Import a campaign folder: rig, bench sessions and runs with their raw records, skipping what is
+        already stored (by content hash).
 
-        The whole folder is validated first (records read and hashed in ``workers`` processes, or
-        taken from ``index``, a :class:`~stingcal.batch.CampaignIndex` already made); nothing is
-        written when any file has a problem.  Only the records' summaries are held in memory.
+        Records are read, checked, hashed and packed in ``workers`` processes and written as they
+        come, inside one transaction that is rolled back when any file has a format problem:
+        nothing is written then, and memory holds a few records at a time, not the campaign.  A
+        record with a signal problem (flat, clipped, too short...) is imported; its reductions will
+        be stored as failed.  With ``demodulate`` the report's index carries each record's
+        demodulation (``process`` reduces from it without reading the record again).
         """
-        from ..batch import scan_campaign
+        from ..batch import CampaignIndex, stream_records
+        from ..formats import blocking, check_members, read_rig_and_bench, run_files
 
-        if index is None:
-            index, problems = scan_campaign(folder, workers)
-            if problems:
-                raise InputDataError(problems)
-        camp = index
-        if camp.rig is None:
-            raise InputDataError(Problem(str(Path(folder) / "rig.json"), "", "missing: nothing to import into"))
-        hashes = {id(s): session_hash(s) for s in camp.bench}
-        rhashes = {id(r): r.record_hash for r in camp.runs}
+        root = Path(folder)
+        problems: list[Problem] = []
+        if not root.is_dir():
+            raise InputDataError(Problem(str(root), "", "campaign folder does not exist"))
+        rig, bench = read_rig_and_bench(root, problems)
+        paths = run_files(root, problems)
+        if rig is None and not blocking(problems):
+            problems.append(Problem(str(root / "rig.json"), "", "missing: nothing to import into"))
+        if blocking(problems):
+            raise InputDataError(blocking(problems))
+        hashes = {id(b): session_hash(b) for b in bench}
 
         def write(s: Session) -> ImportReport:
-            rig = self._rig(s, camp)
-            added, skipped, radded, rskipped = [], [], [], []
-            for b in camp.bench:
-                h = hashes[id(b)]
-                if s.execute(select(BenchSessionRow.id).where(BenchSessionRow.content_hash == h)).first():
-                    skipped.append(b.header.session_id)
+            probs = list(problems)
+            camp = CampaignIndex(root, rig, bench, [])
+            rig_row = self._rig(s, camp)
+            added, skipped = self._import_bench(s, rig_row, bench, hashes, progress)
+            radded: list[str] = []
+            rskipped: list[str] = []
+            seen: set[str] = set()
+            pending: list = []
+            for summary, found, packed in stream_records(paths, workers, demodulate, pack=True):
+                probs.extend(found)
+                if summary is None:
                     continue
-                if s.execute(select(BenchSessionRow.id).where(
-                        BenchSessionRow.session_id == b.header.session_id)).first():
-                    raise InputDataError(Problem(str(b.source), "field session_id",
-                                                 f"session {b.header.session_id!r} is already stored with other "
-                                                 "content: a changed session needs a new session_id"))
-                s.add(BenchSessionRow(session_id=b.header.session_id, rig_pk=rig.id, kind=b.header.kind,
-                                      started_at=b.header.started_at, operator=b.header.operator,
-                                      notes=b.header.notes, points=_points_json(b.columns), content_hash=h,
-                                      source_path=str(Path(b.source).resolve()), imported_at=utcnow()))
-                self._log(s, "import", "bench_session", b.header.session_id, sha256=h, source=str(b.source))
-                added.append(b.header.session_id)
-                if progress:
-                    progress(b.header.session_id)
-            known_hashes = self._existing_values(s, RunRow.record_hash, [rhashes[id(r)] for r in camp.runs])
-            known_ids = self._existing_values(s, RunRow.run_id, [r.header.run_id for r in camp.runs])
-            now, rows, log = utcnow(), [], []
-            for r in camp.runs:
-                h = rhashes[id(r)]
-                if h in known_hashes:  # stored before, or twice in this campaign under two ids
-                    rskipped.append(r.header.run_id)
-                    continue
-                if r.header.run_id in known_ids:
-                    raise InputDataError(Problem(str(r.source), "field run_id",
-                                                 f"run {r.header.run_id!r} is already stored with another record"))
-                known_hashes.add(h)
-                rows.append(dict(run_id=r.header.run_id, rig_pk=rig.id, technique=r.header.technique,
-                                 condition=r.header.condition, recorded_at=r.header.recorded_at,
-                                 header=_jsonable(r.header), n_samples=r.n_samples, record_hash=h,
-                                 source_path=str(Path(r.source).resolve()), imported_at=now, duration_s=r.duration_s))
-                log.append(dict(at=now, actor=self.actor, action="import", entity="run", entity_id=r.header.run_id,
-                                detail={"sha256": h, "source": str(r.source)}))
-                radded.append(r.header.run_id)
-                if progress:
-                    progress(r.header.run_id)
-            for i in range(0, len(rows), 500):  # one multi-row insert per 500 runs, inside the one transaction
-                s.execute(insert(RunRow), rows[i:i + 500])
-                s.execute(insert(AuditEntry), log[i:i + 500])
-            return ImportReport(camp.rig.rig_id, tuple(added), tuple(skipped), tuple(radded), tuple(rskipped))
+                camp.runs.append(summary)
+                if blocking(probs):
+                    continue  # read on, to report every problem; nothing more is written
+                pending.append((summary, packed))
+                if len(pending) >= 100:
+                    self._import_runs(s, rig_row, pending, seen, radded, rskipped, progress)
+                    pending.clear()
+            check_members(root, rig, bench, [(r.header, r.source) for r in camp.runs], probs)
+            if blocking(probs):
+                raise InputDataError(blocking(probs))
+            self._import_runs(s, rig_row, pending, seen, radded, rskipped, progress)
+            return ImportReport(rig.rig_id, tuple(added), tuple(skipped), tuple(radded), tuple(rskipped), camp,
+                                tuple(p for p in probs if p.kind == "signal"))
 
         try:
             return self._tx(write)
         except IntegrityError as exc:  # a concurrent import stored the same item first
             raise StingcalError(f"import of {folder} collided with another writer; run it again: {exc.orig}") from exc
+
+    def _import_bench(self, s: Session, rig: Rig, bench: list, hashes: dict, progress: Callable | None
+                      ) -> tuple[list[str], list[str]]:
+        added, skipped = [], []
+        for b in bench:
+            h = hashes[id(b)]
+            if s.execute(select(BenchSessionRow.id).where(BenchSessionRow.content_hash == h)).first():
+                skipped.append(b.header.session_id)
+                continue
+            if s.execute(select(BenchSessionRow.id).where(BenchSessionRow.session_id == b.header.session_id)).first():
+                raise InputDataError(Problem(str(b.source), "field session_id",
+                                             f"session {b.header.session_id!r} is already stored with other "
+                                             "content: a changed session needs a new session_id"))
+            s.add(BenchSessionRow(session_id=b.header.session_id, rig_pk=rig.id, kind=b.header.kind,
+                                  started_at=b.header.started_at, operator=b.header.operator,
+                                  notes=b.header.notes, points=_points_json(b.columns), content_hash=h,
+                                  source_path=str(Path(b.source).resolve()), imported_at=utcnow()))
+            self._log(s, "import", "bench_session", b.header.session_id, sha256=h, source=str(b.source))
+            added.append(b.header.session_id)
+            if progress:
+                progress(b.header.session_id)
+        return added, skipped
+
+    def _import_runs(self, s: Session, rig: Rig, items: list, seen: set[str], radded: list[str],
+                     rskipped: list[str], progress: Callable | None) -> None:
+        """Insert a chunk of runs with their raw records (multi-row inserts); skip what is stored."""
+        if not items:
+            return
+        hashes = [sm.record_hash for sm, _ in items]
+        known_hashes = self._existing_values(s, RunRow.record_hash, hashes) | seen
+        known_ids = self._existing_values(s, RunRow.run_id, [sm.header.run_id for sm, _ in items])
+        have_blobs = self._existing_values(s, RecordBlob.sha256, hashes)
+        now, rows, log, blobs = utcnow(), [], [], []
+        for sm, packed in items:
+            h, rid = sm.record_hash, sm.header.run_id
+            if packed is not None and h not in have_blobs:  # also fills in a run stored before records were kept
+                blobs.append(dict(sha256=h, codec=CODEC, layout=packed.layout, data=packed.data,
+                                  raw_bytes=packed.raw_bytes, stored_bytes=len(packed.data), created_at=now))
+                have_blobs.add(h)
+            if h in known_hashes:  # stored before, or twice in this campaign under two ids
+                rskipped.append(rid)
+                continue
+            if rid in known_ids:
+                raise InputDataError(Problem(str(sm.source), "field run_id",
+                                             f"run {rid!r} is already stored with another record"))
+            seen.add(h)
+            known_hashes.add(h)
+            rows.append(dict(run_id=rid, rig_pk=rig.id, technique=sm.header.technique,
+                             condition=sm.header.condition, recorded_at=sm.header.recorded_at,
+                             header=_jsonable(sm.header), n_samples=sm.n_samples, record_hash=h,
+                             source_path=str(Path(sm.source).resolve()), imported_at=now, duration_s=sm.duration_s))
+            log.append(dict(at=now, actor=self.actor, action="import", entity="run", entity_id=rid,
+                            detail={"sha256": h, "source": str(sm.source), "stored_bytes":
+                                    len(packed.data) if packed is not None else None}))
+            radded.append(rid)
+            if progress:
+                progress(rid)
+        if blobs:
+            s.execute(insert(RecordBlob), blobs)
+        if rows:
+            s.execute(insert(RunRow), rows)
+            s.execute(insert(AuditEntry), log)
 
     @staticmethod
     def _existing_values(s: Session, column: Any, values: list[str]) -> set[str]:
@@ -189,7 +267,7 @@ class Store(StoreQueries):
             found.update(s.execute(select(column).where(column.in_(values[i:i + 500]))).scalars())
         return found
 
-    def _rig(self, s: Session, camp: Campaign) -> Rig:
+    def _rig(self, s: Session, camp: Any) -> Rig:
         rig = camp.rig
         h = content_hash(rig)
         row = s.execute(select(Rig).where(Rig.rig_id == rig.rig_id)).scalar_one_or_none()
@@ -225,9 +303,13 @@ class Store(StoreQueries):
         return BenchSession(header=hdr, points={k: np.asarray(v) if v and not isinstance(v[0], str) else np.asarray(v, dtype=object) for k, v in row.points.items()}, source=Path(row.source_path))
 
     @staticmethod
-    def _record(row: RunRow) -> RunRecord:
-        from ..batch import load_verified
+    def _record(s: Session, row: RunRow) -> RunRecord:
+        """A stored run's record: from the store's raw records (checked against its hash), else its file."""
+        from ..batch import load_verified, record_from_store
 
+        blob = s.get(RecordBlob, row.record_hash)
+        if blob is not None:
+            return record_from_store(row.header, row.record_hash, blob.data, blob.layout, row.source_path, row.run_id)
         return load_verified(row.source_path, row.run_id, row.record_hash)
 
     @staticmethod
@@ -317,7 +399,7 @@ class Store(StoreQueries):
             rows = s.execute(q.order_by(RunRow.recorded_at)).scalars().all()
             if not rows:
                 raise RecordNotFound(f"no vacuum or bench runs stored for rig {rig_id}")
-            recs = [self._record(r) for r in rows]
+            recs = [self._record(s, r) for r in rows]
             if sting is None:
                 srcs = {default_sting_source(rig.sting_gage_instrumented, r) for r in recs}
                 sting_src = "measured" if srcs == {"measured"} else "calculated"
@@ -489,92 +571,159 @@ class Store(StoreQueries):
     # ------------------------------------------------------------------ reduction
     def reduce(self, run_id: str, calibration: str | None = None, tare: str | None = None,
                sting: str | None = None) -> tuple[Reduction, Lookup]:
-        """Reduce one run with the versions in effect (or pinned) and store the result."""
-        return self.reduce_many([run_id], calibration, tare, sting)[0]
+        """Reduce one run with the versions in effect (or pinned) and store the result (errors raise)."""
+        out = self.reduce_many([run_id], calibration, tare, sting, force=True)[0]
+        return out.reduction, out.lookup
 
     def reduce_many(self, run_ids: list[str], calibration: str | None = None, tare: str | None = None,
                     sting: str | None = None, workers: int = 1, progress: Callable[[str], None] | None = None,
-                    batch: int = 100, prepared: dict[str, Any] | None = None) -> list[tuple[Reduction, Lookup]]:
+                    batch: int = 100, prepared: dict[str, Any] | None = None, force: bool = True,
+                    keep_going: bool = False) -> list[Reduced]:
         """Reduce runs with the versions in effect at each one's time (or pinned ones) and store the results.
 
         The lookups are made in one transaction (version lists cached: they are immutable and
-        effective-dated); records are read and reduced in ``workers`` processes; the results are
-        written by this process, ``batch`` runs per transaction, in ``run_ids`` order.  A run that
-        fails stops the work with its error; the runs before it stay stored, each whole.
-        ``prepared``: run id -> :class:`~stingcal.batch.RecordSummary` with its demodulation, made
-        from the very bytes whose hash the store holds (``process``: the import's read); such a
-        run is reduced from it without reading its record again.
+        effective-dated); records are read (from the store's raw records, else their files) and
+        reduced in ``workers`` processes; the results are written by this process, ``batch`` runs
+        per transaction, in ``run_ids`` order: a killed run leaves whole batches only.
+
+        Parameters
+        ----------
+        prepared : run id -> :class:`~stingcal.batch.RecordSummary` with its demodulation, made from
+            the very bytes whose hash the store holds (``process``: the import's read); such a run is
+            reduced from it without reading its record again
+        force : reduce every run; when False, a run whose latest reduction used the same versions
+            (hence the same terms), the same sting source and this software version is skipped
+            (its stored result is returned): a killed ``reduce --all`` resumes where it stopped
+        keep_going : a run that cannot be reduced (no version in effect, a signal problem, a fit that
+            fails) is stored as failed with its reason and the others go on; when False the first
+            such error is raised (the runs before it stay stored)
 
         Returns
         -------
-        list of (Reduction, Lookup), in ``run_ids`` order
+        list of :class:`Reduced`, in ``run_ids`` order
         """
         from ..batch import ReduceTask, run_reductions
 
-        def plan(s: Session) -> tuple[list, dict, dict, dict]:
+        def plan(s: Session) -> tuple[list, dict, dict, dict, dict]:
             cache: dict = {}
             rows = self._run_rows(s, run_ids)
-            tasks, lookups, constants, pairs = [], {}, {}, {}
+            tasks, lookups, constants, pairs, done = [], {}, {}, {}, {}
+            latest = {} if force else self._latest_reductions(s, [r.id for r in rows.values()])
             for rid in run_ids:
                 run = rows[rid]
-                lk = self._lookup(s, run, calibration, tare, cache)
+                try:
+                    lk = self._lookup(s, run, calibration, tare, cache)
+                except RecordNotFound as exc:
+                    if not keep_going:
+                        raise
+                    done[rid] = Reduced(rid, None, None, {}, "failed", str(exc), run.id)
+                    continue
                 pair = (lk.calibration, lk.tare)
                 if pair not in pairs:
                     cal, tv = self._version(s, lk.calibration), self._version(s, lk.tare)
                     pairs[pair] = (cal.id, tv.id, self._version_warnings(s, cal, tv))
                     constants[pair] = constants_of(cal, tv)
+                lookups[rid] = (lk, run.id)
+                old = latest.get(run.id)
+                if old is not None and (old.calibration_pk, old.tare_pk) == pairs[pair][:2] and \
+                        old.software_version == __version__ and (sting is None or old.sting_source == sting):
+                    done[rid] = Reduced(rid, None, replace(lk, version_warnings=tuple(pairs[pair][2])),
+                                        old.results, "skipped", "already reduced with these versions", run.id)
+                    continue
                 rig = run.rig
                 pre = (prepared or {}).get(rid)
-                use = pre is not None and pre.demodulated is not None and pre.record_hash == run.record_hash
+                use = pre is not None and pre.record_hash == run.record_hash
                 tasks.append(ReduceTask(rid, run.source_path, run.record_hash, self._model(rig, run), rig.plane,
-                                        pair, sting, rig.sting_gage_instrumented, pre.header if use else None,
-                                        pre.demodulated if use else None))
-                lookups[rid] = (lk, run.id)
-            return tasks, lookups, constants, pairs
+                                        pair, sting, rig.sting_gage_instrumented,
+                                        pre.header if use and pre.demodulated is not None else None,
+                                        pre.demodulated if use else None, run.header,
+                                        tuple(pre.signal) if use else ()))
+            return tasks, lookups, constants, pairs, done
 
-        tasks, lookups, constants, pairs = self._tx(plan)
-        results: list[tuple[Reduction, Lookup]] = []
+        tasks, lookups, constants, pairs, done = self._tx(plan)
+        results: dict[str, Reduced] = dict(done)
         pending: list[Any] = []
 
         def flush() -> None:
             if not pending:
                 return
             now, items = utcnow(), list(pending)
-            reductions, log = [], []
+            reductions, failures, log = [], [], []
             for out in items:
                 task = out.task
                 lk, run_pk = lookups[task.run_id]
                 cal_pk, tare_pk, _ = pairs[task.pair]
-                reductions.append(dict(run_pk=run_pk, calibration_pk=cal_pk, tare_pk=tare_pk, sting_source=out.sting,
-                                       results=out.results_json,
-                                       lookup={"explanation": list(lk.explanation), "pinned": lk.pinned},
-                                       software_version=__version__, created_at=now, created_by=self.actor))
-                log.append(dict(at=now, actor=self.actor, action="reduce", entity="run", entity_id=task.run_id,
-                                detail={"calibration": lk.calibration, "tare": lk.tare, "sting": out.sting,
-                                        "record_sha256": task.record_hash}))
+                if out.error is None:
+                    reductions.append(dict(run_pk=run_pk, calibration_pk=cal_pk, tare_pk=tare_pk,
+                                           sting_source=out.sting, results=out.results_json,
+                                           lookup={"explanation": list(lk.explanation), "pinned": lk.pinned},
+                                           software_version=__version__, created_at=now, created_by=self.actor))
+                    log.append(dict(at=now, actor=self.actor, action="reduce", entity="run", entity_id=task.run_id,
+                                    detail={"calibration": lk.calibration, "tare": lk.tare, "sting": out.sting,
+                                            "record_sha256": task.record_hash}))
+                else:
+                    failures.append(dict(run_pk=run_pk, calibration_pk=cal_pk, tare_pk=tare_pk,
+                                         reason=_reason(out.error), software_version=__version__, created_at=now,
+                                         created_by=self.actor))
+                    log.append(dict(at=now, actor=self.actor, action="reduce-failed", entity="run",
+                                    entity_id=task.run_id, detail={"calibration": lk.calibration, "tare": lk.tare,
+                                                                   "reason": _reason(out.error)}))
 
             def write(s: Session) -> None:  # one transaction per batch: a killed run leaves whole batches only
-                s.execute(insert(ReductionRow), reductions)
+                if reductions:
+                    s.execute(insert(ReductionRow), reductions)
+                if failures:
+                    s.execute(insert(ReductionFailure), failures)
                 s.execute(insert(AuditEntry), log)
 
             self._tx(write)
             pending.clear()
 
         warnings = {pair: w for pair, (_, _, w) in pairs.items()}
+        db_url = self.engine.url.render_as_string(hide_password=False)
         try:
-            for out in run_reductions(tasks, constants, warnings, workers):
-                if out.error is not None:
+            for out in run_reductions(tasks, constants, warnings, workers, db_url):
+                if out.error is not None and not keep_going:
                     raise out.error
                 pending.append(out)
                 lk = replace(lookups[out.task.run_id][0], version_warnings=tuple(pairs[out.task.pair][2]))
-                results.append((out.reduction, lk))
+                rid = out.task.run_id
+                results[rid] = (Reduced(rid, out.reduction, lk, out.results_json, "reduced", "", 0)
+                                if out.error is None else Reduced(rid, None, lk, {}, "failed", _reason(out.error), 0))
                 if len(pending) >= batch:
                     flush()
                 if progress:
-                    progress(out.task.run_id)
+                    progress(rid)
         finally:
             flush()
-        return results
+        if done and progress:
+            for rid in done:
+                progress(rid)
+        failed_early = [r for r in done.values() if r.status == "failed"]
+        if failed_early:
+            def write_failed(s: Session) -> None:
+                now = utcnow()
+                s.execute(insert(ReductionFailure), [dict(run_pk=r.run_pk, calibration_pk=None, tare_pk=None,
+                                                          reason=r.reason, software_version=__version__,
+                                                          created_at=now, created_by=self.actor)
+                                                     for r in failed_early])
+                s.execute(insert(AuditEntry), [dict(at=now, actor=self.actor, action="reduce-failed", entity="run",
+                                                    entity_id=r.run_id, detail={"reason": r.reason})
+                                               for r in failed_early])
+
+            self._tx(write_failed)
+        return [results[rid] for rid in run_ids]
+
+    def _latest_reductions(self, s: Session, run_pks: list[int]) -> dict[int, ReductionRow]:
+        """Each run's newest stored reduction (one query per 500 runs)."""
+        out: dict[int, ReductionRow] = {}
+        for i in range(0, len(run_pks), 500):
+            chunk = run_pks[i:i + 500]
+            newest = (select(ReductionRow.run_pk, func.max(ReductionRow.id).label("id"))
+                      .where(ReductionRow.run_pk.in_(chunk)).group_by(ReductionRow.run_pk).subquery())
+            for row in s.execute(select(ReductionRow).join(newest, ReductionRow.id == newest.c.id)).scalars():
+                out[row.run_pk] = row
+        return out
 
     def _run_rows(self, s: Session, run_ids: list[str]) -> dict[str, RunRow]:
         """Stored runs by id, fetched in chunks; a missing one is :class:`RecordNotFound`."""

@@ -12,11 +12,12 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any
 
-from sqlalchemy import JSON, CheckConstraint, DateTime, Float, ForeignKey, Integer, MetaData, String, Text, TypeDecorator
+from sqlalchemy import (JSON, CheckConstraint, DateTime, Float, ForeignKey, Integer, LargeBinary, MetaData, String, Text,
+                        TypeDecorator)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 __all__ = ["Base", "Rig", "BenchSessionRow", "RunRow", "CalibrationVersion", "CalibrationSource", "TareVersion",
-           "TareSource", "VersionState", "ReductionRow", "AuditEntry", "DiagnosisRow", "IMMUTABLE_TABLES", "utcnow"]
+           "TareSource", "VersionState", "ReductionRow", "AuditEntry", "DiagnosisRow", "RecordBlob", "ReductionFailure", "IMMUTABLE_TABLES", "utcnow"]
 
 NAMING = {
     "ix": "ix_%(column_0_label)s",
@@ -245,6 +246,36 @@ class DiagnosisRow(Base):
         return f"DIAG-{self.id:04d}"
 
 
+class RecordBlob(Base):
+    """A raw record's samples, packed and compressed (:mod:`stingcal.store.blobs`), keyed by its hash
+    (migration 0004).  ``raw_bytes``: its float64 size; ``stored_bytes``: what the store holds."""
+
+    __tablename__ = "records"
+    sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
+    codec: Mapped[str] = mapped_column(String(32))
+    layout: Mapped[list] = mapped_column(JSON)
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+    raw_bytes: Mapped[int] = mapped_column(Integer)
+    stored_bytes: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
+class ReductionFailure(Base):
+    """A run whose reduction could not be made, with the versions tried and why (migration 0004)."""
+
+    __tablename__ = "reduction_failures"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_pk: Mapped[int] = mapped_column(ForeignKey("runs.id"))
+    calibration_pk: Mapped[int | None] = mapped_column(ForeignKey("calibration_versions.id"), nullable=True)
+    tare_pk: Mapped[int | None] = mapped_column(ForeignKey("tare_versions.id"), nullable=True)
+    reason: Mapped[str] = mapped_column(Text)
+    software_version: Mapped[str] = mapped_column(String(32))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    created_by: Mapped[str] = mapped_column(String(64))
+    run: Mapped[RunRow] = relationship()
+
+
 #: tables whose rows may never be updated or deleted
 IMMUTABLE_TABLES = ("rigs", "bench_sessions", "runs", "calibration_versions", "calibration_sources",
-                    "tare_versions", "tare_sources", "version_states", "reductions", "audit_log", "diagnoses")
+                    "tare_versions", "tare_sources", "version_states", "reductions", "audit_log", "diagnoses",
+                    "records", "reduction_failures")

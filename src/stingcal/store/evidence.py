@@ -1,0 +1,190 @@
+"""The evidence the store keeps: campaigns rebuilt from it, exported, verified, backed up.
+
+A store holds every record's samples (revision 0004), so it does not need the campaign folder
+any more: :meth:`EvidenceMixin.stored_campaign` rebuilds a :class:`~stingcal.formats.Campaign`
+from it (``diagnose --rig``), :meth:`~EvidenceMixin.export` writes the files back, and
+:meth:`~EvidenceMixin.verify` checks every hash, like ``git fsck``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from ..errors import RecordNotFound, StingcalError
+from ..paths import output_path
+from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, RecordBlob, ReductionRow, Rig,
+                     RunRow, TareSource, TareVersion)
+
+__all__ = ["EvidenceMixin"]
+
+
+class EvidenceMixin:
+    """Methods of :class:`~stingcal.store.repository.Store` that read the stored evidence as a whole."""
+
+    # ------------------------------------------------------------------ a campaign from the store
+    def _formats_rig(self, row: Rig) -> Any:
+        from ..formats import ModelInfo, Rig as RigInfo
+
+        return RigInfo(rig_id=row.rig_id, plane=row.plane, model=ModelInfo(**row.model),
+                       sting_gage_instrumented=row.sting_gage_instrumented, description=row.description)
+
+    def stored_campaign(self, rig_id: str) -> Any:
+        """The rig's campaign rebuilt from the store alone: rig, bench sessions, every run's record.
+
+        Records come from the store's raw records (checked against their hashes); a run stored before
+        revision 0004 is read from its file.  ``root`` is ``store:RIG``.
+        """
+        from ..formats import Campaign
+
+        def work(s: Session) -> Any:
+            rig = self._rig_row(s, rig_id)
+            bench = [self._bench(r) for r in s.execute(select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)
+                                                       .order_by(BenchSessionRow.started_at)).scalars()]
+            runs = [self._record(s, r) for r in s.execute(select(RunRow).where(RunRow.rig_pk == rig.id)
+                                                          .order_by(RunRow.recorded_at, RunRow.run_id)).scalars()]
+            return Campaign(Path(f"store:{rig_id}"), self._formats_rig(rig), bench, runs)
+
+        return self._tx(work)
+
+    def rig_ids(self) -> list[str]:
+        """Every rig in the store."""
+        return self._tx(lambda s: list(s.execute(select(Rig.rig_id).order_by(Rig.rig_id)).scalars()))
+
+    # ------------------------------------------------------------------ export
+    def export(self, folder: str | Path, run_ids: list[str] | None = None) -> list[Path]:
+        """Write campaign folders back from the store: ``folder/RIG/{rig.json, bench/, runs/}``.
+
+        With ``run_ids`` only those runs (and their rigs' ``rig.json``); else every rig whole.
+        Values are base-unit float64 written with 17 significant digits, so a record read back has
+        the same columns, values and hash as the one imported.  Returns the data files written.
+        """
+        from ..formats import write_bench, write_rig, write_run
+
+        folder = Path(folder)
+
+        def work(s: Session) -> list[Path]:
+            q = select(RunRow).order_by(RunRow.recorded_at, RunRow.run_id)
+            if run_ids is not None:
+                q = q.where(RunRow.run_id.in_(run_ids))
+            rows = list(s.execute(q).scalars())
+            if run_ids is not None:
+                missing = sorted(set(run_ids) - {r.run_id for r in rows})
+                if missing:
+                    raise RecordNotFound(f"not in the store: {', '.join(missing)}")
+            rigs = ({r.rig.rig_id: r.rig for r in rows} if run_ids is not None else
+                    {r.rig_id: r for r in s.execute(select(Rig)).scalars()})
+            written: list[Path] = []
+            for rig_id, rig in sorted(rigs.items()):
+                out = output_path(folder, rig_id)
+                write_rig(out / "rig.json", self._formats_rig(rig))
+                if run_ids is None:
+                    for b in s.execute(select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)).scalars():
+                        output_path(out / "bench", f"{b.session_id}.csv")
+                        written.append(write_bench(out / "bench", self._bench(b), float_format="%.17g"))
+                for r in rows:
+                    if r.rig_pk == rig.id:
+                        output_path(out / "runs", f"{r.run_id}.csv")
+                        written.append(write_run(out / "runs", self._record(s, r), float_format="%.17g"))
+            return written
+
+        return self._tx(work)
+
+    # ------------------------------------------------------------------ verify
+    def verify(self, progress: Any = None) -> list[str]:
+        """Check every stored hash and every reduction's inputs; returns what is wrong (empty: all good).
+
+        Bench sessions and records are re-hashed from the stored points and samples (a run without a
+        stored record, from before revision 0004, from its file); calibration versions are refitted
+        from their source sessions and their content hash compared; each tare's source runs and
+        calibration are checked, and each reduction's run, versions and logged record hash.
+        """
+        from ..hashing import session_hash
+
+        problems: list[str] = []
+
+        def work(s: Session) -> None:
+            for b in s.execute(select(BenchSessionRow)).scalars():
+                if session_hash(self._bench(b)) != b.content_hash:
+                    problems.append(f"bench session {b.session_id}: stored points do not match their hash")
+            blobs = set(s.execute(select(RecordBlob.sha256)).scalars())
+            for r in s.execute(select(RunRow)).scalars():
+                try:
+                    self._record(s, r)
+                except StingcalError as exc:
+                    problems.append(f"run {r.run_id}: {exc}")
+                    continue
+                if r.record_hash not in blobs:
+                    problems.append(f"run {r.run_id}: no raw record in the store (imported before revision 0004): "
+                                    f"it lives only in {r.source_path}; import the campaign again to keep it")
+                if progress:
+                    progress(r.run_id)
+            for v in s.execute(select(CalibrationVersion)).scalars():
+                problems.extend(self._verify_calibration(s, v))
+            for tv in s.execute(select(TareVersion)).scalars():
+                n = s.execute(select(TareSource).where(TareSource.tare_pk == tv.id)).scalars().all()
+                if not n:
+                    problems.append(f"{tv.label}: no source runs recorded")
+            reduce_log = {}
+            for e in s.execute(select(AuditEntry).where(AuditEntry.action == "reduce")).scalars():
+                reduce_log.setdefault(e.entity_id, set()).add((e.detail or {}).get("record_sha256"))
+            for red in s.execute(select(ReductionRow)).scalars():
+                run, cal, tv = red.run, red.calibration, red.tare
+                if tv.calibration_pk != cal.id:
+                    problems.append(f"reduction {red.id} of run {run.run_id}: {tv.label} was not fitted with "
+                                    f"{cal.label}")
+                logged = reduce_log.get(run.run_id, set())
+                if run.record_hash not in logged:
+                    problems.append(f"reduction {red.id} of run {run.run_id}: the audit log does not name the "
+                                    "record it was made from")
+
+        self._tx(work)
+        return problems
+
+    def _verify_calibration(self, s: Session, v: CalibrationVersion) -> list[str]:
+        from ..calibration import calibrate
+        from ..hashing import content_hash
+        from .versions import calibration_terms
+
+        rows = s.execute(select(BenchSessionRow).join(CalibrationSource)
+                         .where(CalibrationSource.calibration_pk == v.id)
+                         .order_by(BenchSessionRow.started_at)).scalars().all()
+        if not rows:
+            return [f"{v.label}: no source sessions recorded"]
+        models = {k: [(r, tuple(t)) for r, t in regs] for k, regs in (v.fit_model or {}).items()} or None
+        try:
+            cs = calibrate([self._bench(r) for r in rows], models, calibration_terms(v))
+        except StingcalError as exc:
+            return [f"{v.label}: cannot be refitted from its sessions: {exc}"]
+        h = content_hash({"values": cs.values, "names": cs.names, "cov": cs.cov, "terms": list(cs.terms)})
+        return [] if h == v.content_hash else [f"{v.label}: refitted from its stored sessions, its content hash "
+                                               f"differs ({h[:12]}... against {v.content_hash[:12]}...)"]
+
+    # ------------------------------------------------------------------ backup
+    def backup(self, path: str | Path) -> Path:
+        """Copy a SQLite store to ``path`` with SQLite's online backup API (consistent while others write).
+
+        A PostgreSQL store is backed up with ``pg_dump`` (see the README); this raises for it.
+        """
+        import sqlite3
+
+        path = Path(path)
+        if self.engine.dialect.name != "sqlite":
+            raise StingcalError("a PostgreSQL store is backed up with pg_dump, e.g. 'pg_dump -Fc -f stingcal.dump "
+                                "DBNAME' (restore: 'pg_restore -d NEWDB stingcal.dump'); see the README")
+        if path.exists():
+            raise StingcalError(f"{path} exists: a backup never overwrites a file")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        raw = self.engine.raw_connection()
+        try:
+            dst = sqlite3.connect(str(path))
+            try:
+                raw.driver_connection.backup(dst)
+            finally:
+                dst.close()
+        finally:
+            raw.close()
+        return path
