@@ -43,18 +43,39 @@ def _db_default() -> str:
     return os.environ.get("STINGCAL_DB", "stingcal.sqlite")
 
 
+#: set by the --debug option: show a traceback instead of the one-line message
+DEBUG = {"on": os.environ.get("STINGCAL_DEBUG") == "1"}
+
+
 def domain_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn library errors into one stderr line and exit code 1."""
+    """Turn library errors into one stderr line and exit code 1; any other error into one line naming
+    it (exit 2) unless --debug asks for the traceback.  No traceback reaches a user by default."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
+        except (typer.Exit, typer.Abort, typer.BadParameter, KeyboardInterrupt):
+            raise
         except StingcalError as exc:
+            if DEBUG["on"]:
+                raise
             err.print(f"error: {exc}", markup=False)
             raise typer.Exit(1) from None
+        except Exception as exc:  # noqa: BLE001  (a bug or an input nobody foresaw: say so, keep the trace for --debug)
+            if DEBUG["on"]:
+                raise
+            err.print(f"internal error: {type(exc).__name__}: {exc} (this is a stingcal bug or an input it does "
+                      "not foresee; run again with --debug for the traceback and report it)", markup=False)
+            raise typer.Exit(2) from None
 
     return wrapper
+
+
+@app.callback()
+def _options(debug: bool = typer.Option(False, "--debug", help="show the Python traceback of an error")) -> None:
+    """Calibrate, tare and reduce dynamic-stability rig data."""
+    DEBUG["on"] = DEBUG["on"] or debug
 
 
 #: a JSON document with a list longer than this is written compactly (the C encoder; indenting 1,000 runs costs 0.3 s)
@@ -110,6 +131,7 @@ def simulate(params: Path = typer.Argument(..., help="campaign parameter file (.
 
 
 @app.command()
+@domain_errors
 def check(folder: Path = typer.Argument(..., help="campaign folder"),
           as_json: bool = typer.Option(False, "--json", help="print problems as JSON")) -> None:
     """Validate a campaign folder against the facility formats; list every problem.
@@ -120,11 +142,14 @@ def check(folder: Path = typer.Argument(..., help="campaign folder"),
 
     problems = check_campaign(folder)
     if as_json:
-        emit_json([{"file": p.file, "where": p.where, "what": p.what} for p in problems])
+        emit_json([{"file": p.file, "where": p.where, "what": p.what, "kind": p.kind} for p in problems])
     else:
         for p in problems:
-            out.print(str(p), markup=False)
-        err.print(f"{folder}: {'clean' if not problems else f'{len(problems)} problem(s)'}")
+            out.print(("signal: " if p.kind == "signal" else "") + str(p), markup=False)
+        n_sig = sum(p.kind == "signal" for p in problems)
+        err.print(f"{folder}: " + ("clean" if not problems else f"{len(problems)} problem(s)" + (
+            f"; {n_sig} signal problem(s): those records are imported and their reductions stored as failed"
+            if n_sig else "")))
     raise typer.Exit(1 if problems else 0)
 
 
@@ -226,6 +251,52 @@ def db_current(db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool
 
     d = {"current": current_revision(_store(db).engine), "head": head_revision()}
     emit_json(d) if as_json else out.print(f"current {d['current']}, head {d['head']}")
+
+
+@db_app.command("backup")
+@domain_errors
+def db_backup(file: Path = typer.Argument(..., help="the backup file to write (never overwritten)"),
+              db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """Copy a SQLite store with SQLite's online backup API (safe while others write).
+
+    A PostgreSQL store is backed up with pg_dump (the README says how); restore a SQLite backup by
+    using the file as --db, after 'stingcal verify --db FILE'.
+    """
+    path = _store(db).backup(file)
+    err.print(f"backup written: {path} ({path.stat().st_size / 1e6:.1f} MB); check it with "
+              f"'stingcal verify --db {path}'")
+
+
+@app.command()
+@domain_errors
+def export(run_ids: list[str] = typer.Argument(None, help="run ids (or --all)"),
+           out_dir: Path = typer.Option(..., "--out", help="folder to write campaign folders into (OUT/RIG/...)"),
+           all_runs: bool = typer.Option(False, "--all", help="every rig whole: rig.json, bench sessions, runs"),
+           db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """Write records back from the store: the same columns and values as imported (base units, 17 digits)."""
+    if not all_runs and not run_ids:
+        raise InputDataError(Problem("export", "arguments", "give run ids or --all"))
+    written = _store(db).export(out_dir, None if all_runs else list(run_ids))
+    err.print(f"{len(written)} file(s) written under {out_dir}")
+
+
+@app.command()
+@domain_errors
+def verify(db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
+    """Check every stored hash and every reduction's inputs, like git fsck; exit 1 naming what is wrong."""
+    from rich.progress import Progress
+
+    st = _store(db)
+    with Progress(console=err, transient=True) as prog:
+        task = prog.add_task("verifying", total=None)
+        problems = st.verify(progress=lambda _rid: prog.advance(task))
+    if as_json:
+        emit_json({"ok": not problems, "problems": problems})
+    else:
+        for p in problems:
+            out.print(p, markup=False)
+        err.print("store verified: every hash matches" if not problems else f"{len(problems)} problem(s)")
+    raise typer.Exit(1 if problems else 0)
 
 
 @app.command("import")
@@ -578,6 +649,9 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
                                                 "(default: measured when the sting bridge is recorded)"),
            db: str = typer.Option(None, "--db", help=DB_HELP),
            workers: int = typer.Option(None, "--workers", help=WORKERS_HELP),
+           force: bool = typer.Option(False, "--force", help="with --all: reduce again runs already reduced with "
+                                      "the same versions and software version (default: skip them, so a killed "
+                                      "run resumes)"),
            as_json: bool = typer.Option(False, "--json")) -> None:
     """Reduce runs to D, M_alpha and coefficients, with the sting correction and uncertainty.
 
@@ -586,6 +660,8 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
     """
     from rich.progress import Progress
 
+    failed: list[dict[str, Any]] = []
+    skipped = 0
     if target and (Path(target).suffix.lower() in (".csv", ".parquet", ".tdms") or Path(target).is_file()):
         rows = [_reduce_file(Path(target), constants, rig, sting)]
     elif all_runs or target:
@@ -594,13 +670,16 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
         with Progress(console=err, transient=True, disable=len(ids) < 2) as prog:
             task = prog.add_task("reducing", total=len(ids))
             results = st.reduce_many(ids, calibration, tare, sting, workers=_workers(workers),
-                                     progress=lambda _rid: prog.advance(task))
-        rows = [{**red.to_dict(), "calibration_version": lk.calibration, "tare_version": lk.tare,
-                 "lookup": list(lk.explanation)} for red, lk in results]
+                                     progress=lambda _rid: prog.advance(task), keep_going=all_runs,
+                                     force=force or not all_runs)
+        rows = [{**o.results, "calibration_version": o.lookup.calibration, "tare_version": o.lookup.tare,
+                 "lookup": list(o.lookup.explanation), "status": o.status} for o in results if o.status != "failed"]
+        failed = [{"run_id": o.run_id, "status": "failed", "reason": o.reason} for o in results if o.status == "failed"]
+        skipped = sum(o.status == "skipped" for o in results)
     else:
         raise InputDataError(Problem("reduce", "arguments", "give a RUN_ID, a record file or --all"))
     if as_json:
-        emit_json(rows[0] if target and not all_runs else rows)
+        emit_json(rows[0] if target and not all_runs else rows + failed)
     else:
         _print_reduce_table(rows)
         notes: dict[str, list[str]] = {}
@@ -611,6 +690,21 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
             who = ", ".join(runs) if len(runs) <= 12 else f"{len(runs)} runs: {', '.join(runs[:3])} ... {runs[-1]}"
             err.print(f"note ({who}): {n}", markup=False)
         _print_warnings(rows)
+    if skipped:
+        err.print(f"{skipped} run(s) already reduced with the same versions and software: not reduced again "
+                  "(--force reduces them again)")
+    _print_failures(failed)
+    if failed:
+        raise typer.Exit(1)
+
+
+def _print_failures(failed: list[dict[str, Any]]) -> None:
+    """The runs that could not be reduced (stored as failed), one line each, and how many (stderr)."""
+    for f in failed:
+        err.print(f"FAILED {f['run_id']}: {f['reason']}", markup=False)
+    if failed:
+        err.print(f"{len(failed)} run(s) could not be reduced (stored as failed with the reason); the others were "
+                  "reduced", markup=False)
 
 
 def _reduce_file(record: Path, constants: Path | None, rig: Path | None, sting: str | None) -> dict[str, Any]:
@@ -770,7 +864,9 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
              amend: bool = typer.Option(False, "--amend", help="with --db: make draft versions that include each "
                                         "accepted finding, superseding the ones diagnosed against"),
              calibration: str = typer.Option(None, help="with --db: the calibration version to diagnose against"),
-             tare: str = typer.Option(None, help="with --db: the tare version to diagnose against")) -> None:
+             tare: str = typer.Option(None, help="with --db: the tare version to diagnose against"),
+             rig: str = typer.Option(None, "--rig", help="with --db: diagnose the rig's campaign as the store holds "
+                                     "it (no campaign folder needed)")) -> None:
     """Find the physics a campaign's model leaves out: locate, name, model, refit, show the improvement."""
     from stingcal.discrepancy import CATALOGUE, diagnose_campaign
     from stingcal.formats import load_campaign
@@ -787,15 +883,17 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
                 out.print(f"{r['effect']}{q} [{r['family']}, {r['scope']}]: {r['explanation']}\n  adds: {r['terms']}\n  "
                           f"signature: {r['signature']}\n  the reduction: {r['correction']}")
         return
-    if campaign is None:
-        raise typer.BadParameter("give a campaign folder (or --catalogue to list the effects)",
+    if rig and not db:
+        raise typer.BadParameter("--rig needs --db: the campaign is read from that store", param_hint="--rig")
+    if campaign is None and not rig:
+        raise typer.BadParameter("give a campaign folder, or --rig with --db (or --catalogue to list the effects)",
                                  param_hint="CAMPAIGN")
     if amend and not db:
         raise typer.BadParameter("--amend needs --db: the versions to amend live in a store", param_hint="--amend")
     if db and baseline:
         raise typer.BadParameter("with --db the baseline is the terms of the versions in effect; drop --baseline",
                                  param_hint="--baseline")
-    camp = load_campaign(campaign)
+    camp = _store(db).stored_campaign(rig) if rig else load_campaign(campaign)
     base = tuple(b.strip() for b in baseline.split(",") if b.strip())
     res = None
     with err.status("diagnosing"):
@@ -903,27 +1001,25 @@ def process(campaign: Path = typer.Argument(..., help="campaign folder"),
         emit_json(result)
     else:
         _print_process(result)
+    _print_failures(result.get("failures", []))
+    if result.get("failures"):
+        raise typer.Exit(1)
 
 
 def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False, alpha: float = 0.01,
              workers: int = 1, audits: str = "flagged") -> dict[str, Any]:
     from rich.progress import Progress
 
-    from stingcal.batch import scan_campaign
+    from stingcal.formats import run_files
     from stingcal.workflow import MAX_AMEND_ROUNDS, process_campaign
 
+    n = len(run_files(campaign))  # names only: the records are read once, by the import
     with Progress(console=err, transient=True) as prog:
-        task = prog.add_task("checking records", total=None)
-        index, problems = scan_campaign(campaign, workers, progress=lambda label: prog.update(task, advance=1),
-                                        demodulate=True)
-        if problems:
-            raise InputDataError(problems)
-        n = len(index.runs)
         n_audits = n if audits == "all" else 0
-        prog.update(task, completed=0, total=4 + n + n_audits + ((2 * MAX_AMEND_ROUNDS + n) if amend else 0),
-                    description="processing")
+        task = prog.add_task("importing", total=4 + 2 * n + n_audits + ((2 * MAX_AMEND_ROUNDS + n) if amend else 0))
+        step = lambda label: prog.update(task, advance=1, description=label)  # noqa: E731
         return process_campaign(st, campaign, reports, amend=amend, alpha=alpha, workers=workers, audits=audits,
-                                index=index, progress=lambda label: prog.update(task, advance=1, description=label))
+                                progress=step, on_record=step)
 
 
 def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None = None) -> None:

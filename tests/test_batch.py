@@ -24,7 +24,7 @@ def camp(tmp_path_factory):
 def _fitted(db_url: str, camp: Path) -> Store:
     st = Store(db_url, actor="tester")
     st.upgrade()
-    st.import_campaign(camp, workers=2)
+    st.import_campaign(camp, workers=2)  # the raw records go into the store
     cal, _ = st.fit_bench("VKF-1B")
     tare, _ = st.fit_tare("VKF-1B", cal)
     st.approve(cal)
@@ -39,9 +39,10 @@ def test_workers_give_identical_results_in_the_same_order(db_url, camp):
     one = st.reduce_many(ids, workers=1)
     two = st.reduce_many(ids, workers=2, progress=seen.append, batch=3)
     assert seen == ids  # the progress callback counts runs, in order
-    assert [r.run_id for r, _ in two] == ids
-    assert [r.to_dict() for r, _ in one] == [r.to_dict() for r, _ in two]  # every number, bit for bit
-    assert [lk for _, lk in one] == [lk for _, lk in two]
+    assert [o.run_id for o in two] == ids and {o.status for o in one + two} == {"reduced"}
+    assert [o.reduction.to_dict() for o in one] == [o.reduction.to_dict() for o in two]  # every number, bit for bit
+    assert [o.results for o in one] == [o.results for o in two]
+    assert [o.lookup for o in one] == [o.lookup for o in two]
     runs = {r["run_id"]: r["reductions"] for r in st.list_runs()}
     assert set(runs.values()) == {2}  # both passes stored, nothing lost between batches
     st.engine.dispose()
@@ -53,7 +54,7 @@ from stingcal.store.repository import Store
 st = Store(sys.argv[1], actor=sys.argv[2])
 ids = sys.argv[3].split(",")
 res = st.reduce_many(ids, workers=2, batch=2)
-print(",".join(r.run_id for r, _ in res))
+print(",".join(r.run_id for r in res))
 """
 
 
@@ -78,9 +79,9 @@ def test_two_processes_reduce_disjoint_runs_into_one_store(db_url, camp):
 
     with session_scope(st.engine) as s:
         stored = dict(s.execute(sa.select(RunRow.run_id, ReductionRow.results).join(RunRow)).all())
-    mine = {r.run_id: r.to_dict() for r, _ in st.reduce_many(ids, workers=1)}
+    mine = {o.run_id: o.results for o in st.reduce_many(ids, workers=1)}
     for rid in ids:
-        assert stored[rid]["D_ftlbs_per_rad"] == pytest.approx(mine[rid]["D_ftlbs_per_rad"], rel=1e-15)
+        assert stored[rid]["D_ftlbs_per_rad"] == mine[rid]["D_ftlbs_per_rad"]
     st.engine.dispose()
 
 

@@ -50,14 +50,14 @@ def test_upgrade_from_empty_and_round_trip(db_url):
     e = make_engine(db_url)
     assert current_revision(e) is None
     upgrade(e)
-    assert current_revision(e) == head_revision() == "0003"
+    assert current_revision(e) == head_revision() == "0004"
     tables = set(sa.inspect(e).get_table_names())
-    assert {"rigs", "runs", "calibration_versions", "tare_versions", "reductions", "audit_log"} <= tables
+    assert {"rigs", "runs", "calibration_versions", "tare_versions", "reductions", "audit_log", "records", "reduction_failures"} <= tables
     downgrade(e, "base")
     assert current_revision(e) is None
     assert set(sa.inspect(e).get_table_names()) <= {"alembic_version"}
     upgrade(e)
-    assert current_revision(e) == "0003"
+    assert current_revision(e) == "0004"
     e.dispose()
 
 
@@ -239,11 +239,52 @@ def test_audit_log_records_who_did_what(store, camp):
     assert all(e["actor"] == "tester" for e in store.audit_log())
 
 
-def test_record_changed_on_disk_is_refused(store, camp, tmp_path):
+def _damage_stored_record(engine, run_id: str, how: str) -> None:
+    """Bypass the immutability trigger (as an attacker or a failing disk would) and damage a stored record."""
+    with engine.begin() as c:
+        h = c.execute(sa.text("SELECT record_hash FROM runs WHERE run_id = :r"), {"r": run_id}).scalar()
+        if engine.dialect.name == "sqlite":
+            c.execute(sa.text("DROP TRIGGER IF EXISTS immutable_update_records"))
+            c.execute(sa.text("DROP TRIGGER IF EXISTS immutable_delete_records"))
+        else:
+            c.execute(sa.text("DROP TRIGGER IF EXISTS immutable_records ON records"))
+        if how == "delete":
+            c.execute(sa.text("DELETE FROM records WHERE sha256 = :h"), {"h": h})
+        else:
+            from stingcal.store.blobs import pack_columns, unpack_columns
+
+            data, layout = c.execute(sa.text("SELECT data, layout FROM records WHERE sha256 = :h"), {"h": h}).first()
+            layout = layout if isinstance(layout, list) else json.loads(layout)
+            cols = unpack_columns(bytes(data), layout)
+            cols["flexure_V"][100] += 1e-6
+            new, _ = pack_columns(cols)
+            c.execute(sa.text("UPDATE records SET data = :d WHERE sha256 = :h"), {"d": new, "h": h})
+
+
+def test_the_store_reduces_its_own_copy_and_refuses_a_damaged_one(store, camp, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(camp, copy)
     store.import_campaign(copy)
     _fit_and_approve(store)
+    before, _ = store.reduce("R-0008")
+    lines = (copy / "runs/R-0008.csv").read_text().splitlines()
+    lines[10] = lines[10][:-1] + ("1" if lines[10][-1] != "1" else "2")
+    (copy / "runs/R-0008.csv").write_text("\n".join(lines) + "\n")
+    after, _ = store.reduce("R-0008")  # the file changed on disk: the store's own record is reduced
+    assert after.to_dict() == before.to_dict()
+    _damage_stored_record(store.engine, "R-0008", "change")
+    with pytest.raises(InputDataError, match="stored samples do not match the record's hash"):
+        store.reduce("R-0008")
+
+
+def test_a_run_without_its_stored_record_is_read_from_its_file_and_checked(store, camp, tmp_path):
+    """Runs imported before the store kept records (revision 0003) are read from their files, as then."""
+    copy = tmp_path / "copy"
+    shutil.copytree(camp, copy)
+    store.import_campaign(copy)
+    _fit_and_approve(store)
+    _damage_stored_record(store.engine, "R-0008", "delete")
+    store.reduce("R-0008")
     lines = (copy / "runs/R-0008.csv").read_text().splitlines()
     lines[10] = lines[10][:-1] + ("1" if lines[10][-1] != "1" else "2")
     (copy / "runs/R-0008.csv").write_text("\n".join(lines) + "\n")

@@ -12,11 +12,12 @@ import math
 from pathlib import Path
 from typing import Any, Callable
 
-from .batch import default_workers, scan_campaign
+from .batch import default_workers
 from .constants import CONSTANT_FIELDS
 from .demod import demod_forced, demod_free
 from .errors import InputDataError, Problem
 from .formats import load_campaign
+from .paths import output_path
 from .reports import audit_html, campaign_html
 from .store.queries import summary_values
 from .store.repository import Store
@@ -76,13 +77,22 @@ def flagged(row: dict) -> bool:
     return any(w not in shared for w in row.get("warnings", []))
 
 
-def _reduce_all(store: Store, runs: list[Any], say: Callable[[str], None], workers: int) -> list[dict]:
-    """Reduce the runs (record summaries, in campaign order); rows for the JSON and the reports."""
+def _reduce_all(store: Store, runs: list[Any], say: Callable[[str], None], workers: int,
+                failures: list[dict] | None = None) -> list[dict]:
+    """Reduce the runs (record summaries, in campaign order); rows for the JSON and the reports.
+
+    A run that cannot be reduced is stored as failed and listed in ``failures``; the others go on."""
     results = store.reduce_many([r.header.run_id for r in runs], workers=workers, progress=say,
-                                prepared={r.header.run_id: r for r in runs})
+                                prepared={r.header.run_id: r for r in runs}, keep_going=True,
+                                force=False)
     rows = []
-    for r, (red, lk) in zip(runs, results):
-        d = red.to_dict()
+    for r, out in zip(runs, results):
+        if out.status == "failed":
+            if failures is not None:
+                failures.append({"run_id": out.run_id, "reason": out.reason})
+            continue
+        lk = out.lookup
+        d = dict(out.results)
         flow = r.header.flow
         d.update(mach=flow.mach if flow else None, alpha_m_deg=math.degrees(flow.alpha_m_rad) if flow else None,
                  versions=f"{lk.calibration} + {lk.tare}", lookup=list(lk.explanation),
@@ -106,7 +116,7 @@ def _tare_json(label: str, tf: Any) -> dict[str, Any]:
 def process_campaign(store: Store, folder: str | Path, reports: str | Path | None = None,
                      progress: Callable[[str], None] | None = None, amend: bool = False,
                      alpha: float = 0.01, workers: int | None = None, audits: str = "flagged",
-                     index: Any = None) -> dict[str, Any]:
+                     on_record: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Run the whole workflow on a campaign folder; returns the JSON-ready summary.
 
     Parameters
@@ -122,32 +132,35 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
     workers : processes that read and reduce records (default: the machine's cores; 1: this process)
     audits : ``all``, ``flagged`` (runs whose result carries a warning of its own; see :func:`flagged`)
         or ``none``; the campaign report is always written when ``reports`` is given
-    index : the campaign already scanned (:func:`stingcal.batch.scan_campaign`), else scanned here
+    on_record : called with each record's run id as the import stores it
 
-    Records are streamed: each is read, checked and hashed in a worker and only its summary
-    kept, so memory does not grow with the campaign (``amend`` loads the whole campaign for
-    the diagnosis).
+    Records are streamed: each is read, checked, hashed, packed for the store and demodulated
+    in a worker, and only its summary kept, so memory does not grow with the campaign (``amend``
+    loads the whole campaign for the diagnosis).  A run that cannot be reduced is stored as
+    failed and listed in ``failures`` (``{run_id, reason}``); the others are reduced.  Run again
+    on the same store, it reuses the stored versions and reductions: a killed process resumes.
     """
     if audits not in AUDIT_CHOICES:
         raise InputDataError(Problem("process", "--audits", f"{audits!r} is not one of {', '.join(AUDIT_CHOICES)}"))
     say = progress or (lambda _label: None)
     workers = default_workers() if workers is None else max(1, int(workers))
-    if index is None:
-        index, problems = scan_campaign(folder, workers, demodulate=True)
-        if problems:
-            raise InputDataError(problems)
-    camp = index
-    imp = store.import_campaign(folder, index=index)
+    imp = store.import_campaign(folder, workers=workers, demodulate=True, progress=on_record)
+    camp = imp.index
     say("imported")
     rig_id = camp.rig.rig_id
-    cal_label, cs = store.fit_bench(rig_id, [s.header.session_id for s in camp.bench])
+    bad = {p.file for p in imp.signal_problems}
+    # versions with the same content as stored ones are reused: a process run again (or after a kill) adds none
+    cal_label, cs = store.fit_bench(rig_id, [s.header.session_id for s in camp.bench], reuse=True)
     say(f"bench fit {cal_label}")
-    tare_runs = [r.header.run_id for r in camp.runs if r.header.condition in ("vacuum", "bench")]
-    tare_label, tf = store.fit_tare(rig_id, cal_label, tare_runs)
+    tare_runs = [r.header.run_id for r in camp.runs
+                 if r.header.condition in ("vacuum", "bench") and str(r.source) not in bad]
+    tare_label, tf = store.fit_tare(rig_id, cal_label, tare_runs, reuse=True)
     say(f"tare fit {tare_label}")
-    store.approve(cal_label, f"stingcal process {folder}")
-    store.approve(tare_label, f"stingcal process {folder}")
-    rows = _reduce_all(store, camp.runs, say, workers)
+    for label in (cal_label, tare_label):
+        if store.version_info(label)["state"] == "draft":
+            store.approve(label, f"stingcal process {folder}")
+    failures: list[dict] = []
+    rows = _reduce_all(store, camp.runs, say, workers, failures if not amend else None)
     first = {"calibration": cal_label, "tare": tare_label}
     out: dict[str, Any] = {
         "campaign": str(folder),
@@ -159,6 +172,7 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
                         "terms": list(cs.terms)},
         "tare": _tare_json(tare_label, tf),
         "runs": rows,
+        "failures": failures,
     }
     calsets = {cal_label: cs}  # the calibration fits behind the versions, for the audits' plots
     if amend:
@@ -182,18 +196,19 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
                                       "warnings": list(res.calset.warnings), "terms": list(res.calset.terms)}
             out["tare"] = _tare_json(res.tare, res.tarefit)
         unamended = {r["run_id"]: summary_values(r) for r in rows}
-        rows = _reduce_all(store, camp.runs, say, workers)
+        rows = _reduce_all(store, camp.runs, say, workers, failures)
         for r in rows:
-            r["unamended"] = unamended[r["run_id"]]
+            r["unamended"] = unamended.get(r["run_id"])
         out.update(runs=rows, amendments=amendments, diagnoses=rounds, unamended_versions=first)
     if reports is not None:
         rep = Path(reports)
         files = [str(write_campaign_report(rows, rep / "campaign.html", f"campaign {folder} (rig {rig_id})"))]
-        for r, row in zip(camp.runs, rows):
+        for row in rows:
             if audits == "all" or (audits == "flagged" and flagged(row)):
-                files.append(str(write_audit(store, r.header.run_id, rep / f"audit_{r.header.run_id}.html",
+                rid = row["run_id"]
+                files.append(str(write_audit(store, rid, output_path(rep, f"audit_{rid}.html"),
                                              calsets.get(row["versions"].split(" + ")[0]), assets=rep / "assets")))
-                say(f"report {r.header.run_id}")
+                say(f"report {rid}")
         out["reports"] = files
     for row in rows:
         row.pop("version_warnings", None)
