@@ -97,6 +97,8 @@ class RecordSummary:
     duration_s: float
     demodulated: Demodulated | None = None
     signal: tuple[Problem, ...] = ()
+    #: the header's plain JSON form, as the store keeps it (made in the worker)
+    header_json: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -147,8 +149,10 @@ def _summarize(path: Path) -> tuple[RecordSummary | None, list[Problem], Packed 
         cols = {"t_s": rec.t_s, **rec.channels}
         data, layout = pack_columns(cols)
         packed = Packed(data, layout, sum(8 * len(v) for v in cols.values()))
+    from .hashing import to_plain
+
     summary = RecordSummary(rec.header, path, record_hash(rec), len(rec.t_s), float(rec.t_s[-1] - rec.t_s[0]),
-                            dem, signal)
+                            dem, signal, to_plain(rec.header, nonfinite="null"))
     return summary, problems + list(signal), packed
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, is_dataclass
+from dataclasses import fields, is_dataclass
 from datetime import datetime, timezone
 from typing import TYPE_CHECKING, Any
 
@@ -42,8 +42,8 @@ def to_plain(obj: Any, nonfinite: str = "raise") -> Any:
         return {str(k): to_plain(v, nonfinite) for k, v in obj.items()}
     if t is list or t is tuple:
         return [to_plain(v, nonfinite) for v in obj]
-    if is_dataclass(obj) and not isinstance(obj, type):
-        return to_plain(asdict(obj), nonfinite)
+    if is_dataclass(obj) and not isinstance(obj, type):  # field by field: asdict would deep-copy everything first
+        return {f.name: to_plain(getattr(obj, f.name), nonfinite) for f in fields(obj)}
     if isinstance(obj, dict):
         return {str(k): to_plain(v, nonfinite) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):

@@ -245,7 +245,8 @@ class Store(StoreQueries, EvidenceMixin):
             known_hashes.add(h)
             rows.append(dict(run_id=rid, rig_pk=rig.id, technique=sm.header.technique,
                              condition=sm.header.condition, recorded_at=sm.header.recorded_at,
-                             header=_jsonable(sm.header), n_samples=sm.n_samples, record_hash=h,
+                             header=sm.header_json if sm.header_json is not None else _jsonable(sm.header),
+                             n_samples=sm.n_samples, record_hash=h,
                              source_path=str(Path(sm.source).resolve()), imported_at=now, duration_s=sm.duration_s))
             log.append(dict(at=now, actor=self.actor, action="import", entity="run", entity_id=rid,
                             detail={"sha256": h, "source": str(sm.source), "stored_bytes":
