@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import html
 import os
 import subprocess
 import sys
@@ -121,6 +122,20 @@ def test_process_writes_the_campaign_report_and_audits_as_asked(tmp_path, camp):
         text = a.read_text()
         assert f'src="assets/{cal}/{pngs[0].name}"' in text and "<svg" in text
         assert len(text) < 45_000  # no embedded images
+    st.engine.dispose()
+
+
+def test_a_warning_every_run_carries_is_stated_once_in_the_campaign_report(tmp_path):
+    """The sample's first pass: its tare fails the one-I_y test, so every run carries that warning."""
+    st = Store(tmp_path / "s.sqlite")
+    st.upgrade()
+    res = process_campaign(st, "sample_loads/paper_rig", tmp_path / "rep", workers=2, audits="flagged")
+    shared = {w for r in res["runs"] for w in r["warnings"]}
+    assert any("one I_y" in w for w in shared)
+    assert len(res["reports"]) == 1  # a version's warning flags no run's audit
+    page = (tmp_path / "rep" / "campaign.html").read_text()
+    assert all(page.count(html.escape(w)) == 1 for w in shared)  # stated once, not on every row
+    assert f"({len(res['runs'])} runs)" in page
     st.engine.dispose()
 
 

@@ -208,6 +208,8 @@ def test_records_that_read_but_cannot_be_reduced_fail_alone_with_their_reason(tm
     assert "flat" in failed["R-0008"] and "too short" in failed["R-0009"]
     assert {r["run_id"] for r in out["runs"]} == {p.stem for p in run_files(bad)} - set(failed)
     assert "4 run(s) could not be reduced" in p.stderr
+    page = (tmp_path / "rep" / "campaign.html").read_text()
+    assert "4 run(s) could not be reduced" in page and "R-0009: " in page
     with Store(db).engine.connect() as c:
         assert c.execute(sa.text("SELECT count(*) FROM reduction_failures")).scalar() == 4
     p = _cli("reduce", "--all", "--db", str(db))  # reduce --all: the same failures, the others skipped, exit 1

@@ -392,36 +392,47 @@ def _model_html(model: dict | None, res: dict) -> str:
     return "".join(parts)
 
 
-def campaign_html(rows: list[dict], title: str) -> str:
-    """All runs with their coefficients against alpha_m and Mach, sting-corrected beside uncorrected."""
-    import tempfile
+def campaign_html(rows: list[dict], title: str, failures: list[dict] | None = None) -> str:
+    """All runs with their coefficients against alpha_m and Mach, sting-corrected beside uncorrected.
 
-    with tempfile.TemporaryDirectory() as tmp:
-        return _campaign_html(rows, title, Path(tmp))
-
-
-def _campaign_html(rows: list[dict], title: str, tmp: Path) -> str:
+    A warning every run of a version pair carries (``row["version_warnings"]``) is stated once above
+    the table; each row lists the warnings of its own.  ``failures``: runs that could not be reduced
+    (``{run_id, reason}``), listed first.
+    """
     dk, sk, _, _ = _coef_keys(rows)
     amended = any(r.get("unamended") for r in rows)
     head = ["run", "technique", "condition", "Mach", "alpha_m [deg]", "Gamma [deg]", "D [ft-lb-s/rad]"]
     head += ([f"{dk} amended", "first pass", f"{sk} amended", "first pass"] if amended else
              [f"{dk} corrected", "uncorrected", f"{sk} corrected", "uncorrected"])
-    head += ["versions", "terms", "warnings"]
+    head += ["versions", "terms", "warnings of its own"]
+    shared: dict[str, dict[str, list[str]]] = {}
     body = []
     for r in rows:
+        own_shared = list(r.get("version_warnings", []))
+        for w in own_shared:
+            shared.setdefault(r.get("versions", ""), {}).setdefault(w, []).append(r["run_id"])
+        own = [w for w in r.get("warnings", []) if w not in own_shared]
         un = r.get("unamended") or {}
         pair = ([r.get(dk), un.get(dk), r.get(sk), un.get(sk)] if amended else
                 [r.get(dk), r["uncorrected"].get(dk), r.get(sk), r["uncorrected"].get(sk)])
         body.append([r["run_id"], r["technique"], r["condition"], r.get("mach"), r.get("alpha_m_deg"),
                      r["sting"]["Gamma_deg"], r.get("D_ftlbs_per_rad"), *pair, r.get("versions", ""),
-                     ", ".join(r.get("terms", [])), "; ".join(r.get("warnings", [])) or "none"])
-    table = _table(head, body)
-    flagged = [r["run_id"] for r in rows if r.get("warnings")]
+                     ", ".join(r.get("terms", [])), "; ".join(own) or ("see above" if own_shared else "none")])
+    parts = []
+    if failures:
+        parts.append(f'<div class="warn"><h2>{len(failures)} run(s) could not be reduced</h2><ul>' +
+                     "".join(f"<li>{html.escape(f['run_id'])}: {html.escape(f['reason'])}</li>" for f in failures)
+                     + "</ul><p>Each is stored as failed with this reason; the runs below were reduced.</p></div>")
+    for versions, warns in shared.items():
+        parts.append(f'<div class="warn"><h2>Every run reduced with {html.escape(versions)} carries</h2><ul>' +
+                     "".join(f"<li>{html.escape(w)} ({len(ids)} runs)</li>" for w, ids in warns.items()) +
+                     "</ul></div>")
+    flagged = [r["run_id"] for r in rows if any(w not in r.get("version_warnings", []) for w in r.get("warnings", []))]
     if flagged:
-        table = (f'<p class="warn">{len(flagged)} run(s) carry warnings (the model is known to be incomplete): '
-                 f'{html.escape(", ".join(flagged))}</p>' + table)
+        parts.append(f'<p class="warn">{len(flagged)} run(s) carry warnings of their own (an audit of each is '
+                     f'written): {html.escape(", ".join(flagged))}</p>')
     return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
-            f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>{table}"
+            f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>{''.join(parts)}{_table(head, body)}"
             f"{svg_campaign(rows, *_coef_keys(rows))}"
             "<p>Cmalpha from oscillation against the slope of static Cm: this campaign holds no static "
             "pitching-moment data, so that comparison is not made.</p></body></html>")

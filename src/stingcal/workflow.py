@@ -63,10 +63,10 @@ def write_audit(store: Store, run_id: str, path: str | Path, calset=None, assets
     return path
 
 
-def write_campaign_report(rows: list[dict], path: str | Path, title: str) -> Path:
+def write_campaign_report(rows: list[dict], path: str | Path, title: str, failures: list[dict] | None = None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(campaign_html(rows, title), encoding="utf-8")
+    path.write_text(campaign_html(rows, title, failures), encoding="utf-8")
     return path
 
 
@@ -202,7 +202,8 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         out.update(runs=rows, amendments=amendments, diagnoses=rounds, unamended_versions=first)
     if reports is not None:
         rep = Path(reports)
-        files = [str(write_campaign_report(rows, rep / "campaign.html", f"campaign {folder} (rig {rig_id})"))]
+        files = [str(write_campaign_report(rows, rep / "campaign.html", f"campaign {folder} (rig {rig_id})",
+                                           failures))]
         for row in rows:
             if audits == "all" or (audits == "flagged" and flagged(row)):
                 rid = row["run_id"]
