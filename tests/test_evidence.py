@@ -91,6 +91,20 @@ def test_verify_names_a_damaged_record_and_exits_1(tmp_path, camp):
     st.engine.dispose()
 
 
+def test_verify_finds_a_version_changed_behind_the_triggers(tmp_path, camp):
+    db = tmp_path / "s.sqlite"
+    st = _processed(db, camp)
+    with st.engine.begin() as c:
+        for table in ("calibration_versions", "tare_versions"):
+            c.execute(sa.text(f"DROP TRIGGER IF EXISTS immutable_update_{table}"))
+        c.execute(sa.text("UPDATE tare_versions SET \"values\" = :v WHERE id = 1"),
+                  {"v": json.dumps({**json.loads(c.execute(sa.text("SELECT \"values\" FROM tare_versions WHERE id = 1"))
+                                                 .scalar()), "I_y_slugft2": {"value": 0.3, "stderr": 1e-4}})})
+    probs = st.verify()
+    assert any(p.startswith("TARE-0001: its stored values differ") and "I_y_slugft2" in p for p in probs), probs
+    st.engine.dispose()
+
+
 def test_backup_restores_to_the_same_store(tmp_path, camp):
     db = tmp_path / "s.sqlite"
     st = _processed(db, camp)

@@ -98,9 +98,10 @@ class EvidenceMixin:
         """Check every stored hash and every reduction's inputs; returns what is wrong (empty: all good).
 
         Bench sessions and records are re-hashed from the stored points and samples (a run without a
-        stored record, from before revision 0004, from its file); calibration versions are refitted
-        from their source sessions and their content hash compared; each tare's source runs and
-        calibration are checked, and each reduction's run, versions and logged record hash.
+        stored record, from before revision 0004, from its file); calibration versions, and tare
+        versions made by a plain fit, are refitted from their sources and their content hash compared
+        (an amended tare, fitted with a diagnosis's held estimates, has its sources checked); each
+        reduction's run, versions and logged record hash are checked.
         """
         from ..hashing import session_hash
 
@@ -125,9 +126,7 @@ class EvidenceMixin:
             for v in s.execute(select(CalibrationVersion)).scalars():
                 problems.extend(self._verify_calibration(s, v))
             for tv in s.execute(select(TareVersion)).scalars():
-                n = s.execute(select(TareSource).where(TareSource.tare_pk == tv.id)).scalars().all()
-                if not n:
-                    problems.append(f"{tv.label}: no source runs recorded")
+                problems.extend(self._verify_tare(s, tv))
             reduce_log = {}
             for e in s.execute(select(AuditEntry).where(AuditEntry.action == "reduce")).scalars():
                 reduce_log.setdefault(e.entity_id, set()).add((e.detail or {}).get("record_sha256"))
@@ -160,8 +159,44 @@ class EvidenceMixin:
         except StingcalError as exc:
             return [f"{v.label}: cannot be refitted from its sessions: {exc}"]
         h = content_hash({"values": cs.values, "names": cs.names, "cov": cs.cov, "terms": list(cs.terms)})
-        return [] if h == v.content_hash else [f"{v.label}: refitted from its stored sessions, its content hash "
-                                               f"differs ({h[:12]}... against {v.content_hash[:12]}...)"]
+        if h != v.content_hash:
+            return [f"{v.label}: refitted from its stored sessions, its content hash differs ({h[:12]}... against "
+                    f"{v.content_hash[:12]}...)"]
+        stored = {n: e["value"] for n, e in (v.constants or {}).items()}
+        refit = {n: e["value"] for n, e in cs.to_dict()["constants"].items()}
+        bad = sorted(n for n in refit if stored.get(n) != refit[n])
+        return [f"{v.label}: its stored constants differ from the fit they were hashed from: {', '.join(bad)}"] if bad \
+            else []
+
+    def _verify_tare(self, s: Session, tv: TareVersion) -> list[str]:
+        """A plainly fitted tare is refitted from its source runs and calibration and its hash compared; an
+        amended one (fitted with a diagnosis's held estimates) has its sources and calibration checked."""
+        from ..hashing import content_hash
+        from ..tare import tare_from_records
+        from .versions import calibration_constants, tare_terms
+
+        rows = s.execute(select(RunRow).join(TareSource).where(TareSource.tare_pk == tv.id)
+                         .order_by(RunRow.recorded_at)).scalars().all()
+        if not rows:
+            return [f"{tv.label}: no source runs recorded"]
+        if (tv.provenance or {"kind": "fit"}).get("kind", "fit") != "fit":
+            return []
+        cal = tv.calibration
+        try:
+            recs = [self._record(s, r) for r in rows]
+            tf = tare_from_records(recs, [self._model(cal.rig, r) for r in rows], calibration_constants(cal),
+                                   plane=cal.rig.plane, sting=tv.sting_source, terms=tare_terms(tv))
+        except StingcalError as exc:
+            return [f"{tv.label}: cannot be refitted from its runs: {exc}"]
+        h = content_hash({"names": tf.names, "values": tf.values, "cov": tf.cov, "terms": list(tf.terms),
+                          "calibration": cal.content_hash})
+        if h != tv.content_hash:
+            return [f"{tv.label}: refitted from its stored runs, its content hash differs ({h[:12]}... against "
+                    f"{tv.content_hash[:12]}...)"]
+        d = tf.to_dict()
+        bad = sorted(k for k, e in (tv.values or {}).items() if e is not None and (d.get(k) or {}).get("value") != e["value"])
+        return [f"{tv.label}: its stored values differ from the fit they were hashed from: {', '.join(bad)}"] if bad \
+            else []
 
     # ------------------------------------------------------------------ backup
     def backup(self, path: str | Path) -> Path:
