@@ -20,7 +20,7 @@ import numpy as np
 if TYPE_CHECKING:
     from .formats import BenchSession, RunRecord
 
-__all__ = ["canonical_json", "content_hash", "session_hash", "record_hash", "to_plain"]
+__all__ = ["canonical_json", "content_hash", "session_hash", "record_hash", "to_plain", "jsonable"]
 
 
 def to_plain(obj: Any, nonfinite: str = "raise") -> Any:
@@ -88,3 +88,8 @@ def session_hash(session: BenchSession) -> str:
 def record_hash(record: RunRecord) -> str:
     """Hash of an oscillation record: header and sampled channels in base units."""
     return content_hash({"header": record.header}, {"t_s": record.t_s, **record.channels})
+
+
+def jsonable(obj: Any) -> Any:
+    """Plain JSON types for a database JSON column (non-finite numbers stored as null)."""
+    return to_plain(obj, nonfinite="null")

@@ -1,0 +1,192 @@
+"""Importing a campaign into the store: rig, bench sessions, runs and their raw records.
+
+One transaction: records are read, checked, hashed and packed in worker processes and written as
+they come (a few at a time in memory); any format problem rolls everything back.  What is already
+stored (by content hash) is skipped; a run stored before the store kept records gets its record.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from sqlalchemy import insert, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from ..errors import InputDataError, Problem, StingcalError
+from ..hashing import content_hash, jsonable, session_hash
+from .blobs import CODEC
+from .schema import AuditEntry, BenchSessionRow, RecordBlob, Rig, RunRow, utcnow
+
+__all__ = ["ImportMixin", "ImportReport"]
+
+@dataclass(frozen=True)
+class ImportReport:
+    """What an import wrote and what it found already stored (by content hash)."""
+
+    rig_id: str
+    sessions_added: tuple[str, ...]
+    sessions_skipped: tuple[str, ...]
+    runs_added: tuple[str, ...]
+    runs_skipped: tuple[str, ...]
+    #: the campaign's record summaries (:class:`~stingcal.batch.CampaignIndex`), for the work that follows
+    index: Any = field(default=None, compare=False, repr=False)
+    #: records that read but cannot be reduced (their reductions are stored as failed)
+    signal_problems: tuple[Problem, ...] = ()
+
+
+class ImportMixin:
+    """:class:`~stingcal.store.repository.Store`'s import."""
+
+    def import_campaign(self, folder: str | Path, progress: Callable[[str], None] | None = None,
+                        workers: int = 1, demodulate: bool = False) -> ImportReport:
+        """Import a campaign folder: rig, bench sessions and runs with their raw records, skipping what is
+        already stored (by content hash).
+
+        Records are read, checked, hashed and packed in ``workers`` processes and written as they
+        come, inside one transaction that is rolled back when any file has a format problem:
+        nothing is written then, and memory holds a few records at a time, not the campaign.  A
+        record with a signal problem (flat, clipped, too short...) is imported; its reductions will
+        be stored as failed.  With ``demodulate`` the report's index carries each record's
+        demodulation (``process`` reduces from it without reading the record again).
+        """
+        from ..batch import CampaignIndex, stream_records
+        from ..formats import blocking, check_members, read_rig_and_bench, run_files
+
+        root = Path(folder)
+        problems: list[Problem] = []
+        if not root.is_dir():
+            raise InputDataError(Problem(str(root), "", "campaign folder does not exist"))
+        rig, bench = read_rig_and_bench(root, problems)
+        paths = run_files(root, problems)
+        if rig is None and not blocking(problems):
+            problems.append(Problem(str(root / "rig.json"), "", "missing: nothing to import into"))
+        if blocking(problems):
+            raise InputDataError(blocking(problems))
+        hashes = {id(b): session_hash(b) for b in bench}
+
+        def write(s: Session) -> ImportReport:
+            probs = list(problems)
+            camp = CampaignIndex(root, rig, bench, [])
+            rig_row = self._rig(s, camp)
+            added, skipped = self._import_bench(s, rig_row, bench, hashes, progress)
+            radded: list[str] = []
+            rskipped: list[str] = []
+            seen: set[str] = set()
+            pending: list = []
+            for summary, found, packed in stream_records(paths, workers, demodulate, pack=True):
+                probs.extend(found)
+                if summary is None:
+                    continue
+                camp.runs.append(summary)
+                if blocking(probs):
+                    continue  # read on, to report every problem; nothing more is written
+                pending.append((summary, packed))
+                if len(pending) >= 100:
+                    self._import_runs(s, rig_row, pending, seen, radded, rskipped, progress)
+                    pending.clear()
+            check_members(root, rig, bench, [(r.header, r.source) for r in camp.runs], probs)
+            if blocking(probs):
+                raise InputDataError(blocking(probs))
+            self._import_runs(s, rig_row, pending, seen, radded, rskipped, progress)
+            return ImportReport(rig.rig_id, tuple(added), tuple(skipped), tuple(radded), tuple(rskipped), camp,
+                                tuple(p for p in probs if p.kind == "signal"))
+
+        try:
+            return self._tx(write)
+        except IntegrityError as exc:  # a concurrent import stored the same item first
+            raise StingcalError(f"import of {folder} collided with another writer; run it again: {exc.orig}") from exc
+
+    def _import_bench(self, s: Session, rig: Rig, bench: list, hashes: dict, progress: Callable | None
+                      ) -> tuple[list[str], list[str]]:
+        added, skipped = [], []
+        for b in bench:
+            h = hashes[id(b)]
+            if s.execute(select(BenchSessionRow.id).where(BenchSessionRow.content_hash == h)).first():
+                skipped.append(b.header.session_id)
+                continue
+            if s.execute(select(BenchSessionRow.id).where(BenchSessionRow.session_id == b.header.session_id)).first():
+                raise InputDataError(Problem(str(b.source), "field session_id",
+                                             f"session {b.header.session_id!r} is already stored with other "
+                                             "content: a changed session needs a new session_id"))
+            s.add(BenchSessionRow(session_id=b.header.session_id, rig_pk=rig.id, kind=b.header.kind,
+                                  started_at=b.header.started_at, operator=b.header.operator,
+                                  notes=b.header.notes, points=_points_json(b.columns), content_hash=h,
+                                  source_path=str(Path(b.source).resolve()), imported_at=utcnow()))
+            self._log(s, "import", "bench_session", b.header.session_id, sha256=h, source=str(b.source))
+            added.append(b.header.session_id)
+            if progress:
+                progress(b.header.session_id)
+        return added, skipped
+
+    def _import_runs(self, s: Session, rig: Rig, items: list, seen: set[str], radded: list[str],
+                     rskipped: list[str], progress: Callable | None) -> None:
+        """Insert a chunk of runs with their raw records (multi-row inserts); skip what is stored."""
+        if not items:
+            return
+        hashes = [sm.record_hash for sm, _ in items]
+        known_hashes = self._existing_values(s, RunRow.record_hash, hashes) | seen
+        known_ids = self._existing_values(s, RunRow.run_id, [sm.header.run_id for sm, _ in items])
+        have_blobs = self._existing_values(s, RecordBlob.sha256, hashes)
+        now, rows, log, blobs = utcnow(), [], [], []
+        for sm, packed in items:
+            h, rid = sm.record_hash, sm.header.run_id
+            if packed is not None and h not in have_blobs:  # also fills in a run stored before records were kept
+                blobs.append(dict(sha256=h, codec=CODEC, layout=packed.layout, data=packed.data,
+                                  raw_bytes=packed.raw_bytes, stored_bytes=len(packed.data), created_at=now))
+                have_blobs.add(h)
+            if h in known_hashes:  # stored before, or twice in this campaign under two ids
+                rskipped.append(rid)
+                continue
+            if rid in known_ids:
+                raise InputDataError(Problem(str(sm.source), "field run_id",
+                                             f"run {rid!r} is already stored with another record"))
+            seen.add(h)
+            known_hashes.add(h)
+            rows.append(dict(run_id=rid, rig_pk=rig.id, technique=sm.header.technique,
+                             condition=sm.header.condition, recorded_at=sm.header.recorded_at,
+                             header=sm.header_json if sm.header_json is not None else jsonable(sm.header),
+                             n_samples=sm.n_samples, record_hash=h,
+                             source_path=str(Path(sm.source).resolve()), imported_at=now, duration_s=sm.duration_s))
+            log.append(dict(at=now, actor=self.actor, action="import", entity="run", entity_id=rid,
+                            detail={"sha256": h, "source": str(sm.source), "stored_bytes":
+                                    len(packed.data) if packed is not None else None}))
+            radded.append(rid)
+            if progress:
+                progress(rid)
+        if blobs:
+            s.execute(insert(RecordBlob), blobs)
+        if rows:
+            s.execute(insert(RunRow), rows)
+            s.execute(insert(AuditEntry), log)
+
+    @staticmethod
+    def _existing_values(s: Session, column: Any, values: list[str]) -> set[str]:
+        """Which of ``values`` are already stored in ``column`` (one query per 500)."""
+        found: set[str] = set()
+        for i in range(0, len(values), 500):
+            found.update(s.execute(select(column).where(column.in_(values[i:i + 500]))).scalars())
+        return found
+
+    def _rig(self, s: Session, camp: Any) -> Rig:
+        rig = camp.rig
+        h = content_hash(rig)
+        row = s.execute(select(Rig).where(Rig.rig_id == rig.rig_id)).scalar_one_or_none()
+        if row is not None:
+            if row.content_hash != h:
+                raise InputDataError(Problem(str(camp.root / "rig.json"), "", f"rig {rig.rig_id!r} is stored with "
+                                             "different content: a changed rig needs a new rig_id"))
+            return row
+        row = Rig(rig_id=rig.rig_id, plane=rig.plane, description=rig.description, model=jsonable(rig.model),
+                  sting_gage_instrumented=rig.sting_gage_instrumented, content_hash=h, imported_at=utcnow())
+        s.add(row)
+        s.flush()
+        self._log(s, "import", "rig", rig.rig_id, sha256=h)
+        return row
+
+
+def _points_json(columns: dict[str, Any]) -> dict[str, list]:
+    return {c: ([float(x) for x in v] if getattr(v, "dtype", None) is not None and v.dtype.kind in "fiub"
+                else [str(x) for x in v]) for c, v in columns.items()}

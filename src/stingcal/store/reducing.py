@@ -1,0 +1,340 @@
+"""Looking up the versions in effect for runs and reducing them, in batches and worker processes.
+
+Lookups are effective-dated and versions immutable, so a batch caches the version lists; records
+are reduced in workers (:mod:`stingcal.batch`) and the results written by this process in
+multi-row inserts, a batch per transaction.  A run that cannot be reduced is stored as failed with
+its reason; a run already reduced with the same versions and software is skipped unless forced.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any, Callable
+
+from sqlalchemy import func, insert, select
+from sqlalchemy.orm import Session
+
+from .. import __version__
+from ..errors import RecordNotFound, StingcalError
+from .queries import state_of
+from .schema import (AuditEntry, CalibrationVersion, DiagnosisRow, ReductionFailure, ReductionRow, RunRow, TareVersion,
+                     utcnow)
+from .versions import calibration_terms, constants_of, tare_terms
+
+if TYPE_CHECKING:
+    from ..reduction import Reduction
+
+__all__ = ["ReductionMixin", "Lookup", "Reduced"]
+
+_state = state_of
+
+
+@dataclass(frozen=True)
+class Lookup:
+    """The versions a run is reduced with, and why (``explanation`` lines a person reads)."""
+
+    run_id: str
+    calibration: str
+    tare: str
+    pinned: bool
+    explanation: tuple[str, ...]
+    #: what is known to be incomplete about the version pair (set by a reduction; every run reduced with it carries them)
+    version_warnings: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Reduced:
+    """One run's outcome in :meth:`Store.reduce_many`.
+
+    ``status``: ``reduced`` (``reduction`` holds it), ``skipped`` (already reduced with the same
+    versions and software: ``results`` is the stored one) or ``failed`` (``reason`` says why; stored).
+    ``results``: the JSON-ready result (empty when failed).
+    """
+
+    run_id: str
+    reduction: Reduction | None
+    lookup: Lookup | None
+    results: dict
+    status: str
+    reason: str
+    run_pk: int = field(default=0, compare=False, repr=False)
+
+
+def _reason(exc: BaseException) -> str:
+    """One line a test engineer can act on (the type is named when it is not one of stingcal's own)."""
+    return str(exc) if isinstance(exc, StingcalError) else f"{type(exc).__name__}: {exc}"
+
+
+class ReductionMixin:
+    """:class:`~stingcal.store.repository.Store`'s lookups and reductions."""
+
+    def lookup(self, run_id: str, calibration: str | None = None, tare: str | None = None) -> Lookup:
+        """The calibration and tare versions for a run: pinned, or approved and in effect at its recorded time."""
+        def work(s: Session) -> Lookup:
+            run = self._run_row(s, run_id)
+            return self._lookup(s, run, calibration, tare)
+
+        return self._tx(work)
+
+    def _lookup(self, s: Session, run: RunRow, calibration: str | None, tare: str | None,
+                cache: dict | None = None) -> Lookup:
+        t = run.recorded_at
+        why: list[str] = [f"run {run.run_id} of rig {run.rig.rig_id} was recorded at {t.isoformat()}"]
+        if calibration or tare:
+            cal = self._version(s, calibration) if calibration else None
+            tv = self._version(s, tare) if tare else None
+            if tv is not None and cal is None:
+                cal = tv.calibration
+            if cal is not None and tv is None:
+                tv = self._pick(s, TareVersion, run, why, cal.id, cache)
+            why.append(f"pinned: {cal.label} and {tv.label} as asked, whatever their state or effective time")
+            return Lookup(run.run_id, cal.label, tv.label, True, tuple(why))
+        cal = self._pick(s, CalibrationVersion, run, why, None, cache)
+        tv = self._pick(s, TareVersion, run, why, cal.id, cache)
+        return Lookup(run.run_id, cal.label, tv.label, False, tuple(why))
+
+    def _candidates(self, s: Session, cls: type, rig_pk: int, cal_pk: int | None, cache: dict | None) -> list:
+        """The rig's versions of one kind (a tare: fitted with ``cal_pk``) by effective time, with their states.
+
+        Versions are immutable and effective-dated: within one transaction the list may be cached."""
+        key = (cls.__name__, rig_pk, cal_pk)
+        if cache is not None and key in cache:
+            return cache[key]
+        q = select(cls).where(cls.rig_pk == rig_pk)
+        if cal_pk is not None:
+            q = q.where(TareVersion.calibration_pk == cal_pk)
+        rows = [(v, _state(s, v)) for v in s.execute(q.order_by(cls.effective_from, cls.id)).scalars().all()]
+        if cache is not None:
+            cache[key] = rows
+        return rows
+
+    def _pick(self, s: Session, cls: type, run: RunRow, why: list[str], cal_pk: int | None = None,
+              cache: dict | None = None) -> Any:
+        kind = "calibration" if cls is CalibrationVersion else "tare"
+        chosen = None
+        for v, st in self._candidates(s, cls, run.rig_pk, cal_pk, cache):
+            eff = v.effective_from.isoformat()
+            if st != "approved":
+                why.append(f"{v.label} not used: it is {st}")
+            elif v.effective_from > run.recorded_at:
+                why.append(f"{v.label} not used: effective from {eff}, after the run")
+            else:
+                chosen = v
+        if chosen is None:
+            hint = " fitted with the chosen calibration" if cal_pk is not None else ""
+            raise RecordNotFound(f"no approved {kind} version{hint} in effect for run {run.run_id} at "
+                                 f"{run.recorded_at.isoformat()}: " + "; ".join(why[1:]) +
+                                 " (fit one and run 'stingcal approve')")
+        why.append(f"{chosen.label} chosen: approved, effective from {chosen.effective_from.isoformat()}, "
+                   f"the latest {kind} in effect at the run's time")
+        return chosen
+
+    # ------------------------------------------------------------------ reduction
+    def reduce(self, run_id: str, calibration: str | None = None, tare: str | None = None,
+               sting: str | None = None) -> tuple[Reduction, Lookup]:
+        """Reduce one run with the versions in effect (or pinned) and store the result (errors raise)."""
+        out = self.reduce_many([run_id], calibration, tare, sting, force=True)[0]
+        return out.reduction, out.lookup
+
+    def reduce_many(self, run_ids: list[str], calibration: str | None = None, tare: str | None = None,
+                    sting: str | None = None, workers: int = 1, progress: Callable[[str], None] | None = None,
+                    batch: int = 100, prepared: dict[str, Any] | None = None, force: bool = True,
+                    keep_going: bool = False) -> list[Reduced]:
+        """Reduce runs with the versions in effect at each one's time (or pinned ones) and store the results.
+
+        The lookups are made in one transaction (version lists cached: they are immutable and
+        effective-dated); records are read (from the store's raw records, else their files) and
+        reduced in ``workers`` processes; the results are written by this process, ``batch`` runs
+        per transaction, in ``run_ids`` order: a killed run leaves whole batches only.
+
+        Parameters
+        ----------
+        prepared : run id -> :class:`~stingcal.batch.RecordSummary` with its demodulation, made from
+            the very bytes whose hash the store holds (``process``: the import's read); such a run is
+            reduced from it without reading its record again
+        force : reduce every run; when False, a run whose latest reduction used the same versions
+            (hence the same terms), the same sting source and this software version is skipped
+            (its stored result is returned): a killed ``reduce --all`` resumes where it stopped
+        keep_going : a run that cannot be reduced (no version in effect, a signal problem, a fit that
+            fails) is stored as failed with its reason and the others go on; when False the first
+            such error is raised (the runs before it stay stored)
+
+        Returns
+        -------
+        list of :class:`Reduced`, in ``run_ids`` order
+        """
+        from ..batch import ReduceTask, run_reductions
+
+        def plan(s: Session) -> tuple[list, dict, dict, dict, dict]:
+            cache: dict = {}
+            rows = self._run_rows(s, run_ids)
+            tasks, lookups, constants, pairs, done = [], {}, {}, {}, {}
+            latest = {} if force else self._latest_reductions(s, [r.id for r in rows.values()])
+            for rid in run_ids:
+                run = rows[rid]
+                try:
+                    lk = self._lookup(s, run, calibration, tare, cache)
+                except RecordNotFound as exc:
+                    if not keep_going:
+                        raise
+                    done[rid] = Reduced(rid, None, None, {}, "failed", str(exc), run.id)
+                    continue
+                pair = (lk.calibration, lk.tare)
+                if pair not in pairs:
+                    cal, tv = self._version(s, lk.calibration), self._version(s, lk.tare)
+                    pairs[pair] = (cal.id, tv.id, self._version_warnings(s, cal, tv))
+                    constants[pair] = constants_of(cal, tv)
+                lookups[rid] = (lk, run.id)
+                old = latest.get(run.id)
+                if old is not None and (old.calibration_pk, old.tare_pk) == pairs[pair][:2] and \
+                        old.software_version == __version__ and (sting is None or old.sting_source == sting):
+                    done[rid] = Reduced(rid, None, replace(lk, version_warnings=tuple(pairs[pair][2])),
+                                        old.results, "skipped", "already reduced with these versions", run.id)
+                    continue
+                rig = run.rig
+                pre = (prepared or {}).get(rid)
+                use = pre is not None and pre.record_hash == run.record_hash
+                tasks.append(ReduceTask(rid, run.source_path, run.record_hash, self._model(rig, run), rig.plane,
+                                        pair, sting, rig.sting_gage_instrumented,
+                                        pre.header if use and pre.demodulated is not None else None,
+                                        pre.demodulated if use else None, run.header,
+                                        tuple(pre.signal) if use else ()))
+            return tasks, lookups, constants, pairs, done
+
+        tasks, lookups, constants, pairs, done = self._tx(plan)
+        results: dict[str, Reduced] = dict(done)
+        pending: list[Any] = []
+
+        def flush() -> None:
+            if not pending:
+                return
+            now, items = utcnow(), list(pending)
+            reductions, failures, log = [], [], []
+            for out in items:
+                task = out.task
+                lk, run_pk = lookups[task.run_id]
+                cal_pk, tare_pk, _ = pairs[task.pair]
+                if out.error is None:
+                    reductions.append(dict(run_pk=run_pk, calibration_pk=cal_pk, tare_pk=tare_pk,
+                                           sting_source=out.sting, results=out.results_json,
+                                           lookup={"explanation": list(lk.explanation), "pinned": lk.pinned},
+                                           software_version=__version__, created_at=now, created_by=self.actor))
+                    log.append(dict(at=now, actor=self.actor, action="reduce", entity="run", entity_id=task.run_id,
+                                    detail={"calibration": lk.calibration, "tare": lk.tare, "sting": out.sting,
+                                            "record_sha256": task.record_hash}))
+                else:
+                    failures.append(dict(run_pk=run_pk, calibration_pk=cal_pk, tare_pk=tare_pk,
+                                         reason=_reason(out.error), software_version=__version__, created_at=now,
+                                         created_by=self.actor))
+                    log.append(dict(at=now, actor=self.actor, action="reduce-failed", entity="run",
+                                    entity_id=task.run_id, detail={"calibration": lk.calibration, "tare": lk.tare,
+                                                                   "reason": _reason(out.error)}))
+
+            def write(s: Session) -> None:  # one transaction per batch: a killed run leaves whole batches only
+                if reductions:
+                    s.execute(insert(ReductionRow), reductions)
+                if failures:
+                    s.execute(insert(ReductionFailure), failures)
+                s.execute(insert(AuditEntry), log)
+
+            self._tx(write)
+            pending.clear()
+
+        warnings = {pair: w for pair, (_, _, w) in pairs.items()}
+        db_url = self.engine.url.render_as_string(hide_password=False)
+        try:
+            for out in run_reductions(tasks, constants, warnings, workers, db_url):
+                if out.error is not None and not keep_going:
+                    raise out.error
+                pending.append(out)
+                lk = replace(lookups[out.task.run_id][0], version_warnings=tuple(pairs[out.task.pair][2]))
+                rid = out.task.run_id
+                results[rid] = (Reduced(rid, out.reduction, lk, out.results_json, "reduced", "", 0)
+                                if out.error is None else Reduced(rid, None, lk, {}, "failed", _reason(out.error), 0))
+                if len(pending) >= batch:
+                    flush()
+                if progress:
+                    progress(rid)
+        finally:
+            flush()
+        if done and progress:
+            for rid in done:
+                progress(rid)
+        failed_early = [r for r in done.values() if r.status == "failed"]
+        if failed_early:
+            def write_failed(s: Session) -> None:
+                now = utcnow()
+                s.execute(insert(ReductionFailure), [dict(run_pk=r.run_pk, calibration_pk=None, tare_pk=None,
+                                                          reason=r.reason, software_version=__version__,
+                                                          created_at=now, created_by=self.actor)
+                                                     for r in failed_early])
+                s.execute(insert(AuditEntry), [dict(at=now, actor=self.actor, action="reduce-failed", entity="run",
+                                                    entity_id=r.run_id, detail={"reason": r.reason})
+                                               for r in failed_early])
+
+            self._tx(write_failed)
+        return [results[rid] for rid in run_ids]
+
+    def _latest_reductions(self, s: Session, run_pks: list[int]) -> dict[int, ReductionRow]:
+        """Each run's newest stored reduction (one query per 500 runs)."""
+        out: dict[int, ReductionRow] = {}
+        for i in range(0, len(run_pks), 500):
+            chunk = run_pks[i:i + 500]
+            newest = (select(ReductionRow.run_pk, func.max(ReductionRow.id).label("id"))
+                      .where(ReductionRow.run_pk.in_(chunk)).group_by(ReductionRow.run_pk).subquery())
+            for row in s.execute(select(ReductionRow).join(newest, ReductionRow.id == newest.c.id)).scalars():
+                out[row.run_pk] = row
+        return out
+
+    def _run_rows(self, s: Session, run_ids: list[str]) -> dict[str, RunRow]:
+        """Stored runs by id, fetched in chunks; a missing one is :class:`RecordNotFound`."""
+        out: dict[str, RunRow] = {}
+        ids = list(dict.fromkeys(run_ids))
+        for i in range(0, len(ids), 500):
+            chunk = ids[i:i + 500]
+            for row in s.execute(select(RunRow).where(RunRow.run_id.in_(chunk))).scalars():
+                out[row.run_id] = row
+        for rid in ids:
+            if rid not in out:
+                raise RecordNotFound(f"no run {rid!r} in the store: import its campaign first")
+        return out
+
+    def _version_warnings(self, s: Session, cal: CalibrationVersion, tv: TareVersion) -> list[str]:
+        """What is known to be incomplete about a version pair: a failed one-I_y test, and what the latest
+        diagnosis against the pair left (an unexplained residual, findings not applied)."""
+        out = []
+        one = (tv.diagnostics or {}).get("one_I_y") or {}
+        if one and not one.get("consistent", True):
+            out.append(f"{tv.label}: its vacuum/bench records are not consistent with one I_y (chi2 = "
+                       f"{one.get('chi2', float('nan')):.3g} on {one.get('dof')} dof, p = {one.get('p_value', 0):.2g}): "
+                       "the tare model leaves physics out; run 'stingcal diagnose' on the campaign")
+        out += [f"{tv.label}: {w}" for w in (tv.diagnostics or {}).get("warnings", [])]
+        d = s.execute(select(DiagnosisRow).where(DiagnosisRow.calibration_pk == cal.id, DiagnosisRow.tare_pk == tv.id)
+                      .order_by(DiagnosisRow.id.desc()).limit(1)).scalar()
+        if d is not None:
+            have = set(calibration_terms(cal)) | set(tare_terms(tv))
+            for u in d.result.get("unexplained", []):
+                out.append(f"{d.label} left an unexplained mismatch: {u['where']['detail']}")
+            for f in d.result.get("unresolved", []):
+                out.append(f"{d.label}: {f['effect']} ({f.get('term') or f['effect']}) not applied: {f['status']}")
+            for f in d.result.get("findings", []):
+                if f.get("term") and f["term"] not in have:
+                    out.append(f"{d.label} found {f['term']}, which these versions do not include "
+                               "(stingcal diagnose --amend makes versions that do)")
+                elif not f.get("term"):
+                    out.append(f"{d.label} found {f['effect']} on {f['where'].get('channel')}, which no version can "
+                               "carry: not corrected")
+        return out
+
+    def versions_for_runs(self, run_ids: list[str]) -> dict[tuple[str, str], list[str]]:
+        """The (calibration, tare) pair in effect for each run, grouped: ``{(cal, tare): [run ids]}``."""
+        def work(s: Session) -> dict[tuple[str, str], list[str]]:
+            out: dict[tuple[str, str], list[str]] = {}
+            cache: dict = {}
+            rows = self._run_rows(s, run_ids)
+            for rid in run_ids:
+                lk = self._lookup(s, rows[rid], None, None, cache)
+                out.setdefault((lk.calibration, lk.tare), []).append(rid)
+            return out
+
+        return self._tx(work)
