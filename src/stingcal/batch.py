@@ -13,7 +13,6 @@ worker starts in milliseconds) and spawned elsewhere; each reads CSV files on on
 
 from __future__ import annotations
 
-import math
 import multiprocessing
 import os
 from contextlib import contextmanager
@@ -308,12 +307,12 @@ def _reduce_one(task: ReduceTask) -> ReduceOutcome:
                 raise InputDataError(signal)
             src = task.sting or default_sting_source(task.sting_gage_instrumented, rec)
             red = reduce_record(rec, task.model, constants, plane=task.plane, sting=src)
-        bad = [k for k in ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad") if not math.isfinite(red.to_dict()[k]["value"])]
+        red = with_warnings(red, _CONTEXT["warnings"][task.pair])
+        results = to_plain(red.to_dict(), nonfinite="null")
+        bad = [k for k in ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad") if results[k]["value"] is None]
         if bad:
             raise FitError(f"run {task.run_id}: the reduction gave a non-finite {', '.join(bad)} (the record's "
                            "oscillation could not be demodulated)")
-        red = with_warnings(red, _CONTEXT["warnings"][task.pair])
-        results = to_plain(red.to_dict(), nonfinite="null")
     except Exception as exc:  # returned to the parent, which decides (a worker never prints)
         return ReduceOutcome(task, None, None, task.sting or "", exc)
     return ReduceOutcome(task, red, results, src)

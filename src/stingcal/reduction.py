@@ -213,7 +213,8 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
 
     vals, s, eps, W_r = _reduce_point(xc, xd, channels, constants, ctx, sting, technique, info, xc)
     active = np.diag(cov) > 0
-    cur = out_fn(x)
+    c1, c2 = coefficients(vals[0], vals[1], ctx)  # out_fn(x) without evaluating the point a second time
+    cur = np.array([vals[0], vals[1], c1 if c1 is not None else 0.0, c2 if c2 is not None else 0.0])
     J = jacobian(out_fn, x, rel=1e-7, floor=1e-12, zero_step=1e-9, active=active, central=False, f0=cur)
     var = np.maximum(np.diag(J @ cov @ J.T), 0.0)
     se = np.sqrt(var)
