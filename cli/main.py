@@ -593,6 +593,11 @@ def _print_reduce_table(rows: list[dict[str, Any]]) -> None:
     sys.stdout.write("\n".join(lines) + "\n")
 
 
+def _who(runs: list[str]) -> str:
+    """The runs a message concerns: all of them when few, else how many and a sample."""
+    return ", ".join(runs) if len(runs) <= 12 else f"{len(runs)} runs: {', '.join(runs[:3])} ... {runs[-1]}"
+
+
 def _print_warnings(rows: list[dict[str, Any]]) -> None:
     """Each run's warnings, once per distinct text with the runs that carry it (stderr)."""
     seen: dict[str, list[str]] = {}
@@ -600,8 +605,7 @@ def _print_warnings(rows: list[dict[str, Any]]) -> None:
         for w in r.get("warnings", []):
             seen.setdefault(w, []).append(r["run_id"])
     for w, runs in seen.items():
-        who = ", ".join(runs) if len(runs) <= 12 else f"{len(runs)} runs: {', '.join(runs[:3])} ... {runs[-1]}"
-        err.print(f"warning ({who}): {w}", markup=False)
+        err.print(f"warning ({_who(runs)}): {w}", markup=False)
 
 
 def _amended_table(rows: list[dict[str, Any]], truth: dict[str, dict[str, float]] | None = None) -> Table:
@@ -687,8 +691,7 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
             for n in r.get("notes", []):
                 notes.setdefault(n, []).append(r["run_id"])
         for n, runs in notes.items():
-            who = ", ".join(runs) if len(runs) <= 12 else f"{len(runs)} runs: {', '.join(runs[:3])} ... {runs[-1]}"
-            err.print(f"note ({who}): {n}", markup=False)
+            err.print(f"note ({_who(runs)}): {n}", markup=False)
         _print_warnings(rows)
     if skipped:
         err.print(f"{skipped} run(s) already reduced with the same versions and software: not reduced again "

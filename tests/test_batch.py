@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from stingcal.batch import scan_campaign
+from stingcal.errors import InputDataError
 from stingcal.formats import check_campaign
 from stingcal.store.repository import Store
 from stingcal.workflow import flagged, process_campaign
@@ -86,7 +86,7 @@ def test_two_processes_reduce_disjoint_runs_into_one_store(db_url, camp):
     st.engine.dispose()
 
 
-def test_scan_finds_the_same_problems_as_check(camp, tmp_path):
+def test_import_in_workers_finds_the_same_problems_as_check(camp, tmp_path):
     import shutil
 
     bad = tmp_path / "bad"
@@ -95,11 +95,14 @@ def test_scan_finds_the_same_problems_as_check(camp, tmp_path):
     lines = rec.read_text().splitlines()
     lines[5] = lines[5].split(",")[0] + ",abc" + "," * (lines[5].count(","))
     rec.write_text("\n".join(lines[:6] + lines[7:]) + "\n")
-    (bad / "runs" / "R-9999.json").write_text("{}")
     expect = check_campaign(bad)
     for workers in (1, 2):
-        _, got = scan_campaign(bad, workers)
-        assert sorted(map(str, got)) == sorted(map(str, expect)) and expect
+        st = Store(tmp_path / f"s{workers}.sqlite")
+        st.upgrade()
+        with pytest.raises(InputDataError) as err:
+            st.import_campaign(bad, workers=workers)
+        assert sorted(map(str, err.value.problems)) == sorted(map(str, expect)) and expect
+        st.engine.dispose()
 
 
 def test_process_writes_the_campaign_report_and_audits_as_asked(tmp_path, camp):

@@ -1,4 +1,4 @@
-"""Work over many records, in worker processes: scanning a campaign for import, reducing runs.
+"""Work over many records, in worker processes: reading records for the import, reducing runs.
 
 Nothing here touches the database: the store hands out tasks (a record's file, its stored
 hash, the model and the constants to use) and writes what comes back.  A record is read,
@@ -18,23 +18,19 @@ import os
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence
 
 from .errors import FitError, InputDataError, Problem
-from .formats import (BenchSession, Rig, RunHeader, RunRecord, check_members, read_rig_and_bench, read_run,
-                      run_files, single_threaded_reading)
-from .hashing import record_hash
+from .formats import BenchSession, Rig, RunHeader, RunRecord, read_run, single_threaded_reading
+from .hashing import record_hash, record_hash_of, to_plain
 
 if TYPE_CHECKING:
     from .constants import Constants
     from .formats import ModelInfo
     from .reduction import Reduction
 
-__all__ = ["Demodulated", "RecordSummary", "Packed", "stream_records", "record_from_store", "CampaignIndex", "scan_campaign", "ReduceTask", "ReduceOutcome", "run_reductions",
-           "default_workers", "load_verified"]
-
-T = TypeVar("T")
-R = TypeVar("R")
+__all__ = ["Demodulated", "RecordSummary", "Packed", "CampaignIndex", "stream_records", "stored_record",
+           "ReduceTask", "ReduceOutcome", "run_reductions", "default_workers"]
 
 
 def default_workers() -> int:
@@ -73,7 +69,7 @@ def _mapper(workers: int, n_items: int, context: dict[str, Any]) -> Iterator[Cal
         yield lambda fn, items: pool.imap(fn, items, chunksize=chunk)
 
 
-# --------------------------------------------------------------------------- scanning a campaign
+# --------------------------------------------------------------------------- reading records for the import
 @dataclass(frozen=True)
 class Demodulated:
     """A record's demodulation and what its reduction needs besides (a few kB, not the samples)."""
@@ -145,13 +141,12 @@ def _summarize(path: Path) -> tuple[RecordSummary | None, list[Problem], Packed 
     if _CONTEXT.get("pack"):
         from .store.blobs import pack_columns
 
-        cols = {"t_s": rec.t_s, **rec.channels}
-        data, layout = pack_columns(cols)
-        packed = Packed(data, layout, sum(8 * len(v) for v in cols.values()))
-    from .hashing import to_plain
-
-    summary = RecordSummary(rec.header, path, record_hash(rec), len(rec.t_s), float(rec.t_s[-1] - rec.t_s[0]),
-                            dem, signal, to_plain(rec.header, nonfinite="null"))
+        data, layout = pack_columns({"t_s": rec.t_s, **rec.channels})
+        packed = Packed(data, layout, 8 * len(rec.t_s) * (1 + len(rec.channels)))
+    cols = {"t_s": rec.t_s, **rec.channels}
+    header_json = to_plain(rec.header, nonfinite="null")  # made once: for the hash and for the store
+    summary = RecordSummary(rec.header, path, record_hash_of(header_json, cols), len(rec.t_s),
+                            float(rec.t_s[-1] - rec.t_s[0]), dem, signal, header_json)
     return summary, problems + list(signal), packed
 
 
@@ -165,49 +160,35 @@ def stream_records(paths: Sequence[Path], workers: int = 1, demodulate: bool = F
         yield from pmap(_summarize, paths)
 
 
-def scan_campaign(root: str | Path, workers: int = 1, progress: Callable[[str], None] | None = None,
-                  demodulate: bool = False) -> tuple[CampaignIndex, list[Problem]]:
-    """Read and check every file of a campaign, keeping only each record's summary.
-
-    The same checks and messages as :func:`stingcal.formats.check_campaign`; records are
-    read in ``workers`` processes.  With ``demodulate`` each record is also demodulated while
-    it is in memory (``process`` then reduces without reading it again).  Returns the index
-    and every problem found.
-    """
-    root = Path(root)
-    problems: list[Problem] = []
-    if not root.is_dir():
-        problems.append(Problem(str(root), "", "campaign folder does not exist"))
-        return CampaignIndex(root, None, [], []), problems
-    rig, bench = read_rig_and_bench(root, problems)
-    paths = run_files(root, problems)
-    runs: list[RecordSummary] = []
-    for summary, probs, _ in stream_records(paths, workers, demodulate):
-        problems.extend(probs)
-        if summary is not None:
-            runs.append(summary)
-            if progress:
-                progress(summary.header.run_id)
-    check_members(root, rig, bench, [(r.header, r.source) for r in runs], problems)
-    return CampaignIndex(root, rig, bench, runs), problems
-
-
 # --------------------------------------------------------------------------- reducing runs
-def record_from_store(header_json: dict, expected_hash: str, data: bytes, layout: list, source: str | Path,
-                      run_id: str) -> RunRecord:
+def _record_from_store(header_json: dict, expected_hash: str, data: bytes, layout: list, source: str | Path,
+                       run_id: str) -> RunRecord:
     """A run's record from the samples the store keeps, checked against the hash taken at import."""
     from .formats import RunHeader
-    from .hashing import content_hash
     from .store.blobs import unpack_columns
 
     cols = unpack_columns(data, layout)
-    h = content_hash({"header": header_json}, cols)
+    h = record_hash_of(header_json, cols)
     if h != expected_hash:
         raise InputDataError(Problem("store", f"run {run_id}", f"the stored samples do not match the record's hash "
                                      f"(sha256 {h[:12]}..., imported as {expected_hash[:12]}...): the store is "
                                      "damaged; run 'stingcal verify'"))
     t = cols.pop("t_s")
     return RunRecord(header=RunHeader.from_plain(header_json), t_s=t, channels=cols, source=Path(source))
+
+
+def stored_record(blob: tuple[bytes, Any] | None, header_json: dict, expected_hash: str, source: str | Path,
+                  run_id: str) -> RunRecord:
+    """A stored run's record: from its packed samples ``blob`` (``(data, layout)``, the store's raw record)
+    when the store has them, else from its file (a run imported before revision 0004); checked against the
+    hash taken at import either way."""
+    if blob is not None:
+        import json
+
+        data, layout = blob
+        layout = layout if isinstance(layout, list) else json.loads(layout)
+        return _record_from_store(header_json, expected_hash, bytes(data), layout, source, run_id)
+    return _load_verified(source, run_id, expected_hash)
 
 
 def _worker_engine():
@@ -220,24 +201,19 @@ def _worker_engine():
 
 
 def _stored_record(task: "ReduceTask") -> RunRecord:
-    """The task's record: from the store's raw records when it holds it, else from its file."""
+    """The task's record, read by the worker through its own connection to the store."""
+    from sqlalchemy import text
+
+    blob = None
     eng = _worker_engine()
     if eng is not None and task.header_json is not None:
-        from sqlalchemy import text
-
         with eng.connect() as conn:
-            row = conn.execute(text("SELECT data, layout FROM records WHERE sha256 = :h"),
-                               {"h": task.record_hash}).first()
-        if row is not None:
-            import json
-
-            layout = row[1] if isinstance(row[1], list) else json.loads(row[1])
-            return record_from_store(task.header_json, task.record_hash, bytes(row[0]), layout, task.source,
-                                     task.run_id)
-    return load_verified(task.source, task.run_id, task.record_hash)
+            blob = conn.execute(text("SELECT data, layout FROM records WHERE sha256 = :h"),
+                                {"h": task.record_hash}).first()
+    return stored_record(blob, task.header_json, task.record_hash, task.source, task.run_id)
 
 
-def load_verified(source: str | Path, run_id: str, expected_hash: str) -> RunRecord:
+def _load_verified(source: str | Path, run_id: str, expected_hash: str) -> RunRecord:
     """Read a stored run's record file and check it is the record that was imported."""
     try:
         rec = read_run(source)
@@ -286,10 +262,8 @@ class ReduceOutcome:
 
 
 def _reduce_one(task: ReduceTask) -> ReduceOutcome:
-    from .hashing import to_plain
-    from .reduction import default_sting_source, reduce_demodulated, reduce_record
-
     from .formats import signal_problems
+    from .reduction import default_sting_source, reduce_demodulated, reduce_record
 
     try:
         constants = _CONTEXT["constants"][task.pair]

@@ -20,7 +20,7 @@ import numpy as np
 if TYPE_CHECKING:
     from .formats import BenchSession, RunRecord
 
-__all__ = ["canonical_json", "content_hash", "session_hash", "record_hash", "to_plain", "jsonable"]
+__all__ = ["canonical_json", "content_hash", "session_hash", "record_hash", "record_hash_of", "to_plain", "jsonable"]
 
 
 def to_plain(obj: Any, nonfinite: str = "raise") -> Any:
@@ -87,7 +87,13 @@ def session_hash(session: BenchSession) -> str:
 
 def record_hash(record: RunRecord) -> str:
     """Hash of an oscillation record: header and sampled channels in base units."""
-    return content_hash({"header": record.header}, {"t_s": record.t_s, **record.channels})
+    return record_hash_of(record.header, {"t_s": record.t_s, **record.channels})
+
+
+def record_hash_of(header: Any, columns: dict[str, np.ndarray]) -> str:
+    """:func:`record_hash` from a header (a :class:`~stingcal.formats.RunHeader` or its plain JSON form, as
+    the store keeps it) and the record's columns (``t_s`` and the channels)."""
+    return content_hash({"header": header}, columns)
 
 
 def jsonable(obj: Any) -> Any:

@@ -13,7 +13,7 @@ import numpy as np
 from .formats import Campaign
 from .svgplot import svg_campaign, svg_record
 
-__all__ = ["campaign_summary", "plot_calibration", "plot_tare", "plot_record", "audit_html",
+__all__ = ["campaign_summary", "plot_calibration", "plot_tare", "audit_html",
            "campaign_html", "plot_diagnosis"]
 
 
@@ -94,35 +94,6 @@ def plot_tare(tare, path: str | Path) -> Path:
                  + (f" (rigid sting: {rigid['omega_nf_rad_per_s']['value']:.4f})" if rigid else ""), fontsize=9)
     ax.legend(fontsize=7)
     return _save(plt, fig, path, 110)
-
-
-def plot_record(record, demod, path: str | Path, cycles: float = 4.0) -> Path:
-    """The record's channels (mean removed) over a few cycles with the demodulated model on top.
-
-    ``demod`` is the record's :class:`~stingcal.demod.ForcedDemod` or :class:`~stingcal.demod.FreeDemod`.
-    """
-    plt = _pyplot()
-    path = Path(path)
-    dm = demod
-    s = complex(dm.lam, dm.omega_d) if hasattr(dm, "lam") else complex(0.0, dm.omega)
-    t = record.t_s
-    period = 2 * math.pi / abs(s.imag)
-    t0 = max(t[0], min(dm.t_ref - cycles * period / 2, t[-1] - cycles * period))
-    sel = (t >= t0) & (t <= t0 + cycles * period)
-    chans = list(record.channels)
-    fig, axes = plt.subplots(len(chans), 1, figsize=(8, 2.1 * len(chans)), sharex=True, squeeze=False)
-    for ax, ch in zip(axes[:, 0], chans):
-        y = record.channels[ch][sel]
-        ax.plot(t[sel], y - y.mean(), ".", ms=2, label=f"{ch} (mean removed)")
-        a = dm.phasors.get(ch)
-        if a is not None:
-            ax.plot(t[sel], np.real(a * np.exp(s * (t[sel] - dm.t_ref))), "-", lw=1, label="demodulated model")
-        ax.set_ylabel("V")
-        ax.legend(fontsize=7, loc="upper right")
-    axes[-1, 0].set_xlabel("t [s]")
-    fig.suptitle(f"{record.header.run_id}: {record.header.technique} {record.header.condition}, "
-                 f"s = {s.real:.4g} + i {s.imag:.5g} 1/s", fontsize=9)
-    return _save(plt, fig, path, 100)
 
 
 def _coef_keys(rows: list[dict]) -> tuple[str, str, str, str]:

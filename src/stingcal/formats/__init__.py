@@ -13,7 +13,7 @@ Modules: ``schema`` (fields, header parsing), ``types`` (the dataclasses), ``tab
 database, and nothing here imports pandas until a DataFrame is asked for.
 """
 
-from .campaign import (blocking, check_campaign, check_members, read_rig_and_bench, convert_campaign, iter_runs, load_campaign, read_bench, read_rig, run_files,
+from .campaign import (blocking, check_campaign, check_members, read_rig_and_bench, convert_campaign, load_campaign, read_bench, read_rig, run_files,
                        write_bench, write_rig)
 from .quality import SIGNAL, signal_problems
 from .records import DEFAULT_TDMS_CHANNELS, RECORD_SUFFIXES, read_run, run_header_json, write_run
@@ -25,6 +25,6 @@ __all__ = [
     "RIG_FORMAT", "BENCH_FORMAT", "RUN_FORMAT", "BENCH_KINDS", "RECORD_SUFFIXES", "DEFAULT_TDMS_CHANNELS",
     "ModelInfo", "Rig", "BenchHeader", "BenchSession", "Flow", "StaticLoads", "RunHeader", "RunRecord", "Campaign",
     "read_rig", "read_bench", "read_run", "write_rig", "write_bench", "write_run", "run_header_json",
-    "blocking", "check_campaign", "check_members", "read_rig_and_bench", "load_campaign", "iter_runs", "run_files", "convert_campaign", "single_threaded_reading",
+    "blocking", "check_campaign", "check_members", "read_rig_and_bench", "load_campaign", "run_files", "convert_campaign", "single_threaded_reading",
     "SIGNAL", "signal_problems",
 ]

@@ -1,8 +1,7 @@
 """A campaign folder: ``rig.json``, ``bench/NAME.{csv,json}``, ``runs/NAME.{csv|parquet|tdms,json}``.
 
 Readers collect every problem (file, line or field, what is wrong); :func:`load_campaign`
-raises :class:`~stingcal.errors.InputDataError` carrying all of them.  :func:`iter_runs`
-yields one record at a time, for work that should not hold a whole campaign in memory.
+raises :class:`~stingcal.errors.InputDataError` carrying all of them.
 """
 
 from __future__ import annotations
@@ -10,7 +9,7 @@ from __future__ import annotations
 import shutil
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable
 
 import numpy as np
 
@@ -20,7 +19,7 @@ from .records import RECORD_SUFFIXES, read_run, write_run
 from .schema import (_BENCH_COMMON, _BENCH_HEADER_SCHEMA, _RIG_SCHEMA, BENCH_FORMAT, BENCH_KINDS, RIG_FORMAT, _iso,
                      _load_json, _parse_object, _raise_if, _write_json)
 from .tables import read_csv_table, write_csv_table
-from .types import BenchHeader, BenchSession, Campaign, ModelInfo, Rig, RunRecord
+from .types import BenchHeader, BenchSession, Campaign, ModelInfo, Rig
 
 
 # --------------------------------------------------------------------------- rig
@@ -219,14 +218,6 @@ def load_campaign(root: str | Path) -> Campaign:
     campaign, problems = _scan(Path(root))
     _raise_if(blocking(problems))
     return campaign
-
-
-def iter_runs(paths: Iterable[Path], problems: list[Problem]) -> Iterator[RunRecord]:
-    """Read records one at a time (problems collected; a bad record is skipped)."""
-    for p in paths:
-        record = read_run(p, problems)
-        if record is not None:
-            yield record
 
 
 def convert_campaign(root: str | Path, out: str | Path, fmt: str,

@@ -79,7 +79,6 @@ def read_csv_table(path: Path, schema: dict[str, _Field], problems: list[Problem
     try:
         with path.open(newline="", encoding="utf-8") as fh:
             first = fh.readline()
-            fh.read()  # the whole file must be text: a binary or UTF-16 file is refused here, with its byte
     except OSError as exc:
         problems.append(Problem(file, "", f"cannot read: {exc.strerror}"))
         return None
@@ -163,6 +162,11 @@ def _read_checked(path: Path, head: _Header, problems: list[Problem]) -> Columns
     import pandas as pd
 
     file = str(path)
+    try:  # only here, not on the fast path: a file pyarrow reads is text (its numbers parsed, its strings valid UTF-8)
+        path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        problems.append(Problem(file, f"byte {exc.start}", f"not UTF-8 text ({exc.reason}): expected a CSV file"))
+        return None
     start = len(problems)
     names = head.names
     text_cols = [n for n in names if head.is_text(n)]

@@ -25,7 +25,7 @@ if TYPE_CHECKING:
     from alembic.config import Config
 
 __all__ = ["DEFAULT_DB", "make_engine", "upgrade", "downgrade", "current_revision", "head_revision",
-           "session_scope", "migrations_dir", "retry_locked", "check_schema", "HEAD_REVISION"]
+           "session_scope", "migrations_dir", "retry_locked", "check_schema", "HEAD_REVISION", "in_chunks"]
 
 DEFAULT_DB = "stingcal.sqlite"
 from stingcal_migrations import HEAD_REVISION  # noqa: E402  (the newest revision, without loading Alembic)
@@ -135,6 +135,12 @@ def check_schema(engine: Engine) -> None:
         raise StingcalError(f"database schema is at revision {cur or 'none'}, this stingcal needs {HEAD_REVISION}: "
                             "run 'stingcal db upgrade' (or 'stingcal init' for a new database)")
     _CHECKED.add(engine)
+
+
+def in_chunks(values: list, size: int = 500) -> Iterator[list]:
+    """``values`` in slices of ``size``: an ``IN (...)`` list stays under every backend's parameter limit."""
+    for i in range(0, len(values), size):
+        yield values[i:i + size]
 
 
 def _guard_immutable(session: Session, _ctx, _instances) -> None:  # noqa: ANN001

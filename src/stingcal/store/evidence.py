@@ -50,10 +50,6 @@ class EvidenceMixin:
 
         return self._tx(work)
 
-    def rig_ids(self) -> list[str]:
-        """Every rig in the store."""
-        return self._tx(lambda s: list(s.execute(select(Rig.rig_id).order_by(Rig.rig_id)).scalars()))
-
     # ------------------------------------------------------------------ export
     def export(self, folder: str | Path, run_ids: list[str] | None = None) -> list[Path]:
         """Write campaign folders back from the store: ``folder/RIG/{rig.json, bench/, runs/}``.

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from ..errors import InputDataError, Problem, StingcalError
 from ..hashing import content_hash, jsonable, session_hash
 from .blobs import CODEC
+from .db import in_chunks
 from .schema import AuditEntry, BenchSessionRow, RecordBlob, Rig, RunRow, utcnow
 
 __all__ = ["ImportMixin", "ImportReport"]
@@ -147,7 +148,7 @@ class ImportMixin:
             known_hashes.add(h)
             rows.append(dict(run_id=rid, rig_pk=rig.id, technique=sm.header.technique,
                              condition=sm.header.condition, recorded_at=sm.header.recorded_at,
-                             header=sm.header_json if sm.header_json is not None else jsonable(sm.header),
+                             header=sm.header_json,
                              n_samples=sm.n_samples, record_hash=h,
                              source_path=str(Path(sm.source).resolve()), imported_at=now, duration_s=sm.duration_s))
             log.append(dict(at=now, actor=self.actor, action="import", entity="run", entity_id=rid,
@@ -164,10 +165,10 @@ class ImportMixin:
 
     @staticmethod
     def _existing_values(s: Session, column: Any, values: list[str]) -> set[str]:
-        """Which of ``values`` are already stored in ``column`` (one query per 500)."""
+        """Which of ``values`` are already stored in ``column``."""
         found: set[str] = set()
-        for i in range(0, len(values), 500):
-            found.update(s.execute(select(column).where(column.in_(values[i:i + 500]))).scalars())
+        for chunk in in_chunks(values):
+            found.update(s.execute(select(column).where(column.in_(chunk))).scalars())
         return found
 
     def _rig(self, s: Session, camp: Any) -> Rig:

@@ -16,6 +16,7 @@ from sqlalchemy.orm import Session
 
 from .. import __version__
 from ..errors import RecordNotFound, StingcalError
+from .db import in_chunks
 from .queries import state_of
 from .schema import (AuditEntry, CalibrationVersion, DiagnosisRow, ReductionFailure, ReductionRow, RunRow, TareVersion,
                      utcnow)
@@ -205,12 +206,32 @@ class ReductionMixin:
         results: dict[str, Reduced] = dict(done)
         pending: list[Any] = []
 
+        def failed(now: Any, run_pk: int, run_id: str, reason: str, lk: Lookup | None, pks: tuple = (None, None)
+                   ) -> tuple[dict, dict]:
+            """The failure row and its audit-log row of a run that could not be reduced."""
+            detail = {"reason": reason} if lk is None else {"calibration": lk.calibration, "tare": lk.tare,
+                                                           "reason": reason}
+            return (dict(run_pk=run_pk, calibration_pk=pks[0], tare_pk=pks[1], reason=reason,
+                         software_version=__version__, created_at=now, created_by=self.actor),
+                    dict(at=now, actor=self.actor, action="reduce-failed", entity="run", entity_id=run_id,
+                         detail=detail))
+
+        def write(reductions: list[dict], failures: list[dict], log: list[dict]) -> None:
+            def tx(s: Session) -> None:  # one transaction per batch: a killed run leaves whole batches only
+                if reductions:
+                    s.execute(insert(ReductionRow), reductions)
+                if failures:
+                    s.execute(insert(ReductionFailure), failures)
+                if log:
+                    s.execute(insert(AuditEntry), log)
+
+            self._tx(tx)
+
         def flush() -> None:
             if not pending:
                 return
-            now, items = utcnow(), list(pending)
-            reductions, failures, log = [], [], []
-            for out in items:
+            now, reductions, failures, log = utcnow(), [], [], []
+            for out in pending:
                 task = out.task
                 lk, run_pk = lookups[task.run_id]
                 cal_pk, tare_pk, _ = pairs[task.pair]
@@ -223,21 +244,10 @@ class ReductionMixin:
                                     detail={"calibration": lk.calibration, "tare": lk.tare, "sting": out.sting,
                                             "record_sha256": task.record_hash}))
                 else:
-                    failures.append(dict(run_pk=run_pk, calibration_pk=cal_pk, tare_pk=tare_pk,
-                                         reason=_reason(out.error), software_version=__version__, created_at=now,
-                                         created_by=self.actor))
-                    log.append(dict(at=now, actor=self.actor, action="reduce-failed", entity="run",
-                                    entity_id=task.run_id, detail={"calibration": lk.calibration, "tare": lk.tare,
-                                                                   "reason": _reason(out.error)}))
-
-            def write(s: Session) -> None:  # one transaction per batch: a killed run leaves whole batches only
-                if reductions:
-                    s.execute(insert(ReductionRow), reductions)
-                if failures:
-                    s.execute(insert(ReductionFailure), failures)
-                s.execute(insert(AuditEntry), log)
-
-            self._tx(write)
+                    row, entry = failed(now, run_pk, task.run_id, _reason(out.error), lk, (cal_pk, tare_pk))
+                    failures.append(row)
+                    log.append(entry)
+            write(reductions, failures, log)
             pending.clear()
 
         warnings = {pair: w for pair, (_, _, w) in pairs.items()}
@@ -260,26 +270,16 @@ class ReductionMixin:
         if done and progress:
             for rid in done:
                 progress(rid)
-        failed_early = [r for r in done.values() if r.status == "failed"]
-        if failed_early:
-            def write_failed(s: Session) -> None:
-                now = utcnow()
-                s.execute(insert(ReductionFailure), [dict(run_pk=r.run_pk, calibration_pk=None, tare_pk=None,
-                                                          reason=r.reason, software_version=__version__,
-                                                          created_at=now, created_by=self.actor)
-                                                     for r in failed_early])
-                s.execute(insert(AuditEntry), [dict(at=now, actor=self.actor, action="reduce-failed", entity="run",
-                                                    entity_id=r.run_id, detail={"reason": r.reason})
-                                               for r in failed_early])
-
-            self._tx(write_failed)
+        now = utcnow()
+        early = [failed(now, r.run_pk, r.run_id, r.reason, None) for r in done.values() if r.status == "failed"]
+        if early:  # runs with no version in effect: stored as failed like the others
+            write([], [f for f, _ in early], [e for _, e in early])
         return [results[rid] for rid in run_ids]
 
     def _latest_reductions(self, s: Session, run_pks: list[int]) -> dict[int, ReductionRow]:
-        """Each run's newest stored reduction (one query per 500 runs)."""
+        """Each run's newest stored reduction."""
         out: dict[int, ReductionRow] = {}
-        for i in range(0, len(run_pks), 500):
-            chunk = run_pks[i:i + 500]
+        for chunk in in_chunks(run_pks):
             newest = (select(ReductionRow.run_pk, func.max(ReductionRow.id).label("id"))
                       .where(ReductionRow.run_pk.in_(chunk)).group_by(ReductionRow.run_pk).subquery())
             for row in s.execute(select(ReductionRow).join(newest, ReductionRow.id == newest.c.id)).scalars():
@@ -290,8 +290,7 @@ class ReductionMixin:
         """Stored runs by id, fetched in chunks; a missing one is :class:`RecordNotFound`."""
         out: dict[str, RunRow] = {}
         ids = list(dict.fromkeys(run_ids))
-        for i in range(0, len(ids), 500):
-            chunk = ids[i:i + 500]
+        for chunk in in_chunks(ids):
             for row in s.execute(select(RunRow).where(RunRow.run_id.in_(chunk))).scalars():
                 out[row.run_id] = row
         for rid in ids:

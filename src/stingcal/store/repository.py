@@ -101,17 +101,16 @@ class Store(ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
     def _bench(row: BenchSessionRow) -> BenchSession:
         hdr = BenchHeader(session_id=row.session_id, rig_id=row.rig.rig_id, kind=row.kind, started_at=row.started_at,
                           operator=row.operator, notes=row.notes)
-        return BenchSession(header=hdr, points={k: np.asarray(v) if v and not isinstance(v[0], str) else np.asarray(v, dtype=object) for k, v in row.points.items()}, source=Path(row.source_path))
+        return BenchSession(header=hdr, points=_points_arrays(row.points), source=Path(row.source_path))
 
     @staticmethod
     def _record(s: Session, row: RunRow) -> RunRecord:
         """A stored run's record: from the store's raw records (checked against its hash), else its file."""
-        from ..batch import load_verified, record_from_store
+        from ..batch import stored_record
 
         blob = s.get(RecordBlob, row.record_hash)
-        if blob is not None:
-            return record_from_store(row.header, row.record_hash, blob.data, blob.layout, row.source_path, row.run_id)
-        return load_verified(row.source_path, row.run_id, row.record_hash)
+        return stored_record(None if blob is None else (blob.data, blob.layout), row.header, row.record_hash,
+                             row.source_path, row.run_id)
 
     @staticmethod
     def _model(rig: Rig, run: RunRow) -> ModelInfo:
@@ -345,3 +344,10 @@ class Store(ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
             return list(s.execute(q).scalars())
 
         return self._tx(work)
+
+
+def _points_arrays(points: dict[str, list]) -> dict[str, np.ndarray]:
+    """A stored session's points as arrays (the inverse of the import's ``_points_json``): numbers as float64,
+    the ``direction`` texts as objects."""
+    return {k: np.asarray(v) if v and not isinstance(v[0], str) else np.asarray(v, dtype=object)
+            for k, v in points.items()}
