@@ -95,6 +95,7 @@ def test_import_in_workers_finds_the_same_problems_as_check(camp, tmp_path):
     lines = rec.read_text().splitlines()
     lines[5] = lines[5].split(",")[0] + ",abc" + "," * (lines[5].count(","))
     rec.write_text("\n".join(lines[:6] + lines[7:]) + "\n")
+    (bad / "runs" / "R-9999.json").write_text("{}")
     expect = check_campaign(bad)
     for workers in (1, 2):
         st = Store(tmp_path / f"s{workers}.sqlite")

@@ -64,15 +64,15 @@ class ImportMixin:
         paths = run_files(root, problems)
         if rig is None and not blocking(problems):
             problems.append(Problem(str(root / "rig.json"), "", "missing: nothing to import into"))
-        if blocking(problems):
-            raise InputDataError(blocking(problems))
         hashes = {id(b): session_hash(b) for b in bench}
 
         def write(s: Session) -> ImportReport:
             probs = list(problems)
             camp = CampaignIndex(root, rig, bench, [])
-            rig_row = self._rig(s, camp)
-            added, skipped = self._import_bench(s, rig_row, bench, hashes, progress)
+            # a problem already found: nothing is written, but the records are read on, so that the error
+            # names every problem of the campaign at once (as 'stingcal check' does)
+            rig_row = None if blocking(probs) else self._rig(s, camp)
+            added, skipped = ([], []) if rig_row is None else self._import_bench(s, rig_row, bench, hashes, progress)
             radded: list[str] = []
             rskipped: list[str] = []
             seen: set[str] = set()
