@@ -16,7 +16,7 @@ import pytest
 import sqlalchemy as sa
 
 from stingcal.errors import InputDataError
-from stingcal.formats import check_campaign, read_bench, read_run, run_files
+from stingcal.formats import check_campaign, load_campaign, read_bench, read_run, run_files
 from stingcal.hashing import record_hash, session_hash
 from stingcal.paths import output_path
 from stingcal.store.repository import Store
@@ -58,8 +58,11 @@ def test_a_moved_campaign_folder_changes_nothing_the_store_can_do(db_url, camp, 
     assert {r.header.run_id: record_hash(r) for r in camp_back.runs} == hashes
     from stingcal.discrepancy import diagnose_campaign
 
-    d = diagnose_campaign(camp_back, ("sting_motion", "load_dependent_stiffness"), 0.01)
-    assert d.to_dict()["findings"] is not None
+    base = ("sting_motion", "load_dependent_stiffness")
+    from_store = diagnose_campaign(camp_back, base, 0.01).to_dict()
+    from_files = diagnose_campaign(load_campaign(tmp_path / "moved"), base, 0.01).to_dict()
+    assert from_store == from_files  # the store's campaign is the campaign: the same diagnosis, number for number
+    assert {s.header.session_id: session_hash(s) for s in camp_back.bench} == sessions
     written = st.export(tmp_path / "exp")
     out = tmp_path / "exp" / "VKF-1B"
     assert check_campaign(out) == []
