@@ -1054,8 +1054,8 @@ def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None 
     _print_warnings(r["runs"])
     if r.get("reports"):
         n_aud = len(r["reports"]) - 1
-        err.print(f"reports: {Path(r['reports'][0]).parent}/ (campaign.html and {n_aud} audit_RUN.html"
-                  f"{'' if n_aud == 1 else 's'}; 'stingcal audit RUN' writes any other)")
+        err.print(f"reports: {Path(r['reports'][0]).parent}/ (campaign.html and {n_aud} audit page"
+                  f"{'' if n_aud == 1 else 's'} audit_RUN.html; 'stingcal audit RUN' writes any other)")
 
 
 @app.command()
