@@ -9,6 +9,9 @@ import pytest
 from stingcal.demod import demod_forced, demod_free
 from stingcal.formats import RunHeader
 from stingcal.model import Aero
+from stingcal import reduction
+from stingcal.numerics import jacobian
+from stingcal.phasor import pivot_moment, sting_calculated
 from stingcal.reduction import (Constants, RunContext, coefficients, paper_forced, paper_free, reduce_demod,
                                 solve_general)
 from stingcal.simulator import Bridges, place_sting_mode, simulate_record
@@ -243,3 +246,54 @@ def test_long_free_record_that_decays_into_noise(paper_dyn, t0):
     red = reduce_demod(demod_free(rec.t_s, rec.channels), consts(dyn), ctx)
     assert abs(red.values["D"] - dyn.aero.D) < 4 * red.stderr["D"]
     assert red.demod.n_samples < 0.5 * len(rec.t_s)  # the dead tail was left out
+
+
+# ------------------------------------------------------------------ the covariance's Jacobian
+def test_sting_calculated_solves_the_sting_equations_of_motion(paper_dyn):
+    """The written-out 2x2 solution against numpy's solve of physics.md eq. 15-20 as stated:
+    ``(1 + beta s) [W_r, eps] = G [F_p, M_p]`` with ``F_p``, ``M_p`` linear in ``W_r`` and ``eps``."""
+    dyn, ctx = wind(paper_dyn.with_(sting=paper_sting(beta=1.5e-4)))
+    c = consts(dyn)
+    s, B = complex(-0.8, 57.0), complex(-120.0, 35.0)
+    eps, W_r = sting_calculated(s, B, c, ctx)
+    G = np.array([[-c.dz_dF, -c.dz_dM], [c.dtheta_s_dF, c.dtheta_s_dM]])
+    plunge = s / ctx.V_cos
+
+    def residual(v):
+        w, e = v
+        alpha_hat = (1 + e) - plunge * w
+        F_p = ctx.F_N_alpha * alpha_hat - (ctx.m + c.m_t) * s**2 * w - ctx.m * ctx.x_cg * s**2 * (1 + e)
+        M_p = pivot_moment(s, B, c, ctx) - c.J_t * s**2 * e
+        return (1 + c.sting_beta * s) * np.array([w, e]) - G @ np.array([F_p, M_p])
+
+    r0 = residual((0j, 0j))
+    A = np.column_stack([residual((1, 0)) - r0, residual((0, 1)) - r0])  # the system is affine in (W_r, eps)
+    w_ref, e_ref = np.linalg.solve(A, -r0)
+    assert abs(eps - e_ref) <= 1e-12 * abs(e_ref) and abs(W_r - w_ref) <= 1e-12 * abs(w_ref)
+
+
+@pytest.mark.parametrize("technique, sting", [("forced", "measured"), ("forced", "calculated"),
+                                              ("free", "measured"), ("free", "calculated")])
+def test_array_jacobian_gives_the_stderr_of_one_column_at_a_time(paper_dyn, t0, technique, sting, monkeypatch):
+    """Without terms the reduction evaluates every column of its Jacobian at once on arrays; the standard
+    errors equal those of the one-at-a-time forward differences (to their rounding, 1e-7 steps)."""
+    dyn, ctx = wind(paper_dyn.with_(sting=paper_sting(beta=1.5e-4)))
+    names = ("K_b", "K_f", "M_theta_f", "I_y", "M_thetadot_f", "dtheta_s_dM", "dz_dF", "J_t")
+    truth = consts(dyn)
+    cov = np.diag([(0.003 * abs(getattr(truth, n)) or 1e-6) ** 2 for n in names])
+    c = replace(truth, cov=cov, cov_names=names)
+    _, dm = run(dyn, t0, technique, noise=2e-3, rng=np.random.default_rng(7), duration=2.0)
+    calls = []
+
+    def counting(*a, **k):
+        calls.append(k.get("vectorized"))
+        return jacobian(*a, **k)
+
+    monkeypatch.setattr(reduction, "jacobian", counting)
+    arrays = reduce_demod(dm, c, ctx, sting=sting)
+    monkeypatch.setattr(reduction, "jacobian", lambda *a, **k: jacobian(*a, **{**k, "vectorized": False}))
+    columns = reduce_demod(dm, c, ctx, sting=sting)
+    assert calls == [True]
+    for k, v in columns.values.items():
+        assert arrays.values[k] == v
+        assert arrays.stderr[k] == pytest.approx(columns.stderr[k], rel=1e-5), k

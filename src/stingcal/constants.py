@@ -166,6 +166,17 @@ class Constants:
                     object.__setattr__(new, f, v)
         return new
 
+    def with_columns(self, X: np.ndarray) -> "Constants":
+        """A stand-in whose every field is a row of ``X`` (``(len(CONSTANT_FIELDS), k)``, fields in
+        :data:`CONSTANT_FIELDS` order): ``k`` sets of constants evaluated at once by the array-taking
+        functions of :mod:`stingcal.phasor`.  Only for constants without term parameters."""
+        if self.params:
+            raise ValueError("with_columns: the constants carry term parameters; evaluate them one at a time")
+        new = object.__new__(Constants)
+        new.__dict__.update(self.__dict__)
+        new.__dict__.update(zip(_FIELD_LIST, X))
+        return new
+
     def with_values(self, values: Mapping[str, float]) -> "Constants":
         """A copy with constants and term parameters set by name; a term parameter that stands for fields
         (a sting compliance with reciprocity, :class:`stingcal.effects.Parameter` ``fields``) sets them and

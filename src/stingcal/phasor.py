@@ -18,7 +18,8 @@ The paper's closed forms, eqs. (6), (7), (11), (12), are separate functions for 
 special case ``Gamma`` = 0 or 180 deg.
 
 Every function takes the constants duck-typed (any object with the fields of
-:class:`stingcal.constants.Constants`), so a fit's inner loop can pass a light stand-in.
+:class:`stingcal.constants.Constants`), so a fit's inner loop can pass a light stand-in; the constants
+and phasors may also be equal-length numpy arrays (one entry per evaluation: the reduction's Jacobian).
 """
 
 from __future__ import annotations
@@ -65,11 +66,11 @@ def solve_general(s: complex, eps: complex, W_r: complex, B: complex, c: Any, ct
     a1, a2 = alpha_hat, s * (1 + eps)
     # [[Re a1, Re a2], [Im a1, Im a2]] [M_alpha, D] = [Re rhs, Im rhs], by Cramer's rule
     det = a1.real * a2.imag - a2.real * a1.imag
-    if det == 0:
+    if _any_zero(det):
         raise FitError("the reduction's 2x2 system is singular (no oscillation in the record?)")
     M_alpha = (rhs.real * a2.imag - a2.real * rhs.imag) / det
     D = (a1.real * rhs.imag - rhs.real * a1.imag) / det
-    return float(D), float(M_alpha)
+    return (float(D), float(M_alpha)) if _is_scalar(D) else (D, M_alpha)
 
 
 def paper_forced(omega: float, Mb_over_theta: float, gamma: float, eps: float, zeta: float, c: Any,
@@ -114,7 +115,7 @@ def sting_measured(s: complex, B: complex, Ms: complex, c: Any, ctx: RunContext,
     ``M_el = (M_p - J_t s^2 eps) / (1 + beta s)``, the elastic force ``F_el = (M_s - M_el)/d`` and
     ``[W_r, eps] = G [F_el, M_el]``; linear in ``eps``, solved exactly.
     """
-    if c.d == 0:
+    if _any_zero(c.d):
         raise InputDataError("sting gage distance d is zero: the measured sting motion needs the bridge station")
     # the entries of G (see Constants.G) as plain floats: this runs in the Jacobian's inner loop
     G00, G01, G10, G11 = -c.dz_dF, -c.dz_dM, c.dtheta_s_dF, c.dtheta_s_dM
@@ -125,7 +126,7 @@ def sting_measured(s: complex, B: complex, Ms: complex, c: Any, ctx: RunContext,
     eps = (G10 * Ms / c.d + k * Mp / damp) / (1 + k * c.J_t * s**2 / damp)
     M_el = (Mp - c.J_t * s**2 * eps) / damp
     W_r = G00 * (Ms - M_el) / c.d + G01 * M_el
-    return complex(eps), complex(W_r)
+    return _complex(eps), _complex(W_r)
 
 
 def sting_calculated(s: complex, B: complex, c: Any, ctx: RunContext, Mtd: float | None = None
@@ -136,7 +137,7 @@ def sting_calculated(s: complex, B: complex, c: Any, ctx: RunContext, Mtd: float
     ``M_p = -(M_theta_f_eff + s M_thetadot_f + B) - J_t s^2 eps``,
     ``(1 + beta s) [W_r, eps] = G [F_p, M_p]``: a 2x2 complex linear system.
     """
-    G = c.G
+    G00, G01, G10, G11 = -c.dz_dF, -c.dz_dM, c.dtheta_s_dF, c.dtheta_s_dM  # Constants.G, as plain numbers
     Vc = ctx.V_cos
     FNa = ctx.F_N_alpha
     mx = ctx.m * ctx.x_cg
@@ -149,9 +150,31 @@ def sting_calculated(s: complex, B: complex, c: Any, ctx: RunContext, Mtd: float
     M0 = pivot_moment(s, B, c, ctx, Mtd)
     M_e = -c.J_t * s**2
     damp = 1 + c.sting_beta * s
-    A = damp * np.eye(2, dtype=complex) - G @ np.array([[F_W, F_e], [0.0, M_e]], dtype=complex)
-    W_r, eps = np.linalg.solve(A, G @ np.array([F0, M0], dtype=complex))
-    return complex(eps), complex(W_r)
+    # A [W_r, eps] = b with A = damp I - G [[F_W, F_e], [0, M_e]] and b = G [F0, M0], by Cramer's rule
+    # (written out so that it also takes arrays of values: the reduction's Jacobian evaluates columns at once)
+    a00, a01 = damp - G00 * F_W, -(G00 * F_e + G01 * M_e)
+    a10, a11 = -G10 * F_W, damp - (G10 * F_e + G11 * M_e)
+    b0, b1 = G00 * F0 + G01 * M0, G10 * F0 + G11 * M0
+    det = a00 * a11 - a01 * a10
+    if _any_zero(det):
+        raise FitError("the sting's equations of motion are singular at this frequency")
+    W_r = (b0 * a11 - a01 * b1) / det
+    eps = (a00 * b1 - a10 * b0) / det
+    return _complex(eps), _complex(W_r)
+
+
+def _is_scalar(x: Any) -> bool:
+    return not isinstance(x, np.ndarray)
+
+
+def _any_zero(x: Any) -> bool:
+    """``x == 0`` for a number, any entry zero for an array of them."""
+    return x == 0 if _is_scalar(x) else bool((x == 0).any())
+
+
+def _complex(x: Any) -> Any:
+    """A Python complex from a number; an array of values stays an array."""
+    return complex(x) if _is_scalar(x) else x
 
 
 def coefficients(D: float, M_alpha: float, ctx: RunContext) -> tuple[float | None, float | None]:

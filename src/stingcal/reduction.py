@@ -15,7 +15,7 @@ record is named in its notes.
 Uncertainty: the demodulation covariance and the full covariance of the
 calibration and tare constants, the terms' parameters included, are propagated to
 every output through a numerical Jacobian of the whole reduction (first-order,
-forward differences).
+forward differences; without terms its columns are evaluated at once, on arrays).
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from .constants import CONSTANT_FIELDS, Constants, RunContext, load_constants, w
 from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
 from .effects import effect, split_ref
 from .effects.base import RecordInfo
-from .effects.records import derivatives, evaluate, needs_gains, record_info
+from .effects.records import acting_terms, derivatives, evaluate, needs_gains, record_info
 from .errors import InputDataError
 from .formats import ModelInfo, RunRecord
 from .numerics import jacobian
@@ -165,11 +165,23 @@ def channel_means(record: RunRecord) -> dict[str, float]:
 def _reduce_point(xc: np.ndarray, xd: np.ndarray, channels: list[str], base: Constants, ctx: RunContext,
                   sting: str, technique: str, info: RecordInfo, base_vector: np.ndarray | None = None
                   ) -> tuple[np.ndarray, complex, complex, complex]:
-    """Outputs ``[D, M_alpha]`` from flat constant and demod vectors (the function the Jacobian is taken of)."""
-    c = base if base_vector is not None and xc.tobytes() == base_vector.tobytes() else base.with_vector(xc, base_vector)
-    v = xd.tolist()  # Python floats: scalar arithmetic on them is several times faster than on numpy scalars
-    s = complex(v[0], v[1]) if technique == "free" else complex(0.0, v[1])
-    ph = {ch: complex(v[2 + 2 * i], v[3 + 2 * i]) for i, ch in enumerate(channels)}
+    """Outputs ``[D, M_alpha]`` from flat constant and demod vectors (the function the Jacobian is taken of).
+
+    ``xc`` and ``xd`` may be ``(n, k)`` arrays, a point per column (only when no term acts on the records'
+    evaluation, :func:`~stingcal.effects.records.acting_terms`: the hooks take numbers); the outputs are
+    then ``(2, k)``.
+    """
+    if xc.ndim == 2:
+        c = base.with_columns(xc)
+        v = list(xd)
+        s = v[0] + 1j * v[1] if technique == "free" else 1j * v[1]
+        ph = {ch: v[2 + 2 * i] + 1j * v[3 + 2 * i] for i, ch in enumerate(channels)}
+    else:
+        c = (base if base_vector is not None and xc.tobytes() == base_vector.tobytes()
+             else base.with_vector(xc, base_vector))
+        v = xd.tolist()  # Python floats: scalar arithmetic on them is several times faster than on numpy scalars
+        s = complex(v[0], v[1]) if technique == "free" else complex(0.0, v[1])
+        ph = {ch: complex(v[2 + 2 * i], v[3 + 2 * i]) for i, ch in enumerate(channels)}
     ev = evaluate(s, ph, c, ctx, c.terms, c.params, info, sting)
     D, M_alpha = derivatives(ev, c)
     return np.array([D, M_alpha]), s, ev.eps, ev.W_r
@@ -209,13 +221,16 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
     def out_fn(v: np.ndarray, mode: str = sting) -> np.ndarray:
         y, *_ = _reduce_point(v[:nc], v[nc:], channels, constants, ctx, mode, technique, info, xc)
         c1, c2 = coefficients(y[0], y[1], ctx)
-        return np.array([y[0], y[1], c1 if c1 is not None else 0.0, c2 if c2 is not None else 0.0])
+        zero = 0.0 if y.ndim == 1 else np.zeros(y.shape[1])
+        return np.array([y[0], y[1], c1 if c1 is not None else zero, c2 if c2 is not None else zero])
 
     vals, s, eps, W_r = _reduce_point(xc, xd, channels, constants, ctx, sting, technique, info, xc)
     active = np.diag(cov) > 0
     c1, c2 = coefficients(vals[0], vals[1], ctx)  # out_fn(x) without evaluating the point a second time
     cur = np.array([vals[0], vals[1], c1 if c1 is not None else 0.0, c2 if c2 is not None else 0.0])
-    J = jacobian(out_fn, x, rel=1e-7, floor=1e-12, zero_step=1e-9, active=active, central=False, f0=cur)
+    # with no term acting on the record every column is evaluated in one call on arrays (hooks take numbers)
+    J = jacobian(out_fn, x, rel=1e-7, floor=1e-12, zero_step=1e-9, active=active, central=False, f0=cur,
+                 vectorized=not acting_terms(constants.terms) and not constants.params)
     var = np.maximum(np.diag(J @ cov @ J.T), 0.0)
     se = np.sqrt(var)
     nu = (_effective_dof(J, cov, var, np.array([constants.dof.get(n, math.inf) for n in constants.names()]

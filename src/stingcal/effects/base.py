@@ -171,6 +171,13 @@ class Effect:
         return None
 
     @property
+    def acts_on_records(self) -> bool:
+        """Whether the effect overrides a hook of the records' evaluation (phasors, context, damping,
+        stiffness on ``theta_m``); one that does not leaves the phasor equations as they are."""
+        return any(getattr(type(self), h) is not getattr(Effect, h)
+                   for h in ("phasors", "context", "damping", "stiffness_on_theta_m"))
+
+    @property
     def records_term(self) -> bool:
         """Whether the term has parameters or hooks in the records' model (else it is bench-only)."""
         return self.scope in ("records", "both")

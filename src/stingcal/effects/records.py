@@ -20,7 +20,8 @@ from . import effect
 from .base import RecordInfo, split_ref
 from .structural import record_gains
 
-__all__ = ["Evaluated", "evaluate", "mechanics", "tare_residual", "derivatives", "record_info", "needs_gains"]
+__all__ = ["Evaluated", "evaluate", "mechanics", "tare_residual", "derivatives", "record_info", "needs_gains",
+           "acting_terms"]
 
 _GAIN_EFFECTS = ("dry_friction", "amplitude_damping")
 
@@ -28,6 +29,12 @@ _GAIN_EFFECTS = ("dry_friction", "amplitude_damping")
 def needs_gains(refs: tuple[str, ...] | list[str]) -> bool:
     """Whether any term needs the describing-function gains of the record."""
     return any(split_ref(r)[0] in _GAIN_EFFECTS for r in refs)
+
+
+def acting_terms(refs: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The terms whose hooks change a record's evaluation (``sting_motion`` or ``load_dependent_stiffness``,
+    say, act through the constants alone); :func:`evaluate` with none of them takes arrays of values."""
+    return tuple(r for r in refs if effect(r).acts_on_records)
 
 
 def record_info(dm: Any, K_f: float, means_V: Mapping[str, float] | None = None, gains: bool = True) -> RecordInfo:
