@@ -395,7 +395,9 @@ def _light(c: Any, cal: dict[str, float], **kw: float) -> Any:
     v = {n: getattr(c, n) for n in CONSTANT_FIELDS}
     v.update({n: x for n, x in cal.items() if n in CONSTANT_FIELDS})
     v.update(kw)
-    return SimpleNamespace(**v)
+    ns = SimpleNamespace(**v)
+    ns.G = np.array([[-v["dz_dF"], -v["dz_dM"]], [v["dtheta_s_dF"], v["dtheta_s_dM"]]])  # Constants.G (the sting pole)
+    return ns
 
 
 def _state(x: np.ndarray, lay: list[tuple[str, str, Any]], c: Constants, effects: tuple[str, ...]
