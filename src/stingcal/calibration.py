@@ -38,7 +38,7 @@ from typing import Callable
 import numpy as np
 import pandas as pd
 import scipy.stats
-import statsmodels.api as sm
+from statsmodels.regression.linear_model import OLS  # not statsmodels.api: it loads tsa, graphics and formula too (0.3 s)
 from statsmodels.stats.diagnostic import het_breuschpagan, linear_reset
 from statsmodels.stats.outliers_influence import OLSInfluence, variance_inflation_factor
 
@@ -333,7 +333,7 @@ def fit_regression(kind: str, df: pd.DataFrame, response: str, terms: tuple[str,
     warns = check_design(kind, df, terms, file)
     X = np.column_stack([TERMS[t].build(df) for t in terms])
     y = df[response].to_numpy(dtype=float)
-    res = sm.OLS(y, X, missing="raise").fit()
+    res = OLS(y, X, missing="raise").fit()
     n, p = X.shape
     infl = OLSInfluence(res)
     with np.errstate(all="ignore"), warnings.catch_warnings():
