@@ -57,6 +57,8 @@ def _mapper(workers: int, n_items: int, context: dict[str, Any]) -> Iterator[Cal
         try:
             yield map
         finally:
+            if _CONTEXT.get("connection") is not None:
+                _CONTEXT["connection"].close()
             if _CONTEXT.get("engine") is not None:
                 _CONTEXT["engine"].dispose()
             _CONTEXT.clear()
@@ -191,13 +193,15 @@ def stored_record(blob: tuple[bytes, Any] | None, header_json: dict, expected_ha
     return _load_verified(source, run_id, expected_hash)
 
 
-def _worker_engine():
-    eng = _CONTEXT.get("engine")
-    if eng is None and _CONTEXT.get("db_url"):
+def _worker_connection():
+    """The worker's own connection to the store, opened on its first task and kept for the others."""
+    conn = _CONTEXT.get("connection")
+    if conn is None and _CONTEXT.get("db_url"):
         from .store.db import make_engine
 
         eng = _CONTEXT["engine"] = make_engine(_CONTEXT["db_url"])
-    return eng
+        conn = _CONTEXT["connection"] = eng.connect().execution_options(read_only=True)
+    return conn
 
 
 def _stored_record(task: "ReduceTask") -> RunRecord:
@@ -205,11 +209,13 @@ def _stored_record(task: "ReduceTask") -> RunRecord:
     from sqlalchemy import text
 
     blob = None
-    eng = _worker_engine()
-    if eng is not None and task.header_json is not None:
-        with eng.connect() as conn:
+    conn = _worker_connection()
+    if conn is not None and task.header_json is not None:
+        try:
             blob = conn.execute(text("SELECT data, layout FROM records WHERE sha256 = :h"),
                                 {"h": task.record_hash}).first()
+        finally:
+            conn.rollback()  # end the read transaction: no snapshot held between tasks
     return stored_record(blob, task.header_json, task.record_hash, task.source, task.run_id)
 
 
@@ -303,7 +309,7 @@ def run_reductions(tasks: Sequence[ReduceTask], constants: dict[tuple[str, str],
     from . import reduction  # noqa: F401  (loaded once here, so that forked workers inherit it)
 
     context = {"constants": constants, "warnings": {k: warnings.get(k, []) if warnings else [] for k in constants},
-               "db_url": db_url, "engine": None}
+               "db_url": db_url, "engine": None, "connection": None}
     with _mapper(workers, len(tasks), context) as pmap:
         yield from pmap(_reduce_one, tasks)
 

@@ -144,13 +144,14 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         raise InputDataError(Problem("process", "--audits", f"{audits!r} is not one of {', '.join(AUDIT_CHOICES)}"))
     say = progress or (lambda _label: None)
     workers = default_workers() if workers is None else max(1, int(workers))
-    imp = store.import_campaign(folder, workers=workers, demodulate=True, progress=on_record)
+    # the bench fit runs in the import's transaction while the workers read the records
+    imp = store.import_campaign(folder, workers=workers, demodulate=True, progress=on_record, fit_bench=True)
     camp = imp.index
     say("imported")
     rig_id = camp.rig.rig_id
     bad = {p.file for p in imp.signal_problems}
     # versions with the same content as stored ones are reused: a process run again (or after a kill) adds none
-    cal_label, cs = store.fit_bench(rig_id, [s.header.session_id for s in camp.bench], reuse=True)
+    cal_label, cs = imp.calibration or store.fit_bench(rig_id, [s.header.session_id for s in camp.bench], reuse=True)
     say(f"bench fit {cal_label}")
     tare_runs = [r.header.run_id for r in camp.runs
                  if r.header.condition in ("vacuum", "bench") and str(r.source) not in bad]

@@ -63,7 +63,9 @@ def make_engine(db: str | Path = DEFAULT_DB, busy_timeout_s: float = 30.0) -> En
 
         @event.listens_for(engine, "begin")
         def _begin(conn) -> None:  # noqa: ANN001
-            conn.exec_driver_sql("BEGIN IMMEDIATE")
+            # a reader (execution option read_only: the workers reading records) takes no write lock: in
+            # WAL mode it neither waits for the writer nor makes the writer wait
+            conn.exec_driver_sql("BEGIN" if conn.get_execution_options().get("read_only") else "BEGIN IMMEDIATE")
 
         return engine
     return create_engine(url, pool_pre_ping=True)

@@ -36,13 +36,16 @@ class ImportReport:
     index: Any = field(default=None, compare=False, repr=False)
     #: records that read but cannot be reduced (their reductions are stored as failed)
     signal_problems: tuple[Problem, ...] = ()
+    #: with ``fit_bench``: the calibration version fitted (or reused) in the import's transaction and its fit;
+    #: None when it was not made there (no records to read meanwhile, or the fit failed: fit it on its own)
+    calibration: tuple[str, Any] | None = field(default=None, compare=False, repr=False)
 
 
 class ImportMixin:
     """:class:`~stingcal.store.repository.Store`'s import."""
 
     def import_campaign(self, folder: str | Path, progress: Callable[[str], None] | None = None,
-                        workers: int = 1, demodulate: bool = False) -> ImportReport:
+                        workers: int = 1, demodulate: bool = False, fit_bench: bool = False) -> ImportReport:
         """Import a campaign folder: rig, bench sessions and runs with their raw records, skipping what is
         already stored (by content hash).
 
@@ -51,7 +54,11 @@ class ImportMixin:
         nothing is written then, and memory holds a few records at a time, not the campaign.  A
         record with a signal problem (flat, clipped, too short...) is imported; its reductions will
         be stored as failed.  With ``demodulate`` the report's index carries each record's
-        demodulation (``process`` reduces from it without reading the record again).
+        demodulation (``process`` reduces from it without reading the record again).  With
+        ``fit_bench`` the campaign's bench sessions are fitted into a calibration version (one of the
+        same content is reused) in this transaction while the workers read the records: the fit
+        costs ``process`` only the share of the machine it takes from them; a fit that fails is
+        left out (savepoint) and the report's ``calibration`` is None.
         """
         from ..batch import CampaignIndex, stream_records
         from ..formats import blocking, check_members, read_rig_and_bench, run_files
@@ -77,7 +84,10 @@ class ImportMixin:
             rskipped: list[str] = []
             seen: set[str] = set()
             pending: list = []
-            for summary, found, packed in stream_records(paths, workers, demodulate, pack=True):
+            fitted = None
+            for i, (summary, found, packed) in enumerate(stream_records(paths, workers, demodulate, pack=True)):
+                if i == 0 and fit_bench and rig_row is not None and bench and not blocking(probs):
+                    fitted = self._fit_bench_meanwhile(s, rig.rig_id, [b.header.session_id for b in bench])
                 probs.extend(found)
                 if summary is None:
                     continue
@@ -93,12 +103,22 @@ class ImportMixin:
                 raise InputDataError(blocking(probs))
             self._import_runs(s, rig_row, pending, seen, radded, rskipped, progress)
             return ImportReport(rig.rig_id, tuple(added), tuple(skipped), tuple(radded), tuple(rskipped), camp,
-                                tuple(p for p in probs if p.kind == "signal"))
+                                tuple(p for p in probs if p.kind == "signal"), fitted)
 
         try:
             return self._tx(write)
         except IntegrityError as exc:  # a concurrent import stored the same item first
             raise StingcalError(f"import of {folder} collided with another writer; run it again: {exc.orig}") from exc
+
+    def _fit_bench_meanwhile(self, s: Session, rig_id: str, session_ids: list[str]) -> tuple[str, Any] | None:
+        """The bench fit of ``process``, in the import's transaction while the workers read records (the
+        pool has its tasks: the first record is back).  A fit that fails is rolled back to a savepoint and
+        left for :meth:`fit_bench` to make again and report."""
+        try:
+            with s.begin_nested():
+                return self._fit_bench_in(s, rig_id, session_ids, None, None, None, None, None, True)
+        except Exception:  # noqa: BLE001  (fit_bench, after the import, raises it again with its message)
+            return None
 
     def _import_bench(self, s: Session, rig: Rig, bench: list, hashes: dict, progress: Callable | None
                       ) -> tuple[list[str], list[str]]:

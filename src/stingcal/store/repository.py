@@ -139,41 +139,46 @@ class Store(ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
         reuse : return an existing version with the same content (constants, covariance, terms) instead of
             storing a second one (amendments: amending twice adds nothing the second time)
         """
-        def work(s: Session) -> tuple[str, CalibrationSet]:
-            rig = self._rig_row(s, rig_id)
-            q = select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)
-            if session_ids:
-                q = q.where(BenchSessionRow.session_id.in_(session_ids))
-            rows = s.execute(q.order_by(BenchSessionRow.started_at)).scalars().all()
-            if session_ids and len(rows) != len(set(session_ids)):
-                missing = set(session_ids) - {r.session_id for r in rows}
-                raise RecordNotFound(f"bench sessions not in the store for rig {rig_id}: {', '.join(sorted(missing))}")
-            if not rows:
-                raise RecordNotFound(f"no bench sessions stored for rig {rig_id}")
-            from ..calibration import calibrate
+        return self._tx(lambda s: self._fit_bench_in(s, rig_id, session_ids, effective_from, models, terms,
+                                                     provenance, supersedes, reuse))
 
-            cs = calibrate([self._bench(r) for r in rows], models, terms)
-            d = cs.to_dict()
-            h = content_hash({"values": cs.values, "names": cs.names, "cov": cs.cov, "terms": list(cs.terms)})
-            if reuse:
-                old = self._existing(s, CalibrationVersion, rig, h)
-                if old is not None:
-                    return old.label, cs
-            prev = self._version(s, supersedes) if supersedes else self._latest(s, CalibrationVersion, rig)
-            v = CalibrationVersion(
-                rig_pk=rig.id, constants=d["constants"], covariance=d["covariance"],
-                diagnostics={"fits": d["fits"], "reciprocity": d["reciprocity"], "warnings": d["warnings"]},
-                fit_model={k: [[r, list(t)] for r, t in regs] for k, regs in cs.models.items()},
-                terms=jsonable(d["terms"]), provenance=jsonable(provenance or {"kind": "fit"}),
-                content_hash=h, software_version=__version__, created_at=utcnow(),
-                effective_from=effective_from or min(r.started_at for r in rows), created_by=self.actor,
-                supersedes_pk=prev.id if prev else None)
-            self._add_version(s, v, [CalibrationSource(session_pk=r.id) for r in rows], "calibration",
-                              sessions=[r.session_id for r in rows], warnings=list(cs.warnings),
-                              terms=list(cs.terms), made_by=(provenance or {}).get("kind", "fit"))
-            return v.label, cs
+    def _fit_bench_in(self, s: Session, rig_id: str, session_ids: list[str] | None, effective_from: datetime | None,
+                      models: dict | None, terms: tuple[str, ...] | None, provenance: dict | None,
+                      supersedes: str | None, reuse: bool) -> tuple[str, CalibrationSet]:
+        """:meth:`fit_bench` inside the transaction ``s`` (the import's, when ``process`` fits the bench
+        while the records are read)."""
+        rig = self._rig_row(s, rig_id)
+        q = select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)
+        if session_ids:
+            q = q.where(BenchSessionRow.session_id.in_(session_ids))
+        rows = s.execute(q.order_by(BenchSessionRow.started_at)).scalars().all()
+        if session_ids and len(rows) != len(set(session_ids)):
+            missing = set(session_ids) - {r.session_id for r in rows}
+            raise RecordNotFound(f"bench sessions not in the store for rig {rig_id}: {', '.join(sorted(missing))}")
+        if not rows:
+            raise RecordNotFound(f"no bench sessions stored for rig {rig_id}")
+        from ..calibration import calibrate
 
-        return self._tx(work)
+        cs = calibrate([self._bench(r) for r in rows], models, terms)
+        d = cs.to_dict()
+        h = content_hash({"values": cs.values, "names": cs.names, "cov": cs.cov, "terms": list(cs.terms)})
+        if reuse:
+            old = self._existing(s, CalibrationVersion, rig, h)
+            if old is not None:
+                return old.label, cs
+        prev = self._version(s, supersedes) if supersedes else self._latest(s, CalibrationVersion, rig)
+        v = CalibrationVersion(
+            rig_pk=rig.id, constants=d["constants"], covariance=d["covariance"],
+            diagnostics={"fits": d["fits"], "reciprocity": d["reciprocity"], "warnings": d["warnings"]},
+            fit_model={k: [[r, list(t)] for r, t in regs] for k, regs in cs.models.items()},
+            terms=jsonable(d["terms"]), provenance=jsonable(provenance or {"kind": "fit"}),
+            content_hash=h, software_version=__version__, created_at=utcnow(),
+            effective_from=effective_from or min(r.started_at for r in rows), created_by=self.actor,
+            supersedes_pk=prev.id if prev else None)
+        self._add_version(s, v, [CalibrationSource(session_pk=r.id) for r in rows], "calibration",
+                          sessions=[r.session_id for r in rows], warnings=list(cs.warnings),
+                          terms=list(cs.terms), made_by=(provenance or {}).get("kind", "fit"))
+        return v.label, cs
 
     def fit_tare(self, rig_id: str, calibration: str | None = None, run_ids: list[str] | None = None,
                  sting: str | None = None, effective_from: datetime | None = None,
