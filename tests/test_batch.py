@@ -147,3 +147,39 @@ def test_flagged_means_a_warning_of_the_runs_own():
     base = {"warnings": ["TARE-0001: not one I_y"], "version_warnings": ["TARE-0001: not one I_y"]}
     assert not flagged(base)
     assert flagged({**base, "warnings": base["warnings"] + ["the record is short"]})
+
+
+def test_the_bench_fit_made_during_the_import_is_the_store_path_fit(tmp_path, camp):
+    """process fits the bench inside the import's transaction while the records are read: the version it
+    makes has the content a plain fit_bench of the stored sessions gives (the second finds and reuses it),
+    and the numbers of both fits are equal."""
+    st = Store(tmp_path / "s.sqlite")
+    st.upgrade()
+    imp = st.import_campaign(camp, workers=2, fit_bench=True)
+    assert imp.calibration is not None
+    label, cs = imp.calibration
+    again, cs2 = st.fit_bench("VKF-1B", reuse=True)
+    assert again == label
+    assert cs.names == cs2.names and (cs.values == cs2.values).all() and (cs.cov == cs2.cov).all()
+    assert [v["version"] for v in st.list_versions()] == [label]
+    st.engine.dispose()
+
+
+def test_a_bench_fit_that_fails_during_the_import_leaves_the_import_stored(tmp_path, camp, monkeypatch):
+    """A failing fit is rolled back to its savepoint: the campaign is imported, no version is made, and
+    fit_bench afterwards raises the error itself."""
+    import stingcal.calibration as calibration
+    from stingcal.errors import FitError
+
+    def broken(*_a, **_k):
+        raise FitError("bench fit failed on purpose")
+
+    monkeypatch.setattr(calibration, "calibrate", broken)
+    st = Store(tmp_path / "s.sqlite")
+    st.upgrade()
+    imp = st.import_campaign(camp, workers=1, fit_bench=True)
+    assert imp.calibration is None and imp.runs_added
+    assert st.list_versions() == [] and len(st.run_ids()) == len(imp.runs_added)
+    with pytest.raises(FitError, match="on purpose"):
+        st.fit_bench("VKF-1B")
+    st.engine.dispose()
