@@ -11,13 +11,14 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import sys
 from dataclasses import fields, is_dataclass
 from datetime import datetime, timezone
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 if TYPE_CHECKING:
+    import numpy as np
+
     from .formats import BenchSession, RunRecord
 
 __all__ = ["canonical_json", "content_hash", "session_hash", "record_hash", "record_hash_of", "to_plain", "jsonable"]
@@ -48,13 +49,21 @@ def to_plain(obj: Any, nonfinite: str = "raise") -> Any:
         return {str(k): to_plain(v, nonfinite) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [to_plain(v, nonfinite) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return [to_plain(v, nonfinite) for v in obj.tolist()]
-    if isinstance(obj, (bool, np.bool_)):
+    np = sys.modules.get("numpy")  # a numpy value exists only once numpy is loaded: no import for it here
+    if np is not None:
+        if isinstance(obj, np.ndarray):
+            return [to_plain(v, nonfinite) for v in obj.tolist()]
+        if isinstance(obj, np.bool_):
+            return bool(obj)
+        if isinstance(obj, np.integer):
+            return int(obj)
+        if isinstance(obj, np.floating):
+            return to_plain(float(obj), nonfinite)
+    if isinstance(obj, bool):
         return bool(obj)
-    if isinstance(obj, (int, np.integer)):
+    if isinstance(obj, int):
         return int(obj)
-    if isinstance(obj, (float, np.floating)):
+    if isinstance(obj, float):
         return to_plain(float(obj), nonfinite)
     if isinstance(obj, datetime):
         return obj.astimezone(timezone.utc).isoformat().replace("+00:00", "Z")
@@ -68,6 +77,8 @@ def canonical_json(obj: Any) -> str:
 
 def content_hash(obj: Any, arrays: dict[str, np.ndarray] | None = None) -> str:
     """SHA-256 hex digest of ``obj``'s canonical JSON followed by ``arrays`` (name-sorted float64 LE bytes)."""
+    import numpy as np
+
     h = hashlib.sha256(canonical_json(obj).encode("utf-8"))
     for name in sorted(arrays or {}):
         a = np.ascontiguousarray(np.asarray(arrays[name], dtype="<f8"))
@@ -79,6 +90,8 @@ def content_hash(obj: Any, arrays: dict[str, np.ndarray] | None = None) -> str:
 
 def session_hash(session: BenchSession) -> str:
     """Hash of a bench session: header and load points in base units (direction as text)."""
+    import numpy as np
+
     pts = session.columns
     numeric = {c: np.asarray(v, dtype=float) for c, v in pts.items() if c != "direction"}
     extra = {"direction": [str(d) for d in pts["direction"]]} if "direction" in pts else {}

@@ -13,13 +13,34 @@ Modules: ``schema`` (fields, header parsing), ``types`` (the dataclasses), ``tab
 database, and nothing here imports pandas until a DataFrame is asked for.
 """
 
-from .campaign import (blocking, check_campaign, check_members, read_rig_and_bench, convert_campaign, load_campaign, read_bench, read_rig, run_files,
-                       write_bench, write_rig)
-from .quality import SIGNAL, signal_problems
-from .records import DEFAULT_TDMS_CHANNELS, RECORD_SUFFIXES, read_run, run_header_json, write_run
-from .schema import BENCH_FORMAT, BENCH_KINDS, RIG_FORMAT, RUN_FORMAT
-from .tables import single_threaded_reading
-from .types import BenchHeader, BenchSession, Campaign, Flow, ModelInfo, Rig, RunHeader, RunRecord, StaticLoads
+import importlib
+from typing import Any
+
+#: where each public name lives; a submodule loads on first use (``from stingcal.formats import RunHeader``
+#: does not load the CSV, Parquet and TDMS readers, nor numpy: commands that only read the store start faster)
+_WHERE = {
+    **dict.fromkeys(("blocking", "check_campaign", "check_members", "read_rig_and_bench", "convert_campaign",
+                     "load_campaign", "read_bench", "read_rig", "run_files", "write_bench", "write_rig"), "campaign"),
+    **dict.fromkeys(("SIGNAL", "signal_problems"), "quality"),
+    **dict.fromkeys(("DEFAULT_TDMS_CHANNELS", "RECORD_SUFFIXES", "read_run", "run_header_json", "write_run"), "records"),
+    **dict.fromkeys(("BENCH_FORMAT", "BENCH_KINDS", "RIG_FORMAT", "RUN_FORMAT"), "schema"),
+    "single_threaded_reading": "tables",
+    **dict.fromkeys(("BenchHeader", "BenchSession", "Campaign", "Flow", "ModelInfo", "Rig", "RunHeader", "RunRecord",
+                     "StaticLoads"), "types"),
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _WHERE:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_WHERE[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(list(globals()) + list(_WHERE))
+
 
 __all__ = [
     "RIG_FORMAT", "BENCH_FORMAT", "RUN_FORMAT", "BENCH_KINDS", "RECORD_SUFFIXES", "DEFAULT_TDMS_CHANNELS",

@@ -7,11 +7,10 @@ from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from ..errors import InputDataError, Problem
 
 if TYPE_CHECKING:
+    import numpy as np
     import pandas as pd
 
 # --------------------------------------------------------------------------- data classes
@@ -102,6 +101,8 @@ class BenchSession:
     @property
     def columns(self) -> dict[str, np.ndarray]:
         """Column name -> array (float64 for numbers, object for ``direction``)."""
+        import numpy as np
+
         if self._columns is not None:
             return {k: np.asarray(v) for k, v in self._columns.items()}
         return {c: self._points[c].to_numpy() for c in self._points.columns}  # type: ignore[index]

@@ -17,7 +17,6 @@ from sqlalchemy.orm import Session
 
 from ..errors import InputDataError, Problem, StingcalError
 from ..hashing import content_hash, jsonable, session_hash
-from .blobs import CODEC
 from .db import in_chunks
 from .schema import AuditEntry, BenchSessionRow, RecordBlob, Rig, RunRow, utcnow
 
@@ -145,6 +144,8 @@ class ImportMixin:
     def _import_runs(self, s: Session, rig: Rig, items: list, seen: set[str], radded: list[str],
                      rskipped: list[str], progress: Callable | None) -> None:
         """Insert a chunk of runs with their raw records (multi-row inserts); skip what is stored."""
+        from .blobs import CODEC  # (numpy: loaded by the import, not by every command that opens the store)
+
         if not items:
             return
         hashes = [sm.record_hash for sm, _ in items]

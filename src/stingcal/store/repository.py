@@ -14,7 +14,6 @@ from datetime import datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
-import numpy as np
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
@@ -31,7 +30,9 @@ from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, Calibration
                      Rig, RunRow, TareSource, TareVersion, VersionState, utcnow)
 from .versions import calibration_constants, calibration_terms, constants_of, tare_terms, terms_json
 
-if TYPE_CHECKING:  # the fitting and reduction modules load when a command fits or reduces
+if TYPE_CHECKING:  # the fitting and reduction modules (and numpy) load when a command fits or reduces
+    import numpy as np
+
     from ..calibration import CalibrationSet
     from ..constants import Constants
     from ..tare import TareFit
@@ -354,5 +355,7 @@ class Store(ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
 def _points_arrays(points: dict[str, list]) -> dict[str, np.ndarray]:
     """A stored session's points as arrays (the inverse of the import's ``_points_json``): numbers as float64,
     the ``direction`` texts as objects."""
+    import numpy as np
+
     return {k: np.asarray(v) if v and not isinstance(v[0], str) else np.asarray(v, dtype=object)
             for k, v in points.items()}
