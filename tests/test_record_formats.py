@@ -186,3 +186,19 @@ def test_fast_csv_path_reads_the_same_values_as_the_careful_pass(csv_camp):
         assert not probs and fast.keys() == careful.keys()
         for k in fast:
             np.testing.assert_allclose(fast[k], careful[k], rtol=2.3e-16, atol=0)
+
+
+def test_float_columns_read_from_arrow_buffers_equal_pyarrows_own_conversion():
+    """The CSV reader takes float64 columns from their Arrow buffers (pyarrow's to_numpy would import pandas):
+    several chunks and sliced chunks (an offset into the buffer) give pyarrow's values exactly."""
+    import numpy as np
+    import pyarrow as pa
+
+    from stingcal.formats.tables import _float64_values
+
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=1000), rng.normal(size=777)
+    col = pa.chunked_array([pa.array(a).slice(13, 500), pa.array(b), pa.array(a).slice(999)])
+    got = _float64_values(col)
+    assert got.dtype == np.float64 and got.flags.writeable
+    assert np.array_equal(got, col.to_numpy()) and len(got) == 500 + 777 + 1

@@ -138,7 +138,7 @@ def _read_fast(path: Path, raw_names: list[str], head: _Header) -> Columns | Non
             if choices and not set(values.tolist()) <= set(choices):
                 return None
         else:
-            values = col.to_numpy()
+            values = _float64_values(col)
             if not np.isfinite(values).all():
                 return None
             factor = head.factors[name]
@@ -146,6 +146,15 @@ def _read_fast(path: Path, raw_names: list[str], head: _Header) -> Columns | Non
                 values = values * factor
         out[head.rename[name]] = values
     return out
+
+
+def _float64_values(col) -> np.ndarray:  # noqa: ANN001  (a pyarrow ChunkedArray of float64)
+    """The column's values as a float64 array, from its buffers: pyarrow's ``to_numpy`` imports pandas
+    (0.2 s) on first use, which a command that only checks or summarises files need not pay."""
+    if any(c.null_count for c in col.chunks):  # not with the reader's options (no null values); to be safe
+        return col.to_numpy()
+    parts = [np.frombuffer(c.buffers()[1], dtype=np.float64, count=len(c), offset=8 * c.offset) for c in col.chunks]
+    return np.concatenate(parts) if len(parts) != 1 else parts[0].copy()
 
 
 # One-element list so that worker processes can turn pyarrow's threads off (a process per core).
