@@ -54,7 +54,11 @@ def build(out: Path, n: int) -> Path:
 
 def timed(cmd: list[str], env: dict | None = None, ok: tuple[int, ...] = (0,)
           ) -> tuple[float, float, subprocess.CompletedProcess]:
-    """Wall time [s] and peak resident memory [MB] of a whole command (a child process)."""
+    """Wall time [s] and peak resident memory [MB] of a whole command (a child process).
+
+    The page cache is written back first (``os.sync``): the campaign just built (231 MB of CSV) or the
+    store a previous command wrote would otherwise be flushed to disk during the timed command."""
+    os.sync()
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **(env or {})})
@@ -67,6 +71,7 @@ def timed(cmd: list[str], env: dict | None = None, ok: tuple[int, ...] = (0,)
 
 def peak_rss(cmd: list[str]) -> float:
     """Peak resident memory [MB] of one command, measured by GNU time in a fresh process."""
+    os.sync()
     p = subprocess.run(["/usr/bin/time", "-f", "%M"] + cmd, capture_output=True, text=True)
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed: {p.stderr[-2000:]}")
