@@ -21,7 +21,8 @@ from .. import __version__
 from ..errors import InputDataError, Problem, RecordNotFound, StingcalError
 from ..formats import BenchHeader, BenchSession, ModelInfo, RunRecord
 from ..hashing import content_hash, jsonable
-from .db import DEFAULT_DB, check_schema, head_revision, make_engine, retry_locked, session_scope, upgrade
+from .db import (DEFAULT_DB, HEAD_REVISION, check_schema, current_revision, make_engine, retry_locked,
+                 session_scope, upgrade)
 from .evidence import EvidenceMixin
 from .importing import ImportMixin, ImportReport
 from .reducing import Lookup, Reduced, ReductionMixin
@@ -65,9 +66,11 @@ class Store(ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
 
     # ------------------------------------------------------------------ schema
     def upgrade(self) -> str:
-        """Create or migrate the schema to the newest revision; returns it."""
-        upgrade(self.engine)
-        return head_revision()
+        """Create or migrate the schema to the newest revision; returns it.  A store already there is left
+        alone without loading Alembic (0.12 s of every ``process`` on an existing store)."""
+        if current_revision(self.engine) != HEAD_REVISION:
+            upgrade(self.engine)
+        return HEAD_REVISION
 
     def _check_schema(self) -> None:
         check_schema(self.engine)
