@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import html
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -183,3 +184,31 @@ def test_a_bench_fit_that_fails_during_the_import_leaves_the_import_stored(tmp_p
     with pytest.raises(FitError, match="on purpose"):
         st.fit_bench("VKF-1B")
     st.engine.dispose()
+
+
+def test_audits_written_by_workers_are_the_pages_one_process_writes(tmp_path, camp, monkeypatch):
+    """With many audits and two workers the pages after each version pair's first are written in worker
+    processes (forced here for a small campaign): the same files, byte for byte, as one process writes."""
+    import stingcal.batch as batch
+
+    calls = []
+    real = batch.run_audits
+
+    def spy(tasks, *a, **k):
+        calls.append(len(tasks))
+        return real(tasks, *a, **k)
+
+    monkeypatch.setattr(batch, "run_audits", spy)
+    monkeypatch.setattr("stingcal.workflow._MIN_POOL_AUDITS", 1)
+    pages = {}
+    for workers in (1, 2):
+        st = Store(tmp_path / f"s{workers}.sqlite")
+        st.upgrade()
+        res = process_campaign(st, camp, tmp_path / f"rep{workers}", workers=workers, audits="all")
+        pages[workers] = {Path(p).name: Path(p).read_bytes() for p in res["reports"][1:]}
+        st.engine.dispose()
+    assert calls and calls[0] == len(pages[2]) - 1  # all but the first page came from the workers
+    assert pages[1].keys() == pages[2].keys() and len(pages[1]) > 4
+    stamp = re.compile(rb"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d+\+00:00")  # when each store wrote its rows
+    for name in pages[1]:
+        assert stamp.sub(b"T", pages[1][name]) == stamp.sub(b"T", pages[2][name]), name

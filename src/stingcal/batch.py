@@ -30,7 +30,7 @@ if TYPE_CHECKING:
     from .reduction import Reduction
 
 __all__ = ["Demodulated", "RecordSummary", "Packed", "CampaignIndex", "stream_records", "stored_record",
-           "ReduceTask", "ReduceOutcome", "run_reductions", "default_workers"]
+           "ReduceTask", "ReduceOutcome", "run_reductions", "run_audits", "default_workers"]
 
 
 def default_workers() -> int:
@@ -317,3 +317,30 @@ def run_reductions(tasks: Sequence[ReduceTask], constants: dict[tuple[str, str],
 def with_warnings(red: "Reduction", version_warnings: list[str]) -> "Reduction":
     """The reduction with its version pair's warnings first (each once)."""
     return replace(red, warnings=tuple(dict.fromkeys(list(version_warnings) + list(red.warnings))))
+
+
+# --------------------------------------------------------------------------- audit pages
+def _audit_one(task: tuple[str, str, str | None]) -> str:
+    from .store.repository import Store
+    from .workflow import write_audit
+
+    run_id, path, cal_label = task
+    store = _CONTEXT.get("store")
+    if store is None:
+        store = _CONTEXT["store"] = Store(_CONTEXT["db_url"])
+    calset = _CONTEXT["calsets"].get(cal_label)
+    return str(write_audit(store, run_id, path, calset, assets=_CONTEXT["assets"]))
+
+
+def run_audits(tasks: Sequence[tuple[str, str, str | None]], calsets: dict[str, Any], assets: str | Path,
+               workers: int, db_url: str) -> Iterator[str]:
+    """Write audit pages ``(run_id, path, calibration label)`` in ``workers`` processes, each reading the
+    store through its own connection; the written paths, in the tasks' order.
+
+    ``calsets``: the calibration fits behind the versions (for the plots), handed to each worker once;
+    ``assets``: the campaign's shared plot folder, whose versions' plots must already be there (the
+    caller writes one audit of each version pair first, so that no two workers make the same plots).
+    """
+    context = {"calsets": calsets, "assets": str(assets), "db_url": db_url, "store": None}
+    with _mapper(workers, len(tasks), context) as pmap:
+        yield from pmap(_audit_one, tasks)

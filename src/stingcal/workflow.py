@@ -31,6 +31,8 @@ AUDIT_CHOICES = ("all", "flagged", "none")
 _EXTRA_UNITS = {"zero_b": "zero_b_V", "zero_f": "zero_f_V", "zero_s": "zero_s_V"}
 #: rounds of diagnose-amend-reduce that ``process --amend`` runs at most
 MAX_AMEND_ROUNDS = 3
+#: audits per worker below which they are written in this process (a pool costs more than a few pages)
+_MIN_POOL_AUDITS = 4
 
 
 def constants_json(constants: dict[str, dict]) -> dict[str, dict]:
@@ -99,6 +101,35 @@ def _reduce_all(store: Store, runs: list[Any], say: Callable[[str], None], worke
                  version_warnings=list(lk.version_warnings))
         rows.append(d)
     return rows
+
+
+def _write_audits(store: Store, rows: list[dict], rep: Path, calsets: dict[str, Any], workers: int,
+                  say: Callable[[str], None]) -> list[str]:
+    """The audit pages of ``rows`` (run order kept), sharing ``rep/assets``.  The first audit of each version
+    pair is written here (it makes that pair's plots in the shared folder); with more than a few left and
+    ``workers`` > 1 the rest are written in worker processes."""
+    from .batch import run_audits
+
+    tasks = [(r["run_id"], str(output_path(rep, f"audit_{r['run_id']}.html")), r["versions"].split(" + ")[0])
+             for r in rows]
+    pairs = {r["versions"]: i for i, r in reversed(list(enumerate(rows)))}  # the first row of each pair
+    written: dict[int, str] = {}
+    for i in sorted(pairs.values()):
+        rid, path, cal = tasks[i]
+        written[i] = str(write_audit(store, rid, path, calsets.get(cal), assets=rep / "assets"))
+        say(f"report {rid}")
+    rest = [i for i in range(len(tasks)) if i not in written]
+    many = workers > 1 and len(rest) >= _MIN_POOL_AUDITS * workers
+    if many:
+        db_url = store.engine.url.render_as_string(hide_password=False)
+        outs = run_audits([tasks[i] for i in rest], calsets, rep / "assets", workers, db_url)
+    else:
+        outs = (str(write_audit(store, tasks[i][0], tasks[i][1], calsets.get(tasks[i][2]), assets=rep / "assets"))
+                for i in rest)
+    for i, path in zip(rest, outs):
+        written[i] = path
+        say(f"report {tasks[i][0]}")
+    return [written[i] for i in range(len(tasks))]
 
 
 def _tare_json(label: str, tf: Any) -> dict[str, Any]:
@@ -205,12 +236,8 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         rep = Path(reports)
         files = [str(write_campaign_report(rows, rep / "campaign.html", f"campaign {folder} (rig {rig_id})",
                                            failures))]
-        for row in rows:
-            if audits == "all" or (audits == "flagged" and flagged(row)):
-                rid = row["run_id"]
-                files.append(str(write_audit(store, rid, output_path(rep, f"audit_{rid}.html"),
-                                             calsets.get(row["versions"].split(" + ")[0]), assets=rep / "assets")))
-                say(f"report {rid}")
+        chosen = [r for r in rows if audits == "all" or (audits == "flagged" and flagged(r))]
+        files += _write_audits(store, chosen, rep, calsets, workers, say)
         out["reports"] = files
     for row in rows:
         row.pop("version_warnings", None)
