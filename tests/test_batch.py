@@ -150,11 +150,11 @@ def test_flagged_means_a_warning_of_the_runs_own():
     assert flagged({**base, "warnings": base["warnings"] + ["the record is short"]})
 
 
-def test_the_bench_fit_made_during_the_import_is_the_store_path_fit(tmp_path, camp):
-    """process fits the bench inside the import's transaction while the records are read: the version it
-    makes has the content a plain fit_bench of the stored sessions gives (the second finds and reuses it),
-    and the numbers of both fits are equal."""
-    st = Store(tmp_path / "s.sqlite")
+def test_the_bench_fit_made_during_the_import_is_the_store_path_fit(db_url, camp):
+    """process fits the bench inside the import's transaction (a savepoint) while the records are read: the
+    version it makes has the content a plain fit_bench of the stored sessions gives (the second finds and
+    reuses it), and the numbers of both fits are equal; on SQLite and PostgreSQL."""
+    st = Store(db_url)
     st.upgrade()
     imp = st.import_campaign(camp, workers=2, fit_bench=True)
     assert imp.calibration is not None
@@ -166,7 +166,7 @@ def test_the_bench_fit_made_during_the_import_is_the_store_path_fit(tmp_path, ca
     st.engine.dispose()
 
 
-def test_a_bench_fit_that_fails_during_the_import_leaves_the_import_stored(tmp_path, camp, monkeypatch):
+def test_a_bench_fit_that_fails_during_the_import_leaves_the_import_stored(db_url, camp, monkeypatch):
     """A failing fit is rolled back to its savepoint: the campaign is imported, no version is made, and
     fit_bench afterwards raises the error itself."""
     import stingcal.calibration as calibration
@@ -176,7 +176,7 @@ def test_a_bench_fit_that_fails_during_the_import_leaves_the_import_stored(tmp_p
         raise FitError("bench fit failed on purpose")
 
     monkeypatch.setattr(calibration, "calibrate", broken)
-    st = Store(tmp_path / "s.sqlite")
+    st = Store(db_url)
     st.upgrade()
     imp = st.import_campaign(camp, workers=1, fit_bench=True)
     assert imp.calibration is None and imp.runs_added
