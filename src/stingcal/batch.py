@@ -118,11 +118,11 @@ class CampaignIndex:
 
 
 def _demodulate(rec: RunRecord) -> Demodulated:
-    from .demod import demod_forced, demod_free
+    from .demod import demod_record
     from .reduction import channel_means
 
-    fn = demod_forced if rec.header.technique == "forced" else demod_free
-    return Demodulated(fn(rec.t_s, rec.channels), channel_means(rec), tuple(rec.channels))
+    return Demodulated(demod_record(rec.t_s, rec.channels, rec.header.technique), channel_means(rec),
+                       tuple(rec.channels))
 
 
 def _summarize(path: Path) -> tuple[RecordSummary | None, list[Problem], Packed | None]:
@@ -139,13 +139,13 @@ def _summarize(path: Path) -> tuple[RecordSummary | None, list[Problem], Packed 
             dem = _demodulate(rec)
         except Exception:  # noqa: BLE001  (the reduction demodulates it again and stores why it fails)
             dem = None
+    cols = {"t_s": rec.t_s, **rec.channels}
     packed = None
     if _CONTEXT.get("pack"):
         from .store.blobs import pack_columns
 
-        data, layout = pack_columns({"t_s": rec.t_s, **rec.channels})
-        packed = Packed(data, layout, 8 * len(rec.t_s) * (1 + len(rec.channels)))
-    cols = {"t_s": rec.t_s, **rec.channels}
+        data, layout = pack_columns(cols)
+        packed = Packed(data, layout, 8 * len(rec.t_s) * len(cols))
     header_json = to_plain(rec.header, nonfinite="null")  # made once: for the hash and for the store
     summary = RecordSummary(rec.header, path, record_hash_of(header_json, cols), len(rec.t_s),
                             float(rec.t_s[-1] - rec.t_s[0]), dem, signal, header_json)

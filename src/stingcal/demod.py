@@ -36,7 +36,8 @@ from scipy.special import fdtri
 
 from .errors import FitError
 
-__all__ = ["ForcedDemod", "FreeDemod", "demod_forced", "demod_free", "detect_transient", "decimation_factor"]
+__all__ = ["ForcedDemod", "FreeDemod", "demod_forced", "demod_free", "demod_record", "detect_transient",
+           "decimation_factor"]
 
 
 @dataclass(frozen=True)
@@ -609,3 +610,8 @@ def demod_free(t: np.ndarray, channels: dict[str, np.ndarray], *, reference: str
                      noise_V=sig, sting_mode=sting, sting_mode_status=status, n_samples=n * k, decimation=k,
                      t_ref=float(0.5 * (td[0] + td[-1])), t_span=(float(td[0]), float(td[-1])),
                      sting_cov=np.asarray(cov_p[2:4, 2:4]) if sting is not None else None, extra=extra)
+
+
+def demod_record(t: np.ndarray, channels: dict[str, np.ndarray], technique: str) -> ForcedDemod | FreeDemod:
+    """:func:`demod_forced` or :func:`demod_free` (with their defaults) by the record's ``technique``."""
+    return demod_forced(t, channels) if technique == "forced" else demod_free(t, channels)

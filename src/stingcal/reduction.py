@@ -28,7 +28,7 @@ import numpy as np
 from scipy.special import stdtrit
 
 from .constants import CONSTANT_FIELDS, Constants, RunContext, load_constants, write_constants
-from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
+from .demod import ForcedDemod, FreeDemod, demod_record
 from .effects import effect, split_ref
 from .effects.base import RecordInfo
 from .effects.records import acting_terms, derivatives, evaluate, needs_gains, record_info
@@ -187,6 +187,14 @@ def _reduce_point(xc: np.ndarray, xd: np.ndarray, channels: list[str], base: Con
     return np.array([D, M_alpha]), s, ev.eps, ev.W_r
 
 
+def _outputs(y: np.ndarray, ctx: RunContext) -> np.ndarray:
+    """``[D, M_alpha, coefficient, coefficient]`` from ``y = [D, M_alpha]`` (a point, or ``(2, k)`` columns of
+    them); the coefficients are 0 without flow."""
+    c1, c2 = coefficients(y[0], y[1], ctx)
+    zero = 0.0 if y.ndim == 1 else np.zeros(y.shape[1])
+    return np.array([y[0], y[1], zero if c1 is None else c1, zero if c2 is None else c2])
+
+
 def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunContext, *, sting: str = "measured",
                  run_id: str = "", technique: str | None = None, condition: str = "wind",
                  means_V: Mapping[str, float] | None = None) -> Reduction:
@@ -220,14 +228,11 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
 
     def out_fn(v: np.ndarray, mode: str = sting) -> np.ndarray:
         y, *_ = _reduce_point(v[:nc], v[nc:], channels, constants, ctx, mode, technique, info, xc)
-        c1, c2 = coefficients(y[0], y[1], ctx)
-        zero = 0.0 if y.ndim == 1 else np.zeros(y.shape[1])
-        return np.array([y[0], y[1], c1 if c1 is not None else zero, c2 if c2 is not None else zero])
+        return _outputs(y, ctx)
 
     vals, s, eps, W_r = _reduce_point(xc, xd, channels, constants, ctx, sting, technique, info, xc)
     active = np.diag(cov) > 0
-    c1, c2 = coefficients(vals[0], vals[1], ctx)  # out_fn(x) without evaluating the point a second time
-    cur = np.array([vals[0], vals[1], c1 if c1 is not None else 0.0, c2 if c2 is not None else 0.0])
+    cur = _outputs(vals, ctx)  # out_fn(x) without evaluating the point a second time
     # with no term acting on the record every column is evaluated in one call on arrays (hooks take numbers)
     J = jacobian(out_fn, x, rel=1e-7, floor=1e-12, zero_step=1e-9, active=active, central=False, f0=cur,
                  vectorized=not acting_terms(constants.terms) and not constants.params)
@@ -283,7 +288,7 @@ def reduce_record(record: RunRecord, model: ModelInfo, constants: Constants, *, 
                   sting: str = "measured") -> Reduction:
     """Demodulate and reduce one oscillation record (see :func:`reduce_demod`)."""
     h = record.header
-    dm = demod_forced(record.t_s, record.channels) if h.technique == "forced" else demod_free(record.t_s, record.channels)
+    dm = demod_record(record.t_s, record.channels, h.technique)
     return reduce_demodulated(h, dm, channel_means(record), model, constants, plane=plane, sting=sting)
 
 

@@ -35,7 +35,7 @@ import scipy.stats
 
 from .calibration import CalibrationSet
 from .constants import CONSTANT_FIELDS, Constants, RunContext
-from .demod import ForcedDemod, FreeDemod, demod_forced, demod_free
+from .demod import ForcedDemod, FreeDemod, demod_record
 from .effects import canonical_terms, effect, moves, record_parameters_of, version_for
 from .effects.records import evaluate, needs_gains, record_info, tare_residual
 from .errors import FitError, InputDataError, Problem
@@ -547,7 +547,7 @@ def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset:
         h = rec.header
         if h.condition == "wind":
             raise FitError(f"run {h.run_id} is a wind run: a tare uses vacuum and bench runs only")
-        dm = demod_forced(rec.t_s, rec.channels) if h.technique == "forced" else demod_free(rec.t_s, rec.channels)
+        dm = demod_record(rec.t_s, rec.channels, h.technique)
         chans = ("flexure_V",) + (("beam_V",) if h.technique == "forced" else ()) + (
             ("sting_V",) if sting == "measured" else ())
         if sting == "measured" and "sting_V" not in rec.channels:

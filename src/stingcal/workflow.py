@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 from .batch import default_workers
 from .constants import CONSTANT_FIELDS
-from .demod import demod_forced, demod_free
+from .demod import demod_record
 from .errors import InputDataError, Problem
 from .formats import load_campaign
 from .paths import output_path
@@ -57,7 +57,7 @@ def write_audit(store: Store, run_id: str, path: str | Path, calset=None, assets
         terms = tuple(t["term"] for t in data["calibration"]["terms"])
         calset = calibrate(data["bench_sessions"], terms=terms)
     rec = data["record"]
-    dm = demod_forced(rec.t_s, rec.channels) if rec.header.technique == "forced" else demod_free(rec.t_s, rec.channels)
+    dm = demod_record(rec.t_s, rec.channels, rec.header.technique)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     href = None if assets is None else Path(assets).relative_to(path.parent).as_posix()

@@ -175,6 +175,8 @@ class StoreQueries:
     def _model_section(self, s: Session, run: RunRow, red: ReductionRow) -> dict[str, Any]:
         """The audit's model: every term of the versions used, which diagnosis added it, and this run's
         numbers with the versions those superseded (before) and with these (after)."""
+        from ..effects import split_ref  # (the effect catalogue loads when an audit needs it)
+
         cal, tv = red.calibration, red.tare
         terms = []
         for v in (cal, tv):
@@ -182,8 +184,6 @@ class StoreQueries:
             added = {f["term"]: f for f in prov.get("findings", [])}
             for t in version_terms(v):
                 f = added.get(t["term"])
-                from ..effects import split_ref
-
                 terms.append({"term": t["term"], "effect": split_ref(t["term"])[0], "version": v.label,
                               "parameters": t["parameters"],
                               "found_by": None if f is None else {**prov["diagnosis"], **f}})
