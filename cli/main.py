@@ -675,7 +675,7 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
             task = prog.add_task("reducing", total=len(ids))
             results = st.reduce_many(ids, calibration, tare, sting, workers=_workers(workers),
                                      progress=lambda _rid: prog.advance(task), keep_going=all_runs,
-                                     force=force or not all_runs)
+                                     force=force or not all_runs, reductions=False)
         rows = [{**o.results, "calibration_version": o.lookup.calibration, "tare_version": o.lookup.tare,
                  "lookup": list(o.lookup.explanation), "status": o.status} for o in results if o.status != "failed"]
         failed = [{"run_id": o.run_id, "status": "failed", "reason": o.reason} for o in results if o.status == "failed"]

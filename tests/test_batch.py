@@ -45,8 +45,11 @@ def test_workers_give_identical_results_in_the_same_order(db_url, camp):
     assert [o.reduction.to_dict() for o in one] == [o.reduction.to_dict() for o in two]  # every number, bit for bit
     assert [o.results for o in one] == [o.results for o in two]
     assert [o.lookup for o in one] == [o.lookup for o in two]
+    lean = st.reduce_many(ids, workers=2, reductions=False)  # what process and reduce --all ask for
+    assert [o.reduction for o in lean] == [None] * len(ids)
+    assert [o.results for o in lean] == [o.results for o in one]  # the same numbers without the objects
     runs = {r["run_id"]: r["reductions"] for r in st.list_runs()}
-    assert set(runs.values()) == {2}  # both passes stored, nothing lost between batches
+    assert set(runs.values()) == {3}  # every pass stored, nothing lost between batches
     st.engine.dispose()
 
 

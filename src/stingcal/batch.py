@@ -267,7 +267,8 @@ class ReduceOutcome:
     error: Exception | None = None
 
 
-def _reduce_one(task: ReduceTask) -> ReduceOutcome:
+def _reduce_one(task: ReduceTask) -> tuple["Reduction | None", dict | None, str, Exception | None]:
+    """``(reduction, results_json, sting source, error)`` of one task (the parent adds the task back)."""
     from .formats import signal_problems
     from .reduction import default_sting_source, reduce_demodulated, reduce_record
 
@@ -294,24 +295,36 @@ def _reduce_one(task: ReduceTask) -> ReduceOutcome:
             raise FitError(f"run {task.run_id}: the reduction gave a non-finite {', '.join(bad)} (the record's "
                            "oscillation could not be demodulated)")
     except Exception as exc:  # returned to the parent, which decides (a worker never prints)
-        return ReduceOutcome(task, None, None, task.sting or "", exc)
-    return ReduceOutcome(task, red, results, src)
+        return None, None, task.sting or "", exc
+    return (red if _CONTEXT["keep_reductions"] else None), results, src, None
+
+
+def _reduce_at(i: int) -> tuple["Reduction | None", dict | None, str, Exception | None]:
+    """The ``i``-th task of the pool's context.  The tasks reach the workers with the context (inherited by
+    a forked worker, not pickled task by task): only an index goes out, only the result comes back."""
+    return _reduce_one(_CONTEXT["tasks"][i])
 
 
 def run_reductions(tasks: Sequence[ReduceTask], constants: dict[tuple[str, str], "Constants"],
                    warnings: dict[tuple[str, str], list[str]] | None = None,
-                   workers: int = 1, db_url: str | None = None) -> Iterator[ReduceOutcome]:
+                   workers: int = 1, db_url: str | None = None, keep_reductions: bool = True
+                   ) -> Iterator[ReduceOutcome]:
     """Reduce ``tasks`` in ``workers`` processes; outcomes in the tasks' order, as they finish.
 
     ``constants`` and ``warnings`` (what is known to be incomplete about each version pair) are
-    keyed by the tasks' ``pair`` and handed to each worker once.
+    keyed by the tasks' ``pair`` and handed to each worker once, with the tasks.  Without
+    ``keep_reductions`` an outcome carries the JSON-ready results only (its ``reduction`` is None:
+    the :class:`~stingcal.reduction.Reduction` is not sent back from the worker).
     """
     from . import reduction  # noqa: F401  (loaded once here, so that forked workers inherit it)
 
+    tasks = list(tasks)
     context = {"constants": constants, "warnings": {k: warnings.get(k, []) if warnings else [] for k in constants},
-               "db_url": db_url, "engine": None, "connection": None}
+               "db_url": db_url, "engine": None, "connection": None, "tasks": tasks,
+               "keep_reductions": keep_reductions}
     with _mapper(workers, len(tasks), context) as pmap:
-        yield from pmap(_reduce_one, tasks)
+        for task, (red, results, src, exc) in zip(tasks, pmap(_reduce_at, range(len(tasks)))):
+            yield ReduceOutcome(task, red, results, src, exc)
 
 
 def with_warnings(red: "Reduction", version_warnings: list[str]) -> "Reduction":

@@ -86,7 +86,7 @@ def _reduce_all(store: Store, runs: list[Any], say: Callable[[str], None], worke
     A run that cannot be reduced is stored as failed and listed in ``failures``; the others go on."""
     results = store.reduce_many([r.header.run_id for r in runs], workers=workers, progress=say,
                                 prepared={r.header.run_id: r for r in runs}, keep_going=True,
-                                force=False)
+                                force=False, reductions=False)
     rows = []
     for r, out in zip(runs, results):
         if out.status == "failed":

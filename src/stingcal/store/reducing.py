@@ -140,7 +140,7 @@ class ReductionMixin:
     def reduce_many(self, run_ids: list[str], calibration: str | None = None, tare: str | None = None,
                     sting: str | None = None, workers: int = 1, progress: Callable[[str], None] | None = None,
                     batch: int = 100, prepared: dict[str, Any] | None = None, force: bool = True,
-                    keep_going: bool = False) -> list[Reduced]:
+                    keep_going: bool = False, reductions: bool = True) -> list[Reduced]:
         """Reduce runs with the versions in effect at each one's time (or pinned ones) and store the results.
 
         The lookups are made in one transaction (version lists cached: they are immutable and
@@ -159,6 +159,9 @@ class ReductionMixin:
         keep_going : a run that cannot be reduced (no version in effect, a signal problem, a fit that
             fails) is stored as failed with its reason and the others go on; when False the first
             such error is raised (the runs before it stay stored)
+        reductions : return each run's :class:`~stingcal.reduction.Reduction`; when False a reduced
+            run's ``reduction`` is None and ``results`` (its JSON-ready form) says everything (the
+            workers then send back only that: ``process`` and ``reduce --all`` need no more)
 
         Returns
         -------
@@ -253,7 +256,7 @@ class ReductionMixin:
         warnings = {pair: w for pair, (_, _, w) in pairs.items()}
         db_url = self.engine.url.render_as_string(hide_password=False)
         try:
-            for out in run_reductions(tasks, constants, warnings, workers, db_url):
+            for out in run_reductions(tasks, constants, warnings, workers, db_url, reductions):
                 if out.error is not None and not keep_going:
                     raise out.error
                 pending.append(out)
