@@ -122,6 +122,46 @@ def test_import_twice_is_detected_and_not_duplicated(store, camp):
     assert dump(store.engine) == before
 
 
+def _join_checkpoints() -> None:
+    import threading
+
+    for t in threading.enumerate():
+        if t.name == "stingcal-wal-checkpoint":
+            t.join(60)
+
+
+def test_sqlite_import_leaves_the_log_copy_to_a_thread(tmp_path, camp, monkeypatch):
+    """The import's commit does not copy SQLite's write-ahead log into the file (0.33 s of a 1,010-run
+    import); a thread does, after it; the connections check-point automatically again afterwards."""
+    import stingcal.store.importing as importing
+    from stingcal.store.db import defer_checkpoint
+
+    st = Store(tmp_path / "s.sqlite")
+    st.upgrade()
+    with session_scope(st.engine) as s:
+        defer_checkpoint(s)
+        assert s.connection().exec_driver_sql("PRAGMA wal_autocheckpoint").scalar() == 0
+    conns = [st.engine.raw_connection() for _ in range(3)]  # the deferred one among them, back from the pool
+    assert {c.driver_connection.execute("PRAGMA wal_autocheckpoint").fetchone()[0] for c in conns} == {1000}
+    for c in conns:
+        c.close()
+    _join_checkpoints()
+    empty = (tmp_path / "s.sqlite").stat().st_size  # the schema alone
+    made = []
+    monkeypatch.setattr(importing, "checkpoint_in_background", made.append)  # no copy: the data stay in the log
+    rep = st.import_campaign(camp)
+    assert made == [st.engine] and len(rep.runs_added) == 10
+    with st.engine.connect() as c:
+        stored = c.exec_driver_sql("SELECT sum(stored_bytes) FROM records").scalar()
+    assert stored > 100_000 and (tmp_path / "s.sqlite").stat().st_size - empty < stored  # not in the file yet
+    monkeypatch.undo()
+    importing.checkpoint_in_background(st.engine)
+    _join_checkpoints()
+    assert (tmp_path / "s.sqlite").stat().st_size - empty > stored  # the thread copied the records in
+    assert Store(tmp_path / "s.sqlite").list_runs()[0]["run_id"]  # and a new connection reads them
+    st.engine.dispose()
+
+
 def test_failed_import_leaves_database_exactly_as_it_was(store, camp, tmp_path):
     store.import_campaign(camp)
     before = dump(store.engine)

@@ -9,6 +9,7 @@ finds the database locked retries its whole transaction.
 
 from __future__ import annotations
 
+import threading
 import time
 import weakref
 from contextlib import contextmanager
@@ -25,7 +26,8 @@ if TYPE_CHECKING:
     from alembic.config import Config
 
 __all__ = ["DEFAULT_DB", "make_engine", "upgrade", "downgrade", "current_revision", "head_revision",
-           "session_scope", "migrations_dir", "retry_locked", "check_schema", "HEAD_REVISION", "in_chunks"]
+           "session_scope", "migrations_dir", "retry_locked", "check_schema", "HEAD_REVISION", "in_chunks",
+           "defer_checkpoint", "checkpoint_in_background", "dispose_engines"]
 
 DEFAULT_DB = "stingcal.sqlite"
 from stingcal_migrations import HEAD_REVISION  # noqa: E402  (the newest revision, without loading Alembic)
@@ -37,9 +39,26 @@ def _url(db: str | Path) -> str:
     return s if "://" in s else f"sqlite:///{Path(s).resolve()}"
 
 
+#: every engine :func:`make_engine` made that is still alive (see :func:`dispose_engines`)
+_ENGINES: "weakref.WeakSet[Engine]" = weakref.WeakSet()
+
+
+def dispose_engines() -> None:
+    """Close the pooled connections of every live engine this process made (a program that ends without
+    the interpreter's finalization calls it: SQLite then folds its write-ahead log into the file and
+    removes it, as it does when a connection is closed)."""
+    for engine in list(_ENGINES):
+        engine.dispose()
+
+
 def make_engine(db: str | Path = DEFAULT_DB, busy_timeout_s: float = 30.0) -> Engine:
     """Engine for a path or URL; SQLite gets WAL, ``busy_timeout`` and ``foreign_keys``."""
-    url = _url(db)
+    engine = _make_engine(_url(db), busy_timeout_s)
+    _ENGINES.add(engine)
+    return engine
+
+
+def _make_engine(url: str, busy_timeout_s: float) -> Engine:
     if url.startswith("sqlite"):
         engine = create_engine(url, connect_args={"timeout": busy_timeout_s})
 
@@ -56,6 +75,11 @@ def make_engine(db: str | Path = DEFAULT_DB, busy_timeout_s: float = 30.0) -> En
             cur.execute("PRAGMA synchronous=NORMAL")
             cur.close()
 
+        @event.listens_for(engine, "checkin")
+        def _restore_checkpoint(dbapi_conn, record) -> None:  # noqa: ANN001
+            if record.info.pop(_DEFERRED, False):  # see defer_checkpoint
+                dbapi_conn.execute(f"PRAGMA wal_autocheckpoint={_AUTOCHECKPOINT_PAGES}")
+
         # let SQLAlchemy's BEGIN take the write lock up front (no lock upgrades that deadlock)
         @event.listens_for(engine, "connect")
         def _no_autobegin(dbapi_conn, _record) -> None:  # noqa: ANN001
@@ -69,6 +93,51 @@ def make_engine(db: str | Path = DEFAULT_DB, busy_timeout_s: float = 30.0) -> En
 
         return engine
     return create_engine(url, pool_pre_ping=True)
+
+
+_DEFERRED = "stingcal_deferred_checkpoint"
+_AUTOCHECKPOINT_PAGES = 1000  # SQLite's default
+
+
+def defer_checkpoint(session: Session) -> None:
+    """No automatic WAL checkpoint at the commit of ``session``'s transaction (SQLite; nothing elsewhere).
+
+    SQLite copies the write-ahead log into the database file in the commit that takes the log past
+    1,000 pages: for an import of a 1,010-run campaign (88 MB of records) that copy is 0.33 s of a
+    0.37 s commit, while the importing process waits.  The connection gets its automatic checkpoint
+    back when it returns to the pool; :func:`checkpoint_in_background` makes the copy meanwhile.
+    Nothing is less safe: a committed transaction is in the log, which SQLite replays on open.
+    """
+    conn = session.connection()
+    if conn.dialect.name == "sqlite":
+        conn.exec_driver_sql("PRAGMA wal_autocheckpoint=0")
+        conn.connection.info[_DEFERRED] = True
+
+
+def checkpoint_in_background(engine: Engine) -> threading.Thread | None:
+    """Copy SQLite's write-ahead log into the database file on a thread of this process (the copy runs in
+    SQLite's C code, without the GIL, beside what the process does next); None for other databases.
+
+    PASSIVE: it takes no lock that makes a reader or a writer wait, and leaves what a reader still needs
+    for a later checkpoint.  A failure is harmless (the log stays valid; the next checkpoint copies it).
+    The thread is not a daemon: the interpreter lets it finish before the process exits.
+    """
+    if engine.dialect.name != "sqlite":
+        return None
+
+    def run() -> None:
+        try:
+            raw = engine.raw_connection()
+            try:
+                raw.driver_connection.execute("PRAGMA wal_checkpoint(PASSIVE)")
+            finally:
+                raw.close()
+        except Exception:  # noqa: BLE001  (a busy or closed store: the next checkpoint does it)
+            pass
+
+    t = threading.Thread(target=run, name="stingcal-wal-checkpoint")
+    t.start()
+    return t
 
 
 def migrations_dir() -> Path:

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from ..errors import InputDataError, Problem, StingcalError
 from ..hashing import content_hash, jsonable, session_hash
-from .db import in_chunks
+from .db import checkpoint_in_background, defer_checkpoint, in_chunks
 from .schema import AuditEntry, BenchSessionRow, RecordBlob, Rig, RunRow, utcnow
 
 __all__ = ["ImportMixin", "ImportReport"]
@@ -78,6 +78,8 @@ class ImportMixin:
             # a problem already found: nothing is written, but the records are read on, so that the error
             # names every problem of the campaign at once (as 'stingcal check' does)
             rig_row = None if blocking(probs) else self._rig(s, camp)
+            if rig_row is not None:
+                defer_checkpoint(s)  # the records' log is copied into the file after the commit, on a thread
             added, skipped = ([], []) if rig_row is None else self._import_bench(s, rig_row, bench, hashes, progress)
             radded: list[str] = []
             rskipped: list[str] = []
@@ -105,9 +107,11 @@ class ImportMixin:
                                 tuple(p for p in probs if p.kind == "signal"), fitted)
 
         try:
-            return self._tx(write)
+            report = self._tx(write)
         except IntegrityError as exc:  # a concurrent import stored the same item first
             raise StingcalError(f"import of {folder} collided with another writer; run it again: {exc.orig}") from exc
+        checkpoint_in_background(self.engine)
+        return report
 
     def _fit_bench_meanwhile(self, s: Session, rig_id: str, session_ids: list[str]) -> tuple[str, Any] | None:
         """The bench fit of ``process``, in the import's transaction while the workers read records (the
