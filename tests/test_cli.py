@@ -51,6 +51,30 @@ def test_usage_error_exits_2():
     assert runner.invoke(app, ["check"]).exit_code == 2
 
 
+def _entry(*args: str) -> "subprocess.CompletedProcess":
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "stingcal_cli.main", *args], capture_output=True, text=True)
+
+
+def test_the_entry_point_keeps_exit_codes_output_and_a_clean_store(tmp_path):
+    """The console script ends with os._exit after its work: every byte of stdout still arrives, the exit
+    codes are the documented ones, and the SQLite store is closed (no write-ahead log left beside it)."""
+    db = tmp_path / "s.sqlite"
+    r = _entry("process", str(SAMPLE), "--db", str(db), "--reports", str(tmp_path / "rep"), "--json",
+               "--audits", "none")
+    assert r.returncode == 0, r.stderr
+    assert len(json.loads(r.stdout)["runs"]) == 10  # the whole document, flushed before the exit
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rep", "s.sqlite"]  # no s.sqlite-wal, -shm
+    r = _entry("list", "runs", "--db", str(db), "--json")
+    assert r.returncode == 0 and len(json.loads(r.stdout)) == 10
+    r = _entry("import", str(tmp_path / "missing"), "--db", str(db))
+    assert r.returncode == 1 and r.stderr.strip().startswith("error: ") and "missing" in r.stderr
+    assert _entry("check").returncode == 2
+    assert _entry("--help").returncode == 0
+
+
 def test_every_command_has_help():
     for cmd in ["simulate", "check", "summary", "demo", "reduce", "bench", "tare", "init", "db", "import",
                 "approve", "retire", "show", "list", "diff", "audit", "process"]:
