@@ -13,6 +13,7 @@ worker starts in milliseconds) and spawned elsewhere; each reads CSV files on on
 
 from __future__ import annotations
 
+import gc
 import multiprocessing
 import os
 from contextlib import contextmanager
@@ -67,8 +68,15 @@ def _mapper(workers: int, n_items: int, context: dict[str, Any]) -> Iterator[Cal
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     ctx = multiprocessing.get_context(method)
     chunk = max(1, min(16, n_items // (8 * workers)))
-    with ctx.Pool(min(workers, n_items), initializer=_init_worker, initargs=(context,)) as pool:
-        yield lambda fn, items: pool.imap(fn, items, chunksize=chunk)
+    # Python's advice for fork without exec (gc.freeze): the objects that exist now (the loaded modules, the
+    # campaign so far) go to the collector's permanent generation while the pool runs, so that neither the
+    # workers' collections (which would also copy the pages they touch) nor the parent's scan them again
+    gc.freeze()
+    try:
+        with ctx.Pool(min(workers, n_items), initializer=_init_worker, initargs=(context,)) as pool:
+            yield lambda fn, items: pool.imap(fn, items, chunksize=chunk)
+    finally:
+        gc.unfreeze()
 
 
 # --------------------------------------------------------------------------- reading records for the import
