@@ -61,6 +61,23 @@ def test_upgrade_from_empty_and_round_trip(db_url):
     e.dispose()
 
 
+def test_the_migrated_schema_is_the_models_schema(db_url):
+    """Alembic's comparison of a store upgraded to head with the tables the library declares finds
+    nothing to change: the migrations and the models describe one schema (columns, types, nullability,
+    keys, indexes)."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    from stingcal.store.schema import Base
+
+    e = make_engine(db_url)
+    upgrade(e)
+    with e.connect() as c:
+        diffs = compare_metadata(MigrationContext.configure(c), Base.metadata)
+    e.dispose()
+    assert diffs == []
+
+
 def test_migration_carries_data(db_url):
     """0002 adds runs.duration_s and fills it for runs stored under 0001."""
     e = make_engine(db_url)

@@ -8,7 +8,7 @@ Create Date: 2026-12-14
 import sqlalchemy as sa
 from alembic import op
 
-from stingcal.store.schema import UTCDateTime
+from stingcal.store.tables import UTCDateTime
 
 from stingcal_migrations.immutable import protect, unprotect
 

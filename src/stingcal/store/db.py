@@ -221,10 +221,10 @@ def in_chunks(values: list, size: int = 500) -> Iterator[list]:
 def _guard_immutable(session: Session, _ctx, _instances) -> None:  # noqa: ANN001
     """Refuse, before SQL is sent, to change or delete a row of an immutable table."""
     from ..errors import ImmutableRecordError
-    from .schema import IMMUTABLE_TABLES
+    from .tables import IMMUTABLE_TABLES
 
     for obj in list(session.dirty) + list(session.deleted):
-        table = getattr(obj, "__tablename__", None)
+        table = getattr(getattr(obj, "__table__", None), "name", None)
         if table in IMMUTABLE_TABLES and (obj in session.deleted or session.is_modified(obj)):
             what = "delete" if obj in session.deleted else "change"
             label = getattr(obj, "label", None) or getattr(obj, "run_id", None) or getattr(obj, "session_id", None)

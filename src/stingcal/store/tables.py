@@ -1,0 +1,187 @@
+"""The store's tables, in SQLAlchemy Core: the one description of its columns, keys and indexes.
+
+The ORM classes of :mod:`stingcal.store.schema` are mapped onto these tables (SQLAlchemy's
+"declarative with imperative table"); the commands that only read (``list``, ``show version``,
+``diff``: :mod:`stingcal.store.catalog`) query them without loading the ORM.  The migrations build
+exactly this schema (a test compares them with Alembic).
+
+Every versioned or raw-input row is immutable: the database refuses UPDATE and DELETE on them
+(triggers created by the migrations, on SQLite and PostgreSQL).  Times are stored as naive UTC and
+returned as aware UTC (:class:`UTCDateTime`).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Any
+
+from sqlalchemy import (JSON, Boolean, CheckConstraint, Column, DateTime, Float, ForeignKey, Index, Integer,
+                        LargeBinary, MetaData, String, Table, Text, TypeDecorator)
+
+__all__ = ["metadata", "UTCDateTime", "utcnow", "IMMUTABLE_TABLES", "rigs", "bench_sessions", "runs",
+           "calibration_versions", "calibration_sources", "tare_versions", "tare_sources", "version_states",
+           "reductions", "audit_log", "diagnoses", "records", "reduction_failures"]
+
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+metadata = MetaData(naming_convention=NAMING)
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class UTCDateTime(TypeDecorator):
+    """Aware UTC datetimes, stored naive UTC (SQLite has no time zones)."""
+
+    impl = DateTime
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Any) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            raise ValueError(f"naive datetime {value!r}: stingcal stores UTC-aware times only")
+        return value.astimezone(timezone.utc).replace(tzinfo=None)
+
+    def process_result_value(self, value: datetime | None, dialect: Any) -> datetime | None:
+        return None if value is None else value.replace(tzinfo=timezone.utc)
+
+
+def _pk() -> Column:
+    return Column("id", Integer, primary_key=True)
+
+
+def _req(name: str, type_: Any, *args: Any, **kw: Any) -> Column:
+    """A column that must hold a value."""
+    return Column(name, type_, *args, nullable=False, **kw)
+
+
+def _opt(name: str, type_: Any, *args: Any) -> Column:
+    """A column that may be NULL."""
+    return Column(name, type_, *args, nullable=True)
+
+
+#: a rig as its rig.json describes it (one row per distinct content)
+rigs = Table(
+    "rigs", metadata, _pk(),
+    _req("rig_id", String(64), unique=True), _req("plane", String(8)), _req("description", Text, default=""),
+    _req("model", JSON), _req("sting_gage_instrumented", Boolean), _req("content_hash", String(64)),
+    _req("imported_at", UTCDateTime))
+
+#: a bench session with its raw points in base units
+bench_sessions = Table(
+    "bench_sessions", metadata, _pk(),
+    _req("session_id", String(64), unique=True), _req("rig_pk", Integer, ForeignKey("rigs.id")),
+    _req("kind", String(32)), _req("started_at", UTCDateTime), _req("operator", String(64), default=""),
+    _req("notes", Text, default=""), _req("points", JSON), _req("content_hash", String(64), unique=True),
+    _req("source_path", Text), _req("imported_at", UTCDateTime))
+
+#: an oscillation record: its header, the hash of its data and where the file lives
+runs = Table(
+    "runs", metadata, _pk(),
+    _req("run_id", String(64), unique=True), _req("rig_pk", Integer, ForeignKey("rigs.id")),
+    _req("technique", String(16)), _req("condition", String(16)), _req("recorded_at", UTCDateTime),
+    _req("header", JSON), _req("n_samples", Integer), _req("record_hash", String(64), unique=True),
+    _req("source_path", Text), _req("imported_at", UTCDateTime),
+    _opt("duration_s", Float),  # added by migration 0002
+    Index("ix_runs_rig_pk_recorded_at", "rig_pk", "recorded_at"))
+
+
+def _version_columns(own: str) -> list[Column]:
+    """What a calibration and a tare version row both hold (``own``: the table, for ``supersedes_pk``)."""
+    return [_req("content_hash", String(64)), _req("software_version", String(32)),
+            _req("created_at", UTCDateTime), _req("effective_from", UTCDateTime), _req("created_by", String(64)),
+            _opt("supersedes_pk", Integer, ForeignKey(f"{own}.id")),
+            #: the model terms it includes with their parameters (migration 0003; NULL: the defaults)
+            _opt("terms", JSON),
+            #: what made it: ``{"kind": "fit"}`` or an amendment from a stored diagnosis (migration 0003)
+            _opt("provenance", JSON)]
+
+
+#: one immutable set of bench constants with covariance, diagnostics and fit model
+calibration_versions = Table(
+    "calibration_versions", metadata, _pk(),
+    _req("rig_pk", Integer, ForeignKey("rigs.id")), _req("constants", JSON), _req("covariance", JSON),
+    _req("diagnostics", JSON), _req("fit_model", JSON), *_version_columns("calibration_versions"))
+
+calibration_sources = Table(
+    "calibration_sources", metadata,
+    Column("calibration_pk", Integer, ForeignKey("calibration_versions.id"), primary_key=True),
+    Column("session_pk", Integer, ForeignKey("bench_sessions.id"), primary_key=True))
+
+#: one immutable tare: I_y, M_thetadot_f (and J_t) with covariance joint with its calibration
+tare_versions = Table(
+    "tare_versions", metadata, _pk(),
+    _req("rig_pk", Integer, ForeignKey("rigs.id")),
+    _req("calibration_pk", Integer, ForeignKey("calibration_versions.id")),
+    _req("values", JSON), _req("covariance", JSON), _req("diagnostics", JSON), _req("sting_source", String(16)),
+    *_version_columns("tare_versions"))
+
+tare_sources = Table(
+    "tare_sources", metadata,
+    Column("tare_pk", Integer, ForeignKey("tare_versions.id"), primary_key=True),
+    Column("run_pk", Integer, ForeignKey("runs.id"), primary_key=True))
+
+#: append-only life events of versions: ``draft``, ``approved``, ``retired``
+version_states = Table(
+    "version_states", metadata, _pk(),
+    _opt("calibration_pk", Integer, ForeignKey("calibration_versions.id")),
+    _opt("tare_pk", Integer, ForeignKey("tare_versions.id")),
+    _req("state", String(16)), _req("at", UTCDateTime), _req("actor", String(64)), _req("reason", Text, default=""),
+    CheckConstraint("(calibration_pk IS NULL) <> (tare_pk IS NULL)", name="one_version"),
+    CheckConstraint("state IN ('draft', 'approved', 'retired')", name="state"),
+    Index("ix_version_states_calibration_pk", "calibration_pk"), Index("ix_version_states_tare_pk", "tare_pk"))
+
+#: one reduction of one run with the exact versions used (append-only)
+reductions = Table(
+    "reductions", metadata, _pk(),
+    _req("run_pk", Integer, ForeignKey("runs.id")),
+    _req("calibration_pk", Integer, ForeignKey("calibration_versions.id")),
+    _req("tare_pk", Integer, ForeignKey("tare_versions.id")),
+    _req("sting_source", String(16)), _req("results", JSON), _req("lookup", JSON),
+    _req("software_version", String(32)), _req("created_at", UTCDateTime), _req("created_by", String(64)))
+
+#: append-only log of who did what when
+audit_log = Table(
+    "audit_log", metadata, _pk(),
+    _req("at", UTCDateTime), _req("actor", String(64)), _req("action", String(32)), _req("entity", String(32)),
+    _req("entity_id", String(64)), _req("detail", JSON))
+
+#: one stored diagnosis against a calibration and tare (migration 0003); its hash covers the versions,
+#: the baseline and the result, not the time
+diagnoses = Table(
+    "diagnoses", metadata, _pk(),
+    _req("rig_pk", Integer, ForeignKey("rigs.id")),
+    _opt("calibration_pk", Integer, ForeignKey("calibration_versions.id")),
+    _opt("tare_pk", Integer, ForeignKey("tare_versions.id")),
+    _req("baseline", JSON), _req("result", JSON), _req("content_hash", String(64), unique=True),
+    _req("software_version", String(32)), _req("created_at", UTCDateTime), _req("created_by", String(64)))
+
+#: a raw record's samples, packed and compressed (:mod:`stingcal.store.blobs`), keyed by its hash
+#: (migration 0004); ``raw_bytes``: its float64 size, ``stored_bytes``: what the store holds
+records = Table(
+    "records", metadata,
+    Column("sha256", String(64), primary_key=True), _req("codec", String(32)), _req("layout", JSON),
+    _req("data", LargeBinary), _req("raw_bytes", Integer), _req("stored_bytes", Integer),
+    _req("created_at", UTCDateTime))
+
+#: a run whose reduction could not be made, with the versions tried and why (migration 0004)
+reduction_failures = Table(
+    "reduction_failures", metadata, _pk(),
+    _req("run_pk", Integer, ForeignKey("runs.id")),
+    _opt("calibration_pk", Integer, ForeignKey("calibration_versions.id")),
+    _opt("tare_pk", Integer, ForeignKey("tare_versions.id")),
+    _req("reason", Text), _req("software_version", String(32)), _req("created_at", UTCDateTime),
+    _req("created_by", String(64)))
+
+#: tables whose rows may never be updated or deleted
+IMMUTABLE_TABLES = ("rigs", "bench_sessions", "runs", "calibration_versions", "calibration_sources",
+                    "tare_versions", "tare_sources", "version_states", "reductions", "audit_log", "diagnoses",
+                    "records", "reduction_failures")
