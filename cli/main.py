@@ -114,6 +114,13 @@ def _store(db: str | None):
     return Store(db or _db_default())
 
 
+def _catalog(db: str | None):
+    """The store for a command that only lists or compares (no ORM loaded: see stingcal.store.catalog)."""
+    from stingcal.store.catalog import Catalog
+
+    return Catalog(db or _db_default())
+
+
 # ============================================================================ campaign files
 @app.command()
 @domain_errors
@@ -759,7 +766,7 @@ def show_run(run_id: str, db: str = typer.Option(None, "--db", help=DB_HELP),
 @domain_errors
 def show_version(version: str, db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
     """One version's row of the version list (JSON)."""
-    rows = [v for v in _store(db).list_versions() if v["version"] == version]
+    rows = [v for v in _catalog(db).list_versions() if v["version"] == version]
     if not rows:
         raise InputDataError(Problem("show version", version, "no such version"))
     emit_json(rows[0])
@@ -769,7 +776,7 @@ def show_version(version: str, db: str = typer.Option(None, "--db", help=DB_HELP
 @domain_errors
 def list_runs(db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
     """Stored runs with how often each was reduced."""
-    rows = _store(db).list_runs()
+    rows = _catalog(db).list_runs()
     if as_json:
         emit_json(rows)
         return
@@ -787,7 +794,7 @@ def list_runs(db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool 
 def list_versions(db: str = typer.Option(None, "--db", help=DB_HELP),
                   as_json: bool = typer.Option(False, "--json")) -> None:
     """Calibration and tare versions with their state and effective time."""
-    rows = _store(db).list_versions()
+    rows = _catalog(db).list_versions()
     if as_json:
         emit_json(rows)
         return
@@ -807,7 +814,7 @@ def diff(a: str, b: str, db: str = typer.Option(None, "--db", help=DB_HELP),
          as_json: bool = typer.Option(False, "--json")) -> None:
     """Two versions side by side: constants (change, relative, in standard errors) and terms added, removed
     or changed."""
-    d = _store(db).diff(a, b)
+    d = _catalog(db).diff(a, b)
     if as_json:
         emit_json(d)
         return

@@ -14,16 +14,14 @@ import time
 import weakref
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable, Iterator, TypeVar
-
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable, Iterator, TypeVar
 
 from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.exc import OperationalError, ProgrammingError
-from sqlalchemy.orm import Session, sessionmaker
 
 if TYPE_CHECKING:
     from alembic.config import Config
+    from sqlalchemy.orm import Session
 
 __all__ = ["DEFAULT_DB", "make_engine", "upgrade", "downgrade", "current_revision", "head_revision",
            "session_scope", "migrations_dir", "retry_locked", "check_schema", "HEAD_REVISION", "in_chunks",
@@ -235,6 +233,8 @@ def _guard_immutable(session: Session, _ctx, _instances) -> None:  # noqa: ANN00
 @contextmanager
 def session_scope(engine: Engine) -> Iterator[Session]:
     """One transaction: commit on success, roll back everything on any error."""
+    from sqlalchemy.orm import sessionmaker  # (the ORM: not loaded by the read-only listings)
+
     session = sessionmaker(bind=engine, expire_on_commit=False)()
     event.listen(session, "before_flush", _guard_immutable)
     try:

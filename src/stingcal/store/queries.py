@@ -1,4 +1,5 @@
-"""Read-only queries of the store: show, list, diff, the audit log and everything an audit report needs.
+"""Read-only queries of the store through the ORM: a run, the audit log and everything an audit report needs
+(the listings and the diff are :mod:`stingcal.store.catalog`'s, on the Core tables).
 
 A mixin of :class:`stingcal.store.repository.Store`: it uses the store's transaction and row helpers
 and writes nothing.
@@ -6,13 +7,12 @@ and writes nothing.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from ..errors import InputDataError, Problem, RecordNotFound
+from ..errors import RecordNotFound
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow,
                      ReductionRow, RunRow, TareSource, TareVersion, VersionState)
 from .versions import version_terms
@@ -64,80 +64,6 @@ class StoreQueries:
                     "latest_reduction": None if last is None else {
                         "calibration": last.calibration.label, "tare": last.tare.label,
                         "created_at": last.created_at.isoformat(), "results": last.results}}
-
-        return self._tx(work)
-
-    def list_versions(self) -> list[dict[str, Any]]:
-        """Every calibration and tare version: state, effective time, terms, what made it."""
-        def work(s: Session) -> list[dict[str, Any]]:
-            out = []
-            for cls in (CalibrationVersion, TareVersion):
-                for v in s.execute(select(cls).order_by(cls.id)).scalars():
-                    prov = v.provenance or {"kind": "fit"}
-                    out.append({"version": v.label, "rig_id": v.rig.rig_id, "state": state_of(s, v),
-                                "effective_from": v.effective_from.isoformat(), "created_at": v.created_at.isoformat(),
-                                "created_by": v.created_by, "sha256": v.content_hash,
-                                "supersedes": _label(cls, v.supersedes_pk),
-                                "terms": [t["term"] for t in version_terms(v)],
-                                "made_by": prov.get("kind", "fit") + (f" from {prov['diagnosis']['label']}"
-                                                                      if prov.get("diagnosis") else ""),
-                                **({"calibration": v.calibration.label} if cls is TareVersion else {})})
-            return out
-
-        return self._tx(work)
-
-    def list_runs(self) -> list[dict[str, Any]]:
-        def work(s: Session) -> list[dict[str, Any]]:
-            n_red = dict(s.execute(select(ReductionRow.run_pk, func.count()).group_by(ReductionRow.run_pk)).all())
-            return [{"run_id": r.run_id, "rig_id": r.rig.rig_id, "technique": r.technique, "condition": r.condition,
-                     "recorded_at": r.recorded_at.isoformat(), "duration_s": r.duration_s,
-                     "reductions": n_red.get(r.id, 0), "sha256": r.record_hash}
-                    for r in s.execute(select(RunRow).order_by(RunRow.recorded_at)).scalars()]
-
-        return self._tx(work)
-
-    def diff(self, a: str, b: str) -> dict[str, Any]:
-        """Two calibration (or two tare) versions side by side: each constant's change (relative and in
-        standard errors), the terms added, removed or changed, and what made each version."""
-        def work(s: Session) -> dict[str, Any]:
-            va, vb = self._version(s, a), self._version(s, b)
-            if type(va) is not type(vb):
-                raise InputDataError(Problem("diff", f"{a} {b}", "compare two calibrations or two tares"))
-            ca = va.constants if isinstance(va, CalibrationVersion) else va.values
-            cb = vb.constants if isinstance(vb, CalibrationVersion) else vb.values
-            rows = []
-            for n in sorted(set(ca) | set(cb)):
-                x, y = ca.get(n), cb.get(n)
-                if not isinstance(x, dict) or not isinstance(y, dict):
-                    rows.append({"constant": n, a: x and x["value"] if isinstance(x, dict) else None,
-                                 b: y and y["value"] if isinstance(y, dict) else None, "change": None,
-                                 "relative": None, "sigmas": None})
-                    continue
-                dv = y["value"] - x["value"]
-                se = math.hypot(x["stderr"], y["stderr"])
-                rows.append({"constant": n, a: x["value"], b: y["value"], "change": dv,
-                             "relative": dv / x["value"] if x["value"] else None,
-                             "sigmas": dv / se if se else None})
-            ta = {t["term"]: t["parameters"] for t in version_terms(va)}
-            tb = {t["term"]: t["parameters"] for t in version_terms(vb)}
-            terms = []
-            for ref in sorted(set(ta) | set(tb)):
-                if ref not in ta or ref not in tb:
-                    terms.append({"term": ref, "change": "added" if ref in tb else "removed",
-                                  "parameters": tb.get(ref) or ta.get(ref)})
-                    continue
-                pars = {}
-                for n in sorted(set(ta[ref]) | set(tb[ref])):
-                    x, y = ta[ref].get(n), tb[ref].get(n)
-                    if x and y:
-                        se = math.hypot(x.get("stderr", 0.0), y.get("stderr", 0.0))
-                        pars[n] = {a: x["value"], b: y["value"], "sigmas": (y["value"] - x["value"]) / se if se else None}
-                    else:
-                        pars[n] = {a: x and x["value"], b: y and y["value"], "sigmas": None}
-                changed = any(p[a] != p[b] for p in pars.values())
-                terms.append({"term": ref, "change": "changed" if changed else "same", "parameters": pars})
-            return {"constants": rows, "terms": terms,
-                    "made_by": {a: va.provenance or {"kind": "fit"}, b: vb.provenance or {"kind": "fit"}}}
 
         return self._tx(work)
 

@@ -18,11 +18,12 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
 from .. import __version__
-from ..errors import InputDataError, Problem, RecordNotFound, StingcalError
+from ..errors import RecordNotFound, StingcalError
 from ..formats import BenchHeader, BenchSession, ModelInfo, RunRecord
 from ..hashing import content_hash, jsonable
 from .db import (DEFAULT_DB, HEAD_REVISION, check_schema, current_revision, make_engine, retry_locked,
                  session_scope, upgrade)
+from .catalog import Catalog, parse_label
 from .evidence import EvidenceMixin
 from .importing import ImportMixin, ImportReport
 from .reducing import Lookup, Reduced, ReductionMixin
@@ -44,14 +45,7 @@ __all__ = ["Store", "ImportReport", "Lookup", "Reduced"]
 _state = state_of
 
 
-def _parse_label(label: str) -> tuple[str, int]:
-    kind, _, num = label.partition("-")
-    if kind not in ("CAL", "TARE") or not num.isdigit():
-        raise InputDataError(Problem("version", label, "expected a version label such as CAL-0001 or TARE-0002"))
-    return kind, int(num)
-
-
-class Store(ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
+class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
     """The calibration store at a SQLite path or SQLAlchemy URL.
 
     Parameters
@@ -257,7 +251,7 @@ class Store(ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
         self._log(s, "fit", kind, v.label, sha256=v.content_hash, **detail)
 
     def _version(self, s: Session, label: str) -> CalibrationVersion | TareVersion:
-        kind, num = _parse_label(label)
+        kind, num = parse_label(label)
         cls = CalibrationVersion if kind == "CAL" else TareVersion
         row = s.get(cls, num)
         if row is None:

@@ -12,10 +12,10 @@ from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 from ..errors import StingcalError
-from .schema import CalibrationVersion, TareVersion
 
 if TYPE_CHECKING:  # numpy, the constants and the effect catalogue load when constants are built
     from ..constants import Constants
+    from .schema import CalibrationVersion, TareVersion
 
 __all__ = ["calibration_terms", "tare_terms", "version_terms", "calibration_constants", "constants_of",
            "terms_json"]
@@ -52,11 +52,14 @@ def tare_terms(tv: TareVersion) -> tuple[str, ...]:
     return tuple(t["term"] for t in tv.terms)
 
 
-def version_terms(v: CalibrationVersion | TareVersion) -> list[dict]:
-    """A version's terms with their parameters, as stored (reconstructed for rows older than 0003)."""
+def version_terms(v: CalibrationVersion | TareVersion | Any) -> list[dict]:
+    """A version's terms with their parameters, as stored (reconstructed for rows older than 0003).
+
+    ``v``: an ORM version or a Core row of either table (a calibration row holds ``constants``, a tare
+    row ``values``)."""
     if v.terms is not None:
         return list(v.terms)
-    if isinstance(v, CalibrationVersion):
+    if hasattr(v, "constants"):
         pars = {n: v.constants[n] for n in ("dM_theta_f_dN", "dM_theta_f_dA") if n in v.constants}
         return [{"term": "load_dependent_stiffness", "parameters": pars}]
     out = []

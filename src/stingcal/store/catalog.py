@@ -1,0 +1,160 @@
+"""What the store holds, listed and compared without the ORM: ``list versions``, ``list runs``, ``show
+version`` and ``diff``.
+
+These commands compute nothing; they should answer as fast as a process can start.  They read the Core
+tables of :mod:`stingcal.store.tables` through one read-only connection, so neither the ORM nor the
+store's write paths are loaded (about 0.1 s of a 0.5 s command).  :class:`~stingcal.store.repository.Store`
+is a :class:`Catalog`: the same methods answer the library's callers.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Callable
+
+from sqlalchemy import Connection, Engine, Row, func, select
+
+from ..errors import InputDataError, Problem, RecordNotFound
+from . import tables as t
+from .db import DEFAULT_DB, check_schema, make_engine
+from .versions import version_terms
+
+__all__ = ["Catalog", "parse_label", "version_label"]
+
+
+def parse_label(label: str) -> tuple[str, int]:
+    """``("CAL" | "TARE", number)`` of a version label such as ``CAL-0001``."""
+    kind, _, num = label.partition("-")
+    if kind not in ("CAL", "TARE") or not num.isdigit():
+        raise InputDataError(Problem("version", label, "expected a version label such as CAL-0001 or TARE-0002"))
+    return kind, int(num)
+
+
+def version_label(kind: str, pk: int | None) -> str | None:
+    """The label of calibration (``kind`` ``CAL``) or tare (``TARE``) version ``pk``."""
+    return None if pk is None else f"{kind}-{pk:04d}"
+
+
+_TABLES = {"CAL": t.calibration_versions, "TARE": t.tare_versions}
+_STATE_COLUMN = {"CAL": t.version_states.c.calibration_pk, "TARE": t.version_states.c.tare_pk}
+
+
+class Catalog:
+    """The store's read-only listings at a SQLite path or SQLAlchemy URL (or on ``engine``)."""
+
+    def __init__(self, db: str | Path = DEFAULT_DB, engine: Engine | None = None):
+        self.engine = engine or make_engine(db)
+
+    def _read(self, fn: Callable[[Connection], Any]) -> Any:
+        check_schema(self.engine)
+        with self.engine.connect().execution_options(read_only=True) as c:
+            try:
+                return fn(c)
+            finally:
+                c.rollback()
+
+    @staticmethod
+    def _states(c: Connection, kind: str) -> dict[int, str]:
+        """Each version's current state: its last state event (a version with none is ``draft``)."""
+        col = _STATE_COLUMN[kind]
+        rows = c.execute(select(col, t.version_states.c.state).where(col.is_not(None))
+                         .order_by(t.version_states.c.id))
+        return {pk: state for pk, state in rows}
+
+    @staticmethod
+    def _version_row(c: Connection, label: str) -> tuple[str, Row]:
+        kind, num = parse_label(label)
+        table = _TABLES[kind]
+        row = c.execute(select(table).where(table.c.id == num)).first()
+        if row is None:
+            raise RecordNotFound(f"no version {label} in the store")
+        return kind, row
+
+    def list_versions(self) -> list[dict[str, Any]]:
+        """Every calibration and tare version: state, effective time, terms, what made it."""
+        def work(c: Connection) -> list[dict[str, Any]]:
+            rig_ids = dict(c.execute(select(t.rigs.c.id, t.rigs.c.rig_id)).all())
+            out = []
+            for kind, table in _TABLES.items():
+                states = self._states(c, kind)
+                for v in c.execute(select(table).order_by(table.c.id)):
+                    prov = v.provenance or {"kind": "fit"}
+                    out.append({"version": version_label(kind, v.id), "rig_id": rig_ids[v.rig_pk],
+                                "state": states.get(v.id, "draft"),
+                                "effective_from": v.effective_from.isoformat(), "created_at": v.created_at.isoformat(),
+                                "created_by": v.created_by, "sha256": v.content_hash,
+                                "supersedes": version_label(kind, v.supersedes_pk),
+                                "terms": [term["term"] for term in version_terms(v)],
+                                "made_by": prov.get("kind", "fit") + (f" from {prov['diagnosis']['label']}"
+                                                                      if prov.get("diagnosis") else ""),
+                                **({"calibration": version_label("CAL", v.calibration_pk)} if kind == "TARE" else {})})
+            return out
+
+        return self._read(work)
+
+    def list_runs(self) -> list[dict[str, Any]]:
+        """Every stored run, by its time, with how often it was reduced."""
+        def work(c: Connection) -> list[dict[str, Any]]:
+            red = t.reductions
+            n_red = dict(c.execute(select(red.c.run_pk, func.count()).group_by(red.c.run_pk)).all())
+            q = (select(t.runs, t.rigs.c.rig_id.label("rig_name")).join(t.rigs, t.runs.c.rig_pk == t.rigs.c.id)
+                 .order_by(t.runs.c.recorded_at))
+            return [{"run_id": r.run_id, "rig_id": r.rig_name, "technique": r.technique, "condition": r.condition,
+                     "recorded_at": r.recorded_at.isoformat(), "duration_s": r.duration_s,
+                     "reductions": n_red.get(r.id, 0), "sha256": r.record_hash}
+                    for r in c.execute(q)]
+
+        return self._read(work)
+
+    def diff(self, a: str, b: str) -> dict[str, Any]:
+        """Two calibration (or two tare) versions side by side: each constant's change (relative and in
+        standard errors), the terms added, removed or changed, and what made each version."""
+        def work(c: Connection) -> dict[str, Any]:
+            (ka, va), (kb, vb) = self._version_row(c, a), self._version_row(c, b)
+            if ka != kb:
+                raise InputDataError(Problem("diff", f"{a} {b}", "compare two calibrations or two tares"))
+            ca, cb = (va.constants, vb.constants) if ka == "CAL" else (va.values, vb.values)
+            return {"constants": _constant_changes(ca, cb, a, b),
+                    "terms": _term_changes(version_terms(va), version_terms(vb), a, b),
+                    "made_by": {a: va.provenance or {"kind": "fit"}, b: vb.provenance or {"kind": "fit"}}}
+
+        return self._read(work)
+
+
+def _constant_changes(ca: dict, cb: dict, a: str, b: str) -> list[dict[str, Any]]:
+    rows = []
+    for n in sorted(set(ca) | set(cb)):
+        x, y = ca.get(n), cb.get(n)
+        if not isinstance(x, dict) or not isinstance(y, dict):
+            rows.append({"constant": n, a: x and x["value"] if isinstance(x, dict) else None,
+                         b: y and y["value"] if isinstance(y, dict) else None, "change": None,
+                         "relative": None, "sigmas": None})
+            continue
+        dv = y["value"] - x["value"]
+        se = math.hypot(x["stderr"], y["stderr"])
+        rows.append({"constant": n, a: x["value"], b: y["value"], "change": dv,
+                     "relative": dv / x["value"] if x["value"] else None, "sigmas": dv / se if se else None})
+    return rows
+
+
+def _term_changes(terms_a: list[dict], terms_b: list[dict], a: str, b: str) -> list[dict[str, Any]]:
+    ta = {term["term"]: term["parameters"] for term in terms_a}
+    tb = {term["term"]: term["parameters"] for term in terms_b}
+    out = []
+    for ref in sorted(set(ta) | set(tb)):
+        if ref not in ta or ref not in tb:
+            out.append({"term": ref, "change": "added" if ref in tb else "removed",
+                        "parameters": tb.get(ref) or ta.get(ref)})
+            continue
+        pars = {}
+        for n in sorted(set(ta[ref]) | set(tb[ref])):
+            x, y = ta[ref].get(n), tb[ref].get(n)
+            if x and y:
+                se = math.hypot(x.get("stderr", 0.0), y.get("stderr", 0.0))
+                pars[n] = {a: x["value"], b: y["value"], "sigmas": (y["value"] - x["value"]) / se if se else None}
+            else:
+                pars[n] = {a: x and x["value"], b: y and y["value"], "sigmas": None}
+        changed = any(p[a] != p[b] for p in pars.values())
+        out.append({"term": ref, "change": "changed" if changed else "same", "parameters": pars})
+    return out
