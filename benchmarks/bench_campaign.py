@@ -1,6 +1,6 @@
 """A whole campaign at the speed of reading it (issue 13): whole commands timed on a large campaign.
 
-    python benchmarks/bench_campaign.py [--runs 1000] [--out /tmp/stingcal-campaign] [--memory 3000]
+    python benchmarks/bench_campaign.py [--runs 1000] [--out /tmp/stingcal-campaign] [--memory 3000] [--pairs 0]
 
 Builds the campaign itself: the shipped sample's bench sessions and vacuum/bench runs, plus ``--runs``
 copies of its four wind records (6 s at 1 kHz, 3 channels) under new run ids.  Every command is timed as a
@@ -9,7 +9,8 @@ doing a plain ``pandas.read_csv`` of every record file.  Ratios are measured in 
 
 1. ``stingcal reduce --all --force`` (every run reduced again) on a store that already holds the
    import, the fits and the approvals, with ``--workers 1`` and with the default (the machine's cores);
-2. ``stingcal process`` into a fresh store with its defaults (and ``--workers 1``);
+2. ``stingcal process`` into a fresh store with its defaults (and ``--workers 1``); with ``--pairs N``, N
+   more alternating (baseline, process) pairs, a ratio each;
 3. the same campaign's records as Parquet and as TDMS (``stingcal convert``): reading them beside CSV,
    and their reductions against the CSV's (relative difference);
 4. peak memory (maximum resident set) of ``process`` at ``--runs`` and at ``--memory`` runs;
@@ -143,6 +144,9 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=Path("/tmp/stingcal-campaign"))
     ap.add_argument("--memory", type=int, default=3000, help="runs of the second peak-memory measurement (0: skip)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--pairs", type=int, default=0,
+                    help="then time the baseline and process alternately this many times: one ratio per pair "
+                         "(the machine's minute-to-minute wander cancels within a pair)")
     args = ap.parse_args()
     camp = build(args.out / "campaign", args.runs)
     n_files = len(list((camp / "runs").glob("*.csv")))
@@ -163,6 +167,17 @@ def main() -> int:
             best = w if best is None else min(best, w)
         results[label] = best
         print(f"{label}: {best:.2f} s = {best / base:.2f}x the baseline")
+    ratios = []
+    for _ in range(args.pairs):
+        b = timed([sys.executable, "-c", BASELINE, str(camp)])[0]
+        for suf in ("", "-wal", "-shm"):
+            Path(f"{db}{suf}").unlink(missing_ok=True)
+        w = timed(exe + ["process", str(camp), "--db", str(db), "--reports", str(args.out / "reports"), "--json"])[0]
+        ratios.append(w / b)
+        print(f"pair: baseline {b:.2f} s, process {w:.2f} s = {w / b:.2f}x")
+    if ratios:
+        results["process_pair_ratios"] = ratios
+        print(f"process / baseline over {len(ratios)} pairs: {min(ratios):.2f}x to {max(ratios):.2f}x")
     # the store's size: it keeps every record's samples (issue 14)
     p = subprocess.run([sys.executable, "-c", SIZE, str(db)], capture_output=True, text=True, check=True)
     size = json.loads(p.stdout)
