@@ -747,7 +747,7 @@ app.add_typer(list_app, name="list")
 def show_run(run_id: str, db: str = typer.Option(None, "--db", help=DB_HELP),
              as_json: bool = typer.Option(False, "--json")) -> None:
     """A run, its record hash, the versions it is reduced with and why, and its latest result."""
-    d = _store(db).show_run(run_id)
+    d = _catalog(db).show_run(run_id)
     if as_json:
         emit_json(d)
         return

@@ -234,8 +234,8 @@ def test_hashes_identify_inputs_and_constants(store, camp):
 
 
 def test_the_catalog_lists_and_compares_without_the_orm(store, camp, db_url):
-    """list versions/runs and diff answer from the Core tables: states follow the approve/retire events,
-    labels and links are right, and (in a fresh process) the ORM is never loaded for them."""
+    """list versions/runs, show run and diff answer from the Core tables: states follow the approve/retire
+    events, labels and links are right, and (in a fresh process) the ORM is never loaded for them."""
     from stingcal.store.catalog import Catalog
 
     store.import_campaign(camp)
@@ -249,6 +249,9 @@ def test_the_catalog_lists_and_compares_without_the_orm(store, camp, db_url):
     assert states == {cal1: ("retired", None, None), cal2: ("draft", cal1, None), tare1: ("approved", None, cal1)}
     runs = {r["run_id"]: r["reductions"] for r in cat.list_runs()}
     assert len(runs) == 10 and runs["R-0008"] == 2 and sum(runs.values()) == 2
+    shown = cat.show_run("R-0008")  # its versions were retired/replaced by a draft since its reductions
+    assert shown["latest_reduction"]["calibration"] == cal1 and shown["lookup"]["calibration"] is None
+    assert f"{cal1} not used: it is retired" in shown["lookup"]["explanation"][0]
     d = cat.diff(cal1, cal2)  # the same sessions fitted twice: nothing moved
     assert d["constants"] and all(r["change"] == 0.0 and r["sigmas"] == 0.0 for r in d["constants"])
     with pytest.raises(InputDataError, match="compare two calibrations or two tares"):
@@ -258,7 +261,7 @@ def test_the_catalog_lists_and_compares_without_the_orm(store, camp, db_url):
     with pytest.raises(InputDataError, match="expected a version label"):
         cat.diff(cal1, "CALIBRATION")
     code = ("import sys; from stingcal.store.catalog import Catalog; c = Catalog(sys.argv[1]); "
-            "c.list_versions(); c.list_runs(); c.diff(sys.argv[2], sys.argv[2]); "
+            "c.list_versions(); c.list_runs(); c.diff(sys.argv[2], sys.argv[2]); c.show_run('R-0008'); "
             "print(sorted(m for m in sys.modules if m.startswith(('sqlalchemy.orm', 'stingcal.store.schema'))))")
     p = subprocess.run([sys.executable, "-c", code, db_url, cal1], capture_output=True, text=True)
     assert p.returncode == 0 and p.stdout.strip() == "[]", p.stderr

@@ -1,5 +1,6 @@
 """What the store holds, listed and compared without the ORM: ``list versions``, ``list runs``, ``show
-version`` and ``diff``.
+version``, ``show run`` and ``diff``, and the effective-dated lookup of the versions a run is reduced
+with (:func:`lookup_versions`: the reductions use it too).
 
 These commands compute nothing; they should answer as fast as a process can start.  They read the Core
 tables of :mod:`stingcal.store.tables` through one read-only connection, so neither the ORM nor the
@@ -10,6 +11,8 @@ is a :class:`Catalog`: the same methods answer the library's callers.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any, Callable
 
@@ -20,7 +23,7 @@ from . import tables as t
 from .db import DEFAULT_DB, check_schema, make_engine
 from .versions import version_terms
 
-__all__ = ["Catalog", "parse_label", "version_label"]
+__all__ = ["Catalog", "Lookup", "lookup_versions", "parse_label", "version_label"]
 
 
 def parse_label(label: str) -> tuple[str, int]:
@@ -40,6 +43,99 @@ _TABLES = {"CAL": t.calibration_versions, "TARE": t.tare_versions}
 _STATE_COLUMN = {"CAL": t.version_states.c.calibration_pk, "TARE": t.version_states.c.tare_pk}
 
 
+@dataclass(frozen=True)
+class Lookup:
+    """The versions a run is reduced with, and why (``explanation`` lines a person reads)."""
+
+    run_id: str
+    calibration: str
+    tare: str
+    pinned: bool
+    explanation: tuple[str, ...]
+    #: what is known to be incomplete about the version pair (set by a reduction; every run reduced with it carries them)
+    version_warnings: tuple[str, ...] = ()
+
+
+def _states(c: Connection, kind: str) -> dict[int, str]:
+    """Each version's current state: its last state event (a version with none is ``draft``)."""
+    col = _STATE_COLUMN[kind]
+    rows = c.execute(select(col, t.version_states.c.state).where(col.is_not(None)).order_by(t.version_states.c.id))
+    return {pk: state for pk, state in rows}
+
+
+def _version_row(c: Connection, label: str) -> tuple[str, Row]:
+    kind, num = parse_label(label)
+    table = _TABLES[kind]
+    row = c.execute(select(table).where(table.c.id == num)).first()
+    if row is None:
+        raise RecordNotFound(f"no version {label} in the store")
+    return kind, row
+
+
+def _candidates(c: Connection, kind: str, rig_pk: int, cal_pk: int | None, cache: dict | None
+                ) -> list[tuple[Row, str]]:
+    """The rig's versions of one kind (a tare: fitted with ``cal_pk``) by effective time, with their states.
+
+    Versions are immutable and effective-dated: within one transaction the list may be cached."""
+    key = (kind, rig_pk, cal_pk)
+    if cache is not None and key in cache:
+        return cache[key]
+    table = _TABLES[kind]
+    q = select(table).where(table.c.rig_pk == rig_pk)
+    if cal_pk is not None:
+        q = q.where(table.c.calibration_pk == cal_pk)
+    states = _states(c, kind)
+    rows = [(v, states.get(v.id, "draft")) for v in c.execute(q.order_by(table.c.effective_from, table.c.id))]
+    if cache is not None:
+        cache[key] = rows
+    return rows
+
+
+def _pick(c: Connection, kind: str, run_id: str, rig_pk: int, recorded_at: datetime, why: list[str],
+          cal_pk: int | None = None, cache: dict | None = None) -> Row:
+    name = "calibration" if kind == "CAL" else "tare"
+    chosen = None
+    for v, st in _candidates(c, kind, rig_pk, cal_pk, cache):
+        label = version_label(kind, v.id)
+        if st != "approved":
+            why.append(f"{label} not used: it is {st}")
+        elif v.effective_from > recorded_at:
+            why.append(f"{label} not used: effective from {v.effective_from.isoformat()}, after the run")
+        else:
+            chosen = v
+    if chosen is None:
+        hint = " fitted with the chosen calibration" if cal_pk is not None else ""
+        raise RecordNotFound(f"no approved {name} version{hint} in effect for run {run_id} at "
+                             f"{recorded_at.isoformat()}: " + "; ".join(why[1:]) +
+                             " (fit one and run 'stingcal approve')")
+    why.append(f"{version_label(kind, chosen.id)} chosen: approved, effective from "
+               f"{chosen.effective_from.isoformat()}, the latest {name} in effect at the run's time")
+    return chosen
+
+
+def lookup_versions(c: Connection, run_id: str, rig_pk: int, rig_id: str, recorded_at: datetime,
+                    calibration: str | None = None, tare: str | None = None, cache: dict | None = None) -> Lookup:
+    """The calibration and tare versions for a run: pinned (``calibration``/``tare`` labels), or the latest
+    approved ones in effect at its recorded time, with the reasons for each version used or passed over.
+
+    ``cache``: a dict kept across the lookups of one transaction (the version lists are immutable)."""
+    why: list[str] = [f"run {run_id} of rig {rig_id} was recorded at {recorded_at.isoformat()}"]
+    if calibration or tare:
+        cal = _version_row(c, calibration) if calibration else None
+        tv = _version_row(c, tare) if tare else None
+        if tv is not None and cal is None:
+            cal = ("CAL", c.execute(select(t.calibration_versions)
+                                    .where(t.calibration_versions.c.id == tv[1].calibration_pk)).first())
+        if cal is not None and tv is None:
+            tv = ("TARE", _pick(c, "TARE", run_id, rig_pk, recorded_at, why, cal[1].id, cache))
+        cal_label, tare_label = version_label(cal[0], cal[1].id), version_label(tv[0], tv[1].id)
+        why.append(f"pinned: {cal_label} and {tare_label} as asked, whatever their state or effective time")
+        return Lookup(run_id, cal_label, tare_label, True, tuple(why))
+    cal_row = _pick(c, "CAL", run_id, rig_pk, recorded_at, why, None, cache)
+    tv_row = _pick(c, "TARE", run_id, rig_pk, recorded_at, why, cal_row.id, cache)
+    return Lookup(run_id, version_label("CAL", cal_row.id), version_label("TARE", tv_row.id), False, tuple(why))
+
+
 class Catalog:
     """The store's read-only listings at a SQLite path or SQLAlchemy URL (or on ``engine``)."""
 
@@ -54,30 +150,13 @@ class Catalog:
             finally:
                 c.rollback()
 
-    @staticmethod
-    def _states(c: Connection, kind: str) -> dict[int, str]:
-        """Each version's current state: its last state event (a version with none is ``draft``)."""
-        col = _STATE_COLUMN[kind]
-        rows = c.execute(select(col, t.version_states.c.state).where(col.is_not(None))
-                         .order_by(t.version_states.c.id))
-        return {pk: state for pk, state in rows}
-
-    @staticmethod
-    def _version_row(c: Connection, label: str) -> tuple[str, Row]:
-        kind, num = parse_label(label)
-        table = _TABLES[kind]
-        row = c.execute(select(table).where(table.c.id == num)).first()
-        if row is None:
-            raise RecordNotFound(f"no version {label} in the store")
-        return kind, row
-
     def list_versions(self) -> list[dict[str, Any]]:
         """Every calibration and tare version: state, effective time, terms, what made it."""
         def work(c: Connection) -> list[dict[str, Any]]:
             rig_ids = dict(c.execute(select(t.rigs.c.id, t.rigs.c.rig_id)).all())
             out = []
             for kind, table in _TABLES.items():
-                states = self._states(c, kind)
+                states = _states(c, kind)
                 for v in c.execute(select(table).order_by(table.c.id)):
                     prov = v.provenance or {"kind": "fit"}
                     out.append({"version": version_label(kind, v.id), "rig_id": rig_ids[v.rig_pk],
@@ -107,11 +186,36 @@ class Catalog:
 
         return self._read(work)
 
+    def show_run(self, run_id: str) -> dict[str, Any]:
+        """A run, its record hash, the versions it would use and why, and its latest stored reduction."""
+        def work(c: Connection) -> dict[str, Any]:
+            run = c.execute(select(t.runs, t.rigs.c.rig_id.label("rig_name"))
+                            .join(t.rigs, t.runs.c.rig_pk == t.rigs.c.id).where(t.runs.c.run_id == run_id)).first()
+            if run is None:
+                raise RecordNotFound(f"no run {run_id!r} in the store: import its campaign first")
+            try:
+                lk = lookup_versions(c, run.run_id, run.rig_pk, run.rig_name, run.recorded_at)
+                lookup = {"calibration": lk.calibration, "tare": lk.tare, "explanation": list(lk.explanation)}
+            except RecordNotFound as exc:
+                lookup = {"calibration": None, "tare": None, "explanation": [str(exc)]}
+            red = t.reductions
+            last = c.execute(select(red).where(red.c.run_pk == run.id).order_by(red.c.id.desc()).limit(1)).first()
+            return {"run_id": run.run_id, "rig_id": run.rig_name, "technique": run.technique,
+                    "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
+                    "record_sha256": run.record_hash, "source_path": run.source_path, "duration_s": run.duration_s,
+                    "lookup": lookup,
+                    "latest_reduction": None if last is None else {
+                        "calibration": version_label("CAL", last.calibration_pk),
+                        "tare": version_label("TARE", last.tare_pk),
+                        "created_at": last.created_at.isoformat(), "results": last.results}}
+
+        return self._read(work)
+
     def diff(self, a: str, b: str) -> dict[str, Any]:
         """Two calibration (or two tare) versions side by side: each constant's change (relative and in
         standard errors), the terms added, removed or changed, and what made each version."""
         def work(c: Connection) -> dict[str, Any]:
-            (ka, va), (kb, vb) = self._version_row(c, a), self._version_row(c, b)
+            (ka, va), (kb, vb) = _version_row(c, a), _version_row(c, b)
             if ka != kb:
                 raise InputDataError(Problem("diff", f"{a} {b}", "compare two calibrations or two tares"))
             ca, cb = (va.constants, vb.constants) if ka == "CAL" else (va.values, vb.values)

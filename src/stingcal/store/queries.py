@@ -46,27 +46,6 @@ def _label(cls: type, pk: int | None) -> str | None:
 class StoreQueries:
     """Read-only operations (mixed into :class:`~stingcal.store.repository.Store`)."""
 
-    def show_run(self, run_id: str) -> dict[str, Any]:
-        """A run, its record hash, the versions it would use and why, and its latest stored reduction."""
-        def work(s: Session) -> dict[str, Any]:
-            run = self._run_row(s, run_id)
-            try:
-                lk = self._lookup(s, run, None, None)
-                lookup = {"calibration": lk.calibration, "tare": lk.tare, "explanation": list(lk.explanation)}
-            except RecordNotFound as exc:
-                lookup = {"calibration": None, "tare": None, "explanation": [str(exc)]}
-            last = s.execute(select(ReductionRow).where(ReductionRow.run_pk == run.id)
-                             .order_by(ReductionRow.id.desc()).limit(1)).scalar()
-            return {"run_id": run.run_id, "rig_id": run.rig.rig_id, "technique": run.technique,
-                    "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
-                    "record_sha256": run.record_hash, "source_path": run.source_path, "duration_s": run.duration_s,
-                    "lookup": lookup,
-                    "latest_reduction": None if last is None else {
-                        "calibration": last.calibration.label, "tare": last.tare.label,
-                        "created_at": last.created_at.isoformat(), "results": last.results}}
-
-        return self._tx(work)
-
     def audit_log(self, entity_id: str | None = None) -> list[dict[str, Any]]:
         def work(s: Session) -> list[dict[str, Any]]:
             q = select(AuditEntry).order_by(AuditEntry.id)

@@ -16,8 +16,8 @@ from sqlalchemy.orm import Session
 
 from .. import __version__
 from ..errors import RecordNotFound, StingcalError
+from .catalog import Lookup, lookup_versions
 from .db import in_chunks
-from .queries import state_of
 from .schema import (AuditEntry, CalibrationVersion, DiagnosisRow, ReductionFailure, ReductionRow, RunRow, TareVersion,
                      utcnow)
 from .versions import calibration_terms, constants_of, tare_terms
@@ -27,20 +27,6 @@ if TYPE_CHECKING:
 
 __all__ = ["ReductionMixin", "Lookup", "Reduced"]
 
-_state = state_of
-
-
-@dataclass(frozen=True)
-class Lookup:
-    """The versions a run is reduced with, and why (``explanation`` lines a person reads)."""
-
-    run_id: str
-    calibration: str
-    tare: str
-    pinned: bool
-    explanation: tuple[str, ...]
-    #: what is known to be incomplete about the version pair (set by a reduction; every run reduced with it carries them)
-    version_warnings: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -79,56 +65,8 @@ class ReductionMixin:
 
     def _lookup(self, s: Session, run: RunRow, calibration: str | None, tare: str | None,
                 cache: dict | None = None) -> Lookup:
-        t = run.recorded_at
-        why: list[str] = [f"run {run.run_id} of rig {run.rig.rig_id} was recorded at {t.isoformat()}"]
-        if calibration or tare:
-            cal = self._version(s, calibration) if calibration else None
-            tv = self._version(s, tare) if tare else None
-            if tv is not None and cal is None:
-                cal = tv.calibration
-            if cal is not None and tv is None:
-                tv = self._pick(s, TareVersion, run, why, cal.id, cache)
-            why.append(f"pinned: {cal.label} and {tv.label} as asked, whatever their state or effective time")
-            return Lookup(run.run_id, cal.label, tv.label, True, tuple(why))
-        cal = self._pick(s, CalibrationVersion, run, why, None, cache)
-        tv = self._pick(s, TareVersion, run, why, cal.id, cache)
-        return Lookup(run.run_id, cal.label, tv.label, False, tuple(why))
-
-    def _candidates(self, s: Session, cls: type, rig_pk: int, cal_pk: int | None, cache: dict | None) -> list:
-        """The rig's versions of one kind (a tare: fitted with ``cal_pk``) by effective time, with their states.
-
-        Versions are immutable and effective-dated: within one transaction the list may be cached."""
-        key = (cls.__name__, rig_pk, cal_pk)
-        if cache is not None and key in cache:
-            return cache[key]
-        q = select(cls).where(cls.rig_pk == rig_pk)
-        if cal_pk is not None:
-            q = q.where(TareVersion.calibration_pk == cal_pk)
-        rows = [(v, _state(s, v)) for v in s.execute(q.order_by(cls.effective_from, cls.id)).scalars().all()]
-        if cache is not None:
-            cache[key] = rows
-        return rows
-
-    def _pick(self, s: Session, cls: type, run: RunRow, why: list[str], cal_pk: int | None = None,
-              cache: dict | None = None) -> Any:
-        kind = "calibration" if cls is CalibrationVersion else "tare"
-        chosen = None
-        for v, st in self._candidates(s, cls, run.rig_pk, cal_pk, cache):
-            eff = v.effective_from.isoformat()
-            if st != "approved":
-                why.append(f"{v.label} not used: it is {st}")
-            elif v.effective_from > run.recorded_at:
-                why.append(f"{v.label} not used: effective from {eff}, after the run")
-            else:
-                chosen = v
-        if chosen is None:
-            hint = " fitted with the chosen calibration" if cal_pk is not None else ""
-            raise RecordNotFound(f"no approved {kind} version{hint} in effect for run {run.run_id} at "
-                                 f"{run.recorded_at.isoformat()}: " + "; ".join(why[1:]) +
-                                 " (fit one and run 'stingcal approve')")
-        why.append(f"{chosen.label} chosen: approved, effective from {chosen.effective_from.isoformat()}, "
-                   f"the latest {kind} in effect at the run's time")
-        return chosen
+        return lookup_versions(s.connection(), run.run_id, run.rig_pk, run.rig.rig_id, run.recorded_at,
+                               calibration, tare, cache)
 
     # ------------------------------------------------------------------ reduction
     def reduce(self, run_id: str, calibration: str | None = None, tare: str | None = None,
