@@ -218,7 +218,7 @@ def main() -> int:
         Path(f"{sample_db}{suf}").unlink(missing_ok=True)
     timed(exe + ["process", str(SAMPLE), "--db", str(sample_db), "--reports", str(args.out / "sample-rep")])
     for cmd in (["--help"], ["list", "versions", "--db", str(sample_db)], ["list", "runs", "--db", str(sample_db)],
-                ["show", "version", "CAL-0001", "--db", str(sample_db)],
+                ["show", "version", "CAL-0001", "--db", str(sample_db)], ["show", "run", "R-0008", "--db", str(sample_db)],
                 ["diff", "CAL-0001", "CAL-0001", "--db", str(sample_db)], ["check", str(SAMPLE)],
                 ["summary", str(SAMPLE)]):
         best = min(timed(exe + cmd, ok=(0, 1))[0] for _ in range(max(args.repeats, 3)))
