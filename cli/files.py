@@ -1,0 +1,117 @@
+"""Commands on campaign folders, no store: simulate, check, convert, summary."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.table import Table
+
+from stingcal.errors import InputDataError, Problem
+
+from .common import app, domain_errors, emit_json, err, out
+
+
+# ============================================================================ campaign files
+@app.command()
+@domain_errors
+def simulate(params: Path = typer.Argument(..., help="campaign parameter file (.toml or .json)"),
+             out_dir: Path = typer.Argument(..., help="campaign folder to write"),
+             seed: int = typer.Option(None, help="random seed (default: the file's 'seed')")) -> None:
+    """Write a simulated campaign in the facility format from a parameter file."""
+    from stingcal.simulator import load_spec, simulate_campaign
+
+    spec = load_spec(params)
+    n = len(spec.bench) + len(spec.runs)
+    with err.status(f"simulating {n} sessions and runs") as status:
+        simulate_campaign(spec, out_dir, seed=seed, progress=lambda label: status.update(f"wrote {label}"))
+    err.print(f"wrote {out_dir} ({len(spec.bench)} bench sessions, {len(spec.runs)} runs)")
+
+
+@app.command()
+@domain_errors
+def check(folder: Path = typer.Argument(..., help="campaign folder"),
+          as_json: bool = typer.Option(False, "--json", help="print problems as JSON")) -> None:
+    """Validate a campaign folder against the facility formats; list every problem.
+
+    Exit code 0 when clean, 1 when any problem was found.
+    """
+    from stingcal.formats import check_campaign
+
+    problems = check_campaign(folder)
+    if as_json:
+        emit_json([{"file": p.file, "where": p.where, "what": p.what, "kind": p.kind} for p in problems])
+    else:
+        for p in problems:
+            out.print(("signal: " if p.kind == "signal" else "") + str(p), markup=False)
+        n_sig = sum(p.kind == "signal" for p in problems)
+        err.print(f"{folder}: " + ("clean" if not problems else f"{len(problems)} problem(s)" + (
+            f"; {n_sig} signal problem(s): those records are imported and their reductions stored as failed"
+            if n_sig else "")))
+    raise typer.Exit(1 if problems else 0)
+
+
+@app.command()
+@domain_errors
+def convert(folder: Path = typer.Argument(..., help="campaign folder"),
+            to: str = typer.Option(..., "--to", help="record format to write: parquet, tdms or csv"),
+            out_dir: Path = typer.Option(None, "--out", help="new campaign folder (default: FOLDER-FORMAT beside it)"),
+            ) -> None:
+    """Write a copy of a campaign with every record in another format (the values kept exactly).
+
+    rig.json and the bench sessions are copied as they are; headers stay the same except that a TDMS
+    record's header gains its "channels" map.  The campaign is checked first; nothing is written on a problem.
+    """
+    from rich.progress import Progress
+
+    from stingcal.formats import convert_campaign
+
+    fmt = to.lower()
+    if fmt not in ("parquet", "tdms", "csv"):
+        raise InputDataError(Problem("command line", "--to", f"{to!r} is not one of parquet, tdms, csv"))
+    target = out_dir or folder.with_name(f"{folder.name}-{fmt}")
+    with Progress(console=err, transient=True) as prog:
+        task = prog.add_task(f"writing {fmt}", total=None)
+        try:
+            written = convert_campaign(folder, target, fmt,
+                                       progress=lambda i, n: prog.update(task, completed=i, total=n))
+        except (FileExistsError, ValueError) as exc:
+            raise InputDataError(Problem(str(target), "--out", str(exc))) from None
+    out.print(f"{len(written)} records written as {fmt} in {target}/runs (rig.json and bench/ copied)")
+
+
+@app.command()
+@domain_errors
+def summary(folder: Path = typer.Argument(..., help="campaign folder"),
+            as_json: bool = typer.Option(False, "--json")) -> None:
+    """Summarise what a campaign folder holds."""
+    from stingcal.formats import load_campaign
+    from stingcal.reports import campaign_summary
+
+    s = campaign_summary(load_campaign(folder))
+    if as_json:
+        emit_json(s)
+        return
+    _print_summary(s)
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    rig = s["rig"]
+    if rig:
+        out.print(f"rig {rig['rig_id']} ({rig['plane']}), model {rig['model']}: m = {rig['mass_slug']:.4g} slug, "
+                  f"W x_cg = {rig['unbalance_slugft']:.4g} slug-ft, sting gage: {rig['sting_gage_instrumented']}")
+    t = Table(title="bench sessions")
+    for c in ("session", "kind", "points", "started"):
+        t.add_column(c)
+    for b in s["bench"]:
+        t.add_row(b["session_id"], b["kind"], str(b["points"]), b["started_at"])
+    out.print(t)
+    t = Table(title="oscillation records")
+    for c in ("run", "technique", "condition", "samples", "duration [s]", "Mach", "alpha_m [deg]"):
+        t.add_column(c)
+    for r in s["runs"]:
+        t.add_row(r["run_id"], r["technique"], r["condition"], str(r["samples"]), f"{r['duration_s']:.3g}",
+                  "" if r["mach"] is None else f"{r['mach']:g}",
+                  "" if r["alpha_m_deg"] is None else f"{r['alpha_m_deg']:.3g}")
+    out.print(t)

@@ -1,0 +1,125 @@
+"""The whole workflow: process and demo."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.table import Table
+
+from .common import DB_HELP, WORKERS_HELP, _store, _workers, app, default_sample, domain_errors, emit_json, err, out
+from .reducing import _amended_table, _print_failures, _print_reduce_table, _print_warnings
+
+
+# ---------------------------------------------------------------------------- whole workflow
+@app.command()
+@domain_errors
+def process(campaign: Path = typer.Argument(..., help="campaign folder"),
+            db: str = typer.Option(None, "--db", help=DB_HELP),
+            reports: Path = typer.Option(Path("stingcal-reports"), help="folder for the HTML reports"),
+            as_json: bool = typer.Option(False, "--json"),
+            amend: bool = typer.Option(False, "--amend", help="close the loop: diagnose against the versions, "
+                                       "amend and approve them with each accepted finding, reduce again; "
+                                       "repeat while a new finding is accepted (at most three rounds)"),
+            alpha: float = typer.Option(0.01, help="with --amend: the diagnoses' campaign-wide false-alarm level"),
+            workers: int = typer.Option(None, "--workers", help=WORKERS_HELP),
+            audits: str = typer.Option("flagged", "--audits", help="per-run HTML audits: all, flagged (runs whose "
+                                       "result carries a warning of its own) or none; campaign.html is always "
+                                       "written")
+            ) -> None:
+    """The whole workflow for one campaign: import, bench fit, tare fit, approve, reduce every run, reports."""
+    st = _store(db)
+    st.upgrade()
+    result = _process(st, campaign, reports, amend, alpha, _workers(workers), audits)
+    if as_json:
+        emit_json(result)
+    else:
+        _print_process(result)
+    _print_failures(result.get("failures", []))
+    if result.get("failures"):
+        raise typer.Exit(1)
+
+
+def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False, alpha: float = 0.01,
+             workers: int = 1, audits: str = "flagged") -> dict[str, Any]:
+    from rich.progress import Progress
+
+    from stingcal.formats import run_files
+    from stingcal.workflow import MAX_AMEND_ROUNDS, process_campaign
+
+    n = len(run_files(campaign))  # names only: the records are read once, by the import
+    with Progress(console=err, transient=True) as prog:
+        n_audits = n if audits == "all" else 0
+        task = prog.add_task("importing", total=4 + 2 * n + n_audits + ((2 * MAX_AMEND_ROUNDS + n) if amend else 0))
+        step = lambda label: prog.update(task, advance=1, description=label)  # noqa: E731
+        return process_campaign(st, campaign, reports, amend=amend, alpha=alpha, workers=workers, audits=audits,
+                                progress=step, on_record=step)
+
+
+def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None = None) -> None:
+    cal, tare = r["calibration"], r["tare"]
+    t = Table(title=f"calibration {cal['version']}")
+    for c in ("constant", "value", "stderr"):
+        t.add_column(c)
+    for k, v in cal["constants"].items():
+        t.add_row(k, f"{v['value']:.7g}", f"{v['stderr']:.2g}")
+    out.print(t)
+    out.print(f"tare {tare['version']} ({tare['sting_source']} sting): omega_nf = "
+              f"{tare['omega_nf_rad_per_s']['value']:.5g} +- {tare['omega_nf_rad_per_s']['stderr']:.2g} rad/s "
+              f"(rigid sting: {tare['rigid_sting_omega_nf_rad_per_s']:.5g}), I_y = {tare['I_y_slugft2']['value']:.6g} "
+              f"+- {tare['I_y_slugft2']['stderr']:.2g} slug-ft^2, M_thetadot_f = "
+              f"{tare['M_thetadot_f_ftlbs_per_rad']['value']:.4g} ft-lb-s/rad; records "
+              f"{'consistent' if tare['one_I_y']['consistent'] else 'NOT consistent'} with one I_y "
+              f"(p = {tare['one_I_y']['p_value']:.2g})")
+    if tare.get("parameters"):
+        out.print("  tare terms: " + "; ".join(f"{n} = {p['value']:.4g} +- {p['stderr']:.2g} {p['unit']} ({p['term']})"
+                                              for n, p in tare["parameters"].items()))
+    _print_reduce_table(r["runs"])
+    if "amendments" in r:
+        for d in r["diagnoses"]:
+            what = ", ".join(a["term"] for a in d["amendments"]) or "nothing new"
+            out.print(f"{d['diagnosis']} against {d['against']['calibration']} + {d['against']['tare']}: {what}"
+                      + (f" -> {d['calibration']} + {d['tare']}" if d["amendments"] else "")
+                      + (f"; {len(d['unexplained'])} unexplained" if d["unexplained"] else ""))
+        out.print(_amended_table(r["runs"], truth))
+    _print_warnings(r["runs"])
+    if r.get("reports"):
+        n_aud = len(r["reports"]) - 1
+        err.print(f"reports: {Path(r['reports'][0]).parent}/ (campaign.html and {n_aud} audit page"
+                  f"{'' if n_aud == 1 else 's'} audit_RUN.html; 'stingcal audit RUN' writes any other)")
+
+
+@app.command()
+@domain_errors
+def demo(campaign: Path = typer.Option(None, help="campaign folder (default: the shipped sample)"),
+         db: Path = typer.Option(Path("stingcal-demo.sqlite"), "--db", help="the demo's own SQLite file (recreated)"),
+         reports: Path = typer.Option(Path("stingcal-reports"), help="folder for the HTML reports"),
+         as_json: bool = typer.Option(False, "--json")) -> None:
+    """The main job on the shipped sample campaign: 'process --amend' into a fresh local SQLite store, then the
+    first-pass and amended numbers beside the sample's truth."""
+    from stingcal.formats import check_campaign
+    from stingcal.simulator import load_spec, run_truth
+    from stingcal.store.repository import Store
+
+    folder = campaign or default_sample()
+    problems = check_campaign(folder)
+    if problems:
+        for p in problems:
+            err.print(str(p), markup=False)
+        raise typer.Exit(1)
+    err.print(f"{folder}: format check clean")
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{db}{suffix}").unlink(missing_ok=True)
+    st = Store(db)
+    st.upgrade()
+    result = _process(st, folder, reports, amend=True, audits="all", workers=_workers(None))
+    spec_file = Path(folder).with_suffix(".toml")
+    truth = run_truth(load_spec(spec_file)) if spec_file.is_file() else None
+    if as_json:
+        emit_json({**result, **({"truth": truth} if truth else {})})
+        return
+    _print_process(result, truth)
+    if truth:
+        err.print(f"truth: {spec_file} (the simulator's parameters; sample_loads/README.md lists them)")
+    err.print(f"store: {db}; open {reports}/campaign.html, or an audit such as {reports}/audit_R-0008.html")
