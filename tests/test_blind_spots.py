@@ -103,7 +103,7 @@ def test_flexure_stiffness_changing_from_record_to_record_gives_a_signature_not_
 
 
 def test_a_step_that_fails_is_reported_never_a_traceback(tmp_path, monkeypatch):
-    import stingcal.discrepancy as D
+    import stingcal.discrepancy.finder as D  # where diagnose_campaign looks its scopes up
 
     def broken(*a, **k):
         raise ZeroDivisionError("Weights sum to zero, can't be normalized")

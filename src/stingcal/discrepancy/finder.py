@@ -1,0 +1,170 @@
+"""The finder's entry points: :func:`diagnose_campaign` over every scope, and :func:`oracle_strength`."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import scipy.optimize
+import scipy.stats
+
+from ..calibration import fit_regression
+from ..constants import Constants
+from ..effects import EFFECTS, moves
+from ..effects.bridges import KIND_RESPONSE
+from ..errors import FitError, RankDeficientError, StingcalError
+from ..formats import Campaign
+from .bench import _baseline_terms, _bench_candidates, _bench_scope
+from .harmonics import _harmonic_scope
+from .records_fit import _constants, _fit_records, _record_items, _sting_calibrated, _sting_source, _weighted_fit
+from .records_scope import _records_scope
+from .results import CATALOGUE, Diagnosis, Finding, _records_refs
+
+
+# --------------------------------------------------------------------------- entry point
+def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha: float = 0.01,
+                      constants: Constants | None = None) -> Diagnosis:
+    """Find the physics a campaign's model leaves out.
+
+    Parameters
+    ----------
+    campaign : a loaded campaign (bench sessions and/or oscillation records)
+    baseline : term references assumed present (default: none of the catalogue): an effect id, or
+        ``id:where`` for one channel or session kind (``channel_delay:beam_V``, ``hysteresis:beam``)
+    alpha : the campaign's false-alarm level: at most this chance that data with nothing left out
+        gives any finding or unexplained mismatch.  It is split equally (Bonferroni) over the ways
+        one can arise (:func:`_route_level`) and, within each, over the candidates of every step.
+    constants : the calibration constants to fit the records with (a stored version's, with its
+        terms); default: calibrate the campaign's bench sessions with the baseline's bench terms.
+        Either way, bench terms this diagnosis finds are added before the records are fitted.
+    """
+    from ..effects import check_terms
+
+    unknown = check_terms(list(baseline))
+    if unknown:
+        raise StingcalError(f"unknown baseline effect(s): {'; '.join(unknown)}")
+    base = set(baseline)
+    alpha = _route_level(campaign, alpha)
+    unresolved, unexplained, tested = [], [], []
+    f_r: list[Finding] = []
+    f_h: list[Finding] = []
+    f_b: list[Finding] = []
+    residuals: dict[str, Any] = {}
+    try:
+        f_b, u_b, t_b, x_b = _bench_scope(campaign, base, alpha)
+        unresolved += u_b
+        tested += t_b
+        unexplained += x_b
+    except Exception as exc:  # noqa: BLE001 - a step that cannot proceed is reported, never a traceback
+        unexplained.append(_failed("bench sessions", exc, [s.header.session_id for s in campaign.bench]))
+    if campaign.runs and campaign.rig is not None:
+        # the records are fitted with bench constants that already carry what the bench scope found
+        bench_effects = base | {f.term for f in f_b}
+        try:
+            c = constants if constants is not None and not f_b else _constants(campaign, bench_effects)
+            if c is not None:
+                src = _sting_source(campaign, c)
+                f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src)
+                if residuals:
+                    residuals["bench_effects"] = sorted(bench_effects)
+                unresolved += u_r
+                tested += t_r
+                unexplained += x_r
+        except Exception as exc:  # noqa: BLE001
+            f_r = []
+            unexplained.append(_failed("oscillation records (tare equations)", exc,
+                                       [r.header.run_id for r in campaign.runs if r.header.condition != "wind"]))
+        try:
+            f_h, t_h = _harmonic_scope(campaign, base, alpha)
+            tested += t_h
+        except Exception as exc:  # noqa: BLE001
+            unexplained.append(_failed("record harmonics", exc, [r.header.run_id for r in campaign.runs]))
+    # one list over the scopes: the most significant scope head first, each scope's acceptance order kept
+    return Diagnosis(findings=_merge_by_p([f_b, f_r, f_h]),
+                     unresolved=unresolved, unexplained=unexplained, baseline=tuple(baseline),
+                     candidates_tested=tested, residuals=residuals)
+
+
+def _failed(step: str, exc: BaseException, where: list[str]) -> dict[str, Any]:
+    """An *unexplained* entry for a step that could not proceed: which step, and why."""
+    return {"where": {"records": [w for w in where if w.startswith("R")], "sessions": [w for w in where
+                                                                                     if not w.startswith("R")],
+                      "channel": "", "detail": f"the {step} step could not be completed: {type(exc).__name__}: {exc}"},
+            "detail": f"the finder could not fit the {step}; nothing is claimed about them", "failed_step": step,
+            "signature": None, "proposal": None}
+
+
+def _route_level(campaign: Campaign, alpha: float) -> float:
+    """The level of each way a false alarm can arise, for a campaign-wide level ``alpha``.
+
+    Bench sessions give two (a term accepted; points off every model), oscillation records three (an
+    effect accepted in the tare equations; their residual chi-square; a second harmonic).  Each at
+    ``alpha / 5`` keeps the campaign's false-alarm rate below ``alpha``: at ``alpha`` each, clean
+    blind cases raised 3-5 % false alarms.
+    """
+    routes = 2 * bool(campaign.bench) + 3 * bool(campaign.runs and campaign.rig is not None)
+    return alpha / max(routes, 1)
+
+
+def _merge_by_p(scopes: list[list[Finding]]) -> list[Finding]:
+    """Merge per-scope finding lists: repeatedly take the scope head with the smallest p value."""
+    queues = [list(q) for q in scopes if q]
+    out = []
+    while queues:
+        i = min(range(len(queues)), key=lambda k: queues[k][0].p_value)
+        out.append(queues[i].pop(0))
+        queues = [q for q in queues if q]
+    return out
+
+
+def _default_shape(effect: str) -> str:
+    shapes = getattr(EFFECTS[effect], "shapes", lambda: ())()
+    return shapes[0] if shapes else ""
+
+
+def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, alpha: float = 0.01,
+                    shape: str = "") -> float:
+    """How strong a *known* effect is in a campaign: sqrt(F / F_critical) of adding it to the baseline alone.
+
+    1 is the detection threshold of the finder's first step at the same campaign-wide ``alpha``
+    (:func:`_route_level`, then Bonferroni over the step's candidates); used to score blind cases,
+    never by :func:`diagnose_campaign` itself.  ``shape``: the true shape of a bench effect (the
+    oracle knows it; the finder spends its family's level choosing among the shapes).
+    """
+    base = set(baseline)
+    alpha = _route_level(campaign, alpha)
+    if CATALOGUE[effect].scope in ("bench", "both") and effect != "bridge_crosstalk" or effect == "load_dependent_stiffness":
+        best = 0.0
+        for s in campaign.bench:
+            kind, df = s.header.kind, s.points
+            for eff, opts, _ in _bench_candidates(kind, df, base):
+                if eff != effect:
+                    continue
+                extra = dict(opts).get(shape if shape != _default_shape(effect) else "", None)
+                if extra is None:
+                    continue
+                response = KIND_RESPONSE[kind]
+                terms = _baseline_terms(kind, response, base, df)
+                try:
+                    b = fit_regression(kind, df, response, terms)
+                    e = fit_regression(kind, df, response, tuple(list(terms) + extra))
+                except (RankDeficientError, FitError):
+                    continue
+                F, _, _ = e.result.compare_f_test(b.result)
+                crit = scipy.stats.f.isf(alpha / max(len(_bench_candidates(kind, df, base)), 1), len(extra),
+                                         e.dof)
+                best = max(best, math.sqrt(max(F, 0.0) / crit))
+        return best
+    c = _constants(campaign, base | ({"load_dependent_stiffness"} if effect != "load_dependent_stiffness" else set()))
+    items = _record_items(campaign, c)
+    src = _sting_source(campaign, c)
+    effects = _records_refs(base)
+    name = {"channel_delay": "channel_delay:beam_V", "bridge_crosstalk": "bridge_crosstalk:sting_V"}.get(effect, effect)
+    if effect == "sting_motion" and not _sting_calibrated(c):
+        name = "sting_motion:records"
+    b, W = _weighted_fit(items, c, effects, src, moves(effects))
+    e = _fit_records(items, c, effects + (name,), src, W, b.sting_rows, b.params)
+    p_add, dof = max(e.k - b.k, 1), e.n - e.k
+    F = ((b.rss - e.rss) / p_add) / (e.rss / dof)
+    crit = scipy.stats.f.isf(alpha / 8, p_add, dof)
+    return math.sqrt(max(F, 0.0) / crit)

@@ -1,0 +1,392 @@
+"""The records scope's decisions: forward selection among the record hypotheses, leave-one-out stability,
+unresolved and unexplained mismatches."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import scipy.optimize
+import scipy.stats
+
+from ..constants import Constants
+from ..effects import moves, record_parameters_of
+from ..effects.channel import DELAY_CHANNELS
+from ..errors import StingcalError
+from ..formats import Campaign
+from ..unexplained import RecordCovariates, group_of, harmonic_orders, propose, record_library, records_signature
+from .records_fit import (_fit_records, _layout, _needs_sting, _own, _prior_of, _Rec, _RecFit, _record_items,
+                          _redundant, _residuals, _sting_calibrated, _weighted_fit, _whitening)
+from .results import _RECORD_EFFECTS, CATALOGUE, Finding, _covered, _records_refs
+
+
+def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: float, sting_src: str
+                   ) -> tuple[list[Finding], list[Finding], list[dict], list[dict], dict]:
+    items = _record_items(campaign, c)
+    if len(items) < 3:
+        return [], [], [], [], {}
+    effects: tuple[str, ...] = _records_refs(baseline)
+    cand_names = [e for e in _RECORD_EFFECTS if not _covered(baseline, e)]
+    if not _sting_calibrated(c) and "sting_motion" in cand_names:
+        # no bench session measured the sting: its compliance, tip mass and inertia come from the records
+        cand_names[cand_names.index("sting_motion")] = "sting_motion:records"
+    chans = {ch for it in items for ch in it.channels}
+    cand_names += [f"channel_delay:{ch}" for ch in DELAY_CHANNELS
+                   if ch in chans and not _covered(baseline, "channel_delay", ch)]
+    if "sting_V" in chans and "beam_V" in chans and not _covered(baseline, "bridge_crosstalk", "sting_V"):
+        cand_names.append("bridge_crosstalk:sting_V")
+    # whiten with the baseline fit (a fixed weighting for every candidate: comparable RSS)
+    cur, whiten = _weighted_fit(items, c, effects, sting_src, moves(effects))
+    start = cur
+    poles_unusable = False
+    findings, unresolved, tested = [], [], []
+    while True:
+        step = []
+        rows = cur.sting_rows  # every candidate of a step is fitted to the same rows
+        for e in cand_names:
+            if e in cur.effects or _needs_sting(e) and not moves(cur.effects) or _redundant(e, cur.effects):
+                continue
+            try:
+                f = _fit_records(items, c, cur.effects + (e,), sting_src, whiten, rows, cur.params,
+                                 max_nfev=_STEP_NFEV)
+            except (np.linalg.LinAlgError, ArithmeticError, ValueError, StingcalError):
+                continue
+            p_add = f.k - cur.k
+            dof = f.n - f.k
+            if dof <= 0 or p_add <= 0 and not moves((e,)):
+                continue
+            p_add = max(p_add, 1)
+            F = ((cur.rss - f.rss) / p_add) / (f.rss / dof) if f.rss > 0 else math.inf
+            p = float(scipy.stats.f.sf(F, p_add, dof)) if math.isfinite(F) else 0.0
+            wrong = _unphysical(f, e, items, _prior_of(c).names)
+            tested.append({"effect": e.split(":")[0], "channel": e.split(":")[1] if ":" in e else None,
+                           "step": len(findings) + len(unresolved) + 1, "F": F, "p_value": p,
+                           **({"rejected": f"{', '.join(wrong)} fitted with the non-physical sign"} if wrong else {})})
+            if not wrong:
+                step.append((p, F, e, f))
+        if not step:
+            break
+        step.sort(key=lambda r: (r[0], -r[1]))
+        p, F, e, f = step[0]
+        if p >= alpha / len(step):
+            break
+        loo = _leave_one_out(items, c, cur.effects, e, sting_src, whiten, rows, cur.params, f.params)
+        if moves((e,)):
+            # the sting's motion is judged by what it predicts of held-out records, not by the stability of
+            # five correlated parameters the tare equations leave in a valley until the sting poles join
+            loo["stable"] = True
+        finding = _record_finding(e, cur, f, items, F, p, loo, _prior_of(c).names)
+        _note_rival_channels(finding, e, f, step[1:])
+        # re-weight at the new model (the equations' sensitivity to the demodulation depends on it);
+        # within a step the weighting stays fixed so that the candidates' RSS are comparable.  Once the
+        # sting moves, the free records' sting-mode poles join the evidence.
+        new_rows = moves(f.effects) and not poles_unusable
+        if new_rows != rows:
+            with_rows = _fit_records(items, c, f.effects, sting_src, whiten, new_rows, f.params)
+            if with_rows.rss / max(with_rows.n - with_rows.k, 1) > 10 and f.rss / max(f.n - f.k, 1) < 4:
+                # the free records' second pole is not a sting mode the model can reproduce (e.g. a
+                # nearly rigid sting whose mode lies far above the band): leave the pole rows out
+                poles_unusable, new_rows = True, False
+            else:
+                f = with_rows
+        whiten = _whitening(items, c, f.effects, sting_src, f.x, new_rows)
+        cur = _fit_records(items, c, f.effects, sting_src, whiten, new_rows, f.params)
+        # rms_before/rms_after stay those of this step's fits (same rows, same weights): comparable
+        if loo["held_out_improved"] and loo["stable"]:
+            findings.append(finding)
+            _second_look(unresolved, findings, items, c, cur, whiten, sting_src, finding.term)
+        else:
+            finding.status = "unresolved: " + ("not stable across records" if not loo["stable"]
+                                               else "does not improve the held-out records")
+            unresolved.append(finding)
+    unexplained = []
+    dof = cur.n - cur.k
+    if dof > 0:
+        chi2_p = float(scipy.stats.chi2.sf(cur.rss, dof))
+        if chi2_p < alpha:
+            worst = items[int(np.argmax(cur.per_record))].run_id
+            sig, prop = _describe_records(items, c, cur, whiten, sting_src)
+            unexplained.append({"where": {"records": sig.get("records", [worst]), "sessions": [],
+                                          "channel": sig.get("channel", ""),
+                                          "detail": f"tare-equation residual chi2 = {cur.rss:.3g} on {dof} dof "
+                                                    f"(p = {chi2_p:.2g}); largest in {worst}"},
+                                "detail": "the oscillation records disagree with the model beyond their noise and "
+                                          "no catalogue effect explains it"
+                                          + (f"; best generic term: {prop['term']}" if prop else ""),
+                                "signature": sig, "proposal": prop})
+            if prop is not None:
+                _second_look_against(prop, findings, unresolved, items, c, cur, whiten, sting_src, alpha)
+    joint = _joint_parameters(cur, items, _prior_of(c).names, findings + unresolved)
+    summary = {"rms_start": math.sqrt(start.rss / start.n), "rms_end": math.sqrt(cur.rss / cur.n),
+               "rms_end_per_dof": math.sqrt(cur.rss / max(cur.n - cur.k, 1)), "dof_end": cur.n - cur.k,
+               "noise_floor": 1.0, "records": [it.run_id for it in items], "effects": list(cur.effects),
+               "per_record_start": [float(v) for v in start.per_record],
+               "per_record_end": [float(v) for v in cur.per_record],
+               "sting_poles_used": cur.sting_rows, "joint": joint,
+               "units": "whitened tare-equation residual (1 = the records' own noise)"}
+    return findings, unresolved, tested, unexplained, summary
+
+
+def _second_look(unresolved: list[Finding], findings: list[Finding], items: list[_Rec], c: Constants,
+                 cur: _RecFit, whiten: list[np.ndarray], sting_src: str, after: str) -> None:
+    """Once another effect is accepted, test again every effect left unresolved by its held-out records:
+    with the new effect in the model (a lag beside dry friction, say) the held-out prediction it failed may
+    now improve.  Promoted effects keep their place in the model (they were never taken out of it)."""
+    for f in [u for u in unresolved if u.term in cur.effects and not u.where.get("sessions")]:
+        base = tuple(e for e in cur.effects if e != f.term)
+        loo = _leave_one_out(items, c, base, f.term, sting_src, whiten, cur.sting_rows, cur.params, cur.params)
+        if loo["held_out_improved"] and loo["stable"]:
+            f.status = f"accepted on a second look, after {after}"
+            f.held_out = {k: v for k, v in loo.items() if isinstance(v, float)}
+            unresolved.remove(f)
+            findings.append(f)
+
+
+def _covariates(items: list[_Rec], c: Constants, whiten: list[np.ndarray]) -> list[RecordCovariates]:
+    out = []
+    for it, W in zip(items, whiten):
+        s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
+        amp = abs(c.K_f * it.dm.phasors["flexure_V"])
+        out.append(RecordCovariates(it.run_id, s, amp, it.t_rec, it.ctx.normal_load, W))
+    return out
+
+
+def _generic_columns(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str
+                     ) -> dict[str, tuple[np.ndarray, str]]:
+    """The generic library as columns of the final fit's residual: each term's per-record stiffness and
+    damping differentiated through the whole records' model (tare equations and sting-pole rows), and a
+    lag of the flexure channel (the catalogue lags only the beam and sting channels against it)."""
+    cov = _covariates(items, c, whiten)
+
+    def resid(rs: list[_Rec]) -> np.ndarray:
+        return _residuals(fit.x, rs, c, fit.effects, sting_src, whiten, sting_rows=fit.sting_rows)
+
+    cols: dict[str, tuple[np.ndarray, str]] = {}
+    for name, (K, C, unit) in record_library(cov).items():
+        scale = max(float(np.max(np.abs(K))) / 10.0, float(np.max(np.abs(C))), 1e-300)
+        h = 1e-3 / scale  # a stiffness of ~1e-2 ft-lb/rad, a damping of ~1e-3 ft-lb-s/rad
+        plus = [replace(it, dK=h * K[k], dC=h * C[k]) for k, it in enumerate(items)]
+        minus = [replace(it, dK=-h * K[k], dC=-h * C[k]) for k, it in enumerate(items)]
+        cols[name] = ((resid(plus) - resid(minus)) / (2 * h), unit)
+
+    def shifted(tau: float) -> list[_Rec]:
+        out = []
+        for it in items:
+            s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
+            xd = it.xd.copy()
+            a = complex(xd[2], xd[3]) * np.exp(s * tau)
+            xd[2], xd[3] = a.real, a.imag
+            out.append(replace(it, xd=xd))
+        return out
+
+    cols["lag of the flexure channel"] = ((resid(shifted(1e-6)) - resid(shifted(-1e-6))) / 2e-6, "s")
+    return cols
+
+
+def _describe_records(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str
+                      ) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Signature and best generic term of what the records' final fit leaves (:mod:`stingcal.unexplained`)."""
+    cov = _covariates(items, c, whiten)
+    n_rec = 2 * len(items)
+    harm: dict[str, dict[int, int]] = {}
+    for it in items:
+        if it.technique != "forced" or it.record is None:
+            continue
+        rec = it.record
+        keep = rec.t_s >= it.dm.t_start
+        found = harmonic_orders(rec.t_s[keep], {ch: v[keep] for ch, v in rec.channels.items()}, it.dm.omega)
+        for ch, orders in found.items():
+            for h in orders:
+                harm.setdefault(ch, {}).setdefault(h, 0)
+                harm[ch][h] += 1
+    sig = records_signature(cov, fit.r[:n_rec], {ch: {f"order {h}": n for h, n in d.items()} for ch, d in harm.items()})
+    if harm:
+        sig["channel"] = max(harm, key=lambda ch: sum(harm[ch].values()))
+    prop = propose(fit.r, fit.jac, _generic_columns(items, c, fit, whiten, sting_src))
+    return sig, prop
+
+
+def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolved: list[Finding],
+                         items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str,
+                         alpha: float) -> None:
+    """Demote an accepted records finding that the best generic term explains as well: with the generic
+    term in the (linearised) model, dropping the finding's parameters must still worsen the fit
+    significantly, or the catalogue effect was only the nearest look-alike of physics it does not hold."""
+    lib = _generic_columns(items, c, fit, whiten, sting_src)
+    chosen = prop["term"].split(" + ")
+    G = np.column_stack([np.asarray(col, dtype=float) for name, (col, _) in lib.items() if group_of(name) in chosen])
+    names = [nm for nm, _, _ in _layout(fit.effects, items, _prior_of(c).names, fit.sting_rows)]
+    n = len(fit.r)
+    for f in [f for f in findings if f.term in fit.effects and not f.where.get("sessions")]:
+        own = [names.index(nm) for nm, _ in _own(f.term) if nm in names]
+        if not own:
+            continue
+        keep = [j for j in range(fit.jac.shape[1]) if j not in own]
+        A = np.column_stack([fit.jac, G])
+        B = np.column_stack([fit.jac[:, keep], G])
+        rA = fit.r - A @ np.linalg.lstsq(A, fit.r, rcond=None)[0]
+        rB = fit.r - B @ np.linalg.lstsq(B, fit.r, rcond=None)[0]
+        dof = max(n - A.shape[1], 1)
+        F = ((float(rB @ rB) - float(rA @ rA)) / len(own)) / max(float(rA @ rA) / dof, 1e-300)
+        p = float(scipy.stats.f.sf(F, len(own), dof))
+        if p >= alpha:
+            f.status = (f"unresolved: the best generic term ({prop['term']}) explains its signal as well "
+                        f"(F = {F:.3g}, p = {p:.2g} for keeping it beside that term)")
+            findings.remove(f)
+            unresolved.append(f)
+
+
+def _joint_parameters(fit: _RecFit, items: list[_Rec], cal_names: tuple[str, ...], found: list[Finding]
+                      ) -> dict[str, Any]:
+    """The final model's parameters (every accepted effect refitted together, with the free records'
+    sting poles once the sting moves): each finding's parameters become its values in this fit, and
+    its ``determination`` says how well the records fix them (standard errors, correlations, the
+    condition number of their correlation matrix).  Returns the joint values and covariance."""
+    names = [n for n, _, _ in _layout(fit.effects, items, cal_names, fit.sting_rows)]
+    own = [(f, n) for f in found for n, _ in _own(f.term) if n in names]
+    idx = [names.index(n) for _, n in own]
+    cov = fit.cov[np.ix_(idx, idx)] if idx else np.zeros((0, 0))
+    for f in found:
+        ii = [k for k, (g, _) in enumerate(own) if g is f]
+        if not ii:
+            continue
+        for k in ii:
+            n = own[k][1]
+            f.parameters[n] = {**f.parameters.get(n, {}), "value": float(fit.x[idx[k]]),
+                               "stderr": float(math.sqrt(max(cov[k, k], 0.0)))}
+        if len(ii) > 1:
+            sub = cov[np.ix_(ii, ii)]
+            sd = np.sqrt(np.maximum(np.diag(sub), 1e-300))
+            corr = sub / np.outer(sd, sd)
+            f.where["determination"] = {
+                "names": [own[k][1] for k in ii], "correlation": np.round(corr, 4).tolist(),
+                "condition_number": float(np.linalg.cond(corr)) if np.all(np.isfinite(corr)) else math.inf,
+                "covariance": sub.tolist(), "from": "the final joint fit" + (" with the free records' sting poles"
+                                                                             if fit.sting_rows else "")}
+    return {"names": [n for _, n in own], "values": [float(fit.x[i]) for i in idx], "covariance": cov.tolist()}
+
+
+def _note_rival_channels(finding: Finding, e: str, f: _RecFit, rivals: list[tuple]) -> None:
+    """Say so in ``finding.where`` when the same effect on another channel fits nearly as well.
+
+    The same term on two channels (a lag on ``beam_V`` or on ``sting_V``) is two non-nested models
+    with the same parameter count; their RSS difference is a likelihood ratio in whitened units.  Under
+    4 (two standard deviations' worth) the data do not say which channel it is.
+    """
+    eff, _, ch = e.partition(":")
+    if not ch:
+        return
+    close = [{"channel": r[2].partition(":")[2], "rss_excess": float(r[3].rss - f.rss)} for r in rivals
+             if r[2].partition(":")[0] == eff and r[2] != e and r[3].rss - f.rss < 4.0]
+    if close:
+        finding.where["alternatives"] = close
+        finding.where["detail"] += ("; the same effect on " + ", ".join(c["channel"] for c in close)
+                                    + " fits nearly as well (RSS within 4): the channel is not certain")
+
+
+def _unphysical(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str, ...]) -> list[str]:
+    """The effect's parameters fitted with the sign physics rules out, by more than 2 standard errors
+    (negative friction or damping would feed energy in: that fit is some other physics)."""
+    names = [n for n, _, _ in _layout(f.effects, items, cal_names, f.sting_rows)]
+    out = []
+    for prm in record_parameters_of(e):
+        if prm.sign:
+            i = names.index(prm.name)
+            if prm.sign * f.x[i] < -2 * math.sqrt(max(f.cov[i, i], 0.0)):
+                out.append(prm.name)
+    return out
+
+
+#: evaluations a leave-one-out fold's warm-started fit may take
+_LOO_NFEV = 300
+#: evaluations a step's candidate fit, warm-started from the current model, may take (a candidate beside a
+#: sting fitted from the records crawled 13 s along the tip inertia's flat valley)
+_STEP_NFEV = 500
+
+
+def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e: str, sting_src: str,
+                   whiten: list[np.ndarray], rows: bool = False, start: dict[str, float] | None = None,
+                   start_e: dict[str, float] | None = None) -> dict[str, Any]:
+    """Fit without each record in turn; predict it with and without the effect; sizes of the effect."""
+    gain_base, gain_ext, sizes, ses = 0.0, 0.0, [], []
+    folds = np.unique(np.linspace(0, len(items) - 1, min(len(items), 6)).round().astype(int))
+    start = start or {}
+    for k in folds:
+        rest = [it for j, it in enumerate(items) if j != k]
+        wrest = [w for j, w in enumerate(whiten) if j != k]
+        if len(rest) < 2 or (e.startswith("C_")):
+            continue
+        try:
+            # warm-started from the fit to every record, a fold's optimum is near: a capped fit reaches it (an
+            # ill-conditioned sting-from-records fold crawled for 10 s toward digits the prediction never uses)
+            fb = _fit_records(rest, c, effects, sting_src, wrest, rows, start, max_nfev=_LOO_NFEV)
+            fe = _fit_records(rest, c, effects + (e,), sting_src, wrest, rows, {**start, **(start_e or {})},
+                              max_nfev=_LOO_NFEV)
+        except (np.linalg.LinAlgError, ArithmeticError, ValueError, StingcalError):
+            continue
+        held = [items[k]]
+        # predict the held-out record: its own damper damping is refitted (a nuisance), everything else fixed
+        gain_base += _predict(held, c, effects, sting_src, [whiten[k]], fb, rest)
+        gain_ext += _predict(held, c, effects + (e,), sting_src, [whiten[k]], fe, rest)
+        lay = _layout(effects + (e,), rest, _prior_of(c).names, rows)
+        names = [n for n, _, _ in lay]
+        for n, _ in _own(e):
+            i = names.index(n)
+            sizes.append(fe.x[i])
+            ses.append(math.sqrt(max(fe.cov[i, i], 1e-300)))
+    stable = True
+    if len(sizes) >= 2:
+        sz, se = np.array(sizes), np.array(ses)
+        ok = np.isfinite(sz) & np.isfinite(se) & (se > 0)
+        if ok.sum() < 2:  # the folds cannot say how big it is (a singular fit in every fold)
+            stable = False
+        else:
+            w = 1 / se[ok] ** 2
+            mean = float(np.sum(w * sz[ok]) / np.sum(w))
+            stable = bool(np.all(np.abs(sz[ok] - mean) < 5 * se[ok] + 0.2 * abs(mean)))
+    return {"held_out_rss_without": gain_base, "held_out_rss_with": gain_ext,
+            "held_out_improved": gain_ext < gain_base, "stable": stable}
+
+
+def _predict(held: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str, whiten: list[np.ndarray],
+             fit: _RecFit, rest: list[_Rec]) -> float:
+    names_cal = _prior_of(c).names
+    rows = fit.sting_rows
+    lay_rest = [n for n, _, _ in _layout(effects, rest, names_cal, rows)]
+    vals = dict(zip(lay_rest, fit.x))
+    lay = _layout(effects, held, names_cal, rows)
+    x = np.array([vals.get(n, v if v is not None else 0.0) for n, _, v in lay])
+    free = [i for i, (n, _, _) in enumerate(lay) if n.startswith("C_")]
+    if free:
+        def f(z: np.ndarray) -> np.ndarray:
+            xx = x.copy()
+            xx[free] = z
+            return _residuals(xx, held, c, effects, sting_src, whiten, with_prior=False, sting_rows=rows)
+        z = scipy.optimize.least_squares(f, x[free], method="lm").x
+        x[free] = z
+    r = _residuals(x, held, c, effects, sting_src, whiten, with_prior=False, sting_rows=rows)
+    return float(r @ r)
+
+
+def _record_finding(e: str, before: _RecFit, after: _RecFit, items: list[_Rec], F: float, p: float,
+                    loo: dict[str, Any], cal_names: tuple[str, ...]) -> Finding:
+    eff, _, ch = e.partition(":")
+    lay = _layout(after.effects, items, cal_names, after.sting_rows)
+    names = [n for n, _, _ in lay]
+    params = {}
+    for n, u in _own(e):
+        i = names.index(n)
+        params[n] = {"value": float(after.x[i]), "stderr": float(math.sqrt(max(after.cov[i, i], 0.0))), "unit": u}
+    drop = before.per_record - after.per_record
+    worst = [items[i].run_id for i in np.argsort(drop)[::-1][:3] if drop[i] > 0]
+    bias = {"I_y_relative_bias_if_omitted": float((before.x[0] - after.x[0]) / after.x[0]),
+            "M_thetadot_f_bias_if_omitted_ftlbs_per_rad": float(before.x[1] - after.x[1])}
+    detail = f"tare equations of {len(items)} vacuum/bench records; largest improvement in {', '.join(worst)}"
+    return Finding(effect=eff, where={"records": worst, "sessions": [], "channel": ch or "flexure_V",
+                                      "detail": detail},
+                   explanation=CATALOGUE[eff].explanation, parameters=params, statistic=float(F), p_value=float(p),
+                   rms_before=math.sqrt(before.rss / before.n), rms_after=math.sqrt(after.rss / after.n),
+                   held_out={k: v for k, v in loo.items() if isinstance(v, float)}, bias=bias,
+                   model=tuple(after.effects), dof_after=int(after.n - after.k), term=e)
