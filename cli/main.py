@@ -50,7 +50,7 @@ def _finish(code: int | str | None) -> None:
         try:
             stream.flush()
         except (OSError, ValueError):  # a closed pipe (stingcal ... | head): nothing more to say there
-            code = code or 0
+            pass
     os._exit(int(code or 0))
 
 

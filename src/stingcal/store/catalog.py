@@ -23,7 +23,7 @@ from . import tables as t
 from .db import DEFAULT_DB, check_schema, make_engine
 from .versions import version_terms
 
-__all__ = ["Catalog", "Lookup", "lookup_versions", "parse_label", "version_label"]
+__all__ = ["Catalog", "Lookup", "lookup_versions", "parse_label", "version_label", "version_state"]
 
 
 def parse_label(label: str) -> tuple[str, int]:
@@ -56,11 +56,19 @@ class Lookup:
     version_warnings: tuple[str, ...] = ()
 
 
-def _states(c: Connection, kind: str) -> dict[int, str]:
-    """Each version's current state: its last state event (a version with none is ``draft``)."""
+def _states(c: Connection, kind: str, pk: int | None = None) -> dict[int, str]:
+    """Each version's current state (or version ``pk``'s): its last state event; a version with none has
+    no entry (it is ``draft``)."""
     col = _STATE_COLUMN[kind]
-    rows = c.execute(select(col, t.version_states.c.state).where(col.is_not(None)).order_by(t.version_states.c.id))
-    return {pk: state for pk, state in rows}
+    rows = c.execute(select(col, t.version_states.c.state).where(col.is_not(None) if pk is None else col == pk)
+                     .order_by(t.version_states.c.id))
+    return {v: state for v, state in rows}
+
+
+def version_state(c: Connection, kind: str, pk: int) -> str:
+    """The current state of version ``pk`` of ``kind`` (``CAL`` or ``TARE``): its last state event, ``draft``
+    when it has none."""
+    return _states(c, kind, pk).get(pk, "draft")
 
 
 def _version_row(c: Connection, label: str) -> tuple[str, Row]:
@@ -136,6 +144,11 @@ def lookup_versions(c: Connection, run_id: str, rig_pk: int, rig_id: str, record
     return Lookup(run_id, version_label("CAL", cal_row.id), version_label("TARE", tv_row.id), False, tuple(why))
 
 
+def _runs_with_rig() -> Any:
+    """Runs with their rig's id as ``rig_name``."""
+    return select(t.runs, t.rigs.c.rig_id.label("rig_name")).join(t.rigs, t.runs.c.rig_pk == t.rigs.c.id)
+
+
 class Catalog:
     """The store's read-only listings at a SQLite path or SQLAlchemy URL (or on ``engine``)."""
 
@@ -177,20 +190,17 @@ class Catalog:
         def work(c: Connection) -> list[dict[str, Any]]:
             red = t.reductions
             n_red = dict(c.execute(select(red.c.run_pk, func.count()).group_by(red.c.run_pk)).all())
-            q = (select(t.runs, t.rigs.c.rig_id.label("rig_name")).join(t.rigs, t.runs.c.rig_pk == t.rigs.c.id)
-                 .order_by(t.runs.c.recorded_at))
             return [{"run_id": r.run_id, "rig_id": r.rig_name, "technique": r.technique, "condition": r.condition,
                      "recorded_at": r.recorded_at.isoformat(), "duration_s": r.duration_s,
                      "reductions": n_red.get(r.id, 0), "sha256": r.record_hash}
-                    for r in c.execute(q)]
+                    for r in c.execute(_runs_with_rig().order_by(t.runs.c.recorded_at))]
 
         return self._read(work)
 
     def show_run(self, run_id: str) -> dict[str, Any]:
         """A run, its record hash, the versions it would use and why, and its latest stored reduction."""
         def work(c: Connection) -> dict[str, Any]:
-            run = c.execute(select(t.runs, t.rigs.c.rig_id.label("rig_name"))
-                            .join(t.rigs, t.runs.c.rig_pk == t.rigs.c.id).where(t.runs.c.run_id == run_id)).first()
+            run = c.execute(_runs_with_rig().where(t.runs.c.run_id == run_id)).first()
             if run is None:
                 raise RecordNotFound(f"no run {run_id!r} in the store: import its campaign first")
             try:

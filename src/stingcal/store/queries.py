@@ -13,8 +13,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ..errors import RecordNotFound
+from .catalog import version_label, version_state
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow,
-                     ReductionRow, RunRow, TareSource, TareVersion, VersionState)
+                     ReductionRow, RunRow, TareSource, TareVersion)
 from .versions import version_terms
 
 __all__ = ["StoreQueries", "state_of", "summary_values"]
@@ -26,21 +27,13 @@ SUMMARY_KEYS = ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad", "Cmq_plus_Cmalphadot"
 
 def state_of(session: Session, version: CalibrationVersion | TareVersion) -> str:
     """A version's current state: its last state event (``draft`` when it has none)."""
-    col = VersionState.calibration_pk if isinstance(version, CalibrationVersion) else VersionState.tare_pk
-    last = session.execute(select(VersionState.state).where(col == version.id)
-                           .order_by(VersionState.id.desc()).limit(1)).scalar()
-    return last or "draft"
+    return version_state(session.connection(), "CAL" if isinstance(version, CalibrationVersion) else "TARE",
+                         version.id)
 
 
 def summary_values(results: dict[str, Any]) -> dict[str, Any]:
     """The derivatives and coefficients of a stored reduction result (``{value, stderr}`` each)."""
     return {k: results.get(k) for k in SUMMARY_KEYS if k in results}
-
-
-def _label(cls: type, pk: int | None) -> str | None:
-    if pk is None:
-        return None
-    return f"{'CAL' if cls is CalibrationVersion else 'TARE'}-{pk:04d}"
 
 
 class StoreQueries:
@@ -69,8 +62,8 @@ class StoreQueries:
     def _diagnosis_json(d: DiagnosisRow) -> dict[str, Any]:
         r = d.result
         return {"label": d.label, "sha256": d.content_hash, "created_at": d.created_at.isoformat(),
-                "created_by": d.created_by, "calibration": _label(CalibrationVersion, d.calibration_pk),
-                "tare": _label(TareVersion, d.tare_pk), "baseline": d.baseline,
+                "created_by": d.created_by, "calibration": version_label("CAL", d.calibration_pk),
+                "tare": version_label("TARE", d.tare_pk), "baseline": d.baseline,
                 "findings": [{k: f.get(k) for k in ("effect", "term", "where", "parameters", "statistic", "p_value",
                                                     "rms_before", "rms_after")} for f in r.get("findings", [])],
                 "unresolved": [{k: f.get(k) for k in ("effect", "term", "status", "statistic", "p_value")}

@@ -28,7 +28,6 @@ if TYPE_CHECKING:
 __all__ = ["ReductionMixin", "Lookup", "Reduced"]
 
 
-
 @dataclass(frozen=True)
 class Reduced:
     """One run's outcome in :meth:`Store.reduce_many`.

@@ -11,6 +11,7 @@ from __future__ import annotations
 from sqlalchemy.orm import DeclarativeBase, Mapped, relationship
 
 from . import tables
+from .catalog import version_label
 from .tables import IMMUTABLE_TABLES, UTCDateTime, utcnow
 
 __all__ = ["Base", "Rig", "BenchSessionRow", "RunRow", "CalibrationVersion", "CalibrationSource", "TareVersion",
@@ -50,7 +51,7 @@ class CalibrationVersion(Base):
 
     @property
     def label(self) -> str:
-        return f"CAL-{self.id:04d}"
+        return version_label("CAL", self.id)
 
 
 class CalibrationSource(Base):
@@ -67,7 +68,7 @@ class TareVersion(Base):
 
     @property
     def label(self) -> str:
-        return f"TARE-{self.id:04d}"
+        return version_label("TARE", self.id)
 
 
 class TareSource(Base):
