@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -13,6 +13,13 @@ from ..errors import ModelError
 from ..formats import BenchHeader, BenchSession
 from ..model import Flexure, Sting
 from .records import Bridges, Effects, _finish_channel
+from .structure import bench_flexure_angle, flexure_at, static_loop_moment, sting_at
+
+
+def structural_flexure(eff: Effects) -> bool:
+    """Whether an effect of the flexure's structure acts on the flexure-stiffness session."""
+    return bool(eff.cubic_stiffness or eff.quadratic_stiffness or eff.stiffness_drift_per_h or eff.stiffness_daily
+                or eff.hysteretic_loss)
 
 if TYPE_CHECKING:  # the reduction's constants, only named in an annotation
     pass
@@ -60,7 +67,7 @@ class BenchPlan:
 def _bench_grid(plan: BenchPlan) -> tuple[np.ndarray, list[str]]:
     """Rows of (primary, second, third) nominal loads and their directions."""
     rows: list[tuple[float, float, float]] = []
-    dirs: list[str] = []
+    dirs: list[str] = []  # each pass loads from levels[0] to levels[-1], then unloads back
     for _ in range(plan.repeats):
         for s in plan.second_levels:
             for a in plan.third_levels:
@@ -76,7 +83,13 @@ def _bench_grid(plan: BenchPlan) -> tuple[np.ndarray, list[str]]:
 
 def simulate_bench(plan: BenchPlan, rig_id: str, bridges: Bridges, flexure: Flexure, sting: Sting | None,
                    effects: Effects | None = None, rng: np.random.Generator | None = None) -> BenchSession:
-    """Simulate one known-load bench session (physics.md section 7)."""
+    """Simulate one known-load bench session (physics.md section 7).
+
+    The flexure's structural effects (a nonlinear spring, a drifting or daily stiffness, a hysteretic
+    loss: :mod:`.structure`) act on the flexure-stiffness session, the sting's compliance drift on the
+    sting session, each point at its time (``started_at + time_s``); the flexure-angle session applies
+    angles directly and sees none of them.
+    """
     eff = effects or Effects()
     rng = rng or np.random.default_rng()
     grid, dirs = _bench_grid(plan)
@@ -113,14 +126,26 @@ def simulate_bench(plan: BenchPlan, rig_id: str, bridges: Bridges, flexure: Flex
         cols["flexure_V"] = volts("flexure_V", th / bridges.K_f, bridges.zero_f, {})
     elif plan.kind == "flexure_stiffness":
         M, N, A = loads[:, 0], loads[:, 1], loads[:, 2]
-        th = -M / (flexure.M_theta_f + flexure.dM_theta_f_dN * N + flexure.dM_theta_f_dA * A)
+        if structural_flexure(eff):  # the structure's own effects, at each point's time (structure.py)
+            when = [plan.started_at + timedelta(seconds=float(s)) for s in t]
+            K0 = np.array([flexure_at(flexure, eff, w).M_theta_f for w in when])
+            k_lin = -(K0 + flexure.dM_theta_f_dN * N + flexure.dM_theta_f_dA * A)
+            rising = 1.0 if plan.levels[-1] >= plan.levels[0] else -1.0
+            loop = static_loop_moment(eff.hysteretic_loss, M, np.where(unloading, -rising, rising))
+            th = bench_flexure_angle(M, k_lin, eff.quadratic_stiffness, eff.cubic_stiffness, loop)
+        else:
+            th = -M / (flexure.M_theta_f + flexure.dM_theta_f_dN * N + flexure.dM_theta_f_dA * A)
         cols.update(applied_moment_ftlb=M, normal_load_lb=N, axial_load_lb=A)
         cols["flexure_V"] = volts("flexure_V", th / bridges.K_f, bridges.zero_f, {"normal_load_lb": N})
     elif plan.kind == "sting":
         if sting is None:
             raise ModelError("a sting bench session needs a flexible sting")
         F, Mp = loads[:, 0], loads[:, 1]
-        w, th_s = sting.G @ np.vstack([F, Mp])
+        if eff.sting_compliance_drift_per_h:  # the sting at each point's time (structure.py)
+            G = np.stack([sting_at(sting, eff, plan.started_at + timedelta(seconds=float(s))).G for s in t])
+            w, th_s = np.einsum("kij,jk->ik", G, np.vstack([F, Mp]))
+        else:
+            w, th_s = sting.G @ np.vstack([F, Mp])
         cols.update(pivot_force_lb=F, pivot_moment_ftlb=Mp)
         cols["sting_V"] = volts("sting_V", (Mp + sting.d * F) / bridges.K_s, bridges.zero_s, {})
         cols["z_ft"] = -w + rng.normal(0.0, plan.z_noise_ft, n)

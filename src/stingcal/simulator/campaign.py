@@ -18,6 +18,7 @@ from ..formats import Flow, ModelInfo, Rig, RunHeader, StaticLoads, write_bench,
 from ..model import Aero, Body, Flexure, RigDynamics, Sting
 from .bench import BenchPlan, simulate_bench
 from .records import Bridges, Effects, place_sting_mode, simulate_record
+from .structure import campaign_epoch, clock_effects_on
 
 if TYPE_CHECKING:  # the reduction's constants, only named in an annotation
     from ..reduction import Constants
@@ -104,7 +105,14 @@ def spec_from_dict(raw: dict[str, Any], file: str = "<spec>") -> CampaignSpec:
                       bridge_cubic_per_V2=e.get("bridge_cubic_per_V2", {}), zero_warmup_V=e.get("zero_warmup_V", {}),
                       coulomb_friction_ftlb=e.get("coulomb_friction_ftlb", 0.0),
                       quadratic_damping=e.get("quadratic_damping_ftlbs2_per_rad2", 0.0),
-                      cubic_stiffness=e.get("cubic_stiffness_ftlb_per_rad3", 0.0))
+                      cubic_stiffness=e.get("cubic_stiffness_ftlb_per_rad3", 0.0),
+                      quadratic_stiffness=e.get("quadratic_stiffness_ftlb_per_rad2", 0.0),
+                      stiffness_drift_per_h=e.get("stiffness_drift_per_h", 0.0),
+                      stiffness_daily=e.get("stiffness_daily", 0.0),
+                      stiffness_daily_peak_h=e.get("stiffness_daily_peak_h", 15.0),
+                      hysteretic_loss=e.get("hysteretic_loss_eta", 0.0),
+                      sting_compliance_drift_per_h=e.get("sting_compliance_drift_per_h", 0.0),
+                      clock_epoch=_t(e["clock_epoch"]) if e.get("clock_epoch") else None)
     bench = []
     for i, b in enumerate(raw.get("bench", [])):
         where = f"bench[{i}]."
@@ -175,8 +183,12 @@ def simulate_campaign(spec: CampaignSpec, out: str | Path, seed: int | None = No
     rng = np.random.default_rng(spec.seed if seed is None else seed)
     out.mkdir(parents=True, exist_ok=True)
     write_rig(out / "rig.json", spec.rig)
+    effects = spec.effects
+    if clock_effects_on(effects) and effects.clock_epoch is None:  # drifts count from the campaign's start
+        effects = replace(effects, clock_epoch=campaign_epoch([p.started_at for p in spec.bench],
+                                                              [_t(r["recorded_at"]) for r in spec.runs]))
     for plan in spec.bench:
-        session = simulate_bench(plan, spec.rig.rig_id, spec.bridges, spec.flexure, spec.sting, spec.effects, rng)
+        session = simulate_bench(plan, spec.rig.rig_id, spec.bridges, spec.flexure, spec.sting, effects, rng)
         write_bench(out / "bench", session, units={"z_ft": "in"} if plan.kind == "sting" else None)
         if progress:
             progress(plan.session_id)
@@ -186,8 +198,8 @@ def simulate_campaign(spec: CampaignSpec, out: str | Path, seed: int | None = No
         rec, _ = simulate_record(dyn, spec.bridges, header, duration_s=run.get("duration_s", 10.0), omega=omega,
                                  amplitude_rad=math.radians(run.get("amplitude_deg", 1.0)),
                                  steady=run.get("steady", False), sting_gage=spec.rig.sting_gage_instrumented,
-                                 effects=spec.effects, noise_V=run.get("noise_V", 0.0), adc_bits=run.get("adc_bits"),
-                                 adc_range_V=run.get("adc_range_V", 10.0), rng=rng)
+                                 effects=effects, noise_V=run.get("noise_V", 0.0), adc_bits=run.get("adc_bits"),
+                                 adc_range_V=run.get("adc_range_V", 10.0), rng=rng, settle_s=run.get("settle_s", 0.0))
         write_run(out / "runs", rec)
         if progress:
             progress(header.run_id)

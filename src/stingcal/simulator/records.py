@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from datetime import datetime
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -71,7 +72,25 @@ class Effects:
     quadratic_damping : float [ft-lb-s^2/rad^2]
         Amplitude-dependent damping, moment ``-c2 |thetadot_f| thetadot_f`` on the model.
     cubic_stiffness : float [ft-lb/rad^3]
-        A hardening (positive) or softening flexure spring, moment ``-k3 theta_f^3`` on the model.
+        A hardening (positive) or softening flexure spring, moment ``-k3 theta_f^3`` on the model; the
+        bench flexure-stiffness session shows it too (:mod:`stingcal.simulator.structure`).
+    quadratic_stiffness : float [ft-lb/rad^2]
+        An asymmetric flexure spring, moment ``-k2 theta_f^2`` on the model (records and bench).
+    stiffness_drift_per_h : float [1/h]
+        Flexure stiffness creeping with the clock, ``M_theta_f (1 + r (t - clock_epoch))`` (bench points
+        and records at their times).
+    stiffness_daily : float [-], stiffness_daily_peak_h : float [h]
+        Flexure stiffness following the day's temperature, ``M_theta_f (1 + a cos(2 pi (h - h_p) / 24))``
+        with ``h`` the UTC hour of day.
+    hysteretic_loss : float [-]
+        Frequency-independent loss factor ``eta`` of the flexure: ``eta M_theta_f_eff / omega`` of damping in
+        a record at ``omega``, a static loop in the bench flexure-stiffness session.
+    sting_compliance_drift_per_h : float [1/h]
+        Sting compliance creeping with the clock, ``G (1 + r_s (t - clock_epoch))`` (bench sting session
+        and records at their times).
+    clock_epoch : datetime or None
+        Origin of the drifts; :func:`~stingcal.simulator.simulate_campaign` sets it to the campaign's
+        earliest time when it is None.
     substeps : int
         Substeps per sample when a nonlinear effect is on.
     """
@@ -87,11 +106,19 @@ class Effects:
     coulomb_friction_ftlb: float = 0.0
     quadratic_damping: float = 0.0
     cubic_stiffness: float = 0.0
+    quadratic_stiffness: float = 0.0
+    stiffness_drift_per_h: float = 0.0
+    stiffness_daily: float = 0.0
+    stiffness_daily_peak_h: float = 15.0
+    hysteretic_loss: float = 0.0
+    sting_compliance_drift_per_h: float = 0.0
+    clock_epoch: datetime | None = None
     substeps: int = 8
 
     @property
     def nonlinear_dynamics(self) -> bool:
-        return self.coulomb_friction_ftlb != 0.0 or self.quadratic_damping != 0.0 or self.cubic_stiffness != 0.0
+        return (self.coulomb_friction_ftlb != 0.0 or self.quadratic_damping != 0.0 or self.cubic_stiffness != 0.0
+                or self.quadratic_stiffness != 0.0)
 
 
 @dataclass
@@ -254,7 +281,7 @@ def _substeps(x: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, k: int, n: int, e
     second order in the substep: holding the start value instead leaves an error of order ``M_c h`` at
     every reversal, which rings the lightly damped modes.
     """
-    Mc, c2, k3 = eff.coulomb_friction_ftlb, eff.quadratic_damping, eff.cubic_stiffness
+    Mc, c2, k3, k2 = eff.coulomb_friction_ftlb, eff.quadratic_damping, eff.cubic_stiffness, eff.quadratic_stiffness
     g = float(Gam[n])  # flexure-rate change over a substep per unit moment
     for _ in range(k):
         free = Phi @ x
@@ -262,9 +289,12 @@ def _substeps(x: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, k: int, n: int, e
         if r0 == 0.0 and Mc:  # at rest (a release): friction opposes the motion the step starts
             r0 = float(free[n])
         u_c = -Mc * np.sign(r0)
-        if k3:  # the cubic spring's moment at the substep's mid angle (second order in the substep)
+        if k3 or k2:  # the nonlinear spring's moment at the substep's mid angle (second order in the substep)
             th = 0.5 * (x[0] + free[0])
-            u_c = u_c - k3 * th * th * th
+            if k3:
+                u_c = u_c - k3 * th * th * th
+            if k2:
+                u_c = u_c - k2 * th * th
         u_d = 0.0
         if c2:
             # velocity-squared damping -c2 |r| r taken implicit in the step's end rate: held at its start
@@ -369,24 +399,48 @@ def simulate_record(dyn: RigDynamics, bridges: Bridges, header: RunHeader, *, du
                     omega: float = 0.0, amplitude_rad: float = math.radians(1.0), theta_0: float | None = None,
                     steady: bool = False, sting_gage: bool = True, effects: Effects | None = None,
                     noise_V: float = 0.0, adc_bits: int | None = None, adc_range_V: float = 10.0,
-                    rng: np.random.Generator | None = None) -> tuple[RunRecord, Motion]:
+                    rng: np.random.Generator | None = None, settle_s: float = 0.0) -> tuple[RunRecord, Motion]:
     """Simulate one oscillation record as the facility writes it.
 
     For a forced record ``Mb_bar`` is chosen so that the steady ``theta_f`` amplitude is
-    ``amplitude_rad``; a free record is released from ``theta_0`` (default ``amplitude_rad``).
+    ``amplitude_rad`` (of the rig without the structural effects of :mod:`.structure`, which act as the
+    rig would: a drifted stiffness moves the response, the drive stays); a free record is released from
+    ``theta_0`` (default ``amplitude_rad``).  The structural effects are taken at the record's
+    ``recorded_at`` plus half its duration.
+
+    ``settle_s`` [s] (forced, not steady): the drive was switched on, with the rig at rest, that long
+    before the record starts (an operator recording before the start transient has died): the record
+    holds the transient's tail, its amplitude still changing.
 
     Returns
     -------
     (RunRecord, Motion): what the data system writes, and the physical truth behind it.
     """
+    from datetime import timedelta
+
+    from .structure import dynamics_at
+
+    eff = effects or Effects()
     fs = header.sample_rate_hz
     t = np.arange(int(round(duration_s * fs))) / fs
+    if settle_s and (steady or header.technique != "forced"):
+        raise ModelError("settle_s is for a forced record that is not steady (the drive started before the record)")
+    true_dyn = dynamics_at(dyn, eff, header.recorded_at + timedelta(seconds=duration_s / 2), header.technique,
+                           omega)
     if header.technique == "forced":
         r = frequency_response(dyn, omega)
         Mb_bar = amplitude_rad / abs(r.theta_f)
-        motion = simulate_motion(dyn, t, "forced", omega=omega, Mb_bar=Mb_bar, steady=steady, effects=effects)
+        n_pre = int(round(settle_s * fs))
+        t_sim = (np.arange(-n_pre, len(t)) / fs) if n_pre else t
+        motion = simulate_motion(true_dyn, t_sim, "forced", omega=omega, Mb_bar=Mb_bar, steady=steady,
+                                 effects=effects)
+        if n_pre:
+            motion = Motion(t=motion.t[n_pre:] - motion.t[n_pre], q=motion.q[:, n_pre:], M_b=motion.M_b[n_pre:],
+                            M_s=motion.M_s[n_pre:],
+                            delayed={ch: (q[:, n_pre:], mb[n_pre:], ms[n_pre:]) for ch, (q, mb, ms)
+                                     in motion.delayed.items()})
     else:
-        motion = simulate_motion(dyn, t, "free", theta_0=amplitude_rad if theta_0 is None else theta_0,
+        motion = simulate_motion(true_dyn, t, "free", theta_0=amplitude_rad if theta_0 is None else theta_0,
                                  effects=effects)
     rec = record_from_motion(motion, bridges, header, sting_gage=sting_gage, effects=effects, noise_V=noise_V,
                              adc_bits=adc_bits, adc_range_V=adc_range_V, rng=rng)
