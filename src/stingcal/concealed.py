@@ -18,7 +18,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["BASE_PHYSICS", "EFFECT_SIZES", "EFFECT_SHAPES", "case_spec", "baseline_for", "write_case"]
+__all__ = ["BASE_PHYSICS", "EFFECT_SIZES", "EFFECT_SHAPES", "OUTSIDE_EFFECTS", "STING_VARIANTS", "case_spec",
+           "baseline_for", "write_case"]
 
 #: physics every generated rig has (and the finder's baseline holds, unless it is the concealed effect)
 BASE_PHYSICS = ("sting_motion", "load_dependent_stiffness")
@@ -80,6 +81,33 @@ EFFECT_SHAPES: dict[tuple[str, str], EffectSize] = {
 }
 
 
+#: physics the finder's catalogue does not hold (issue 20), each a switch of the simulator acting on every
+#: measurement it physically touches (``stingcal.simulator.structure``): sizes from below detection to
+#: well above it.  ``softening_spring`` is the cubic spring with ``k3 = -size``.
+OUTSIDE_EFFECTS: dict[str, EffectSize] = {
+    "cubic_spring": EffectSize(20.0, 5000.0, "ft-lb/rad^3 (k3, moment -k3 theta_f^3)",
+                               lambda r, s: _effects(r).update(cubic_stiffness_ftlb_per_rad3=s)),
+    "softening_spring": EffectSize(20.0, 3000.0, "ft-lb/rad^3 (-k3, moment -k3 theta_f^3 with k3 = -size)",
+                                   lambda r, s: _effects(r).update(cubic_stiffness_ftlb_per_rad3=-s)),
+    "quadratic_spring": EffectSize(1.0, 300.0, "ft-lb/rad^2 (k2, moment -k2 theta_f^2)",
+                                   lambda r, s: _effects(r).update(quadratic_stiffness_ftlb_per_rad2=s)),
+    "stiffness_drift": EffectSize(3e-6, 1e-3, "1/h (M_theta_f (1 + r t))",
+                                  lambda r, s: _effects(r).update(stiffness_drift_per_h=s)),
+    "stiffness_daily": EffectSize(1e-5, 1e-2, "- (M_theta_f (1 + a cos(2 pi (h - 15) / 24)))",
+                                  lambda r, s: _effects(r).update(stiffness_daily=s, stiffness_daily_peak_h=15.0)),
+    "hysteretic_loss": EffectSize(1e-4, 1e-2, "- (loss factor eta)",
+                                  lambda r, s: _effects(r).update(hysteretic_loss_eta=s)),
+    "sting_compliance_drift": EffectSize(1e-5, 3e-3, "1/h (G (1 + r_s t))",
+                                         lambda r, s: _effects(r).update(sting_compliance_drift_per_h=s)),
+}
+
+#: the rigs a blind case can be on: ``flexible`` (the drawn sting, gaged, with its bench session), ``rigid``
+#: (gaged, its compliance 1/2000 to 1/500 of the drawn one: the gage and the bench session show it rigid),
+#: ``ungaged`` (the drawn sting, no gage and no sting bench session)
+STING_VARIANTS = ("flexible", "rigid", "ungaged")
+RIGID_SCALE = (5e-4, 2e-3)
+
+
 def baseline_for(effect: str | None) -> tuple[str, ...]:
     """The finder's baseline for a case concealing ``effect`` (None: a clean case)."""
     return tuple(b for b in BASE_PHYSICS if b != effect)
@@ -95,7 +123,8 @@ def _base_spec() -> dict:
 
 def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, duration_s: float = 2.0,
               noise_scale: float = 1.0, n_wind: int = 0, uncalibrated_sting: bool = False, shape: str = "",
-              also: tuple[tuple[str, float, str], ...] = ()) -> dict:
+              also: tuple[tuple[str, float, str], ...] = (), sting_variant: str = "", flexure_unload: bool = False,
+              settle_s: tuple[float, float] | None = None) -> dict:
     """The simulator spec of one blind case (a plain dict, for :func:`stingcal.simulator.spec_from_dict`).
 
     ``noise_scale`` multiplies every noise (bridges, dial gage, inclinometer) and, when it is not 1,
@@ -106,7 +135,15 @@ def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, dura
     does not depend on ``n_wind``.  ``uncalibrated_sting``: a rig whose sting has no gage and no bench
     session (the rig the paper's calculated form is for); the sting still bends as the case draws it.
     ``shape``: a bench effect's second shape (:data:`EFFECT_SHAPES`); ``also``: more concealed effects,
-    ``(effect, size, shape)`` each (a pair of effects at once).
+    ``(effect, size, shape)`` each (a pair of effects at once).  An effect may also be one of
+    :data:`OUTSIDE_EFFECTS` (physics outside the finder's catalogue).
+
+    Issue 20's variants (their draws come from a second generator of the seed, after everything else, so
+    the rig is the same without them): ``sting_variant`` one of :data:`STING_VARIANTS` (``ungaged`` is
+    ``uncalibrated_sting``; ``rigid`` scales the compliance by a factor drawn log-uniformly in
+    :data:`RIGID_SCALE`); ``flexure_unload``: the flexure-stiffness session loads up and back down (a
+    ``direction`` column); ``settle_s = (lo, hi)``: every forced record starts that long (uniform) after
+    its drive was switched on with the rig at rest, so it holds the start transient (not steady).
     """
     rng = np.random.default_rng(seed)
     raw = copy.deepcopy(_base_spec())
@@ -174,12 +211,28 @@ def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, dura
             r.pop("adc_bits")
     raw["runs"] = runs
     raw["effects"] = {}
+    if sting_variant not in ("",) + STING_VARIANTS:
+        raise ValueError(f"sting_variant must be one of {STING_VARIANTS}, found {sting_variant!r}")
+    rng2 = np.random.default_rng([seed, 20])
+    if sting_variant == "ungaged":
+        uncalibrated_sting = True
+    elif sting_variant == "rigid":
+        t["sting"]["EI_lbft2"] /= float(math.exp(rng2.uniform(*np.log(RIGID_SCALE))))
+    if flexure_unload:
+        for b in raw["bench"]:
+            if b["kind"] == "flexure_stiffness":
+                b["unload"] = True
+    if settle_s is not None:
+        for r in runs:
+            if r["technique"] == "forced":
+                r["steady"] = False
+                r["settle_s"] = float(rng2.uniform(*settle_s))
     if uncalibrated_sting:
         raw["rig"]["sting_gage_instrumented"] = False
         raw["bench"] = [b for b in raw["bench"] if b["kind"] != "sting"]
     for eff, sz, sh in ((effect, size, shape),) + tuple(also):
         if eff is not None:
-            (EFFECT_SHAPES[(eff, sh)] if sh else EFFECT_SIZES[eff]).apply(raw, sz)
+            (EFFECT_SHAPES[(eff, sh)] if sh else EFFECT_SIZES.get(eff) or OUTSIDE_EFFECTS[eff]).apply(raw, sz)
     return raw
 
 
