@@ -3,6 +3,8 @@ catalogue, many clean cases, and detection probability against an oracle.
 
     python benchmarks/concealed/groups.py --out benchmarks/concealed/groups            # every group
     python benchmarks/concealed/groups.py --groups pairs,outside --out /tmp/g          # some
+    python benchmarks/concealed/groups.py --groups outside,unsettled,friction,clean --n-clean 40 --workers 2 \
+        --out benchmarks/concealed/groups                                             # issue 20's groups
 
 Groups (each case a random rig of ``stingcal.concealed``; labels kept apart from the cases):
 
@@ -11,16 +13,27 @@ Groups (each case a random rig of ``stingcal.concealed``; labels kept apart from
   drawn at random from the catalogue (at least six distinct pairs).
 - ``shapes``: the second shape of every family that has one (a hysteresis loop closing at the turning
   points, a cubic bridge curve, an exponential zero warm-up over a quarter of the session).
-- ``outside``: three effects of this benchmark's own that the catalogue does not hold (the finder is not
-  tuned to them; they live here only): a flexure stiffness that drifts with the time of day, a
-  frequency-independent (hysteretic) loss in the flexure, a hardening (cubic) flexure spring.
+- ``outside`` (issue 20): physics the catalogue does not hold, each a switch of the simulator that acts on every
+  measurement it physically touches, bench sessions and records alike (``stingcal.concealed.OUTSIDE_EFFECTS``,
+  ``stingcal.simulator.structure``): a hardening and a softening cubic flexure spring, an asymmetric (quadratic)
+  spring, a flexure stiffness drifting with the clock, one following the day's temperature, a
+  frequency-independent (hysteretic) loss, a drifting sting compliance; on rigid gaged stings (the gage and the
+  sting session show them rigid), flexible gaged ones and a few ungaged ones.  Every case's flexure-stiffness
+  session loads up and back down.
+- ``unsettled``: dry friction at about 3x its threshold and up, in forced records that start 0.2 to 1 s after
+  their drive was switched on from rest (not steady): friction is to be named and the records flagged not
+  steady.
+- ``friction``: dry friction strong enough that a per-record damping change competes as a proxy
+  (``friction_proxy``), and dry friction with a lag on the beam channel (``friction_lag``): both to be named.
 - ``clean``: no concealed effect.
 - ``curves``: single effects at sizes around their threshold, for detection probability against the oracle
   (the F test of the true term, at the true location, in its true shape, at the finder's level).
 
 Scored: the top finding right (pairs: both effects among the findings) on cases at >= 3x threshold (the
-oracle strength; for pairs the weaker effect's); outside cases reported as unexplained with a proposal,
-and how often a catalogue effect is named for them; false alarms on clean cases; tracebacks (none allowed:
+oracle strength; for pairs the weaker effect's); outside cases: a catalogue effect named (<= 5 %),
+unexplained with a located signature (>= 90 %), and where the finder's generic library holds the true form
+(cubic spring, drift, hysteretic loss) the proposal that term (>= 80 %) with its coefficient within 3
+standard errors of the truth; the friction groups: friction (and the lag) named, unsettled records flagged; false alarms on clean cases; tracebacks (none allowed:
 ``diagnose_campaign`` returns findings or unexplained entries for any campaign ``check`` accepts).
 """
 
@@ -39,7 +52,7 @@ from pathlib import Path
 import numpy as np
 import scipy.optimize
 
-from stingcal.concealed import EFFECT_SHAPES, EFFECT_SIZES, baseline_for, case_spec
+from stingcal.concealed import EFFECT_SHAPES, EFFECT_SIZES, OUTSIDE_EFFECTS, baseline_for, case_spec
 from stingcal.discrepancy import diagnose_campaign, oracle_strength
 from stingcal.formats import load_campaign
 from stingcal.simulator import simulate_campaign, spec_from_dict
@@ -52,32 +65,53 @@ ORACLE_SHAPE = {"loop": "loop", "cubic": "cubic", "warmup": "warmup3"}
 
 
 # --------------------------------------------------------------------------- the out-of-catalogue physics
-def _outside(raw: dict, kind: str, size: float) -> None:
-    """Physics the catalogue does not hold, set on the simulator's truth (never in a header)."""
-    fl = raw["truth"]["flexure"]
-    K0 = fl["M_theta_f_ftlb_per_rad"]
-    runs = raw["runs"]
-    if kind == "stiffness_drift":  # the flexure stiffens through the morning (temperature)
-        for i, r in enumerate(runs):
-            r["flexure"] = {"M_theta_f_ftlb_per_rad": K0 * (1 + size * (i - (len(runs) - 1) / 2) / len(runs))}
-    elif kind == "hysteretic_loss":  # a loss per cycle independent of frequency: damping eta K / omega
-        wn = math.sqrt(-K0 / raw["truth"]["I_y_slugft2"])
-        for r in runs:
-            w = 2 * math.pi * r["frequency_hz"] if "frequency_hz" in r else wn
-            r["flexure"] = {"M_thetadot_f_ftlbs_per_rad": fl["M_thetadot_f_ftlbs_per_rad"] + size * K0 / w}
-    elif kind == "cubic_spring":  # a hardening flexure, moment -k3 theta^3
-        raw["effects"]["cubic_stiffness_ftlb_per_rad3"] = size
-    else:
-        raise ValueError(kind)
+#: the outside effects (``stingcal.concealed.OUTSIDE_EFFECTS``: simulator switches acting on the bench and the
+#: records alike) and the rig variants each is drawn on; the ungaged ones (a diagnosis of 40 to 320 s) are few
+OUTSIDE_VARIANTS = {"cubic_spring": ("rigid", "flexible"), "softening_spring": ("rigid", "flexible"),
+                    "quadratic_spring": ("rigid", "flexible"), "stiffness_drift": ("rigid", "flexible"),
+                    "stiffness_daily": ("rigid", "flexible"), "hysteretic_loss": ("rigid", "flexible"),
+                    "sting_compliance_drift": ("flexible",)}
+OUTSIDE_UNGAGED = ("cubic_spring", "stiffness_drift", "hysteretic_loss")
+#: the finder's generic terms that are the true form of an outside effect, and the parameter they carry
+TRUE_FORM = {"cubic_spring": "stiffness k3 theta^3", "softening_spring": "stiffness k3 theta^3",
+             "stiffness_drift": "stiffness trend with time of day", "hysteretic_loss": "damping c / omega"}
+#: unsettled forced records: the record starts this long after the drive was switched on from rest [s]
+SETTLE_S = (0.2, 1.0)
+#: dry friction sizes of the unsettled and friction groups: from about 3x its threshold up [ft-lb]
+FRICTION_STRONG = (2e-3, 3e-2)
 
 
-OUTSIDE_SIZES = {"stiffness_drift": (1e-3, 2e-2), "hysteretic_loss": (3e-4, 5e-3), "cubic_spring": (50.0, 2000.0)}
-#: size ranges of the curves where the blind cases' ranges sit above the threshold (every sting damping
-#: case in them is found) or reach far below it
-CURVE_RANGES = {"sting_damping": (3e-9, 3e-6)}
-#: the shapes group's sizes: from near each shape's threshold up (their blind-case ranges start far below)
-SHAPE_RANGES = {("hysteresis", "loop"): (3e-4, 2e-2), ("bridge_nonlinearity", "cubic"): (1e-5, 1e-3),
-                ("zero_drift", "warmup"): (5e-4, 3e-2)}
+def job_spec(job: dict) -> dict:
+    """The simulator spec of one job's case (``stingcal.concealed.case_spec`` with the job's variants)."""
+    return case_spec(job.get("effect") or job.get("outside"), job.get("size", 0.0), job["seed"],
+                     shape=job.get("shape", ""), also=tuple(tuple(a) for a in job.get("also", [])),
+                     uncalibrated_sting=job.get("uncalibrated", False), sting_variant=job.get("variant", ""),
+                     flexure_unload=job.get("flexure_unload", False),
+                     settle_s=tuple(job["settle_s"]) if job.get("settle_s") else None)
+
+
+def case_truth(job: dict, raw: dict) -> dict:
+    """A case's truth for its label: the effect's size and unit, the rig variant, the rig's flexure and sting,
+    and where the finder's generic library holds the effect's form, that term and its value in the finder's
+    units and signs (the flexure moment ``-k3 theta^3``; a stiffness trend in ft-lb/rad of restoring stiffness
+    per hour; a loss ``c / omega`` with ``c = eta |M_theta_f|`` in ft-lb/rad)."""
+    kind = job.get("outside") or job.get("effect")
+    es = OUTSIDE_EFFECTS.get(kind) or EFFECT_SIZES.get(kind) if kind else None
+    K0 = raw["truth"]["flexure"]["M_theta_f_ftlb_per_rad"]
+    size = job.get("size", 0.0)
+    out = {"effect": kind, "size": size, "unit": es.unit if es else "", "variant": job.get("variant") or
+           ("ungaged" if job.get("uncalibrated") else "flexible"), "M_theta_f_ftlb_per_rad": K0,
+           "sting_EI_lbft2": raw["truth"]["sting"]["EI_lbft2"],
+           "sting_gage": raw["rig"].get("sting_gage_instrumented", True),
+           "also": job.get("also", []), "settle_s": {r["run_id"]: r["settle_s"] for r in raw["runs"] if "settle_s" in r}}
+    if kind in ("cubic_spring", "softening_spring"):
+        out.update(true_form=TRUE_FORM[kind], true_value=size if kind == "cubic_spring" else -size,
+                   k3_ftlb_per_rad3=size if kind == "cubic_spring" else -size)
+    elif kind == "stiffness_drift":  # the vacuum records are on one day: a linear trend in its hours
+        out.update(true_form="stiffness trend with time of day", true_value=-size * K0)
+    elif kind == "hysteretic_loss":  # vacuum and damper records carry no static load: M_theta_f_eff = M_theta_f
+        out.update(true_form="damping c / omega", true_value=-size * K0)
+    return out
 
 
 # --------------------------------------------------------------------------- one case
@@ -87,11 +121,8 @@ def one_case(job: dict) -> dict:
     t0 = time.perf_counter()
     out = {**{k: v for k, v in job.items() if k != "folder"}, "case": folder.name}
     try:
-        raw = case_spec(job.get("effect"), job.get("size", 0.0), job["seed"], shape=job.get("shape", ""),
-                        also=tuple(tuple(a) for a in job.get("also", [])),
-                        uncalibrated_sting=job.get("uncalibrated", False))
-        if job.get("outside"):
-            _outside(raw, job["outside"], job["size_outside"])
+        raw = job_spec(job)
+        out["truth"] = case_truth(job, raw)
         simulate_campaign(spec_from_dict(raw), folder, seed=job["seed"])
         camp = load_campaign(folder)
         concealed = [e for e in [job.get("effect")] + [a[0] for a in job.get("also", [])] if e]
@@ -105,12 +136,27 @@ def one_case(job: dict) -> dict:
         out["unexplained"] = len(d.unexplained)
         out["proposals"] = [u.get("proposal", {}).get("term") if u.get("proposal") else None for u in d.unexplained]
         out["failed_steps"] = [u["failed_step"] for u in d.unexplained if u.get("failed_step")]
+        out["unresolved_terms"] = [f.term for f in d.unresolved]
+        # what each unexplained entry carries (where, signature, proposal), for scoring again without rerunning
+        out["unexplained_entries"] = [{k: u.get(k) for k in ("where", "signature", "proposal", "failed_step", "detail")}
+                                      for u in d.unexplained]
+        out["steady_flags"] = _steady_flags(d)
         if job.get("oracle", True):
             st = {}
             for e, sh in [(job.get("effect"), job.get("shape", ""))] + [(a[0], a[2]) for a in job.get("also", [])]:
                 if e:
                     st[e] = oracle_strength(camp, base, e, shape=ORACLE_SHAPE.get(sh, ""))
             out["strength"] = st
+        if job.get("settle_s") and job.get("oracle", True):
+            # the oracle on unsettled records is blunted by the transient it does not model either: the size
+            # against threshold is scored on the same rig with its records settled
+            twin = {k: v for k, v in job.items() if k != "settle_s"}
+            tfold = Path(str(folder) + "-settled")
+            simulate_campaign(spec_from_dict(job_spec(twin)), tfold, seed=job["seed"])
+            try:
+                out["strength_settled"] = {e: oracle_strength(load_campaign(tfold), base, e) for e in concealed}
+            finally:
+                shutil.rmtree(tfold, ignore_errors=True)
         if job.get("effect") == "sting_motion":
             f = next((f for f in d.findings if f.effect == "sting_motion"), None)
             out["sting_determination"] = None if f is None else f.where.get("determination", {}).get("condition_number")
@@ -120,6 +166,17 @@ def one_case(job: dict) -> dict:
         shutil.rmtree(folder, ignore_errors=True)
     out["seconds"] = time.perf_counter() - t0
     return out
+
+
+def _steady_flags(d) -> list[str]:
+    """Whatever the diagnosis says about records that have not settled (the finder has no such check as of
+    c05c6dc: this looks for any mention of it in what the diagnosis returns)."""
+    import re
+
+    text = json.dumps({"findings": [f.__dict__ for f in d.findings], "unresolved": [f.__dict__ for f in d.unresolved],
+                       "unexplained": d.unexplained, "residuals": d.residuals}, default=str)
+    return sorted(set(re.findall(r"[^\"]{0,60}(?:not steady|unsteady|not settled|unsettled|transient)[^\"]{0,60}",
+                                 text, flags=re.I)))
 
 
 # --------------------------------------------------------------------------- drawing the cases
@@ -154,9 +211,31 @@ def jobs_for(groups: list[str], rng: np.random.Generator, root: Path, n: dict[st
             for _ in range(n["shapes"]):
                 add("shapes", effect=eff, shape=shape, size=_log_uniform(rng, lo, hi))
     if "outside" in groups:
-        for kind, (lo, hi) in OUTSIDE_SIZES.items():
-            for _ in range(n["outside"]):
-                add("outside", outside=kind, size_outside=_log_uniform(rng, lo, hi), oracle=False)
+        # every outside case's flexure-stiffness session loads up and back down (so a loop can show)
+        for kind, variants in OUTSIDE_VARIANTS.items():
+            es = OUTSIDE_EFFECTS[kind]
+            for variant in variants:
+                for _ in range(n["outside"]):
+                    add("outside", outside=kind, size=_log_uniform(rng, es.low, es.high), variant=variant,
+                        flexure_unload=True, oracle=False)
+        for kind in OUTSIDE_UNGAGED:
+            es = OUTSIDE_EFFECTS[kind]
+            for _ in range(n["outside_ungaged"]):
+                # the upper half of the range: a diagnosis this slow is spent on cases that should be seen
+                add("outside", outside=kind, size=_log_uniform(rng, math.sqrt(es.low * es.high), es.high),
+                    variant="ungaged", flexure_unload=True, oracle=False)
+    if "unsettled" in groups:
+        for _ in range(n["unsettled"]):
+            add("unsettled", effect="dry_friction", size=_log_uniform(rng, *FRICTION_STRONG), settle_s=list(SETTLE_S))
+    if "friction" in groups:
+        # friction strong enough that a per-record damping change competes with it as a proxy
+        for _ in range(n["friction"]):
+            add("friction_proxy", effect="dry_friction", size=_log_uniform(rng, *FRICTION_STRONG))
+        # friction with a lag on the beam channel: both to be named
+        cd = EFFECT_SIZES["channel_delay"]
+        for _ in range(n["friction"]):
+            add("friction_lag", effect="dry_friction", size=_log_uniform(rng, *FRICTION_STRONG),
+                also=[["channel_delay", _log_uniform(rng, cd.low ** (1 / 3) * cd.high ** (2 / 3), cd.high), ""]])
     if "clean" in groups:
         for _ in range(n["clean"]):
             add("clean", oracle=False)
@@ -186,8 +265,79 @@ def _right(r: dict) -> bool:
     return bool(got) and got[0] == r["effect"]
 
 
+def _right_any(r: dict) -> bool:
+    """Every concealed effect among the findings (wherever in their order)."""
+    want = {r["effect"]} | {a[0] for a in r.get("also", [])}
+    return want <= set(r.get("findings", []))
+
+
+def _located(u: dict) -> bool:
+    """An unexplained entry whose signature says where: records or sessions, and what part or channel."""
+    sig = u.get("signature") or {}
+    where = u.get("where") or {}
+    return bool(sig) and bool(sig.get("records") or sig.get("sessions") or where.get("records") or where.get("sessions"))
+
+
+def _true_param(r: dict) -> tuple[str, float] | None:
+    """The generic term of the finder's library that is the true form of the case's effect, and its value."""
+    tr = r.get("truth") or {}
+    return (tr["true_form"], tr["true_value"]) if tr.get("true_form") else None
+
+
+def _proposal_z(r: dict) -> tuple[bool, float | None]:
+    """(the proposal holds the true form, its coefficient's z against the truth) over the unexplained entries."""
+    tp = _true_param(r)
+    if tp is None:
+        return False, None
+    form, value = tp
+    for u in r.get("unexplained_entries", []):
+        prop = u.get("proposal") or {}
+        for name, par in (prop.get("parameters") or {}).items():
+            if name.startswith(form):
+                z = (par["value"] - value) / par["stderr"] if par.get("stderr") else math.inf
+                return True, float(z)
+    return False, None
+
+
+def outside_summary(rs: list[dict]) -> list[str]:
+    """Issue 20's done-when figures for the outside group, overall and per effect and rig variant."""
+    def row(sub: list[dict]) -> dict:
+        named = [r for r in sub if r["findings"]]
+        loc = [r for r in sub if any(_located(u) for u in r.get("unexplained_entries", []))]
+        seen = [r for r in sub if r["findings"] or r["unresolved"] or r["unexplained"]]
+        form = [r for r in sub if _true_param(r)]
+        right = [r for r in form if _proposal_z(r)[0]]
+        zs = [_proposal_z(r)[1] for r in right]
+        return {"n": len(sub), "named": len(named), "located": len(loc), "seen": len(seen), "form": len(form),
+                "right": len(right), "z_ok": sum(abs(z) <= 3 for z in zs), "zs": zs}
+
+    def pct(a: int, b: int) -> str:
+        return f"{a}/{b} ({100 * a / b:.0f} %)" if b else "0/0"
+
+    t = row(rs)
+    lines = [f"outside the catalogue ({t['n']} cases): a catalogue effect named {pct(t['named'], t['n'])} (target <= 5 %); "
+             f"unexplained with a located signature {pct(t['located'], t['n'])} (target >= 90 %); anything reported "
+             f"{pct(t['seen'], t['n'])}; true-form proposal {pct(t['right'], t['form'])} (target >= 80 %), its "
+             f"coefficient within 3 standard errors {pct(t['z_ok'], t['form'])}"]
+    for kind in dict.fromkeys(r["outside"] for r in rs):
+        for variant in dict.fromkeys(r["variant"] for r in rs if r["outside"] == kind):
+            sub = [r for r in rs if r["outside"] == kind and r["variant"] == variant]
+            x = row(sub)
+            props: dict[str, int] = {}
+            for r in sub:
+                for p in r["proposals"]:
+                    if p:
+                        props[p] = props.get(p, 0) + 1
+            names = sorted({e for r in sub for e in r["terms"]})
+            lines.append(f"  {kind:22s} {variant:8s} n {x['n']:2d}: named {x['named']} {names}; located {x['located']}; "
+                         f"reported {x['seen']}" + (f"; true form {x['right']}/{x['form']}, z " +
+                                                     ", ".join(f"{z:+.1f}" for z in x["zs"]) if x["form"] else "")
+                         + f"; proposals {props}")
+    return lines
+
+
 def _strong(r: dict) -> bool:
-    st = r.get("strength") or {}
+    st = r.get("strength_settled") or r.get("strength") or {}
     return bool(st) and min(st.values()) >= 3
 
 
@@ -237,21 +387,29 @@ def summarise(results: list[dict], wall: float) -> tuple[str, dict]:
             lines.append(f"  distinct pairs: {len(pairs)}: " + "; ".join(f"{a}+{b}" for a, b in pairs))
     rs = [r for r in ok if r["group"] == "outside"]
     if rs:
-        unexp = [r for r in rs if r["unexplained"] and any(r["proposals"])]
-        named = [r for r in rs if r["findings"]]
-        lines.append(f"outside the catalogue: reported unexplained with a proposal {len(unexp)}/{len(rs)} "
-                     f"({100 * len(unexp) / len(rs):.0f} %); a catalogue effect named {len(named)}/{len(rs)} "
-                     f"({100 * len(named) / len(rs):.0f} %)")
-        for kind in OUTSIDE_SIZES:
-            sub = [r for r in rs if r["outside"] == kind]
-            props: dict[str, int] = {}
-            for r in sub:
-                for p in r["proposals"]:
-                    if p:
-                        props[p] = props.get(p, 0) + 1
-            lines.append(f"  {kind}: unexplained+proposal {sum(r in unexp for r in sub)}/{len(sub)}, named "
-                         f"{sum(bool(r['findings']) for r in sub)}/{len(sub)} ({sorted({e for r in sub for e in r['findings']})}); "
-                         f"proposals: {props}")
+        lines += outside_summary(rs)
+    for group, what in (("unsettled", "dry friction in forced records that have not settled"),
+                        ("friction_proxy", "strong dry friction (a per-record damping proxy competes)"),
+                        ("friction_lag", "dry friction with a lag on beam_V (both to be named)")):
+        sub = [r for r in ok if r["group"] == group]
+        if not sub:
+            continue
+        strong = [r for r in sub if _strong(r)]
+        named = [r for r in sub if _right_any(r)]
+        line = (f"{group} ({what}): named {len(named)}/{len(sub)} ({100 * len(named) / len(sub):.0f} %); at >= 3x "
+                f"{sum(_right_any(r) for r in strong)}/{len(strong)}")
+        if group == "unsettled":
+            flagged = [r for r in sub if r.get("steady_flags")]
+            both = [r for r in named if r.get("steady_flags")]
+            line += (f"; records flagged not steady {len(flagged)}/{len(sub)}; named AND flagged {len(both)}/{len(sub)}")
+        lines.append(line)
+        for r in sub:
+            if not _right_any(r):
+                lines.append(f"  miss {r['case']}: {r['effect']} {r['size']:.3g}" + "".join(f" + {x[0]} {x[1]:.3g}" for x in r.get("also", []))
+                             + f" -> {r['findings']} (unresolved {r['unresolved']}, unexplained {r['unexplained']}, "
+                               f"proposals {r['proposals']}; strengths {', '.join(f'{k} {v:.1f}' for k, v in (r.get('strength') or {}).items())}"
+                               + (f", settled twin {', '.join(f'{k} {v:.1f}' for k, v in r['strength_settled'].items())}"
+                                  if r.get("strength_settled") else "") + ")")
     rs = [r for r in ok if r["group"] == "clean"]
     if rs:
         fa = [r for r in rs if r["findings"] or r["unexplained"]]
@@ -320,16 +478,29 @@ def resummarise(out: Path) -> None:
     print(text)
 
 
+def labels_for(jobs: list[dict]) -> dict:
+    """Every case's truth, apart from the case folders (which the finder alone sees)."""
+    out = {}
+    for job in jobs:
+        raw = job_spec(job)
+        out[Path(job["folder"]).name] = {"group": job["group"], "seed": job["seed"], "shape": job.get("shape", ""),
+                                         **case_truth(job, raw)}
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--groups", default="uncalibrated,pairs,shapes,outside,clean,curves")
+    ap.add_argument("--groups", default="uncalibrated,pairs,shapes,outside,unsettled,friction,clean,curves")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/concealed/groups"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=2028)
     ap.add_argument("--n-uncalibrated", type=int, default=12)
     ap.add_argument("--n-pairs", type=int, default=16)
     ap.add_argument("--n-shapes", type=int, default=8)
-    ap.add_argument("--n-outside", type=int, default=8)
+    ap.add_argument("--n-outside", type=int, default=3, help="outside cases per effect and gaged rig variant")
+    ap.add_argument("--n-outside-ungaged", type=int, default=1, help="ungaged outside cases per effect (slow)")
+    ap.add_argument("--n-unsettled", type=int, default=10)
+    ap.add_argument("--n-friction", type=int, default=8, help="cases of each friction group (proxy, lag pair)")
     ap.add_argument("--n-clean", type=int, default=200)
     ap.add_argument("--n-curves", type=int, default=24)
     ap.add_argument("--curve-effects", default="", help="comma-separated effects (or effect/shape) for the curves")
@@ -338,9 +509,12 @@ def main() -> int:
     rng = np.random.default_rng(args.seed)
     root = Path("/tmp") / f"stingcal-groups-{args.seed}"
     n = {"uncalibrated": args.n_uncalibrated, "pairs": args.n_pairs, "shapes": args.n_shapes,
-         "outside": args.n_outside, "clean": args.n_clean, "curves": args.n_curves,
+         "outside": args.n_outside, "outside_ungaged": args.n_outside_ungaged, "unsettled": args.n_unsettled,
+         "friction": args.n_friction, "clean": args.n_clean, "curves": args.n_curves,
          "curve_effects": [e for e in args.curve_effects.split(",") if e]}
     jobs = jobs_for(groups, rng, root, n)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / f"labels_seed{args.seed}.json").write_text(json.dumps(labels_for(jobs), indent=1))
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as ex:
         results = list(ex.map(one_case, jobs, chunksize=1))
