@@ -85,6 +85,12 @@ class Diagnosis:
     baseline: tuple[str, ...]
     candidates_tested: list[dict[str, Any]]
     residuals: dict[str, Any] = field(default_factory=dict)
+    #: candidates that fitted significantly but failed a prediction or a physical bound: never findings.
+    #: Each ``{"effect", "term", "where", "reason", "prediction"?}``
+    rejected: list[dict[str, Any]] = field(default_factory=list)
+    #: records the finder set aside as signal problems (a forced record that has not settled):
+    #: ``{"record", "detail", ...}`` from :func:`stingcal.steady.steady_state`
+    signal_problems: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def mismatch_found(self) -> bool:
@@ -94,4 +100,5 @@ class Diagnosis:
         return {"mismatch_found": self.mismatch_found, "baseline": list(self.baseline),
                 "findings": [f.to_dict() for f in self.findings],
                 "unresolved": [f.to_dict() for f in self.unresolved],
-                "unexplained": self.unexplained, "candidates_tested": self.candidates_tested}
+                "unexplained": self.unexplained, "candidates_tested": self.candidates_tested,
+                "rejected": self.rejected, "signal_problems": self.signal_problems}

@@ -19,9 +19,9 @@ from __future__ import annotations
 
 from ..errors import InputDataError, Problem
 from . import bridges, channel, sting, structural
-from .base import Effect, Parameter, RecordInfo, split_ref
+from .base import Effect, Parameter, RecordInfo, RigLimits, inadmissible, split_ref
 
-__all__ = ["EFFECTS", "Effect", "Parameter", "RecordInfo", "split_ref", "effect", "check_terms", "parse_terms",
+__all__ = ["EFFECTS", "Effect", "Parameter", "RecordInfo", "RigLimits", "inadmissible", "split_ref", "effect", "check_terms", "parse_terms",
            "parameters_of", "record_parameters_of", "parameter_file_keys", "version_for", "canonical_terms",
            "DEFAULT_CALIBRATION_TERMS", "field_values", "moves", "parameter"]
 

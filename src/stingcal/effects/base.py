@@ -19,11 +19,12 @@ A *term reference* is the effect's id, or ``id:where`` for an effect that acts o
 from __future__ import annotations
 
 import functools
+import math
 
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
-__all__ = ["Parameter", "RecordInfo", "Effect", "split_ref"]
+__all__ = ["Parameter", "RigLimits", "inadmissible", "RecordInfo", "Effect", "split_ref"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +52,60 @@ class Parameter:
     fields: tuple[tuple[str, float], ...] = ()
     #: where a fit starts it (a compliance cannot start at zero: the sting would not move)
     start: float = 0.0
+    #: the rig limit its magnitude must stay below (:class:`RigLimits` field name; "" none)
+    bound: str = ""
+    #: the multiple of that limit allowed
+    bound_factor: float = 1.0
+
+
+@dataclass(frozen=True)
+class RigLimits:
+    """What the rig allows a term's parameters to be (physics.md section 8.1, "Sizes are physical").
+
+    Attributes
+    ----------
+    model_length_ft : float [ft]
+        The model's length scale (three reference lengths): an unbalance shift beyond it is no shift of a
+        centre of gravity inside the model.
+    drive_moment_ftlb : float [ft-lb]
+        The smallest driving (or, for free records, restoring) moment amplitude of the records: a friction
+        moment larger than it stops the motion, and no describing function holds.
+    sample_period_s : float [s]
+        The records' longest sample period: a channel's filter lags it by a few periods at most.
+    """
+
+    model_length_ft: float = math.inf
+    drive_moment_ftlb: float = math.inf
+    sample_period_s: float = math.inf
+
+
+def inadmissible(params: tuple[Parameter, ...], values: Mapping[str, float], stderrs: Mapping[str, float],
+                 limits: RigLimits, sign_sigmas: float = 2.0) -> list[str]:
+    """Why a fitted term is not physical, one reason per parameter (empty: admissible).
+
+    A parameter is rejected when its standard error is infinite or undefined (the data do not determine
+    it), when it has the sign physics rules out by more than ``sign_sigmas`` standard errors, or when its
+    magnitude is beyond the rig limit it is bounded by (:attr:`Parameter.bound`).
+    """
+    out = []
+    for prm in params:
+        if prm.name not in values:
+            continue
+        v, se = float(values[prm.name]), float(stderrs.get(prm.name, 0.0))
+        if not math.isfinite(v) or not math.isfinite(se):
+            out.append(f"{prm.name} = {v:.4g} +- {se:.3g} {prm.unit}: not determined by the data "
+                       "(an infinite or undefined standard error)")
+            continue
+        if prm.sign and prm.sign * v < -sign_sigmas * se:
+            out.append(f"{prm.name} = {v:.4g} +- {se:.3g} {prm.unit}: fitted with the non-physical sign")
+            continue
+        if prm.bound:
+            lim = getattr(limits, prm.bound) * prm.bound_factor
+            if math.isfinite(lim) and abs(v) - sign_sigmas * se > lim:
+                out.append(f"{prm.name} = {v:.4g} +- {se:.3g} {prm.unit}: beyond the rig's limit {lim:.4g} "
+                           f"{prm.unit} ({prm.bound.replace('_', ' ')}"
+                           + (f" x {prm.bound_factor:g}" if prm.bound_factor != 1 else "") + ")")
+    return out
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,9 @@ __all__ = ["DELAY_CHANNELS", "ChannelDelay", "EFFECTS"]
 
 #: channels a lag is fitted on (relative to flexure_V)
 DELAY_CHANNELS = ("beam_V", "sting_V")
+#: the longest lag a channel's filter or amplifier could have, in sample periods of its record (an
+#: anti-alias filter's group delay is a few periods; 20 leaves room for a slow amplifier)
+_MAX_LAG_PERIODS = 20.0
 
 
 @dataclass(frozen=True)
@@ -25,7 +28,8 @@ class ChannelDelay(Effect):
     """A lag ``tau_CH`` [s] on channel ``CH`` (positive: the channel lags)."""
 
     def parameters(self, where: str = "") -> tuple[Parameter, ...]:
-        return (Parameter(f"tau_{where}", "s", f"tau_{where}_s", 1e-4),)
+        return (Parameter(f"tau_{where}", "s", f"tau_{where}_s", 1e-4, bound="sample_period_s",
+                          bound_factor=_MAX_LAG_PERIODS),)
 
     def phasors(self, where: str, p: Mapping[str, float], s: complex, ph: dict[str, complex], info: RecordInfo,
                 c: Any) -> None:

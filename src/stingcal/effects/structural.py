@@ -146,7 +146,7 @@ class Unbalance(Effect):
     """An undeclared offset ``delta_x_cg`` [ft] of the centre of gravity (forward positive)."""
 
     def parameters(self, where: str = "") -> tuple[Parameter, ...]:
-        return (Parameter("delta_x_cg", "ft", "delta_x_cg_ft", 0.01),)
+        return (Parameter("delta_x_cg", "ft", "delta_x_cg_ft", 0.01, bound="model_length_ft"),)
 
     def context(self, where: str, p: Mapping[str, float], ctx: Any) -> Any:
         return replace(ctx, x_cg=ctx.x_cg + p["delta_x_cg"])
@@ -168,7 +168,7 @@ class DryFriction(Effect):
     """Coulomb friction ``M_c`` [ft-lb] in the flexure or linkage (positive: it dissipates)."""
 
     def parameters(self, where: str = "") -> tuple[Parameter, ...]:
-        return (Parameter("M_c", "ft-lb", "M_c_ftlb", 0.01, sign=1),)
+        return (Parameter("M_c", "ft-lb", "M_c_ftlb", 0.01, sign=1, bound="drive_moment_ftlb"),)
 
     def damping(self, where: str, p: Mapping[str, float], info: RecordInfo) -> tuple[float, float]:
         g = info.relay_gains
