@@ -104,6 +104,11 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
         out.print(f"{f.effect}: {f.where['detail']}. {f.explanation}")
         for k, v in f.bias.items():
             out.print(f"    omitting it: {k} = {v:.4g}")
+    for r in d.signal_problems:
+        out.print(f"SIGNAL PROBLEM: {r['record']}: {r['detail']}"
+                  + (" (set aside: a signal problem, not a physics term to explain)" if r.get("set_aside") else ""))
+    for r in d.rejected:
+        out.print(f"rejected: {r['term'] or r['effect']}: {r['reason']}")
     for u in d.unexplained:
         out.print(f"UNEXPLAINED: {u['where']['detail']} ({u['detail']})")
         sig = u.get("signature")

@@ -32,23 +32,36 @@ def simulate(params: Path = typer.Argument(..., help="campaign parameter file (.
 @app.command()
 @domain_errors
 def check(folder: Path = typer.Argument(..., help="campaign folder"),
-          as_json: bool = typer.Option(False, "--json", help="print problems as JSON")) -> None:
+          as_json: bool = typer.Option(False, "--json", help="print problems as JSON"),
+          steady: bool = typer.Option(False, "--steady", help="also demodulate every forced record and name those "
+                                      "whose amplitude or phase still changes over the fitted span (slower)")
+          ) -> None:
     """Validate a campaign folder against the facility formats; list every problem.
 
     Exit code 0 when clean, 1 when any problem was found.
     """
+    from stingcal.errors import Problem as _P
     from stingcal.formats import check_campaign
 
     problems = check_campaign(folder)
+    if steady and not problems:
+        from stingcal.formats import load_campaign
+        from stingcal.steady import unsteady_records
+
+        problems = [_P(str(r.source), "record", detail, kind="steady")
+                    for r, detail in unsteady_records(load_campaign(folder).runs)]
     if as_json:
         emit_json([{"file": p.file, "where": p.where, "what": p.what, "kind": p.kind} for p in problems])
     else:
         for p in problems:
-            out.print(("signal: " if p.kind == "signal" else "") + str(p), markup=False)
+            out.print({"signal": "signal: ", "steady": "not steady: "}.get(p.kind, "") + str(p), markup=False)
         n_sig = sum(p.kind == "signal" for p in problems)
+        n_unsteady = sum(p.kind == "steady" for p in problems)
         err.print(f"{folder}: " + ("clean" if not problems else f"{len(problems)} problem(s)" + (
             f"; {n_sig} signal problem(s): those records are imported and their reductions stored as failed"
-            if n_sig else "")))
+            if n_sig else "") + (
+            f"; {n_unsteady} forced record(s) not steady: they are reduced, with the problem among each one's "
+            "warnings, and the finder sets them aside" if n_unsteady else "")))
     raise typer.Exit(1 if problems else 0)
 
 

@@ -87,6 +87,8 @@ class Demodulated:
     demod: Any
     means_V: dict[str, float]
     channels: tuple[str, ...]
+    #: a forced record's steadiness over its fitted span (:class:`stingcal.steady.SteadyCheck`), else None
+    steady: Any = None
 
 
 @dataclass(frozen=True)
@@ -128,9 +130,10 @@ class CampaignIndex:
 def _demodulate(rec: RunRecord) -> Demodulated:
     from .demod import demod_record
     from .reduction import channel_means
+    from .steady import forced_record_steadiness
 
-    return Demodulated(demod_record(rec.t_s, rec.channels, rec.header.technique), channel_means(rec),
-                       tuple(rec.channels))
+    dm = demod_record(rec.t_s, rec.channels, rec.header.technique)
+    return Demodulated(dm, channel_means(rec), tuple(rec.channels), forced_record_steadiness(rec, dm))
 
 
 def _summarize(path: Path) -> tuple[RecordSummary | None, list[Problem], Packed | None]:
@@ -288,7 +291,7 @@ def _reduce_one(task: ReduceTask) -> tuple["Reduction | None", dict | None, str,
         if dem is not None and task.header is not None:
             src = task.sting or default_sting_source(task.sting_gage_instrumented, dem.channels)
             red = reduce_demodulated(task.header, dem.demod, dem.means_V, task.model, constants, plane=task.plane,
-                                     sting=src)
+                                     sting=src, steadiness=dem.steady)
         else:
             rec = _stored_record(task)
             signal = signal_problems(rec.t_s, rec.channels, str(task.source))

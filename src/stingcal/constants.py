@@ -97,6 +97,10 @@ class Constants:
     #: degrees of freedom of each constant's standard error (the regressions' residual dof; absent:
     #: known as well as the demodulation noise, i.e. infinite); sets the reduction's t intervals
     dof: Mapping[str, float] = field(default_factory=dict, compare=False)
+    #: how much every standard error reduced with these constants is widened (>= 1) because a fit behind
+    #: them failed its consistency test (the Birge ratio ``sqrt(chi2 / dof)``), and which fit that is
+    stderr_scale: float = field(default=1.0, compare=False)
+    stderr_scale_source: str = field(default="", compare=False)
 
     @property
     def G(self) -> np.ndarray:

@@ -41,8 +41,10 @@ class Problem:
     what : str
         What is wrong, with the value found and what was expected.
     kind : str
-        ``"format"`` (the file cannot be taken in: nothing is imported) or ``"signal"`` (the
-        record reads but cannot be reduced: it is imported and its reduction stored as failed).
+        ``"format"`` (the file cannot be taken in: nothing is imported), ``"signal"`` (the
+        record reads but cannot be reduced: it is imported and its reduction stored as failed) or
+        ``"steady"`` (a forced record not steady over its fitted span: reduced, with the problem among
+        its warnings; the finder sets it aside).
     """
 
     file: str

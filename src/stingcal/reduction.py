@@ -88,6 +88,8 @@ class Reduction:
     #: effective degrees of freedom of each stderr (Welch-Satterthwaite) and the 95 % interval from it
     dof: dict[str, float] = field(default_factory=dict)
     ci95: dict[str, tuple[float, float]] = field(default_factory=dict)
+    #: (factor, source): the standard errors above are already widened by ``factor`` (1: not widened)
+    stderr_scale: tuple[float, str] = (1.0, "")
 
     @property
     def Gamma_deg(self) -> float:
@@ -117,6 +119,9 @@ class Reduction:
                       "W_r_re_ft_per_rad": self.W_r.real, "W_r_im_ft_per_rad": self.W_r.imag},
             "uncorrected": self.uncorrected, "correction": self.correction, "notes": list(self.notes),
             "terms": list(self.terms), "warnings": list(self.warnings),
+            "stderr_scale": {"factor": self.stderr_scale[0], "source": self.stderr_scale[1],
+                             "method": "Birge ratio sqrt(chi2/dof) of the failed fit" if self.stderr_scale[0] > 1
+                             else "none: every fit behind the versions passed its consistency test"},
         }
 
 
@@ -237,7 +242,9 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
     J = jacobian(out_fn, x, rel=1e-7, floor=1e-12, zero_step=1e-9, active=active, central=False, f0=cur,
                  vectorized=not acting_terms(constants.terms) and not constants.params)
     var = np.maximum(np.diag(J @ cov @ J.T), 0.0)
-    se = np.sqrt(var)
+    # a version whose fit failed its consistency test widens every interval by its Birge ratio
+    scale = max(float(constants.stderr_scale), 1.0)
+    se = np.sqrt(var) * scale
     nu = (_effective_dof(J, cov, var, np.array([constants.dof.get(n, math.inf) for n in constants.names()]
                                                + [math.inf] * len(xd)))
           if constants.dof else np.full(len(var), math.inf))
@@ -267,13 +274,18 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
     if isinstance(dm, ForcedDemod) and dm.t_start > 0:
         notes.append(f"start transient skipped: fitted from t = {dm.t_start:.3f} s")
     warnings = []
+    if scale > 1.0:
+        warnings.append(f"standard errors and intervals widened by {scale:.3g} (the Birge ratio sqrt(chi2/dof) of "
+                        f"{constants.stderr_scale_source or 'a fit behind the versions'}): the model is known to be "
+                        "incomplete")
     for ref in constants.terms:
         msg = effect(ref).uncorrected(split_ref(ref)[1], ctx)
         if msg:
             warnings.append(f"not corrected: {msg}")
     return Reduction(run_id=run_id, technique=technique, condition=condition, sting_source=sting, s=s,
                      values=values, stderr=stderr, eps=eps, W_r=W_r, uncorrected=unc, correction=corr, demod=dm,
-                     notes=tuple(notes), terms=tuple(constants.terms), warnings=tuple(warnings), dof=dof, ci95=ci95)
+                     notes=tuple(notes), terms=tuple(constants.terms), warnings=tuple(warnings), dof=dof, ci95=ci95,
+                     stderr_scale=(scale, constants.stderr_scale_source if scale > 1.0 else ""))
 
 
 def default_sting_source(sting_gage_instrumented: bool, record: Any) -> str:
@@ -287,17 +299,23 @@ def default_sting_source(sting_gage_instrumented: bool, record: Any) -> str:
 def reduce_record(record: RunRecord, model: ModelInfo, constants: Constants, *, plane: str = "pitch",
                   sting: str = "measured") -> Reduction:
     """Demodulate and reduce one oscillation record (see :func:`reduce_demod`)."""
+    from .steady import forced_record_steadiness
+
     h = record.header
     dm = demod_record(record.t_s, record.channels, h.technique)
-    return reduce_demodulated(h, dm, channel_means(record), model, constants, plane=plane, sting=sting)
+    return reduce_demodulated(h, dm, channel_means(record), model, constants, plane=plane, sting=sting,
+                              steadiness=forced_record_steadiness(record, dm))
 
 
 def reduce_demodulated(header: Any, dm: ForcedDemod | FreeDemod, means_V: Mapping[str, float], model: ModelInfo,
-                       constants: Constants, *, plane: str = "pitch", sting: str = "measured") -> Reduction:
+                       constants: Constants, *, plane: str = "pitch", sting: str = "measured",
+                       steadiness: Any = None) -> Reduction:
     """Reduce a record already demodulated: what :func:`reduce_record` does after its demodulation.
 
     ``header`` is the record's :class:`~stingcal.formats.RunHeader`; ``means_V`` its channel means [V]
     (:func:`channel_means`).  Kept so that a record read once (to check and hash it) is not read again.
+    ``steadiness``: the record's :class:`~stingcal.steady.SteadyCheck`; a forced record that is not steady
+    over its fitted span is reduced, with the signal problem named first among its warnings.
     """
     h = header
     ctx = RunContext.from_header(h, model, plane)
@@ -305,4 +323,6 @@ def reduce_demodulated(header: Any, dm: ForcedDemod | FreeDemod, means_V: Mappin
                        condition=h.condition, means_V=means_V if constants.terms else None)
     if not h.static_loads_given:
         red = replace(red, notes=red.notes + ("no static_loads in the header: dM_theta_f and F_Nalpha taken as zero",))
+    if steadiness is not None and not steadiness.steady:
+        red = replace(red, warnings=(f"signal problem: {steadiness.detail}",) + red.warnings)
     return red

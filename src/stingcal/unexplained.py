@@ -24,7 +24,23 @@ import numpy as np
 import scipy.stats
 
 __all__ = ["RecordCovariates", "record_library", "group_of", "propose", "records_signature", "bench_library",
-           "bench_proposal", "harmonic_orders"]
+           "bench_proposal", "harmonic_orders", "CATALOGUE_EQUIVALENT", "SATURATED", "is_saturated"]
+
+#: library terms that *are* a catalogue effect under another name (the same describing function in the
+#: records' model): such a term can never demote that effect, and is reported under the effect's name
+CATALOGUE_EQUIVALENT = {"damping c sign(thetadot)": "dry_friction",
+                        "damping c |thetadot| thetadot": "amplitude_damping",
+                        "stiffness with static normal load": "load_dependent_stiffness"}
+#: library groups with one parameter per record: a saturated model that fits any per-record pattern
+SATURATED = ("per-record stiffness change", "per-record damping change")
+#: how much lower (BIC units) a saturated group must come than the best low-order term to be proposed
+#: instead of it ("very strong" evidence on Kass and Raftery's scale)
+_SATURATED_MARGIN = 10.0
+
+
+def is_saturated(name: str) -> bool:
+    """Whether a library term (or group) has one parameter per record."""
+    return group_of(name) in SATURATED
 
 
 @dataclass(frozen=True)
@@ -126,6 +142,7 @@ def propose(r: np.ndarray, J: np.ndarray, columns: dict[str, tuple[np.ndarray, s
     best = None
     for _ in range(max_terms):
         step = None
+        low_order: list[tuple] = []
         for name, (Xp, _, _) in cand.items():
             if name in chosen:
                 continue
@@ -137,8 +154,16 @@ def propose(r: np.ndarray, J: np.ndarray, columns: dict[str, tuple[np.ndarray, s
             if p >= dof0 - 1:
                 continue
             bic = (dof0 - p) * math.log(max(rss, 1e-300) / (dof0 - p)) + p * math.log(dof0)
+            if not is_saturated(name):
+                low_order.append((bic, name, coef, rss, X))
             if step is None or bic < step[0]:
                 step = (bic, name, coef, rss, X)
+        low_order.sort(key=lambda b: b[0])
+        if step is not None and is_saturated(step[1]):
+            # a saturated group only when every low-order term is far behind it
+            low = [b for b in low_order if b[1] not in chosen]
+            if low and low[0][0] - step[0] < _SATURATED_MARGIN:
+                step = low[0]
         if step is None or step[0] >= best_bic:
             break
         best_bic = step[0]

@@ -79,9 +79,102 @@ def _holdout_gain(kind: str, df, response: str, base: tuple[str, ...], ext: tupl
     return b.press / e.press if e.press > 0 else math.inf
 
 
+# A bridge's own fault acts in every session that reads it with one set of parameters (physics.md 8.1).
+# The flexure bridge is read by the angle session (angles applied, ``flexure_V`` the response) and the
+# stiffness session (moments applied, ``flexure_V`` the regressor); only the second can be curved by the
+# flexure itself, so a bridge fault found there must be the angle session's too.
+#: bridge faults that are properties of the bridge and so carry one set of parameters across its sessions
+#: (a zero drift's rate follows each session's thermal history: its size is not a bridge constant)
+_BRIDGE_FAULTS = ("bridge_nonlinearity", "hysteresis")
+#: standardised disagreement beyond which a bridge fault's prediction of the sibling session fails
+_PREDICTION_Z = 3.0
+
+
+def _angle_curve(campaign: Campaign, term: str, baseline: set[str]) -> tuple[Any, str] | None:
+    """The flexure-angle session's regression with the angle-session form of a stiffness-session bridge
+    term (``flexure_V^n`` -> ``applied_angle_rad^n``; ``unload`` and loops keep their names)."""
+    angle = next((x for x in campaign.bench if x.header.kind == "flexure_angle"), None)
+    if angle is None:
+        return None
+    a_term = term.replace("flexure_V", "applied_angle_rad")
+    terms = list(_baseline_terms("flexure_angle", "flexure_V", baseline, angle.points))
+    try:
+        fa = fit_regression("flexure_angle", angle.points, "flexure_V",
+                            tuple(terms + ([a_term] if a_term not in terms else [])))
+    except (RankDeficientError, FitError, InputDataError, KeyError, ValueError):
+        return None
+    return (fa, a_term) if a_term in fa.terms else None
+
+
+def _linear_reading(fa: Any, a_term: str, coef: float, df: Any) -> np.ndarray:
+    """The stiffness session's ``flexure_V`` as a linear bridge would have read it, with the angle
+    session's bridge term (coefficient ``coef``) taken out: the nonlinear curve inverted point by point
+    (``V = a_1 theta + c_n theta^n + zero``), an unloading offset or loop subtracted."""
+    from ..calibration import TERMS
+
+    V = df["flexure_V"].to_numpy(dtype=float)
+    a1 = fa.param("applied_angle_rad")
+    zero = fa.param("const") if "const" in fa.terms else 0.0
+    if a_term.startswith("applied_angle_rad^"):
+        n = int(a_term[-1])
+        th = (V - zero) / a1
+        for _ in range(20):  # Newton on a1 th + c th^n = V - zero (monotonic over a bridge's range)
+            th = th - (a1 * th + coef * th**n - (V - zero)) / (a1 + n * coef * th ** (n - 1))
+        return a1 * th + zero
+    return V - coef * TERMS[a_term.replace("applied_angle_rad", "applied_moment_ftlb")].build(df)
+
+
+def _bridge_prediction(campaign: Campaign, kind: str, df: Any, eff: str, extra: list[str], e_fit: Any,
+                       baseline: set[str]) -> dict[str, Any] | None:
+    """Test a flexure-bridge fault found in the stiffness session against the angle session, the other
+    session that reads the same bridge (angles applied directly, so only the bridge can curve it).
+
+    The angle session's fit of the same fault is taken out of the stiffness session's readings; if the
+    fault is the bridge's, what remains is linear in the readings.  The term's coefficient in the
+    corrected session, over its standard error (the fit's and the angle session's coefficient's,
+    propagated), beyond :data:`_PREDICTION_Z` is a failed prediction: the curve is the flexure's.
+    Returns None when there is nothing to test or the prediction holds, else ``{"session", "z",
+    "remaining", "detail", "theta_fit"}``.
+    """
+    if eff not in _BRIDGE_FAULTS or kind != "flexure_stiffness" or len(extra) != 1:
+        return None
+    term = extra[0]
+    got = _angle_curve(campaign, term, baseline)
+    if got is None:
+        return None
+    fa, a_term = got
+    i_a = fa.terms.index(a_term)
+    c_a, se_a = float(fa.params[i_a]), float(fa.stderr[i_a])
+
+    def remaining(coef: float) -> tuple[float, float, Any]:
+        d2 = df.copy()
+        d2["flexure_V"] = _linear_reading(fa, a_term, coef, df)
+        f2 = fit_regression(kind, d2, e_fit.response, tuple(e_fit.terms))
+        j = f2.terms.index(term)
+        return float(f2.params[j]), float(f2.stderr[j]), f2
+
+    try:
+        b, se_b, _ = remaining(c_a)
+        b_hi, _, _ = remaining(c_a + se_a)
+    except (RankDeficientError, FitError, InputDataError, ValueError, ZeroDivisionError):
+        return None
+    se = math.hypot(se_b, b_hi - b)
+    z = b / se if se > 0 else math.inf
+    if abs(z) <= _PREDICTION_Z:
+        return None
+    sid = next(x.header.session_id for x in campaign.bench if x.header.kind == "flexure_angle")
+    detail = (f"a fault of the flexure bridge acts on every session that reads it, with one set of parameters: "
+              f"with the flexure-angle session {sid}'s fit of it ({a_term} = {c_a:.4g} +- {se_a:.2g}) taken out of "
+              f"this session's readings, {term} still has {b:.4g} +- {se:.2g} (z = {z:.1f}): the curve is not "
+              "the bridge's but the flexure's (the moment that holds an angle is nonlinear in theta_f)")
+    return {"session": sid, "z": float(z), "remaining": b, "detail": detail}
+
+
 def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[list[Finding], list[Finding],
                                                                                  list[dict], list[dict]]:
     findings, unresolved, tested, unexplained = [], [], [], []
+    rejected: list[dict[str, Any]] = []
+    falsified: list[tuple[Any, str, str, list[str], Any, dict]] = []
     finals: list[tuple[str, str, Any]] = []
     # false alarms controlled over the whole campaign: Bonferroni over every bench candidate
     m_total = max(sum(len(_bench_candidates(s.header.kind, s.points, baseline)) for s in campaign.bench), 1)
@@ -114,8 +207,25 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                 if not step:
                     break
                 step.sort(key=lambda r: r[0])
-                p, F, eff, extra, detail, e_fit, shape = step[0]
                 bound = alpha / m_total
+                # falsify before naming: a bridge fault must show in the other session of its bridge
+                while step and step[0][0] < bound:
+                    p, F, eff, extra, detail, e_fit, shape = step[0]
+                    failed = _bridge_prediction(campaign, kind, df, eff, extra, e_fit, baseline)
+                    if failed is None:
+                        break
+                    rejected.append({"effect": eff, "term": _bench_term(eff, kind, shape),
+                                     "where": {"sessions": [s.header.session_id], "channel": response},
+                                     "reason": failed["detail"], "prediction": failed, "p_value": p,
+                                     "parameters": {t: {"value": float(e_fit.params[e_fit.terms.index(t)]),
+                                                        "stderr": float(e_fit.stderr[e_fit.terms.index(t)])}
+                                                    for t in extra}})
+                    falsified.append((s, response, eff, extra, e_fit, failed))
+                    accepted.add(eff)
+                    step.pop(0)
+                if not step:
+                    break
+                p, F, eff, extra, detail, e_fit, shape = step[0]
                 if p >= bound:
                     break
                 gain = _holdout_gain(kind, df, response, tuple(terms), e_fit.terms)
@@ -153,7 +263,57 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                                 "detail": "outlying bench points that no catalogue term explains"
                                           + (f"; best generic term: {prop['term']}" if prop else ""),
                                 "signature": sig, "proposal": prop})
-    return findings, unresolved, tested, unexplained
+    for sess, response, eff, extra, e_fit, failed in falsified:
+        unexplained.append(_spring_entry(campaign, sess, response, extra, e_fit, failed))
+    return findings, unresolved, tested, unexplained, rejected
+
+
+#: a stiffness-session curve term -> the flexure-spring moment it is, with the power of theta_f
+_SPRING_TERMS = {"flexure_V^3": ("moment k3 theta_f^3 in the flexure spring", "k3", 3),
+                 "flexure_V^2": ("moment k2 theta_f^2 in the flexure spring", "k2", 2)}
+
+
+def _spring_entry(campaign: Campaign, sess: Any, response: str, extra: list[str], e_fit: Any,
+                  failed: dict[str, Any]) -> dict[str, Any]:
+    """An *unexplained* entry for a stiffness-session curve that is not the bridge's (its prediction of the
+    angle session failed), with the flexure-spring moment it is as the proposal.
+
+    The applied moment that holds the flexure at ``theta_f`` balances its spring moment
+    ``M_theta_f theta_f - k_n theta_f^n`` (``k3 > 0``: a hardening spring), so the session's regression
+    with ``flexure_V`` replaced by the angle the (linear) bridge reads, ``(V - zero) K_f``, has ``k_n`` as
+    the coefficient of the power term.  Its standard error adds ``K_f``'s."""
+    term = extra[0]
+    prop = None
+    if term in _SPRING_TERMS:
+        label, name, n = _SPRING_TERMS[term]
+        angle = next(x for x in campaign.bench if x.header.kind == "flexure_angle")
+        try:
+            fa = fit_regression("flexure_angle", angle.points, "flexure_V",
+                                _baseline_terms("flexure_angle", "flexure_V", set(), angle.points))
+            a1, zero = fa.param("applied_angle_rad"), fa.param("const") if "const" in fa.terms else 0.0
+            rel_a1 = float(fa.stderr[fa.terms.index("applied_angle_rad")]) / abs(a1)
+            d2 = sess.points.copy()
+            d2["flexure_V"] = (d2["flexure_V"].to_numpy(dtype=float) - zero) / a1
+            f2 = fit_regression(sess.header.kind, d2, response, tuple(e_fit.terms))
+            f0 = fit_regression(sess.header.kind, d2, response, tuple(t for t in e_fit.terms if t != term))
+            j = f2.terms.index(term)
+            k, se_k = float(f2.params[j]), float(f2.stderr[j])
+            se_k = math.hypot(se_k, n * rel_a1 * k)
+            prop = {"term": label, "parameters": {name: {"value": k, "stderr": se_k, "unit": f"ft-lb/rad^{n}"}},
+                    "evidence": [f"curvature ({term}) in the flexure-stiffness session {sess.header.session_id}",
+                                 f"the flexure-angle session {failed['session']} (the same bridge) does not "
+                                 "show it"],
+                    "rms_before": float(f0.resid_std), "rms_after": float(f2.resid_std),
+                    "units": "ft-lb (the session's applied moment)", "scope": "bench"}
+        except (StopIteration, RankDeficientError, FitError, InputDataError, KeyError, ValueError):
+            prop = None
+    return {"where": {"records": [], "sessions": [sess.header.session_id], "channel": response,
+                      "detail": f"curvature ({term}) that the same bridge's other session does not show"},
+            "detail": "a curve in a bench session that no catalogue term explains: " + failed["detail"]
+                      + (f"; best generic term: {prop['term']}" if prop else ""),
+            "signature": {"sessions": [sess.header.session_id], "channel": response,
+                          "part": f"curvature in {term}", "prediction_failed": failed},
+            "proposal": prop}
 
 
 def _describe_bench(session: Any, fit: Any, outliers: list[int]) -> tuple[dict[str, Any], dict[str, Any] | None]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -10,10 +11,12 @@ import scipy.stats
 
 from ..calibration import fit_regression
 from ..constants import Constants
+from ..demod import demod_forced
 from ..effects import EFFECTS, moves
 from ..effects.bridges import KIND_RESPONSE
 from ..errors import FitError, RankDeficientError, StingcalError
 from ..formats import Campaign
+from ..steady import forced_record_steadiness
 from .bench import _baseline_terms, _bench_candidates, _bench_scope
 from .harmonics import _harmonic_scope
 from .records_fit import _constants, _fit_records, _record_items, _sting_calibrated, _sting_source, _weighted_fit
@@ -45,18 +48,19 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
         raise StingcalError(f"unknown baseline effect(s): {'; '.join(unknown)}")
     base = set(baseline)
     alpha = _route_level(campaign, alpha)
-    unresolved, unexplained, tested = [], [], []
+    unresolved, unexplained, tested, rejected = [], [], [], []
     f_r: list[Finding] = []
     f_h: list[Finding] = []
     f_b: list[Finding] = []
     residuals: dict[str, Any] = {}
     try:
-        f_b, u_b, t_b, x_b = _bench_scope(campaign, base, alpha)
+        f_b, u_b, t_b, x_b, rejected = _bench_scope(campaign, base, alpha)
         unresolved += u_b
         tested += t_b
         unexplained += x_b
     except Exception as exc:  # noqa: BLE001 - a step that cannot proceed is reported, never a traceback
         unexplained.append(_failed("bench sessions", exc, [s.header.session_id for s in campaign.bench]))
+    signal_problems, campaign = _set_aside_unsteady(campaign)
     if campaign.runs and campaign.rig is not None:
         # the records are fitted with bench constants that already carry what the bench scope found
         bench_effects = base | {f.term for f in f_b}
@@ -75,14 +79,80 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
             unexplained.append(_failed("oscillation records (tare equations)", exc,
                                        [r.header.run_id for r in campaign.runs if r.header.condition != "wind"]))
         try:
-            f_h, t_h = _harmonic_scope(campaign, base, alpha)
+            f_h, t_h, r_h, x_h = _harmonic_scope(campaign, base, alpha)
             tested += t_h
+            rejected += r_h
+            unexplained += x_h
         except Exception as exc:  # noqa: BLE001
             unexplained.append(_failed("record harmonics", exc, [r.header.run_id for r in campaign.runs]))
     # one list over the scopes: the most significant scope head first, each scope's acceptance order kept
+    _join_spring_evidence(unexplained)
+    # candidates that fitted significantly but were not physical (out of bounds, undetermined)
+    rejected += [{"effect": t["effect"], "term": t["effect"] + (f":{t['channel']}" if t.get("channel") else ""),
+                  "where": {"records": residuals.get("records", []), "step": t.get("step")},
+                  "reason": t["rejected"], "p_value": t["p_value"]}
+                 for t in tested if t.get("rejected") and t.get("p_value", 1.0) < alpha]
     return Diagnosis(findings=_merge_by_p([f_b, f_r, f_h]),
                      unresolved=unresolved, unexplained=unexplained, baseline=tuple(baseline),
-                     candidates_tested=tested, residuals=residuals)
+                     candidates_tested=tested, residuals=residuals, rejected=rejected,
+                     signal_problems=signal_problems)
+
+
+def _join_spring_evidence(unexplained: list[dict[str, Any]]) -> None:
+    """A flexure-spring moment acts on the bench stiffness session and on the records alike: when both scopes
+    propose the same power of ``theta_f``, each proposal says what the other found, whether they agree
+    (z of the difference) and their inverse-variance mean."""
+    bench = [u["proposal"] for u in unexplained if (u.get("proposal") or {}).get("scope") == "bench"]
+    recs = [u["proposal"] for u in unexplained if (u.get("proposal") or {}).get("scope") == "records"]
+    for b in bench:
+        (name, pb), = b["parameters"].items()
+        for r in recs:
+            key = next((k for k in r["parameters"] if k.startswith(f"stiffness {name} theta^")), None)
+            if key is None:
+                continue
+            pr = r["parameters"][key]
+            se = math.hypot(pb["stderr"], pr["stderr"])
+            z = (pr["value"] - pb["value"]) / se if se > 0 else math.inf
+            w = [1 / max(p["stderr"], 1e-300) ** 2 for p in (pb, pr)]
+            mean = (w[0] * pb["value"] + w[1] * pr["value"]) / sum(w)
+            both = {"value": mean, "stderr": math.sqrt(1 / sum(w)), "unit": pb["unit"], "z_bench_vs_records": z,
+                    "consistent": abs(z) < 3}
+            for p, other in ((b, "records"), (r, "bench flexure-stiffness session")):
+                p.setdefault("evidence", []).append(
+                    f"the {other} give{'s' if other == 'records' else ''} {name} = "
+                    f"{(pr if other == 'records' else pb)['value']:.4g} +- "
+                    f"{(pr if other == 'records' else pb)['stderr']:.2g} ({'agrees' if abs(z) < 3 else 'disagrees'}:"
+                    f" z = {z:.1f})")
+                p["joint"] = {name: both}
+
+
+def _set_aside_unsteady(campaign: Campaign) -> tuple[list[dict[str, Any]], Campaign]:
+    """The forced vacuum and bench records that are not steady over their fitted span
+    (:mod:`stingcal.steady`), and the campaign without them when enough records remain to fit the tare
+    equations (three); a record whose transient lasts it whole is one too.  A signal problem is named,
+    never explained by a physics term."""
+    problems: list[dict[str, Any]] = []
+    for r in campaign.runs:
+        if r.header.technique != "forced" or r.header.condition not in ("vacuum", "bench"):
+            continue
+        try:
+            chk = forced_record_steadiness(r, demod_forced(r.t_s, r.channels))
+        except FitError as exc:
+            problems.append({"record": r.header.run_id, "steady": False, "detail": str(exc)})
+            continue
+        if chk is not None and not chk.steady:
+            problems.append(chk.to_dict())
+    bad = {p["record"] for p in problems}
+    kept = [r for r in campaign.runs if r.header.run_id not in bad]
+    usable = [r for r in kept if r.header.condition in ("vacuum", "bench")]
+    if bad and len(usable) >= 3:
+        for p in problems:
+            p["set_aside"] = True
+        return problems, dataclasses.replace(campaign, runs=kept)
+    for p in problems:
+        p["set_aside"] = False
+        p["detail"] += "; kept in the fit: too few steady records remain"
+    return problems, campaign
 
 
 def _failed(step: str, exc: BaseException, where: list[str]) -> dict[str, Any]:

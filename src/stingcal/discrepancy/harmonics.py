@@ -14,11 +14,15 @@ from ..formats import Campaign
 from .results import CATALOGUE, Finding, _covered
 
 
+#: the record channels whose bridges see the model's motion (the beam reads the drive)
+MOTION_CHANNELS = ("flexure_V", "sting_V")
+
+
 # --------------------------------------------------------------------------- record harmonics
 def _harmonic_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[list[Finding], list[dict]]:
     """A 2nd harmonic of the oscillation in one channel: a bridge nonlinearity seen in the records."""
     if "bridge_nonlinearity" in baseline:
-        return [], []
+        return [], [], [], []
     covered = {ch for ch, kind in CHANNEL_KIND.items() if _covered(baseline, "bridge_nonlinearity", kind)}
     tests, hits = [], {}
     for r in campaign.runs:
@@ -43,16 +47,37 @@ def _harmonic_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tup
             tests.append((p, float(F), r.header.run_id, ch, math.hypot(c1[4], c1[5]) / math.hypot(c1[0], c1[1]),
                           float(math.sqrt(r0 @ r0 / len(y))), float(math.sqrt(r1 @ r1 / len(y)))))
     if not tests:
-        return [], []
+        return [], [], [], []
     bound = alpha / len(tests)
     for p, F, run, ch, ratio, rb, ra in tests:
         if p < bound:
             hits.setdefault(ch, []).append((p, F, run, ratio, rb, ra))
-    findings = []
-    for ch, hs in hits.items():
+    findings, rejected, unexplained = [], [], []
+    common = {ch: hs for ch, hs in hits.items()
+              if len(hs) >= max(2, len({t[2] for t in tests if t[3] == ch}) // 2)}  # not one odd record
+    # a bridge's curve puts a harmonic on its own channel only; one the motion carries (a nonlinear spring or
+    # damping) is on every channel that sees the motion: the flexure's and the sting's bridges
+    motion = [ch for ch in MOTION_CHANNELS if ch in common]
+    if len(motion) >= 2:
+        shared = sorted(set.intersection(*[{h[2] for h in common[ch]} for ch in motion]))
+        if len(shared) >= 2:
+            reason = (f"a 2nd harmonic on {' and '.join(motion)} in the same records ({', '.join(shared)}): a bridge's "
+                      "curve puts a harmonic on its own channel only, so this is a nonlinearity of the motion "
+                      "(spring or damping), not of a bridge")
+            for ch in motion:
+                rejected.append({"effect": "bridge_nonlinearity", "term": f"bridge_nonlinearity:{CHANNEL_KIND[ch]}",
+                                 "where": {"records": shared, "channel": ch}, "reason": reason,
+                                 "p_value": min(h[0] for h in common[ch])})
+            unexplained.append({"where": {"records": shared, "sessions": [], "channel": ", ".join(motion),
+                                          "detail": f"2nd harmonic of the oscillation on {', '.join(motion)}"},
+                                "detail": "the motion carries a 2nd harmonic that no catalogue term explains: "
+                                          + reason,
+                                "signature": {"records": shared, "part": "a nonlinearity of the motion",
+                                              "harmonics": {ch: {"order 2": len(common[ch])} for ch in motion}},
+                                "proposal": None})
+            common = {ch: hs for ch, hs in common.items() if ch not in motion}
+    for ch, hs in common.items():
         n_runs = len({t[2] for t in tests if t[3] == ch})
-        if len(hs) < max(2, n_runs // 2):  # must be common to the channel's records, not one odd record
-            continue
         p = min(h[0] for h in hs)
         ratios = np.array([h[3] for h in hs])
         findings.append(Finding(
@@ -68,4 +93,4 @@ def _harmonic_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tup
             term=f"bridge_nonlinearity:{CHANNEL_KIND[ch]}" if ch in CHANNEL_KIND else ""))
     tested = [{"effect": "bridge_nonlinearity", "record": t[2], "channel": t[3], "F": t[1], "p_value": t[0]}
               for t in tests]
-    return findings, tested
+    return findings, tested, rejected, unexplained

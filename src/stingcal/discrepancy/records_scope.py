@@ -12,11 +12,12 @@ import scipy.optimize
 import scipy.stats
 
 from ..constants import Constants
-from ..effects import moves, record_parameters_of
+from ..effects import RigLimits, inadmissible, moves, record_parameters_of
 from ..effects.channel import DELAY_CHANNELS
 from ..errors import StingcalError
 from ..formats import Campaign
-from ..unexplained import RecordCovariates, group_of, harmonic_orders, propose, record_library, records_signature
+from ..unexplained import (CATALOGUE_EQUIVALENT, RecordCovariates, group_of, harmonic_orders, is_saturated, propose,
+                           record_library, records_signature)
 from .records_fit import (_fit_records, _layout, _needs_sting, _own, _prior_of, _Rec, _RecFit, _record_items,
                           _redundant, _residuals, _sting_calibrated, _weighted_fit, _whitening)
 from .results import _RECORD_EFFECTS, CATALOGUE, Finding, _covered, _records_refs
@@ -40,6 +41,8 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
     # whiten with the baseline fit (a fixed weighting for every candidate: comparable RSS)
     cur, whiten = _weighted_fit(items, c, effects, sting_src, moves(effects))
     start = cur
+    limits = _rig_limits(items, c)
+    rigid = _rigid_sting(c)
     poles_unusable = False
     findings, unresolved, tested = [], [], []
     while True:
@@ -60,10 +63,12 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
             p_add = max(p_add, 1)
             F = ((cur.rss - f.rss) / p_add) / (f.rss / dof) if f.rss > 0 else math.inf
             p = float(scipy.stats.f.sf(F, p_add, dof)) if math.isfinite(F) else 0.0
-            wrong = _unphysical(f, e, items, _prior_of(c).names)
+            wrong = _unphysical(f, e, items, _prior_of(c).names, limits)
+            if e == "sting_motion" and rigid:
+                wrong = wrong + [rigid]
             tested.append({"effect": e.split(":")[0], "channel": e.split(":")[1] if ":" in e else None,
                            "step": len(findings) + len(unresolved) + 1, "F": F, "p_value": p,
-                           **({"rejected": f"{', '.join(wrong)} fitted with the non-physical sign"} if wrong else {})})
+                           **({"rejected": "; ".join(wrong)} if wrong else {})})
             if not wrong:
                 step.append((p, F, e, f))
         if not step:
@@ -115,7 +120,8 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                                 "detail": "the oscillation records disagree with the model beyond their noise and "
                                           "no catalogue effect explains it"
                                           + (f"; best generic term: {prop['term']}" if prop else ""),
-                                "signature": sig, "proposal": prop})
+                                "signature": sig, "proposal": prop, "chi2": float(cur.rss), "dof": int(dof),
+                                "birge_ratio": math.sqrt(max(cur.rss / dof, 1.0))})
             if prop is not None:
                 _second_look_against(prop, findings, unresolved, items, c, cur, whiten, sting_src, alpha)
     joint = _joint_parameters(cur, items, _prior_of(c).names, findings + unresolved)
@@ -205,7 +211,26 @@ def _describe_records(items: list[_Rec], c: Constants, fit: _RecFit, whiten: lis
     if harm:
         sig["channel"] = max(harm, key=lambda ch: sum(harm[ch].values()))
     prop = propose(fit.r, fit.jac, _generic_columns(items, c, fit, whiten, sting_src))
+    if prop is not None:
+        prop["scope"] = "records"
+        prop["evidence"] = _evidence(sig)
+        same = {CATALOGUE_EQUIVALENT.get(t) for t in prop["term"].split(" + ")}
+        if len(same) == 1 and None not in same:
+            # the catalogue term under another name: report it as that effect's signal, not new physics
+            prop["catalogue_equivalent"] = same.pop()
     return sig, prop
+
+
+def _evidence(sig: dict[str, Any]) -> list[str]:
+    """What a records proposal rests on, in words: harmonic orders per channel, the covariates the residual
+    follows, in phase or in quadrature."""
+    out = [f"the residual is {sig.get('part', '')}"]
+    for ch, orders in (sig.get("harmonics") or {}).items():
+        if orders:
+            out.append(f"{ch}: " + ", ".join(f"{o} in {n} records" for o, n in orders.items()))
+    out += [f"follows {d['on']} (Spearman rho {d['spearman_rho']:+.2f}, p = {d['p_value']:.2g})"
+            for d in sig.get("depends_on", []) if d["p_value"] < 0.05]
+    return out
 
 
 def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolved: list[Finding],
@@ -216,13 +241,17 @@ def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolv
     significantly, or the catalogue effect was only the nearest look-alike of physics it does not hold."""
     lib = _generic_columns(items, c, fit, whiten, sting_src)
     chosen = prop["term"].split(" + ")
-    G = np.column_stack([np.asarray(col, dtype=float) for name, (col, _) in lib.items() if group_of(name) in chosen])
     names = [nm for nm, _, _ in _layout(fit.effects, items, _prior_of(c).names, fit.sting_rows)]
     n = len(fit.r)
     for f in [f for f in findings if f.term in fit.effects and not f.where.get("sessions")]:
         own = [names.index(nm) for nm, _ in _own(f.term) if nm in names]
-        if not own:
+        # fair rivals only: a generic term that is this effect under another name is the effect itself, and a
+        # saturated one (a parameter per record) fits any per-record pattern: neither can demote it
+        rivals = [g for g in chosen if CATALOGUE_EQUIVALENT.get(g) != f.effect and not is_saturated(g)]
+        if not own or not rivals:
             continue
+        G = np.column_stack([np.asarray(col, dtype=float) for name, (col, _) in lib.items()
+                             if group_of(name) in rivals])
         keep = [j for j in range(fit.jac.shape[1]) if j not in own]
         A = np.column_stack([fit.jac, G])
         B = np.column_stack([fit.jac[:, keep], G])
@@ -232,7 +261,7 @@ def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolv
         F = ((float(rB @ rB) - float(rA @ rA)) / len(own)) / max(float(rA @ rA) / dof, 1e-300)
         p = float(scipy.stats.f.sf(F, len(own), dof))
         if p >= alpha:
-            f.status = (f"unresolved: the best generic term ({prop['term']}) explains its signal as well "
+            f.status = (f"unresolved: the generic term {' + '.join(rivals)} explains its signal as well "
                         f"(F = {F:.3g}, p = {p:.2g} for keeping it beside that term)")
             findings.remove(f)
             unresolved.append(f)
@@ -286,17 +315,56 @@ def _note_rival_channels(finding: Finding, e: str, f: _RecFit, rivals: list[tupl
                                     + " fits nearly as well (RSS within 4): the channel is not certain")
 
 
-def _unphysical(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str, ...]) -> list[str]:
-    """The effect's parameters fitted with the sign physics rules out, by more than 2 standard errors
-    (negative friction or damping would feed energy in: that fit is some other physics)."""
-    names = [n for n, _, _ in _layout(f.effects, items, cal_names, f.sting_rows)]
+#: standard errors within which a bench compliance counts as zero (the bench cannot tell it from rigid)
+_RIGID_SIGMAS = 3.0
+
+
+def _rigid_sting(c: Constants) -> str:
+    """Why sting motion cannot explain the records when the sting bench session showed the sting rigid
+    (both direct compliances, ``dz/dF`` and ``dtheta_s/dM``, within :data:`_RIGID_SIGMAS` standard errors
+    of zero), else ``""``.  Sting motion is fixed by the compliance the bench measured (physics.md 8.1)."""
+    if not _sting_calibrated(c):
+        return ""
+    names = list(c.cov_names)
     out = []
-    for prm in record_parameters_of(e):
-        if prm.sign:
-            i = names.index(prm.name)
-            if prm.sign * f.x[i] < -2 * math.sqrt(max(f.cov[i, i], 0.0)):
-                out.append(prm.name)
-    return out
+    for n in ("dz_dF", "dtheta_s_dM"):
+        if n not in names:
+            return ""
+        se = math.sqrt(max(float(np.asarray(c.cov)[names.index(n), names.index(n)]), 0.0))
+        v = c.value(n)
+        if se <= 0 or abs(v) > _RIGID_SIGMAS * se:
+            return ""
+        out.append(f"{n} = {v:.3g} +- {se:.2g}")
+    return ("the sting bench session shows the sting rigid (" + ", ".join(out) + "): sting motion fixed by that "
+            "compliance cannot explain the records")
+
+
+def _rig_limits(items: list[_Rec], c: Constants) -> RigLimits:
+    """The rig's limits on a term's parameters, from the records (:class:`~stingcal.effects.RigLimits`)."""
+    length = max((it.ctx.length for it in items), default=math.inf)
+    drives = []
+    for it in items:
+        if it.technique == "forced" and "beam_V" in it.dm.phasors:
+            drives.append(abs(c.K_b * it.dm.phasors["beam_V"]))
+        elif "flexure_V" in it.dm.phasors:  # a free record: the spring's moment at its amplitude
+            drives.append(abs(c.M_theta_f * c.K_f * it.dm.phasors["flexure_V"]))
+    periods = [float(np.median(np.diff(it.record.t_s))) for it in items
+               if it.record is not None and len(it.record.t_s) > 1]
+    return RigLimits(model_length_ft=3.0 * length, drive_moment_ftlb=min(drives, default=math.inf),
+                     sample_period_s=max(periods, default=math.inf))
+
+
+def _unphysical(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str, ...], limits: RigLimits
+                ) -> list[str]:
+    """Why the effect's fitted parameters are not physical (:func:`stingcal.effects.inadmissible`): the sign
+    physics rules out by more than 2 standard errors (negative friction or damping would feed energy in),
+    an infinite or undefined standard error, or a size beyond the rig's limits."""
+    names = [n for n, _, _ in _layout(f.effects, items, cal_names, f.sting_rows)]
+    prms = record_parameters_of(e)
+    values = {p.name: float(f.x[names.index(p.name)]) for p in prms if p.name in names}
+    ses = {p.name: (math.sqrt(f.cov[i, i]) if np.isfinite(f.cov[i, i]) and f.cov[i, i] >= 0 else math.inf)
+           for p in prms if p.name in names for i in [names.index(p.name)]}
+    return inadmissible(prms, values, ses, limits)
 
 
 #: evaluations a leave-one-out fold's warm-started fit may take
