@@ -59,8 +59,12 @@ def test_process_amend_recovers_the_sample_truth(amended):
             v = runs[rid][key]
             assert abs(_z(v, t[key])) < 3, (rid, key, v)
             assert abs(v["value"] / t[key] - 1) < 1e-3, (rid, key, v)
-            # the first pass was off by many of its own standard errors (the issue's complaint)
-        assert abs(_z(runs[rid]["unamended"]["Cmq_plus_Cmalphadot"], t["Cmq_plus_Cmalphadot"])) > 5
+        # the first pass was off by many of its propagated standard errors (the issue's complaint); its failed
+        # one-I_y test now widens what it states by that test's Birge ratio (issue 20, part 5)
+        first = runs[rid]["unamended"]
+        factor = first["stderr_scale"]["factor"]
+        assert factor > 1.5 and "one-I_y" in first["stderr_scale"]["source"]
+        assert abs(_z(first["Cmq_plus_Cmalphadot"], t["Cmq_plus_Cmalphadot"])) * factor > 5
         assert not runs[rid]["warnings"]
     for rid in ("R-0005", "R-0006"):  # the magnetic damper of -0.35 ft-lb-s/rad
         assert runs[rid]["D_ftlbs_per_rad"]["value"] == pytest.approx(-0.35, rel=3e-3)

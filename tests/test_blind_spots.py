@@ -154,5 +154,8 @@ def test_amend_hands_the_records_sting_to_the_tare_and_the_calculated_form_corre
             continue
         t, v, u = truth[r["run_id"]]["Cmq_plus_Cmalphadot"], r["Cmq_plus_Cmalphadot"], r["unamended"]["Cmq_plus_Cmalphadot"]
         assert v["ci95"][0] <= t <= v["ci95"][1], (r["run_id"], v, t)
-        assert abs(u["value"] - t) > 50 * u["stderr"]  # the first pass had no sting correction
+        # the first pass had no sting correction: off by 50 of its propagated standard errors, which its failed
+        # consistency test widens by a Birge ratio (issue 20, part 5)
+        assert r["unamended"]["stderr_scale"]["factor"] > 1
+        assert abs(u["value"] - t) > 50 * u["stderr"] / r["unamended"]["stderr_scale"]["factor"]
         assert r["sting"]["source"] == "calculated"

@@ -138,7 +138,8 @@ def _tare_json(label: str, tf: Any) -> dict[str, Any]:
             "M_thetadot_f_ftlbs_per_rad": _vs(tf.M_thetadot_f, tf.M_thetadot_f_se),
             "J_t_slugft2": None if tf.J_t is None else _vs(tf.J_t, tf.J_t_se),
             "sting_source": tf.sting_source,
-            "one_I_y": {"consistent": tf.one_I_y, "p_value": tf.p_one_I_y},
+            "one_I_y": {"consistent": tf.one_I_y, "p_value": tf.p_one_I_y, "chi2": tf.chi2, "dof": tf.dof,
+                        "birge_ratio": math.sqrt(max(tf.chi2 / tf.dof, 1.0)) if tf.dof else 1.0},
             "rigid_sting_omega_nf_rad_per_s": tf.rigid.omega_nf if tf.rigid else None,
             "terms": list(tf.terms), "parameters": tf.parameters(), "warnings": list(tf.warnings),
             "notes": list(tf.notes)}

@@ -33,7 +33,10 @@ def state_of(session: Session, version: CalibrationVersion | TareVersion) -> str
 
 def summary_values(results: dict[str, Any]) -> dict[str, Any]:
     """The derivatives and coefficients of a stored reduction result (``{value, stderr}`` each)."""
-    return {k: results.get(k) for k in SUMMARY_KEYS if k in results}
+    out = {k: results.get(k) for k in SUMMARY_KEYS if k in results}
+    if "stderr_scale" in results:  # the factor the stated standard errors carry (a failed consistency test)
+        out["stderr_scale"] = results["stderr_scale"]
+    return out
 
 
 class StoreQueries:

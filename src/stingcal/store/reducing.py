@@ -8,6 +8,8 @@ its reason; a run already reduced with the same versions and software is skipped
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Callable
 
@@ -124,7 +126,8 @@ class ReductionMixin:
                 if pair not in pairs:
                     cal, tv = self._version(s, lk.calibration), self._version(s, lk.tare)
                     pairs[pair] = (cal.id, tv.id, self._version_warnings(s, cal, tv))
-                    constants[pair] = constants_of(cal, tv)
+                    factor, why = self._version_scale(s, cal, tv)
+                    constants[pair] = replace(constants_of(cal, tv), stderr_scale=factor, stderr_scale_source=why)
                 lookups[rid] = (lk, run.id)
                 old = latest.get(run.id)
                 if old is not None and (old.calibration_pk, old.tare_pk) == pairs[pair][:2] and \
@@ -264,6 +267,25 @@ class ReductionMixin:
                     out.append(f"{d.label} found {f['effect']} on {f['where'].get('channel')}, which no version can "
                                "carry: not corrected")
         return out
+
+    def _version_scale(self, s: Session, cal: CalibrationVersion, tv: TareVersion) -> tuple[float, str]:
+        """How much to widen what is reduced with a version pair, and why: the largest Birge ratio
+        ``sqrt(chi2 / dof)`` (never below 1) of a consistency test behind it that failed: the tare's one-I_y
+        test, or the unexplained records residual the latest diagnosis against the pair left.  (A bench
+        session's lack of fit needs none: its OLS standard errors already scale with its residual.)"""
+        cands = [(1.0, "")]
+        one = (tv.diagnostics or {}).get("one_I_y") or {}
+        if one and not one.get("consistent", True) and one.get("dof"):
+            cands.append((math.sqrt(max(float(one["chi2"]) / float(one["dof"]), 1.0)),
+                          f"{tv.label}'s one-I_y test (chi2 = {float(one['chi2']):.3g} on {one['dof']} dof)"))
+        d = s.execute(select(DiagnosisRow).where(DiagnosisRow.calibration_pk == cal.id, DiagnosisRow.tare_pk == tv.id)
+                      .order_by(DiagnosisRow.id.desc()).limit(1)).scalar()
+        for u in (d.result.get("unexplained", []) if d is not None else []):
+            if u.get("chi2") and u.get("dof"):
+                cands.append((math.sqrt(max(float(u["chi2"]) / float(u["dof"]), 1.0)),
+                              f"{d.label}'s unexplained records residual (chi2 = {float(u['chi2']):.3g} on "
+                              f"{u['dof']} dof)"))
+        return max(cands, key=lambda c: c[0])
 
     def versions_for_runs(self, run_ids: list[str]) -> dict[tuple[str, str], list[str]]:
         """The (calibration, tare) pair in effect for each run, grouped: ``{(cal, tare): [run ids]}``."""
