@@ -46,7 +46,8 @@ def test_a_spring_curve_is_not_named_a_bridge_nonlinearity(clean_case):
     assert rej and "not the bridge's" in rej[0]["reason"], d.rejected
     spring = [u for u in d.unexplained if u.get("proposal") and u["proposal"].get("scope") == "bench"]
     assert spring, d.unexplained
-    k = spring[0]["proposal"]["parameters"]["k3"]
+    k = spring[0]["proposal"]["parameters"]["stiffness k3 theta^3 (hardening spring)"]
+    assert k["symbol"] == "k3" and k["unit"] == "ft-lb/rad^3"
     assert abs(k["value"] - k3) < 3 * k["stderr"] + 1e-9, (k, k3)
 
 

@@ -59,11 +59,16 @@ class RecordCovariates:
     W: np.ndarray
 
 
-def record_library(recs: list[RecordCovariates]) -> dict[str, tuple[np.ndarray, np.ndarray, str]]:
+def record_library(recs: list[RecordCovariates], t_ref: float | None = None
+                   ) -> dict[str, tuple[np.ndarray, np.ndarray, str]]:
     """Generic terms as the stiffness ``K`` [ft-lb/rad] and damping ``C`` [ft-lb-s/rad] they add to each
     record's model moment per unit coefficient (the describing function of the moment at the record's
     amplitude ``A`` and frequency ``omega``), with the coefficient's unit.  Per-record parameter changes
-    are groups: one coefficient per record but the first (``"... [k]"`` names)."""
+    are groups: one coefficient per record but the first (``"... [k]"`` names).
+
+    ``t_ref`` [POSIX s]: when the bench measured the flexure stiffness the records' fit starts from; a
+    stiffness trend is counted from it (a drift acts on the bench session as well as the records, so it
+    also explains the records' offset from the bench), else from the records' mean time."""
     n = len(recs)
     A = np.array([r.amplitude for r in recs])
     w = np.array([abs(r.s.imag) for r in recs])
@@ -71,6 +76,7 @@ def record_library(recs: list[RecordCovariates]) -> dict[str, tuple[np.ndarray, 
     N = np.array([r.normal_load for r in recs])
     z = np.zeros(n)
     hours = (t - t.mean()) / 3600.0 if n else t
+    since_bench = (t - t_ref) / 3600.0 if t_ref is not None and n else hours
     lib: dict[str, tuple[np.ndarray, np.ndarray, str]] = {
         "stiffness k3 theta^3 (hardening spring)": (0.75 * A**2, z, "ft-lb/rad^3"),
         "stiffness k |theta| theta": (8 * A / (3 * math.pi), z, "ft-lb/rad^2"),
@@ -83,7 +89,7 @@ def record_library(recs: list[RecordCovariates]) -> dict[str, tuple[np.ndarray, 
         "stiffness k omega^2 (frequency-dependent)": (w**2, z, "ft-lb-s^2/rad"),
         "damping c / omega (frequency-independent loss)": (z, 1.0 / np.maximum(w, 1e-12), "ft-lb/rad"),
         "damping c omega (frequency-dependent)": (z, w, "ft-lb-s^2/rad"),
-        "stiffness trend with time of day": (hours, z, "ft-lb/rad per hour"),
+        "stiffness trend with time of day": (since_bench, z, "ft-lb/rad per hour"),
         "damping trend with time of day": (z, hours, "ft-lb-s/rad per hour"),
         "stiffness with static normal load": (N, z, "ft-lb/rad per lb"),
     }
@@ -100,9 +106,12 @@ def group_of(name: str) -> str:
     return name.split(" [")[0]
 
 
-def propose(r: np.ndarray, J: np.ndarray, columns: dict[str, tuple[np.ndarray, str]], max_terms: int = 2
-            ) -> dict[str, Any] | None:
+def propose(r: np.ndarray, J: np.ndarray, columns: dict[str, tuple[np.ndarray, str]], max_terms: int = 2,
+            prefer: tuple[str, ...] = ()) -> dict[str, Any] | None:
     """Sparse regression: the generic terms (at most ``max_terms``) that best explain what the fit left.
+
+    ``prefer``: terms other evidence already points to (a spring the bench session shows): the first term
+    is the best of them whenever it lowers the criterion at all.
 
     ``r`` is the fit's whitened residual, ``J`` its Jacobian (the directions the fitted parameters already
     cover are projected out of every candidate), ``columns`` the candidates, each a column over ``r``'s rows
@@ -159,6 +168,9 @@ def propose(r: np.ndarray, J: np.ndarray, columns: dict[str, tuple[np.ndarray, s
             if step is None or bic < step[0]:
                 step = (bic, name, coef, rss, X)
         low_order.sort(key=lambda b: b[0])
+        preferred = [b for b in low_order if b[1] in prefer and b[0] < best_bic]
+        if not chosen and preferred:
+            step = preferred[0]
         if step is not None and is_saturated(step[1]):
             # a saturated group only when every low-order term is far behind it
             low = [b for b in low_order if b[1] not in chosen]

@@ -96,7 +96,8 @@ def _angle_curve(campaign: Campaign, term: str, baseline: set[str]) -> tuple[Any
     angle = next((x for x in campaign.bench if x.header.kind == "flexure_angle"), None)
     if angle is None:
         return None
-    a_term = term.replace("flexure_V", "applied_angle_rad")
+    # the stiffness session's loads are moments and its regressor the reading; the angle session's load is the angle
+    a_term = term.replace("flexure_V", "applied_angle_rad").replace("applied_moment_ftlb", "applied_angle_rad")
     terms = list(_baseline_terms("flexure_angle", "flexure_V", baseline, angle.points))
     try:
         fa = fit_regression("flexure_angle", angle.points, "flexure_V",
@@ -106,7 +107,7 @@ def _angle_curve(campaign: Campaign, term: str, baseline: set[str]) -> tuple[Any
     return (fa, a_term) if a_term in fa.terms else None
 
 
-def _linear_reading(fa: Any, a_term: str, coef: float, df: Any) -> np.ndarray:
+def _linear_reading(fa: Any, a_term: str, coef: float, df: Any, term: str) -> np.ndarray:
     """The stiffness session's ``flexure_V`` as a linear bridge would have read it, with the angle
     session's bridge term (coefficient ``coef``) taken out: the nonlinear curve inverted point by point
     (``V = a_1 theta + c_n theta^n + zero``), an unloading offset or loop subtracted."""
@@ -121,7 +122,7 @@ def _linear_reading(fa: Any, a_term: str, coef: float, df: Any) -> np.ndarray:
         for _ in range(20):  # Newton on a1 th + c th^n = V - zero (monotonic over a bridge's range)
             th = th - (a1 * th + coef * th**n - (V - zero)) / (a1 + n * coef * th ** (n - 1))
         return a1 * th + zero
-    return V - coef * TERMS[a_term.replace("applied_angle_rad", "applied_moment_ftlb")].build(df)
+    return V - coef * TERMS[term].build(df)  # an offset or loop of the bridge, on the session's own points
 
 
 def _bridge_prediction(campaign: Campaign, kind: str, df: Any, eff: str, extra: list[str], e_fit: Any,
@@ -133,22 +134,27 @@ def _bridge_prediction(campaign: Campaign, kind: str, df: Any, eff: str, extra: 
     fault is the bridge's, what remains is linear in the readings.  The term's coefficient in the
     corrected session, over its standard error (the fit's and the angle session's coefficient's,
     propagated), beyond :data:`_PREDICTION_Z` is a failed prediction: the curve is the flexure's.
-    Returns None when there is nothing to test or the prediction holds, else ``{"session", "z",
-    "remaining", "detail", "theta_fit"}``.
+    Returns None when there is nothing to test or the prediction holds; ``{"untestable": True, "detail"}``
+    when the angle session cannot carry the fault (then the finding stays unresolved); else the failed
+    prediction ``{"session", "z", "remaining", "detail"}``.
     """
     if eff not in _BRIDGE_FAULTS or kind != "flexure_stiffness" or len(extra) != 1:
         return None
     term = extra[0]
     got = _angle_curve(campaign, term, baseline)
     if got is None:
-        return None
+        return {"untestable": True, "detail": (
+            f"bridge or flexure? a {eff.replace('_', ' ')} of the flexure bridge would show in the flexure-angle "
+            f"session too, and that session cannot carry {term} (no such session, or it was not loaded both ways): "
+            "the data do not say whether the bridge or the flexure does this; an angle session loaded up and back "
+            "down would")}
     fa, a_term = got
     i_a = fa.terms.index(a_term)
     c_a, se_a = float(fa.params[i_a]), float(fa.stderr[i_a])
 
     def remaining(coef: float) -> tuple[float, float, Any]:
         d2 = df.copy()
-        d2["flexure_V"] = _linear_reading(fa, a_term, coef, df)
+        d2["flexure_V"] = _linear_reading(fa, a_term, coef, df, term)
         f2 = fit_regression(kind, d2, e_fit.response, tuple(e_fit.terms))
         j = f2.terms.index(term)
         return float(f2.params[j]), float(f2.stderr[j]), f2
@@ -175,6 +181,7 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
     findings, unresolved, tested, unexplained = [], [], [], []
     rejected: list[dict[str, Any]] = []
     falsified: list[tuple[Any, str, str, list[str], Any, dict]] = []
+    untestable: dict[str, str] = {}
     finals: list[tuple[str, str, Any]] = []
     # false alarms controlled over the whole campaign: Bonferroni over every bench candidate
     m_total = max(sum(len(_bench_candidates(s.header.kind, s.points, baseline)) for s in campaign.bench), 1)
@@ -214,6 +221,9 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                     failed = _bridge_prediction(campaign, kind, df, eff, extra, e_fit, baseline)
                     if failed is None:
                         break
+                    if failed.get("untestable"):
+                        untestable[eff] = failed["detail"]
+                        break
                     rejected.append({"effect": eff, "term": _bench_term(eff, kind, shape),
                                      "where": {"sessions": [s.header.session_id], "channel": response},
                                      "reason": failed["detail"], "prediction": failed, "p_value": p,
@@ -243,7 +253,10 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
                             term=_bench_term(eff, kind, shape))
                 accepted.add(eff)
                 terms = list(e_fit.terms)
-                if gain > 1.0:
+                if eff in untestable:  # its prediction cannot be tested: never a finding
+                    f.status = "unresolved: " + untestable.pop(eff)
+                    unresolved.append(f)
+                elif gain > 1.0:
                     findings.append(f)
                 else:
                     f.status = "unresolved: does not predict held-out points better"
@@ -269,8 +282,9 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
 
 
 #: a stiffness-session curve term -> the flexure-spring moment it is, with the power of theta_f
-_SPRING_TERMS = {"flexure_V^3": ("moment k3 theta_f^3 in the flexure spring", "k3", 3),
-                 "flexure_V^2": ("moment k2 theta_f^2 in the flexure spring", "k2", 2)}
+#: (the records' library uses the same names for the same moment, so that one term has one name in every scope)
+_SPRING_TERMS = {"flexure_V^3": ("stiffness k3 theta^3 (hardening spring)", "k3", 3),
+                 "flexure_V^2": ("stiffness k2 theta^2 (asymmetric spring)", "k2", 2)}
 
 
 def _spring_entry(campaign: Campaign, sess: Any, response: str, extra: list[str], e_fit: Any,
@@ -299,7 +313,8 @@ def _spring_entry(campaign: Campaign, sess: Any, response: str, extra: list[str]
             j = f2.terms.index(term)
             k, se_k = float(f2.params[j]), float(f2.stderr[j])
             se_k = math.hypot(se_k, n * rel_a1 * k)
-            prop = {"term": label, "parameters": {name: {"value": k, "stderr": se_k, "unit": f"ft-lb/rad^{n}"}},
+            prop = {"term": label, "parameters": {label: {"value": k, "stderr": se_k, "unit": f"ft-lb/rad^{n}",
+                                                          "symbol": name}},
                     "evidence": [f"curvature ({term}) in the flexure-stiffness session {sess.header.session_id}",
                                  f"the flexure-angle session {failed['session']} (the same bridge) does not "
                                  "show it"],

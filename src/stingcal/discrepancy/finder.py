@@ -68,7 +68,10 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
             c = constants if constants is not None and not f_b else _constants(campaign, bench_effects)
             if c is not None:
                 src = _sting_source(campaign, c)
-                f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src)
+                # a spring the bench stiffness session shows acts on the records too: their proposal tries it first
+                prefer = tuple(u["proposal"]["term"] for u in unexplained
+                               if (u.get("proposal") or {}).get("scope") == "bench")
+                f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src, prefer)
                 if residuals:
                     residuals["bench_effects"] = sorted(bench_effects)
                 unresolved += u_r
@@ -105,10 +108,10 @@ def _join_spring_evidence(unexplained: list[dict[str, Any]]) -> None:
     bench = [u["proposal"] for u in unexplained if (u.get("proposal") or {}).get("scope") == "bench"]
     recs = [u["proposal"] for u in unexplained if (u.get("proposal") or {}).get("scope") == "records"]
     for b in bench:
-        (name, pb), = b["parameters"].items()
+        (key, pb), = b["parameters"].items()
+        name = pb.get("symbol", key)
         for r in recs:
-            key = next((k for k in r["parameters"] if k.startswith(f"stiffness {name} theta^")), None)
-            if key is None:
+            if key not in r["parameters"]:
                 continue
             pr = r["parameters"][key]
             se = math.hypot(pb["stderr"], pr["stderr"])

@@ -58,6 +58,15 @@ def _harmonic_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tup
     # a bridge's curve puts a harmonic on its own channel only; one the motion carries (a nonlinear spring or
     # damping) is on every channel that sees the motion: the flexure's and the sting's bridges
     motion = [ch for ch in MOTION_CHANNELS if ch in common]
+    if len(motion) == 1:
+        # the other motion channel's tests over the same records, combined (Fisher): a harmonic the motion
+        # carries is there too, if weaker; a bridge's is not
+        other = next(ch for ch in MOTION_CHANNELS if ch != motion[0])
+        runs = {h[2] for h in common[motion[0]]}
+        ps = [t[0] for t in tests if t[3] == other and t[2] in runs]
+        if ps and scipy.stats.combine_pvalues(np.maximum(ps, 1e-300), method="fisher")[1] < alpha:
+            common[other] = [(t[0], t[1], t[2], t[4], t[5], t[6]) for t in tests if t[3] == other and t[2] in runs]
+            motion = [ch for ch in MOTION_CHANNELS if ch in common]
     if len(motion) >= 2:
         shared = sorted(set.intersection(*[{h[2] for h in common[ch]} for ch in motion]))
         if len(shared) >= 2:

@@ -23,8 +23,8 @@ from .records_fit import (_fit_records, _layout, _needs_sting, _own, _prior_of, 
 from .results import _RECORD_EFFECTS, CATALOGUE, Finding, _covered, _records_refs
 
 
-def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: float, sting_src: str
-                   ) -> tuple[list[Finding], list[Finding], list[dict], list[dict], dict]:
+def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: float, sting_src: str,
+                   prefer: tuple[str, ...] = ()) -> tuple[list[Finding], list[Finding], list[dict], list[dict], dict]:
     items = _record_items(campaign, c)
     if len(items) < 3:
         return [], [], [], [], {}
@@ -41,6 +41,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
     # whiten with the baseline fit (a fixed weighting for every candidate: comparable RSS)
     cur, whiten = _weighted_fit(items, c, effects, sting_src, moves(effects))
     start = cur
+    t_ref = _stiffness_session_time(campaign)
     limits = _rig_limits(items, c)
     rigid = _rigid_sting(c)
     poles_unusable = False
@@ -112,7 +113,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         chi2_p = float(scipy.stats.chi2.sf(cur.rss, dof))
         if chi2_p < alpha:
             worst = items[int(np.argmax(cur.per_record))].run_id
-            sig, prop = _describe_records(items, c, cur, whiten, sting_src)
+            sig, prop = _describe_records(items, c, cur, whiten, sting_src, prefer, t_ref)
             unexplained.append({"where": {"records": sig.get("records", [worst]), "sessions": [],
                                           "channel": sig.get("channel", ""),
                                           "detail": f"tare-equation residual chi2 = {cur.rss:.3g} on {dof} dof "
@@ -123,7 +124,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                                 "signature": sig, "proposal": prop, "chi2": float(cur.rss), "dof": int(dof),
                                 "birge_ratio": math.sqrt(max(cur.rss / dof, 1.0))})
             if prop is not None:
-                _second_look_against(prop, findings, unresolved, items, c, cur, whiten, sting_src, alpha)
+                _second_look_against(prop, findings, unresolved, items, c, cur, whiten, sting_src, alpha, t_ref)
     joint = _joint_parameters(cur, items, _prior_of(c).names, findings + unresolved)
     summary = {"rms_start": math.sqrt(start.rss / start.n), "rms_end": math.sqrt(cur.rss / cur.n),
                "rms_end_per_dof": math.sqrt(cur.rss / max(cur.n - cur.k, 1)), "dof_end": cur.n - cur.k,
@@ -159,8 +160,8 @@ def _covariates(items: list[_Rec], c: Constants, whiten: list[np.ndarray]) -> li
     return out
 
 
-def _generic_columns(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str
-                     ) -> dict[str, tuple[np.ndarray, str]]:
+def _generic_columns(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str,
+                     t_ref: float | None = None) -> dict[str, tuple[np.ndarray, str]]:
     """The generic library as columns of the final fit's residual: each term's per-record stiffness and
     damping differentiated through the whole records' model (tare equations and sting-pole rows), and a
     lag of the flexure channel (the catalogue lags only the beam and sting channels against it)."""
@@ -170,7 +171,7 @@ def _generic_columns(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list
         return _residuals(fit.x, rs, c, fit.effects, sting_src, whiten, sting_rows=fit.sting_rows)
 
     cols: dict[str, tuple[np.ndarray, str]] = {}
-    for name, (K, C, unit) in record_library(cov).items():
+    for name, (K, C, unit) in record_library(cov, t_ref).items():
         scale = max(float(np.max(np.abs(K))) / 10.0, float(np.max(np.abs(C))), 1e-300)
         h = 1e-3 / scale  # a stiffness of ~1e-2 ft-lb/rad, a damping of ~1e-3 ft-lb-s/rad
         plus = [replace(it, dK=h * K[k], dC=h * C[k]) for k, it in enumerate(items)]
@@ -191,7 +192,8 @@ def _generic_columns(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list
     return cols
 
 
-def _describe_records(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str
+def _describe_records(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str,
+                      prefer: tuple[str, ...] = (), t_ref: float | None = None
                       ) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """Signature and best generic term of what the records' final fit leaves (:mod:`stingcal.unexplained`)."""
     cov = _covariates(items, c, whiten)
@@ -210,10 +212,11 @@ def _describe_records(items: list[_Rec], c: Constants, fit: _RecFit, whiten: lis
     sig = records_signature(cov, fit.r[:n_rec], {ch: {f"order {h}": n for h, n in d.items()} for ch, d in harm.items()})
     if harm:
         sig["channel"] = max(harm, key=lambda ch: sum(harm[ch].values()))
-    prop = propose(fit.r, fit.jac, _generic_columns(items, c, fit, whiten, sting_src))
+    prop = propose(fit.r, fit.jac, _generic_columns(items, c, fit, whiten, sting_src, t_ref), prefer=prefer)
     if prop is not None:
         prop["scope"] = "records"
-        prop["evidence"] = _evidence(sig)
+        prop["evidence"] = _evidence(sig) + [f"{t}: the bench points to it" for t in prop["term"].split(" + ")
+                                             if t in prefer]
         same = {CATALOGUE_EQUIVALENT.get(t) for t in prop["term"].split(" + ")}
         if len(same) == 1 and None not in same:
             # the catalogue term under another name: report it as that effect's signal, not new physics
@@ -235,11 +238,11 @@ def _evidence(sig: dict[str, Any]) -> list[str]:
 
 def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolved: list[Finding],
                          items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str,
-                         alpha: float) -> None:
+                         alpha: float, t_ref: float | None = None) -> None:
     """Demote an accepted records finding that the best generic term explains as well: with the generic
     term in the (linearised) model, dropping the finding's parameters must still worsen the fit
     significantly, or the catalogue effect was only the nearest look-alike of physics it does not hold."""
-    lib = _generic_columns(items, c, fit, whiten, sting_src)
+    lib = _generic_columns(items, c, fit, whiten, sting_src, t_ref)
     chosen = prop["term"].split(" + ")
     names = [nm for nm, _, _ in _layout(fit.effects, items, _prior_of(c).names, fit.sting_rows)]
     n = len(fit.r)
@@ -313,6 +316,16 @@ def _note_rival_channels(finding: Finding, e: str, f: _RecFit, rivals: list[tupl
         finding.where["alternatives"] = close
         finding.where["detail"] += ("; the same effect on " + ", ".join(c["channel"] for c in close)
                                     + " fits nearly as well (RSS within 4): the channel is not certain")
+
+
+def _stiffness_session_time(campaign: Campaign) -> float | None:
+    """The mean read time [POSIX s] of the flexure-stiffness session: where the bench measured the
+    ``M_theta_f`` the records' fit starts from, so the time a stiffness trend is counted from."""
+    for s in campaign.bench:
+        if s.header.kind == "flexure_stiffness" and s.header.started_at is not None:
+            t0 = s.header.started_at.timestamp()
+            return t0 + (float(s.points["time_s"].mean()) if "time_s" in s.points else 0.0)
+    return None
 
 
 #: standard errors within which a bench compliance counts as zero (the bench cannot tell it from rigid)
