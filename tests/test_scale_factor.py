@@ -59,3 +59,45 @@ def test_runs_reduced_with_a_tare_that_fails_its_one_I_y_test_carry_its_birge_ra
         assert r["stderr_scale"]["factor"] == pytest.approx(ratio, rel=1e-12), r["run_id"]
         assert out["tare"]["version"] in r["stderr_scale"]["source"]
         assert any("Birge ratio" in w for w in r["warnings"])
+
+
+def test_an_error_bar_is_held_at_the_earlier_one_while_the_residual_stays_unexplained():
+    """hold_stderr: a derivative whose standard error shrank is held at the earlier one, its interval widened
+    about its own value by the same factor; one that grew, or a value without an error, is left alone."""
+    from stingcal.reduction import hold_stderr
+
+    new = {"D_ftlbs_per_rad": {"value": -1.0, "stderr": 0.01, "ci95": [-1.02, -0.98]},
+           "Cmalpha": {"value": -0.5, "stderr": 0.2, "ci95": [-0.9, -0.1]}, "Cmq_plus_Cmalphadot": None,
+           "warnings": ["w"]}
+    old = {"D_ftlbs_per_rad": {"value": -1.1, "stderr": 0.04}, "Cmalpha": {"value": -0.6, "stderr": 0.1}}
+    out = hold_stderr(new, old, "DIAG-1's residual stays unexplained")
+    assert out["D_ftlbs_per_rad"]["stderr"] == 0.04 and out["D_ftlbs_per_rad"]["value"] == -1.0
+    assert out["D_ftlbs_per_rad"]["ci95"] == pytest.approx([-1.08, -0.92])
+    assert out["Cmalpha"] == new["Cmalpha"] and out["Cmq_plus_Cmalphadot"] is None
+    assert out["stderr_held"]["keys"] == ["D_ftlbs_per_rad"]
+    assert out["warnings"][0].startswith("standard error of D_ftlbs_per_rad held") and out["warnings"][1] == "w"
+    assert new["D_ftlbs_per_rad"]["stderr"] == 0.01  # the input is not changed
+
+
+def test_process_amend_never_narrows_what_it_cannot_explain(tmp_path):
+    """A hardening flexure spring (outside the catalogue) on a rig with wind runs: the diagnosis leaves the
+    records unexplained, so the amended pass is widened by that residual's Birge ratio and no derivative's
+    stated standard error is below the first pass's."""
+    from stingcal.concealed import case_spec
+    from stingcal.simulator import simulate_campaign, spec_from_dict
+    from stingcal.store.repository import Store
+    from stingcal.workflow import process_campaign
+
+    raw = case_spec("cubic_spring", 1500.0, 7, n_wind=3)
+    folder = simulate_campaign(spec_from_dict(raw), tmp_path / "c", seed=7)
+    st = Store(str(tmp_path / "s.sqlite"))
+    st.upgrade()
+    out = process_campaign(st, folder, None, amend=True)
+    last = out["diagnoses"][-1]
+    assert last["unexplained"], last
+    for r in out["runs"]:
+        first = r["unamended"]
+        assert r["stderr_scale"]["factor"] > 1
+        for k in ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad", "Cmq_plus_Cmalphadot", "Cmalpha"):
+            if r.get(k) and first.get(k):
+                assert r[k]["stderr"] >= first[k]["stderr"] * (1 - 1e-12), (r["run_id"], k, r[k], first[k])

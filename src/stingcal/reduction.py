@@ -125,6 +125,37 @@ class Reduction:
         }
 
 
+#: the derivatives a reduction states with a standard error (JSON keys)
+DERIVATIVE_KEYS = ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad", "Cmq_plus_Cmalphadot", "Cmalpha",
+                   "Cnr_minus_Cnbetadot_cos_alpha", "Cnbeta_cos_alpha")
+
+
+def hold_stderr(results: dict[str, Any], previous: dict[str, Any], why: str) -> dict[str, Any]:
+    """A reduction's JSON with no derivative's standard error below ``previous``'s (the same run's earlier
+    reduction): each one that shrank is held at the earlier one, its 95 % interval widened about its own
+    value by the same factor, and a warning says why.  Used while the residual stays unexplained: an
+    amendment that explains nothing cannot make a number more certain."""
+    out = dict(results)
+    held = []
+    for k in DERIVATIVE_KEYS:
+        new, old = out.get(k), previous.get(k)
+        if not new or not old or new.get("stderr") is None or old.get("stderr") is None:
+            continue
+        if old["stderr"] > new["stderr"] > 0:
+            f = old["stderr"] / new["stderr"]
+            v = dict(new, stderr=old["stderr"])
+            if new.get("ci95"):
+                lo, hi = new["ci95"]
+                v["ci95"] = [new["value"] - f * (new["value"] - lo), new["value"] + f * (hi - new["value"])]
+            out[k] = v
+            held.append(k)
+    if held:
+        out["warnings"] = [f"standard error of {', '.join(held)} held at the earlier reduction's: {why}"] + list(
+            out.get("warnings", []))
+        out["stderr_held"] = {"keys": held, "why": why}
+    return out
+
+
 def demod_vector(dm: ForcedDemod | FreeDemod, channels: list[str]) -> tuple[np.ndarray, np.ndarray]:
     """Flatten the demodulation result (s, then Re/Im of each channel phasor) and its covariance."""
     if isinstance(dm, ForcedDemod):

@@ -112,6 +112,7 @@ class ReductionMixin:
             cache: dict = {}
             rows = self._run_rows(s, run_ids)
             tasks, lookups, constants, pairs, done = [], {}, {}, {}, {}
+            holds: dict[tuple[str, str], str] = {}
             latest = {} if force else self._latest_reductions(s, [r.id for r in rows.values()])
             for rid in run_ids:
                 run = rows[rid]
@@ -126,8 +127,10 @@ class ReductionMixin:
                 if pair not in pairs:
                     cal, tv = self._version(s, lk.calibration), self._version(s, lk.tare)
                     pairs[pair] = (cal.id, tv.id, self._version_warnings(s, cal, tv))
-                    factor, why = self._version_scale(s, cal, tv)
+                    factor, why, unexplained = self._version_scale(s, cal, tv)
                     constants[pair] = replace(constants_of(cal, tv), stderr_scale=factor, stderr_scale_source=why)
+                    if unexplained:
+                        holds[pair] = unexplained
                 lookups[rid] = (lk, run.id)
                 old = latest.get(run.id)
                 if old is not None and (old.calibration_pk, old.tare_pk) == pairs[pair][:2] and \
@@ -143,9 +146,14 @@ class ReductionMixin:
                                         pre.header if use and pre.demodulated is not None else None,
                                         pre.demodulated if use else None, run.header,
                                         tuple(pre.signal) if use else ()))
-            return tasks, lookups, constants, pairs, done
+            # while a pair's residual stays unexplained, no run's error bar may shrink below its earlier one's
+            held_runs = [rows[t.run_id].id for t in tasks if t.pair in holds]
+            earlier = self._latest_reductions(s, held_runs) if held_runs else {}
+            previous = {t.run_id: (earlier[rows[t.run_id].id].results, holds[t.pair]) for t in tasks
+                        if t.pair in holds and rows[t.run_id].id in earlier}
+            return tasks, lookups, constants, pairs, done, previous
 
-        tasks, lookups, constants, pairs, done = self._tx(plan)
+        tasks, lookups, constants, pairs, done, previous = self._tx(plan)
         results: dict[str, Reduced] = dict(done)
         pending: list[Any] = []
 
@@ -199,6 +207,12 @@ class ReductionMixin:
             for out in run_reductions(tasks, constants, warnings, workers, db_url, reductions):
                 if out.error is not None and not keep_going:
                     raise out.error
+                if out.error is None and out.task.run_id in previous:
+                    # deferred for start-up time: the reduction module loads numpy and scipy
+                    from ..reduction import hold_stderr
+
+                    prev, why = previous[out.task.run_id]
+                    out = replace(out, results_json=hold_stderr(out.results_json, prev, f"{why} stays unexplained"))
                 pending.append(out)
                 lk = replace(lookups[out.task.run_id][0], version_warnings=tuple(pairs[out.task.pair][2]))
                 rid = out.task.run_id
@@ -268,11 +282,12 @@ class ReductionMixin:
                                "carry: not corrected")
         return out
 
-    def _version_scale(self, s: Session, cal: CalibrationVersion, tv: TareVersion) -> tuple[float, str]:
+    def _version_scale(self, s: Session, cal: CalibrationVersion, tv: TareVersion) -> tuple[float, str, str]:
         """How much to widen what is reduced with a version pair, and why: the largest Birge ratio
         ``sqrt(chi2 / dof)`` (never below 1) of a consistency test behind it that failed: the tare's one-I_y
         test, or the unexplained records residual the latest diagnosis against the pair left.  (A bench
-        session's lack of fit needs none: its OLS standard errors already scale with its residual.)"""
+        session's lack of fit needs none: its OLS standard errors already scale with its residual.)
+        The third element names that diagnosis's unexplained residual ("" when there is none)."""
         cands = [(1.0, "")]
         one = (tv.diagnostics or {}).get("one_I_y") or {}
         if one and not one.get("consistent", True) and one.get("dof"):
@@ -280,12 +295,15 @@ class ReductionMixin:
                           f"{tv.label}'s one-I_y test (chi2 = {float(one['chi2']):.3g} on {one['dof']} dof)"))
         d = s.execute(select(DiagnosisRow).where(DiagnosisRow.calibration_pk == cal.id, DiagnosisRow.tare_pk == tv.id)
                       .order_by(DiagnosisRow.id.desc()).limit(1)).scalar()
+        unexplained = ""
         for u in (d.result.get("unexplained", []) if d is not None else []):
             if u.get("chi2") and u.get("dof"):
                 cands.append((math.sqrt(max(float(u["chi2"]) / float(u["dof"]), 1.0)),
                               f"{d.label}'s unexplained records residual (chi2 = {float(u['chi2']):.3g} on "
                               f"{u['dof']} dof)"))
-        return max(cands, key=lambda c: c[0])
+                unexplained = cands[-1][1]
+        factor, why = max(cands, key=lambda c: c[0])
+        return factor, why, unexplained
 
     def versions_for_runs(self, run_ids: list[str]) -> dict[tuple[str, str], list[str]]:
         """The (calibration, tare) pair in effect for each run, grouped: ``{(cal, tare): [run ids]}``."""
