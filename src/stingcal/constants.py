@@ -22,30 +22,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from . import effects
 from .errors import InputDataError, Problem
-from .formats import ModelInfo, RunRecord
+from .quantities import CONSTANT_FIELDS, RunContext  # noqa: F401  (re-exported: their home is below the effects)
 
 __all__ = ["CONSTANT_FIELDS", "Constants", "RunContext", "load_constants", "write_constants"]
 
-#: constant -> unit name used in files (``K_b_ftlb_per_V`` ...)
-CONSTANT_FIELDS: dict[str, str] = {
-    "K_b": "K_b_ftlb_per_V",
-    "K_f": "K_f_rad_per_V",
-    "K_s": "K_s_ftlb_per_V",
-    "d": "sting_gage_distance_ft",
-    "M_theta_f": "M_theta_f_ftlb_per_rad",
-    "dM_theta_f_dN": "dM_theta_f_dN_ftlb_per_rad_per_lb",
-    "dM_theta_f_dA": "dM_theta_f_dA_ftlb_per_rad_per_lb",
-    "dz_dF": "dz_dF_ft_per_lb",
-    "dz_dM": "dz_dM_ft_per_ftlb",
-    "dtheta_s_dF": "dtheta_s_dF_rad_per_lb",
-    "dtheta_s_dM": "dtheta_s_dM_rad_per_ftlb",
-    "M_thetadot_f": "M_thetadot_f_ftlbs_per_rad",
-    "I_y": "I_y_slugft2",
-    "J_t": "sting_tip_inertia_slugft2",
-    "m_t": "sting_tip_mass_slug",
-    "sting_beta": "sting_beta_s",
-}
 _FIELD_LIST = list(CONSTANT_FIELDS)
 
 
@@ -181,12 +163,10 @@ class Constants:
         """A copy with constants and term parameters set by name; a term parameter that stands for fields
         (a sting compliance with reciprocity, :class:`stingcal.effects.Parameter` ``fields``) sets them and
         is kept in ``params`` too, so that it can carry its own covariance."""
-        from .effects import parameter
-
         fields: dict[str, float] = {}
         params = dict(self.params)
         for n, v in values.items():
-            prm = parameter(n)
+            prm = effects.parameter(n)
             if prm is not None and prm.fields:
                 for f, k in prm.fields:
                     fields[f] = k * float(v)
@@ -205,11 +185,9 @@ class Constants:
 
 def _mapped_fields(params: Mapping[str, float]) -> dict[str, float]:
     """The fields that term parameters standing for them set (a compliance with reciprocity)."""
-    from .effects import parameter
-
     out: dict[str, float] = {}
     for n, v in params.items():
-        prm = parameter(n)
+        prm = effects.parameter(n)
         if prm is not None and prm.fields:
             out.update({f: k * v for f, k in prm.fields})
     return out
@@ -217,9 +195,7 @@ def _mapped_fields(params: Mapping[str, float]) -> dict[str, float]:
 
 def _param_file_keys() -> dict[str, str]:
     """Term parameter name -> its unit-suffixed file key (from the effect definitions)."""
-    from .effects import parameter_file_keys
-
-    return parameter_file_keys()
+    return effects.parameter_file_keys()
 
 
 def load_constants(path: str | Path) -> Constants:
@@ -263,9 +239,7 @@ def load_constants(path: str | Path) -> Constants:
         problems.append(Problem(str(path), "field terms", f"expected a list of term names, found {terms!r}"))
         terms = []
     else:
-        from .effects import check_terms
-
-        problems += [Problem(str(path), "field terms", msg) for msg in check_terms(terms)]
+        problems += [Problem(str(path), "field terms", msg) for msg in effects.check_terms(terms)]
     if problems:
         raise InputDataError(problems)
     cov_names: tuple[str, ...] = ()
@@ -296,44 +270,3 @@ def write_constants(path: str | Path, constants: Constants, note: str = "") -> P
                               "matrix": np.asarray(constants.cov).tolist()}
     path.write_text(json.dumps(body, indent=2) + "\n", encoding="utf-8")
     return path
-
-
-@dataclass(frozen=True)
-class RunContext:
-    """Per-run quantities taken as exact: model mass properties, flow, static loads.
-
-    m [slug], x_cg [ft], V [ft/s] (``inf`` without flow), alpha_m [rad], q [psf],
-    area [ft^2], length [ft] (chord for pitch, span for yaw), normal_load [lb],
-    axial_load [lb], F_N_alpha [lb/rad], plane ``pitch``/``yaw``.
-    """
-
-    m: float
-    x_cg: float
-    V: float = math.inf
-    alpha_m: float = 0.0
-    q: float = 0.0
-    area: float = 1.0
-    length: float = 1.0
-    normal_load: float = 0.0
-    axial_load: float = 0.0
-    F_N_alpha: float = 0.0
-    plane: str = "pitch"
-
-    @property
-    def V_cos(self) -> float:
-        return self.V * math.cos(self.alpha_m)
-
-    @classmethod
-    def from_record(cls, record: RunRecord, model: ModelInfo, plane: str = "pitch") -> "RunContext":
-        return cls.from_header(record.header, model, plane)
-
-    @classmethod
-    def from_header(cls, h: Any, model: ModelInfo, plane: str = "pitch") -> "RunContext":
-        """From a :class:`~stingcal.formats.RunHeader` (flow and static loads) and the model."""
-        kw: dict[str, Any] = dict(m=model.mass_slug, x_cg=model.x_cg_ft, area=model.ref_area_ft2,
-                                  length=model.ref_chord_ft if plane == "pitch" else model.ref_span_ft,
-                                  normal_load=h.static_loads.normal_force_lb, axial_load=h.static_loads.axial_force_lb,
-                                  F_N_alpha=h.static_loads.normal_force_slope_lb_per_rad, plane=plane)
-        if h.flow is not None:
-            kw.update(V=h.flow.velocity_fps, alpha_m=h.flow.alpha_m_rad, q=h.flow.q_psf)
-        return cls(**kw)

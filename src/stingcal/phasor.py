@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .constants import RunContext
+from .quantities import RunContext
 from .errors import FitError, InputDataError
 
 __all__ = ["M_theta_f_eff", "phasor_rhs", "solve_general", "paper_forced", "paper_free", "pivot_moment",

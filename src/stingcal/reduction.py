@@ -27,7 +27,8 @@ from typing import Any, Mapping
 import numpy as np
 from scipy.special import stdtrit
 
-from .constants import CONSTANT_FIELDS, Constants, RunContext, load_constants, write_constants
+from .constants import Constants, load_constants, write_constants
+from .quantities import CONSTANT_FIELDS, RunContext
 from .demod import ForcedDemod, FreeDemod, demod_record
 from .effects import effect, split_ref
 from .effects.base import RecordInfo

@@ -109,7 +109,9 @@ def plot_diagnosis(diagnosis, campaign, folder: str | Path) -> list[Path]:
 
     Returns the PNG files written into ``folder``.
     """
-    from .calibration import DEFAULT_MODELS, fit_regression
+    # deferred: the session fits load statsmodels, which a campaign summary does not need (start-up time)
+    from .regression_terms import DEFAULT_MODELS
+    from .session_fits import fit_regression
 
     plt = _pyplot()
     folder = Path(folder)

@@ -34,7 +34,8 @@ import scipy.optimize
 import scipy.stats
 
 from .calibration import CalibrationSet
-from .constants import CONSTANT_FIELDS, Constants, RunContext
+from .constants import Constants
+from .quantities import CONSTANT_FIELDS, RunContext
 from .demod import ForcedDemod, FreeDemod, demod_record
 from .effects import canonical_terms, effect, moves, record_parameters_of, version_for
 from .effects.records import evaluate, needs_gains, record_info, tare_residual

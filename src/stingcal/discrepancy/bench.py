@@ -9,11 +9,13 @@ import numpy as np
 import scipy.optimize
 import scipy.stats
 
-from ..calibration import check_design, fit_regression, models_for_terms
+from ..calibration import models_for_terms
 from ..effects import EFFECTS
 from ..effects.bridges import KIND_PRIMARY, KIND_RESPONSE
 from ..errors import FitError, InputDataError, RankDeficientError
 from ..formats import Campaign
+from ..regression_terms import TERMS
+from ..session_fits import check_design, fit_regression
 from ..unexplained import bench_proposal
 from .results import _BENCH_EFFECTS, CATALOGUE, Finding, _bench_refs, _covered
 
@@ -159,8 +161,6 @@ def _bench_scope(campaign: Campaign, baseline: set[str], alpha: float) -> tuple[
 def _describe_bench(session: Any, fit: Any, outliers: list[int]) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """Signature (which points, against which load, time and direction) and best generic regressors of
     what a bench session's final regression leaves (:mod:`stingcal.unexplained`)."""
-    from ..calibration import TERMS
-
     df = session.points
     kind = session.header.kind
     load = KIND_PRIMARY[kind] if kind != "flexure_stiffness" else "applied_moment_ftlb"

@@ -8,7 +8,7 @@ from typing import Any
 import scipy.optimize
 import scipy.stats
 
-from ..calibration import fit_regression
+from ..session_fits import fit_regression
 from ..constants import Constants
 from ..effects import EFFECTS, moves
 from ..effects.bridges import KIND_RESPONSE

@@ -11,6 +11,7 @@ import numpy as np
 import scipy.optimize
 import scipy.stats
 
+from ..calibration import calibrate
 from ..constants import CONSTANT_FIELDS, Constants
 from ..demod import FreeDemod, demod_forced, demod_free
 from ..effects import effect, field_values, moves, record_parameters_of, split_ref
@@ -20,6 +21,7 @@ from ..errors import FitError, RankDeficientError, StingcalError
 from ..formats import Campaign
 from ..numerics import jacobian
 from ..reduction import RunContext, channel_means, demod_vector
+from ..tare import calibration_constants
 from .results import _bench_refs
 
 
@@ -497,9 +499,6 @@ def _source(sting_src: str, effects: tuple[str, ...]) -> str:
 
 def _constants(campaign: Campaign, baseline: set[str]) -> Constants | None:
     """Bench constants with the baseline's physics (for the records scope)."""
-    from ..calibration import calibrate
-    from ..tare import calibration_constants
-
     if not campaign.bench:
         return None
     try:

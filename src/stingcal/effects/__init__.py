@@ -18,6 +18,7 @@ terms.  A term is referred to by the effect's id or ``id:where`` (``channel_dela
 from __future__ import annotations
 
 from ..errors import InputDataError, Problem
+from ..quantities import CONSTANT_FIELDS
 from . import bridges, channel, sting, structural
 from .base import Effect, Parameter, RecordInfo, split_ref
 
@@ -91,8 +92,6 @@ def version_for(ref: str) -> str:
 
 def field_values(values: dict[str, float]) -> tuple[dict[str, float], dict[str, float]]:
     """Term parameter values split into the constants' fields they set and the rest (``Constants.params``)."""
-    from ..constants import CONSTANT_FIELDS
-
     prm = _parameter_index()
     fields: dict[str, float] = {}
     others: dict[str, float] = {}

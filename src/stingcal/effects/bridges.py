@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from ..regression_terms import TERMS
 from .base import Effect, Parameter, RecordInfo
 
 __all__ = ["KIND_RESPONSE", "KIND_PRIMARY", "KIND_CHANNEL", "CHANNEL_KIND", "LOOP_LOAD", "bench_parameter",
@@ -109,8 +110,6 @@ class _BenchBridgeTerm(Effect):
     def _available(self, kind: str, columns: Any, regressor: str) -> bool:
         if columns is None:
             return True
-        from ..calibration import TERMS
-
         if regressor not in TERMS or any(cn not in columns for cn in TERMS[regressor].columns):
             return False
         if "direction" in TERMS[regressor].columns and hasattr(columns, "loc"):

@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from ..constants import RunContext
+from ..quantities import RunContext
 from ..phasor import phasor_rhs, solve_general, sting_calculated, sting_measured
 from . import effect
 from .base import RecordInfo, split_ref
