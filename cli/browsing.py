@@ -10,7 +10,7 @@ from rich.table import Table
 from stingcal.errors import InputDataError, Problem
 
 from .common import DB_HELP, _catalog, _store, app, domain_errors, emit_json, err, out
-from .reducing import _reduce_table
+from .tables import _reduce_table
 
 # ---------------------------------------------------------------------------- reading the store
 show_app = typer.Typer(help="Show one run or version.", no_args_is_help=True, rich_markup_mode=None)

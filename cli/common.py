@@ -23,6 +23,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 import typer  # noqa: E402
 from rich.console import Console  # noqa: E402
 
+from stingcal.batch import default_workers  # noqa: E402
 from stingcal.errors import InputDataError, Problem, StingcalError  # noqa: E402
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_show_locals=False,
@@ -97,8 +98,6 @@ WORKERS_HELP = "processes that read and reduce records (default: the machine's c
 
 
 def _workers(workers: int | None) -> int:
-    from stingcal.batch import default_workers
-
     if workers is not None and workers < 1:
         raise InputDataError(Problem("command line", "--workers", f"must be at least 1, found {workers}"))
     return default_workers() if workers is None else workers

@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from .common import DB_HELP, WORKERS_HELP, _store, _workers, app, default_sample, domain_errors, emit_json, err, out
-from .reducing import _amended_table, _print_failures, _print_reduce_table, _print_warnings
+from .tables import _amended_table, _print_failures, _print_reduce_table, _print_warnings
 
 
 # ---------------------------------------------------------------------------- whole workflow

@@ -192,16 +192,16 @@ def test_a_bench_fit_that_fails_during_the_import_leaves_the_import_stored(db_ur
 def test_audits_written_by_workers_are_the_pages_one_process_writes(tmp_path, camp, monkeypatch):
     """With many audits and two workers the pages after each version pair's first are written in worker
     processes (forced here for a small campaign): the same files, byte for byte, as one process writes."""
-    import stingcal.batch as batch
+    import stingcal.workflow as workflow
 
     calls = []
-    real = batch.run_audits
+    real = workflow.run_audits
 
     def spy(tasks, *a, **k):
         calls.append(len(tasks))
         return real(tasks, *a, **k)
 
-    monkeypatch.setattr(batch, "run_audits", spy)
+    monkeypatch.setattr(workflow, "run_audits", spy)
     monkeypatch.setattr("stingcal.workflow._MIN_POOL_AUDITS", 1)
     pages = {}
     for workers in (1, 2):

@@ -1,14 +1,14 @@
-"""Work over many records, in worker processes: reading records for the import, reducing runs.
+"""Work over many items in worker processes: an ordered ``map`` that knows nothing of what it maps.
 
-Nothing here touches the database: the store hands out tasks (a record's file, its stored
-hash, the model and the constants to use) and writes what comes back.  A record is read,
-checked and dropped inside one task, so memory does not grow with the campaign.  With
-``workers=1`` everything runs in the calling process, in the same order, through the same
-functions: the numbers do not depend on the number of workers.
+The store and the workflow hand it plain functions over records (reading and checking them for the
+import, reducing runs: :mod:`stingcal.store.workers`; writing audit pages: :mod:`stingcal.workflow`)
+and a *context*, the data every task shares (constants, the store's URL), sent to each worker once.
+A function reads the context with :func:`context`.  With ``workers=1`` everything runs in the calling
+process, in the same order, through the same functions: the numbers do not depend on the number of
+workers.
 
-Workers are forked where the platform allows it (the parent's imports are inherited, a
-worker starts in milliseconds) and spawned elsewhere; each reads CSV files on one thread
-(one process per core already fills the machine).
+Workers are forked where the platform allows it (the parent's imports are inherited, a worker
+starts in milliseconds) and spawned elsewhere.  Only the standard library is imported here.
 """
 
 from __future__ import annotations
@@ -17,21 +17,9 @@ import gc
 import multiprocessing
 import os
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator
 
-from .errors import FitError, InputDataError, Problem
-from .formats import BenchSession, Rig, RunHeader, RunRecord, read_run, single_threaded_reading
-from .hashing import record_hash, record_hash_of, to_plain
-
-if TYPE_CHECKING:
-    from .constants import Constants
-    from .formats import ModelInfo
-    from .reduction import Reduction
-
-__all__ = ["Demodulated", "RecordSummary", "Packed", "CampaignIndex", "stream_records", "stored_record",
-           "ReduceTask", "ReduceOutcome", "run_reductions", "run_audits", "default_workers"]
+__all__ = ["default_workers", "context", "pool_map"]
 
 
 def default_workers() -> int:
@@ -39,329 +27,51 @@ def default_workers() -> int:
     return max(1, os.cpu_count() or 1)
 
 
-# --------------------------------------------------------------------------- pools
 _CONTEXT: dict[str, Any] = {}
 
 
-def _init_worker(context: dict[str, Any]) -> None:
-    single_threaded_reading()
+def context() -> dict[str, Any]:
+    """The running pool's context, as the task functions see it (in a worker or in the calling process)."""
+    return _CONTEXT
+
+
+def _init_worker(init: Callable[[], None] | None, ctx: dict[str, Any]) -> None:
+    if init is not None:
+        init()
     _CONTEXT.clear()
-    _CONTEXT.update(context)
+    _CONTEXT.update(ctx)
 
 
 @contextmanager
-def _mapper(workers: int, n_items: int, context: dict[str, Any]) -> Iterator[Callable[[Callable, Iterable], Iterator]]:
-    """An ordered ``map`` over ``workers`` processes (the calling process when 1 or one item)."""
+def pool_map(workers: int, n_items: int, ctx: dict[str, Any], init: Callable[[], None] | None = None,
+             finish: Callable[[dict[str, Any]], None] | None = None
+             ) -> Iterator[Callable[[Callable, Iterable], Iterator]]:
+    """An ordered ``map`` over ``workers`` processes (the calling process when 1 or one item).
+
+    ``ctx`` is the context of every task (:func:`context`); ``init`` runs once in each worker process
+    before its first task; ``finish`` gets the context back when the tasks ran in the calling process
+    (to close what they opened there: a worker's resources end with its process).
+    """
     if workers <= 1 or n_items <= 1:
         saved = dict(_CONTEXT)
-        _CONTEXT.update(context)
+        _CONTEXT.update(ctx)
         try:
             yield map
         finally:
-            if _CONTEXT.get("connection") is not None:
-                _CONTEXT["connection"].close()
-            if _CONTEXT.get("engine") is not None:
-                _CONTEXT["engine"].dispose()
+            if finish is not None:
+                finish(_CONTEXT)
             _CONTEXT.clear()
             _CONTEXT.update(saved)
         return
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    ctx = multiprocessing.get_context(method)
+    mp = multiprocessing.get_context(method)
     chunk = max(1, min(16, n_items // (8 * workers)))
     # Python's advice for fork without exec (gc.freeze): the objects that exist now (the loaded modules, the
     # campaign so far) go to the collector's permanent generation while the pool runs, so that neither the
     # workers' collections (which would also copy the pages they touch) nor the parent's scan them again
     gc.freeze()
     try:
-        with ctx.Pool(min(workers, n_items), initializer=_init_worker, initargs=(context,)) as pool:
+        with mp.Pool(min(workers, n_items), initializer=_init_worker, initargs=(init, ctx)) as pool:
             yield lambda fn, items: pool.imap(fn, items, chunksize=chunk)
     finally:
         gc.unfreeze()
-
-
-# --------------------------------------------------------------------------- reading records for the import
-@dataclass(frozen=True)
-class Demodulated:
-    """A record's demodulation and what its reduction needs besides (a few kB, not the samples)."""
-
-    demod: Any
-    means_V: dict[str, float]
-    channels: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class RecordSummary:
-    """What the store keeps of a record without its samples: header, file, hash, length; with
-    ``demodulated`` when the scan also demodulated it (from the same bytes it hashed), and the
-    record's signal problems (it reads, but cannot be reduced: see :mod:`stingcal.formats.quality`)."""
-
-    header: RunHeader
-    source: Path
-    record_hash: str
-    n_samples: int
-    duration_s: float
-    demodulated: Demodulated | None = None
-    signal: tuple[Problem, ...] = ()
-    #: the header's plain JSON form, as the store keeps it (made in the worker)
-    header_json: dict | None = None
-
-
-@dataclass(frozen=True)
-class Packed:
-    """A record's samples packed for the store (:mod:`stingcal.store.blobs`)."""
-
-    data: bytes
-    layout: list
-    raw_bytes: int
-
-
-@dataclass
-class CampaignIndex:
-    """A checked campaign folder: rig, bench sessions (small, kept whole) and record summaries."""
-
-    root: Path
-    rig: Rig | None
-    bench: list[BenchSession]
-    runs: list[RecordSummary]
-
-
-def _demodulate(rec: RunRecord) -> Demodulated:
-    from .demod import demod_record
-    from .reduction import channel_means
-
-    return Demodulated(demod_record(rec.t_s, rec.channels, rec.header.technique), channel_means(rec),
-                       tuple(rec.channels))
-
-
-def _summarize(path: Path) -> tuple[RecordSummary | None, list[Problem], Packed | None]:
-    from .formats import signal_problems
-
-    problems: list[Problem] = []
-    rec = read_run(path, problems)
-    if rec is None:
-        return None, problems, None
-    signal = tuple(signal_problems(rec.t_s, rec.channels, str(path)))
-    dem = None
-    if _CONTEXT.get("demodulate") and not signal:
-        try:
-            dem = _demodulate(rec)
-        except Exception:  # noqa: BLE001  (the reduction demodulates it again and stores why it fails)
-            dem = None
-    cols = {"t_s": rec.t_s, **rec.channels}
-    packed = None
-    if _CONTEXT.get("pack"):
-        from .store.blobs import pack_columns
-
-        data, layout = pack_columns(cols)
-        packed = Packed(data, layout, 8 * len(rec.t_s) * len(cols))
-    header_json = to_plain(rec.header, nonfinite="null")  # made once: for the hash and for the store
-    summary = RecordSummary(rec.header, path, record_hash_of(header_json, cols), len(rec.t_s),
-                            float(rec.t_s[-1] - rec.t_s[0]), dem, signal, header_json)
-    return summary, problems + list(signal), packed
-
-
-def stream_records(paths: Sequence[Path], workers: int = 1, demodulate: bool = False, pack: bool = False
-                   ) -> Iterator[tuple[RecordSummary | None, list[Problem], Packed | None]]:
-    """Read, check and hash each record in ``workers`` processes; one ``(summary, problems, packed)`` each,
-    in ``paths`` order (``packed`` with ``pack``: the samples for the store)."""
-    if demodulate:
-        from . import reduction  # noqa: F401  (loaded once here, so that forked workers inherit it)
-    with _mapper(workers, len(paths), {"demodulate": demodulate, "pack": pack}) as pmap:
-        yield from pmap(_summarize, paths)
-
-
-# --------------------------------------------------------------------------- reducing runs
-def _record_from_store(header_json: dict, expected_hash: str, data: bytes, layout: list, source: str | Path,
-                       run_id: str) -> RunRecord:
-    """A run's record from the samples the store keeps, checked against the hash taken at import."""
-    from .formats import RunHeader
-    from .store.blobs import unpack_columns
-
-    cols = unpack_columns(data, layout)
-    h = record_hash_of(header_json, cols)
-    if h != expected_hash:
-        raise InputDataError(Problem("store", f"run {run_id}", f"the stored samples do not match the record's hash "
-                                     f"(sha256 {h[:12]}..., imported as {expected_hash[:12]}...): the store is "
-                                     "damaged; run 'stingcal verify'"))
-    t = cols.pop("t_s")
-    return RunRecord(header=RunHeader.from_plain(header_json), t_s=t, channels=cols, source=Path(source))
-
-
-def stored_record(blob: tuple[bytes, Any] | None, header_json: dict, expected_hash: str, source: str | Path,
-                  run_id: str) -> RunRecord:
-    """A stored run's record: from its packed samples ``blob`` (``(data, layout)``, the store's raw record)
-    when the store has them, else from its file (a run imported before revision 0004); checked against the
-    hash taken at import either way."""
-    if blob is not None:
-        import json
-
-        data, layout = blob
-        layout = layout if isinstance(layout, list) else json.loads(layout)
-        return _record_from_store(header_json, expected_hash, bytes(data), layout, source, run_id)
-    return _load_verified(source, run_id, expected_hash)
-
-
-def _worker_connection():
-    """The worker's own connection to the store, opened on its first task and kept for the others."""
-    conn = _CONTEXT.get("connection")
-    if conn is None and _CONTEXT.get("db_url"):
-        from .store.db import make_engine
-
-        eng = _CONTEXT["engine"] = make_engine(_CONTEXT["db_url"])
-        conn = _CONTEXT["connection"] = eng.connect().execution_options(read_only=True)
-    return conn
-
-
-def _stored_record(task: "ReduceTask") -> RunRecord:
-    """The task's record, read by the worker through its own connection to the store."""
-    from sqlalchemy import text
-
-    blob = None
-    conn = _worker_connection()
-    if conn is not None and task.header_json is not None:
-        try:
-            blob = conn.execute(text("SELECT data, layout FROM records WHERE sha256 = :h"),
-                                {"h": task.record_hash}).first()
-        finally:
-            conn.rollback()  # end the read transaction: no snapshot held between tasks
-    return stored_record(blob, task.header_json, task.record_hash, task.source, task.run_id)
-
-
-def _load_verified(source: str | Path, run_id: str, expected_hash: str) -> RunRecord:
-    """Read a stored run's record file and check it is the record that was imported."""
-    try:
-        rec = read_run(source)
-    except InputDataError as exc:
-        raise InputDataError(f"run {run_id}: its record file cannot be read any more: {exc}") from exc
-    h = record_hash(rec)
-    if h != expected_hash:
-        raise InputDataError(Problem(str(source), "", f"record changed since import (sha256 {h[:12]}..., "
-                                     f"stored {expected_hash[:12]}...): re-import it under a new run_id"))
-    return rec
-
-
-@dataclass(frozen=True)
-class ReduceTask:
-    """One run to reduce: where its record is, what it must hash to, and what to reduce it with.
-
-    ``pair`` keys the constants handed to every worker once (a campaign has few version pairs).
-    ``sting`` is the asked-for sting source, or None for the rig's default.  ``demodulated``:
-    the record's demodulation made when it was read and hashed at import (then it is not read again).
-    """
-
-    run_id: str
-    source: str
-    record_hash: str
-    model: "ModelInfo"
-    plane: str
-    pair: tuple[str, str]
-    sting: str | None
-    sting_gage_instrumented: bool
-    header: RunHeader | None = None
-    demodulated: Demodulated | None = None
-    header_json: dict | None = None
-    signal: tuple[Problem, ...] = ()
-
-
-@dataclass(frozen=True)
-class ReduceOutcome:
-    """A task's result: the reduction (its version pair's warnings first), its JSON-ready form and
-    the sting source used, or the error that stopped it."""
-
-    task: ReduceTask
-    reduction: "Reduction | None"
-    results_json: dict | None
-    sting: str
-    error: Exception | None = None
-
-
-def _reduce_one(task: ReduceTask) -> tuple["Reduction | None", dict | None, str, Exception | None]:
-    """``(reduction, results_json, sting source, error)`` of one task (the parent adds the task back)."""
-    from .formats import signal_problems
-    from .reduction import default_sting_source, reduce_demodulated, reduce_record
-
-    try:
-        constants = _CONTEXT["constants"][task.pair]
-        dem = task.demodulated
-        if task.signal:
-            raise InputDataError(list(task.signal))
-        if dem is not None and task.header is not None:
-            src = task.sting or default_sting_source(task.sting_gage_instrumented, dem.channels)
-            red = reduce_demodulated(task.header, dem.demod, dem.means_V, task.model, constants, plane=task.plane,
-                                     sting=src)
-        else:
-            rec = _stored_record(task)
-            signal = signal_problems(rec.t_s, rec.channels, str(task.source))
-            if signal:
-                raise InputDataError(signal)
-            src = task.sting or default_sting_source(task.sting_gage_instrumented, rec)
-            red = reduce_record(rec, task.model, constants, plane=task.plane, sting=src)
-        red = with_warnings(red, _CONTEXT["warnings"][task.pair])
-        results = to_plain(red.to_dict(), nonfinite="null")
-        bad = [k for k in ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad") if results[k]["value"] is None]
-        if bad:
-            raise FitError(f"run {task.run_id}: the reduction gave a non-finite {', '.join(bad)} (the record's "
-                           "oscillation could not be demodulated)")
-    except Exception as exc:  # returned to the parent, which decides (a worker never prints)
-        return None, None, task.sting or "", exc
-    return (red if _CONTEXT["keep_reductions"] else None), results, src, None
-
-
-def _reduce_at(i: int) -> tuple["Reduction | None", dict | None, str, Exception | None]:
-    """The ``i``-th task of the pool's context.  The tasks reach the workers with the context (inherited by
-    a forked worker, not pickled task by task): only an index goes out, only the result comes back."""
-    return _reduce_one(_CONTEXT["tasks"][i])
-
-
-def run_reductions(tasks: Sequence[ReduceTask], constants: dict[tuple[str, str], "Constants"],
-                   warnings: dict[tuple[str, str], list[str]] | None = None,
-                   workers: int = 1, db_url: str | None = None, keep_reductions: bool = True
-                   ) -> Iterator[ReduceOutcome]:
-    """Reduce ``tasks`` in ``workers`` processes; outcomes in the tasks' order, as they finish.
-
-    ``constants`` and ``warnings`` (what is known to be incomplete about each version pair) are
-    keyed by the tasks' ``pair`` and handed to each worker once, with the tasks.  Without
-    ``keep_reductions`` an outcome carries the JSON-ready results only (its ``reduction`` is None:
-    the :class:`~stingcal.reduction.Reduction` is not sent back from the worker).
-    """
-    from . import reduction  # noqa: F401  (loaded once here, so that forked workers inherit it)
-
-    tasks = list(tasks)
-    context = {"constants": constants, "warnings": {k: warnings.get(k, []) if warnings else [] for k in constants},
-               "db_url": db_url, "engine": None, "connection": None, "tasks": tasks,
-               "keep_reductions": keep_reductions}
-    with _mapper(workers, len(tasks), context) as pmap:
-        for task, (red, results, src, exc) in zip(tasks, pmap(_reduce_at, range(len(tasks)))):
-            yield ReduceOutcome(task, red, results, src, exc)
-
-
-def with_warnings(red: "Reduction", version_warnings: list[str]) -> "Reduction":
-    """The reduction with its version pair's warnings first (each once)."""
-    return replace(red, warnings=tuple(dict.fromkeys(list(version_warnings) + list(red.warnings))))
-
-
-# --------------------------------------------------------------------------- audit pages
-def _audit_one(task: tuple[str, str, str | None]) -> str:
-    from .store.repository import Store
-    from .workflow import write_audit
-
-    run_id, path, cal_label = task
-    store = _CONTEXT.get("store")
-    if store is None:
-        store = _CONTEXT["store"] = Store(_CONTEXT["db_url"])
-    calset = _CONTEXT["calsets"].get(cal_label)
-    return str(write_audit(store, run_id, path, calset, assets=_CONTEXT["assets"]))
-
-
-def run_audits(tasks: Sequence[tuple[str, str, str | None]], calsets: dict[str, Any], assets: str | Path,
-               workers: int, db_url: str) -> Iterator[str]:
-    """Write audit pages ``(run_id, path, calibration label)`` in ``workers`` processes, each reading the
-    store through its own connection; the written paths, in the tasks' order.
-
-    ``calsets``: the calibration fits behind the versions (for the plots), handed to each worker once;
-    ``assets``: the campaign's shared plot folder, whose versions' plots must already be there (the
-    caller writes one audit of each version pair first, so that no two workers make the same plots).
-    """
-    context = {"calsets": calsets, "assets": str(assets), "db_url": db_url, "store": None}
-    with _mapper(workers, len(tasks), context) as pmap:
-        yield from pmap(_audit_one, tasks)

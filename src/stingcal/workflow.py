@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator, Sequence
 
-from .batch import default_workers
+from .batch import context, default_workers, pool_map
 from .constants import CONSTANT_FIELDS
 from .demod import demod_record
 from .errors import InputDataError, Problem
-from .formats import load_campaign
+from .formats import load_campaign, single_threaded_reading
 from .paths import output_path
 from .reports import audit_html, campaign_html
 from .store.queries import summary_values
@@ -103,13 +103,36 @@ def _reduce_all(store: Store, runs: list[Any], say: Callable[[str], None], worke
     return rows
 
 
+def _audit_one(task: tuple[str, str, str | None]) -> str:
+    """Write one audit page in a worker, through the worker's own connection to the store."""
+    ctx = context()
+    run_id, path, cal_label = task
+    store = ctx.get("store")
+    if store is None:
+        store = ctx["store"] = Store(ctx["db_url"])
+    calset = ctx["calsets"].get(cal_label)
+    return str(write_audit(store, run_id, path, calset, assets=ctx["assets"]))
+
+
+def run_audits(tasks: Sequence[tuple[str, str, str | None]], calsets: dict[str, Any], assets: str | Path,
+               workers: int, db_url: str) -> Iterator[str]:
+    """Write audit pages ``(run_id, path, calibration label)`` in ``workers`` processes, each reading the
+    store through its own connection; the written paths, in the tasks' order.
+
+    ``calsets``: the calibration fits behind the versions (for the plots), handed to each worker once;
+    ``assets``: the campaign's shared plot folder, whose versions' plots must already be there (the
+    caller writes one audit of each version pair first, so that no two workers make the same plots).
+    """
+    ctx = {"calsets": calsets, "assets": str(assets), "db_url": db_url, "store": None}
+    with pool_map(workers, len(tasks), ctx, init=single_threaded_reading) as pmap:
+        yield from pmap(_audit_one, tasks)
+
+
 def _write_audits(store: Store, rows: list[dict], rep: Path, calsets: dict[str, Any], workers: int,
                   say: Callable[[str], None]) -> list[str]:
     """The audit pages of ``rows`` (run order kept), sharing ``rep/assets``.  The first audit of each version
     pair is written here (it makes that pair's plots in the shared folder); with more than a few left and
     ``workers`` > 1 the rest are written in worker processes."""
-    from .batch import run_audits
-
     tasks = [(r["run_id"], str(output_path(rep, f"audit_{r['run_id']}.html")), r["versions"].split(" + ")[0])
              for r in rows]
     pairs = {r["versions"]: i for i, r in reversed(list(enumerate(rows)))}  # the first row of each pair

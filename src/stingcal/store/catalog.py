@@ -20,23 +20,11 @@ from sqlalchemy import Connection, Engine, Row, func, select
 
 from ..errors import InputDataError, Problem, RecordNotFound
 from . import tables as t
+from .tables import parse_label, version_label  # noqa: F401  (re-exported: the label format lives with the tables)
 from .db import DEFAULT_DB, check_schema, make_engine
 from .versions import version_terms
 
 __all__ = ["Catalog", "Lookup", "lookup_versions", "parse_label", "version_label", "version_state"]
-
-
-def parse_label(label: str) -> tuple[str, int]:
-    """``("CAL" | "TARE", number)`` of a version label such as ``CAL-0001``."""
-    kind, _, num = label.partition("-")
-    if kind not in ("CAL", "TARE") or not num.isdigit():
-        raise InputDataError(Problem("version", label, "expected a version label such as CAL-0001 or TARE-0002"))
-    return kind, int(num)
-
-
-def version_label(kind: str, pk: int | None) -> str | None:
-    """The label of calibration (``kind`` ``CAL``) or tare (``TARE``) version ``pk``."""
-    return None if pk is None else f"{kind}-{pk:04d}"
 
 
 _TABLES = {"CAL": t.calibration_versions, "TARE": t.tare_versions}

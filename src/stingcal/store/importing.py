@@ -31,7 +31,7 @@ class ImportReport:
     sessions_skipped: tuple[str, ...]
     runs_added: tuple[str, ...]
     runs_skipped: tuple[str, ...]
-    #: the campaign's record summaries (:class:`~stingcal.batch.CampaignIndex`), for the work that follows
+    #: the campaign's record summaries (:class:`~stingcal.store.workers.CampaignIndex`), for the work that follows
     index: Any = field(default=None, compare=False, repr=False)
     #: records that read but cannot be reduced (their reductions are stored as failed)
     signal_problems: tuple[Problem, ...] = ()
@@ -59,8 +59,9 @@ class ImportMixin:
         costs ``process`` only the share of the machine it takes from them; a fit that fails is
         left out (savepoint) and the report's ``calibration`` is None.
         """
-        from ..batch import CampaignIndex, stream_records
+        # deferred: reading records loads numpy and the formats' readers, which opening the store does not need
         from ..formats import blocking, check_members, read_rig_and_bench, run_files
+        from .workers import CampaignIndex, stream_records
 
         root = Path(folder)
         problems: list[Problem] = []

@@ -13,9 +13,10 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ..errors import RecordNotFound
-from .catalog import version_label, version_state
+from .catalog import version_state
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow,
                      ReductionRow, RunRow, TareSource, TareVersion)
+from .tables import version_label
 from .versions import version_terms
 
 __all__ = ["StoreQueries", "state_of", "summary_values"]

@@ -87,7 +87,7 @@ class ReductionMixin:
 
         Parameters
         ----------
-        prepared : run id -> :class:`~stingcal.batch.RecordSummary` with its demodulation, made from
+        prepared : run id -> :class:`~stingcal.store.workers.RecordSummary` with its demodulation, made from
             the very bytes whose hash the store holds (``process``: the import's read); such a run is
             reduced from it without reading its record again
         force : reduce every run; when False, a run whose latest reduction used the same versions
@@ -104,7 +104,7 @@ class ReductionMixin:
         -------
         list of :class:`Reduced`, in ``run_ids`` order
         """
-        from ..batch import ReduceTask, run_reductions
+        from .workers import ReduceTask, run_reductions  # deferred: numpy and the readers (opening the store needs neither)
 
         def plan(s: Session) -> tuple[list, dict, dict, dict, dict]:
             cache: dict = {}

@@ -11,8 +11,7 @@ from __future__ import annotations
 from sqlalchemy.orm import DeclarativeBase, Mapped, relationship
 
 from . import tables
-from .catalog import version_label
-from .tables import IMMUTABLE_TABLES, UTCDateTime, utcnow
+from .tables import IMMUTABLE_TABLES, UTCDateTime, utcnow, version_label
 
 __all__ = ["Base", "Rig", "BenchSessionRow", "RunRow", "CalibrationVersion", "CalibrationSource", "TareVersion",
            "TareSource", "VersionState", "ReductionRow", "AuditEntry", "DiagnosisRow", "RecordBlob", "ReductionFailure",

@@ -18,9 +18,11 @@ from typing import Any
 from sqlalchemy import (JSON, Boolean, CheckConstraint, Column, DateTime, Float, ForeignKey, Index, Integer,
                         LargeBinary, MetaData, String, Table, Text, TypeDecorator)
 
+from ..errors import InputDataError, Problem
+
 __all__ = ["metadata", "UTCDateTime", "utcnow", "IMMUTABLE_TABLES", "rigs", "bench_sessions", "runs",
            "calibration_versions", "calibration_sources", "tare_versions", "tare_sources", "version_states",
-           "reductions", "audit_log", "diagnoses", "records", "reduction_failures"]
+           "reductions", "audit_log", "diagnoses", "records", "reduction_failures", "version_label", "parse_label"]
 
 NAMING = {
     "ix": "ix_%(column_0_label)s",
@@ -106,6 +108,20 @@ def _version_columns(own: str) -> list[Column]:
 
 
 #: one immutable set of bench constants with covariance, diagnostics and fit model
+#: a version's label is its kind and its row id: ``CAL-0001``, ``TARE-0002`` (one format, for every reader)
+def version_label(kind: str, pk: int | None) -> str | None:
+    """The label of calibration (``kind`` ``CAL``) or tare (``TARE``) version ``pk``."""
+    return None if pk is None else f"{kind}-{pk:04d}"
+
+
+def parse_label(label: str) -> tuple[str, int]:
+    """``("CAL" | "TARE", number)`` of a version label such as ``CAL-0001``."""
+    kind, _, num = label.partition("-")
+    if kind not in ("CAL", "TARE") or not num.isdigit():
+        raise InputDataError(Problem("version", label, "expected a version label such as CAL-0001 or TARE-0002"))
+    return kind, int(num)
+
+
 calibration_versions = Table(
     "calibration_versions", metadata, _pk(),
     _req("rig_pk", Integer, ForeignKey("rigs.id")), _req("constants", JSON), _req("covariance", JSON),

@@ -1,0 +1,112 @@
+"""The tables the reducing commands print (reduce, show run, process, demo): results, warnings, failures."""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+from rich.table import Table
+
+from .common import err, out
+
+
+def _reduce_table(rows: list[dict[str, Any]]) -> Table:
+    t = Table(title="reduction (sting-corrected | uncorrected); model: terms applied, ! = warnings below")
+    for col in ("run", "tech", "cond", "sting", "Gamma [deg]", "D [ft-lb-s/rad]", "D uncorr",
+                "M_alpha [ft-lb/rad]", "M_alpha uncorr", "Cmq+Cmalphadot", "uncorr", "Cmalpha", "uncorr", "model"):
+        t.add_column(col)
+
+    def f(v: Any, fmt: str = ".4g") -> str:
+        return "" if v is None else format(v["value"] if isinstance(v, dict) else v, fmt)
+
+    def pm(v: Any) -> str:
+        return "" if v is None else f"{v['value']:.4g} +- {v['stderr']:.2g}"
+
+    for r in rows:
+        dk = "Cmq_plus_Cmalphadot" if "Cmq_plus_Cmalphadot" in r else "Cnr_minus_Cnbetadot_cos_alpha"
+        sk = "Cmalpha" if "Cmalpha" in r else "Cnbeta_cos_alpha"
+        u = r["uncorrected"]
+        n_warn = len(r.get("warnings", []))
+        model = f"{len(r.get('terms', []))} terms" + (f" !{n_warn}" if n_warn else "")
+        t.add_row(r["run_id"], r["technique"], r["condition"], r["sting"]["source"], f(r["sting"]["Gamma_deg"], ".3f"),
+                  pm(r["D_ftlbs_per_rad"]), f(u["D"]), pm(r["M_alpha_ftlb_per_rad"]), f(u["M_alpha"]),
+                  pm(r[dk]), f(u.get(dk)), pm(r[sk]), f(u.get(sk)), model)
+    return t
+
+
+#: above this many runs the reduction table is printed as plain fixed-width text (rich's layout costs ms a row)
+PLAIN_TABLE_ROWS = 60
+
+
+def _print_reduce_table(rows: list[dict[str, Any]]) -> None:
+    """The reduction table: a rich table for a few runs, plain aligned text for a campaign."""
+    if len(rows) <= PLAIN_TABLE_ROWS:
+        out.print(_reduce_table(rows))
+        return
+    head = (f"{'run':<12} {'tech':<6} {'cond':<6} {'sting':<10} {'Gamma[deg]':>10} {'D[ft-lb-s/rad]':>22} "
+            f"{'damping coef':>22} {'stiffness coef':>22} {'model':>10}")
+    lines = ["reduction (sting-corrected, value +- stderr); model: terms applied, ! = warnings below", head]
+    for r in rows:
+        dk = "Cmq_plus_Cmalphadot" if "Cmq_plus_Cmalphadot" in r else "Cnr_minus_Cnbetadot_cos_alpha"
+        sk = "Cmalpha" if "Cmalpha" in r else "Cnbeta_cos_alpha"
+        n_warn = len(r.get("warnings", []))
+        model = f"{len(r.get('terms', []))} terms" + (f" !{n_warn}" if n_warn else "")
+
+        def pm(v: Any) -> str:
+            return "" if v is None else f"{v['value']:.5g} +- {v['stderr']:.2g}"
+
+        lines.append(f"{r['run_id']:<12} {r['technique']:<6} {r['condition']:<6} {r['sting']['source']:<10} "
+                     f"{r['sting']['Gamma_deg']:>10.3f} {pm(r['D_ftlbs_per_rad']):>22} {pm(r.get(dk)):>22} "
+                     f"{pm(r.get(sk)):>22} {model:>10}")
+    sys.stdout.write("\n".join(lines) + "\n")
+
+
+def _who(runs: list[str]) -> str:
+    """The runs a message concerns: all of them when few, else how many and a sample."""
+    return ", ".join(runs) if len(runs) <= 12 else f"{len(runs)} runs: {', '.join(runs[:3])} ... {runs[-1]}"
+
+
+def _print_warnings(rows: list[dict[str, Any]]) -> None:
+    """Each run's warnings, once per distinct text with the runs that carry it (stderr)."""
+    seen: dict[str, list[str]] = {}
+    for r in rows:
+        for w in r.get("warnings", []):
+            seen.setdefault(w, []).append(r["run_id"])
+    for w, runs in seen.items():
+        err.print(f"warning ({_who(runs)}): {w}", markup=False)
+
+
+def _amended_table(rows: list[dict[str, Any]], truth: dict[str, dict[str, float]] | None = None) -> Table:
+    """First pass (unamended) beside amended, with each one's distance from the truth when it is known."""
+    t = Table(title="first pass (unamended) | amended" + (" | truth (sample_loads/README.md)" if truth else ""))
+    cols = ["run", "cond", "quantity", "unamended", "amended", "change [amended se]"]
+    if truth:
+        cols += ["truth", "unamended - truth [se]", "amended - truth [se]"]
+    for c in cols:
+        t.add_column(c)
+    for r in rows:
+        un = r.get("unamended") or {}
+        for key in ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad", "Cmq_plus_Cmalphadot", "Cmalpha",
+                    "Cnr_minus_Cnbetadot_cos_alpha", "Cnbeta_cos_alpha"):
+            a, b = un.get(key), r.get(key)
+            if not a or not b:
+                continue
+            cells = [r["run_id"], r["condition"], key, f"{a['value']:.5g} +- {a['stderr']:.2g}",
+                     f"{b['value']:.5g} +- {b['stderr']:.2g}",
+                     f"{(b['value'] - a['value']) / b['stderr']:.1f}" if b["stderr"] else ""]
+            if truth:
+                tv = truth.get(r["run_id"], {}).get(key)
+                cells += ["" if tv is None else f"{tv:.5g}",
+                          "" if tv is None or not a["stderr"] else f"{(a['value'] - tv) / a['stderr']:.1f}",
+                          "" if tv is None or not b["stderr"] else f"{(b['value'] - tv) / b['stderr']:.1f}"]
+            t.add_row(*cells)
+    return t
+
+
+def _print_failures(failed: list[dict[str, Any]]) -> None:
+    """The runs that could not be reduced (stored as failed), one line each, and how many (stderr)."""
+    for f in failed:
+        err.print(f"FAILED {f['run_id']}: {f['reason']}", markup=False)
+    if failed:
+        err.print(f"{len(failed)} run(s) could not be reduced (stored as failed with the reason); the others were "
+                  "reduced", markup=False)
