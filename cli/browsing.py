@@ -125,6 +125,7 @@ def diff(a: str, b: str, db: str = typer.Option(None, "--db", help=DB_HELP),
 def audit(run_id: str, out_file: Path = typer.Option(None, "--out", help="HTML file (default audit_RUN.html)"),
           db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
     """Write the self-contained HTML audit report of a reduced run (--json: the audit log entries)."""
+    # deferred for start-up time: scipy
     from stingcal.workflow import write_audit
 
     st = _store(db)

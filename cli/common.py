@@ -104,6 +104,7 @@ def _workers(workers: int | None) -> int:
 
 
 def _store(db: str | None):
+    # deferred for start-up time: SQLAlchemy
     from stingcal.store.repository import Store
 
     return Store(db or _db_default())
@@ -111,6 +112,7 @@ def _store(db: str | None):
 
 def _catalog(db: str | None):
     """The store for a command that only lists or compares (no ORM loaded: see stingcal.store.catalog)."""
+    # deferred for start-up time: SQLAlchemy
     from stingcal.store.catalog import Catalog
 
     return Catalog(db or _db_default())

@@ -30,6 +30,7 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
              rig: str = typer.Option(None, "--rig", help="with --db: diagnose the rig's campaign as the store holds "
                                      "it (no campaign folder needed)")) -> None:
     """Find the physics a campaign's model leaves out: locate, name, model, refit, show the improvement."""
+    # deferred for start-up time: statsmodels
     from stingcal.discrepancy import CATALOGUE, diagnose_campaign
     from stingcal.formats import load_campaign
 
@@ -60,6 +61,7 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
     res = None
     with err.status("diagnosing"):
         if db:
+            # deferred for start-up time: statsmodels (the finder)
             from stingcal.amend import amend as amend_versions
 
             res = amend_versions(_store(db), camp, alpha, calibration, tare, approve=False) if amend else None
@@ -70,6 +72,7 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
         else:
             d = diagnose_campaign(camp, base, alpha)
     if plots:
+        # deferred for start-up time: matplotlib
         from stingcal.reports import plot_diagnosis
 
         for p in plot_diagnosis(d, camp, plots):
@@ -128,6 +131,7 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
 
 def _diagnose_only(st: Any, camp: Any, alpha: float, calibration: str | None, tare: str | None) -> Any:
     """Diagnose against the versions in effect and store the diagnosis, amending nothing."""
+    # deferred for start-up time: statsmodels
     from stingcal.amend import AmendResult, versions_in_effect
     from stingcal.discrepancy import diagnose_campaign
     from stingcal.effects import canonical_terms

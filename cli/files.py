@@ -20,6 +20,7 @@ def simulate(params: Path = typer.Argument(..., help="campaign parameter file (.
              out_dir: Path = typer.Argument(..., help="campaign folder to write"),
              seed: int = typer.Option(None, help="random seed (default: the file's 'seed')")) -> None:
     """Write a simulated campaign in the facility format from a parameter file."""
+    # deferred for start-up time: pandas
     from stingcal.simulator import load_spec, simulate_campaign
 
     spec = load_spec(params)
@@ -37,6 +38,7 @@ def check(folder: Path = typer.Argument(..., help="campaign folder"),
 
     Exit code 0 when clean, 1 when any problem was found.
     """
+    # deferred for start-up time: numpy
     from stingcal.formats import check_campaign
 
     problems = check_campaign(folder)
@@ -63,6 +65,7 @@ def convert(folder: Path = typer.Argument(..., help="campaign folder"),
     rig.json and the bench sessions are copied as they are; headers stay the same except that a TDMS
     record's header gains its "channels" map.  The campaign is checked first; nothing is written on a problem.
     """
+    # deferred for start-up time: numpy
     from rich.progress import Progress
 
     from stingcal.formats import convert_campaign
@@ -86,6 +89,7 @@ def convert(folder: Path = typer.Argument(..., help="campaign folder"),
 def summary(folder: Path = typer.Argument(..., help="campaign folder"),
             as_json: bool = typer.Option(False, "--json")) -> None:
     """Summarise what a campaign folder holds."""
+    # deferred for start-up time: numpy
     from stingcal.formats import load_campaign
     from stingcal.reports import campaign_summary
 

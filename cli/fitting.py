@@ -47,6 +47,7 @@ def _fits_table(cs: Any) -> Table:
 
 def _write_bench_plots(cs: Any, plots: Path | None) -> None:
     if plots:
+        # deferred for start-up time: matplotlib
         from stingcal.reports import plot_calibration
 
         for p in plot_calibration(cs, plots):
@@ -94,6 +95,7 @@ def bench_fit(campaign: Path = typer.Argument(None, help="campaign folder (folde
     Folder mode (CAMPAIGN given) fits a campaign's sessions and stores nothing; store mode (--rig) fits the
     stored sessions of a rig into a new draft calibration version.
     """
+    # deferred for start-up time: statsmodels
     from stingcal.calibration import calibrate, compare_extensions, extend_models
     from stingcal.effects import DEFAULT_CALIBRATION_TERMS, parse_terms
     from stingcal.formats import load_campaign
@@ -116,6 +118,7 @@ def bench_fit(campaign: Path = typer.Argument(None, help="campaign folder (folde
     else:
         raise InputDataError(Problem("bench fit", "arguments", "give a CAMPAIGN folder or --rig RIG_ID"))
     if out_file:
+        # deferred for start-up time: scipy
         from stingcal.reduction import write_constants
         from stingcal.tare import calibration_constants
 
@@ -149,6 +152,7 @@ def tare_fit(campaign: Path = typer.Argument(None, help="campaign folder (folder
              cal_terms: list[str] = typer.Option([], "--cal-with", help="folder mode: bench terms of the "
                                                  "calibration the tare is fitted with")) -> None:
     """Fit the tare from vacuum and damper runs, sting-corrected and rigid side by side."""
+    # deferred for start-up time: statsmodels
     from stingcal.calibration import calibrate
     from stingcal.effects import DEFAULT_CALIBRATION_TERMS, parse_terms
     from stingcal.formats import load_campaign
@@ -166,6 +170,7 @@ def tare_fit(campaign: Path = typer.Argument(None, help="campaign folder (folder
         with err.status("fitting the tare"):
             tf = tare_campaign(camp, cs, sting, terms=terms)
         if out_file:
+            # deferred for start-up time: scipy
             from stingcal.reduction import write_constants
 
             write_constants(out_file, combine_constants(cs, tf), note=f"bench + tare ({tf.sting_source} sting)")
@@ -173,6 +178,7 @@ def tare_fit(campaign: Path = typer.Argument(None, help="campaign folder (folder
     else:
         raise InputDataError(Problem("tare fit", "arguments", "give a CAMPAIGN folder or --rig RIG_ID"))
     if plots:
+        # deferred for start-up time: matplotlib
         from stingcal.reports import plot_tare
 
         err.print(f"plot: {plot_tare(tf, plots / 'tare.png')}")

@@ -8,8 +8,10 @@ field and value), 2 usage.  ``--db`` takes a SQLite path or a SQLAlchemy URL
 
 from __future__ import annotations
 
+import atexit
 import os
 import sys
+import threading
 
 from .common import app, err  # first: it sets the BLAS threads before anything loads numpy
 from . import files, store_admin, fitting, reducing, browsing, diagnosing, workflow  # noqa: E402,F401,I001  (each registers its commands, in this order)
@@ -34,9 +36,6 @@ def main() -> None:
 
 
 def _finish(code: int | str | None) -> None:
-    import atexit
-    import threading
-
     if isinstance(code, str):
         err.print(code, markup=False)
         code = 1

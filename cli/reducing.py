@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace as dc_replace
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +16,7 @@ from .tables import _print_failures, _print_reduce_table, _print_warnings, _who
 
 # ---------------------------------------------------------------------------- reduction
 def _default_sting(rig: Any, record: Any) -> str:
+    # deferred for start-up time: scipy
     from stingcal.tare import default_sting_source
 
     return default_sting_source(rig.sting_gage_instrumented, record)
@@ -41,6 +43,7 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
     A run id is reduced with the versions in effect at its recorded time (or pinned ones) and the result
     stored; a record file is reduced with constants from a file and nothing is stored.
     """
+    # deferred for start-up time: rich's progress bars
     from rich.progress import Progress
 
     failed: list[dict[str, Any]] = []
@@ -81,8 +84,7 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
 
 
 def _reduce_file(record: Path, constants: Path | None, rig: Path | None, sting: str | None) -> dict[str, Any]:
-    from dataclasses import replace as dc_replace
-
+    # deferred for start-up time: scipy
     from stingcal.formats import read_rig, read_run
     from stingcal.reduction import load_constants, reduce_record
 

@@ -27,6 +27,7 @@ def init(db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
 @domain_errors
 def db_upgrade(db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
     """Migrate the schema to the newest revision (fresh or old database)."""
+    # deferred for start-up time: SQLAlchemy
     from stingcal.store.db import current_revision
 
     st = _store(db)
@@ -39,6 +40,7 @@ def db_upgrade(db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
 @domain_errors
 def db_current(db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
     """Print the schema revision of the database and the one this stingcal needs."""
+    # deferred for start-up time: SQLAlchemy
     from stingcal.store.db import current_revision, head_revision
 
     d = {"current": current_revision(_store(db).engine), "head": head_revision()}
@@ -76,6 +78,7 @@ def export(run_ids: list[str] = typer.Argument(None, help="run ids (or --all)"),
 @domain_errors
 def verify(db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
     """Check every stored hash and every reduction's inputs, like git fsck; exit 1 naming what is wrong."""
+    # deferred for start-up time: rich's progress bars
     from rich.progress import Progress
 
     st = _store(db)
@@ -97,6 +100,7 @@ def import_(campaign: Path = typer.Argument(..., help="campaign folder"),
             db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json"),
             workers: int = typer.Option(None, "--workers", help=WORKERS_HELP)) -> None:
     """Import a campaign: validated whole first; what is already stored (same content hash) is skipped."""
+    # deferred for start-up time: rich's progress bars
     from rich.progress import Progress
 
     st = _store(db)

@@ -43,6 +43,7 @@ def process(campaign: Path = typer.Argument(..., help="campaign folder"),
 
 def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False, alpha: float = 0.01,
              workers: int = 1, audits: str = "flagged") -> dict[str, Any]:
+    # deferred for start-up time: scipy
     from rich.progress import Progress
 
     from stingcal.formats import run_files
@@ -98,6 +99,7 @@ def demo(campaign: Path = typer.Option(None, help="campaign folder (default: the
          as_json: bool = typer.Option(False, "--json")) -> None:
     """The main job on the shipped sample campaign: 'process --amend' into a fresh local SQLite store, then the
     first-pass and amended numbers beside the sample's truth."""
+    # deferred for start-up time: pandas
     from stingcal.formats import check_campaign
     from stingcal.simulator import load_spec, run_truth
     from stingcal.store.repository import Store

@@ -16,6 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from .discrepancy import Diagnosis, diagnose_campaign
 from .effects import canonical_terms, version_for
 from .errors import StingcalError
@@ -103,8 +105,6 @@ def _given(d: Diagnosis, terms: list[str]) -> tuple[dict[str, float] | None, Any
     det = f.where.get("determination") if f is not None else None
     if det is None:
         return None, None
-    import numpy as np
-
     return {n: f.parameters[n]["value"] for n in det["names"]}, np.array(det["covariance"])
 
 

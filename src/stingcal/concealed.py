@@ -18,6 +18,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .simulator import simulate_campaign, spec_from_dict
+
 __all__ = ["BASE_PHYSICS", "EFFECT_SIZES", "EFFECT_SHAPES", "case_spec", "baseline_for", "write_case"]
 
 #: physics every generated rig has (and the finder's baseline holds, unless it is the concealed effect)
@@ -185,6 +187,4 @@ def case_spec(effect: str | None, size: float, seed: int, n_runs: int = 10, dura
 
 def write_case(folder: str | Path, effect: str | None, size: float, seed: int, **kw: Any) -> Path:
     """Simulate one blind case into ``folder`` (the label is not written into it)."""
-    from .simulator import simulate_campaign, spec_from_dict
-
     return simulate_campaign(spec_from_dict(case_spec(effect, size, seed, **kw)), folder, seed=seed)

@@ -77,6 +77,7 @@ def canonical_json(obj: Any) -> str:
 
 def content_hash(obj: Any, arrays: dict[str, np.ndarray] | None = None) -> str:
     """SHA-256 hex digest of ``obj``'s canonical JSON followed by ``arrays`` (name-sorted float64 LE bytes)."""
+    # deferred for start-up time: numpy
     import numpy as np
 
     h = hashlib.sha256(canonical_json(obj).encode("utf-8"))
@@ -90,6 +91,7 @@ def content_hash(obj: Any, arrays: dict[str, np.ndarray] | None = None) -> str:
 
 def session_hash(session: BenchSession) -> str:
     """Hash of a bench session: header and load points in base units (direction as text)."""
+    # deferred for start-up time: numpy
     import numpy as np
 
     pts = session.columns

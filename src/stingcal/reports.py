@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import base64
 import html
 import math
+import tempfile
 import textwrap
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from . import __version__
 from .formats import Campaign
 from .svgplot import svg_campaign, svg_record
 
@@ -18,9 +21,11 @@ __all__ = ["campaign_summary", "plot_calibration", "plot_tare", "audit_html",
 
 
 def _pyplot():
+    # deferred for start-up time: matplotlib
     import matplotlib
 
     matplotlib.use("Agg")
+    # deferred for start-up time: matplotlib
     import matplotlib.pyplot as plt
 
     return plt
@@ -185,8 +190,6 @@ _CSS = ("body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222
 
 
 def _img(path: Path) -> str:
-    import base64
-
     data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
     return f'<img alt="{html.escape(Path(path).stem)}" src="data:image/png;base64,{data}">'
 
@@ -221,8 +224,6 @@ def audit_html(data: dict, demod, calset=None, assets: str | Path | None = None,
         are written there once per version (``assets/CAL-0001/...``) and linked as
         ``assets_href/...``; None (one audit on its own) embeds them, so the file stands alone
     """
-    import tempfile
-
     with tempfile.TemporaryDirectory() as tmp:
         return _audit_html(data, demod, calset, Path(tmp), None if assets is None else Path(assets), assets_href)
 
@@ -241,8 +242,6 @@ def _version_plots(label: str, make, tmp: Path, assets: Path | None, href: str) 
 
 
 def _audit_html(data: dict, demod, calset, tmp: Path, assets: Path | None = None, href: str = "assets") -> str:
-    from . import __version__
-
     run, cal, tare, red = data["run"], data["calibration"], data["tare"], data["reduction"]
     res = red["results"]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>audit {html.escape(run['run_id'])}</title>"

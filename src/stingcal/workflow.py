@@ -15,6 +15,7 @@ from typing import Any, Callable, Iterator, Sequence
 from .batch import context, default_workers, pool_map
 from .constants import CONSTANT_FIELDS
 from .demod import demod_record
+from .effects import parameter_file_keys
 from .errors import InputDataError, Problem
 from .formats import load_campaign, single_threaded_reading
 from .paths import output_path
@@ -37,8 +38,6 @@ _MIN_POOL_AUDITS = 4
 
 def constants_json(constants: dict[str, dict]) -> dict[str, dict]:
     """Calibration constants keyed by their unit-suffixed names, each ``{"value", "stderr"}``."""
-    from .effects import parameter_file_keys
-
     names = {**CONSTANT_FIELDS, **_EXTRA_UNITS, **parameter_file_keys()}
     return {names.get(k, k): {"value": v["value"], "stderr": v["stderr"]} for k, v in constants.items()}
 
@@ -50,6 +49,7 @@ def write_audit(store: Store, run_id: str, path: str | Path, calset=None, assets
     ``assets``: a folder beside ``path`` shared by a campaign's audits (the versions' plots, made
     once); None writes one self-contained file.
     """
+    # deferred for start-up time: statsmodels
     from .calibration import calibrate
 
     data = store.audit_data(run_id)
@@ -231,6 +231,7 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
     }
     calsets = {cal_label: cs}  # the calibration fits behind the versions, for the audits' plots
     if amend:
+        # deferred for start-up time: statsmodels (the finder)
         from .amend import amend as amend_versions
 
         rounds, amendments = [], []

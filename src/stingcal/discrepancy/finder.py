@@ -8,12 +8,12 @@ from typing import Any
 import scipy.optimize
 import scipy.stats
 
-from ..session_fits import fit_regression
 from ..constants import Constants
-from ..effects import EFFECTS, moves
+from ..effects import EFFECTS, check_terms, moves
 from ..effects.bridges import KIND_RESPONSE
 from ..errors import FitError, RankDeficientError, StingcalError
 from ..formats import Campaign
+from ..session_fits import fit_regression
 from .bench import _baseline_terms, _bench_candidates, _bench_scope
 from .harmonics import _harmonic_scope
 from .records_fit import _constants, _fit_records, _record_items, _sting_calibrated, _sting_source, _weighted_fit
@@ -38,8 +38,6 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
         terms); default: calibrate the campaign's bench sessions with the baseline's bench terms.
         Either way, bench terms this diagnosis finds are added before the records are fitted.
     """
-    from ..effects import check_terms
-
     unknown = check_terms(list(baseline))
     if unknown:
         raise StingcalError(f"unknown baseline effect(s): {'; '.join(unknown)}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -14,7 +15,7 @@ import scipy.stats
 from ..calibration import calibrate
 from ..constants import CONSTANT_FIELDS, Constants
 from ..demod import FreeDemod, demod_forced, demod_free
-from ..effects import effect, field_values, moves, record_parameters_of, split_ref
+from ..effects import EFFECTS, effect, field_values, moves, record_parameters_of, split_ref
 from ..effects.base import RecordInfo
 from ..effects.records import evaluate, mechanics, record_info, tare_residual
 from ..errors import FitError, RankDeficientError, StingcalError
@@ -99,8 +100,6 @@ def _layout(effects: tuple[str, ...], items: list[_Rec], cal: tuple[str, ...] = 
 
 def _light(c: Any, cal: dict[str, float], **kw: float) -> Any:
     """A cheap stand-in for ``dataclasses.replace(constants, ...)`` in the fit's inner loop."""
-    from types import SimpleNamespace
-
     v = {n: getattr(c, n) for n in CONSTANT_FIELDS}
     v.update({n: x for n, x in cal.items() if n in CONSTANT_FIELDS})
     v.update(kw)
@@ -316,8 +315,6 @@ _TYPICAL = {"I_y": 0.3, "M_thetadot_f": 0.05, "m_t": 0.3}
 
 
 def _param_info() -> dict[str, Any]:
-    from ..effects import EFFECTS
-
     out = {}
     for e in EFFECTS.values():
         for w in (e.wheres or ("",)):

@@ -39,6 +39,7 @@ def relay_gains(M_c: float, V_a: Any, k: Any) -> tuple[Any, Any]:
     V_big = np.where(swap, k * V_a, V_a)
     q = np.minimum(np.where(swap, 1.0 / np.maximum(k, 1e-300), k), 0.999)
     m = q * q
+    # deferred for start-up time: scipy
     import scipy.special
 
     E, K = scipy.special.ellipe(m), scipy.special.ellipk(m)
@@ -94,6 +95,7 @@ def damping_gains(V_a: float, k: float, lam_a: float = 0.0, lam_b: float = 0.0,
         return law(1.0, V_a, k)
     u = np.linspace(u0, u1, n)
     g_a, g_b = law(1.0, V_a * np.exp(lam_a * u), k * np.exp((lam_b - lam_a) * u))
+    # deferred for start-up time: scipy
     import scipy.integrate
 
     out = []
@@ -112,6 +114,7 @@ def record_gains(dm: Any, K_f: float) -> tuple[tuple[float, float], tuple[float,
     The model mode's flexure-rate amplitude is ``|s| |K_f a_flexure|``; in a free record the sting mode's
     rate ratio to it comes from the two-pole fit, and both envelopes drift over the fitted span.
     """
+    # deferred for start-up time: scipy
     from ..demod import FreeDemod
 
     if isinstance(dm, FreeDemod):

@@ -11,6 +11,7 @@ the record's hash, so a record converted between formats keeps its hash.
 
 from __future__ import annotations
 
+import logging
 import math
 from pathlib import Path
 from typing import Any
@@ -133,6 +134,7 @@ def _check_samples(cols: Columns, hdr: dict[str, Any], path: Path, problems: lis
 
 
 def _read_parquet(path: Path, problems: list[Problem]) -> Columns | None:
+    # deferred for start-up time: pyarrow
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -147,6 +149,7 @@ def _read_parquet(path: Path, problems: list[Problem]) -> Columns | None:
 
 def _read_tdms(path: Path, json_path: Path, channel_map: Any, sample_rate_hz: float | None,
                problems: list[Problem]) -> Columns | None:
+    # deferred for start-up time: npTDMS
     from nptdms import TdmsFile
 
     start = len(problems)
@@ -215,8 +218,6 @@ def _read_tdms(path: Path, json_path: Path, channel_map: Any, sample_rate_hz: fl
 
 def _open_tdms(path: Path, TdmsFile: Any) -> tuple[Any, str]:
     """The TDMS file (or None) and what npTDMS complained of, kept off the terminal."""
-    import logging
-
     class _Keep(logging.Handler):
         def __init__(self) -> None:
             super().__init__(logging.WARNING)
@@ -279,6 +280,7 @@ def write_run(folder: str | Path, record: RunRecord, float_format: str = "%.10g"
         path = folder / f"{h.run_id}.csv"
         write_csv_table(path, columns, None, float_format)
     elif fmt == "parquet":
+        # deferred for start-up time: pyarrow
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -286,6 +288,7 @@ def write_run(folder: str | Path, record: RunRecord, float_format: str = "%.10g"
         folder.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.table(columns), path)
     elif fmt == "tdms":
+        # deferred for start-up time: npTDMS
         from nptdms import ChannelObject, TdmsWriter
 
         path = folder / f"{h.run_id}.tdms"

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputDataError, Problem
+from ..paths import SAFE_ID_RULE, is_safe_id
 from ..units import UNITS, canonical_name, split_name
 
 RIG_FORMAT = "stingcal-rig/1"
@@ -221,8 +222,6 @@ def _parse_value(value: Any, spec: _Field, factor: float, file: str, where: str,
             return _BAD
         return value
     if kind == "id":
-        from ..paths import SAFE_ID_RULE, is_safe_id
-
         if not is_safe_id(value):
             problems.append(Problem(file, where, f"{value!r} is not a safe id: use {SAFE_ID_RULE}"))
             return _BAD

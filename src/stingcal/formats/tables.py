@@ -112,6 +112,7 @@ def read_csv_table(path: Path, schema: dict[str, _Field], problems: list[Problem
 
 def _read_fast(path: Path, raw_names: list[str], head: _Header) -> Columns | None:
     """pyarrow's reader with fixed column types; None whenever the careful pass must run."""
+    # deferred for start-up time: pyarrow
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
@@ -168,6 +169,7 @@ def single_threaded_reading() -> None:
 
 def _read_checked(path: Path, head: _Header, problems: list[Problem]) -> Columns | None:
     """pandas' C parser and a value-by-value check that words every problem."""
+    # deferred for start-up time: pandas
     import pandas as pd
 
     file = str(path)
@@ -259,6 +261,7 @@ def columns_from_arrays(arrays: dict[str, Any], schema: dict[str, _Field], file:
 
 def write_csv_table(path: Path, columns: dict[str, Any], units: dict[str, str] | None, float_format: str) -> None:
     """Write canonical base-unit columns, converting those named in ``units`` (canonical -> suffix)."""
+    # deferred for start-up time: pandas
     import pandas as pd
 
     out = pd.DataFrame()

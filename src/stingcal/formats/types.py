@@ -88,6 +88,7 @@ class BenchSession:
     def points(self) -> "pd.DataFrame":
         """The load points as a DataFrame (canonical base-unit columns)."""
         if self._points is None:
+            # deferred for start-up time: pandas
             import pandas as pd
 
             self._points = pd.DataFrame(self._columns)
@@ -101,6 +102,7 @@ class BenchSession:
     @property
     def columns(self) -> dict[str, np.ndarray]:
         """Column name -> array (float64 for numbers, object for ``direction``)."""
+        # deferred for start-up time: numpy
         import numpy as np
 
         if self._columns is not None:

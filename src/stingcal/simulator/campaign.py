@@ -9,18 +9,16 @@ import tomllib
 from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
+from ..constants import Constants
 from ..errors import InputDataError, Problem
 from ..formats import Flow, ModelInfo, Rig, RunHeader, StaticLoads, write_bench, write_rig, write_run
 from ..model import Aero, Body, Flexure, RigDynamics, Sting
 from .bench import BenchPlan, simulate_bench
 from .records import Bridges, Effects, place_sting_mode, simulate_record
-
-if TYPE_CHECKING:  # the reduction's constants, only named in an annotation
-    from ..reduction import Constants
 
 
 # --------------------------------------------------------------------------- campaign specs
@@ -219,8 +217,6 @@ def run_truth(spec: CampaignSpec) -> dict[str, dict[str, float]]:
 
 def true_constants(spec: CampaignSpec) -> "Constants":
     """The spec's true calibration and tare constants as a (exact, zero-covariance) constants set."""
-    from ..reduction import Constants
-
     st = spec.sting
     kw = {}
     if st is not None:

@@ -24,6 +24,7 @@ CODEC = "shuffle-zstd/1"
 
 
 def _codec():
+    # deferred for start-up time: pyarrow
     import pyarrow as pa
 
     return pa.Codec("zstd", compression_level=3)

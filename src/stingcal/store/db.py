@@ -19,6 +19,11 @@ from typing import TYPE_CHECKING, Callable, Iterator, TypeVar
 from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.exc import OperationalError, ProgrammingError
 
+import stingcal_migrations
+
+from ..errors import ImmutableRecordError, StingcalError
+from .tables import IMMUTABLE_TABLES
+
 if TYPE_CHECKING:
     from alembic.config import Config
     from sqlalchemy.orm import Session
@@ -140,12 +145,11 @@ def checkpoint_in_background(engine: Engine) -> threading.Thread | None:
 
 def migrations_dir() -> Path:
     """The Alembic script folder (top-level ``migrations/``, installed as ``stingcal_migrations``)."""
-    import stingcal_migrations
-
     return Path(stingcal_migrations.__file__).parent
 
 
 def _config() -> "Config":
+    # deferred for start-up time: Alembic
     from alembic.config import Config
 
     cfg = Config()
@@ -155,6 +159,7 @@ def _config() -> "Config":
 
 def upgrade(engine: Engine, revision: str = "head") -> None:
     """Bring the schema to ``revision`` (a fresh database or an old one)."""
+    # deferred for start-up time: Alembic
     from alembic import command
 
     cfg = _config()
@@ -165,6 +170,7 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
 
 
 def downgrade(engine: Engine, revision: str) -> None:
+    # deferred for start-up time: Alembic
     from alembic import command
 
     cfg = _config()
@@ -185,6 +191,7 @@ def current_revision(engine: Engine) -> str | None:
 
 def head_revision() -> str:
     """The newest revision of the migration scripts (read by Alembic from the script folder)."""
+    # deferred for start-up time: Alembic
     from alembic.script import ScriptDirectory
 
     return ScriptDirectory.from_config(_config()).get_current_head()
@@ -203,8 +210,6 @@ def check_schema(engine: Engine) -> None:
         return
     cur = current_revision(engine)
     if cur != HEAD_REVISION:
-        from ..errors import StingcalError
-
         raise StingcalError(f"database schema is at revision {cur or 'none'}, this stingcal needs {HEAD_REVISION}: "
                             "run 'stingcal db upgrade' (or 'stingcal init' for a new database)")
     _CHECKED.add(engine)
@@ -218,9 +223,6 @@ def in_chunks(values: list, size: int = 500) -> Iterator[list]:
 
 def _guard_immutable(session: Session, _ctx, _instances) -> None:  # noqa: ANN001
     """Refuse, before SQL is sent, to change or delete a row of an immutable table."""
-    from ..errors import ImmutableRecordError
-    from .tables import IMMUTABLE_TABLES
-
     for obj in list(session.dirty) + list(session.deleted):
         table = getattr(getattr(obj, "__table__", None), "name", None)
         if table in IMMUTABLE_TABLES and (obj in session.deleted or session.is_modified(obj)):

@@ -8,6 +8,7 @@ from it (``diagnose --rig``), :meth:`~EvidenceMixin.export` writes the files bac
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -15,9 +16,13 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ..errors import RecordNotFound, StingcalError
+from ..formats import Campaign, ModelInfo
+from ..formats import Rig as RigInfo
+from ..hashing import content_hash, session_hash
 from ..paths import output_path
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, RecordBlob, ReductionRow, Rig,
                      RunRow, TareSource, TareVersion)
+from .versions import calibration_constants, calibration_terms, tare_terms
 
 __all__ = ["EvidenceMixin"]
 
@@ -27,8 +32,6 @@ class EvidenceMixin:
 
     # ------------------------------------------------------------------ a campaign from the store
     def _formats_rig(self, row: Rig) -> Any:
-        from ..formats import ModelInfo, Rig as RigInfo
-
         return RigInfo(rig_id=row.rig_id, plane=row.plane, model=ModelInfo(**row.model),
                        sting_gage_instrumented=row.sting_gage_instrumented, description=row.description)
 
@@ -38,8 +41,6 @@ class EvidenceMixin:
         Records come from the store's raw records (checked against their hashes); a run stored before
         revision 0004 is read from its file.  ``root`` is ``store:RIG``.
         """
-        from ..formats import Campaign
-
         def work(s: Session) -> Any:
             rig = self._rig_row(s, rig_id)
             bench = [self._bench(r) for r in s.execute(select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)
@@ -58,6 +59,7 @@ class EvidenceMixin:
         Values are base-unit float64 written with 17 significant digits, so a record read back has
         the same columns, values and hash as the one imported.  Returns the data files written.
         """
+        # deferred for start-up time: numpy
         from ..formats import write_bench, write_rig, write_run
 
         folder = Path(folder)
@@ -99,8 +101,6 @@ class EvidenceMixin:
         (an amended tare, fitted with a diagnosis's held estimates, has its sources checked); each
         reduction's run, versions and logged record hash are checked.
         """
-        from ..hashing import session_hash
-
         problems: list[str] = []
 
         def work(s: Session) -> None:
@@ -140,10 +140,8 @@ class EvidenceMixin:
         return problems
 
     def _verify_calibration(self, s: Session, v: CalibrationVersion) -> list[str]:
+        # deferred for start-up time: statsmodels
         from ..calibration import calibrate
-        from ..hashing import content_hash
-        from .versions import calibration_terms
-
         rows = s.execute(select(BenchSessionRow).join(CalibrationSource)
                          .where(CalibrationSource.calibration_pk == v.id)
                          .order_by(BenchSessionRow.started_at)).scalars().all()
@@ -167,10 +165,8 @@ class EvidenceMixin:
     def _verify_tare(self, s: Session, tv: TareVersion) -> list[str]:
         """A plainly fitted tare is refitted from its source runs and calibration and its hash compared; an
         amended one (fitted with a diagnosis's held estimates) has its sources and calibration checked."""
-        from ..hashing import content_hash
+        # deferred for start-up time: scipy
         from ..tare import tare_from_records
-        from .versions import calibration_constants, tare_terms
-
         rows = s.execute(select(RunRow).join(TareSource).where(TareSource.tare_pk == tv.id)
                          .order_by(RunRow.recorded_at)).scalars().all()
         if not rows:
@@ -200,8 +196,6 @@ class EvidenceMixin:
 
         A PostgreSQL store is backed up with ``pg_dump`` (see the README); this raises for it.
         """
-        import sqlite3
-
         path = Path(path)
         if self.engine.dialect.name != "sqlite":
             raise StingcalError("a PostgreSQL store is backed up with pg_dump, e.g. 'pg_dump -Fc -f stingcal.dump "

@@ -155,6 +155,7 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
             raise RecordNotFound(f"bench sessions not in the store for rig {rig_id}: {', '.join(sorted(missing))}")
         if not rows:
             raise RecordNotFound(f"no bench sessions stored for rig {rig_id}")
+        # deferred for start-up time: statsmodels
         from ..calibration import calibrate
 
         cs = calibrate([self._bench(r) for r in rows], models, terms)
@@ -189,6 +190,7 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
         ``provenance``, ``supersedes`` and ``reuse`` as :meth:`fit_bench`; ``given``/``given_cov``: term
         parameters held at a diagnosis's estimates (:func:`stingcal.tare.fit_tare`).
         """
+        # deferred for start-up time: scipy
         from ..tare import default_sting_source, tare_from_records
 
         def work(s: Session) -> tuple[str, TareFit]:
@@ -352,6 +354,7 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
 def _points_arrays(points: dict[str, list]) -> dict[str, np.ndarray]:
     """A stored session's points as arrays (the inverse of the import's ``_points_json``): numbers as float64,
     the ``direction`` texts as objects."""
+    # deferred for start-up time: numpy
     import numpy as np
 
     return {k: np.asarray(v) if v and not isinstance(v[0], str) else np.asarray(v, dtype=object)

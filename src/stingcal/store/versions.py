@@ -23,6 +23,7 @@ __all__ = ["calibration_terms", "tare_terms", "version_terms", "calibration_cons
 
 def terms_json(parameters: dict[str, dict[str, Any]] | list[dict], terms: tuple[str, ...]) -> list[dict]:
     """``[{"term": ref, "parameters": {name: {"value", "stderr", "unit"}}}]`` for storing with a version."""
+    # deferred for start-up time: numpy
     from ..effects import record_parameters_of
 
     if isinstance(parameters, list):
@@ -38,6 +39,7 @@ def terms_json(parameters: dict[str, dict[str, Any]] | list[dict], terms: tuple[
 def calibration_terms(cal: CalibrationVersion) -> tuple[str, ...]:
     """The terms a calibration version includes."""
     if cal.terms is None:
+        # deferred for start-up time: numpy (the effect catalogue)
         from ..effects import DEFAULT_CALIBRATION_TERMS
 
         return DEFAULT_CALIBRATION_TERMS
@@ -71,6 +73,7 @@ def version_terms(v: CalibrationVersion | TareVersion | Any) -> list[dict]:
 
 def calibration_constants(cal: CalibrationVersion) -> Constants:
     """The bench constants of a calibration version (``I_y`` not yet known: 0), with its terms."""
+    # deferred for start-up time: numpy
     import numpy as np
 
     from ..constants import CONSTANT_FIELDS, Constants
@@ -93,6 +96,7 @@ def constants_of(cal: CalibrationVersion, tv: TareVersion) -> Constants:
     if tv.calibration_pk != cal.id:
         raise StingcalError(f"{tv.label} was fitted with CAL-{tv.calibration_pk:04d}, not {cal.label}: "
                             "pin a matching pair or fit a tare with this calibration")
+    # deferred for start-up time: numpy
     import numpy as np
 
     from ..effects import canonical_terms
