@@ -41,7 +41,8 @@ from typing import Callable
 import numpy as np
 import scipy.stats
 
-from .effects import DEFAULT_CALIBRATION_TERMS, canonical_terms, effect, parameter, parameters_of, split_ref, version_for
+from .effects import (DEFAULT_CALIBRATION_TERMS, canonical_terms, effect, parameter, parameters_of, split_ref,
+                      version_for)
 from .effects.bridges import KIND_CHANNEL, KIND_PRIMARY, KIND_RESPONSE, bench_parameter
 from .errors import FitError, InputDataError, Problem
 from .formats import BenchSession

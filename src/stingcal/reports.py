@@ -114,7 +114,7 @@ def plot_diagnosis(diagnosis, campaign, folder: str | Path) -> list[Path]:
 
     Returns the PNG files written into ``folder``.
     """
-    # deferred: the session fits load statsmodels, which a campaign summary does not need (start-up time)
+    # deferred for start-up time: statsmodels (the session fits), which a campaign summary does not need
     from .regression_terms import DEFAULT_MODELS
     from .session_fits import fit_regression
 

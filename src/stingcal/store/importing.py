@@ -59,7 +59,7 @@ class ImportMixin:
         costs ``process`` only the share of the machine it takes from them; a fit that fails is
         left out (savepoint) and the report's ``calibration`` is None.
         """
-        # deferred: reading records loads numpy and the formats' readers, which opening the store does not need
+        # deferred for start-up time: numpy and the formats' readers, which opening the store does not need
         from ..formats import blocking, check_members, read_rig_and_bench, run_files
         from .workers import CampaignIndex, stream_records
 

@@ -1,8 +1,8 @@
 """Looking up the versions in effect for runs and reducing them, in batches and worker processes.
 
 Lookups are effective-dated and versions immutable, so a batch caches the version lists; records
-are reduced in workers (:mod:`stingcal.batch`) and the results written by this process in
-multi-row inserts, a batch per transaction.  A run that cannot be reduced is stored as failed with
+are reduced in workers (:mod:`stingcal.store.workers` over :mod:`stingcal.batch`) and the results
+written by this process in multi-row inserts, a batch per transaction.  A run that cannot be reduced is stored as failed with
 its reason; a run already reduced with the same versions and software is skipped unless forced.
 """
 
@@ -104,7 +104,8 @@ class ReductionMixin:
         -------
         list of :class:`Reduced`, in ``run_ids`` order
         """
-        from .workers import ReduceTask, run_reductions  # deferred: numpy and the readers (opening the store needs neither)
+        # deferred for start-up time: numpy and the readers (opening the store needs neither)
+        from .workers import ReduceTask, run_reductions
 
         def plan(s: Session) -> tuple[list, dict, dict, dict, dict]:
             cache: dict = {}

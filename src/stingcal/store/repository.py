@@ -104,7 +104,8 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
     @staticmethod
     def _record(s: Session, row: RunRow) -> RunRecord:
         """A stored run's record: from the store's raw records (checked against its hash), else its file."""
-        from .workers import stored_record  # deferred: numpy and the readers (opening the store needs neither)
+        # deferred for start-up time: numpy and the readers (opening the store needs neither)
+        from .workers import stored_record
 
         blob = s.get(RecordBlob, row.record_hash)
         return stored_record(None if blob is None else (blob.data, blob.layout), row.header, row.record_hash,

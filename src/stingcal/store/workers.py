@@ -81,7 +81,7 @@ class CampaignIndex:
 
 
 def _demodulate(rec: RunRecord) -> Demodulated:
-    # deferred: demodulation loads scipy (0.3 s), which reading, checking and hashing a record do not need
+    # deferred for start-up time: scipy (demodulation, 0.3 s), which reading, checking and hashing a record do not need
     from ..demod import demod_record
     from ..reduction import channel_means
 
@@ -117,7 +117,8 @@ def stream_records(paths: Sequence[Path], workers: int = 1, demodulate: bool = F
     """Read, check and hash each record in ``workers`` processes; one ``(summary, problems, packed)`` each,
     in ``paths`` order (``packed`` with ``pack``: the samples for the store)."""
     if demodulate:
-        from .. import reduction  # noqa: F401  (deferred, scipy; loaded once here, so that forked workers inherit it)
+        # deferred for start-up time: scipy; loaded once here, so that forked workers inherit it
+        from .. import reduction  # noqa: F401
     with pool_map(workers, len(paths), {"demodulate": demodulate, "pack": pack}, init=single_threaded_reading) as pmap:
         yield from pmap(_summarize, paths)
 
@@ -221,7 +222,7 @@ class ReduceOutcome:
 
 def _reduce_one(task: ReduceTask) -> tuple["Reduction | None", dict | None, str, Exception | None]:
     """``(reduction, results_json, sting source, error)`` of one task (the parent adds the task back)."""
-    # deferred: the reduction loads scipy (0.3 s), which reading a stored record (an audit, export) does not need
+    # deferred for start-up time: scipy (the reduction, 0.3 s), which reading a stored record does not need
     from ..reduction import default_sting_source, reduce_demodulated, reduce_record
 
     try:
@@ -269,12 +270,12 @@ def run_reductions(tasks: Sequence[ReduceTask], constants: dict[tuple[str, str],
     ``keep_reductions`` an outcome carries the JSON-ready results only (its ``reduction`` is None:
     the :class:`~stingcal.reduction.Reduction` is not sent back from the worker).
     """
-    from .. import reduction  # noqa: F401  (deferred, scipy; loaded once here, so that forked workers inherit it)
+    # deferred for start-up time: scipy; loaded once here, so that forked workers inherit it
+    from .. import reduction  # noqa: F401
 
     tasks = list(tasks)
     ctx = {"constants": constants, "warnings": {k: warnings.get(k, []) if warnings else [] for k in constants},
-               "db_url": db_url, "engine": None, "connection": None, "tasks": tasks,
-               "keep_reductions": keep_reductions}
+           "db_url": db_url, "engine": None, "connection": None, "tasks": tasks, "keep_reductions": keep_reductions}
     with pool_map(workers, len(tasks), ctx, init=single_threaded_reading, finish=_close_connection) as pmap:
         for task, (red, results, src, exc) in zip(tasks, pmap(_reduce_at, range(len(tasks)))):
             yield ReduceOutcome(task, red, results, src, exc)
