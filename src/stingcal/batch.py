@@ -8,13 +8,13 @@ process, in the same order, through the same functions: the numbers do not depen
 workers.
 
 Workers are forked where the platform allows it (the parent's imports are inherited, a worker
-starts in milliseconds) and spawned elsewhere.  Only the standard library is imported here.
+starts in milliseconds) and spawned elsewhere.  Only the standard library is imported here
+(multiprocessing when a pool starts).
 """
 
 from __future__ import annotations
 
 import gc
-import multiprocessing
 import os
 from contextlib import contextmanager
 from typing import Any, Callable, Iterable, Iterator
@@ -63,6 +63,9 @@ def pool_map(workers: int, n_items: int, ctx: dict[str, Any], init: Callable[[],
             _CONTEXT.clear()
             _CONTEXT.update(saved)
         return
+    # deferred for start-up time: multiprocessing (20 ms; every command imports this module for --workers)
+    import multiprocessing
+
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     mp = multiprocessing.get_context(method)
     chunk = max(1, min(16, n_items // (8 * workers)))
