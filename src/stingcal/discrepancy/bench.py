@@ -9,11 +9,13 @@ import numpy as np
 import scipy.optimize
 import scipy.stats
 
-from ..calibration import check_design, fit_regression, models_for_terms
+from ..calibration import models_for_terms
 from ..effects import EFFECTS
 from ..effects.bridges import KIND_PRIMARY, KIND_RESPONSE
 from ..errors import FitError, InputDataError, RankDeficientError
 from ..formats import Campaign
+from ..regression_terms import TERMS
+from ..session_fits import check_design, fit_regression
 from ..unexplained import bench_proposal
 from .results import _BENCH_EFFECTS, CATALOGUE, Finding, _bench_refs, _covered
 
@@ -111,8 +113,6 @@ def _linear_reading(fa: Any, a_term: str, coef: float, df: Any, term: str) -> np
     """The stiffness session's ``flexure_V`` as a linear bridge would have read it, with the angle
     session's bridge term (coefficient ``coef``) taken out: the nonlinear curve inverted point by point
     (``V = a_1 theta + c_n theta^n + zero``), an unloading offset or loop subtracted."""
-    from ..calibration import TERMS
-
     V = df["flexure_V"].to_numpy(dtype=float)
     a1 = fa.param("applied_angle_rad")
     zero = fa.param("const") if "const" in fa.terms else 0.0
@@ -334,8 +334,6 @@ def _spring_entry(campaign: Campaign, sess: Any, response: str, extra: list[str]
 def _describe_bench(session: Any, fit: Any, outliers: list[int]) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """Signature (which points, against which load, time and direction) and best generic regressors of
     what a bench session's final regression leaves (:mod:`stingcal.unexplained`)."""
-    from ..calibration import TERMS
-
     df = session.points
     kind = session.header.kind
     load = KIND_PRIMARY[kind] if kind != "flexure_stiffness" else "applied_moment_ftlb"
