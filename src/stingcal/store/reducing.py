@@ -1,8 +1,8 @@
 """Looking up the versions in effect for runs and reducing them, in batches and worker processes.
 
 Lookups are effective-dated and versions immutable, so a batch caches the version lists; records
-are reduced in workers (:mod:`stingcal.batch`) and the results written by this process in
-multi-row inserts, a batch per transaction.  A run that cannot be reduced is stored as failed with
+are reduced in workers (:mod:`stingcal.store.workers` over :mod:`stingcal.batch`) and the results
+written by this process in multi-row inserts, a batch per transaction.  A run that cannot be reduced is stored as failed with
 its reason; a run already reduced with the same versions and software is skipped unless forced.
 """
 
@@ -89,7 +89,7 @@ class ReductionMixin:
 
         Parameters
         ----------
-        prepared : run id -> :class:`~stingcal.batch.RecordSummary` with its demodulation, made from
+        prepared : run id -> :class:`~stingcal.store.workers.RecordSummary` with its demodulation, made from
             the very bytes whose hash the store holds (``process``: the import's read); such a run is
             reduced from it without reading its record again
         force : reduce every run; when False, a run whose latest reduction used the same versions
@@ -106,7 +106,8 @@ class ReductionMixin:
         -------
         list of :class:`Reduced`, in ``run_ids`` order
         """
-        from ..batch import ReduceTask, run_reductions
+        # deferred for start-up time: numpy and the readers (opening the store needs neither)
+        from .workers import ReduceTask, run_reductions
 
         def plan(s: Session) -> tuple[list, dict, dict, dict, dict]:
             cache: dict = {}
