@@ -81,7 +81,9 @@ def list_versions(db: str = typer.Option(None, "--db", help=DB_HELP),
         t.add_column(c)
     for v in rows:
         t.add_row(v["version"], v["rig_id"], v["state"], v["effective_from"], v["created_at"], v["created_by"],
-                  v["supersedes"] or "", v.get("calibration", ""), ", ".join(v["terms"]), v["made_by"])
+                  v["supersedes"] or "", v.get("calibration", ""),
+                  ", ".join(t + (" (generic term, not a named effect)" if t.startswith("generic:") else "")
+                            for t in v["terms"]), v["made_by"])
     out.print(t)
 
 

@@ -25,6 +25,9 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
                                     "runs in this store (their terms are the baseline) and store the diagnosis"),
              amend: bool = typer.Option(False, "--amend", help="with --db: make draft versions that include each "
                                         "accepted finding, superseding the ones diagnosed against"),
+             accept_proposals: bool = typer.Option(False, "--accept-proposals", help="with --amend: also apply "
+                                                   "the generic terms proposed for what is left unexplained "
+                                                   "(generic term, not a named effect)"),
              calibration: str = typer.Option(None, help="with --db: the calibration version to diagnose against"),
              tare: str = typer.Option(None, help="with --db: the tare version to diagnose against"),
              rig: str = typer.Option(None, "--rig", help="with --db: diagnose the rig's campaign as the store holds "
@@ -53,6 +56,8 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
                                  param_hint="CAMPAIGN")
     if amend and not db:
         raise typer.BadParameter("--amend needs --db: the versions to amend live in a store", param_hint="--amend")
+    if accept_proposals and not amend:
+        raise typer.BadParameter("--accept-proposals needs --amend", param_hint="--accept-proposals")
     if db and baseline:
         raise typer.BadParameter("with --db the baseline is the terms of the versions in effect; drop --baseline",
                                  param_hint="--baseline")
@@ -64,7 +69,8 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
             # deferred for start-up time: statsmodels (the finder)
             from stingcal.amend import amend as amend_versions
 
-            res = amend_versions(_store(db), camp, alpha, calibration, tare, approve=False) if amend else None
+            res = (amend_versions(_store(db), camp, alpha, calibration, tare, approve=False,
+                                  accept_proposals=accept_proposals) if amend else None)
             if res is None:
                 res = _diagnose_only(_store(db), camp, alpha, calibration, tare)
             d = res.diagnosis

@@ -23,6 +23,9 @@ def process(campaign: Path = typer.Argument(..., help="campaign folder"),
                                        "amend and approve them with each accepted finding, reduce again; "
                                        "repeat while a new finding is accepted (at most three rounds)"),
             alpha: float = typer.Option(0.01, help="with --amend: the diagnoses' campaign-wide false-alarm level"),
+            accept_proposals: bool = typer.Option(False, "--accept-proposals", help="with --amend: also apply the "
+                                                  "generic terms proposed for what the diagnosis left unexplained "
+                                                  "(generic term, not a named effect)"),
             workers: int = typer.Option(None, "--workers", help=WORKERS_HELP),
             audits: str = typer.Option("flagged", "--audits", help="per-run HTML audits: all, flagged (runs whose "
                                        "result carries a warning of its own) or none; campaign.html is always "
@@ -31,7 +34,9 @@ def process(campaign: Path = typer.Argument(..., help="campaign folder"),
     """The whole workflow for one campaign: import, bench fit, tare fit, approve, reduce every run, reports."""
     st = _store(db)
     st.upgrade()
-    result = _process(st, campaign, reports, amend, alpha, _workers(workers), audits)
+    if accept_proposals and not amend:
+        raise typer.BadParameter("--accept-proposals needs --amend", param_hint="--accept-proposals")
+    result = _process(st, campaign, reports, amend, alpha, _workers(workers), audits, accept_proposals)
     if as_json:
         emit_json(result)
     else:
@@ -42,7 +47,7 @@ def process(campaign: Path = typer.Argument(..., help="campaign folder"),
 
 
 def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False, alpha: float = 0.01,
-             workers: int = 1, audits: str = "flagged") -> dict[str, Any]:
+             workers: int = 1, audits: str = "flagged", accept_proposals: bool = False) -> dict[str, Any]:
     # deferred for start-up time: scipy
     from rich.progress import Progress
 
@@ -55,7 +60,7 @@ def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False,
         task = prog.add_task("importing", total=4 + 2 * n + n_audits + ((2 * MAX_AMEND_ROUNDS + n) if amend else 0))
         step = lambda label: prog.update(task, advance=1, description=label)  # noqa: E731
         return process_campaign(st, campaign, reports, amend=amend, alpha=alpha, workers=workers, audits=audits,
-                                progress=step, on_record=step)
+                                progress=step, on_record=step, accept_proposals=accept_proposals)
 
 
 def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None = None) -> None:

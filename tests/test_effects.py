@@ -87,7 +87,7 @@ def test_term_references_are_checked_and_each_names_where_it_lives():
     assert version_for("bridge_crosstalk:sting_V") == "tare" and version_for("dry_friction") == "tare"
     for e in EFFECTS.values():  # one definition each: explanation, terms, signature and what the reduction does
         assert e.explanation and e.terms and e.signature and e.correction and e.family in (
-            "bridges", "structural", "sting", "channel")
+            "bridges", "structural", "sting", "channel", "generic")
     assert [p.name for p in record_parameters_of("bridge_nonlinearity:beam")] == ["q_beam_V", "zero_beam_V"]
     assert [p.name for p in parameters_of("hysteresis:beam")] == ["beam_V:unload"]
     assert {p.sign for p in record_parameters_of("dry_friction")} == {1}

@@ -108,8 +108,26 @@ def _given(d: Diagnosis, terms: list[str]) -> tuple[dict[str, float] | None, Any
     return {n: f.parameters[n]["value"] for n in det["names"]}, np.array(det["covariance"])
 
 
+def _proposed_terms(d: Diagnosis, have: set[str]) -> dict[str, dict[str, Any]]:
+    """The generic terms (``generic:NAME``) the diagnosis's unexplained entries propose, each with the entry,
+    less those the versions already carry: only proposals of a physical generic term
+    (:data:`stingcal.effects.generic.PROPOSAL_TERMS`), never per-record changes."""
+    from .effects.generic import PROPOSAL_TERMS
+
+    out: dict[str, dict[str, Any]] = {}
+    for u in d.unexplained:
+        prop = u.get("proposal") or {}
+        for name in (prop.get("term") or "").split(" + "):
+            if name in PROPOSAL_TERMS:
+                ref = f"generic:{PROPOSAL_TERMS[name]}"
+                if ref not in have:
+                    out.setdefault(ref, u)
+    return out
+
+
 def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str | None = None,
-          tare: str | None = None, approve: bool = False, reason: str = "") -> AmendResult:
+          tare: str | None = None, approve: bool = False, reason: str = "",
+          accept_proposals: bool = False) -> AmendResult:
     """Diagnose ``campaign`` against the versions in effect and amend them with what is found.
 
     Parameters
@@ -118,6 +136,9 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
     alpha : the diagnosis's campaign-wide false-alarm level
     calibration, tare : pin the pair to diagnose against (default: the pair in effect for the runs)
     approve : approve the new versions (``process --amend``); otherwise they stay drafts
+    accept_proposals : also apply the generic terms the diagnosis proposed for what it left unexplained
+        (:mod:`stingcal.effects.generic`: a cubic flexure spring, a frequency-independent loss), as
+        ``generic:NAME`` terms, "generic term, not a named effect"; without it nothing generic is applied
     """
     if campaign.rig is None:
         raise StingcalError(f"{campaign.root}: no rig.json")
@@ -135,6 +156,8 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
                                        "why": "no version can carry it (no bench session of its bridge)"})
         elif f.term not in have and f.term not in new:
             new.append(f.term)
+    proposed = _proposed_terms(d, have | set(new)) if accept_proposals else {}
+    new += [t for t in proposed if t not in new]
     if not new:
         return result
     stored = {v["version"] for v in store.list_versions()}
@@ -168,6 +191,10 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
             pars = pars_cal.get(f.term) if f.term in bench else pars_tare.get(f.term, {})
             result.amendments.append(Amendment(effect=f.effect, term=f.term, where=f.where, parameters=pars or {},
                                                calibration=cal_new, tare=tare_new, diagnosis=rec["label"]))
+    for ref, u in proposed.items():
+        pars = pars_cal.get(ref) if ref in bench else pars_tare.get(ref, {})
+        result.amendments.append(Amendment(effect="generic", term=ref, where=u["where"], parameters=pars or {},
+                                           calibration=cal_new, tare=tare_new, diagnosis=rec["label"]))
     if approve:
         states = {v["version"]: v["state"] for v in store.list_versions()}
         for label in (cal_new, tare_new):

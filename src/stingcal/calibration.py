@@ -242,6 +242,11 @@ def _derive(fits: dict[str, list[RegressionFit]], refs: tuple[str, ...] = ()
     names += [c[0] for c in coefs]
     for kind, _, t in curves:
         names += [qname(kind, t), f"zero_{KIND_CHANNEL[kind]}"]
+    # a generic spring the stiffness session carries: k3 = b3 / K_f^3 (physics in stingcal.effects.generic)
+    spring = ("generic:cubic_spring" in refs and "K_f" in names
+              and ("flexure_stiffness", "applied_moment_ftlb", "flexure_V^3") in index)
+    if spring:
+        names += ["generic_k3"]
 
     def fn(v: np.ndarray) -> np.ndarray:
         out: dict[str, float] = {}
@@ -273,6 +278,8 @@ def _derive(fits: dict[str, list[RegressionFit]], refs: tuple[str, ...] = ()
             ch = KIND_CHANNEL[kind]
             out[qname(kind, t)] = g((kind, resp, t), v) / g((kind, resp, KIND_PRIMARY[kind]), v)
             out[f"zero_{ch}"] = g((kind, resp, "const"), v)
+        if spring:
+            out["generic_k3"] = g(("flexure_stiffness", "applied_moment_ftlb", "flexure_V^3"), v) / out["K_f"] ** 3
         return np.array([out[n] for n in names])
 
     return tuple(names), fn, index, p, cov
@@ -325,6 +332,7 @@ def calibrate(sessions: list[BenchSession],
         source_of[name] = [f"{kind}:{resp}"]
     for kind, ch in (("beam", "beam_V"), ("flexure_angle", "flexure_V"), ("sting", "sting_V")):
         source_of[f"q_{ch}"] = source_of[f"q3_{ch}"] = source_of[f"zero_{ch}"] = [f"{kind}:{ch}"]
+    source_of["generic_k3"] = source_of["M_theta_f"]
     dof = tuple(min(dof_of[k] for k in source_of[n]) for n in names)
     reciprocity = None
     if "dz_dF" in names:

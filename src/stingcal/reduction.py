@@ -126,6 +126,12 @@ class Reduction:
         }
 
 
+def scale_warning(factor: float, source: str) -> str:
+    """What a reduction widened by a Birge ratio ``factor`` says (one text for every run of a version pair)."""
+    return (f"standard errors and intervals widened by {factor:.3g} (the Birge ratio sqrt(chi2/dof) of "
+            f"{source or 'a fit behind the versions'}): the model is known to be incomplete")
+
+
 #: the derivatives a reduction states with a standard error (JSON keys)
 DERIVATIVE_KEYS = ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad", "Cmq_plus_Cmalphadot", "Cmalpha",
                    "Cnr_minus_Cnbetadot_cos_alpha", "Cnbeta_cos_alpha")
@@ -305,11 +311,13 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
         notes.append(f"sting mode in the free record: {dm.sting_mode_status}")
     if isinstance(dm, ForcedDemod) and dm.t_start > 0:
         notes.append(f"start transient skipped: fitted from t = {dm.t_start:.3f} s")
+    generic = [t for t in constants.terms if t.startswith("generic:")]
+    if generic:
+        notes.append(f"the model includes {', '.join(generic)}: generic term(s), not a named effect (what the data "
+                     "showed, not a mechanism anyone has identified)")
     warnings = []
     if scale > 1.0:
-        warnings.append(f"standard errors and intervals widened by {scale:.3g} (the Birge ratio sqrt(chi2/dof) of "
-                        f"{constants.stderr_scale_source or 'a fit behind the versions'}): the model is known to be "
-                        "incomplete")
+        warnings.append(scale_warning(scale, constants.stderr_scale_source))
     for ref in constants.terms:
         msg = effect(ref).uncorrected(split_ref(ref)[1], ctx)
         if msg:

@@ -344,7 +344,8 @@ def _model_html(model: dict | None, res: dict) -> str:
                                       f"F = {f['statistic']:.3g}, p = {f['p_value']:.2g}, residual RMS "
                                       f"{f['rms_before']:.3g} → {f['rms_after']:.3g}")
         pars = _pars(t["parameters"]) or ("(the sting correction itself)" if t["term"] == "sting_motion" else "")
-        rows.append([t["term"], t["version"], pars, found or "plain fit (default term)"])
+        term = t["term"] + (" (generic term, not a named effect)" if t["term"].startswith("generic:") else "")
+        rows.append([term, t["version"], pars, found or "plain fit (default term)"])
     parts = ["<h2>Model</h2><p>Every term the versions include; the reduction applied each "
              f"({', '.join(res.get('terms', [])) or 'none'}).</p>",
              _table(["term", "version", "parameters", "found by"], rows)]

@@ -171,7 +171,8 @@ def _tare_json(label: str, tf: Any) -> dict[str, Any]:
 def process_campaign(store: Store, folder: str | Path, reports: str | Path | None = None,
                      progress: Callable[[str], None] | None = None, amend: bool = False,
                      alpha: float = 0.01, workers: int | None = None, audits: str = "flagged",
-                     on_record: Callable[[str], None] | None = None) -> dict[str, Any]:
+                     on_record: Callable[[str], None] | None = None, accept_proposals: bool = False
+                     ) -> dict[str, Any]:
     """Run the whole workflow on a campaign folder; returns the JSON-ready summary.
 
     Parameters
@@ -239,7 +240,8 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         full = load_campaign(folder)  # the diagnosis works on the records themselves
         for _ in range(MAX_AMEND_ROUNDS):
             say("diagnosing")
-            res = amend_versions(store, full, alpha, approve=True, reason=f"stingcal process --amend {folder}")
+            res = amend_versions(store, full, alpha, approve=True, reason=f"stingcal process --amend {folder}",
+                                 accept_proposals=accept_proposals)
             rounds.append(res.to_dict())
             amendments += [a.to_dict() for a in res.amendments]
             say(f"diagnosis {res.record['label']}")

@@ -48,6 +48,8 @@ def _best_shape(kind: str, df, response: str, terms: list[str], base_fit: Any, o
     best = None
     for shape, extra in opts:
         ext = tuple(terms + [t for t in extra if t not in terms])
+        if len(ext) == len(terms):  # the model already holds it (a generic spring's flexure_V^3, say)
+            continue
         try:
             check_design(kind, df, ext)
             e_fit = fit_regression(kind, df, response, ext)

@@ -217,11 +217,11 @@ def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float], terms: tuple[st
     beta = cc.sting_beta
     # the terms' mechanics as the sting mode sees them (dry friction: for a small sting mode riding on the
     # model mode's motion, the relay's mean incremental gain)
-    _, dM_s, Kg, ctx = mechanics(terms, pp if pp is not None else p, it.info, it.ctx)
+    _, dM_s, Kg, ctx, dK = mechanics(terms, pp if pp is not None else p, it.info, it.ctx)
     m = ctx.m
     mx = m * ctx.x_cg
     I, Jt, mt = cc.I_y, max(cc.J_t, 1e-6), max(p.get("m_t", 0.3), 1e-6)
-    k_eff = cc.M_theta_f + cc.dM_theta_f_dN * ctx.normal_load + cc.dM_theta_f_dA * ctx.axial_load
+    k_eff = cc.M_theta_f + dK + cc.dM_theta_f_dN * ctx.normal_load + cc.dM_theta_f_dA * ctx.axial_load
     Md = cc.M_thetadot_f + dM_s
     Cm = p.get(f"C_{it.run_id}", 0.0) if it.damper is not None else 0.0
 

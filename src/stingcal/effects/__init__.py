@@ -19,18 +19,18 @@ from __future__ import annotations
 
 from ..errors import InputDataError, Problem
 from ..quantities import CONSTANT_FIELDS
-from . import bridges, channel, sting, structural
+from . import bridges, channel, generic, sting, structural
 from .base import Effect, Parameter, RecordInfo, RigLimits, inadmissible, split_ref
 
 __all__ = ["EFFECTS", "Effect", "Parameter", "RecordInfo", "RigLimits", "inadmissible", "split_ref", "effect", "check_terms", "parse_terms",
            "parameters_of", "record_parameters_of", "parameter_file_keys", "version_for", "canonical_terms",
            "DEFAULT_CALIBRATION_TERMS", "field_values", "moves", "parameter"]
 
-_ALL = {e.id: e for e in [*bridges.EFFECTS, *channel.EFFECTS, *sting.EFFECTS, *structural.EFFECTS]}
+_ALL = {e.id: e for e in [*bridges.EFFECTS, *channel.EFFECTS, *sting.EFFECTS, *structural.EFFECTS, *generic.EFFECTS]}
 #: catalogue order (the finder's candidates of one step are tried in it)
 _ORDER = ("sting_motion", "load_dependent_stiffness", "unbalance", "gravity_pendulum", "dry_friction",
           "amplitude_damping", "channel_delay", "bridge_crosstalk", "bridge_nonlinearity", "hysteresis", "zero_drift",
-          "sting_mode", "sting_damping")
+          "sting_mode", "sting_damping", "generic")
 EFFECTS: dict[str, Effect] = {k: _ALL[k] for k in _ORDER}
 
 #: terms a calibration includes unless told otherwise (the physics sheet's stiffness fit)

@@ -72,11 +72,17 @@ class RigLimits:
         moment larger than it stops the motion, and no describing function holds.
     sample_period_s : float [s]
         The records' longest sample period: a channel's filter lags it by a few periods at most.
+    pendulum_stiffness_ftlb_per_rad : float [ft-lb/rad]
+        ``m g`` times one reference length: the largest gravity-pendulum stiffness ``m g z_cg`` the model
+        could have.
     """
 
     model_length_ft: float = math.inf
     drive_moment_ftlb: float = math.inf
     sample_period_s: float = math.inf
+    #: ``m g`` times one reference length [ft-lb/rad]: a centre of gravity off the sting axis by more than a
+    #: reference length (the model's size across it) is not a pendulum of this model
+    pendulum_stiffness_ftlb_per_rad: float = math.inf
 
 
 def inadmissible(params: tuple[Parameter, ...], values: Mapping[str, float], stderrs: Mapping[str, float],
@@ -121,11 +127,16 @@ class RecordInfo:
         The same for velocity-squared damping per unit ``c_2``.
     means_V : mapping [V]
         Mean reading of each channel (a nonlinear bridge's local slope depends on it).
+    amplitude_rad : float [rad], omega_rad_per_s : float [rad/s]
+        The flexure amplitude ``|K_f a_flexure|`` and ``omega`` (forced) or ``omega_d`` (free).
     """
 
     relay_gains: tuple[float, float] = (0.0, 0.0)
     square_gains: tuple[float, float] = (0.0, 0.0)
     means_V: Mapping[str, float] = field(default_factory=dict)
+    #: the flexure's amplitude [rad] and the record's frequency [rad/s] (a generic term's describing function)
+    amplitude_rad: float = 0.0
+    omega_rad_per_s: float = 0.0
 
 
 @functools.lru_cache(maxsize=4096)
@@ -221,6 +232,10 @@ class Effect:
         """Stiffness ``K_m`` [ft-lb/rad] on ``theta_m`` (``+K_m (1 + eps)`` in the moment equation)."""
         return 0.0
 
+    def flexure_stiffness(self, where: str, p: Mapping[str, float], info: RecordInfo) -> float:
+        """Stiffness [ft-lb/rad] added to ``M_theta_f`` for the record (a describing function of the flexure)."""
+        return 0.0
+
     def uncorrected(self, where: str, ctx: Any) -> str | None:
         """What the reduction of a record with context ``ctx`` does not correct for (None: all of it)."""
         return None
@@ -230,7 +245,7 @@ class Effect:
         """Whether the effect overrides a hook of the records' evaluation (phasors, context, damping,
         stiffness on ``theta_m``); one that does not leaves the phasor equations as they are."""
         return any(getattr(type(self), h) is not getattr(Effect, h)
-                   for h in ("phasors", "context", "damping", "stiffness_on_theta_m"))
+                   for h in ("phasors", "context", "damping", "stiffness_on_theta_m", "flexure_stiffness"))
 
     @property
     def records_term(self) -> bool:

@@ -40,7 +40,10 @@ def acting_terms(refs: tuple[str, ...] | list[str]) -> tuple[str, ...]:
 def record_info(dm: Any, K_f: float, means_V: Mapping[str, float] | None = None, gains: bool = True) -> RecordInfo:
     """A record's :class:`RecordInfo` from its demodulation, ``K_f`` [rad/V] and channel means [V]."""
     relay, square = record_gains(dm, K_f) if gains else ((0.0, 0.0), (0.0, 0.0))
-    return RecordInfo(relay_gains=relay, square_gains=square, means_V=dict(means_V or {}))
+    omega = abs(getattr(dm, "omega", None) or getattr(dm, "omega_d", 0.0) or 0.0)
+    amp = abs(K_f * dm.phasors["flexure_V"]) if "flexure_V" in dm.phasors else 0.0
+    return RecordInfo(relay_gains=relay, square_gains=square, means_V=dict(means_V or {}), amplitude_rad=amp,
+                      omega_rad_per_s=omega)
 
 
 @dataclass(slots=True)
@@ -62,13 +65,16 @@ class Evaluated:
     K_m: float
     ctx: RunContext
     ph: dict[str, complex]
+    #: the constants with the terms' flexure stiffness in ``M_theta_f`` (None: the caller's, unchanged)
+    c: Any = None
 
 
 def mechanics(terms: tuple[str, ...], p: Mapping[str, float], info: RecordInfo, ctx: RunContext
-              ) -> tuple[float, float, float, RunContext]:
+              ) -> tuple[float, float, float, RunContext, float]:
     """What the terms do to a record's mechanics: the damping added for the model mode and for the sting
-    mode [ft-lb-s/rad], the stiffness on ``theta_m`` [ft-lb/rad] and the run context."""
-    dM, dM_s, K_m = 0.0, 0.0, 0.0
+    mode [ft-lb-s/rad], the stiffness on ``theta_m`` [ft-lb/rad], the run context and the stiffness added
+    to ``M_theta_f`` [ft-lb/rad]."""
+    dM, dM_s, K_m, dK = 0.0, 0.0, 0.0, 0.0
     for ref in terms:
         eff, where = split_ref(ref)
         e = effect(ref)
@@ -77,7 +83,20 @@ def mechanics(terms: tuple[str, ...], p: Mapping[str, float], info: RecordInfo, 
         dM += a
         dM_s += b
         K_m += e.stiffness_on_theta_m(where, p)
-    return dM, dM_s, K_m, ctx
+        dK += e.flexure_stiffness(where, p, info)
+    return dM, dM_s, K_m, ctx, dK
+
+
+def _with_flexure_stiffness(c: Any, dK: float) -> Any:
+    """The constants with ``dK`` [ft-lb/rad] added to ``M_theta_f`` (a dataclass or the fit's stand-in)."""
+    import copy
+    import dataclasses
+
+    if dataclasses.is_dataclass(c):
+        return dataclasses.replace(c, M_theta_f=c.M_theta_f + dK)
+    out = copy.copy(c)
+    out.M_theta_f = c.M_theta_f + dK
+    return out
 
 
 def evaluate(s: complex, ph: dict[str, complex], c: Any, ctx: RunContext, terms: tuple[str, ...],
@@ -99,7 +118,9 @@ def evaluate(s: complex, ph: dict[str, complex], c: Any, ctx: RunContext, terms:
         ph = dict(ph)
         for ref in terms:
             effect(ref).phasors(split_ref(ref)[1], p, s, ph, info, c)
-        dM, dM_s, K_m, ctx = mechanics(terms, p, info, ctx)
+        dM, dM_s, K_m, ctx, dK = mechanics(terms, p, info, ctx)
+        if dK:
+            c = _with_flexure_stiffness(c, dK)
     Mtd = c.M_thetadot_f + dM
     theta_f = c.K_f * ph["flexure_V"]
     B = c.K_b * ph["beam_V"] / theta_f if "beam_V" in ph else 0j
@@ -109,15 +130,17 @@ def evaluate(s: complex, ph: dict[str, complex], c: Any, ctx: RunContext, terms:
         eps, W_r = sting_calculated(s, B, c, ctx, Mtd)
     else:
         eps, W_r = 0j, 0j
-    return Evaluated(s, theta_f, B, eps, W_r, Mtd, c.M_thetadot_f + dM_s, K_m, ctx, ph)
+    return Evaluated(s, theta_f, B, eps, W_r, Mtd, c.M_thetadot_f + dM_s, K_m, ctx, ph, c)
 
 
 def tare_residual(ev: Evaluated, c: Any, C_k: float = 0.0) -> complex:
     """The tare equation's residual [ft-lb/rad]: ``phasor_rhs - s (1 + eps) C_k`` (0 for a vacuum record
     that the model explains; ``C_k`` a bench damper's damping)."""
+    c = ev.c if ev.c is not None else c
     return phasor_rhs(ev.s, ev.eps, ev.W_r, ev.B, c, ev.ctx, ev.Mtd, ev.K_m) - ev.s * (1 + ev.eps) * C_k
 
 
 def derivatives(ev: Evaluated, c: Any) -> tuple[float, float]:
     """``(D, M_alpha)`` of the record with the terms applied (physics.md section 4)."""
+    c = ev.c if ev.c is not None else c
     return solve_general(ev.s, ev.eps, ev.W_r, ev.B, c, ev.ctx, Mtd=ev.Mtd, K_m=ev.K_m)

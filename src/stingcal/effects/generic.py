@@ -1,0 +1,96 @@
+"""Generic terms: physics the catalogue does not name, modelled once the finder has proposed it.
+
+When the finder leaves a residual unexplained, its proposal is a term of a generic library
+(:mod:`stingcal.unexplained`).  The physical ones can be applied like a catalogue term: the tare fits
+their parameters jointly with ``I_y``, ``M_thetadot_f`` and the calibration constants, and the
+reduction applies them to every record.  They are carried as ``generic:NAME`` and always shown as
+"generic term, not a named effect": the data asked for them, no one has said what they are.
+
+Each term is a describing function of a moment of the flexure, at the record's flexure amplitude
+``A`` [rad] and frequency ``omega`` [rad/s] (:class:`~stingcal.effects.base.RecordInfo`):
+
+* ``generic:cubic_spring``: a spring moment ``-k3 theta_f^3`` (``k3 > 0`` hardening) adds ``-0.75 k3 A^2``
+  to ``M_theta_f``;
+* ``generic:frequency_independent_loss``: a loss per cycle independent of frequency (hysteretic
+  damping ``eta |M_theta_f|``) adds ``-c / omega`` to ``M_thetadot_f`` (``c > 0`` dissipates).
+
+The names are the proposals' (:data:`PROPOSAL_TERMS`), so a proposal maps to its term one to one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+from .base import Effect, Parameter, RecordInfo
+
+__all__ = ["GENERIC_TERMS", "PROPOSAL_TERMS", "GenericTerm", "EFFECTS"]
+
+#: name -> (its parameter, what it is)
+GENERIC_TERMS: dict[str, tuple[Parameter, str]] = {
+    "cubic_spring": (Parameter("generic_k3", "ft-lb/rad^3", "generic_k3_ftlb_per_rad3", 100.0),
+                     "a flexure spring moment -k3 theta_f^3 (hardening for k3 > 0)"),
+    "frequency_independent_loss": (Parameter("generic_c_loss", "ft-lb/rad", "generic_c_loss_ftlb_per_rad", 1.0,
+                                             sign=1),
+                                   "a loss per cycle independent of frequency: damping -c / omega"),
+}
+#: the finder's proposal (a library term's name) -> the generic term that models it
+PROPOSAL_TERMS = {"stiffness k3 theta^3 (hardening spring)": "cubic_spring",
+                  "damping c / omega (frequency-independent loss)": "frequency_independent_loss"}
+
+
+#: generic terms the bench sees too, with the session kind and regression term that carry them: a spring
+#: moment bends the flexure-stiffness session (``M = -M_theta_f theta_f + k3 theta_f^3``, ``theta_f = K_f V``),
+#: so the calibration carries it and its ``k3 = b3 / K_f^3`` (the records read it from there)
+BENCH_FORMS = {"cubic_spring": ("flexure_stiffness", "flexure_V^3")}
+
+
+@dataclass(frozen=True)
+class GenericTerm(Effect):
+    """``generic:NAME``: a term of the generic library applied like a catalogue term: a calibration term when
+    the bench sees it (:data:`BENCH_FORMS`), else a tare term."""
+
+    def version_for(self, where: str = "") -> str:
+        return "calibration" if where in BENCH_FORMS else "tare"
+
+    def bench_terms(self, kind: str, columns: Any, where: str = "") -> tuple[str, ...]:
+        form = BENCH_FORMS.get(where)
+        if form is None or kind != form[0] or (columns is not None and "flexure_V" not in columns):
+            return ()
+        return (form[1],)
+
+    def parameters(self, where: str = "") -> tuple[Parameter, ...]:
+        if where in BENCH_FORMS:
+            from .bridges import bench_parameter
+
+            kind, term = BENCH_FORMS[where]
+            return (bench_parameter(kind, term), GENERIC_TERMS[where][0])
+        return (GENERIC_TERMS[where][0],) if where in GENERIC_TERMS else ()
+
+    def record_parameters(self, where: str = "") -> tuple[Parameter, ...]:
+        return (GENERIC_TERMS[where][0],) if where in GENERIC_TERMS else ()
+
+    def flexure_stiffness(self, where: str, p: Mapping[str, float], info: RecordInfo) -> float:
+        if where == "cubic_spring":
+            return -0.75 * p["generic_k3"] * info.amplitude_rad ** 2
+        return 0.0
+
+    def damping(self, where: str, p: Mapping[str, float], info: RecordInfo) -> tuple[float, float]:
+        if where == "frequency_independent_loss" and info.omega_rad_per_s > 0:
+            d = -p["generic_c_loss"] / info.omega_rad_per_s
+            return d, d
+        return 0.0, 0.0
+
+
+EFFECTS = [
+    GenericTerm(
+        "generic", "generic", "records",
+        "A generic term, not a named effect: a moment of the flexure the finder's generic library proposed "
+        "for a residual no catalogue effect explains, applied once accepted (--accept-proposals or --with "
+        "generic:NAME). It models what the data showed; what causes it is not known.",
+        "a describing-function stiffness or damping of the flexure per record (cubic spring: -0.75 k3 A^2; "
+        "frequency-independent loss: -c / omega)",
+        "the finder's proposal for an unexplained residual (harmonic orders, amplitude or frequency dependence)",
+        "the tare fits its parameter jointly with the constants; the reduction applies it to every record",
+        where="generic term", wheres=tuple(GENERIC_TERMS)),
+]

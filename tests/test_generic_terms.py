@@ -1,0 +1,94 @@
+"""Model what the catalogue lacks (issue 20, part 4): generic terms applied like catalogue terms, checked
+against the simulator's own parameters of physics the catalogue does not hold."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from stingcal.calibration import calibrate
+from stingcal.concealed import case_spec
+from stingcal.effects import parse_terms
+from stingcal.formats import load_campaign
+from stingcal.simulator import run_truth, simulate_campaign, spec_from_dict
+from stingcal.tare import tare_campaign
+
+
+def _campaign(tmp_path, raw, seed):
+    return load_campaign(simulate_campaign(spec_from_dict(raw), tmp_path / "c", seed=seed))
+
+
+def test_the_generic_terms_are_terms_like_the_catalogues():
+    assert parse_terms("generic:cubic_spring,generic:frequency_independent_loss") == (
+        "generic:cubic_spring", "generic:frequency_independent_loss")
+    with pytest.raises(Exception, match="generic"):
+        parse_terms("generic:per_record")
+
+
+def test_a_frequency_independent_loss_is_fitted_by_the_tare(tmp_path):
+    """A hysteretic loss eta |M_theta_f| / omega in the flexure: the tare with the generic term recovers c =
+    eta |M_theta_f| and the structural damping, which it misses by a factor of two without it."""
+    eta = 0.003
+    raw = case_spec("hysteretic_loss", eta, 11)
+    camp = _campaign(tmp_path, raw, 11)
+    cs = calibrate(camp.bench)
+    fl = raw["truth"]["flexure"]
+    c_true, Mtd_true = eta * abs(fl["M_theta_f_ftlb_per_rad"]), fl["M_thetadot_f_ftlbs_per_rad"]
+    plain = tare_campaign(camp, cs)
+    tf = tare_campaign(camp, cs, terms=("generic:frequency_independent_loss",))
+    c = tf.parameters()["generic_c_loss"]
+    assert abs(c["value"] - c_true) < 3 * c["stderr"], (c, c_true)
+    assert abs(tf.M_thetadot_f - Mtd_true) < 3 * tf.M_thetadot_f_se
+    assert abs(plain.M_thetadot_f - Mtd_true) > 20 * plain.M_thetadot_f_se  # what the term is for
+
+
+def test_a_generic_spring_in_the_calibration_gives_k3_and_an_unbiased_stiffness(tmp_path):
+    """A hardening flexure spring bends the stiffness session: with generic:cubic_spring the calibration's
+    stiffness regression carries theta_f^3, k3 = b3 / K_f^3 comes out within 3 standard errors of the
+    simulator's, and M_theta_f is as close to the truth as its error says."""
+    k3 = 2000.0
+    raw = case_spec("cubic_spring", k3, 9)
+    camp = _campaign(tmp_path, raw, 9)
+    cs = calibrate(camp.bench, terms=("load_dependent_stiffness", "generic:cubic_spring"))
+    i = list(cs.names).index("generic_k3")
+    assert abs(cs.values[i] - k3) < 3 * math.sqrt(cs.cov[i, i]), (cs.values[i], math.sqrt(cs.cov[i, i]))
+    j = list(cs.names).index("M_theta_f")
+    assert abs(cs.values[j] - raw["truth"]["flexure"]["M_theta_f_ftlb_per_rad"]) < 3 * math.sqrt(cs.cov[j, j])
+
+
+def test_accept_proposals_models_the_spring_and_nothing_generic_without_it(tmp_path):
+    """process --amend on a rig with a hardening spring and wind runs: without --accept-proposals nothing
+    generic is applied; with it the spring the diagnosis proposed joins the versions as a generic term,
+    k3 within 3 standard errors of the truth, and every wind run's interval covers the truth."""
+    from typer.testing import CliRunner
+
+    from stingcal.store.repository import Store
+    from stingcal.workflow import process_campaign
+    from stingcal_cli.main import app
+
+    k3 = 1500.0
+    raw = case_spec("cubic_spring", k3, 7, n_wind=4)
+    spec = spec_from_dict(raw)
+    folder = simulate_campaign(spec, tmp_path / "c", seed=7)
+    truth = run_truth(spec)
+    outs = {}
+    for accept in (False, True):
+        st = Store(str(tmp_path / f"s{accept}.sqlite"))
+        st.upgrade()
+        outs[accept] = process_campaign(st, folder, None, amend=True, accept_proposals=accept)
+    assert not [a for a in outs[False]["amendments"] if a["term"].startswith("generic:")]
+    (a,) = [a for a in outs[True]["amendments"] if a["term"] == "generic:cubic_spring"]
+    p = a["parameters"]["generic_k3"]
+    assert abs(p["value"] - k3) < 3 * p["stderr"], p
+    for r in outs[True]["runs"]:
+        if r["condition"] != "wind":
+            continue
+        for key in ("Cmq_plus_Cmalphadot", "Cmalpha"):
+            lo, hi = r[key]["ci95"]
+            assert lo <= truth[r["run_id"]][key] <= hi, (r["run_id"], key, r[key], truth[r["run_id"]][key])
+        assert any("generic term" in n for n in r["notes"])
+    listing = CliRunner().invoke(app, ["list", "versions", "--db", str(tmp_path / "sTrue.sqlite")],
+                                 env={"COLUMNS": "400"})
+    text = " ".join(listing.output.replace("│", " ").split())  # the table wraps the cell
+    assert listing.exit_code == 0 and "generic:cubic_spring (generic" in text and "not a named effect)" in text
