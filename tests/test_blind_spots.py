@@ -111,7 +111,9 @@ def test_flexure_stiffness_changing_from_record_to_record_gives_a_signature_not_
     d = diagnose_campaign(campaign(tmp_path, raw, 4), BASE)
     (u,) = d.unexplained
     assert u["signature"]["depends_on"][0]["on"] == "time of day"
-    assert u["proposal"]["term"] == "stiffness trend with time of day"
+    # the drift is the records' alone (the bench left at the mean stiffness): the trend about the records' mean,
+    # not one counted from the bench (issue 20: a time trend acts on the bench's times too, when it is physical)
+    assert u["proposal"]["term"] == "stiffness trend through the records (bench unchanged)"
     assert u["proposal"]["rms_after"] < 1.5  # at the noise
 
 

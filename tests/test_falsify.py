@@ -82,6 +82,11 @@ def test_bounds_reject_undetermined_wrong_signed_and_oversized_parameters():
     assert "beyond" in inadmissible((tau,), {"tau_beam_V": 0.03}, {"tau_beam_V": 1e-4}, lim)[0]
     assert inadmissible((tau,), {"tau_beam_V": 2e-4}, {"tau_beam_V": 1e-5}, lim) == []
     assert inadmissible((tau,), {"tau_beam_V": float("nan")}, {"tau_beam_V": 1e-5}, lim)
+    # a pendulum m g z_cg with z_cg beyond one reference length (0.866 ft on a 0.6 slug model) is not this model's
+    pend = Parameter("m_g_z_cg", "ft-lb/rad", "p", 1.0, bound="pendulum_stiffness_ftlb_per_rad")
+    lim_p = RigLimits(pendulum_stiffness_ftlb_per_rad=0.6 * 32.174 * 0.866)
+    assert "beyond" in inadmissible((pend,), {"m_g_z_cg": 0.6 * 32.174 * 1.2}, {"m_g_z_cg": 0.1}, lim_p)[0]
+    assert inadmissible((pend,), {"m_g_z_cg": 0.6 * 32.174 * 0.3}, {"m_g_z_cg": 0.1}, lim_p) == []
 
 
 # --------------------------------------------------------------------------- steady records (part 6)

@@ -16,6 +16,7 @@ from ..effects import RigLimits, inadmissible, moves, record_parameters_of
 from ..effects.channel import DELAY_CHANNELS
 from ..errors import StingcalError
 from ..formats import Campaign
+from ..model import G_ACCEL_FPS2
 from ..unexplained import (CATALOGUE_EQUIVALENT, RecordCovariates, group_of, harmonic_orders, is_saturated, propose,
                            record_library, records_signature)
 from .records_fit import (_fit_records, _layout, _needs_sting, _own, _prior_of, _Rec, _RecFit, _record_items,
@@ -363,8 +364,10 @@ def _rig_limits(items: list[_Rec], c: Constants) -> RigLimits:
             drives.append(abs(c.M_theta_f * c.K_f * it.dm.phasors["flexure_V"]))
     periods = [float(np.median(np.diff(it.record.t_s))) for it in items
                if it.record is not None and len(it.record.t_s) > 1]
+    weight = max((it.ctx.m * G_ACCEL_FPS2 for it in items), default=math.inf)
     return RigLimits(model_length_ft=3.0 * length, drive_moment_ftlb=min(drives, default=math.inf),
-                     sample_period_s=max(periods, default=math.inf))
+                     sample_period_s=max(periods, default=math.inf),
+                     pendulum_stiffness_ftlb_per_rad=weight * length)
 
 
 def _unphysical(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str, ...], limits: RigLimits

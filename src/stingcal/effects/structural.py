@@ -160,7 +160,7 @@ class GravityPendulum(Effect):
     """A centre of gravity off the sting axis: stiffness ``m g z_cg`` [ft-lb/rad] on ``theta_m``."""
 
     def parameters(self, where: str = "") -> tuple[Parameter, ...]:
-        return (Parameter("m_g_z_cg", "ft-lb/rad", "m_g_z_cg_ftlb_per_rad", 1.0),)
+        return (Parameter("m_g_z_cg", "ft-lb/rad", "m_g_z_cg_ftlb_per_rad", 1.0, bound="pendulum_stiffness_ftlb_per_rad"),)
 
     def stiffness_on_theta_m(self, where: str, p: Mapping[str, float]) -> float:
         return p["m_g_z_cg"]

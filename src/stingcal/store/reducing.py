@@ -127,8 +127,8 @@ class ReductionMixin:
                 pair = (lk.calibration, lk.tare)
                 if pair not in pairs:
                     cal, tv = self._version(s, lk.calibration), self._version(s, lk.tare)
-                    pairs[pair] = (cal.id, tv.id, self._version_warnings(s, cal, tv))
                     factor, why, unexplained = self._version_scale(s, cal, tv)
+                    pairs[pair] = (cal.id, tv.id, self._version_warnings(s, cal, tv, factor, why))
                     constants[pair] = replace(constants_of(cal, tv), stderr_scale=factor, stderr_scale_source=why)
                     if unexplained:
                         holds[pair] = unexplained
@@ -256,10 +256,17 @@ class ReductionMixin:
                 raise RecordNotFound(f"no run {rid!r} in the store: import its campaign first")
         return out
 
-    def _version_warnings(self, s: Session, cal: CalibrationVersion, tv: TareVersion) -> list[str]:
+    def _version_warnings(self, s: Session, cal: CalibrationVersion, tv: TareVersion, factor: float = 1.0,
+                          why: str = "") -> list[str]:
         """What is known to be incomplete about a version pair: a failed one-I_y test, and what the latest
-        diagnosis against the pair left (an unexplained residual, findings not applied)."""
+        diagnosis against the pair left (an unexplained residual, findings not applied); the Birge ratio
+        every run of the pair is widened by (:meth:`_version_scale`), in the reduction's own words."""
         out = []
+        if factor > 1.0:
+            # deferred for start-up time: the reduction module loads numpy and scipy
+            from ..reduction import scale_warning
+
+            out.append(scale_warning(factor, why))
         one = (tv.diagnostics or {}).get("one_I_y") or {}
         if one and not one.get("consistent", True):
             out.append(f"{tv.label}: its vacuum/bench records are not consistent with one I_y (chi2 = "
