@@ -169,12 +169,13 @@ def one_case(job: dict) -> dict:
 
 
 def _steady_flags(d) -> list[str]:
-    """Whatever the diagnosis says about records that have not settled (the finder has no such check as of
-    c05c6dc: this looks for any mention of it in what the diagnosis returns)."""
+    """Whatever the diagnosis says about records that have not settled (the finder had no such check as of
+    c05c6dc: this looks for any mention of it in what the diagnosis returns, its signal problems included)."""
     import re
 
     text = json.dumps({"findings": [f.__dict__ for f in d.findings], "unresolved": [f.__dict__ for f in d.unresolved],
-                       "unexplained": d.unexplained, "residuals": d.residuals}, default=str)
+                       "unexplained": d.unexplained, "residuals": d.residuals,
+                       "signal_problems": getattr(d, "signal_problems", [])}, default=str)
     return sorted(set(re.findall(r"[^\"]{0,60}(?:not steady|unsteady|not settled|unsettled|transient)[^\"]{0,60}",
                                  text, flags=re.I)))
 
