@@ -14,6 +14,13 @@ Scored per effect family, over the cases where the effect was *found* (its term 
 versions: found by the finder, or among the defaults for the sting motion and the load-dependent
 stiffness): the fraction of wind-run 95 % intervals (|z| < 1.96) that cover the truth, amended and
 unamended.  Target (issue 11): amended coverage >= 90 % for every family the reduction can correct.
+
+Issue 20: ``--outside N`` adds N cases per outside effect (``stingcal.concealed.OUTSIDE_EFFECTS``: physics the
+catalogue lacks, acting on the bench, the vacuum records and the wind runs alike) and rig variant
+(``--variants``, default rigid and flexible gaged stings), scored over every case (the catalogue cannot find
+them): does ``process --amend`` still cover the truth, or say it cannot?
+
+    python benchmarks/concealed/coverage.py --per-effect 0 --clean 0 --outside 1 --out /tmp/cov-outside
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stingcal.concealed import EFFECT_SIZES, case_spec
+from stingcal.concealed import EFFECT_SIZES, OUTSIDE_EFFECTS, case_spec
 from stingcal.effects import split_ref
 from stingcal.simulator import run_truth, simulate_campaign, spec_from_dict
 from stingcal.store.repository import Store
@@ -40,10 +47,12 @@ KEYS = ("Cmq_plus_Cmalphadot", "Cmalpha")
 
 
 def one_case(args: tuple) -> dict:
-    folder, effect, size, seed = args
+    folder, effect, size, seed = args[:4]
+    variant = args[4] if len(args) > 4 else ""  # issue 20's outside cases: the rig variant
     t0 = time.perf_counter()
     shutil.rmtree(folder, ignore_errors=True)  # a fresh case and a fresh store
-    spec = spec_from_dict(case_spec(effect, size, seed, n_wind=N_WIND))
+    outside = effect in OUTSIDE_EFFECTS
+    spec = spec_from_dict(case_spec(effect, size, seed, n_wind=N_WIND, sting_variant=variant, flexure_unload=outside))
     simulate_campaign(spec, folder, seed=seed)
     truth = run_truth(spec)
     store = Store(str(Path(folder) / "store.sqlite"), actor="benchmark")
@@ -51,7 +60,8 @@ def one_case(args: tuple) -> dict:
     try:
         out = process_campaign(store, folder, None, amend=True)
     except Exception as exc:  # noqa: BLE001 - a benchmark records every failure and goes on
-        return {"case": Path(folder).name, "effect": effect, "size": size, "seed": seed, "error": repr(exc)}
+        return {"case": Path(folder).name, "effect": effect, "size": size, "seed": seed, "variant": variant,
+                "outside": outside, "error": repr(exc)}
     finally:
         store.engine.dispose()
     terms = set(out["calibration"].get("terms", [])) | set(out["tare"].get("terms", []))
@@ -70,8 +80,8 @@ def one_case(args: tuple) -> dict:
                     "in_ci_unamended": u["ci95"][0] <= t[k] <= u["ci95"][1], "dof_amended": a.get("dof")}
         runs.append({"run_id": r["run_id"], "technique": r["technique"], "z": z, "warnings": len(r["warnings"])})
     shutil.rmtree(folder, ignore_errors=True)
-    return {"case": Path(folder).name, "effect": effect, "size": size, "seed": seed,
-            "amendments": [a["term"] for a in out["amendments"]], "terms": sorted(terms),
+    return {"case": Path(folder).name, "effect": effect, "size": size, "seed": seed, "variant": variant,
+            "outside": outside, "amendments": [a["term"] for a in out["amendments"]], "terms": sorted(terms),
             "found": effect is not None and effect in found_effects, "runs": runs,
             "unexplained": sum(len(d["unexplained"]) for d in out["diagnoses"][-1:]),
             "seconds": time.perf_counter() - t0}
@@ -92,10 +102,11 @@ def summarise(results: list[dict], wall: float) -> str:
         hits = [w["z"][key][f"in_ci_{which}"] for r in rs for w in r["runs"]]
         return sum(hits), len(hits)
 
-    groups = list(EFFECT_SIZES) + [None]
+    groups = list(EFFECT_SIZES) + [None] + list(OUTSIDE_EFFECTS)
     for eff in groups:
         rs = [r for r in ok if r["effect"] == eff]
-        found = [r for r in rs if r["found"] or eff is None]
+        # an outside effect cannot be found (the catalogue lacks it): every case is scored
+        found = [r for r in rs if r["found"] or eff is None or eff in OUTSIDE_EFFECTS]
         if not rs:
             continue
         ca, n = cover(found, "amended")
@@ -103,10 +114,13 @@ def summarise(results: list[dict], wall: float) -> str:
         za = [abs(w["z"]["Cmq_plus_Cmalphadot"]["amended"]) for r in found for w in r["runs"]]
         zu = [abs(w["z"]["Cmq_plus_Cmalphadot"]["unamended"]) for r in found for w in r["runs"]]
         rel = [abs(w["z"]["Cmq_plus_Cmalphadot"]["rel_amended"]) for r in found for w in r["runs"]]
-        name = eff or "(clean)"
+        name = (eff + " (outside: all)") if eff in OUTSIDE_EFFECTS else (eff or "(clean)")
         lines.append(f"{name:26s} {len(rs):5d} {len(found):5d} {n:5d}  {ca:4d}/{n:<4d} {100 * ca / max(n, 1):5.1f} %   "
                      f"{100 * cu / max(n, 1):7.1f} %   {np.median(za or [math.nan]):7.2f} / {np.median(zu or [math.nan]):<7.2f}"
                      f"  {max(rel or [math.nan]):10.2e}")
+    ok = [r for r in ok if not r.get("outside")]  # the totals are the catalogue's, as before issue 20
+    if not ok:
+        return "\n".join(lines)
     ca, n = cover([r for r in ok if r["found"] or r["effect"] is None], "amended", "Cmalpha")
     lines += ["", f"Cmalpha, all found and clean cases: amended 95 % intervals cover {ca}/{n} "
                   f"({100 * ca / max(n, 1):.1f} %)"]
@@ -135,6 +149,10 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=2026)
     ap.add_argument("--effects", default="", help="comma-separated subset of the effects")
+    ap.add_argument("--outside", type=int, default=0,
+                    help="cases per outside effect (issue 20; stingcal.concealed.OUTSIDE_EFFECTS) and rig variant")
+    ap.add_argument("--outside-effects", default="", help="comma-separated subset of the outside effects")
+    ap.add_argument("--variants", default="rigid,flexible", help="rig variants of the outside cases")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     cases_dir = Path("/tmp") / f"stingcal-coverage-{args.seed}"
@@ -151,6 +169,15 @@ def main() -> int:
     for _ in range(args.clean):
         jobs.append((str(cases_dir / f"case-{k:03d}"), None, 0.0, int(rng.integers(1, 2**31))))
         k += 1
+    only_out = [e for e in args.outside_effects.split(",") if e]
+    for eff, es in OUTSIDE_EFFECTS.items():  # drawn after the catalogue's, so those draws are unchanged
+        for variant in [v for v in args.variants.split(",") if v]:
+            for _ in range(args.outside):
+                size = float(math.exp(rng.uniform(math.log(es.low), math.log(es.high))))
+                seed = int(rng.integers(1, 2**31))
+                if not only_out or eff in only_out:
+                    jobs.append((str(cases_dir / f"case-{k:03d}"), eff, size, seed, variant))
+                k += 1
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as ex:
         results = list(ex.map(one_case, jobs))
