@@ -16,7 +16,10 @@ effects: flexible sting (``Sting``: compliance ``G``, tip mass and inertia,
 damping ``beta``), unbalance (``Body.x_cg``), load-dependent stiffness
 (``Flexure.dM_theta_f_dN/dA``), gravity pendulum (``Body.z_cg``), a sting mode
 near the model frequency (:func:`place_sting_mode`).  Instrument and bench
-effects: see :class:`Effects`.
+effects: see :class:`Effects`.  Structural effects outside the finder's catalogue, which act on the bench
+sessions and the records alike (nonlinear flexure springs, a flexure stiffness drifting with the clock or
+following the day's temperature, a hysteretic loss, a drifting sting compliance): :mod:`.structure`.
+A forced record may start before it has settled (``simulate_record(settle_s=...)``).
 """
 
 

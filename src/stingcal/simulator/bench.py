@@ -13,13 +13,7 @@ from ..errors import ModelError
 from ..formats import BenchHeader, BenchSession
 from ..model import Flexure, Sting
 from .records import Bridges, Effects, _finish_channel
-from .structure import bench_flexure_angle, flexure_at, static_loop_moment, sting_at
-
-
-def structural_flexure(eff: Effects) -> bool:
-    """Whether an effect of the flexure's structure acts on the flexure-stiffness session."""
-    return bool(eff.cubic_stiffness or eff.quadratic_stiffness or eff.stiffness_drift_per_h or eff.stiffness_daily
-                or eff.hysteretic_loss)
+from .structure import bench_flexure_angle, flexure_at, static_loop_moment, sting_at, structural_flexure
 
 if TYPE_CHECKING:  # the reduction's constants, only named in an annotation
     pass

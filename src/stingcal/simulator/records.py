@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -14,6 +14,7 @@ import scipy.linalg
 from ..errors import ModelError
 from ..formats import RunHeader, RunRecord
 from ..model import RigDynamics, frequency_response, locked_sting_frequencies
+from .structure import dynamics_at
 
 if TYPE_CHECKING:  # the reduction's constants, only named in an annotation
     pass
@@ -416,10 +417,6 @@ def simulate_record(dyn: RigDynamics, bridges: Bridges, header: RunHeader, *, du
     -------
     (RunRecord, Motion): what the data system writes, and the physical truth behind it.
     """
-    from datetime import timedelta
-
-    from .structure import dynamics_at
-
     eff = effects or Effects()
     fs = header.sample_rate_hz
     t = np.arange(int(round(duration_s * fs))) / fs

@@ -62,8 +62,14 @@ from ..model import Flexure, RigDynamics, Sting, modes
 if TYPE_CHECKING:
     from .records import Effects
 
-__all__ = ["clock_effects_on", "flexure_at", "sting_at", "dynamics_at", "hysteretic_damping",
+__all__ = ["structural_flexure", "clock_effects_on", "flexure_at", "sting_at", "dynamics_at", "hysteretic_damping",
            "static_loop_moment", "bench_flexure_angle", "campaign_epoch"]
+
+
+def structural_flexure(eff: "Effects") -> bool:
+    """Whether an effect of the flexure's structure acts on the bench flexure-stiffness session."""
+    return bool(eff.cubic_stiffness or eff.quadratic_stiffness or eff.stiffness_drift_per_h or eff.stiffness_daily
+                or eff.hysteretic_loss)
 
 
 def clock_effects_on(eff: "Effects") -> bool:
@@ -129,7 +135,7 @@ def dynamics_at(dyn: RigDynamics, eff: "Effects", when: datetime, technique: str
     """A record's dynamics with the structural effects at its time and frequency."""
     out = dyn
     if eff.stiffness_drift_per_h or eff.stiffness_daily:
-        out = out.with_(flexure=replace(out.flexure, M_theta_f=out.flexure.M_theta_f * stiffness_factor(eff, when)))
+        out = out.with_(flexure=flexure_at(out.flexure, eff, when))
     if eff.sting_compliance_drift_per_h and out.sting is not None:
         out = out.with_(sting=sting_at(out.sting, eff, when))
     if eff.hysteretic_loss:
