@@ -25,7 +25,8 @@ Groups (each case a random rig of ``stingcal.concealed``; labels kept apart from
   steady.
 - ``friction``: dry friction strong enough that a per-record damping change competes as a proxy
   (``friction_proxy``), and dry friction with a lag on the beam channel (``friction_lag``): both to be named.
-- ``clean``: no concealed effect.
+- ``clean``: no concealed effect.  ``clean_variants``: none either, on the outside group's rigs (rigid and
+  flexible gaged stings, the flexure session loading up and down): that group's false-alarm control.
 - ``curves``: single effects at sizes around their threshold, for detection probability against the oracle
   (the F test of the true term, at the true location, in its true shape, at the finder's level).
 
@@ -253,6 +254,11 @@ def jobs_for(groups: list[str], rng: np.random.Generator, root: Path, n: dict[st
             lo, hi = CURVE_RANGES.get(f"{eff}/{shape}", (es.low, es.high))
             for _ in range(n["curves"]):
                 add("curves", effect=eff, shape=shape, size=_log_uniform(rng, lo, hi))
+    # (drawn last, so every other group's draws are what they were without it)
+    if "clean_variants" in groups:  # the outside group's rigs with nothing concealed: its false-alarm control
+        for variant in ("rigid", "flexible"):
+            for _ in range(n.get("clean_variants", 0)):
+                add("clean_variants", variant=variant, flexure_unload=True, oracle=False)
     return jobs
 
 
@@ -410,6 +416,14 @@ def summarise(results: list[dict], wall: float) -> tuple[str, dict]:
                                f"proposals {r['proposals']}; strengths {', '.join(f'{k} {v:.1f}' for k, v in (r.get('strength') or {}).items())}"
                                + (f", settled twin {', '.join(f'{k} {v:.1f}' for k, v in r['strength_settled'].items())}"
                                   if r.get("strength_settled") else "") + ")")
+    for r in ok:
+        if r["group"] == "clean_variants":
+            r.setdefault("variant", "")
+    rs = [r for r in ok if r["group"] == "clean_variants"]
+    if rs:
+        fa = [r for r in rs if r["findings"] or r["unexplained"]]
+        lines.append(f"clean_variants (the outside group's rigs, nothing concealed): false alarms {len(fa)}/{len(rs)}"
+                     + (": " + "; ".join(f"{r['case']} {r['variant']} {r['terms'] or 'unexplained'}" for r in fa) if fa else ""))
     rs = [r for r in ok if r["group"] == "clean"]
     if rs:
         fa = [r for r in rs if r["findings"] or r["unexplained"]]
@@ -490,7 +504,7 @@ def labels_for(jobs: list[dict]) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--groups", default="uncalibrated,pairs,shapes,outside,unsettled,friction,clean,curves")
+    ap.add_argument("--groups", default="uncalibrated,pairs,shapes,outside,unsettled,friction,clean,curves,clean_variants")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/concealed/groups"))
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=2028)
@@ -502,6 +516,7 @@ def main() -> int:
     ap.add_argument("--n-unsettled", type=int, default=10)
     ap.add_argument("--n-friction", type=int, default=8, help="cases of each friction group (proxy, lag pair)")
     ap.add_argument("--n-clean", type=int, default=200)
+    ap.add_argument("--n-clean-variants", type=int, default=10, help="clean cases per outside rig variant")
     ap.add_argument("--n-curves", type=int, default=24)
     ap.add_argument("--curve-effects", default="", help="comma-separated effects (or effect/shape) for the curves")
     args = ap.parse_args()
@@ -510,7 +525,7 @@ def main() -> int:
     root = Path("/tmp") / f"stingcal-groups-{args.seed}"
     n = {"uncalibrated": args.n_uncalibrated, "pairs": args.n_pairs, "shapes": args.n_shapes,
          "outside": args.n_outside, "outside_ungaged": args.n_outside_ungaged, "unsettled": args.n_unsettled,
-         "friction": args.n_friction, "clean": args.n_clean, "curves": args.n_curves,
+         "friction": args.n_friction, "clean": args.n_clean, "clean_variants": args.n_clean_variants, "curves": args.n_curves,
          "curve_effects": [e for e in args.curve_effects.split(",") if e]}
     jobs = jobs_for(groups, rng, root, n)
     args.out.mkdir(parents=True, exist_ok=True)
