@@ -127,7 +127,11 @@ def one_case(job: dict) -> dict:
         simulate_campaign(spec_from_dict(raw), folder, seed=job["seed"])
         camp = load_campaign(folder)
         concealed = [e for e in [job.get("effect")] + [a[0] for a in job.get("also", [])] if e]
-        base = tuple(b for b in ("sting_motion", "load_dependent_stiffness") if b not in concealed)
+        # an ungaged rig's sting has no bench constants: its motion (true physics of every case) is for the
+        # finder to fit from the records, as in the uncalibrated group, so it is not in the baseline
+        ungaged = job.get("uncalibrated") or job.get("variant") == "ungaged"
+        base = tuple(b for b in ("sting_motion", "load_dependent_stiffness")
+                     if b not in concealed and not (ungaged and b == "sting_motion"))
         t1 = time.perf_counter()
         d = diagnose_campaign(camp, base)
         out["diagnose_s"] = time.perf_counter() - t1
@@ -305,12 +309,19 @@ def _proposal_z(r: dict) -> tuple[bool, float | None]:
     return False, None
 
 
+def _misnamed(r: dict) -> list[str]:
+    """The catalogue findings of an outside case, less the rig's own physics (an ungaged rig's sting motion,
+    found from the records, is true of every case)."""
+    own = {"sting_motion"} if r.get("variant") == "ungaged" else set()
+    return [e for e in r["findings"] if e not in own]
+
+
 def outside_summary(rs: list[dict]) -> list[str]:
     """Issue 20's done-when figures for the outside group, overall and per effect and rig variant."""
     def row(sub: list[dict]) -> dict:
-        named = [r for r in sub if r["findings"]]
+        named = [r for r in sub if _misnamed(r)]
         loc = [r for r in sub if any(_located(u) for u in r.get("unexplained_entries", []))]
-        seen = [r for r in sub if r["findings"] or r["unresolved"] or r["unexplained"]]
+        seen = [r for r in sub if _misnamed(r) or r["unresolved"] or r["unexplained"]]
         form = [r for r in sub if _true_param(r)]
         right = [r for r in form if _proposal_z(r)[0]]
         zs = [_proposal_z(r)[1] for r in right]
