@@ -86,14 +86,15 @@ def _outside(raw, kind, size):
     return raw
 
 
-@pytest.mark.xfail(strict=True, reason="issue 20: the simulator's cubic spring now also bends the bench flexure-stiffness "
-                   "session (physically consistent); the finder as of c05c6dc names it bridge_nonlinearity on the "
-                   "flexure bridge, though the flexure-angle session that reads the same bridge is linear")
 def test_a_cubic_spring_is_unexplained_with_the_right_generic_term(tmp_path):
     raw = _outside(case_spec(None, 0.0, 3), "cubic_spring", 300.0)
     d = diagnose_campaign(campaign(tmp_path, raw, 3), BASE)
     assert not d.findings
-    (u,) = d.unexplained
+    # the spring bends the bench stiffness session too (issue 20): one entry there, one for the records; each
+    # proposes the spring, and each says what the other found
+    bench = [u for u in d.unexplained if (u.get("proposal") or {}).get("scope") == "bench"]
+    (u,) = [u for u in d.unexplained if (u.get("proposal") or {}).get("scope") == "records"]
+    assert [b["proposal"]["term"] for b in bench] in ([], ["stiffness k3 theta^3 (hardening spring)"])
     prop = u["proposal"]
     assert prop["term"].startswith("stiffness k3 theta^3")
     k3 = prop["parameters"]["stiffness k3 theta^3 (hardening spring)"]

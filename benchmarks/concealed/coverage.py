@@ -49,6 +49,7 @@ KEYS = ("Cmq_plus_Cmalphadot", "Cmalpha")
 def one_case(args: tuple) -> dict:
     folder, effect, size, seed = args[:4]
     variant = args[4] if len(args) > 4 else ""  # issue 20's outside cases: the rig variant
+    accept = bool(args[5]) if len(args) > 5 else False  # process --amend --accept-proposals
     t0 = time.perf_counter()
     shutil.rmtree(folder, ignore_errors=True)  # a fresh case and a fresh store
     outside = effect in OUTSIDE_EFFECTS
@@ -58,7 +59,7 @@ def one_case(args: tuple) -> dict:
     store = Store(str(Path(folder) / "store.sqlite"), actor="benchmark")
     store.upgrade()
     try:
-        out = process_campaign(store, folder, None, amend=True)
+        out = process_campaign(store, folder, None, amend=True, accept_proposals=accept)
     except Exception as exc:  # noqa: BLE001 - a benchmark records every failure and goes on
         return {"case": Path(folder).name, "effect": effect, "size": size, "seed": seed, "variant": variant,
                 "outside": outside, "error": repr(exc)}
@@ -77,11 +78,16 @@ def one_case(args: tuple) -> dict:
             z[k] = {"amended": (a["value"] - t[k]) / a["stderr"], "unamended": (u["value"] - t[k]) / u["stderr"],
                     "rel_amended": a["value"] / t[k] - 1, "rel_unamended": u["value"] / t[k] - 1,
                     "in_ci_amended": a["ci95"][0] <= t[k] <= a["ci95"][1],
-                    "in_ci_unamended": u["ci95"][0] <= t[k] <= u["ci95"][1], "dof_amended": a.get("dof")}
+                    "in_ci_unamended": u["ci95"][0] <= t[k] <= u["ci95"][1], "dof_amended": a.get("dof"),
+                    # issue 20: an amendment that moves a number further from the truth by more than one of its
+                    # standard errors and states it more certain than the first pass did
+                    "worse_and_narrower": (abs(a["value"] - t[k]) > abs(u["value"] - t[k]) + a["stderr"]
+                                           and a["stderr"] < u["stderr"]),
+                    "scale_amended": (r.get("stderr_scale") or {}).get("factor", 1.0)}
         runs.append({"run_id": r["run_id"], "technique": r["technique"], "z": z, "warnings": len(r["warnings"])})
     shutil.rmtree(folder, ignore_errors=True)
     return {"case": Path(folder).name, "effect": effect, "size": size, "seed": seed, "variant": variant,
-            "outside": outside, "amendments": [a["term"] for a in out["amendments"]], "terms": sorted(terms),
+            "outside": outside, "accept_proposals": accept, "amendments": [a["term"] for a in out["amendments"]], "terms": sorted(terms),
             "found": effect is not None and effect in found_effects, "runs": runs,
             "unexplained": sum(len(d["unexplained"]) for d in out["diagnoses"][-1:]),
             "seconds": time.perf_counter() - t0}
@@ -118,6 +124,18 @@ def summarise(results: list[dict], wall: float) -> str:
         lines.append(f"{name:26s} {len(rs):5d} {len(found):5d} {n:5d}  {ca:4d}/{n:<4d} {100 * ca / max(n, 1):5.1f} %   "
                      f"{100 * cu / max(n, 1):7.1f} %   {np.median(za or [math.nan]):7.2f} / {np.median(zu or [math.nan]):<7.2f}"
                      f"  {max(rel or [math.nan]):10.2e}")
+    worse = [(r["case"], w["run_id"], k) for r in ok for w in r["runs"] for k in KEYS
+             if w["z"][k].get("worse_and_narrower")]
+    lines += ["", f"runs an amendment moved further from the truth by more than one standard error while stating "
+                  f"it more certain: {len(worse)} (target 0)" + (f": {worse[:8]}" if worse else "")]
+    outs = [r for r in ok if r.get("outside")]
+    if outs:
+        for key in KEYS:
+            ca, n = cover(outs, "amended", key)
+            cu, _ = cover(outs, "unamended", key)
+            lines.append(f"outside effects, {key}: amended 95 % intervals cover {ca}/{n} ({100 * ca / max(n, 1):.1f} %),"
+                         f" first pass (scaled) {cu}/{n} ({100 * cu / max(n, 1):.1f} %)"
+                         + ("; with --accept-proposals" if outs[0].get("accept_proposals") else ""))
     ok = [r for r in ok if not r.get("outside")]  # the totals are the catalogue's, as before issue 20
     if not ok:
         return "\n".join(lines)
@@ -153,9 +171,11 @@ def main() -> int:
                     help="cases per outside effect (issue 20; stingcal.concealed.OUTSIDE_EFFECTS) and rig variant")
     ap.add_argument("--outside-effects", default="", help="comma-separated subset of the outside effects")
     ap.add_argument("--variants", default="rigid,flexible", help="rig variants of the outside cases")
+    ap.add_argument("--accept-proposals", action="store_true",
+                    help="process --amend --accept-proposals: apply the generic terms the diagnoses propose")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
-    cases_dir = Path("/tmp") / f"stingcal-coverage-{args.seed}"
+    cases_dir = Path("/tmp") / f"stingcal-coverage-{args.seed}{'-accept' if args.accept_proposals else ''}"
     cases_dir.mkdir(parents=True, exist_ok=True)
     only = [e for e in args.effects.split(",") if e]
     jobs, k = [], 0
@@ -176,7 +196,7 @@ def main() -> int:
                 size = float(math.exp(rng.uniform(math.log(es.low), math.log(es.high))))
                 seed = int(rng.integers(1, 2**31))
                 if not only_out or eff in only_out:
-                    jobs.append((str(cases_dir / f"case-{k:03d}"), eff, size, seed, variant))
+                    jobs.append((str(cases_dir / f"case-{k:03d}"), eff, size, seed, variant, args.accept_proposals))
                 k += 1
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as ex:
