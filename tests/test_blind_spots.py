@@ -108,13 +108,13 @@ def test_a_cubic_spring_is_unexplained_with_the_right_generic_term(tmp_path):
 def test_flexure_stiffness_changing_from_record_to_record_gives_a_signature_not_a_crash(tmp_path):
     """Physics outside the catalogue on a campaign check accepts: a flexure that stiffens through the
     morning.  It once ended in ZeroDivisionError in the leave-one-out stability test."""
-    raw = _outside(case_spec(None, 0.0, 4), "stiffness_drift", 0.003)
+    # the simulator's drift acts on the bench sessions at their times as well as on the records (issue 20): the
+    # trend the proposal fits is counted from the bench's stiffness session
+    raw = case_spec("stiffness_drift", 3e-4, 4)
     d = diagnose_campaign(campaign(tmp_path, raw, 4), BASE)
     (u,) = d.unexplained
     assert u["signature"]["depends_on"][0]["on"] == "time of day"
-    # the drift is the records' alone (the bench left at the mean stiffness): the trend about the records' mean,
-    # not one counted from the bench (issue 20: a time trend acts on the bench's times too, when it is physical)
-    assert u["proposal"]["term"] == "stiffness trend through the records (bench unchanged)"
+    assert u["proposal"]["term"] == "stiffness trend with time of day"
     assert u["proposal"]["rms_after"] < 1.5  # at the noise
 
 

@@ -90,8 +90,6 @@ def record_library(recs: list[RecordCovariates], t_ref: float | None = None
         "damping c / omega (frequency-independent loss)": (z, 1.0 / np.maximum(w, 1e-12), "ft-lb/rad"),
         "damping c omega (frequency-dependent)": (z, w, "ft-lb-s^2/rad"),
         "stiffness trend with time of day": (since_bench, z, "ft-lb/rad per hour"),
-        # the same trend about the records' own mean time: a change the bench did not take part in
-        "stiffness trend through the records (bench unchanged)": (hours, z, "ft-lb/rad per hour"),
         "damping trend with time of day": (z, hours, "ft-lb-s/rad per hour"),
         "stiffness with static normal load": (N, z, "ft-lb/rad per lb"),
     }
