@@ -31,6 +31,15 @@ def t0() -> datetime:
     return datetime(2026, 12, 3, 14, 5, 12, tzinfo=timezone.utc)
 
 
+P68 = math.erf(1 / math.sqrt(2))  # the chance a normal error is within one standard error
+
+
+def covers(hits: int, n: int, p: float) -> bool:
+    """``hits`` of ``n`` intervals of nominal coverage ``p`` is binomially plausible: within 3 sigma, both sides."""
+    sd = math.sqrt(n * p * (1 - p))
+    return n * p - 3 * sd <= hits <= n * p + 3 * sd
+
+
 def fit_sine(t: np.ndarray, y: np.ndarray, omega: float) -> complex:
     """Independent least-squares phasor: y ~ Re(a e^{i omega t}) + c (test helper)."""
     X = np.column_stack([np.cos(omega * t), np.sin(omega * t), np.ones_like(t)])

@@ -12,7 +12,7 @@ from stingcal.calibration import calibrate, check_design, compare_models, fit_re
 from stingcal.errors import InputDataError, RankDeficientError
 from stingcal.model import Flexure
 from stingcal.simulator import BenchPlan, Bridges, Effects, simulate_bench
-from conftest import paper_sting
+from conftest import P68, covers, paper_sting
 
 T0 = datetime(2026, 12, 1, 8, 0, tzinfo=timezone.utc)
 BR = Bridges(K_b=1.2, K_f=0.007, K_s=8.0, zero_b=0.012, zero_f=-0.008, zero_s=0.02)
@@ -57,18 +57,20 @@ def test_95_percent_intervals_cover_true_constants():
     """200 simulated bench campaigns: each constant's 95 % interval covers the truth at a binomially plausible rate."""
     rng = np.random.default_rng(20261214)
     n = 200
-    hits = dict.fromkeys(TRUE, 0)
+    hits, hits68 = dict.fromkeys(TRUE, 0), dict.fromkeys(TRUE, 0)
     recip = 0
     for _ in range(n):
         cs = calibrate(sessions(rng))
         for name, true in TRUE.items():
-            lo, hi = cs.estimate(name).ci95
+            est = cs.estimate(name)
+            lo, hi = est.ci95
             hits[name] += lo <= true <= hi
+            hits68[name] += abs(est.value - true) <= est.stderr
         recip += cs.reciprocity.ci95[0] <= 0.0 <= cs.reciprocity.ci95[1]
-    lo = n * 0.95 - 3 * math.sqrt(n * 0.95 * 0.05)
-    for name, h in hits.items():
-        assert lo <= h <= n, (name, h)
-    assert lo <= recip <= n
+    # 3 sigma each side; the one-standard-error intervals (68 %) bound the error bars from above too
+    for name in hits:
+        assert covers(hits[name], n, 0.95) and covers(hits68[name], n, P68), (name, hits[name], hits68[name])
+    assert covers(recip, n, 0.95)
 
 
 def test_reciprocity_check_flags_a_sign_error():
@@ -113,7 +115,17 @@ def test_vif_reported_for_multi_input_design():
     fit = calibrate(sessions(np.random.default_rng(6))[:3]).fits["flexure_stiffness"][0]
     assert set(fit.diagnostics.vif) == {"flexure_V", "normal_load_lb*flexure_V", "axial_load_lb*flexure_V",
                                         "normal_load_lb", "axial_load_lb"}
-    assert all(v >= 1.0 for v in fit.diagnostics.vif.values())
+    # the variance inflation of each term, from its own regression on the others (centred: the design has a
+    # constant), and what it means: the term's variance is s^2 VIF over its spread about its mean
+    X = np.asarray(fit.result.model.exog)
+    for j, t in enumerate(fit.terms):
+        if t == "const":
+            continue
+        others = np.delete(X, j, axis=1)
+        resid = X[:, j] - others @ np.linalg.lstsq(others, X[:, j], rcond=None)[0]
+        spread = float(np.sum((X[:, j] - X[:, j].mean()) ** 2))
+        assert fit.diagnostics.vif[t] == pytest.approx(spread / float(resid @ resid), rel=1e-9), t
+        assert fit.stderr[j] ** 2 == pytest.approx(fit.resid_std**2 * fit.diagnostics.vif[t] / spread, rel=1e-9), t
 
 
 # ----------------------------------------------------------------- design defects

@@ -23,13 +23,9 @@ def test_rigid_sting_is_single_dof_oscillator():
     assert dyn.omega_nf == pytest.approx(53.92, rel=1e-6)
 
 
-def test_eigenvalues_match_hand_written_matrices():
-    # small case written out by hand from physics.md section 3
-    I_y, m, x, m_t, J_t = 0.3, 0.5, 0.2, 0.25, 0.02
-    Mt, Md = -900.0, -0.1
-    G = np.array([[4e-4, 2e-4], [2e-4, 1.6e-4]])
+def hand_written_eigenvalues(I_y, m, x, Mt, Md, G, m_t, J_t, beta):
+    """The modes' eigenvalues (positive imaginary part, by magnitude) written out from physics.md section 3."""
     K = np.linalg.inv(G)  # [w, theta_s]
-    beta = 1e-4
     M = np.array([[I_y, I_y, m * x], [0, J_t, 0], [m * x, m * x, m + m_t]])
     C = np.array([[-Md, 0, 0], [Md, beta * K[1, 1], beta * K[1, 0]], [0, beta * K[0, 1], beta * K[0, 0]]])
     Kq = np.array([[-Mt, 0, 0], [Mt, K[1, 1], K[1, 0]], [0, K[0, 1], K[0, 0]]])
@@ -37,11 +33,19 @@ def test_eigenvalues_match_hand_written_matrices():
     n = 3
     A = np.block([[np.zeros((n, n)), np.eye(n)], [-Kq, -C]])
     B = np.block([[np.eye(n), np.zeros((n, n))], [np.zeros((n, n)), M]])
-    expected = np.sort_complex(scipy.linalg.eig(A, B, right=False))
+    return sorted([e for e in scipy.linalg.eig(A, B, right=False) if e.imag > 0], key=abs)
+
+
+def test_eigenvalues_match_hand_written_matrices():
+    # small case written out by hand from physics.md section 3
+    I_y, m, x, m_t, J_t = 0.3, 0.5, 0.2, 0.25, 0.02
+    Mt, Md = -900.0, -0.1
+    G = np.array([[4e-4, 2e-4], [2e-4, 1.6e-4]])
+    beta = 1e-4
     dyn = RigDynamics(Body(I_y, m, x), Flexure(Mt, Md), Sting(G=G, m_t=m_t, J_t=J_t, beta=beta))
     got = modes(dyn)
-    exp_upper = sorted([e for e in expected if e.imag > 0], key=abs)
-    np.testing.assert_allclose([mo.eigenvalue for mo in got], exp_upper, rtol=1e-10)
+    np.testing.assert_allclose([mo.eigenvalue for mo in got],
+                               hand_written_eigenvalues(I_y, m, x, Mt, Md, G, m_t, J_t, beta), rtol=1e-10)
     assert [mo.kind for mo in got].count("model") == 1
 
 
@@ -105,7 +109,11 @@ def test_asymmetric_compliance_is_rejected():
 def test_sting_makes_measured_frequency_low_with_unbalance(paper_dyn):
     """The paper's direction: the system frequency is below omega_nf on the flexible, unbalanced sting."""
     model_mode = [m for m in modes(paper_dyn) if m.kind == "model"][0]
-    assert model_mode.omega_n < 0.95 * paper_dyn.omega_nf
+    bd, fl, st = paper_dyn.body, paper_dyn.flexure, paper_dyn.sting
+    lowest = hand_written_eigenvalues(bd.I_y, bd.m, bd.x_cg, fl.M_theta_f, fl.M_thetadot_f, st.G, st.m_t, st.J_t,
+                                      st.beta)[0]  # the model mode is the lowest here
+    assert model_mode.eigenvalue == pytest.approx(lowest, rel=1e-10)
+    assert model_mode.omega_n < 0.95 * paper_dyn.omega_nf  # 49.25 against 53.92 rad/s
 
 
 def test_aero_stiffness_raises_frequency_and_damping_increases_decay(paper_dyn):

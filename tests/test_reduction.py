@@ -15,11 +15,12 @@ from stingcal.phasor import pivot_moment, sting_calculated
 from stingcal.reduction import (Constants, RunContext, coefficients, paper_forced, paper_free, reduce_demod,
                                 solve_general)
 from stingcal.simulator import Bridges, place_sting_mode, simulate_record
-from conftest import paper_sting
+from conftest import P68, covers, paper_sting
 
 BR = Bridges(K_b=1.2, K_f=0.007, K_s=8.0, zero_b=0.01, zero_f=-0.02, zero_s=0.03)
 Q, V, AREA, CHORD = 410.0, 1960.0, 0.974, 0.866
 CMA, CMQ = -0.62, -8.4
+NOISE_FREE = 1e-10  # a noise-free record of a rig the reduction models exactly: its error is 1e-13 relative
 
 
 def consts(dyn, **kw) -> Constants:
@@ -81,7 +82,7 @@ def test_paper_and_general_part_near_a_sting_mode(paper_dyn, t0):
     rec, dm = run(dyn, t0, "forced", omega=2 * math.pi * 7.0)
     c = consts(dyn)
     red = reduce_demod(dm, c, ctx, sting="measured")
-    assert red.values["D"] == pytest.approx(dyn.aero.D, rel=5e-3)
+    assert red.values["D"] == pytest.approx(dyn.aero.D, rel=NOISE_FREE)
     assert 0.2 < abs(red.Gamma_deg) % 180 < 179.8
     # the paper's forced equations with the magnitudes and cos(Gamma) projections
     theta_f = BR.K_f * dm.phasors["flexure_V"]
@@ -98,8 +99,8 @@ def test_wind_on_mach_2_5_corrected_within_half_percent_uncorrected_biased(paper
     dyn, ctx = wind(paper_dyn.with_(sting=paper_sting(beta=1.5e-4)))
     _, dm = run(dyn, t0, "forced")
     red = reduce_demod(dm, consts(dyn), ctx, sting=sting)
-    assert red.values["Cmq_plus_Cmalphadot"] == pytest.approx(CMQ, rel=5e-3)
-    assert red.values["Cmalpha"] == pytest.approx(CMA, rel=5e-3)
+    assert red.values["Cmq_plus_Cmalphadot"] == pytest.approx(CMQ, rel=NOISE_FREE)
+    assert red.values["Cmalpha"] == pytest.approx(CMA, rel=NOISE_FREE)
     # the paper's bias: too much dynamic stability, too little static stability, and by a lot here
     assert red.uncorrected["Cmq_plus_Cmalphadot"] < CMQ * 1.1
     assert red.uncorrected["Cmalpha"] > CMA * 0.9
@@ -120,21 +121,26 @@ def test_magnetic_damper_bench_check(paper_dyn, t0, technique):
     rigid = paper_dyn.with_(sting=None, C_mag=C_mag)
     _, dm = run(rigid, t0, technique, condition="bench", omega=2 * math.pi * 7.5, sting_gage=False)
     red = reduce_demod(dm, consts(rigid), RunContext(m=0.6, x_cg=0.39), sting="none")
-    assert red.values["D"] == pytest.approx(C_mag, rel=0.02)
+    assert red.values["D"] == pytest.approx(C_mag, rel=NOISE_FREE)  # a rigid sting: the model is the simulator's
     flex = paper_dyn.with_(sting=paper_sting(beta=1.5e-4), C_mag=C_mag)
     _, dm = run(flex, t0, technique, condition="bench", omega=2 * math.pi * 7.5)
     c = consts(flex)
     ctx = RunContext(m=0.6, x_cg=0.39)
     red = reduce_demod(dm, c, ctx, sting="measured")
-    assert red.values["D"] == pytest.approx(C_mag, rel=0.02)
+    assert red.values["D"] == pytest.approx(C_mag, rel=2e-3)  # noise-free, off by 3e-4 (forced) and 5e-4 (free)
     assert abs(red.uncorrected["D"] / C_mag - 1) > 0.1  # uncorrected is measurably off
     assert red.values["Cmq_plus_Cmalphadot"] is None  # no flow, no coefficients
 
 
 def test_measured_frequency_is_low_without_correction(paper_dyn, t0):
-    """omega_nf from a vacuum free record without the correction is below the true value (paper: 49.72 vs 53.92)."""
+    """omega_nf from a vacuum free record without the correction is below the true value (paper: 49.72 vs 53.92):
+    it is the coupled model mode's eigenvalue (noise-free, to 3e-8), 8.7 % below omega_nf."""
+    from stingcal.model import modes
+
     _, dm = run(paper_dyn, t0, "free", condition="vacuum")
     uncorrected_omega_nf = math.hypot(dm.lam, dm.omega_d)
+    model_mode = next(m for m in modes(paper_dyn) if m.kind == "model")
+    assert uncorrected_omega_nf == pytest.approx(model_mode.omega_n, rel=1e-7)
     assert uncorrected_omega_nf < 0.95 * paper_dyn.omega_nf
     red = reduce_demod(dm, consts(paper_dyn), RunContext(m=0.6, x_cg=0.39), sting="measured")
     assert abs(red.values["M_alpha"]) < 0.5  # corrected: no spurious stiffness in vacuum
@@ -196,7 +202,7 @@ def test_start_transient_is_detected_and_skipped(paper_dyn, t0):
     dm = demod_forced(rec.t_s, rec.channels)
     assert dm.t_start > 0.5
     red = reduce_demod(dm, consts(dyn), ctx)
-    assert red.values["Cmq_plus_Cmalphadot"] == pytest.approx(CMQ, rel=1e-2)
+    assert red.values["Cmq_plus_Cmalphadot"] == pytest.approx(CMQ, rel=3e-3)  # noise-free: 1.2e-3 left of the transient
 
 
 @pytest.mark.slow
@@ -209,7 +215,7 @@ def test_95_percent_intervals_cover_truth(paper_dyn, t0):
     sd[names.index("M_thetadot_f")] = 0.004
     cov = np.diag(sd**2)
     rng = np.random.default_rng(2026)
-    n, hits = 200, {"D": 0, "M_alpha": 0}
+    n, hits, hits68 = 200, {"D": 0, "M_alpha": 0}, {"D": 0, "M_alpha": 0}
     for _ in range(n):
         _, dm = run(dyn, t0, "forced", noise=5e-3, rng=rng, duration=2.0)
         draw = rng.multivariate_normal([getattr(truth, k) for k in names], cov)
@@ -217,10 +223,11 @@ def test_95_percent_intervals_cover_truth(paper_dyn, t0):
         red = reduce_demod(dm, c, ctx, sting="measured")
         for k, true in (("D", dyn.aero.D), ("M_alpha", dyn.aero.M_alpha)):
             hits[k] += abs(red.values[k] - true) <= 1.96 * red.stderr[k]
-    lo = n * 0.95 - 3 * math.sqrt(n * 0.95 * 0.05)  # binomial tolerance, 3 sigma
-    for k, h in hits.items():
-        assert lo <= h <= n, (k, h)
-        assert h <= n - 1 or n < 100, (k, h)  # not grossly over-covering either
+            hits68[k] += abs(red.values[k] - true) <= red.stderr[k]
+    # binomial tolerance, 3 sigma each side: at 95 % the upper side is near n, so the one-standard-error
+    # intervals (68 %) bound the error bars from both sides (too wide would cover too often)
+    for k in hits:
+        assert covers(hits[k], n, 0.95) and covers(hits68[k], n, P68), (k, hits[k], hits68[k])
 
 
 @pytest.mark.parametrize("technique", ["forced", "free"])
