@@ -76,6 +76,19 @@ def small_campaign(folder, seed=1, rig_id="VKF-1B", prefix="", bench_day=1, keep
     return simulate_campaign(spec_from_dict(raw), folder, seed=seed)
 
 
+def assert_wind_truth(runs: list[dict], spec: dict = SAMPLE_SPEC) -> None:
+    """Each wind run's Cmq + Cmalphadot and Cmalpha (a reduction's JSON) within three of its stated standard
+    errors of the spec's truth (the sample's: sample_loads/paper_rig.toml), every wind run reduced."""
+    truth = {r["run_id"]: r["aero"] for r in spec["runs"] if r["condition"] == "wind"}
+    wind = [x for x in runs if x["condition"] == "wind"]
+    assert sorted(x["run_id"] for x in wind) == sorted(truth)
+    for x in wind:
+        for k, true in (("Cmq_plus_Cmalphadot", truth[x["run_id"]]["Cmq_plus_Cmalphadot"]),
+                        ("Cmalpha", truth[x["run_id"]]["Cm_alpha"])):
+            assert abs(x[k]["value"] - true) < 3 * x[k]["stderr"], (x["run_id"], k, x[k], true)
+    assert all(x["Cmalpha"] is None for x in runs if x["condition"] != "wind")  # no flow, no coefficients
+
+
 @pytest.fixture(params=["sqlite", "postgresql"])
 def db_url(request, tmp_path):
     """A fresh empty database: a SQLite file, or a new database on the test PostgreSQL server."""
@@ -96,3 +109,28 @@ def db_url(request, tmp_path):
     yield admin.rsplit("/", 1)[0] + "/" + name
     with psycopg.connect(plain, autocommit=True) as conn:
         conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
+
+
+def rigid_sting_readings(raw: dict) -> dict[str, float]:
+    """The omega_nf [rad/s] a rigid-sting reading of each vacuum and bench record of a campaign spec gives,
+    from the true coupled model: a free record's is its model mode's eigenvalue ``|s|``; a forced record's is
+    ``sqrt(-M_theta_f / I)`` with ``I = -(Re B + M_theta_f) / omega^2`` from the beam moment per flexure angle
+    ``B`` at its frequency (the rigid equation ``B = -omega^2 I - M_theta_f - i omega M_thetadot_f``).  A rigid
+    tare, a weighted mean of its records' readings, lies between the lowest and the highest."""
+    from stingcal.model import frequency_response, modes
+    from stingcal.simulator import run_dynamics, spec_from_dict
+
+    spec = spec_from_dict(raw)
+    out = {}
+    for run in raw["runs"]:
+        if run["condition"] == "wind":
+            continue
+        dyn, _ = run_dynamics(spec, run)
+        if run["technique"] == "free":
+            out[run["run_id"]] = next(m.omega_n for m in modes(dyn) if m.kind == "model")
+        else:
+            omega = 2 * math.pi * run["frequency_hz"]
+            B = 1.0 / frequency_response(dyn, omega).theta_f
+            I_app = -(B.real + dyn.M_theta_f_eff) / omega**2
+            out[run["run_id"]] = math.sqrt(-dyn.M_theta_f_eff / I_app)
+    return out

@@ -7,6 +7,7 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from stingcal_cli.main import app
+from conftest import SAMPLE_SPEC, assert_wind_truth, rigid_sting_readings
 
 runner = CliRunner()
 SAMPLE = Path("sample_loads/paper_rig")
@@ -106,9 +107,7 @@ def test_demo_processes_the_sample_into_a_fresh_store(tmp_path):
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
     assert len(d["runs"]) == 10
-    wind = [x for x in d["runs"] if x["condition"] == "wind"]
-    assert all(x["Cmq_plus_Cmalphadot"] is not None for x in wind)
-    assert all(x["Cmalpha"] is None for x in d["runs"] if x["condition"] != "wind")
+    assert_wind_truth(d["runs"])  # within 3 stated standard errors (the calibration's and the tare's included)
     # fitted, not true, constants: the sample's truth is in sample_loads/paper_rig.toml
     assert abs(d["tare"]["omega_nf_rad_per_s"]["value"] - 53.92) < 0.05
     assert (tmp_path / "rep" / "campaign.html").exists()
@@ -133,7 +132,10 @@ def test_tare_fit_writes_constants_the_reduction_reads(tmp_path):
     r = runner.invoke(app, ["tare", "fit", str(SAMPLE), "--out", str(out_file), "--json"])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)
-    assert d["tare"]["rigid_sting"]["omega_nf_rad_per_s"]["value"] < 0.95 * 53.92
+    # uncorrected, low: between the rigid readings of the sample's vacuum and bench records (its truth's model)
+    rigid = d["tare"]["rigid_sting"]["omega_nf_rad_per_s"]
+    readings = rigid_sting_readings(SAMPLE_SPEC).values()
+    assert min(readings) - 3 * rigid["stderr"] < rigid["value"] < max(readings) + 3 * rigid["stderr"] < 0.955 * 53.92
     r = runner.invoke(app, ["reduce", str(SAMPLE / "runs/R-0008.csv"), "-c", str(out_file), "--json"])
     assert r.exit_code == 0, r.output
     assert abs(json.loads(r.stdout)["Cmalpha"]["value"] / -0.62 - 1) < 0.01

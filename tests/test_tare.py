@@ -12,6 +12,7 @@ from stingcal.errors import FitError
 from stingcal.formats import load_campaign
 from stingcal.simulator import simulate_campaign, spec_from_dict
 from stingcal.tare import combine_constants, tare_from_records
+from conftest import rigid_sting_readings
 
 BASE = tomllib.loads(Path("sample_loads/paper_rig.toml").read_text())
 I_Y = BASE["truth"]["I_y_slugft2"]
@@ -34,7 +35,7 @@ TARE_RUNS = [run("R-1", "forced", 6.0), run("R-2", "forced", 7.5), run("R-3", "f
              run("R-7", "free", damper=-0.35)]
 
 
-def campaign(tmp_path, seed=1, beta=0.0, runs=TARE_RUNS, rigid=False):
+def spec(beta=0.0, runs=TARE_RUNS, rigid=False):
     raw = copy.deepcopy(BASE)
     raw["truth"]["sting"]["beta_s"] = beta
     if rigid:
@@ -42,7 +43,11 @@ def campaign(tmp_path, seed=1, beta=0.0, runs=TARE_RUNS, rigid=False):
         raw["bench"] = [b for b in raw["bench"] if b["kind"] != "sting"]
         raw["rig"]["sting_gage_instrumented"] = False
     raw["runs"] = runs
-    folder = simulate_campaign(spec_from_dict(raw), tmp_path / f"c{seed}", seed=seed)
+    return raw
+
+
+def campaign(tmp_path, seed=1, beta=0.0, runs=TARE_RUNS, rigid=False):
+    folder = simulate_campaign(spec_from_dict(spec(beta, runs, rigid)), tmp_path / f"c{seed}", seed=seed)
     camp = load_campaign(folder)
     cs = calibrate(camp.bench)
     return camp, cs
@@ -59,8 +64,11 @@ def test_corrected_omega_nf_is_true_and_uncorrected_is_low(tmp_path, seed):
     assert abs(tf.omega_nf - OMEGA_NF) < 3 * tf.omega_nf_se
     assert abs(tf.I_y - I_Y) < 3 * tf.I_y_se
     assert abs(tf.M_thetadot_f - (-0.040)) < 4 * tf.M_thetadot_f_se
-    # the paper's direction: without the sting correction omega_nf comes out low (49.72 against 53.92)
-    assert tf.rigid.omega_nf < 0.95 * OMEGA_NF
+    # the paper's direction: without the sting correction omega_nf comes out low (49.72 against 53.92), between
+    # the rigid readings of its records the true model gives (47.24 rad/s at 9 Hz to 51.43 at 6 Hz)
+    readings = rigid_sting_readings(spec())
+    assert min(readings.values()) - 3 * tf.rigid.omega_nf_se < tf.rigid.omega_nf
+    assert tf.rigid.omega_nf < max(readings.values()) + 3 * tf.rigid.omega_nf_se < 0.955 * OMEGA_NF
     assert abs(tf.rigid.omega_nf - OMEGA_NF) > 100 * tf.rigid.omega_nf_se
 
 
@@ -80,8 +88,8 @@ def test_damper_runs_measured_against_known_damping(tmp_path):
     tf = tare(camp, cs)
     dampers = [r for r in tf.records if r.damper_known is not None]
     assert len(dampers) == 3
-    for r in dampers:
-        assert r.damper_fit == pytest.approx(r.damper_known, rel=0.02)
+    for r in dampers:  # the records' own standard error: 0.05 % forced, 3 % free
+        assert abs(r.damper_fit - r.damper_known) < 3 * r.damper_se, (r.run_id, r.damper_fit, r.damper_se)
     rigid = [r for r in tf.rigid.records if r.damper_known is not None]
     assert any(abs(r.damper_fit / r.damper_known - 1) > 0.05 for r in rigid)
 
