@@ -3,6 +3,7 @@
 import json
 import math
 import shutil
+from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -62,11 +63,9 @@ def test_run_round_trip(tmp_path_factory, n, fs, wind, alpha, mach):
                   model_overrides={"x_cg_ft": 0.1}, damper_ftlbs_per_rad=None if wind else -0.35)
     rec = RunRecord(h, np.arange(n) / fs, {c: rng.normal(size=n) for c in ("flexure_V", "beam_V", "sting_V")})
     back = read_run(write_run(folder, rec, float_format="%.17g"))
-    assert back.header.run_id == h.run_id and back.header.condition == h.condition
-    assert back.header.static_loads == (h.static_loads if wind else StaticLoads())
-    assert back.header.model_overrides == {"x_cg_ft": 0.1}
-    if wind:
-        assert back.header.flow.alpha_m_rad == pytest.approx(alpha, rel=1e-14, abs=1e-16)
+    # the whole header, to the bit (alpha_m is written in degrees only when that reads back the same float);
+    # static loads not given are not written and read back as none
+    assert back.header == (h if wind else replace(h, static_loads=StaticLoads()))
     for c in rec.channels:
         np.testing.assert_array_equal(back.channels[c], rec.channels[c])
 
