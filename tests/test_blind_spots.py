@@ -4,6 +4,7 @@ outside the catalogue, and never a traceback.  Truth: the simulator's parameters
 import json
 import math
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -37,10 +38,13 @@ def test_sting_motion_is_fitted_from_the_records_of_a_rig_without_sting_calibrat
     L, EI = st["length_ft"], st["EI_lbft2"]
     for name, truth in (("sting_G11", L**3 / (3 * EI)), ("sting_G12", L**2 / (2 * EI)), ("sting_G22", L / EI)):
         p = f.parameters[name]
-        assert abs(p["value"] - truth) < 3 * p["stderr"] + 0.05 * truth, (name, p, truth)
+        assert abs(p["value"] - truth) < 3 * p["stderr"], (name, p, truth)
     det = f.where["determination"]
     assert det["names"] == ["sting_G11", "sting_G12", "sting_G22", "m_t", "J_t"]
-    assert det["condition_number"] > 1 and len(det["correlation"]) == 5
+    cov = np.array(det["covariance"])  # the five's correlation and its condition number, from their covariance
+    corr = cov / np.outer(np.sqrt(np.diag(cov)), np.sqrt(np.diag(cov)))
+    np.testing.assert_allclose(det["correlation"], corr, atol=5e-5)  # given to 4 decimals
+    assert det["condition_number"] == pytest.approx(np.linalg.cond(corr), rel=1e-6)
 
 
 def test_a_lag_and_dry_friction_at_once_are_two_findings(tmp_path):
@@ -51,9 +55,10 @@ def test_a_lag_and_dry_friction_at_once_are_two_findings(tmp_path):
                           BASE)
     found = {f.effect: f for f in d.findings}
     assert {"channel_delay", "dry_friction"} <= set(found) and not d.unexplained
-    assert abs(found["dry_friction"].parameters["M_c"]["value"] - mc) < 4 * found["dry_friction"].parameters["M_c"]["stderr"] + 0.02 * mc
+    m_c = found["dry_friction"].parameters["M_c"]
+    assert abs(m_c["value"] - mc) < 3 * m_c["stderr"], (m_c, mc)
     tau = found["channel_delay"].parameters["tau_beam_V"]
-    assert abs(tau["value"] - lag) < 4 * tau["stderr"] + 0.02 * lag
+    assert abs(tau["value"] - lag) < 3 * tau["stderr"], (tau, lag)
 
 
 @pytest.mark.parametrize("shape, term", [("", "hysteresis:beam"), ("loop", "hysteresis:beam/loop")])

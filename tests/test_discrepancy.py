@@ -74,7 +74,7 @@ def test_sting_damping_size_is_recovered(tmp_path):
     beta = size_at("sting_damping", 0.7)
     d = diagnose_case(tmp_path, "sting_damping", 0.7, 22)
     par = next(f for f in d.findings if f.effect == "sting_damping").parameters["sting_beta"]
-    assert abs(par["value"] - beta) < 4 * par["stderr"] + 0.02 * beta
+    assert abs(par["value"] - beta) < 3 * par["stderr"], (par, beta)
 
 
 def test_an_outlying_point_is_an_unexplained_mismatch_not_a_guess(tmp_path):
