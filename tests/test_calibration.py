@@ -1,6 +1,5 @@
 """Bench calibration against known constants, closed forms and design defects."""
 
-import math
 from dataclasses import replace
 from datetime import datetime, timezone
 
