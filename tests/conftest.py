@@ -10,6 +10,17 @@ import pytest
 
 from stingcal.model import Body, Flexure, RigDynamics, Sting
 
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the groups (``--dist loadgroup``, pyproject.toml)
+def pytest_collection_modifyitems(config, items):
+    """The tests of a module that share one of its module-scoped fixtures (a campaign, a processed store) run
+    in one worker, which builds it once; every other test goes to whichever worker is free."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs.values() if info is not None else ()
+        if any(d[-1].scope == "module" for d in defs if d):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
 PAPER_I_Y = 938.0 / 53.92**2  # slug-ft^2, from the paper's corrected omega_nf
 
 
