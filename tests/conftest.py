@@ -10,6 +10,17 @@ import pytest
 
 from stingcal.model import Body, Flexure, RigDynamics, Sting
 
+@pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the groups (``--dist loadgroup``, pyproject.toml)
+def pytest_collection_modifyitems(config, items):
+    """The tests of a module that share one of its module-scoped fixtures (a campaign, a processed store) run
+    in one worker, which builds it once; every other test goes to whichever worker is free."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        defs = info.name2fixturedefs.values() if info is not None else ()
+        if any(d[-1].scope == "module" for d in defs if d):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+
+
 PAPER_I_Y = 938.0 / 53.92**2  # slug-ft^2, from the paper's corrected omega_nf
 
 
@@ -29,6 +40,15 @@ def paper_dyn() -> RigDynamics:
 @pytest.fixture
 def t0() -> datetime:
     return datetime(2026, 12, 3, 14, 5, 12, tzinfo=timezone.utc)
+
+
+P68 = math.erf(1 / math.sqrt(2))  # the chance a normal error is within one standard error
+
+
+def covers(hits: int, n: int, p: float) -> bool:
+    """``hits`` of ``n`` intervals of nominal coverage ``p`` is binomially plausible: within 3 sigma, both sides."""
+    sd = math.sqrt(n * p * (1 - p))
+    return n * p - 3 * sd <= hits <= n * p + 3 * sd
 
 
 def fit_sine(t: np.ndarray, y: np.ndarray, omega: float) -> complex:
@@ -67,6 +87,19 @@ def small_campaign(folder, seed=1, rig_id="VKF-1B", prefix="", bench_day=1, keep
     return simulate_campaign(spec_from_dict(raw), folder, seed=seed)
 
 
+def assert_wind_truth(runs: list[dict], spec: dict = SAMPLE_SPEC) -> None:
+    """Each wind run's Cmq + Cmalphadot and Cmalpha (a reduction's JSON) within three of its stated standard
+    errors of the spec's truth (the sample's: sample_loads/paper_rig.toml), every wind run reduced."""
+    truth = {r["run_id"]: r["aero"] for r in spec["runs"] if r["condition"] == "wind"}
+    wind = [x for x in runs if x["condition"] == "wind"]
+    assert sorted(x["run_id"] for x in wind) == sorted(truth)
+    for x in wind:
+        for k, true in (("Cmq_plus_Cmalphadot", truth[x["run_id"]]["Cmq_plus_Cmalphadot"]),
+                        ("Cmalpha", truth[x["run_id"]]["Cm_alpha"])):
+            assert abs(x[k]["value"] - true) < 3 * x[k]["stderr"], (x["run_id"], k, x[k], true)
+    assert all(x["Cmalpha"] is None for x in runs if x["condition"] != "wind")  # no flow, no coefficients
+
+
 @pytest.fixture(params=["sqlite", "postgresql"])
 def db_url(request, tmp_path):
     """A fresh empty database: a SQLite file, or a new database on the test PostgreSQL server."""
@@ -87,3 +120,28 @@ def db_url(request, tmp_path):
     yield admin.rsplit("/", 1)[0] + "/" + name
     with psycopg.connect(plain, autocommit=True) as conn:
         conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
+
+
+def rigid_sting_readings(raw: dict) -> dict[str, float]:
+    """The omega_nf [rad/s] a rigid-sting reading of each vacuum and bench record of a campaign spec gives,
+    from the true coupled model: a free record's is its model mode's eigenvalue ``|s|``; a forced record's is
+    ``sqrt(-M_theta_f / I)`` with ``I = -(Re B + M_theta_f) / omega^2`` from the beam moment per flexure angle
+    ``B`` at its frequency (the rigid equation ``B = -omega^2 I - M_theta_f - i omega M_thetadot_f``).  A rigid
+    tare, a weighted mean of its records' readings, lies between the lowest and the highest."""
+    from stingcal.model import frequency_response, modes
+    from stingcal.simulator import run_dynamics, spec_from_dict
+
+    spec = spec_from_dict(raw)
+    out = {}
+    for run in raw["runs"]:
+        if run["condition"] == "wind":
+            continue
+        dyn, _ = run_dynamics(spec, run)
+        if run["technique"] == "free":
+            out[run["run_id"]] = next(m.omega_n for m in modes(dyn) if m.kind == "model")
+        else:
+            omega = 2 * math.pi * run["frequency_hz"]
+            B = 1.0 / frequency_response(dyn, omega).theta_f
+            I_app = -(B.real + dyn.M_theta_f_eff) / omega**2
+            out[run["run_id"]] = math.sqrt(-dyn.M_theta_f_eff / I_app)
+    return out
