@@ -42,16 +42,17 @@ def check(folder: Path = typer.Argument(..., help="campaign folder"),
     Exit code 0 when clean, 1 when any problem was found.
     """
     # deferred for start-up time: numpy
-    from stingcal.errors import Problem as _P
     from stingcal.formats import check_campaign
 
     problems = check_campaign(folder)
     if steady and not problems:
+        # deferred for start-up time: scipy (the demodulation)
+        from stingcal.errors import Problem
         from stingcal.formats import load_campaign
         from stingcal.steady import unsteady_records
 
-        problems = [_P(str(r.source), "record", detail, kind="steady")
-                    for r, detail in unsteady_records(load_campaign(folder).runs)]
+        problems = [Problem(str(r.source), "record", prob["detail"], kind="steady")
+                    for r, prob in unsteady_records(load_campaign(folder).runs)]
     if as_json:
         emit_json([{"file": p.file, "where": p.where, "what": p.what, "kind": p.kind} for p in problems])
     else:

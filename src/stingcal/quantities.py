@@ -16,7 +16,11 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from .formats import ModelInfo, RunRecord
 
-__all__ = ["CONSTANT_FIELDS", "RunContext"]
+__all__ = ["CONSTANT_FIELDS", "DERIVATIVE_KEYS", "RunContext"]
+
+#: the derivatives and coefficients a reduction states with a standard error (its JSON keys, units in them)
+DERIVATIVE_KEYS = ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad", "Cmq_plus_Cmalphadot", "Cmalpha",
+                   "Cnr_minus_Cnbetadot_cos_alpha", "Cnbeta_cos_alpha")
 
 #: constant -> unit name used in files (``K_b_ftlb_per_V`` ...)
 CONSTANT_FIELDS: dict[str, str] = {

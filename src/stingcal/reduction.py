@@ -28,7 +28,7 @@ import numpy as np
 from scipy.special import stdtrit
 
 from .constants import Constants, load_constants, write_constants
-from .quantities import CONSTANT_FIELDS, RunContext
+from .quantities import CONSTANT_FIELDS, DERIVATIVE_KEYS, RunContext
 from .demod import ForcedDemod, FreeDemod, demod_record
 from .effects import effect, split_ref
 from .effects.base import RecordInfo
@@ -130,11 +130,6 @@ def scale_warning(factor: float, source: str) -> str:
     """What a reduction widened by a Birge ratio ``factor`` says (one text for every run of a version pair)."""
     return (f"standard errors and intervals widened by {factor:.3g} (the Birge ratio sqrt(chi2/dof) of "
             f"{source or 'a fit behind the versions'}): the model is known to be incomplete")
-
-
-#: the derivatives a reduction states with a standard error (JSON keys)
-DERIVATIVE_KEYS = ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad", "Cmq_plus_Cmalphadot", "Cmalpha",
-                   "Cnr_minus_Cnbetadot_cos_alpha", "Cnbeta_cos_alpha")
 
 
 def hold_stderr(results: dict[str, Any], previous: dict[str, Any], why: str) -> dict[str, Any]:

@@ -15,10 +15,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 import scipy.stats
+
+from .demod import demod_forced
+from .errors import FitError
 
 __all__ = ["BLOCKS", "LEVEL", "SteadyCheck", "steady_state", "forced_record_steadiness", "unsteady_records"]
 
@@ -128,12 +131,10 @@ def forced_record_steadiness(record: Any, dm: Any, level: float = LEVEL) -> Stea
                         record=record.header.run_id, level=level)
 
 
-def unsteady_records(runs: Any, level: float = LEVEL) -> list[tuple[Any, str]]:
-    """``(record, detail)`` of every forced record in ``runs`` that is not steady over the span its
-    demodulation fits, or whose start transient lasts the whole record."""
-    from .demod import demod_forced
-    from .errors import FitError
-
+def unsteady_records(runs: Iterable[Any], level: float = LEVEL) -> list[tuple[Any, dict[str, Any]]]:
+    """``(record, problem)`` of every forced record in ``runs`` that is not steady over the span its
+    demodulation fits (``problem``: :meth:`SteadyCheck.to_dict`), or whose start transient lasts the whole
+    record (``{"record", "steady": False, "detail"}``)."""
     out = []
     for r in runs:
         if r.header.technique != "forced":
@@ -141,8 +142,8 @@ def unsteady_records(runs: Any, level: float = LEVEL) -> list[tuple[Any, str]]:
         try:
             chk = forced_record_steadiness(r, demod_forced(r.t_s, r.channels), level)
         except FitError as exc:
-            out.append((r, str(exc)))
+            out.append((r, {"record": r.header.run_id, "steady": False, "detail": str(exc)}))
             continue
         if chk is not None and not chk.steady:
-            out.append((r, chk.detail))
+            out.append((r, chk.to_dict()))
     return out

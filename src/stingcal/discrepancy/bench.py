@@ -94,9 +94,10 @@ _BRIDGE_FAULTS = ("bridge_nonlinearity", "hysteresis")
 _PREDICTION_Z = 3.0
 
 
-def _angle_curve(campaign: Campaign, term: str, baseline: set[str]) -> tuple[Any, str] | None:
-    """The flexure-angle session's regression with the angle-session form of a stiffness-session bridge
-    term (``flexure_V^n`` -> ``applied_angle_rad^n``; ``unload`` and loops keep their names)."""
+def _angle_curve(campaign: Campaign, term: str, baseline: set[str]) -> tuple[str, Any, str] | None:
+    """The flexure-angle session (its id) and its regression with the angle-session form of a
+    stiffness-session bridge term (``flexure_V^n`` -> ``applied_angle_rad^n``; ``unload`` and loops keep
+    their names)."""
     angle = next((x for x in campaign.bench if x.header.kind == "flexure_angle"), None)
     if angle is None:
         return None
@@ -108,7 +109,7 @@ def _angle_curve(campaign: Campaign, term: str, baseline: set[str]) -> tuple[Any
                             tuple(terms + ([a_term] if a_term not in terms else [])))
     except (RankDeficientError, FitError, InputDataError, KeyError, ValueError):
         return None
-    return (fa, a_term) if a_term in fa.terms else None
+    return (angle.header.session_id, fa, a_term) if a_term in fa.terms else None
 
 
 def _linear_reading(fa: Any, a_term: str, coef: float, df: Any, term: str) -> np.ndarray:
@@ -150,27 +151,26 @@ def _bridge_prediction(campaign: Campaign, kind: str, df: Any, eff: str, extra: 
             f"session too, and that session cannot carry {term} (no such session, or it was not loaded both ways): "
             "the data do not say whether the bridge or the flexure does this; an angle session loaded up and back "
             "down would")}
-    fa, a_term = got
+    sid, fa, a_term = got
     i_a = fa.terms.index(a_term)
     c_a, se_a = float(fa.params[i_a]), float(fa.stderr[i_a])
 
-    def remaining(coef: float) -> tuple[float, float, Any]:
+    def remaining(coef: float) -> tuple[float, float]:
         d2 = df.copy()
         d2["flexure_V"] = _linear_reading(fa, a_term, coef, df, term)
         f2 = fit_regression(kind, d2, e_fit.response, tuple(e_fit.terms))
         j = f2.terms.index(term)
-        return float(f2.params[j]), float(f2.stderr[j]), f2
+        return float(f2.params[j]), float(f2.stderr[j])
 
     try:
-        b, se_b, _ = remaining(c_a)
-        b_hi, _, _ = remaining(c_a + se_a)
+        b, se_b = remaining(c_a)
+        b_hi, _ = remaining(c_a + se_a)
     except (RankDeficientError, FitError, InputDataError, ValueError, ZeroDivisionError):
         return None
     se = math.hypot(se_b, b_hi - b)
     z = b / se if se > 0 else math.inf
     if abs(z) <= _PREDICTION_Z:
         return None
-    sid = next(x.header.session_id for x in campaign.bench if x.header.kind == "flexure_angle")
     detail = (f"a fault of the flexure bridge acts on every session that reads it, with one set of parameters: "
               f"with the flexure-angle session {sid}'s fit of it ({a_term} = {c_a:.4g} +- {se_a:.2g}) taken out of "
               f"this session's readings, {term} still has {b:.4g} +- {se:.2g} (z = {z:.1f}): the curve is not "

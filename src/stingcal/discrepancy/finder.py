@@ -10,13 +10,12 @@ import scipy.optimize
 import scipy.stats
 
 from ..constants import Constants
-from ..demod import demod_forced
 from ..effects import EFFECTS, check_terms, moves
 from ..effects.bridges import KIND_RESPONSE
 from ..errors import FitError, RankDeficientError, StingcalError
 from ..formats import Campaign
 from ..session_fits import fit_regression
-from ..steady import forced_record_steadiness
+from ..steady import unsteady_records
 from .bench import _baseline_terms, _bench_candidates, _bench_scope
 from .harmonics import _harmonic_scope
 from .records_fit import _constants, _fit_records, _record_items, _sting_calibrated, _sting_source, _weighted_fit
@@ -132,17 +131,8 @@ def _set_aside_unsteady(campaign: Campaign) -> tuple[list[dict[str, Any]], Campa
     (:mod:`stingcal.steady`), and the campaign without them when enough records remain to fit the tare
     equations (three); a record whose transient lasts it whole is one too.  A signal problem is named,
     never explained by a physics term."""
-    problems: list[dict[str, Any]] = []
-    for r in campaign.runs:
-        if r.header.technique != "forced" or r.header.condition not in ("vacuum", "bench"):
-            continue
-        try:
-            chk = forced_record_steadiness(r, demod_forced(r.t_s, r.channels))
-        except FitError as exc:
-            problems.append({"record": r.header.run_id, "steady": False, "detail": str(exc)})
-            continue
-        if chk is not None and not chk.steady:
-            problems.append(chk.to_dict())
+    problems = [p for _, p in unsteady_records(r for r in campaign.runs
+                                                if r.header.condition in ("vacuum", "bench"))]
     bad = {p["record"] for p in problems}
     kept = [r for r in campaign.runs if r.header.run_id not in bad]
     usable = [r for r in kept if r.header.condition in ("vacuum", "bench")]

@@ -114,7 +114,9 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         chi2_p = float(scipy.stats.chi2.sf(cur.rss, dof))
         if chi2_p < alpha:
             worst = items[int(np.argmax(cur.per_record))].run_id
-            sig, prop = _describe_records(items, c, cur, whiten, sting_src, prefer, t_ref)
+            # the generic library differentiated through the final fit, once: the proposal and the second look
+            lib = _generic_columns(items, c, cur, whiten, sting_src, t_ref)
+            sig, prop = _describe_records(items, c, cur, whiten, lib, prefer)
             unexplained.append({"where": {"records": sig.get("records", [worst]), "sessions": [],
                                           "channel": sig.get("channel", ""),
                                           "detail": f"tare-equation residual chi2 = {cur.rss:.3g} on {dof} dof "
@@ -125,7 +127,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                                 "signature": sig, "proposal": prop, "chi2": float(cur.rss), "dof": int(dof),
                                 "birge_ratio": math.sqrt(max(cur.rss / dof, 1.0))})
             if prop is not None:
-                _second_look_against(prop, findings, unresolved, items, c, cur, whiten, sting_src, alpha, t_ref)
+                _second_look_against(prop, findings, unresolved, items, c, cur, lib, alpha)
     joint = _joint_parameters(cur, items, _prior_of(c).names, findings + unresolved)
     summary = {"rms_start": math.sqrt(start.rss / start.n), "rms_end": math.sqrt(cur.rss / cur.n),
                "rms_end_per_dof": math.sqrt(cur.rss / max(cur.n - cur.k, 1)), "dof_end": cur.n - cur.k,
@@ -193,10 +195,11 @@ def _generic_columns(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list
     return cols
 
 
-def _describe_records(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str,
-                      prefer: tuple[str, ...] = (), t_ref: float | None = None
+def _describe_records(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray],
+                      lib: dict[str, tuple[np.ndarray, str]], prefer: tuple[str, ...] = ()
                       ) -> tuple[dict[str, Any], dict[str, Any] | None]:
-    """Signature and best generic term of what the records' final fit leaves (:mod:`stingcal.unexplained`)."""
+    """Signature and best generic term (of ``lib``, :func:`_generic_columns`) of what the records' final fit
+    leaves (:mod:`stingcal.unexplained`)."""
     cov = _covariates(items, c, whiten)
     n_rec = 2 * len(items)
     harm: dict[str, dict[int, int]] = {}
@@ -213,7 +216,7 @@ def _describe_records(items: list[_Rec], c: Constants, fit: _RecFit, whiten: lis
     sig = records_signature(cov, fit.r[:n_rec], {ch: {f"order {h}": n for h, n in d.items()} for ch, d in harm.items()})
     if harm:
         sig["channel"] = max(harm, key=lambda ch: sum(harm[ch].values()))
-    prop = propose(fit.r, fit.jac, _generic_columns(items, c, fit, whiten, sting_src, t_ref), prefer=prefer)
+    prop = propose(fit.r, fit.jac, lib, prefer=prefer)
     if prop is not None:
         prop["scope"] = "records"
         prop["evidence"] = _evidence(sig) + [f"{t}: the bench points to it" for t in prop["term"].split(" + ")
@@ -238,12 +241,11 @@ def _evidence(sig: dict[str, Any]) -> list[str]:
 
 
 def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolved: list[Finding],
-                         items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str,
-                         alpha: float, t_ref: float | None = None) -> None:
+                         items: list[_Rec], c: Constants, fit: _RecFit, lib: dict[str, tuple[np.ndarray, str]],
+                         alpha: float) -> None:
     """Demote an accepted records finding that the best generic term explains as well: with the generic
     term in the (linearised) model, dropping the finding's parameters must still worsen the fit
     significantly, or the catalogue effect was only the nearest look-alike of physics it does not hold."""
-    lib = _generic_columns(items, c, fit, whiten, sting_src, t_ref)
     chosen = prop["term"].split(" + ")
     names = [nm for nm, _, _ in _layout(fit.effects, items, _prior_of(c).names, fit.sting_rows)]
     n = len(fit.r)

@@ -17,13 +17,13 @@ from .catalog import version_state
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow,
                      ReductionRow, RunRow, TareSource, TareVersion)
 from .tables import version_label
+from ..quantities import DERIVATIVE_KEYS
 from .versions import version_terms
 
 __all__ = ["StoreQueries", "state_of", "summary_values"]
 
 #: the run quantities an audit and a campaign report compare before and after an amendment
-SUMMARY_KEYS = ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad", "Cmq_plus_Cmalphadot", "Cmalpha",
-                "Cnr_minus_Cnbetadot_cos_alpha", "Cnbeta_cos_alpha")
+SUMMARY_KEYS = DERIVATIVE_KEYS
 
 
 def state_of(session: Session, version: CalibrationVersion | TareVersion) -> str:

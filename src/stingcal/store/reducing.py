@@ -127,8 +127,9 @@ class ReductionMixin:
                 pair = (lk.calibration, lk.tare)
                 if pair not in pairs:
                     cal, tv = self._version(s, lk.calibration), self._version(s, lk.tare)
-                    factor, why, unexplained = self._version_scale(s, cal, tv)
-                    pairs[pair] = (cal.id, tv.id, self._version_warnings(s, cal, tv, factor, why))
+                    d = self._latest_diagnosis(s, cal, tv)
+                    factor, why, unexplained = self._version_scale(tv, d)
+                    pairs[pair] = (cal.id, tv.id, self._version_warnings(cal, tv, d, factor, why))
                     constants[pair] = replace(constants_of(cal, tv), stderr_scale=factor, stderr_scale_source=why)
                     if unexplained:
                         holds[pair] = unexplained
@@ -256,10 +257,16 @@ class ReductionMixin:
                 raise RecordNotFound(f"no run {rid!r} in the store: import its campaign first")
         return out
 
-    def _version_warnings(self, s: Session, cal: CalibrationVersion, tv: TareVersion, factor: float = 1.0,
-                          why: str = "") -> list[str]:
+    def _latest_diagnosis(self, s: Session, cal: CalibrationVersion, tv: TareVersion) -> DiagnosisRow | None:
+        """The latest diagnosis recorded against a version pair, if any."""
+        return s.execute(select(DiagnosisRow).where(DiagnosisRow.calibration_pk == cal.id,
+                                                    DiagnosisRow.tare_pk == tv.id)
+                         .order_by(DiagnosisRow.id.desc()).limit(1)).scalar()
+
+    def _version_warnings(self, cal: CalibrationVersion, tv: TareVersion, d: DiagnosisRow | None,
+                          factor: float = 1.0, why: str = "") -> list[str]:
         """What is known to be incomplete about a version pair: a failed one-I_y test, and what the latest
-        diagnosis against the pair left (an unexplained residual, findings not applied); the Birge ratio
+        diagnosis ``d`` against the pair left (an unexplained residual, findings not applied); the Birge ratio
         every run of the pair is widened by (:meth:`_version_scale`), in the reduction's own words."""
         out = []
         if factor > 1.0:
@@ -273,8 +280,6 @@ class ReductionMixin:
                        f"{one.get('chi2', float('nan')):.3g} on {one.get('dof')} dof, p = {one.get('p_value', 0):.2g}): "
                        "the tare model leaves physics out; run 'stingcal diagnose' on the campaign")
         out += [f"{tv.label}: {w}" for w in (tv.diagnostics or {}).get("warnings", [])]
-        d = s.execute(select(DiagnosisRow).where(DiagnosisRow.calibration_pk == cal.id, DiagnosisRow.tare_pk == tv.id)
-                      .order_by(DiagnosisRow.id.desc()).limit(1)).scalar()
         if d is not None:
             have = set(calibration_terms(cal)) | set(tare_terms(tv))
             for u in d.result.get("unexplained", []):
@@ -290,10 +295,10 @@ class ReductionMixin:
                                "carry: not corrected")
         return out
 
-    def _version_scale(self, s: Session, cal: CalibrationVersion, tv: TareVersion) -> tuple[float, str, str]:
+    def _version_scale(self, tv: TareVersion, d: DiagnosisRow | None) -> tuple[float, str, str]:
         """How much to widen what is reduced with a version pair, and why: the largest Birge ratio
         ``sqrt(chi2 / dof)`` (never below 1) of a consistency test behind it that failed: the tare's one-I_y
-        test, or the unexplained records residual the latest diagnosis against the pair left.  (A bench
+        test, or the unexplained records residual the latest diagnosis ``d`` against the pair left.  (A bench
         session's lack of fit needs none: its OLS standard errors already scale with its residual.)
         The third element names that diagnosis's unexplained residual ("" when there is none)."""
         cands = [(1.0, "")]
@@ -301,8 +306,6 @@ class ReductionMixin:
         if one and not one.get("consistent", True) and one.get("dof"):
             cands.append((math.sqrt(max(float(one["chi2"]) / float(one["dof"]), 1.0)),
                           f"{tv.label}'s one-I_y test (chi2 = {float(one['chi2']):.3g} on {one['dof']} dof)"))
-        d = s.execute(select(DiagnosisRow).where(DiagnosisRow.calibration_pk == cal.id, DiagnosisRow.tare_pk == tv.id)
-                      .order_by(DiagnosisRow.id.desc()).limit(1)).scalar()
         unexplained = ""
         for u in (d.result.get("unexplained", []) if d is not None else []):
             if u.get("chi2") and u.get("dof"):
