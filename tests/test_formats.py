@@ -228,3 +228,50 @@ def test_check_lists_every_problem_and_load_raises_with_all(camp):
     with pytest.raises(InputDataError) as exc:
         load_campaign(camp)
     assert len(exc.value.problems) == 2 and isinstance(exc.value, ValueError)
+
+
+# ----------------------------------------------------------------- policy, test entries, check sessions
+def test_rig_policy_and_test_entry_read_in_base_units(camp):
+    _edit_json(camp / "rig.json", lambda d: d.update(test_id="TF-2026-12", policy={
+        "recalibrate_after_days": 180, "recalibrate_after_runs": 2000, "check_tolerance_pct_fs": 0.5,
+        "full_scale": {"applied_moment_inlb": 24.0, "applied_angle_deg": 2.0, "pivot_force_lb": 30.0}}))
+    rig = read_rig(camp / "rig.json")
+    assert rig.test_id == "TF-2026-12"
+    assert rig.policy.recalibrate_after_runs == 2000 and rig.policy.check_tolerance_pct_fs == 0.5
+    assert rig.policy.full_scale["applied_moment_ftlb"] == pytest.approx(2.0)       # 24 in-lb = 2 ft-lb
+    assert rig.policy.full_scale["applied_angle_rad"] == pytest.approx(math.radians(2.0))
+    assert read_rig(write_rig(camp / "again.json", rig)) == rig
+
+
+@pytest.mark.parametrize("policy, where, what", [
+    ({"check_tolerance_pct_fs": -0.25}, "policy.check_tolerance_pct_fs", "must be positive"),
+    ({"recalibrate_after_runs": 2.5}, "policy.recalibrate_after_runs", "whole number"),
+    ({"full_scale": {"applied_moment_V": 2.0}}, "policy.full_scale.applied_moment_V", "unit"),
+    ({"full_scale": {"beam_V": 2.0}}, "policy.full_scale.beam_V", "unknown name"),
+])
+def test_bad_policy_is_named(camp, policy, where, what):
+    _edit_json(camp / "rig.json", lambda d: d.update(policy=policy))
+    text = problems_text(camp)
+    assert f"rig.json (field {where})" in text and what in text
+
+
+def test_check_purpose_is_read_and_a_bad_one_named(camp):
+    _edit_json(camp / "bench/B-0001.json", lambda d: d.update(purpose="check"))
+    assert read_bench(camp / "bench/B-0001.csv").header.purpose == "check"
+    assert read_bench(camp / "bench/B-0002.csv").header.purpose == "calibration"      # absent: calibration
+    _edit_json(camp / "bench/B-0001.json", lambda d: d.update(purpose="verification"))
+    assert "B-0001.json (field purpose): 'verification' is not one of calibration, check" in problems_text(camp)
+
+
+def test_fields_added_later_keep_the_content_hashes():
+    """A rig without test entry or policy, and a calibration session, hash as their plain form without the
+    new fields (the stores made before them keep their hashes)."""
+    from stingcal.hashing import canonical_json, content_hash, to_plain
+
+    rig = read_rig(SAMPLE / "rig.json")
+    plain = to_plain(rig)
+    assert "test_id" not in plain and "policy" not in plain
+    assert content_hash(rig) == content_hash(json.loads(canonical_json(plain)))
+    assert "test_id" in to_plain(replace(rig, test_id="TF-1"))
+    head = read_bench(SAMPLE / "bench/B-0001.csv").header
+    assert "purpose" not in to_plain(head) and to_plain(replace(head, purpose="check"))["purpose"] == "check"

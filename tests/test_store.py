@@ -50,14 +50,14 @@ def test_upgrade_from_empty_and_round_trip(db_url):
     e = make_engine(db_url)
     assert current_revision(e) is None
     upgrade(e)
-    assert current_revision(e) == head_revision() == "0004"
+    assert current_revision(e) == head_revision() == "0005"
     tables = set(sa.inspect(e).get_table_names())
     assert {"rigs", "runs", "calibration_versions", "tare_versions", "reductions", "audit_log", "records", "reduction_failures"} <= tables
     downgrade(e, "base")
     assert current_revision(e) is None
     assert set(sa.inspect(e).get_table_names()) <= {"alembic_version"}
     upgrade(e)
-    assert current_revision(e) == "0004"
+    assert current_revision(e) == "0005"
     e.dispose()
 
 
@@ -179,6 +179,19 @@ def test_sqlite_import_leaves_the_log_copy_to_a_thread(tmp_path, camp, monkeypat
     st.engine.dispose()
 
 
+def _retag_session(stem, new_id, scale):
+    """A copy of bench session ``stem`` (path without suffix) under ``new_id``, its readings scaled."""
+    import pandas as pd
+
+    head = json.loads(stem.with_suffix(".json").read_text())
+    head["session_id"] = new_id
+    stem.with_name(new_id + ".json").write_text(json.dumps(head))
+    df = pd.read_csv(stem.with_suffix(".csv"))
+    volts = [c for c in df.columns if c.endswith("_V")]
+    df[volts] = df[volts] * scale
+    df.to_csv(stem.with_name(new_id + ".csv"), index=False)
+
+
 def test_failed_import_leaves_database_exactly_as_it_was(store, camp, tmp_path):
     store.import_campaign(camp)
     before = dump(store.engine)
@@ -190,14 +203,18 @@ def test_failed_import_leaves_database_exactly_as_it_was(store, camp, tmp_path):
     with pytest.raises(InputDataError, match=r"XR-0005.csv \(line 401, column 'flexure_V'\): 'oops'"):
         store.import_campaign(bad)
     assert dump(store.engine) == before
-    # a conflict found while writing (a run id already stored with another record) rolls back the rest too
+    # a conflict found while writing (a run id of this rig and test entry already stored with another record)
+    # rolls back the rest too: the new session of the same campaign is not kept
     other = tmp_path / "other"
-    small_campaign(other, seed=13, rig_id="VKF-2", prefix="Y")
-    shutil.copy(camp / "runs/R-0001.json", other / "runs/YR-0009.json")  # header says R-0001, data differ
-    data = json.loads((other / "runs/YR-0009.json").read_text())
-    data["rig_id"] = "VKF-2"
-    (other / "runs/YR-0009.json").write_text(json.dumps(data))
-    with pytest.raises(InputDataError, match="run 'R-0001' is already stored with another record"):
+    shutil.copytree(camp, other)
+    lines = (other / "runs/R-0001.csv").read_text().splitlines()
+    cells = lines[400].split(",")
+    cells[1] = repr(float(cells[1]) + 1e-3)                                   # header says R-0001, data differ
+    lines[400] = ",".join(cells)
+    (other / "runs/R-0001.csv").write_text("\n".join(lines) + "\n")
+    _retag_session(other / "bench/B-0001", "B-0099", scale=1.001)
+    with pytest.raises(InputDataError, match="run 'R-0001' of rig 'VKF-1B', no test entry .* is already stored "
+                                             "with another record"):
         store.import_campaign(other)
     assert dump(store.engine) == before
 

@@ -12,7 +12,7 @@ import hashlib
 import json
 import math
 import sys
-from dataclasses import fields, is_dataclass
+from dataclasses import MISSING, fields, is_dataclass
 from datetime import datetime, timezone
 from typing import TYPE_CHECKING, Any
 
@@ -44,7 +44,8 @@ def to_plain(obj: Any, nonfinite: str = "raise") -> Any:
     if t is list or t is tuple:
         return [to_plain(v, nonfinite) for v in obj]
     if is_dataclass(obj) and not isinstance(obj, type):  # field by field: asdict would deep-copy everything first
-        return {f.name: to_plain(getattr(obj, f.name), nonfinite) for f in fields(obj)}
+        return {f.name: to_plain(getattr(obj, f.name), nonfinite) for f in fields(obj)
+                if not (f.metadata.get("omit_default") and _is_default(f, getattr(obj, f.name)))}
     if isinstance(obj, dict):
         return {str(k): to_plain(v, nonfinite) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
@@ -68,6 +69,16 @@ def to_plain(obj: Any, nonfinite: str = "raise") -> Any:
     if isinstance(obj, datetime):
         return obj.astimezone(timezone.utc).isoformat().replace("+00:00", "Z")
     return obj
+
+
+def _is_default(f: Any, value: Any) -> bool:
+    """Whether dataclass field ``f`` holds its default (a field marked ``omit_default`` is then left out of
+    the plain form, so that a field added later keeps the content hashes made before it)."""
+    if f.default is not MISSING:
+        return bool(value == f.default)
+    if f.default_factory is not MISSING:
+        return bool(value == f.default_factory())
+    return False
 
 
 def canonical_json(obj: Any) -> str:

@@ -207,7 +207,8 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
     rig_id = camp.rig.rig_id
     bad = {p.file for p in imp.signal_problems}
     # versions with the same content as stored ones are reused: a process run again (or after a kill) adds none
-    cal_label, cs = imp.calibration or store.fit_bench(rig_id, [s.header.session_id for s in camp.bench], reuse=True)
+    cal_label, cs = imp.calibration or store.fit_bench(rig_id, [s.header.session_id for s in camp.bench
+                                                                           if s.header.purpose != "check"], reuse=True)
     say(f"bench fit {cal_label}")
     tare_runs = [r.header.run_id for r in camp.runs
                  if r.header.condition in ("vacuum", "bench") and str(r.source) not in bad]

@@ -23,10 +23,11 @@ _WHERE = {
                      "load_campaign", "read_bench", "read_rig", "run_files", "write_bench", "write_rig"), "campaign"),
     **dict.fromkeys(("SIGNAL", "signal_problems"), "quality"),
     **dict.fromkeys(("DEFAULT_TDMS_CHANNELS", "RECORD_SUFFIXES", "read_run", "run_header_json", "write_run"), "records"),
-    **dict.fromkeys(("BENCH_FORMAT", "BENCH_KINDS", "RIG_FORMAT", "RUN_FORMAT"), "schema"),
+    **dict.fromkeys(("BENCH_FORMAT", "BENCH_KINDS", "BENCH_PURPOSES", "FULL_SCALE_FIELDS", "RIG_FORMAT",
+                     "RUN_FORMAT"), "schema"),
     "single_threaded_reading": "tables",
-    **dict.fromkeys(("BenchHeader", "BenchSession", "Campaign", "Flow", "ModelInfo", "Rig", "RunHeader", "RunRecord",
-                     "StaticLoads"), "types"),
+    **dict.fromkeys(("BenchHeader", "BenchSession", "Campaign", "Flow", "ModelInfo", "Rig", "RigPolicy", "RunHeader",
+                     "RunRecord", "StaticLoads", "DEFAULT_CHECK_TOLERANCE_PCT_FS"), "types"),
 }
 
 
@@ -44,7 +45,8 @@ def __dir__() -> list[str]:
 
 __all__ = [
     "RIG_FORMAT", "BENCH_FORMAT", "RUN_FORMAT", "BENCH_KINDS", "RECORD_SUFFIXES", "DEFAULT_TDMS_CHANNELS",
-    "ModelInfo", "Rig", "BenchHeader", "BenchSession", "Flow", "StaticLoads", "RunHeader", "RunRecord", "Campaign",
+    "ModelInfo", "Rig", "RigPolicy", "DEFAULT_CHECK_TOLERANCE_PCT_FS", "BENCH_PURPOSES", "FULL_SCALE_FIELDS",
+    "BenchHeader", "BenchSession", "Flow", "StaticLoads", "RunHeader", "RunRecord", "Campaign",
     "read_rig", "read_bench", "read_run", "write_rig", "write_bench", "write_run", "run_header_json",
     "blocking", "check_campaign", "check_members", "read_rig_and_bench", "load_campaign", "run_files", "convert_campaign", "single_threaded_reading",
     "SIGNAL", "signal_problems",

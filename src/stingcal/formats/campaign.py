@@ -19,17 +19,38 @@ from .records import RECORD_SUFFIXES, read_run, write_run
 from .schema import (_BENCH_COMMON, _BENCH_HEADER_SCHEMA, _RIG_SCHEMA, BENCH_FORMAT, BENCH_KINDS, RIG_FORMAT, _iso,
                      _load_json, _parse_object, _raise_if, _write_json)
 from .tables import read_csv_table, write_csv_table
-from .types import BenchHeader, BenchSession, Campaign, ModelInfo, Rig
+from .types import DEFAULT_CHECK_TOLERANCE_PCT_FS, BenchHeader, BenchSession, Campaign, ModelInfo, Rig, RigPolicy
 
 
 # --------------------------------------------------------------------------- rig
-def _rig_from(d: dict[str, Any]) -> Rig:
+def _policy_from(p: dict[str, Any] | None, file: str, problems: list[Problem]) -> RigPolicy | None:
+    """The rig's policy, each number checked positive (a count whole); None when rig.json has none."""
+    if p is None:
+        return None
+    start = len(problems)
+    for key, value in [(k, v) for k, v in p.items() if k != "full_scale"] + \
+            [(f"full_scale.{k}", v) for k, v in (p.get("full_scale") or {}).items()]:
+        if not value > 0:
+            problems.append(Problem(file, f"field policy.{key}", f"must be positive, found {value!r}"))
+    runs = p.get("recalibrate_after_runs")
+    if runs is not None and runs != int(runs):
+        problems.append(Problem(file, "field policy.recalibrate_after_runs", f"must be a whole number, found {runs!r}"))
+    if len(problems) > start:
+        return None
+    return RigPolicy(recalibrate_after_days=p.get("recalibrate_after_days"),
+                     recalibrate_after_runs=None if runs is None else int(runs),
+                     check_tolerance_pct_fs=p.get("check_tolerance_pct_fs", DEFAULT_CHECK_TOLERANCE_PCT_FS),
+                     full_scale=dict(p.get("full_scale") or {}))
+
+
+def _rig_from(d: dict[str, Any], policy: RigPolicy | None) -> Rig:
     m = d["model"]
     model = ModelInfo(name=m.get("name", ""), mass_slug=m["mass_slug"], x_cg_ft=m["x_cg_ft"],
                       ref_area_ft2=m["ref_area_ft2"], ref_chord_ft=m["ref_chord_ft"],
                       ref_span_ft=m["ref_span_ft"], z_cg_ft=m.get("z_cg_ft"))
     return Rig(rig_id=d["rig_id"], plane=d["plane"], model=model,
-               sting_gage_instrumented=d["sting_gage_instrumented"], description=d.get("description", ""))
+               sting_gage_instrumented=d["sting_gage_instrumented"], description=d.get("description", ""),
+               test_id=d.get("test_id", ""), policy=policy)
 
 
 def read_rig(path: str | Path, problems: list[Problem] | None = None) -> Rig | None:
@@ -52,9 +73,10 @@ def read_rig(path: str | Path, problems: list[Problem] | None = None) -> Rig | N
     start = len(probs)
     raw = _load_json(path, probs)
     d = _parse_object(raw, _RIG_SCHEMA, str(path), "", probs) if raw is not None else {}
+    policy = _policy_from(d.get("policy"), str(path), probs)
     if own:
         _raise_if(probs)
-    return _rig_from(d) if len(probs) == start else None
+    return _rig_from(d, policy) if len(probs) == start else None
 
 
 def write_rig(path: str | Path, rig: Rig) -> Path:
@@ -66,10 +88,28 @@ def write_rig(path: str | Path, rig: Rig) -> Path:
                              "ref_span_ft": m.ref_span_ft}
     if m.z_cg_ft is not None:
         model["z_cg_ft"] = m.z_cg_ft
-    _write_json(path, {"format": RIG_FORMAT, "rig_id": rig.rig_id, "description": rig.description,
-                       "plane": rig.plane, "model": model,
-                       "sting_gage_instrumented": rig.sting_gage_instrumented})
+    out: dict[str, Any] = {"format": RIG_FORMAT, "rig_id": rig.rig_id}
+    if rig.test_id:
+        out["test_id"] = rig.test_id
+    out.update({"description": rig.description, "plane": rig.plane, "model": model,
+                "sting_gage_instrumented": rig.sting_gage_instrumented})
+    if rig.policy is not None:
+        out["policy"] = _policy_json(rig.policy)
+    _write_json(path, out)
     return path
+
+
+def _policy_json(policy: RigPolicy) -> dict[str, Any]:
+    """``rig.json``'s ``policy`` object (full scales written in the base unit of their column)."""
+    out: dict[str, Any] = {}
+    if policy.recalibrate_after_days is not None:
+        out["recalibrate_after_days"] = policy.recalibrate_after_days
+    if policy.recalibrate_after_runs is not None:
+        out["recalibrate_after_runs"] = policy.recalibrate_after_runs
+    out["check_tolerance_pct_fs"] = policy.check_tolerance_pct_fs
+    if policy.full_scale:
+        out["full_scale"] = dict(policy.full_scale)
+    return out
 
 
 # --------------------------------------------------------------------------- bench
@@ -104,7 +144,8 @@ def read_bench(csv_path: str | Path, problems: list[Problem] | None = None) -> B
     if len(probs) > start or cols is None:
         return None
     header = BenchHeader(session_id=hdr["session_id"], rig_id=hdr["rig_id"], kind=kind,
-                         started_at=hdr["started_at"], operator=hdr.get("operator", ""), notes=hdr.get("notes", ""))
+                         started_at=hdr["started_at"], operator=hdr.get("operator", ""), notes=hdr.get("notes", ""),
+                         purpose=hdr.get("purpose", "calibration"))
     return BenchSession(header=header, points=cols, source=csv_path)
 
 
@@ -119,6 +160,8 @@ def write_bench(folder: str | Path, session: BenchSession, units: dict[str, str]
     h = session.header
     header = {"format": BENCH_FORMAT, "session_id": h.session_id, "rig_id": h.rig_id, "kind": h.kind,
               "started_at": _iso(h.started_at), "operator": h.operator, "notes": h.notes}
+    if h.purpose != "calibration":
+        header["purpose"] = h.purpose
     csv_path = folder / f"{h.session_id}.csv"
     _write_json(csv_path.with_suffix(".json"), header)
     cols = session.columns

@@ -51,14 +51,36 @@ _MODEL_FIELDS = {
     "ref_span": _Field("length"),
 }
 
+#: the loads a bench column applies (the check-load full scales are keyed by them, formats sheet "Rig policy")
+FULL_SCALE_FIELDS = {
+    "applied_moment": _Field("moment", required=False),
+    "applied_angle": _Field("angle", required=False),
+    "normal_load": _Field("force", required=False),
+    "axial_load": _Field("force", required=False),
+    "pivot_force": _Field("force", required=False),
+    "pivot_moment": _Field("moment", required=False),
+}
+
+_POLICY_FIELDS = {
+    "recalibrate_after_days": _Field("number", required=False),
+    "recalibrate_after_runs": _Field("number", required=False),
+    "check_tolerance_pct_fs": _Field("number", required=False),
+    "full_scale": _Field("object", required=False, sub=FULL_SCALE_FIELDS),
+}
+
 _RIG_SCHEMA = {
     "format": _Field("text", choices=(RIG_FORMAT,)),
     "rig_id": _Field("id"),
+    "test_id": _Field("id", required=False),
     "description": _Field("text", required=False),
     "plane": _Field("text", choices=("pitch", "yaw")),
     "model": _Field("object", sub=_MODEL_FIELDS),
     "sting_gage_instrumented": _Field("bool"),
+    "policy": _Field("object", required=False, sub=_POLICY_FIELDS),
 }
+
+#: a bench session's ``purpose`` (formats sheet, "Check-load sessions"); absent means ``calibration``
+BENCH_PURPOSES = ("calibration", "check")
 
 BENCH_KINDS: dict[str, dict[str, _Field]] = {
     "beam": {
@@ -99,6 +121,7 @@ _BENCH_HEADER_SCHEMA = {
     "started_at": _Field("datetime"),
     "operator": _Field("text", required=False),
     "notes": _Field("text", required=False),
+    "purpose": _Field("text", required=False, choices=BENCH_PURPOSES),
 }
 
 _FLOW_FIELDS = {

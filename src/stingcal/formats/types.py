@@ -38,15 +38,55 @@ class ModelInfo:
     z_cg_ft: float | None = None
 
 
+#: a field left out of a dataclass's plain (stored, hashed) form while it holds its default: fields added
+#: after stores and hashes existed keep the old content hashes (:func:`stingcal.hashing.to_plain`)
+OMIT_DEFAULT = {"omit_default": True}
+
+
+@dataclass(frozen=True)
+class RigPolicy:
+    """What the laboratory requires of a rig's calibrations (``rig.json``'s optional ``policy``).
+
+    Attributes
+    ----------
+    recalibrate_after_days : float or None [day]
+        A calibration (and tare) older than this is due; None: nothing is due by age.
+    recalibrate_after_runs : int or None
+        Due once this many runs were reduced with the version; None: nothing is due by count.
+    check_tolerance_pct_fs : float [% of full scale]
+        A check point fails when its error, as the load it stands for, exceeds this.
+    full_scale : dict
+        Canonical bench column name (``applied_moment_ftlb``, ``applied_angle_rad``, ``pivot_force_lb``...)
+        to its full-scale load in base units; a column not named takes the largest load of that column
+        the calibration's own sessions applied.
+    """
+
+    recalibrate_after_days: float | None = None
+    recalibrate_after_runs: int | None = None
+    check_tolerance_pct_fs: float = 0.25
+    full_scale: dict[str, float] = field(default_factory=dict)
+
+
+#: the tolerance when a rig has no policy [% of full scale] (formats sheet, "Rig policy")
+DEFAULT_CHECK_TOLERANCE_PCT_FS = 0.25
+
+
 @dataclass(frozen=True)
 class Rig:
-    """Contents of ``rig.json`` (no calibration constants)."""
+    """Contents of ``rig.json`` (no calibration constants).
+
+    ``test_id`` names the campaign's test entry (runs are numbered per rig and test entry; empty: none
+    named).  ``policy`` is what the laboratory requires of the rig's calibrations (None: no policy).
+    Neither is part of the rig's stored content while it holds its default.
+    """
 
     rig_id: str
     plane: str
     model: ModelInfo
     sting_gage_instrumented: bool
     description: str = ""
+    test_id: str = field(default="", metadata=OMIT_DEFAULT)
+    policy: RigPolicy | None = field(default=None, metadata=OMIT_DEFAULT)
 
 
 @dataclass(frozen=True)
@@ -59,6 +99,8 @@ class BenchHeader:
     started_at: datetime
     operator: str = ""
     notes: str = ""
+    #: ``calibration`` (fitted) or ``check`` (predicted from the version in effect, never fitted)
+    purpose: str = field(default="calibration", metadata=OMIT_DEFAULT)
 
 
 class BenchSession:

@@ -14,7 +14,7 @@ import time
 import weakref
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable, Iterator, TypeVar
+from typing import TYPE_CHECKING, Any, Callable, Iterator, TypeVar
 
 from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.exc import OperationalError, ProgrammingError
@@ -162,21 +162,37 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
     # deferred for start-up time: Alembic
     from alembic import command
 
-    cfg = _config()
-    with engine.begin() as conn:
-        cfg.attributes["connection"] = conn
-        command.upgrade(cfg, revision)
-    _CHECKED.discard(engine)
+    _migrate(engine, lambda cfg: command.upgrade(cfg, revision))
 
 
 def downgrade(engine: Engine, revision: str) -> None:
     # deferred for start-up time: Alembic
     from alembic import command
 
+    _migrate(engine, lambda cfg: command.downgrade(cfg, revision))
+
+
+def _migrate(engine: Engine, step: Any) -> None:
+    """Run an Alembic ``step`` in one transaction.  On SQLite the foreign keys are off while it runs (a
+    migration that recreates a referenced table must be able to drop it; the pragma is a no-op inside a
+    transaction, so it is set on the driver's connection before the transaction opens) and checked after."""
     cfg = _config()
-    with engine.begin() as conn:
-        cfg.attributes["connection"] = conn
-        command.downgrade(cfg, revision)
+    with engine.connect() as conn:
+        sqlite = engine.dialect.name == "sqlite"
+        if sqlite:
+            conn.connection.dbapi_connection.execute("PRAGMA foreign_keys=OFF")  # type: ignore[union-attr]
+        try:
+            with conn.begin():
+                cfg.attributes["connection"] = conn
+                step(cfg)
+                if sqlite:
+                    broken = conn.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
+                    if broken:
+                        raise StingcalError(f"the migration left {len(broken)} rows whose foreign keys point nowhere "
+                                         f"(first: {tuple(broken[0])}); nothing was changed")
+        finally:
+            if sqlite:
+                conn.connection.dbapi_connection.execute("PRAGMA foreign_keys=ON")  # type: ignore[union-attr]
     _CHECKED.discard(engine)
 
 

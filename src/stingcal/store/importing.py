@@ -7,7 +7,7 @@ stored (by content hash) is skipped; a run stored before the store kept records 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -89,7 +89,8 @@ class ImportMixin:
             fitted = None
             for i, (summary, found, packed) in enumerate(stream_records(paths, workers, demodulate, pack=True)):
                 if i == 0 and fit_bench and rig_row is not None and bench and not blocking(probs):
-                    fitted = self._fit_bench_meanwhile(s, rig.rig_id, [b.header.session_id for b in bench])
+                    fitted = self._fit_bench_meanwhile(s, rig.rig_id, [b.header.session_id for b in bench
+                                                                         if b.header.purpose != "check"])
                 probs.extend(found)
                 if summary is None:
                     continue
@@ -98,12 +99,12 @@ class ImportMixin:
                     continue  # read on, to report every problem; nothing more is written
                 pending.append((summary, packed))
                 if len(pending) >= 100:
-                    self._import_runs(s, rig_row, pending, seen, radded, rskipped, progress)
+                    self._import_runs(s, rig_row, rig.test_id, pending, seen, radded, rskipped, progress)
                     pending.clear()
             check_members(root, rig, bench, [(r.header, r.source) for r in camp.runs], probs)
             if blocking(probs):
                 raise InputDataError(blocking(probs))
-            self._import_runs(s, rig_row, pending, seen, radded, rskipped, progress)
+            self._import_runs(s, rig_row, rig.test_id, pending, seen, radded, rskipped, progress)
             return ImportReport(rig.rig_id, tuple(added), tuple(skipped), tuple(radded), tuple(rskipped), camp,
                                 tuple(p for p in probs if p.kind == "signal"), fitted)
 
@@ -132,30 +133,36 @@ class ImportMixin:
             if s.execute(select(BenchSessionRow.id).where(BenchSessionRow.content_hash == h)).first():
                 skipped.append(b.header.session_id)
                 continue
-            if s.execute(select(BenchSessionRow.id).where(BenchSessionRow.session_id == b.header.session_id)).first():
+            other = s.execute(select(BenchSessionRow.source_path).where(
+                BenchSessionRow.rig_pk == rig.id, BenchSessionRow.session_id == b.header.session_id)).scalar()
+            if other is not None:
                 raise InputDataError(Problem(str(b.source), "field session_id",
-                                             f"session {b.header.session_id!r} is already stored with other "
-                                             "content: a changed session needs a new session_id"))
+                                             f"session {b.header.session_id!r} of rig {rig.rig_id!r} is already "
+                                             f"stored with other content (imported from {other}): a changed "
+                                             "session needs a new session_id"))
             s.add(BenchSessionRow(session_id=b.header.session_id, rig_pk=rig.id, kind=b.header.kind,
                                   started_at=b.header.started_at, operator=b.header.operator,
                                   notes=b.header.notes, points=_points_json(b.columns), content_hash=h,
-                                  source_path=str(Path(b.source).resolve()), imported_at=utcnow()))
+                                  source_path=str(Path(b.source).resolve()), imported_at=utcnow(),
+                                  purpose=b.header.purpose))
             self._log(s, "import", "bench_session", b.header.session_id, sha256=h, source=str(b.source))
             added.append(b.header.session_id)
             if progress:
                 progress(b.header.session_id)
         return added, skipped
 
-    def _import_runs(self, s: Session, rig: Rig, items: list, seen: set[str], radded: list[str],
+    def _import_runs(self, s: Session, rig: Rig, test_id: str, items: list, seen: set[str], radded: list[str],
                      rskipped: list[str], progress: Callable | None) -> None:
-        """Insert a chunk of runs with their raw records (multi-row inserts); skip what is stored."""
+        """Insert a chunk of runs of ``rig``'s test entry ``test_id`` with their raw records (multi-row
+        inserts); skip what is stored.  A run is identified by (rig, test entry, run id)."""
         from .blobs import CODEC  # (numpy: loaded by the import, not by every command that opens the store)
 
         if not items:
             return
         hashes = [sm.record_hash for sm, _ in items]
         known_hashes = self._existing_values(s, RunRow.record_hash, hashes) | seen
-        known_ids = self._existing_values(s, RunRow.run_id, [sm.header.run_id for sm, _ in items])
+        known_ids = self._existing_values(s, RunRow.run_id, [sm.header.run_id for sm, _ in items],
+                                          RunRow.rig_pk == rig.id, RunRow.test_id == test_id)
         have_blobs = self._existing_values(s, RecordBlob.sha256, hashes)
         now, rows, log, blobs = utcnow(), [], [], []
         for sm, packed in items:
@@ -168,11 +175,14 @@ class ImportMixin:
                 rskipped.append(rid)
                 continue
             if rid in known_ids:
+                entry = f"test entry {test_id!r}" if test_id else "no test entry (rig.json names no test_id)"
                 raise InputDataError(Problem(str(sm.source), "field run_id",
-                                             f"run {rid!r} is already stored with another record"))
+                                             f"run {rid!r} of rig {rig.rig_id!r}, {entry}, is already stored "
+                                             "with another record: a changed record needs a new run_id, and "
+                                             "another test entry a test_id in rig.json"))
             seen.add(h)
             known_hashes.add(h)
-            rows.append(dict(run_id=rid, rig_pk=rig.id, technique=sm.header.technique,
+            rows.append(dict(run_id=rid, rig_pk=rig.id, test_id=test_id, technique=sm.header.technique,
                              condition=sm.header.condition, recorded_at=sm.header.recorded_at,
                              header=sm.header_json,
                              n_samples=sm.n_samples, record_hash=h,
@@ -190,15 +200,15 @@ class ImportMixin:
             s.execute(insert(AuditEntry), log)
 
     @staticmethod
-    def _existing_values(s: Session, column: Any, values: list[str]) -> set[str]:
-        """Which of ``values`` are already stored in ``column``."""
+    def _existing_values(s: Session, column: Any, values: list[str], *where: Any) -> set[str]:
+        """Which of ``values`` are already stored in ``column`` (of the rows ``where`` selects)."""
         found: set[str] = set()
         for chunk in in_chunks(values):
-            found.update(s.execute(select(column).where(column.in_(chunk))).scalars())
+            found.update(s.execute(select(column).where(column.in_(chunk), *where)).scalars())
         return found
 
     def _rig(self, s: Session, camp: Any) -> Rig:
-        rig = camp.rig
+        rig = replace(camp.rig, test_id="")  # the test entry is the campaign's, not the rig's
         h = content_hash(rig)
         row = s.execute(select(Rig).where(Rig.rig_id == rig.rig_id)).scalar_one_or_none()
         if row is not None:
@@ -207,7 +217,8 @@ class ImportMixin:
                                              "different content: a changed rig needs a new rig_id"))
             return row
         row = Rig(rig_id=rig.rig_id, plane=rig.plane, description=rig.description, model=jsonable(rig.model),
-                  sting_gage_instrumented=rig.sting_gage_instrumented, content_hash=h, imported_at=utcnow())
+                  sting_gage_instrumented=rig.sting_gage_instrumented, content_hash=h, imported_at=utcnow(),
+                  policy=None if rig.policy is None else jsonable(rig.policy))
         s.add(row)
         s.flush()
         self._log(s, "import", "rig", rig.rig_id, sha256=h)

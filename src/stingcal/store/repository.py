@@ -18,7 +18,7 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
 from .. import __version__
-from ..errors import RecordNotFound, StingcalError
+from ..errors import InputDataError, Problem, RecordNotFound, StingcalError
 from ..formats import BenchHeader, BenchSession, ModelInfo, RunRecord
 from ..hashing import content_hash, jsonable
 from .db import (DEFAULT_DB, HEAD_REVISION, check_schema, current_revision, make_engine, retry_locked,
@@ -98,7 +98,7 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
     @staticmethod
     def _bench(row: BenchSessionRow) -> BenchSession:
         hdr = BenchHeader(session_id=row.session_id, rig_id=row.rig.rig_id, kind=row.kind, started_at=row.started_at,
-                          operator=row.operator, notes=row.notes)
+                          operator=row.operator, notes=row.notes, purpose=row.purpose)
         return BenchSession(header=hdr, points=_points_arrays(row.points), source=Path(row.source_path))
 
     @staticmethod
@@ -151,6 +151,12 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
         if session_ids:
             q = q.where(BenchSessionRow.session_id.in_(session_ids))
         rows = s.execute(q.order_by(BenchSessionRow.started_at)).scalars().all()
+        checks = [r.session_id for r in rows if r.purpose == "check"]
+        if session_ids and checks:
+            raise InputDataError(Problem(f"store:{rig_id}", "sessions", f"{', '.join(checks)}: check-load "
+                                         "sessions are predicted from a calibration, never fitted into one "
+                                         "(stingcal bench check); leave them out"))
+        rows = [r for r in rows if r.purpose != "check"]
         if session_ids and len(rows) != len(set(session_ids)):
             missing = set(session_ids) - {r.session_id for r in rows}
             raise RecordNotFound(f"bench sessions not in the store for rig {rig_id}: {', '.join(sorted(missing))}")

@@ -16,7 +16,7 @@ from datetime import datetime, timezone
 from typing import Any
 
 from sqlalchemy import (JSON, Boolean, CheckConstraint, Column, DateTime, Float, ForeignKey, Index, Integer,
-                        LargeBinary, MetaData, String, Table, Text, TypeDecorator)
+                        LargeBinary, MetaData, String, Table, Text, TypeDecorator, UniqueConstraint)
 
 from ..errors import InputDataError, Problem
 
@@ -75,24 +75,32 @@ rigs = Table(
     "rigs", metadata, _pk(),
     _req("rig_id", String(64), unique=True), _req("plane", String(8)), _req("description", Text, default=""),
     _req("model", JSON), _req("sting_gage_instrumented", Boolean), _req("content_hash", String(64)),
-    _req("imported_at", UTCDateTime))
+    _req("imported_at", UTCDateTime),
+    _opt("policy", JSON))  # what the laboratory requires of its calibrations (migration 0005; NULL: none)
 
-#: a bench session with its raw points in base units
+#: a bench session with its raw points in base units; identified by (rig, session id) (migration 0005)
 bench_sessions = Table(
     "bench_sessions", metadata, _pk(),
-    _req("session_id", String(64), unique=True), _req("rig_pk", Integer, ForeignKey("rigs.id")),
+    _req("session_id", String(64), index=True), _req("rig_pk", Integer, ForeignKey("rigs.id")),
     _req("kind", String(32)), _req("started_at", UTCDateTime), _req("operator", String(64), default=""),
     _req("notes", Text, default=""), _req("points", JSON), _req("content_hash", String(64), unique=True),
-    _req("source_path", Text), _req("imported_at", UTCDateTime))
+    _req("source_path", Text), _req("imported_at", UTCDateTime),
+    #: ``calibration`` (fitted) or ``check`` (a check-load session, predicted, never fitted) (migration 0005)
+    _req("purpose", String(16), default="calibration", server_default="calibration"),
+    UniqueConstraint("rig_pk", "session_id"),
+    CheckConstraint("purpose IN ('calibration', 'check')", name="purpose"))
 
-#: an oscillation record: its header, the hash of its data and where the file lives
+#: an oscillation record: its header, the hash of its data and where the file lives; identified by
+#: (rig, test entry, run id) (migration 0005; the test entry is empty when the campaign named none)
 runs = Table(
     "runs", metadata, _pk(),
-    _req("run_id", String(64), unique=True), _req("rig_pk", Integer, ForeignKey("rigs.id")),
+    _req("run_id", String(64), index=True), _req("rig_pk", Integer, ForeignKey("rigs.id")),
     _req("technique", String(16)), _req("condition", String(16)), _req("recorded_at", UTCDateTime),
     _req("header", JSON), _req("n_samples", Integer), _req("record_hash", String(64), unique=True),
     _req("source_path", Text), _req("imported_at", UTCDateTime),
     _opt("duration_s", Float),  # added by migration 0002
+    _req("test_id", String(64), default="", server_default=""),  # migration 0005
+    UniqueConstraint("rig_pk", "test_id", "run_id"),
     Index("ix_runs_rig_pk_recorded_at", "rig_pk", "recorded_at"))
 
 
