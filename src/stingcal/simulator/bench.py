@@ -39,6 +39,8 @@ class BenchPlan:
     noise_V : float [V]   bridge noise (1 sigma)
     scatter : float       relative scatter of the applied load about its nominal level (recorded exactly)
     z_noise_ft, theta_noise_rad : float  dial-gage and inclinometer noise (sting sessions)
+    purpose : str         ``calibration`` (fitted) or ``check`` (a check-load session: its loads may be any the
+        rig takes, inside or beyond the calibration's; it is predicted from the calibration, never fitted)
     """
 
     kind: str
@@ -56,6 +58,7 @@ class BenchPlan:
     theta_noise_rad: float = 1e-5
     operator: str = "sim"
     notes: str = ""
+    purpose: str = "calibration"
 
 
 def _bench_grid(plan: BenchPlan) -> tuple[np.ndarray, list[str]]:
@@ -149,5 +152,5 @@ def simulate_bench(plan: BenchPlan, rig_id: str, bridges: Bridges, flexure: Flex
     if plan.unload:
         cols["direction"] = np.array(dirs)
     header = BenchHeader(session_id=plan.session_id, rig_id=rig_id, kind=plan.kind, started_at=plan.started_at,
-                         operator=plan.operator, notes=plan.notes)
+                         operator=plan.operator, notes=plan.notes, purpose=plan.purpose)
     return BenchSession(header=header, points=pd.DataFrame(cols))

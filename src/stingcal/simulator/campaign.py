@@ -120,7 +120,8 @@ def spec_from_dict(raw: dict[str, Any], file: str = "<spec>") -> CampaignSpec:
             second_levels=tuple(b.get("second_levels", (0.0,))), third_levels=tuple(b.get("third_levels", (0.0,))),
             repeats=b.get("repeats", 1), unload=b.get("unload", False), read_interval_s=b.get("read_interval_s", 30.0),
             noise_V=b.get("noise_V", 1e-4), scatter=b.get("scatter", 0.0), z_noise_ft=b.get("z_noise_ft", 1e-5),
-            theta_noise_rad=b.get("theta_noise_rad", 1e-5), notes=b.get("notes", "")))
+            theta_noise_rad=b.get("theta_noise_rad", 1e-5), notes=b.get("notes", ""),
+            purpose=b.get("purpose", "calibration")))
     runs = list(raw.get("runs", []))
     for i, run in enumerate(runs):
         for key in ("run_id", "technique", "condition", "recorded_at"):
