@@ -77,13 +77,14 @@ def list_versions(db: str = typer.Option(None, "--db", help=DB_HELP),
         return
     t = Table(title="versions")
     for c in ("version", "rig", "state", "effective from (UTC)", "created", "by", "supersedes", "calibration",
-              "terms", "made by"):
+              "terms", "made by", "approved over a failing check"):
         t.add_column(c)
     for v in rows:
         t.add_row(v["version"], v["rig_id"], v["state"], v["effective_from"], v["created_at"], v["created_by"],
                   v["supersedes"] or "", v.get("calibration", ""),
                   ", ".join(t + (" (generic term, not a named effect)" if t.startswith("generic:") else "")
-                            for t in v["terms"]), v["made_by"])
+                            for t in v["terms"]), v["made_by"],
+                  (v.get("approval") or {}).get("override") or "")
     out.print(t)
 
 

@@ -1,4 +1,4 @@
-"""Versions: bench and tare fits (folder or store), approve, retire."""
+"""Versions: bench and tare fits (folder or store), check-load sessions against them, approve, retire."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from stingcal.errors import InputDataError, Problem
@@ -220,13 +221,80 @@ def _tare_tables(tf: Any) -> None:
               + (f"; rigid sting: p = {rg.p_one_I_y:.3g}" if rg else ""))
 
 
+def _check_table(c: dict[str, Any]) -> Table:
+    r, ld = c["response_unit"], c["load_unit"]
+    rs, ls = c["response"].rsplit("_", 1)[-1], c["load"].rsplit("_", 1)[-1]
+    t = Table(title=f"check session {c['session']} ({c['kind']}, recorded {c['session_started_at']}) against "
+                    f"{c['version']}: {c['verdict'].upper()}")
+    for col in ("point", f"{c['load']} [{ld}]", f"reading {c['response']} [{r}]", f"prediction [{r}]",
+                f"95 % interval [{r}]", f"99.7 % interval [{r}]", "z [se]", f"error as load [{ld}]",
+                "error [% FS]", "verdict"):
+        t.add_column(escape(col))  # (the units' brackets are text, not markup)
+    for p in c["points"]:
+        lo, hi = p[f"pi95_{rs}"]
+        wlo, whi = p[f"pi997_{rs}"]
+        t.add_row(str(p["point"]), f"{p[f'applied_{ls}']:.6g}", f"{p[f'reading_{rs}']:.7g}",
+                  f"{p[f'prediction_{rs}']:.7g}", f"[{lo:.7g}, {hi:.7g}]", f"[{wlo:.7g}, {whi:.7g}]", f"{p['z']:+.2f}",
+                  f"{p[f'error_load_{ls}']:+.3g}", f"{p['error_pct_fs']:+.3f}", p["verdict"])
+    return t
+
+
+@bench_app.command("check")
+@domain_errors
+def bench_check(rig: str = typer.Option(None, help="only this rig's check-load sessions"),
+                session: str = typer.Option(None, "--session", help="only this check-load session"),
+                version: str = typer.Option(None, "--version", help="check against this calibration (CAL-n) "
+                                            "instead of the ones in effect at each session's time"),
+                db: str = typer.Option(None, "--db", "--store", help=DB_HELP),
+                as_json: bool = typer.Option(False, "--json")) -> None:
+    """Predict every check-load point from the calibration in effect at its session's time and judge it.
+
+    Each stored check session (bench/NAME.json "purpose": "check") is checked against the latest approved
+    calibration in effect at its time and the newest draft after it; each point's reading against its
+    prediction with the 95 % and 99.7 % prediction intervals (the version's covariance and its fit's
+    reading noise), the error as the load it stands for and in % of full scale. A point fails beyond the
+    rig's tolerance (0.25 % FS without a policy); a session fails when a point fails, and is inconsistent
+    when its errors together fail a test at 1 %. The results are stored (checking again adds nothing).
+    Exit code 1 when a session fails or is inconsistent.
+    """
+    results = _store(db).check_sessions(rig, session, version)
+    if as_json:
+        emit_json({"sessions": results})
+    else:
+        for c in results:
+            out.print(_check_table(c))
+            jt = c["joint_test"]
+            out.print(f"{c['session']} against {c['version']}: {c['verdict']}; worst point {c['worst_point']} "
+                      f"({c['worst_error_pct_fs']:+.3g} % FS), RMS {c['rms_pct_fs']:.3g} % FS, tolerance "
+                      f"{c['tolerance_pct_fs']:g} % FS of {c[f'full_scale_' + c['load'].rsplit('_', 1)[-1]]:.6g} "
+                      f"{c['load_unit']}; whole session e'C^-1e/n = {jt['statistic']:.3g} on {jt['distribution']}, "
+                      f"p = {jt['p_value']:.3g}" + ("" if c["new"] else " (stored before)"))
+            for n in c.get("notes", []):
+                err.print(f"note ({c['session']}): {n}", markup=False)
+    if any(c["verdict"] != "pass" for c in results):
+        raise typer.Exit(1)
+
+
 @app.command()
 @domain_errors
 def approve(version: str = typer.Argument(..., help="CAL-nnnn or TARE-nnnn"),
             reason: str = typer.Option("", help="why (goes to the audit log)"),
+            override: str = typer.Option(None, "--override", help="approve a calibration that fails a check-load "
+                                         "session anyway, and say why (recorded with the approval and shown "
+                                         "wherever the version is)"),
             db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
-    """Approve a draft calibration or tare version (the version itself never changes)."""
-    _store(db).approve(version, reason)
+    """Approve a draft calibration or tare version (the version itself never changes).
+
+    A calibration is first checked against the check-load sessions from its effective time on: one that
+    fails is refused, naming the sessions and points, unless --override "REASON".
+    """
+    st = _store(db)
+    st.approve(version, reason, override)
+    for c in st.check_results():
+        if c["version"] == version and c["verdict"] != "pass":
+            err.print(f"note: check-load session {c['session']} is {c['verdict']} against {version} (worst "
+                      f"{c['worst_error_pct_fs']:+.3g} % FS at point {c['worst_point']}, whole-session p = "
+                      f"{c['joint_test']['p_value']:.3g})", markup=False)
     err.print(f"{version} approved")
 
 

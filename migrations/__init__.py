@@ -2,4 +2,4 @@
 
 #: The newest revision in ``versions/`` (a test checks it against Alembic's script directory), so that
 #: the store can check its schema without loading Alembic.
-HEAD_REVISION = "0005"
+HEAD_REVISION = "0006"

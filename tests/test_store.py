@@ -50,14 +50,14 @@ def test_upgrade_from_empty_and_round_trip(db_url):
     e = make_engine(db_url)
     assert current_revision(e) is None
     upgrade(e)
-    assert current_revision(e) == head_revision() == "0005"
+    assert current_revision(e) == head_revision() == "0006"
     tables = set(sa.inspect(e).get_table_names())
     assert {"rigs", "runs", "calibration_versions", "tare_versions", "reductions", "audit_log", "records", "reduction_failures"} <= tables
     downgrade(e, "base")
     assert current_revision(e) is None
     assert set(sa.inspect(e).get_table_names()) <= {"alembic_version"}
     upgrade(e)
-    assert current_revision(e) == "0005"
+    assert current_revision(e) == "0006"
     e.dispose()
 
 

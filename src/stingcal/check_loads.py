@@ -120,7 +120,9 @@ def check_model(fit: RegressionFit, full_scale: float, tolerance_pct_fs: float =
 def full_scale_of(column: str, policy_full_scale: dict[str, float] | None, calibration_points: list[pd.DataFrame]
                   ) -> float:
     """A column's full scale [its base unit]: the policy's, else the largest ``|load|`` of that column the
-    calibration's own sessions applied (formats sheet, "Rig policy")."""
+    calibration's own sessions applied (formats sheet, "Rig policy"; ``calibration_points``: those of the
+    check's kind, so that a beam is judged on the beam's range, not on the flexure-stiffness session's
+    moments about the pivot)."""
     if policy_full_scale and policy_full_scale.get(column):
         return float(policy_full_scale[column])
     loads = [np.abs(df[column].to_numpy(dtype=float)) for df in calibration_points if column in df]

@@ -279,7 +279,16 @@ def _audit_html(data: dict, demod, calset, tmp: Path, assets: Path | None = None
     parts.append(f"<h2>Calibration {html.escape(cal['version'])} ({html.escape(cal['state'])})</h2>")
     parts.append(_table(["field", "value"], [["effective from", cal["effective_from"]], ["created", cal["created_at"]],
                                              ["created by", cal["created_by"]], ["SHA-256", cal["sha256"]],
-                                             ["software", cal["software_version"]]]))
+                                             ["software", cal["software_version"]],
+                                             ["approved", _approval_text(cal.get("approval"))]]))
+    if (cal.get("approval") or {}).get("override"):
+        parts.append(f'<p class="warn">approved over a failing check-load session: '
+                     f'{html.escape(cal["approval"]["override"])}</p>')
+    if cal.get("checks"):
+        parts.append("<h3>Check-load sessions against it</h3>" + _table(
+            ["session", "verdict", "recorded (UTC)", "worst point", "worst error [% FS]", "RMS [% FS]"],
+            [[c["session"], c["verdict"], c["session_started_at"], c["worst_point"], f"{c['worst_error_pct_fs']:+.3g}",
+              f"{c['rms_pct_fs']:.3g}"] for c in cal["checks"]]))
     parts.append(_table(["constant", "value ± stderr", "95 % interval", "unit"],
                         [[n, e, f"[{e['ci95'][0]:.6g}, {e['ci95'][1]:.6g}]", e["unit"]]
                          for n, e in cal["constants"].items()]))
@@ -319,6 +328,13 @@ def _audit_html(data: dict, demod, calset, tmp: Path, assets: Path | None = None
                             href)
     parts.append("</body></html>")
     return "\n".join(parts)
+
+
+def _approval_text(approval: dict | None) -> str:
+    """When and by whom a version was approved, and why ("not approved" for a draft)."""
+    if not approval:
+        return "not approved"
+    return f"{approval['at']} by {approval['by']}" + (f": {approval['reason']}" if approval.get("reason") else "")
 
 
 def _warnings_html(warnings: list[str]) -> str:

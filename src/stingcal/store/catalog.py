@@ -24,7 +24,7 @@ from .tables import parse_label, version_label  # noqa: F401  (re-exported: the 
 from .db import DEFAULT_DB, check_schema, make_engine
 from .versions import version_terms
 
-__all__ = ["Catalog", "Lookup", "lookup_versions", "parse_label", "version_label", "version_state"]
+__all__ = ["Catalog", "Lookup", "lookup_versions", "parse_label", "version_label", "version_state", "approvals"]
 
 
 _TABLES = {"CAL": t.calibration_versions, "TARE": t.tare_versions}
@@ -51,6 +51,20 @@ def _states(c: Connection, kind: str, pk: int | None = None) -> dict[int, str]:
     rows = c.execute(select(col, t.version_states.c.state).where(col.is_not(None) if pk is None else col == pk)
                      .order_by(t.version_states.c.id))
     return {v: state for v, state in rows}
+
+
+def approvals(c: Connection, kind: str, pk: int | None = None) -> dict[int, dict[str, Any]]:
+    """Each approved version's approval (or version ``pk``'s): ``{"at", "by", "reason", "override"}``, the
+    override's reason when it was approved over a failing check-load session (else None)."""
+    col = _STATE_COLUMN[kind]
+    vs = t.version_states
+    q = select(col, vs.c.at, vs.c.actor, vs.c.reason).where(vs.c.state == "approved").order_by(vs.c.id)
+    out: dict[int, dict[str, Any]] = {}
+    for v, at, actor, reason in c.execute(q.where(col.is_not(None) if pk is None else col == pk)):
+        out.setdefault(v, {"at": at.isoformat(), "by": actor, "reason": reason,
+                           "override": reason.removeprefix(t.OVERRIDE_PREFIX)
+                           if reason.startswith(t.OVERRIDE_PREFIX) else None})
+    return out
 
 
 def version_state(c: Connection, kind: str, pk: int) -> str:
@@ -157,11 +171,11 @@ class Catalog:
             rig_ids = dict(c.execute(select(t.rigs.c.id, t.rigs.c.rig_id)).all())
             out = []
             for kind, table in _TABLES.items():
-                states = _states(c, kind)
+                states, approved = _states(c, kind), approvals(c, kind)
                 for v in c.execute(select(table).order_by(table.c.id)):
                     prov = v.provenance or {"kind": "fit"}
                     out.append({"version": version_label(kind, v.id), "rig_id": rig_ids[v.rig_pk],
-                                "state": states.get(v.id, "draft"),
+                                "state": states.get(v.id, "draft"), "approval": approved.get(v.id),
                                 "effective_from": v.effective_from.isoformat(), "created_at": v.created_at.isoformat(),
                                 "created_by": v.created_by, "sha256": v.content_hash,
                                 "supersedes": version_label(kind, v.supersedes_pk),

@@ -13,8 +13,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ..errors import RecordNotFound
-from .catalog import version_state
-from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow,
+from .catalog import approvals, version_state
+from .checks import check_row_json
+from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, CheckResultRow, DiagnosisRow,
                      ReductionRow, RunRow, TareSource, TareVersion)
 from .tables import version_label
 from ..quantities import DERIVATIVE_KEYS
@@ -124,6 +125,12 @@ class StoreQueries:
                                 "sha256": cal.content_hash, "software_version": cal.software_version,
                                 "constants": cal.constants, "diagnostics": cal.diagnostics, "fit_model": cal.fit_model,
                                 "terms": version_terms(cal), "provenance": cal.provenance or {"kind": "fit"},
+                                "approval": approvals(s.connection(), "CAL", cal.id).get(cal.id),
+                                "checks": [{k: c[k] for k in ("session", "verdict", "session_started_at", "checked_at",
+                                                              "worst_point", "worst_error_pct_fs", "rms_pct_fs")}
+                                           for c in map(check_row_json, s.execute(
+                                               select(CheckResultRow).where(CheckResultRow.calibration_pk == cal.id)
+                                               .order_by(CheckResultRow.id)).scalars())],
                                 "sources": [{"session_id": b.session_id, "kind": b.kind, "sha256": b.content_hash,
                                              "source_path": b.source_path} for b in cal_src]},
                 "tare": {"version": tv.label, "state": state_of(s, tv), "effective_from": tv.effective_from.isoformat(),

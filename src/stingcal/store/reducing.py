@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 from .. import __version__
 from ..errors import RecordNotFound, StingcalError
 from .catalog import Lookup, lookup_versions
+from .checks import check_warnings
 from .db import in_chunks
 from .schema import (AuditEntry, CalibrationVersion, DiagnosisRow, ReductionFailure, ReductionRow, RunRow, TareVersion,
                      utcnow)
@@ -107,13 +108,16 @@ class ReductionMixin:
         list of :class:`Reduced`, in ``run_ids`` order
         """
         # deferred for start-up time: numpy and the readers (opening the store needs neither)
-        from .workers import ReduceTask, run_reductions
+        from .workers import ReduceTask, run_reductions, with_warnings
+
+        extra: dict[str, list[str]] = {}  # run id -> the warnings failed checks put on it
 
         def plan(s: Session) -> tuple[list, dict, dict, dict, dict]:
             cache: dict = {}
             rows = self._run_rows(s, run_ids)
             tasks, lookups, constants, pairs, done = [], {}, {}, {}, {}
             holds: dict[tuple[str, str], str] = {}
+            checks: dict[tuple[str, str], list] = {}  # (from, warning) of the checks that doubt the calibration
             latest = {} if force else self._latest_reductions(s, [r.id for r in rows.values()])
             for rid in run_ids:
                 run = rows[rid]
@@ -133,10 +137,16 @@ class ReductionMixin:
                     constants[pair] = replace(constants_of(cal, tv), stderr_scale=factor, stderr_scale_source=why)
                     if unexplained:
                         holds[pair] = unexplained
+                    self._ensure_checks(s, cal)
+                    checks[pair] = check_warnings(s, cal)
                 lookups[rid] = (lk, run.id)
+                doubts = [w for when, w in checks[pair] if run.recorded_at >= when]
+                if doubts:
+                    extra[rid] = doubts
                 old = latest.get(run.id)
                 if old is not None and (old.calibration_pk, old.tare_pk) == pairs[pair][:2] and \
-                        old.software_version == __version__ and (sting is None or old.sting_source == sting):
+                        old.software_version == __version__ and (sting is None or old.sting_source == sting) and \
+                        set(doubts) <= set(old.results.get("warnings", [])):
                     done[rid] = Reduced(rid, None, replace(lk, version_warnings=tuple(pairs[pair][2])),
                                         old.results, "skipped", "already reduced with these versions", run.id)
                     continue
@@ -215,6 +225,11 @@ class ReductionMixin:
 
                     prev, why = previous[out.task.run_id]
                     out = replace(out, results_json=hold_stderr(out.results_json, prev, f"{why} stays unexplained"))
+                if out.error is None and out.task.run_id in extra:  # a failed check's warning, before the others
+                    doubts = extra[out.task.run_id]
+                    out = replace(out, results_json={**out.results_json, "warnings": list(dict.fromkeys(
+                        doubts + list(out.results_json.get("warnings", []))))},
+                        reduction=None if out.reduction is None else with_warnings(out.reduction, doubts))
                 pending.append(out)
                 lk = replace(lookups[out.task.run_id][0], version_warnings=tuple(pairs[out.task.pair][2]))
                 rid = out.task.run_id

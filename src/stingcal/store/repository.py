@@ -24,12 +24,14 @@ from ..hashing import content_hash, jsonable
 from .db import (DEFAULT_DB, HEAD_REVISION, check_schema, current_revision, make_engine, retry_locked,
                  session_scope, upgrade)
 from .catalog import Catalog, parse_label
+from .checks import CheckMixin, describe_failure, failed_checks, judged_by
 from .evidence import EvidenceMixin
 from .importing import ImportMixin, ImportReport
 from .reducing import Lookup, Reduced, ReductionMixin
 from .queries import StoreQueries, state_of
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow, RecordBlob,
                      Rig, RunRow, TareSource, TareVersion, VersionState, utcnow)
+from .tables import OVERRIDE_PREFIX
 from .versions import calibration_constants, calibration_terms, constants_of, tare_terms, terms_json
 
 if TYPE_CHECKING:  # the fitting and reduction modules (and numpy) load when a command fits or reduces
@@ -45,7 +47,7 @@ __all__ = ["Store", "ImportReport", "Lookup", "Reduced"]
 _state = state_of
 
 
-class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
+class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, CheckMixin):
     """The calibration store at a SQLite path or SQLAlchemy URL.
 
     Parameters
@@ -267,23 +269,51 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
             raise RecordNotFound(f"no version {label} in the store")
         return row
 
-    def _set_state(self, label: str, state: str, reason: str) -> str:
+    def _set_state(self, label: str, state: str, reason: str, override: str | None = None) -> str:
         def work(s: Session) -> str:
             v = self._version(s, label)
             now = _state(s, v)
             allowed = {"approved": ("draft",), "retired": ("draft", "approved")}[state]
             if now not in allowed:
                 raise StingcalError(f"{label} is {now}: it cannot become {state}")
+            why, detail = reason, {}
+            if state == "approved" and isinstance(v, CalibrationVersion):
+                why, detail = self._judge_by_checks(s, v, reason, override)
             kw = {"calibration_pk": v.id} if isinstance(v, CalibrationVersion) else {"tare_pk": v.id}
-            s.add(VersionState(**kw, state=state, at=utcnow(), actor=self.actor, reason=reason))
-            self._log(s, state.removesuffix("d") if state == "approved" else "retire", "version", label, reason=reason)
+            s.add(VersionState(**kw, state=state, at=utcnow(), actor=self.actor, reason=why))
+            self._log(s, state.removesuffix("d") if state == "approved" else "retire", "version", label, reason=why,
+                      **detail)
             return state
 
         return self._tx(work)
 
-    def approve(self, label: str, reason: str = "") -> str:
-        """Approve a draft version (appends a state event; the version itself never changes)."""
-        return self._set_state(label, "approved", reason)
+    def _judge_by_checks(self, s: Session, v: CalibrationVersion, reason: str, override: str | None
+                         ) -> tuple[str, dict[str, Any]]:
+        """Check ``v`` against every check session it is to answer for (stored once) and refuse a failing one
+        unless ``override`` says why; the approval's reason and its audit detail."""
+        cache: dict = {}
+        for row in judged_by(s, v):
+            self._check_against(s, row, v, cache)
+        failed = failed_checks(s, v)
+        if not failed:
+            return (override or reason), {}
+        named = "; ".join(describe_failure(r) for r in failed)
+        if not override:
+            raise StingcalError(f"{v.label} fails its check-load session(s) {named}: it is not approved. Recalibrate, "
+                                f"or approve it anyway with --override \"REASON\" (recorded with the approval)")
+        return (f"{OVERRIDE_PREFIX}{override} (approved over failing check-load session(s) {named})"
+                + (f"; {reason}" if reason else ""),
+                {"override": override, "failed_checks": [r.session.session_id for r in failed]})
+
+    def approve(self, label: str, reason: str = "", override: str | None = None) -> str:
+        """Approve a draft version (appends a state event; the version itself never changes).
+
+        A calibration is first checked against the check-load sessions it answers for (those from its
+        effective time until a later approved calibration's; the results are stored): one that fails is
+        refused, naming the sessions and points, unless ``override`` gives the reason to approve it anyway,
+        which the state event records (its reason begins ``override: ``) and every reduction with it shows.
+        """
+        return self._set_state(label, "approved", reason, override)
 
     def retire(self, label: str, reason: str = "") -> str:
         """Retire a version: lookups stop choosing it."""

@@ -14,7 +14,7 @@ from . import tables
 from .tables import IMMUTABLE_TABLES, UTCDateTime, utcnow, version_label
 
 __all__ = ["Base", "Rig", "BenchSessionRow", "RunRow", "CalibrationVersion", "CalibrationSource", "TareVersion",
-           "TareSource", "VersionState", "ReductionRow", "AuditEntry", "DiagnosisRow", "RecordBlob", "ReductionFailure",
+           "TareSource", "VersionState", "ReductionRow", "AuditEntry", "DiagnosisRow", "RecordBlob", "ReductionFailure", "CheckResultRow",
            "IMMUTABLE_TABLES", "UTCDateTime", "utcnow"]
 
 
@@ -118,3 +118,12 @@ class ReductionFailure(Base):
 
     __table__ = tables.reduction_failures
     run: Mapped[RunRow] = relationship()
+
+
+class CheckResultRow(Base):
+    """A check-load session predicted from a calibration version, with its verdict (migration 0006)."""
+
+    __table__ = tables.check_results
+    session: Mapped[BenchSessionRow] = relationship()
+    calibration: Mapped[CalibrationVersion] = relationship()
+    rig: Mapped[Rig] = relationship()

@@ -22,7 +22,7 @@ from ..errors import InputDataError, Problem
 
 __all__ = ["metadata", "UTCDateTime", "utcnow", "IMMUTABLE_TABLES", "rigs", "bench_sessions", "runs",
            "calibration_versions", "calibration_sources", "tare_versions", "tare_sources", "version_states",
-           "reductions", "audit_log", "diagnoses", "records", "reduction_failures", "version_label", "parse_label"]
+           "reductions", "audit_log", "diagnoses", "records", "reduction_failures", "check_results", "OVERRIDE_PREFIX", "version_label", "parse_label"]
 
 NAMING = {
     "ix": "ix_%(column_0_label)s",
@@ -153,6 +153,9 @@ tare_sources = Table(
     Column("tare_pk", Integer, ForeignKey("tare_versions.id"), primary_key=True),
     Column("run_pk", Integer, ForeignKey("runs.id"), primary_key=True))
 
+#: how the reason of an approval over a failing check-load session begins (``approve --override``)
+OVERRIDE_PREFIX = "override: "
+
 #: append-only life events of versions: ``draft``, ``approved``, ``retired``
 version_states = Table(
     "version_states", metadata, _pk(),
@@ -205,7 +208,22 @@ reduction_failures = Table(
     _req("reason", Text), _req("software_version", String(32)), _req("created_at", UTCDateTime),
     _req("created_by", String(64)))
 
+#: a check-load session predicted from a calibration version (migration 0006): the session's verdict, its
+#: worst point and RMS [% of full scale], and every point (``result``: :meth:`stingcal.check_loads.SessionCheck.to_dict`);
+#: one row per session and version (checking again adds nothing)
+check_results = Table(
+    "check_results", metadata, _pk(),
+    _req("rig_pk", Integer, ForeignKey("rigs.id")),
+    _req("session_pk", Integer, ForeignKey("bench_sessions.id")),
+    _req("calibration_pk", Integer, ForeignKey("calibration_versions.id")),
+    _req("verdict", String(16)), _req("worst_error_pct_fs", Float), _req("rms_pct_fs", Float),
+    _req("result", JSON), _req("software_version", String(32)), _req("created_at", UTCDateTime),
+    _req("created_by", String(64)),
+    UniqueConstraint("session_pk", "calibration_pk"),
+    CheckConstraint("verdict IN ('pass', 'inconsistent', 'fail')", name="verdict"),
+    Index("ix_check_results_calibration_pk", "calibration_pk"))
+
 #: tables whose rows may never be updated or deleted
 IMMUTABLE_TABLES = ("rigs", "bench_sessions", "runs", "calibration_versions", "calibration_sources",
                     "tare_versions", "tare_sources", "version_states", "reductions", "audit_log", "diagnoses",
-                    "records", "reduction_failures")
+                    "records", "reduction_failures", "check_results")
