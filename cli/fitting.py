@@ -262,6 +262,10 @@ def bench_check(rig: str = typer.Option(None, help="only this rig's check-load s
         emit_json({"sessions": results})
     else:
         for c in results:
+            if c["verdict"] == "not checked":
+                err.print(f"note: check session {c['session']} not checked"
+                          + (f" against {c['version']}" if c["version"] else "") + f": {c['reason']}", markup=False)
+                continue
             out.print(_check_table(c))
             jt = c["joint_test"]
             out.print(f"{c['session']} against {c['version']}: {c['verdict']}; worst point {c['worst_point']} "
@@ -271,7 +275,7 @@ def bench_check(rig: str = typer.Option(None, help="only this rig's check-load s
                       f"p = {jt['p_value']:.3g}" + ("" if c["new"] else " (stored before)"))
             for n in c.get("notes", []):
                 err.print(f"note ({c['session']}): {n}", markup=False)
-    if any(c["verdict"] != "pass" for c in results):
+    if any(c["verdict"] in ("fail", "inconsistent") for c in results):
         raise typer.Exit(1)
 
 

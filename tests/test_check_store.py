@@ -19,6 +19,7 @@ from typer.testing import CliRunner
 from stingcal.errors import StingcalError
 from stingcal.formats import write_bench
 from stingcal.simulator import BenchPlan, simulate_bench, simulate_campaign, spec_from_dict
+from stingcal.workflow import write_audit
 from stingcal_cli.main import app
 from conftest import SAMPLE_SPEC, small_campaign
 from test_store import store  # noqa: F401  (the fixture: a fresh store on SQLite and PostgreSQL)
@@ -130,6 +131,8 @@ def test_a_check_failed_after_approval_warns_every_reduction_from_its_time_on(st
     audit = store.audit_data("R-0008")
     assert any("C-0009" in w for w in audit["reduction"]["results"]["warnings"])
     assert [c["verdict"] for c in audit["calibration"]["checks"]] == ["fail"]
+    page = write_audit(store, "R-0008", tmp_path / "audit.html").read_text()
+    assert "C-0009" in page and "Check-load sessions against it" in page
     # once a new calibration is approved in effect from before the wind runs, they carry no warning
     new, _ = store.fit_bench("VKF-1B", effective_from=datetime(2026, 12, 3, 9, 0, tzinfo=timezone.utc))
     store.approve(new)

@@ -124,6 +124,13 @@ def check_row_json(row: CheckResultRow) -> dict[str, Any]:
             "software_version": row.software_version, "checked_by": row.created_by}
 
 
+def _not_checked(row: BenchSessionRow, cal: CalibrationVersion | None, reason: str) -> dict[str, Any]:
+    """A check session that could not be predicted from ``cal`` (or from any version), and why."""
+    return {"session": row.session_id, "rig": row.rig.rig_id, "version": None if cal is None else cal.label,
+            "verdict": "not checked", "reason": reason, "session_started_at": row.started_at.isoformat(),
+            "points": [], "new": False}
+
+
 class CheckMixin:
     """:class:`~stingcal.store.repository.Store`'s check-load operations."""
 
@@ -136,7 +143,9 @@ class CheckMixin:
         -------
         list of dict
             One per (session, version), in the sessions' time order: :func:`check_row_json` with ``"new"``
-            (False when the same check was stored before: nothing is added).
+            (False when the same check was stored before: nothing is added); a session no version can
+            predict (none in effect, a kind the version has no regression of) has ``"verdict": "not checked"``
+            and the ``"reason"`` (nothing stored).
         """
         def work(s: Session) -> list[dict[str, Any]]:
             q = select(BenchSessionRow).where(BenchSessionRow.purpose == "check")
@@ -157,12 +166,17 @@ class CheckMixin:
             for row in rows:
                 versions = [pinned] if pinned is not None else versions_for_check(s, row)
                 if not versions:
-                    raise RecordNotFound(f"check session {row.session_id} of rig {row.rig.rig_id} at "
-                                         f"{row.started_at.isoformat()}: no calibration version in effect then "
-                                         "(fit one with 'stingcal bench fit')")
+                    out.append(_not_checked(row, None, "no calibration version of the rig is in effect at its time "
+                                                       "(fit one with 'stingcal bench fit')"))
                 for cal in versions:
-                    res, new = self._check_against(s, row, cal, cache)
+                    try:
+                        res, new = self._check_against(s, row, cal, cache)
+                    except StingcalError as exc:  # a kind the version has no regression of, no full scale
+                        out.append(_not_checked(row, cal, str(exc)))
+                        continue
                     out.append({**check_row_json(res), "new": new})
+            if session_id and all(o["verdict"] == "not checked" for o in out):
+                raise RecordNotFound(f"check session {session_id}: " + "; ".join(o["reason"] for o in out))
             return out
 
         return self._tx(work)

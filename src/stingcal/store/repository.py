@@ -293,7 +293,10 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, C
         unless ``override`` says why; the approval's reason and its audit detail."""
         cache: dict = {}
         for row in judged_by(s, v):
-            self._check_against(s, row, v, cache)
+            try:
+                self._check_against(s, row, v, cache)
+            except StingcalError:  # a session it cannot predict ('stingcal bench check' says why) judges nothing
+                continue
         failed = failed_checks(s, v)
         if not failed:
             return (override or reason), {}
