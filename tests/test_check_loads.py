@@ -78,6 +78,20 @@ def test_a_correct_calibration_passes_its_check_sessions_of_every_kind():
     assert "reading_V" in d["points"][0] and "error_load_ftlb" in d["points"][0]
 
 
+def test_the_prediction_variance_is_the_versions_covariance_of_its_constants():
+    """x0' Cov x0 of the beam regression equals the delta method over the calibration's own joint covariance of
+    K_b and zero_b (beam_V = zero_b + M / K_b): the check uses the version's covariance, not a copy of its own."""
+    cs = calibrate(_CAL_SESSIONS)
+    model = _models(cs)["beam"]
+    i, j = cs.names.index("K_b"), cs.names.index("zero_b")
+    cov = cs.cov[np.ix_([i, j], [i, j])]
+    K_b = cs.value("K_b")
+    for M in (-7.0, 0.5, 4.0, 12.0):
+        g = np.array([-M / K_b**2, 1.0])  # d(beam_V)/d(K_b, zero_b)
+        x0 = np.array([1.0, M])
+        assert x0 @ model.cov @ x0 == pytest.approx(g @ cov @ g, rel=1e-5)
+
+
 def _coverage(drop: str = "") -> tuple[float, float]:
     """Coverage of the 95 % and 99.7 % intervals of beam check points on 40 simulated calibrations; three
     points in four inside the calibration's range (the reading noise dominates), one far beyond it (the

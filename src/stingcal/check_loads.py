@@ -255,12 +255,12 @@ def check_session(model: CheckModel, points: pd.DataFrame, session_id: str = "")
     q95 = float(scipy.stats.t.ppf(0.975, model.dof))
     qw = float(scipy.stats.t.ppf(0.5 + WIDE / 2, model.dof))
     z = e / se
-    sens = _sensitivity(model, points, where)
     notes: list[str] = []
     if model.response == model.load:
         # the regression gives the load from the reading: the load indicated is the prediction
         err_load = -e
     else:
+        sens = _sensitivity(model, points, where)
         if np.any(np.abs(sens) < 1e-12 * np.max(np.abs(sens))):
             notes.append("a point's reading does not vary with the main load: its error as load is undefined")
         with np.errstate(divide="ignore", invalid="ignore"):
