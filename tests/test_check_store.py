@@ -14,6 +14,7 @@ from datetime import datetime, timezone
 
 import numpy as np
 import pytest
+import sqlalchemy as sa
 from typer.testing import CliRunner
 
 from stingcal.errors import StingcalError
@@ -65,10 +66,12 @@ def test_check_sessions_are_stored_once_and_approval_refuses_a_failing_one_unles
     again = store.check_sessions("VKF-1B")
     assert [c["new"] for c in again] == [False, False]
     assert len(store.check_results("VKF-1B")) == 2
+    with pytest.raises(sa.exc.DBAPIError, match="immutable"), store.engine.begin() as c:  # the database refuses
+        c.execute(sa.text("UPDATE check_results SET verdict = 'pass'"))
     with pytest.raises(StingcalError, match=r"C-0002 \(point\(s\) " + ", ".join(map(str, failed))) as exc:
         store.approve(label, "bench done")
     assert "--override" in str(exc.value)
-    assert store.version_info(label)["state"] == "draft"  # nothing written
+    assert store.version_info(label)["state"] == "draft"  # not approved; the checks it ran stay stored
     store.approve(label, "bench done", override="bridge re-bonded; recalibration booked for Monday")
     row = next(v for v in store.list_versions() if v["version"] == label)
     assert row["state"] == "approved"

@@ -287,16 +287,26 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, C
 
         return self._tx(work)
 
+    def _check_for_approval(self, label: str) -> None:
+        """Check calibration ``label`` against every check session it is to answer for and store the results
+        (in a transaction of their own: a check is a fact whether or not the approval goes through)."""
+        def work(s: Session) -> None:
+            v = self._version(s, label)
+            if not isinstance(v, CalibrationVersion) or _state(s, v) != "draft":
+                return
+            cache: dict = {}
+            for row in judged_by(s, v):
+                try:
+                    self._check_against(s, row, v, cache)
+                except StingcalError:  # a session it cannot predict ('stingcal bench check' says why) judges nothing
+                    continue
+
+        self._tx(work)
+
     def _judge_by_checks(self, s: Session, v: CalibrationVersion, reason: str, override: str | None
                          ) -> tuple[str, dict[str, Any]]:
-        """Check ``v`` against every check session it is to answer for (stored once) and refuse a failing one
-        unless ``override`` says why; the approval's reason and its audit detail."""
-        cache: dict = {}
-        for row in judged_by(s, v):
-            try:
-                self._check_against(s, row, v, cache)
-            except StingcalError:  # a session it cannot predict ('stingcal bench check' says why) judges nothing
-                continue
+        """Refuse ``v`` when a stored check against it fails, unless ``override`` says why; the approval's reason
+        and its audit detail."""
         failed = failed_checks(s, v)
         if not failed:
             return (override or reason), {}
@@ -316,6 +326,7 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, C
         refused, naming the sessions and points, unless ``override`` gives the reason to approve it anyway,
         which the state event records (its reason begins ``override: ``) and every reduction with it shows.
         """
+        self._check_for_approval(label)
         return self._set_state(label, "approved", reason, override)
 
     def retire(self, label: str, reason: str = "") -> str:
