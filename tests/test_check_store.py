@@ -20,7 +20,8 @@ from typer.testing import CliRunner
 from stingcal.errors import StingcalError
 from stingcal.formats import write_bench
 from stingcal.simulator import BenchPlan, simulate_bench, simulate_campaign, spec_from_dict
-from stingcal.workflow import write_audit
+from stingcal.demod import demod_record
+from stingcal.reports import audit_html
 from stingcal_cli.main import app
 from conftest import SAMPLE_SPEC, small_campaign
 from test_store import store  # noqa: F401  (the fixture: a fresh store on SQLite and PostgreSQL)
@@ -134,8 +135,12 @@ def test_a_check_failed_after_approval_warns_every_reduction_from_its_time_on(st
     audit = store.audit_data("R-0008")
     assert any("C-0009" in w for w in audit["reduction"]["results"]["warnings"])
     assert [c["verdict"] for c in audit["calibration"]["checks"]] == ["fail"]
-    page = write_audit(store, "R-0008", tmp_path / "audit.html").read_text()
+    rec = audit["record"]  # the audit page (without the plots write_audit adds: 6 s of refitting and drawing)
+    page = audit_html(audit, demod_record(rec.t_s, rec.channels, rec.header.technique))
     assert "C-0009" in page and "Check-load sessions against it" in page
+    r = runner.invoke(app, ["reduce", "--all", "--workers", "1", "--db",
+                            store.engine.url.render_as_string(hide_password=False)])
+    assert r.exit_code == 0 and "R-0007" in r.output and "check-load session C-0009" in r.output, r.output
     # once a new calibration is approved in effect from before the wind runs, they carry no warning
     new, _ = store.fit_bench("VKF-1B", effective_from=datetime(2026, 12, 3, 9, 0, tzinfo=timezone.utc))
     store.approve(new)
