@@ -259,6 +259,9 @@ def check_session(model: CheckModel, points: pd.DataFrame, session_id: str = "")
     if model.response == model.load:
         # the regression gives the load from the reading: the load indicated is the prediction
         err_load = -e
+        notes.append(f"the {model.kind} regression predicts {model.response} from the bridge reading (as the "
+                     "calibration fitted it): 'reading' is the load applied, 'prediction' the load the bridge "
+                     "indicates")
     else:
         sens = _sensitivity(model, points, where)
         if np.any(np.abs(sens) < 1e-12 * np.max(np.abs(sens))):
