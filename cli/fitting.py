@@ -256,6 +256,11 @@ def bench_check(rig: str = typer.Option(None, help="only this rig's check-load s
     rig's tolerance (0.25 % FS without a policy); a session fails when a point fails, and is inconsistent
     when its errors together fail a test at 1 %. The results are stored (checking again adds nothing).
     Exit code 1 when a session fails or is inconsistent.
+
+    --json: {"sessions": [{"session", "rig", "version", "verdict", "kind", "worst_point", "worst_error_pct_fs",
+    "rms_pct_fs", "tolerance_pct_fs", "joint_test", "points": [{"point", "verdict", "error_pct_fs", "z",
+    "reading_V", "prediction_V", "pi95_V", "pi997_V", "error_load_ftlb", ...}]}]} (each number key ends in its
+    unit, the reading's or the load's; "verdict": "not checked" with a "reason" when no version can predict it).
     """
     results = _store(db).check_sessions(rig, session, version)
     if as_json:
