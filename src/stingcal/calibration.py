@@ -387,3 +387,28 @@ def term_coefficients(refs: tuple[str, ...], fits: dict[str, list["RegressionFit
                         if name not in [o[0] for o in out]:
                             out.append((name, kind, f.response, t))
     return out
+
+
+
+def constants_map(cs: CalibrationSet) -> tuple[dict[tuple[str, str, str], int], np.ndarray,
+                                               Callable[[np.ndarray], np.ndarray]]:
+    """How the calibration's constants follow from its regressions' coefficients.
+
+    Returns ``(index, p, fn)``: ``index`` maps every ``(kind, response, term)`` to its place in the
+    stacked coefficient vector ``p`` [each in its regression's units]; ``fn(p)`` gives the constants in
+    ``cs.names`` order, as :func:`calibrate` derives them.  Experiment design (:mod:`stingcal.plan`)
+    uses it to predict a constant's variance for points not yet taken, and to refit simulated points
+    without the fits' diagnostics.
+    """
+    names, fn, index, p, _ = _derive(cs.fits, cs.terms)
+    if tuple(names) != tuple(cs.names):
+        raise FitError(f"the calibration's constants {', '.join(cs.names)} are not those its fits give "
+                       f"({', '.join(names)}): refit it with stingcal.calibration.calibrate")
+    return index, p, fn
+
+
+def constants_jacobian(cs: CalibrationSet) -> tuple[dict[tuple[str, str, str], int], np.ndarray, np.ndarray]:
+    """``(index, p, J)``: :func:`constants_map` with ``J = d constants / d p`` (rows in ``cs.names`` order),
+    the Jacobian :func:`calibrate` propagates the covariance with (``cs.cov = J cov_p J^T``)."""
+    index, p, fn = constants_map(cs)
+    return index, p, jacobian(fn, p, rel=1e-7)

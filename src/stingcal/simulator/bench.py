@@ -56,10 +56,17 @@ class BenchPlan:
     theta_noise_rad: float = 1e-5
     operator: str = "sim"
     notes: str = ""
+    #: explicit points instead of the grid: rows of (primary, second, third) nominal loads in the units of
+    #: ``levels`` (a planned design, :mod:`stingcal.plan`), each with its ``directions`` entry (default ``load``)
+    loads: tuple[tuple[float, float, float], ...] = ()
+    directions: tuple[str, ...] = ()
 
 
 def _bench_grid(plan: BenchPlan) -> tuple[np.ndarray, list[str]]:
     """Rows of (primary, second, third) nominal loads and their directions."""
+    if plan.loads:
+        return (np.array(plan.loads, dtype=float).reshape(-1, 3),
+                list(plan.directions) if plan.directions else ["load"] * len(plan.loads))
     rows: list[tuple[float, float, float]] = []
     dirs: list[str] = []  # each pass loads from levels[0] to levels[-1], then unloads back
     for _ in range(plan.repeats):
@@ -112,7 +119,7 @@ def simulate_bench(plan: BenchPlan, rig_id: str, bridges: Bridges, flexure: Flex
         cols["applied_moment_ftlb"] = M
         src = {"normal_load_lb": loads[:, 1]}
         cols["beam_V"] = volts("beam_V", M / bridges.K_b, bridges.zero_b, src)
-        if any(plan.second_levels):
+        if loads[:, 1].any():
             cols["normal_load_lb"] = loads[:, 1]
     elif plan.kind == "flexure_angle":
         th = loads[:, 0]
@@ -146,7 +153,7 @@ def simulate_bench(plan: BenchPlan, rig_id: str, bridges: Bridges, flexure: Flex
         cols["theta_s_rad"] = th_s + rng.normal(0.0, plan.theta_noise_rad, n)
     else:
         raise ModelError(f"unknown bench kind {plan.kind!r}")
-    if plan.unload:
+    if plan.unload or plan.directions:
         cols["direction"] = np.array(dirs)
     header = BenchHeader(session_id=plan.session_id, rig_id=rig_id, kind=plan.kind, started_at=plan.started_at,
                          operator=plan.operator, notes=plan.notes)

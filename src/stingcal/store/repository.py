@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 
 from .. import __version__
 from ..errors import InputDataError, Problem, RecordNotFound, StingcalError
-from ..formats import BenchHeader, BenchSession, ModelInfo, RunRecord
+from ..formats import BenchHeader, BenchSession, ModelInfo, RigPolicy, RunRecord
 from ..hashing import content_hash, jsonable
 from .db import (DEFAULT_DB, HEAD_REVISION, check_schema, current_revision, make_engine, retry_locked,
                  session_scope, upgrade)
@@ -345,6 +345,34 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
                       findings=[f.get("term") or f["effect"] for f in result.get("findings", [])],
                       unexplained=len(result.get("unexplained", [])))
             return {"label": row.label, "sha256": h, "created_at": row.created_at.isoformat(), "new": True}
+
+        return self._tx(work)
+
+    # ------------------------------------------------------------------ what a plan reads (stingcal.plan)
+    def bench_sessions(self, rig_id: str, session_ids: list[str] | None = None) -> list[BenchSession]:
+        """The rig's stored bench sessions (all, or ``session_ids``), by their start time."""
+        def work(s: Session) -> list[BenchSession]:
+            rig = self._rig_row(s, rig_id)
+            q = select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)
+            if session_ids is not None:
+                q = q.where(BenchSessionRow.session_id.in_(session_ids))
+            return [self._bench(r) for r in s.execute(q.order_by(BenchSessionRow.started_at)).scalars()]
+
+        return self._tx(work)
+
+    def rig_policy(self, rig_id: str) -> RigPolicy | None:
+        """The rig's :class:`~stingcal.formats.RigPolicy` as its rig.json gave it (None: no policy)."""
+        def work(s: Session) -> RigPolicy | None:
+            p = self._rig_row(s, rig_id).policy
+            return None if p is None else RigPolicy(**p)
+
+        return self._tx(work)
+
+    def run_record(self, run_id: str) -> tuple[RunRecord, ModelInfo, str, bool]:
+        """A stored run's record, its model, the rig's plane and whether its sting bridge is instrumented."""
+        def work(s: Session) -> tuple[RunRecord, ModelInfo, str, bool]:
+            row = self._run_row(s, run_id)
+            return self._record(s, row), self._model(row.rig, row), row.rig.plane, row.rig.sting_gage_instrumented
 
         return self._tx(work)
 

@@ -1,0 +1,133 @@
+"""Plans from a store: the versions in effect, the sessions behind them, the rig's policy, then the plan.
+
+The calibration in effect is the rig's newest approved calibration (by effective time) that is not
+retired, else its newest version (the plan says it is a draft); a run target takes the calibration and
+tare the run is reduced with (:meth:`stingcal.store.repository.Store.lookup`).  The calibration is
+refitted in memory from its stored sessions with its terms (what ``bench fit`` stored: the same
+sessions, the same fit), which gives the regressions the design needs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..calibration import CalibrationSet, calibrate
+from ..errors import InputDataError, Problem, RecordNotFound
+from ..formats import BenchSession, write_bench
+from ..reduction import default_sting_source
+from ..store.repository import Store
+from .bench import BenchPlanResult, plan_bench, points_by_kind, simulate_plan, template_sessions
+from .target import Target, constant_target, run_target
+from .wind import WindPlan, plan_wind
+
+__all__ = ["PlanInputs", "calibration_in_effect", "plan_inputs", "bench_plan", "write_templates", "wind_plan"]
+
+
+@dataclass
+class PlanInputs:
+    """What a bench plan starts from: the calibration (refitted), its sessions, the target, the full scales."""
+
+    rig_id: str
+    calibration: str
+    state: str
+    tare: str | None
+    cs: CalibrationSet
+    sessions: list[BenchSession]
+    target: Target
+    full_scale: dict[str, float]
+
+
+def calibration_in_effect(store: Store, rig_id: str) -> tuple[str, str]:
+    """``(label, state)`` of the rig's calibration in effect: its newest approved one, else its newest."""
+    cals = [v for v in store.list_versions() if v["rig_id"] == rig_id and v["version"].startswith("CAL")]
+    if not cals:
+        raise RecordNotFound(f"no calibration version for rig {rig_id!r}: run 'stingcal bench fit --rig {rig_id}' first")
+    approved = [v for v in cals if v["state"] == "approved"]
+    pick = max(approved, key=lambda v: (v["effective_from"], v["version"])) if approved else cals[-1]
+    return pick["version"], pick["state"]
+
+
+def _default_target(store: Store, rig_id: str) -> str:
+    """The damping derivative of the rig's first wind run, else ``M_theta_f``."""
+    for run in store.list_runs():
+        if run.get("rig_id") == rig_id and run.get("condition") == "wind":
+            return f"Cmq_plus_Cmalphadot@{run['run_id']}"
+    return "M_theta_f"
+
+
+def plan_inputs(store: Store, rig_id: str, target: str | None = None, calibration: str | None = None) -> PlanInputs:
+    """Read what a plan needs: ``target`` is a constant (``K_b``) or ``KEY@RUN`` (``Cmq_plus_Cmalphadot@R-0008``;
+    default: the first wind run's damping derivative, else ``M_theta_f``)."""
+    target = target or _default_target(store, rig_id)
+    name, _, run_id = target.partition("@")
+    tare = None
+    if run_id:
+        lk = store.lookup(run_id, calibration)
+        cal, tare = lk.calibration, lk.tare
+        state = next((v["state"] for v in store.list_versions() if v["version"] == cal), "draft")
+    elif calibration:
+        cal = calibration
+        state = next((v["state"] for v in store.list_versions() if v["version"] == cal), "draft")
+    else:
+        cal, state = calibration_in_effect(store, rig_id)
+    info = store.version_info(cal)
+    if info["rig_id"] != rig_id:
+        raise InputDataError(Problem("--calibration", cal, f"is a calibration of rig {info['rig_id']}, not {rig_id}"))
+    sessions = store.bench_sessions(rig_id, info["sessions"])
+    cs = calibrate(sessions, None, tuple(info["terms"]))
+    if run_id:
+        record, model, plane, gage = store.run_record(run_id)
+        tg = run_target(cs, store.constants(cal, tare), record, model, name, plane=plane,
+                        sting=default_sting_source(gage, record))
+    else:
+        tg = constant_target(cs, name)
+    policy = store.rig_policy(rig_id)
+    return PlanInputs(rig_id, cal, state, tare, cs, sessions, tg, dict(policy.full_scale) if policy else {})
+
+
+def bench_plan(store: Store, rig_id: str, *, target: str | None = None, points: int = 6, criterion: str = "A",
+               calibration: str | None = None, limits: dict[str, float] | None = None, levels: int = 9,
+               kinds: list[str] | None = None, simulate: int = 0, seed: int = 0
+               ) -> tuple[BenchPlanResult, PlanInputs]:
+    """A bench plan for a rig in the store (:func:`stingcal.plan.bench.plan_bench`), checked by ``simulate``
+    repeats when that is not 0."""
+    inp = plan_inputs(store, rig_id, target, calibration)
+    plan = plan_bench(inp.cs, inp.sessions, inp.target, points, criterion=criterion, full_scale=inp.full_scale,
+                      limits=limits, levels=levels, kinds=kinds)
+    if inp.state != "approved":
+        plan.notes.append(f"{inp.calibration} is {inp.state}, not approved: the plan is for it all the same")
+    if simulate:
+        plan.simulation = simulate_plan(inp.cs, inp.sessions, inp.target, points_by_kind(plan.points),
+                                        repeats=simulate, seed=seed)
+    return plan, inp
+
+
+def write_templates(plan: BenchPlanResult, inp: PlanInputs, folder: str | Path) -> list[Path]:
+    """The plan's sessions to fill in, in the facility format (``folder/PLAN-KIND.csv`` and ``.json``)."""
+    pooled: dict[str, Any] = {}
+    for s in inp.sessions:
+        pooled.setdefault(s.header.kind, s.points)
+    return [write_bench(folder, s) for s in template_sessions(plan, inp.rig_id, pooled=pooled)]
+
+
+def wind_plan(store: Store, rig_id: str, target_stderr: float, key: str = "Cmq_plus_Cmalphadot",
+              calibration: str | None = None, tare: str | None = None) -> WindPlan:
+    """Repeats per (alpha, Mach) for ``target_stderr`` [target unit] on ``key`` over the rig's wind runs, each
+    run with the versions it is reduced with (:func:`stingcal.plan.wind.plan_wind`)."""
+    runs = [r["run_id"] for r in store.list_runs() if r.get("rig_id") == rig_id and r.get("condition") == "wind"]
+    if not runs:
+        raise RecordNotFound(f"no wind runs stored for rig {rig_id!r}: import its campaign first")
+    fits: dict[str, CalibrationSet] = {}
+    targets = []
+    for run_id in runs:
+        lk = store.lookup(run_id, calibration, tare)
+        if lk.calibration not in fits:
+            info = store.version_info(lk.calibration)
+            fits[lk.calibration] = calibrate(store.bench_sessions(rig_id, info["sessions"]), None,
+                                             tuple(info["terms"]))
+        record, model, plane, gage = store.run_record(run_id)
+        targets.append(run_target(fits[lk.calibration], store.constants(lk.calibration, lk.tare), record, model, key,
+                                  plane=plane, sting=default_sting_source(gage, record)))
+    return plan_wind(targets, target_stderr, key)
