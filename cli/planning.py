@@ -11,6 +11,7 @@ from rich.table import Table
 from stingcal.errors import InputDataError, Problem
 
 from .common import DB_HELP, _store, app, domain_errors, emit_json, err, out
+from .tables import print_plan
 
 plan_app = typer.Typer(help="What to measure next: bench points, wind repeats.", no_args_is_help=True,
                        rich_markup_mode=None)
@@ -30,34 +31,6 @@ def _parse_limits(limits: list[str]) -> dict[str, float]:
             raise InputDataError(Problem("--limit", repr(item), "expected COLUMN=VALUE in base units, e.g. "
                                          "applied_moment_ftlb=15"))
     return out_
-
-
-def _print_plan(d: dict[str, Any]) -> None:
-    u = d["unit"]
-    t = Table(title=f"planned bench points for {d['target']} (loads in base units; criterion {d['criterion']})")
-    cols = sorted({c for p in d["points"] for c in p if c not in ("kind", "session_id", "point")})
-    for c in ["session", "point", *cols]:
-        t.add_column(c)
-    for p in d["points"]:
-        t.add_row(p["session_id"], str(p["point"]), *[("" if p.get(c) is None else
-                                                       f"{p[c]:g}" if isinstance(p[c], float) else str(p[c]))
-                                                      for c in cols])
-    out.print(t)
-
-    def pct(v: float | None) -> str:
-        return "" if v is None else f" ({v:.3g} %)"
-
-    out.print(f"{d['target']} = {d['value']:.6g} {u}: standard error {d['stderr_before']:.3g} {u}"
-              f"{pct(d['rel_stderr_before_pct'])} now, {d['stderr_after_predicted']:.3g} {u}"
-              f"{pct(d['rel_stderr_after_predicted_pct'])} predicted after these points")
-    sh = d["shares"]
-    out.print(f"  bench constants' share {sh['bench_before']:.3g} -> {sh['bench_after']:.3g} {u}; "
-              f"what bench points cannot change (tare records, demodulation) {sh['other']:.3g} {u}")
-    if "stderr_after_realised" in d:
-        out.print(f"  simulated {d['repeats']} times: realised {d['stderr_after_realised']:.3g} {u} "
-                  f"(+- {100 * d['realised_rel_uncertainty']:.2g} % from the repeats' number)")
-    for n in d["notes"]:
-        err.print(f"note: {n}")
 
 
 @plan_app.command("bench")
@@ -94,7 +67,7 @@ def plan_bench(rig: str = typer.Option(..., help="the rig in the store"),
     if as_json:
         emit_json(d)
         return
-    _print_plan(d)
+    print_plan(d)
     for p in d.get("sessions_written", []):
         err.print(f"session to fill in: {p} (readings empty: 'stingcal check' refuses it until they are read)")
 

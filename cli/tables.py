@@ -1,4 +1,4 @@
-"""The tables the reducing commands print (reduce, show run, process, demo): results, warnings, failures."""
+"""The tables several commands print (reduce, show run, process, demo, plan): results, warnings, failures, plans."""
 
 from __future__ import annotations
 
@@ -110,3 +110,32 @@ def _print_failures(failed: list[dict[str, Any]]) -> None:
     if failed:
         err.print(f"{len(failed)} run(s) could not be reduced (stored as failed with the reason); the others were "
                   "reduced", markup=False)
+
+
+def print_plan(d: dict[str, Any]) -> None:
+    """A bench plan (``plan bench``, ``demo``): its points, and the target's standard error before and after."""
+    u = d["unit"]
+    t = Table(title=f"planned bench points for {d['target']} (loads in base units; criterion {d['criterion']})")
+    cols = sorted({c for p in d["points"] for c in p if c not in ("kind", "session_id", "point")})
+    for c in ["session", "point", *cols]:
+        t.add_column(c)
+    for p in d["points"]:
+        t.add_row(p["session_id"], str(p["point"]), *[("" if p.get(c) is None else
+                                                       f"{p[c]:g}" if isinstance(p[c], float) else str(p[c]))
+                                                      for c in cols])
+    out.print(t)
+
+    def pct(v: float | None) -> str:
+        return "" if v is None else f" ({v:.3g} %)"
+
+    out.print(f"{d['target']} = {d['value']:.6g} {u}: standard error {d['stderr_before']:.3g} {u}"
+              f"{pct(d['rel_stderr_before_pct'])} now, {d['stderr_after_predicted']:.3g} {u}"
+              f"{pct(d['rel_stderr_after_predicted_pct'])} predicted after these points")
+    sh = d["shares"]
+    out.print(f"  bench constants' share {sh['bench_before']:.3g} -> {sh['bench_after']:.3g} {u}; "
+              f"what bench points cannot change (tare records, demodulation) {sh['other']:.3g} {u}")
+    if "stderr_after_realised" in d:
+        out.print(f"  simulated {d['repeats']} times: realised {d['stderr_after_realised']:.3g} {u} "
+                  f"(+- {100 * d['realised_rel_uncertainty']:.2g} % from the repeats' number)")
+    for n in d["notes"]:
+        err.print(f"note: {n}")

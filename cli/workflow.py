@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from .common import DB_HELP, WORKERS_HELP, _store, _workers, app, default_sample, domain_errors, emit_json, err, out
-from .tables import _amended_table, _print_failures, _print_reduce_table, _print_warnings
+from .tables import _amended_table, _print_failures, _print_reduce_table, _print_warnings, print_plan
 
 
 # ---------------------------------------------------------------------------- whole workflow
@@ -123,10 +123,15 @@ def demo(campaign: Path = typer.Option(None, help="campaign folder (default: the
     result = _process(st, folder, reports, amend=True, audits="all", workers=_workers(None))
     spec_file = Path(folder).with_suffix(".toml")
     truth = run_truth(load_spec(spec_file)) if spec_file.is_file() else None
+    from stingcal.workflow import demo_plan
+
+    plan = demo_plan(st, result["import"]["rig_id"])
     if as_json:
-        emit_json({**result, **({"truth": truth} if truth else {})})
+        emit_json({**result, **({"truth": truth} if truth else {}), "plan": plan})
         return
     _print_process(result, truth)
+    err.print("what to measure next ('stingcal plan bench'; --simulate checks a plan by doing it):")
+    print_plan(plan)
     if truth:
         err.print(f"truth: {spec_file} (the simulator's parameters; sample_loads/README.md lists them)")
     err.print(f"store: {db}; open {reports}/campaign.html, or an audit such as {reports}/audit_R-0008.html")

@@ -23,7 +23,7 @@ from .reports import audit_html, campaign_html
 from .store.queries import summary_values
 from .store.repository import Store
 
-__all__ = ["process_campaign", "write_audit", "write_campaign_report", "constants_json", "MAX_AMEND_ROUNDS",
+__all__ = ["process_campaign", "demo_plan", "write_audit", "write_campaign_report", "constants_json", "MAX_AMEND_ROUNDS",
            "AUDIT_CHOICES", "flagged"]
 
 #: ``--audits``: ``flagged`` writes an audit for each run whose result carries a warning of its own
@@ -274,3 +274,13 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
 
 def _vs(v: float, se: float) -> dict[str, float]:
     return {"value": v, "stderr": se}
+
+
+def demo_plan(store: Store, rig_id: str, points: int = 6) -> dict[str, Any]:
+    """What the demo ends with: a bench plan for the rig's first wind run's damping derivative (else
+    ``M_theta_f``), the points and what they would buy (:func:`stingcal.plan.campaign.bench_plan`)."""
+    # deferred for start-up time: statsmodels (a plan refits the calibration in memory)
+    from .plan.campaign import bench_plan
+
+    plan, inp = bench_plan(store, rig_id, points=points)
+    return {**plan.to_dict(), "calibration": inp.calibration, "tare": inp.tare}

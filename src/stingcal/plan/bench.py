@@ -39,6 +39,9 @@ __all__ = ["BenchPlanResult", "plan_bench", "template_sessions", "simulate_plan"
 class BenchPlanResult:
     """A bench plan: the points, the target's standard error before and after [target unit].
 
+    The prediction holds each regression's residual variance at its fit's, so it is known as well as
+    that: ``predicted_rel_uncertainty`` is its relative standard error (about ``1/sqrt(2 nu)``, ``nu`` the
+    residual degrees of freedom behind it, Welch-Satterthwaite over the regressions).
     ``stderr_bench_*`` is the bench constants' share; ``stderr_other`` what the points cannot change
     (a run target's tare records and demodulation; 0 for a constant).  ``points``: one dict per point,
     ``{"kind", "session_id", "point", <load column>: value [base unit]}``.
@@ -57,6 +60,8 @@ class BenchPlanResult:
     ranges: dict[str, dict[str, tuple[float, float]]]
     simulation: dict[str, Any] | None = None
     notes: list[str] = field(default_factory=list)
+    #: the predicted bench share's own relative uncertainty, ``1/sqrt(2 nu)`` (nu: the residual dof behind it)
+    predicted_rel_uncertainty: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         u = self.unit
@@ -64,6 +69,7 @@ class BenchPlanResult:
                "stderr_before": self.stderr_before, "stderr_after_predicted": self.stderr_after_predicted,
                "rel_stderr_before_pct": _pct(self.stderr_before, self.value),
                "rel_stderr_after_predicted_pct": _pct(self.stderr_after_predicted, self.value),
+               "predicted_rel_uncertainty": self.predicted_rel_uncertainty,
                "shares": {"bench_before": self.stderr_bench_before, "bench_after": self.stderr_bench_after,
                           "other": self.stderr_other, "unit": u},
                "points": self.points,
@@ -115,13 +121,14 @@ def plan_bench(cs: CalibrationSet, sessions: list[BenchSession], target: Target,
     for kind, df in by_kind.items():
         check_full_scale(kind, df, full_scale)
     v0, v1 = prob.variance(), prob.variance(by_kind)
+    nu = prob.effective_dof(by_kind)
     notes = []
     if not full_scale:
         notes.append("no policy full scale: the ranges are the largest loads the calibration's sessions applied")
     return BenchPlanResult(target.name, target.unit, target.value, criterion,
                            math.sqrt(v0 + target.var_other), math.sqrt(v1 + target.var_other),
                            math.sqrt(v0), math.sqrt(v1), math.sqrt(target.var_other), points, prob.ranges,
-                           notes=notes)
+                           notes=notes, predicted_rel_uncertainty=1.0 / math.sqrt(2.0 * nu) if nu > 0 else math.inf)
 
 
 def uniform_variance(cs: CalibrationSet, sessions: list[BenchSession], target: Target, plan: BenchPlanResult,

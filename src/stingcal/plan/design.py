@@ -66,6 +66,7 @@ class Regression:
     h: np.ndarray
     start: int
     params: np.ndarray
+    dof: int = 0
 
 
 @dataclass
@@ -85,12 +86,30 @@ class DesignProblem:
     def variance(self, points: dict[str, pd.DataFrame] | None = None) -> float:
         """The target's variance from the bench constants [target unit^2], with ``points`` (kind -> loads of
         new points) taken too."""
+        return self._variance(self._invs(points))
+
+    def _invs(self, points: dict[str, pd.DataFrame] | None) -> list[np.ndarray]:
         infos = [r.info.copy() for r in self.regressions]
         for kind, pts in (points or {}).items():
             if len(pts):
                 for i, x in self.rows(kind, pts).items():
                     infos[i] += x.T @ x
-        return self._variance([np.linalg.inv(m) for m in infos])
+        return [np.linalg.inv(m) for m in infos]
+
+    def effective_dof(self, points: dict[str, pd.DataFrame] | None = None) -> float:
+        """Welch-Satterthwaite degrees of freedom of the predicted variance: each regression's share is
+        known as well as its residual variance (``dof`` of its fit; the new points add none, the
+        prediction holds ``s^2`` at the fit's).  The predicted standard error's relative uncertainty is
+        about ``1 / sqrt(2 nu)``."""
+        invs = self._invs(points)
+        share = [r.s2 * float(r.h @ a @ r.h) for r, a in zip(self.regressions, invs)]
+        for i, j, sij in self.cross:  # (the cross term split between the two)
+            c = sij * float(self.regressions[i].h @ invs[i] @ self.regressions[j].h)
+            share[i] += c
+            share[j] += c
+        total = sum(share)
+        den = sum(v**2 / r.dof for v, r in zip(share, self.regressions) if r.dof > 0)
+        return total**2 / den if den > 0 else math.inf
 
     def _variance(self, invs: list[np.ndarray]) -> float:
         total = sum(r.s2 * float(r.h @ a @ r.h) for r, a in zip(self.regressions, invs))
@@ -188,7 +207,7 @@ def design_problem(cs: CalibrationSet, sessions: list[BenchSession], g: np.ndarr
             X = np.column_stack([TERMS[t].build(pooled[kind]) for t in f.terms])
             start = index[(kind, f.response, f.terms[0])]
             regs.append(Regression(kind, f.response, f.terms, f.resid_std ** 2, X.T @ X,
-                                   h_all[start:start + len(f.terms)], start, np.asarray(f.params, dtype=float)))
+                                   h_all[start:start + len(f.terms)], start, np.asarray(f.params, dtype=float), f.dof))
     cross = []
     sting = {r.response: i for i, r in enumerate(regs) if r.kind == "sting"}
     if "z_ft" in sting and "theta_s_rad" in sting and regs[sting["z_ft"]].terms == regs[sting["theta_s_rad"]].terms:
