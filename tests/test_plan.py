@@ -119,3 +119,15 @@ def test_wind_repeats_follow_the_closed_form_and_the_versions_share_cannot_be_re
     assert a["stderr_after"] == pytest.approx(math.sqrt(2.0))
     assert b["repeats_needed"] is None and b["stderr_after"] == pytest.approx(b["stderr_now"])  # 3 + 1 > 2
     assert plan.notes and "bench points" in plan.notes[0]
+
+
+def test_plans_and_their_simulations_are_deterministic_for_a_seed():
+    sessions = beam_sessions()
+    cs = calibrate(sessions)
+    tg = constant_target(cs, "K_b")
+    a, b = plan_bench(cs, sessions, tg, 5), plan_bench(cs, sessions, tg, 5)
+    assert a.points == b.points and a.stderr_after_predicted == b.stderr_after_predicted
+    pts = points_by_kind(a.points)
+    s1, s2 = (simulate_plan(cs, sessions, tg, pts, repeats=5, seed=3) for _ in range(2))
+    assert s1["stderr_after_realised"] == s2["stderr_after_realised"]
+    assert simulate_plan(cs, sessions, tg, pts, repeats=5, seed=4)["stderr_after_realised"] != s1["stderr_after_realised"]

@@ -267,9 +267,14 @@ def simulate_plan(cs: CalibrationSet, sessions: list[BenchSession], target: Targ
                                **(noise or {}).get(kind, _noise(cs, kind))))
     rig_id = sessions[0].header.rig_id
     index, _, fn = constants_map(cs)
+    # a kind the target does not depend on keeps its sessions as they are (its noise cannot reach the target)
+    prob = design_problem(cs, sessions, target.g)
+    moving = {prob.regressions[i].kind for i in prob.relevant()}
+    kept = [BenchSession(header=s.header, points=s.points) for s in sessions if s.header.kind not in moving]
     values = []
     for _ in range(repeats):
-        sim = [simulate_bench(p, rig_id, bridges, flex, sting if p.kind == "sting" else None, rng=rng) for p in plans]
+        sim = kept + [simulate_bench(p, rig_id, bridges, flex, sting if p.kind == "sting" else None, rng=rng)
+                      for p in plans if p.kind in moving]
         values.append(target.evaluate(dict(zip(cs.names, fn(refit_coefficients(cs, sim, index))))))
     bench = float(np.std(values, ddof=1))
     total = math.sqrt(bench**2 + target.var_other)
