@@ -107,3 +107,50 @@ def plan_wind(rig: str = typer.Option(..., help="the rig in the store"),
     err.print("bench and tare shares are common to every repeat (the versions'): repeats cannot shrink them")
     for n in d["notes"]:
         err.print(f"note: {n}")
+
+
+@plan_app.command("records")
+@domain_errors
+def plan_records(rig: str = typer.Option(..., help="the rig in the store"),
+                 target: str = typer.Option(None, help="KEY@RUN (Cmq_plus_Cmalphadot@R-0008; default: the first "
+                                                       "wind run's), I_y or M_thetadot_f"),
+                 runs: int = typer.Option(2, "--runs", help="how many records to add"),
+                 seed: int = typer.Option(0, help="the candidates' simulated noise"),
+                 out_file: Path = typer.Option(None, "--out", help="write the run list here (CSV)"),
+                 db: str = typer.Option(None, "--db", help=DB_HELP),
+                 as_json: bool = typer.Option(False, "--json")) -> None:
+    """Vacuum records that shrink the tare's share of a target's standard error most, with the predicted gain."""
+    # deferred for start-up time: numpy, scipy
+    from stingcal.plan.campaign import records_plan
+
+    d = records_plan(_store(db), rig, target, runs, seed).to_dict()
+    cols = ("run_id", "technique", "condition", "frequency_ratio", "frequency_hz", "amplitude_deg", "duration_s",
+            "sample_rate_hz", "stderr_after_predicted")
+    if out_file:
+        import csv
+
+        with open(out_file, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow([f"{c}_{d['unit']}" if c == "stderr_after_predicted" else c for c in cols])
+            for r in d["records"]:
+                w.writerow(["" if r.get(c) is None else r[c] for c in cols])
+        d["run_list"] = str(out_file)
+    if as_json:
+        emit_json(d)
+        return
+    u = d["unit"]
+    t = Table(title=f"vacuum records to add for {d['target']} (frequency as a ratio of omega_nf)")
+    for c in ("run", "technique", "ratio", "frequency [Hz]", "amplitude [deg]", "duration [s]",
+              f"stderr after [{u}]"):
+        t.add_column(c)
+    for r in d["records"]:
+        t.add_row(r["run_id"], r["technique"], "" if r["frequency_ratio"] is None else f"{r['frequency_ratio']:g}",
+                  "" if r["frequency_hz"] is None else f"{r['frequency_hz']:.4g}", f"{r['amplitude_deg']:.3g}",
+                  f"{r['duration_s']:.3g}", f"{r['stderr_after_predicted']:.3g}")
+    out.print(t)
+    sh = d["shares"]
+    out.print(f"{d['target']}: standard error {d['stderr_before']:.3g} {u} now, {d['stderr_after_predicted']:.3g} {u} "
+              f"predicted; the tare records' share {sh['tare_records_before']:.3g} -> {sh['tare_records_after']:.3g} "
+              f"{u}, what records cannot change {sh['fixed']:.3g} {u}")
+    for n in d["notes"]:
+        err.print(f"note: {n}")

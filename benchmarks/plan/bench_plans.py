@@ -49,8 +49,8 @@ def _levels(rng: np.random.Generator, fs: float, n: int) -> tuple[float, ...]:
     return tuple(np.round(np.linspace(lo, hi, n), 6))
 
 
-def random_rig(rng: np.random.Generator) -> tuple[Bridges, Flexure, Sting, dict, list]:
-    """A rig's truth, its noise and its bench sessions."""
+def random_rig(rng: np.random.Generator, size: int = 1) -> tuple[Bridges, Flexure, Sting, dict, list]:
+    """A rig's truth, its noise and its bench sessions (``size`` times the passes through the loads)."""
     bridges = Bridges(K_b=rng.uniform(0.6, 2.0), K_f=rng.uniform(0.004, 0.012), K_s=rng.uniform(4.0, 12.0),
                       zero_b=rng.normal(0, 0.02), zero_f=rng.normal(0, 0.02), zero_s=rng.normal(0, 0.02))
     flex = Flexure(M_theta_f=-rng.uniform(500.0, 1500.0), dM_theta_f_dN=rng.normal(0, 0.3),
@@ -64,16 +64,16 @@ def random_rig(rng: np.random.Generator) -> tuple[Bridges, Flexure, Sting, dict,
                        "theta_noise_rad": 10 ** rng.uniform(-5.5, -4.5)}}
     fs_M, fs_th, fs_F, fs_Mp = rng.uniform(4, 10), rng.uniform(0.02, 0.05), rng.uniform(40, 80), rng.uniform(20, 40)
     plans = [
-        BenchPlan("beam", "B-1", T0, _levels(rng, fs_M, int(rng.integers(4, 9))), repeats=int(rng.integers(1, 4)),
+        BenchPlan("beam", "B-1", T0, _levels(rng, fs_M, int(rng.integers(4, 9))), repeats=size * int(rng.integers(1, 4)),
                   unload=True, **noise["beam"]),
         BenchPlan("flexure_angle", "B-2", T0 + timedelta(hours=1), _levels(rng, fs_th, int(rng.integers(4, 9))),
-                  repeats=int(rng.integers(1, 4)), unload=True, **noise["flexure_angle"]),
+                  repeats=size * int(rng.integers(1, 4)), unload=True, **noise["flexure_angle"]),
         BenchPlan("flexure_stiffness", "B-3", T0 + timedelta(hours=2), _levels(rng, 3 * fs_M, int(rng.integers(3, 7))),
                   second_levels=tuple(np.linspace(0.0, rng.uniform(50, 150), int(rng.integers(2, 4)))),
-                  third_levels=(0.0, float(rng.uniform(10, 40))), **noise["flexure_stiffness"]),
+                  third_levels=(0.0, float(rng.uniform(10, 40))), repeats=size, **noise["flexure_stiffness"]),
         BenchPlan("sting", "B-4", T0 + timedelta(hours=3), _levels(rng, fs_F, int(rng.integers(3, 7))),
                   second_levels=tuple(np.round(np.linspace(-fs_Mp * rng.uniform(0.3, 1), fs_Mp, int(rng.integers(2, 5))), 6)),
-                  **noise["sting"]),
+                  repeats=size, **noise["sting"]),
     ]
     sessions = [simulate_bench(p, "RND", bridges, flex, sting if p.kind == "sting" else None, rng=rng) for p in plans]
     return bridges, flex, sting, noise, sessions
@@ -84,13 +84,14 @@ def main() -> None:
     ap.add_argument("--rigs", type=int, default=60)
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--size", type=int, default=1, help="passes through each session's loads (x1: 5-40 residual dof)")
     a = ap.parse_args()
     rows = []
     t_start = time.perf_counter()
     plan_times = []
     for i in range(a.rigs):
         rng = np.random.default_rng([a.seed, i])
-        bridges, flex, sting, noise, sessions = random_rig(rng)
+        bridges, flex, sting, noise, sessions = random_rig(rng, a.size)
         cs = calibrate(sessions)
         name = TARGETS[int(rng.integers(len(TARGETS)))]
         n = int(rng.integers(4, 11))
@@ -116,7 +117,7 @@ def main() -> None:
               flush=True)
     within = lambda key, rs: sum(abs(r[key] / r["pred"] - 1) <= 0.2 for r in rs)  # noqa: E731
     print()
-    print(f"rigs: {len(rows)}, repeats per simulation: {a.repeats} (scatter's own relative uncertainty "
+    print(f"session size x{a.size}; rigs: {len(rows)}, repeats per simulation: {a.repeats} (scatter's own relative uncertainty "
           f"{1 / math.sqrt(2 * (a.repeats - 1)):.1%}), seed {a.seed}, {time.perf_counter() - t_start:.0f} s in all, "
           f"planning {statistics.median(plan_times) * 1e3:.0f} ms a plan (median)")
     print(f"realised within +-20 % of predicted, simulated on the true rig:      {within('true', rows)}/{len(rows)}"

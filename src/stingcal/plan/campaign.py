@@ -20,9 +20,11 @@ from ..reduction import default_sting_source
 from ..store.repository import Store
 from .bench import BenchPlanResult, plan_bench, points_by_kind, simulate_plan, template_sessions
 from .target import Target, constant_target, run_target
+from .records import RecordsPlan, plan_records, records_share
 from .wind import WindPlan, plan_wind
 
-__all__ = ["PlanInputs", "calibration_in_effect", "plan_inputs", "bench_plan", "write_templates", "wind_plan"]
+__all__ = ["PlanInputs", "calibration_in_effect", "plan_inputs", "bench_plan", "write_templates", "wind_plan",
+           "records_plan"]
 
 
 @dataclass
@@ -131,3 +133,43 @@ def wind_plan(store: Store, rig_id: str, target_stderr: float, key: str = "Cmq_p
         targets.append(run_target(fits[lk.calibration], store.constants(lk.calibration, lk.tare), record, model, key,
                                   plane=plane, sting=default_sting_source(gage, record)))
     return plan_wind(targets, target_stderr, key)
+
+
+def _tare_in_effect(store: Store, rig_id: str) -> str:
+    tares = [v for v in store.list_versions() if v["rig_id"] == rig_id and v["version"].startswith("TARE")]
+    if not tares:
+        raise RecordNotFound(f"no tare version for rig {rig_id!r}: run 'stingcal tare fit --rig {rig_id}' first")
+    approved = [v for v in tares if v["state"] == "approved"]
+    return (max(approved, key=lambda v: (v["effective_from"], v["version"])) if approved else tares[-1])["version"]
+
+
+def records_plan(store: Store, rig_id: str, target: str | None = None, runs: int = 2, seed: int = 0) -> RecordsPlan:
+    """Vacuum records that shrink the tare records' share of ``target`` most (:func:`stingcal.plan.records.
+    plan_records`): ``KEY@RUN`` (default: the first wind run's damping derivative), ``I_y`` or ``M_thetadot_f``."""
+    target = target or _default_target(store, rig_id)
+    name, _, run_id = target.partition("@")
+    if run_id:
+        inp = plan_inputs(store, rig_id, target)
+        tare, tg = inp.tare, inp.target
+        g_tare, fixed, unit, value = dict(tg.g_tare), tg.var_bench + tg.var_run, tg.unit, tg.value
+    elif name in ("I_y", "M_thetadot_f"):
+        tare, g_tare = _tare_in_effect(store, rig_id), {name: 1.0}
+        unit = {"I_y": "slug-ft^2", "M_thetadot_f": "ft-lb-s/rad"}[name]
+    else:
+        raise InputDataError(Problem("--target", repr(target), "a records plan's target is KEY@RUN "
+                                     "(Cmq_plus_Cmalphadot@R-0008), I_y or M_thetadot_f"))
+    info = store.version_info(tare)
+    cal_label = info["calibration"]
+    read = [store.run_record(r) for r in info["runs"]]
+    recs, models = [r[0] for r in read], [r[1] for r in read]
+    plane = read[0][2]
+    cal, c = store.constants(cal_label), store.constants(cal_label, tare)
+    terms = tuple(t for t in info["terms"] if t != "sting_motion")
+    if not run_id:
+        value = c.value(name)
+        v0 = records_share(recs, models, cal, g_tare, plane=plane, sting=info["sting_source"], terms=terms)
+        fixed = max(c.stderr(name) ** 2 - v0, 0.0)
+    plan = plan_records(recs, models, cal, c, g_tare, fixed, target=target, unit=unit, value=value, runs=runs,
+                        plane=plane, sting=info["sting_source"], terms=terms, seed=seed)
+    plan.notes.append(f"tare {tare} (calibration {cal_label}) refitted with its {len(recs)} records and each candidate")
+    return plan

@@ -59,6 +59,8 @@ class Target:
     var_bench: float = 0.0
     #: the run's flow condition (wind runs): ``(alpha [rad], Mach)``
     condition: tuple[float, float] | None = None
+    #: d target / d tare quantity (``I_y``, ``M_thetadot_f``, the tare terms' parameters) [unit / its unit]
+    g_tare: Mapping[str, float] = field(default_factory=dict)
     evaluate: Callable[[Mapping[str, float]], float] | None = field(default=None, compare=False, repr=False)
 
 
@@ -141,4 +143,5 @@ def run_target(cs: CalibrationSet, constants: Constants, record: RunRecord, mode
     flow = getattr(h, "flow", None)
     return Target(f"{key}@{h.run_id}", RUN_TARGETS[key], float(red.values[key]), g, max(se**2 - var_bench, 0.0),
                   h.run_id, max(var_const - var_bench, 0.0), max(se**2 - var_const, 0.0), var_bench,
-                  None if flow is None else (float(flow.alpha_m_rad), float(flow.mach)), evaluate)
+                  None if flow is None else (float(flow.alpha_m_rad), float(flow.mach)),
+                  dict(zip(head, map(float, g_cov[k:]))), evaluate)
