@@ -131,3 +131,52 @@ def test_plans_and_their_simulations_are_deterministic_for_a_seed():
     s1, s2 = (simulate_plan(cs, sessions, tg, pts, repeats=5, seed=3) for _ in range(2))
     assert s1["stderr_after_realised"] == s2["stderr_after_realised"]
     assert simulate_plan(cs, sessions, tg, pts, repeats=5, seed=4)["stderr_after_realised"] != s1["stderr_after_realised"]
+
+
+@pytest.fixture(scope="module")
+def sample_chain():
+    """The shipped sample's calibration and tare (its default terms), and its wind run R-0008."""
+    from stingcal.formats import load_campaign
+    from stingcal.tare import combine_constants, tare_campaign
+
+    camp = load_campaign("sample_loads/paper_rig")
+    cs = calibrate(camp.bench)
+    tf = tare_campaign(camp, cs, sting="measured")
+    run = next(r for r in camp.runs if r.header.run_id == "R-0008")
+    return camp, cs, tf, combine_constants(cs, tf), run
+
+
+def test_run_target_chain_matches_a_direct_refit_and_the_reduction_stderr(sample_chain):
+    """The bench constants' total gradient of Cmq + Cmalphadot (the reduction's, folded through the tare's
+    dependence recovered from its joint covariance) against an independent route: nudge K_s, refit the tare
+    with the nudged constants, reduce again."""
+    from dataclasses import replace as dc_replace
+
+    from stingcal.demod import demod_record
+    from stingcal.plan.design import design_problem
+    from stingcal.plan.target import run_target
+    from stingcal.quantities import RunContext
+    from stingcal.reduction import channel_means, reduce_demod
+    from stingcal.tare import combine_constants, tare_campaign
+
+    camp, cs, tf, c, run = sample_chain
+    tg = run_target(cs, c, run, camp.model_for(run), "Cmq_plus_Cmalphadot", sting="measured")
+    # the shares add up to the reduction's own standard error
+    dm = demod_record(run.t_s, run.channels, run.header.technique)
+    ctx = RunContext.from_header(run.header, camp.model_for(run), "pitch")
+    red = reduce_demod(dm, c, ctx, sting="measured", means_V=channel_means(run) if c.terms else None)
+    assert math.sqrt(tg.var_bench + tg.var_other) == pytest.approx(red.stderr["Cmq_plus_Cmalphadot"], rel=1e-6)
+    # the design's bench share (regressions -> constants -> target) equals the tare covariance's route
+    prob = design_problem(cs, camp.bench, tg.g)
+    assert prob.variance() == pytest.approx(tg.var_bench, rel=1e-3)
+    # the chain's d target / d K_s against a refit of the tare with K_s nudged (records unchanged)
+    i = cs.names.index("K_s")
+    h = 1e-4 * cs.values[i]
+    vals = []
+    for sgn in (1, -1):
+        cs2 = dc_replace(cs, values=cs.values + sgn * h * np.eye(len(cs.names))[i])
+        tf2 = tare_campaign(camp, cs2, sting="measured")
+        vals.append(reduce_demod(dm, combine_constants(cs2, tf2), ctx, sting="measured",
+                                 means_V=channel_means(run) if c.terms else None).values["Cmq_plus_Cmalphadot"])
+    direct = (vals[0] - vals[1]) / (2 * h)
+    assert tg.g[i] == pytest.approx(direct, rel=2e-2)
