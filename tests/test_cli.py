@@ -78,7 +78,7 @@ def test_the_entry_point_keeps_exit_codes_output_and_a_clean_store(tmp_path):
 
 def test_every_command_has_help():
     for cmd in ["simulate", "check", "summary", "demo", "reduce", "bench", "tare", "init", "db", "import",
-                "approve", "retire", "show", "list", "diff", "audit", "process"]:
+                "approve", "retire", "show", "list", "diff", "audit", "process", "plan"]:
         r = runner.invoke(app, [cmd, "--help"])
         assert r.exit_code == 0 and "Usage" in r.output
 
@@ -112,6 +112,13 @@ def test_demo_processes_the_sample_into_a_fresh_store(tmp_path):
     assert abs(d["tare"]["omega_nf_rad_per_s"]["value"] - 53.92) < 0.05
     assert (tmp_path / "rep" / "campaign.html").exists()
     assert len(list((tmp_path / "rep").glob("audit_R-*.html"))) == 10
+    # it ends with a bench plan and what it buys, within the loads the sample's sessions applied
+    plan = d["plan"]
+    assert plan["target"].startswith("Cmq_plus_Cmalphadot@") and plan["points"]
+    assert 0 < plan["stderr_after_predicted"] < plan["stderr_before"]
+    limits = {"pivot_force_lb": 60.0, "pivot_moment_ftlb": 30.0, "applied_moment_ftlb": 20.0,
+              "applied_angle_rad": 0.035, "normal_load_lb": 100.0, "axial_load_lb": 40.0}  # paper_rig.toml's levels
+    assert all(abs(v) <= limits[k] + 1e-9 for p in plan["points"] for k, v in p.items() if k in limits)
     # run twice: the demo's store is recreated, not appended to
     r2 = runner.invoke(app, ["demo", "--json", "--reports", str(tmp_path / "rep"), "--db", str(tmp_path / "d.sqlite")])
     assert json.loads(r2.stdout)["calibration"]["version"] == "CAL-0001"
