@@ -329,9 +329,13 @@ def choose_points(prob: DesignProblem, n: int, criterion: str = "A", levels: int
                                          f"it has {', '.join(cands)}"))
         cands = {k: v for k, v in cands.items() if k in kinds}
     relevant = set(prob.relevant())
-    cands = {k: v for k, v in cands.items() if any(prob.regressions[i].kind == k for i in relevant)}
+    carry = sorted({prob.regressions[i].kind for i in relevant})
+    cands = {k: v for k, v in cands.items() if k in carry}
     if not cands:
-        raise InputDataError(Problem("plan", "target", "no bench session kind carries the target: nothing to plan"))
+        raise InputDataError(Problem("--kind" if kinds else "plan", ", ".join(kinds or []) or "target",
+                                     f"no session of {'these kinds' if kinds else 'the calibration'} carries the "
+                                     f"target: it depends on the {', '.join(carry) or 'no'} sessions' fits"
+                                     + (" (plan for those kinds)" if carry else "")))
     rows = {k: prob.rows(k, v) for k, v in cands.items()}
     score = _score_fn(prob, criterion)
     infos = [r.info.copy() for r in prob.regressions]
