@@ -180,3 +180,31 @@ def test_run_target_chain_matches_a_direct_refit_and_the_reduction_stderr(sample
                                  means_V=channel_means(run) if c.terms else None).values["Cmq_plus_Cmalphadot"])
     direct = (vals[0] - vals[1]) / (2 * h)
     assert tg.g[i] == pytest.approx(direct, rel=2e-2)
+
+
+def test_a_store_plan_keeps_to_the_rig_policy_full_scale(tmp_path):
+    """End to end through the store: the rig's policy full scale (rig.json) bounds the planned loads, a limit
+    beyond it is refused naming the column, the load and the limit, and the session written is a template."""
+    import json as _json
+
+    from conftest import small_campaign
+    from stingcal.plan.campaign import bench_plan, write_templates
+    from stingcal.store.repository import Store
+
+    folder = small_campaign(tmp_path / "camp", keep_wind=False, duration=1.0)
+    rig = _json.loads((folder / "rig.json").read_text())
+    rig["policy"] = {"full_scale": {"applied_moment_ftlb": 8.0}}
+    (folder / "rig.json").write_text(_json.dumps(rig))
+    st = Store(tmp_path / "s.sqlite")
+    st.upgrade()
+    st.import_campaign(folder)
+    st.fit_bench("VKF-1B")
+    assert st.rig_policy("VKF-1B").full_scale == {"applied_moment_ftlb": 8.0}
+    plan, inp = bench_plan(st, "VKF-1B", target="K_b", points=4)
+    assert inp.full_scale == {"applied_moment_ftlb": 8.0}
+    assert sorted(abs(p["applied_moment_ftlb"]) for p in plan.points) == [8.0] * 4  # beyond the sessions' 5
+    with pytest.raises(InputDataError, match=r"'applied_moment_ftlb'.*load 9 is beyond the rig's full scale 8"):
+        bench_plan(st, "VKF-1B", target="K_b", points=2, limits={"applied_moment_ftlb": 9.0})
+    (path,) = write_templates(plan, inp, tmp_path / "plan")
+    with pytest.raises(InputDataError, match="empty value"):
+        read_bench(path)
