@@ -1,0 +1,369 @@
+"""Records that decide a diagnosis's open hypotheses: predicted power, greedy choice, and the check.
+
+For a pair ``(H0, H1)`` (:mod:`stingcal.plan.hypotheses`) both models are fitted to the campaign's
+records with the finder's own records model (:mod:`stingcal.discrepancy.records_fit`): their
+estimates are "the current estimates".  The true-hypothesis side ``T`` (H1; for a channel pair each
+side in turn) is then simulated with :mod:`stingcal.simulator` at its estimates, noise-free, for the
+existing records (each at its own technique, frequency, amplitude, duration and damper) and for every
+candidate record (vacuum, forced at :data:`RATIOS` of ``omega_nf`` or free, at 1x and 2x the existing
+amplitude and duration).  The other model ``M`` is fitted to that noise-free twin, with the finder's
+whitening (each record's demodulation covariance; a candidate's from one noisy simulation of it):
+the whitened residual sum of squares ``M`` leaves minus what ``T`` leaves of its own twin is the
+noncentrality ``lambda`` of the finder's test.  Adding records is done in the linearisation at the
+twin fits (Gauss-Newton: ``min ||r + J d||^2`` over the rows of the chosen records), so the greedy
+choice costs no refit.  The power is :func:`~stingcal.plan.hypotheses.nested_power` or
+:func:`~stingcal.plan.hypotheses.channel_power`.
+
+The finder never sees the simulator; this module (orchestration) uses both.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from datetime import timedelta
+from typing import Any, Callable
+
+import numpy as np
+
+from ..constants import CONSTANT_FIELDS, Constants
+from ..demod import ForcedDemod
+from ..discrepancy import diagnose_campaign
+from ..discrepancy.finder import _route_level
+from ..discrepancy.records_fit import (_fit_records, _layout, _prior_of, _record_items, _residuals, _sting_source,
+                                       _typical, _weighted_fit, _whitening)
+from ..effects import moves
+from ..errors import InputDataError, Problem
+from ..formats import Campaign, ModelInfo, RunHeader, RunRecord
+from ..model import G_ACCEL_FPS2, Body
+from ..simulator.records import Bridges, Effects, simulate_record
+from .hypotheses import Hypothesis, channel_power, decided, nested_power, open_hypotheses
+from .records import _dynamics
+
+__all__ = ["RATIOS", "DecidePlan", "record_specs", "simulate_specs", "plan_decide", "check_decide"]
+
+#: candidate forced frequencies as a ratio of omega_nf
+RATIOS = (0.6, 0.8, 0.9, 1.1, 1.25, 1.5)
+
+
+@dataclass
+class DecidePlan:
+    """Records to add to decide a diagnosis's open pairs; per record the predicted power after it.
+
+    ``pairs``: one entry per hypothesis pair with ``power_before`` / ``power_after`` (each
+    ``{"H1": P(decide H1 | H1), "H0": ...}`` and ``"min"``), ``lambda_before`` / ``lambda_after``
+    (noncentrality, whitened units) and ``records`` (the planned run specs, each with ``power`` after it).
+    """
+
+    diagnosis: str
+    pairs: list[dict[str, Any]]
+    notes: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        first = self.pairs[0] if self.pairs else None
+        return {"target": first["hypotheses"] if first else None, "diagnosis": self.diagnosis,
+                "stderr_before": None, "stderr_after_predicted": None,
+                "records": [dict(r, pair=p["hypotheses"]["label"]) for p in self.pairs for r in p["records"]],
+                "pairs": self.pairs,
+                "notes": self.notes + ["stderr fields are null for --decide: the plan's figure is the power "
+                                       "(probability that the records decide the pair right)"]}
+
+
+# --------------------------------------------------------------------------- record specs and simulation
+def _amplitude(dm: Any, K_f: float) -> float:
+    return abs(dm.phasors["flexure_V"]) * abs(K_f)
+
+
+def record_specs(items: list[Any], c: Constants) -> list[dict[str, Any]]:
+    """The existing vacuum and bench records as run specs (what :func:`simulate_specs` makes again)."""
+    out = []
+    for it in items:
+        r, dm = it.record, it.dm
+        forced = isinstance(dm, ForcedDemod)
+        out.append({"run_id": r.header.run_id, "technique": r.header.technique, "condition": r.header.condition,
+                    "frequency_hz": dm.omega / (2 * math.pi) if forced else None,
+                    "amplitude_deg": math.degrees(_amplitude(dm, c.K_f)),
+                    "duration_s": float(r.t_s[-1] - r.t_s[0] + 1.0 / r.header.sample_rate_hz),
+                    "sample_rate_hz": r.header.sample_rate_hz, "noise_V": float(np.median(list(dm.noise_V.values()))),
+                    "damper_ftlbs_per_rad": r.header.damper_ftlbs_per_rad, "recorded_at": r.header.recorded_at})
+    return out
+
+
+def candidate_specs(items: list[Any], c: Constants, omega_nf: float) -> list[dict[str, Any]]:
+    """Vacuum records one could take: forced at each of :data:`RATIOS` of ``omega_nf`` [rad/s] (the vacuum
+    mode), and free; each at the existing vacuum records' median amplitude and duration, and at twice them."""
+    vac = [s for s in record_specs(items, c) if s["condition"] == "vacuum"]
+    if not vac:
+        raise InputDataError(Problem("plan records --decide", "records", "the campaign has no vacuum records to take "
+                                     "the amplitude, duration and noise of"))
+    amp = float(np.median([s["amplitude_deg"] for s in vac]))
+    dur = float(np.median([s["duration_s"] for s in vac]))
+    base = {"condition": "vacuum", "sample_rate_hz": float(np.median([s["sample_rate_hz"] for s in vac])),
+            "noise_V": float(np.median([s["noise_V"] for s in vac])), "damper_ftlbs_per_rad": None}
+    last = max(s["recorded_at"] for s in record_specs(items, c))
+    f_nf = omega_nf / (2 * math.pi)
+    out = []
+    for scale_a, scale_d in ((1.0, 1.0), (2.0, 1.0), (1.0, 2.0)):
+        for ratio in RATIOS + (None,):
+            k = len(out) + 1
+            out.append({**base, "run_id": f"PLAN-D{k:02d}", "technique": "free" if ratio is None else "forced",
+                        "frequency_ratio": ratio, "frequency_hz": None if ratio is None else ratio * f_nf,
+                        "amplitude_deg": amp * scale_a, "duration_s": dur * scale_d,
+                        "recorded_at": last + timedelta(hours=1, minutes=k)})
+    return out
+
+
+@dataclass(frozen=True)
+class _Truth:
+    """A hypothesis at its estimates, as the simulator takes it."""
+
+    c: Constants
+    effects: Effects
+    dx_cg: float
+    mgz: float
+
+
+def _truth(c: Constants, effects: tuple[str, ...], params: dict[str, float]) -> _Truth:
+    """Constants and simulator switches of a records model at its fitted parameters (the finder's names)."""
+    kw = {n: params[f"cal:{n}"] for n in CONSTANT_FIELDS if f"cal:{n}" in params}
+    kw.update(I_y=params["I_y"], M_thetadot_f=params["M_thetadot_f"], J_t=params.get("J_t", c.J_t or 1e-4),
+              sting_beta=params.get("sting_beta", c.sting_beta))
+    if "sting_G11" in params:  # a sting fitted from the records: Constants.G = [[-dz_dF, -dz_dM], [dth_dF, dth_dM]]
+        kw.update(dz_dF=-params["sting_G11"], dz_dM=-params["sting_G12"], dtheta_s_dF=params["sting_G12"],
+                  dtheta_s_dM=params["sting_G22"], m_t=params.get("m_t", c.m_t))
+    eff = Effects(channel_delay_s={n[4:]: v for n, v in params.items() if n.startswith("tau_")},
+                  crosstalk={"sting_V": {"beam_V": params["k_sting_V"]}} if "k_sting_V" in params else {},
+                  coulomb_friction_ftlb=params.get("M_c", 0.0), quadratic_damping=params.get("c_2", 0.0))
+    return _Truth(replace(c, **kw), eff, params.get("delta_x_cg", 0.0), params.get("m_g_z_cg", 0.0))
+
+
+def simulate_specs(truth: _Truth, specs: list[dict[str, Any]], model: ModelInfo, rig_id: str, gage: bool,
+                   rng: np.random.Generator | None) -> list[RunRecord]:
+    """Each run spec simulated on ``truth`` (``rng`` None: noise-free)."""
+    out = []
+    for s in specs:
+        dyn = _dynamics(truth.c, model)
+        m = model.mass_slug
+        dyn = dyn.with_(body=Body(I_y=truth.c.I_y, m=m, x_cg=model.x_cg_ft + truth.dx_cg,
+                                  z_cg=(model.z_cg_ft or 0.0) + truth.mgz / (m * G_ACCEL_FPS2)),
+                        C_mag=s.get("damper_ftlbs_per_rad") or 0.0)
+        hdr = RunHeader(run_id=s["run_id"], rig_id=rig_id, technique=s["technique"], condition=s["condition"],
+                        recorded_at=s["recorded_at"], sample_rate_hz=s["sample_rate_hz"],
+                        damper_ftlbs_per_rad=s.get("damper_ftlbs_per_rad"), notes="planned by stingcal plan records")
+        omega = 2 * math.pi * (s.get("frequency_hz") or 0.0)
+        rec, _ = simulate_record(dyn, Bridges(K_b=truth.c.K_b, K_f=truth.c.K_f, K_s=truth.c.K_s), hdr,
+                                 duration_s=s["duration_s"], omega=omega, amplitude_rad=math.radians(s["amplitude_deg"]),
+                                 steady=True, sting_gage=gage, effects=truth.effects,
+                                 noise_V=s["noise_V"] if rng is not None else 0.0, rng=rng)
+        out.append(rec)
+    return out
+
+
+# --------------------------------------------------------------------------- noncentrality
+def _rows(items: list[Any], rows: bool) -> list[np.ndarray]:
+    """Indices of each item's rows in the records model's residual (its two equations, its sting-pole rows)."""
+    n = len(items)
+    idx = [[2 * k, 2 * k + 1] for k in range(n)]
+    j = 2 * n
+    if rows:
+        for k, it in enumerate(items):
+            if it.sting_pole is not None:
+                idx[k] += [j, j + 1]
+                j += 2
+    return [np.array(i) for i in idx]
+
+
+@dataclass
+class _Lin:
+    """A model linearised at its fit to a noise-free twin: residual and Jacobian over existing + candidate
+    records (and the prior rows), with each record's row indices."""
+
+    r: np.ndarray
+    J: np.ndarray
+    idx: list[np.ndarray]
+    prior: np.ndarray
+
+    def rss(self, chosen: list[int]) -> float:
+        sel = np.concatenate([self.idx[k] for k in chosen] + [self.prior])
+        A, b = self.J[sel], self.r[sel]
+        d = np.linalg.lstsq(A, -b, rcond=None)[0]
+        e = b + A @ d
+        return float(e @ e)
+
+
+def _linearise(items: list[Any], c: Constants, effects: tuple[str, ...], src: str, W: list[np.ndarray],
+               rows: bool, n_existing: int, start: dict[str, float]) -> _Lin:
+    fit = _fit_records(items[:n_existing], c, effects, src, W[:n_existing], rows, start)
+    pr = _prior_of(c)
+    lay = _layout(effects, items, pr.names, rows)
+    names = [n for n, _, _ in lay]
+    x = np.array([fit.params[n] for n in names])
+    sd = dict(zip(pr.names, pr.sd))
+    scale = np.array([sd[n[4:]] if n.startswith("cal:") and sd.get(n[4:], 0) > 0 else max(abs(v), _typical(n))
+                      for n, v in zip(names, x)])
+
+    def f(v: np.ndarray) -> np.ndarray:
+        return _residuals(v, items, c, effects, src, W, sting_rows=rows)
+
+    r = f(x)
+    J = np.empty((len(r), len(x)))
+    for i in range(len(x)):
+        h = 1e-5 * scale[i]
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        J[:, i] = (f(xp) - f(xm)) / (2 * h)
+    idx = _rows(items, rows)
+    n_rec = max(int(i.max()) for i in idx) + 1 if idx else 0
+    return _Lin(r, J, idx, np.arange(n_rec, len(r)))
+
+
+@dataclass
+class _Side:
+    """One true-hypothesis side of a pair: the test model's and the truth's linearisations over its twin."""
+
+    test: _Lin
+    own: _Lin
+
+    def lam(self, chosen: list[int]) -> float:
+        return max(self.test.rss(chosen) - self.own.rss(chosen), 0.0)
+
+
+def _side(campaign: Campaign, items: list[Any], c: Constants, src: str, true_eff: tuple[str, ...],
+          test_eff: tuple[str, ...], fits: dict, cands: list[dict[str, Any]], seed: int) -> _Side:
+    """Simulate the twin of ``true_eff`` at its estimates and linearise both models over it."""
+    f_true, _ = fits[true_eff]
+    f_test, W_test = fits[test_eff]
+    truth = _truth(c, true_eff, f_true.params)
+    model = campaign.model_for(items[0].record)
+    gage = bool(campaign.rig.sting_gage_instrumented) if campaign.rig else True
+    rig_id = campaign.rig.rig_id if campaign.rig else ""
+    twin_runs = simulate_specs(truth, record_specs(items, c), model, rig_id, gage, None)
+    noisy_c = simulate_specs(truth, cands, model, rig_id, gage, np.random.default_rng([seed, 7]))
+    clean_c = simulate_specs(truth, cands, model, rig_id, gage, None)
+    cand_noisy = _record_items(replace(campaign, runs=noisy_c), c)
+    cand_clean = _record_items(replace(campaign, runs=clean_c), c, like=cand_noisy)
+    twin = _record_items(replace(campaign, runs=twin_runs), c, like=items)
+    noisy_all = list(items) + cand_noisy
+    clean_all = [replace(b, cov=a.cov, sting_pole=b.sting_pole if a.sting_pole is not None else None, sting_L=a.sting_L)
+                 for a, b in zip(noisy_all, twin + cand_clean)]
+    out = []
+    for eff, fit in ((test_eff, f_test), (true_eff, f_true)):
+        rows = moves(eff)
+        W = _whitening(noisy_all, c, test_eff, src, _x_for(f_test, test_eff, noisy_all, c, rows), rows)
+        out.append(_linearise(clean_all, c, eff, src, W, rows, len(items), fit.params))
+    return _Side(*out)
+
+
+def _x_for(fit: Any, effects: tuple[str, ...], items: list[Any], c: Constants, rows: bool) -> np.ndarray:
+    names = [n for n, _, _ in _layout(effects, items, _prior_of(c).names, rows)]
+    return np.array([fit.params.get(n, 0.0) for n in names])
+
+
+# --------------------------------------------------------------------------- the plan
+def _power(h: Hypothesis, lam: float, p: int, dof: int) -> float:
+    return channel_power(lam) if h.kind == "channel" else nested_power(lam, p, dof, h.level)
+
+
+def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, ...], *, constants: Constants | None = None,
+                alpha: float = 0.01, runs: int = 2, seed: int = 0, label: str = "", max_pairs: int = 4
+                ) -> tuple[DecidePlan, list[tuple[Hypothesis, list[dict[str, Any]]]], dict[str, Any]]:
+    """Plan ``runs`` records per open pair of a diagnosis (greedy for the largest power).
+
+    Returns the plan, the pairs with their planned specs, and the state :func:`check_decide` needs.
+    """
+    from ..discrepancy.records_fit import _constants  # the finder's bench constants with the baseline's terms
+
+    if runs < 1:
+        raise InputDataError(Problem("--runs", str(runs), "plan at least one record"))
+    c = constants if constants is not None else _constants(campaign, set(baseline))
+    if c is None or campaign.rig is None:
+        raise InputDataError(Problem(str(campaign.root), "bench sessions / rig.json", "a records plan needs the "
+                                     "rig and its bench constants"))
+    route = _route_level(campaign, alpha)
+    hyps = open_hypotheses(diag, route, tuple(baseline))[:max_pairs]
+    items = _record_items(campaign, c)
+    src = _sting_source(campaign, c)
+    fits: dict[tuple[str, ...], Any] = {}
+    cands: list[dict[str, Any]] = []
+    pairs, planned = [], []
+    for h in hyps:
+        for eff in (h.h0, h.h1):
+            if eff not in fits:
+                fits[eff] = _weighted_fit(items, c, eff, src, moves(eff))
+        if not cands:
+            p1 = fits[h.h1][0].params
+            cands = candidate_specs(items, c, math.sqrt(-p1.get("cal:M_theta_f", c.M_theta_f) / p1["I_y"]))
+        sides = {"H1": _side(campaign, items, c, src, h.h1, h.h0, fits, cands, seed)}
+        if h.kind == "channel":
+            sides["H0"] = _side(campaign, items, c, src, h.h0, h.h1, fits, cands, seed)
+        f1 = fits[h.h1][0]
+        p = max(f1.k - fits[h.h0][0].k, 1)
+        n_ex = len(items)
+
+        def powers(chosen: list[int]) -> dict[str, float]:
+            extra = sum(len(sides["H1"].own.idx[k]) for k in chosen if k >= n_ex)
+            dof = f1.n - f1.k + extra
+            out = {s: _power(h, side.lam(chosen), p, dof) for s, side in sides.items()}
+            if h.kind != "channel":
+                out["H0"] = 1.0 - h.level  # the finder's own level: H0 true, accepted with this probability
+            out["min"] = min(out.values())
+            return out
+
+        chosen = list(range(n_ex))
+        before, lam0 = powers(chosen), {s: sd.lam(chosen) for s, sd in sides.items()}
+        recs = []
+        for _ in range(runs):
+            best = max(range(len(cands)), key=lambda k: (powers(chosen + [n_ex + k])["min"],
+                                                        min(sd.lam(chosen + [n_ex + k]) for sd in sides.values())))
+            chosen.append(n_ex + best)
+            pw = powers(chosen)
+            spec = dict(cands[best], run_id=f"PLAN-D{len(recs) + 1:02d}",
+                        recorded_at=cands[best]["recorded_at"] + timedelta(minutes=30 * len(recs)))
+            recs.append({**{k: v for k, v in spec.items() if k != "recorded_at"},
+                         "recorded_at": spec["recorded_at"].isoformat(), "power": pw["min"], "power_if": pw,
+                         "lambda": {s: sd.lam(chosen) for s, sd in sides.items()}})
+            planned_spec = spec
+            recs[-1]["_spec"] = planned_spec
+        after = powers(chosen)
+        pairs.append({"hypotheses": h.to_dict(), "power_before": before, "power_after": after,
+                      "lambda_before": lam0, "lambda_after": {s: sd.lam(chosen) for s, sd in sides.items()},
+                      "numerator_dof": p, "records": recs})
+        planned.append((h, [r.pop("_spec") for r in recs]))
+    notes = ["lambda is the finder's whitened RSS (1 = the records' noise) the test model leaves of noise-free "
+             "records simulated at the other's estimates; records added in the linearisation at those fits",
+             "candidates are vacuum records (forced at ratios of omega_nf, free) at 1x and 2x the existing "
+             "amplitude and duration; damper records and the unbalance weight are not varied",
+             "power of nested pairs ignores the finder's leave-one-out check (an unresolved effect must also "
+             "improve held-out records)"]
+    if not hyps:
+        notes.append("the diagnosis leaves no records-scope pair open (no unresolved finding, no uncertain "
+                     "channel, no candidate just below threshold): nothing to plan")
+    state = {"campaign": campaign, "baseline": tuple(baseline), "alpha": alpha, "constants": constants,
+             "fits": fits, "c": c, "items": items}
+    return DecidePlan(label, pairs, notes), planned, state
+
+
+def check_decide(state: dict[str, Any], h: Hypothesis, specs: list[dict[str, Any]], repeats: int, seed: int = 0,
+                 make: Callable[[list[dict[str, Any]], np.random.Generator], list[RunRecord]] | None = None
+                 ) -> dict[str, Any]:
+    """Do the planned records ``repeats`` times with fresh noise and rerun the diagnosis with them added.
+
+    ``make(specs, rng)`` makes the records (default: the simulator at H1's estimates); returns the counts of
+    what was decided (``"H1"``, ``"H0"``, ``"open"``) and the rate of H1.
+    """
+    camp: Campaign = state["campaign"]
+    if make is None:
+        truth = _truth(state["c"], h.h1, state["fits"][h.h1][0].params)
+        model = camp.model_for(state["items"][0].record)
+
+        def make(sp: list[dict[str, Any]], rng: np.random.Generator) -> list[RunRecord]:
+            return simulate_specs(truth, sp, model, camp.rig.rig_id, camp.rig.sting_gage_instrumented, rng)
+
+    counts = {"H1": 0, "H0": 0, "open": 0}
+    for i in range(repeats):
+        new = make(specs, np.random.default_rng([seed, 11, i]))
+        d = diagnose_campaign(replace(camp, runs=list(camp.runs) + new), state["baseline"], state["alpha"],
+                              constants=state["constants"])
+        counts[decided(h, d.to_dict())] += 1
+    return {"repeats": repeats, "decided": counts, "decided_H1_rate": counts["H1"] / max(repeats, 1)}
