@@ -114,14 +114,34 @@ def plan_wind(rig: str = typer.Option(..., help="the rig in the store"),
 def plan_records(rig: str = typer.Option(..., help="the rig in the store"),
                  target: str = typer.Option(None, help="KEY@RUN (Cmq_plus_Cmalphadot@R-0008; default: the first "
                                                        "wind run's), I_y or M_thetadot_f"),
-                 runs: int = typer.Option(2, "--runs", help="how many records to add"),
+                 runs: int = typer.Option(2, "--runs", help="how many records to add (with --decide: per pair)"),
+                 decide: str = typer.Option(None, "--decide", help="DIAG-nnnn: records that decide the hypotheses "
+                                            "this stored diagnosis left open (unresolved findings, uncertain "
+                                            "channels, effects just below threshold), by predicted power"),
+                 alpha: float = typer.Option(0.01, help="--decide: the diagnosis's campaign-wide level"),
+                 simulate: bool = typer.Option(False, "--simulate", help="--decide: do the records on the simulator "
+                                               "at H1's estimates and rerun the finder with them"),
+                 repeats: int = typer.Option(100, help="--simulate: how many times (each reruns the finder: "
+                                             "seconds each)"),
                  seed: int = typer.Option(0, help="the candidates' simulated noise"),
                  out_file: Path = typer.Option(None, "--out", help="write the run list here (CSV)"),
                  db: str = typer.Option(None, "--db", help=DB_HELP),
                  as_json: bool = typer.Option(False, "--json")) -> None:
-    """Vacuum records that shrink the tare's share of a target's standard error most, with the predicted gain."""
+    """Vacuum records that shrink the tare's share of a target's standard error most, with the predicted gain;
+    with --decide, the records that tell apart a diagnosis's open hypotheses, with the predicted power."""
     # deferred for start-up time: numpy, scipy
-    from stingcal.plan.campaign import records_plan
+    from stingcal.plan.campaign import decide_plan, records_plan
+
+    if decide:
+        if target:
+            raise InputDataError(Problem("--target", target, "--decide plans for the diagnosis's hypotheses, not "
+                                         "a target: give one of them"))
+        _plan_decide(decide_plan(_store(db), rig, decide, runs, seed, alpha, repeats if simulate else 0),
+                     out_file, as_json)
+        return
+    if simulate:
+        raise InputDataError(Problem("--simulate", "plan records", "is for --decide here (a tare target's plan "
+                                     "states its prediction from the refitted tare)"))
 
     d = records_plan(_store(db), rig, target, runs, seed).to_dict()
     cols = ("run_id", "technique", "condition", "frequency_ratio", "frequency_hz", "amplitude_deg", "duration_s",
@@ -152,5 +172,48 @@ def plan_records(rig: str = typer.Option(..., help="the rig in the store"),
     out.print(f"{d['target']}: standard error {d['stderr_before']:.3g} {u} now, {d['stderr_after_predicted']:.3g} {u} "
               f"predicted; the tare records' share {sh['tare_records_before']:.3g} -> {sh['tare_records_after']:.3g} "
               f"{u}, what records cannot change {sh['fixed']:.3g} {u}")
+    for n in d["notes"]:
+        err.print(f"note: {n}")
+
+
+def _plan_decide(d: dict[str, Any], out_file: Path | None, as_json: bool) -> None:
+    """Print (or write) a --decide plan: per pair its records with the predicted power [probability, 0-1]."""
+    cols = ("pair", "run_id", "technique", "condition", "frequency_ratio", "frequency_hz", "amplitude_deg",
+            "duration_s", "sample_rate_hz", "power")
+    if out_file:
+        import csv
+
+        with open(out_file, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(cols)
+            for r in d["records"]:
+                w.writerow(["" if r.get(c) is None else r[c] for c in cols])
+        d["run_list"] = str(out_file)
+    if as_json:
+        emit_json(d)
+        return
+    for p in d["pairs"]:
+        h = p["hypotheses"]
+        t = Table(title=f"{d['diagnosis']}: {h['label']} ({h['kind']}; level {h['level']:.3g}): records to add "
+                        "(frequency as a ratio of omega_nf)")
+        for c in ("run", "technique", "ratio", "frequency [Hz]", "amplitude [deg]", "duration [s]",
+                  "power after [0-1]", "lambda after [whitened]"):
+            t.add_column(c)
+        for r in p["records"]:
+            t.add_row(r["run_id"], r["technique"], "" if r["frequency_ratio"] is None else f"{r['frequency_ratio']:g}",
+                      "" if r["frequency_hz"] is None else f"{r['frequency_hz']:.4g}", f"{r['amplitude_deg']:.3g}",
+                      f"{r['duration_s']:.3g}", f"{r['power']:.2f}",
+                      ", ".join(f"{k} {v:.3g}" for k, v in r["lambda"].items()))
+        out.print(t)
+        out.print(f"power (probability of deciding it right) {p['power_before']['min']:.2f} with the records taken, "
+                  f"{p['power_after']['min']:.2f} with these; if H1 is true {p['power_after']['H1']:.2f}, if H0 "
+                  f"{p['power_after']['H0']:.2f}")
+        if "realised" in p:
+            r = p["realised"]
+            out.print(f"simulated {r['repeats']} times at H1's estimates: decided H1 {r['decided']['H1']}, H0 "
+                      f"{r['decided']['H0']}, open {r['decided']['open']} (rate {r['decided_H1_rate']:.2f} beside "
+                      f"the predicted {p['power_after']['H1']:.2f})")
+    if not d["pairs"]:
+        out.print(f"{d['diagnosis']}: nothing open to decide")
     for n in d["notes"]:
         err.print(f"note: {n}")

@@ -18,13 +18,14 @@ from ..errors import InputDataError, Problem, RecordNotFound
 from ..formats import BenchSession, write_bench
 from ..reduction import default_sting_source
 from ..store.repository import Store
+from .decide import check_decide, plan_decide
 from .bench import BenchPlanResult, plan_bench, points_by_kind, simulate_plan, template_sessions
 from .target import Target, constant_target, run_target
 from .records import RecordsPlan, plan_records, records_share
 from .wind import WindPlan, plan_wind
 
 __all__ = ["PlanInputs", "calibration_in_effect", "plan_inputs", "bench_plan", "write_templates", "wind_plan",
-           "records_plan"]
+           "records_plan", "decide_plan"]
 
 
 @dataclass
@@ -173,3 +174,27 @@ def records_plan(store: Store, rig_id: str, target: str | None = None, runs: int
                         plane=plane, sting=info["sting_source"], terms=terms, seed=seed)
     plan.notes.append(f"tare {tare} (calibration {cal_label}) refitted with its {len(recs)} records and each candidate")
     return plan
+
+
+def decide_plan(store: Store, rig_id: str, diagnosis: str, runs: int = 2, seed: int = 0, alpha: float = 0.01,
+                simulate: int = 0) -> dict[str, Any]:
+    """Records that decide the pairs a stored diagnosis left open (:func:`stingcal.plan.decide.plan_decide`),
+    on the rig's campaign as the store holds it and the calibration the diagnosis was made against; with
+    ``simulate`` each pair's records are done that many times on the simulator at H1's estimates and the
+    finder rerun (``realised``: how often it decided each side).  ``alpha``: the diagnosis's level."""
+    info = store.diagnosis_result(diagnosis)
+    if info["rig_id"] != rig_id:
+        raise InputDataError(Problem("--decide", diagnosis, f"is a diagnosis of rig {info['rig_id']}, not {rig_id}"))
+    camp = store.stored_campaign(rig_id)
+    constants = store.constants(info["calibration"]) if info["calibration"] else None
+    plan, planned, state = plan_decide(camp, info["result"], tuple(info["baseline"]), constants=constants,
+                                       alpha=alpha, runs=runs, seed=seed, label=diagnosis)
+    d = plan.to_dict()
+    d["calibration"], d["tare"] = info["calibration"], info["tare"]
+    if simulate:
+        for pair, (h, specs) in zip(d["pairs"], planned):
+            pair["realised"] = check_decide(state, h, specs, simulate, seed)
+            pair["realised"]["predicted_power_H1"] = pair["power_after"]["H1"]
+        d["notes"].append(f"--simulate: the planned records made {simulate} times on the simulator at H1's "
+                          "estimates with fresh noise, the finder rerun with them added each time")
+    return d

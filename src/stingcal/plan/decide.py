@@ -25,6 +25,7 @@ from datetime import timedelta
 from typing import Any, Callable
 
 import numpy as np
+import scipy.stats
 
 from ..constants import CONSTANT_FIELDS, Constants
 from ..demod import ForcedDemod
@@ -40,7 +41,8 @@ from ..simulator.records import Bridges, Effects, simulate_record
 from .hypotheses import Hypothesis, channel_power, decided, nested_power, open_hypotheses
 from .records import _dynamics
 
-__all__ = ["RATIOS", "DecidePlan", "record_specs", "simulate_specs", "plan_decide", "check_decide"]
+__all__ = ["RATIOS", "DecidePlan", "record_specs", "candidate_specs", "simulate_specs", "samples_noncentrality",
+           "samples_power", "plan_decide", "check_decide"]
 
 #: candidate forced frequencies as a ratio of omega_nf
 RATIOS = (0.6, 0.8, 0.9, 1.1, 1.25, 1.5)
@@ -160,6 +162,25 @@ def simulate_specs(truth: _Truth, specs: list[dict[str, Any]], model: ModelInfo,
 
 
 # --------------------------------------------------------------------------- noncentrality
+def samples_noncentrality(rec0: RunRecord, rec1: RunRecord, noise_V: float) -> float:
+    """``||mu1 - mu0||^2 / sigma^2`` over every sample of every channel of two noise-free records of the same
+    run (``noise_V`` [V] the white noise per sample): the log-likelihood ratio's noncentrality for a test on
+    the raw samples with everything else known, an upper bound on what any fit of the record can see."""
+    lam = 0.0
+    for ch, v1 in rec1.channels.items():
+        v0 = rec0.channels.get(ch)
+        if v0 is not None:
+            d = np.asarray(v1, dtype=float) - np.asarray(v0, dtype=float)
+            lam += float(d @ d)
+    return lam / noise_V**2
+
+
+def samples_power(lam: float, dof: int, level: float) -> float:
+    """P(chi2'(dof, lam) > chi2(dof)'s upper ``level`` point): the power of the raw-samples test."""
+    crit = float(scipy.stats.chi2.isf(level, max(dof, 1)))
+    return float(level) if lam <= 0 else float(scipy.stats.ncx2.sf(crit, max(dof, 1), lam))
+
+
 def _rows(items: list[Any], rows: bool) -> list[np.ndarray]:
     """Indices of each item's rows in the records model's residual (its two equations, its sting-pole rows)."""
     n = len(items)
@@ -326,6 +347,13 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
             planned_spec = spec
             recs[-1]["_spec"] = planned_spec
         after = powers(chosen)
+        model = campaign.model_for(items[0].record)
+        t0, t1 = (_truth(c, e, fits[e][0].params) for e in (h.h0, h.h1))
+        for r in recs:
+            sp = r["_spec"]
+            a, b = (simulate_specs(t, [sp], model, campaign.rig.rig_id, campaign.rig.sting_gage_instrumented,
+                                   None)[0] for t in (t0, t1))
+            r["lambda_samples"] = samples_noncentrality(a, b, sp["noise_V"])
         pairs.append({"hypotheses": h.to_dict(), "power_before": before, "power_after": after,
                       "lambda_before": lam0, "lambda_after": {s: sd.lam(chosen) for s, sd in sides.items()},
                       "numerator_dof": p, "records": recs})
@@ -334,6 +362,8 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
              "records simulated at the other's estimates; records added in the linearisation at those fits",
              "candidates are vacuum records (forced at ratios of omega_nf, free) at 1x and 2x the existing "
              "amplitude and duration; damper records and the unbalance weight are not varied",
+             "lambda_samples: what the record's raw samples could tell the two estimates apart by with everything "
+             "else known (an upper bound; the finder fits the demodulated phasors with nuisance parameters)",
              "power of nested pairs ignores the finder's leave-one-out check (an unresolved effect must also "
              "improve held-out records)"]
     if not hyps:

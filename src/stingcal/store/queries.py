@@ -62,6 +62,21 @@ class StoreQueries:
 
         return self._tx(work)
 
+    def diagnosis_result(self, label: str) -> dict[str, Any]:
+        """One stored diagnosis whole (what a records plan reads): ``{"label", "rig_id", "calibration",
+        "tare", "baseline", "result"}``, ``result`` the finder's ``Diagnosis.to_dict()`` as stored."""
+        def work(s: Session) -> dict[str, Any]:
+            ok = label.upper().startswith("DIAG-") and label[5:].isdigit()
+            d = s.get(DiagnosisRow, int(label[5:])) if ok else None
+            if d is None:
+                known = [f"DIAG-{i:04d}" for i in s.execute(select(DiagnosisRow.id).order_by(DiagnosisRow.id)).scalars()]
+                raise RecordNotFound(f"no diagnosis {label!r} in the store (stored: {', '.join(known[-5:]) or 'none'}; "
+                                     "store one with 'stingcal diagnose --store')")
+            return {"label": d.label, "rig_id": d.rig.rig_id, "calibration": version_label("CAL", d.calibration_pk),
+                    "tare": version_label("TARE", d.tare_pk), "baseline": list(d.baseline), "result": d.result}
+
+        return self._tx(work)
+
     @staticmethod
     def _diagnosis_json(d: DiagnosisRow) -> dict[str, Any]:
         r = d.result

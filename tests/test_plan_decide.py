@@ -1,0 +1,148 @@
+"""Records plans that decide a diagnosis's open hypotheses (issue 23): the power formulas against Monte Carlo of
+the tests they stand for, the raw-samples noncentrality against the simulator's closed form, the pairs read from a
+diagnosis and what a rerun decided."""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime, timezone
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from stingcal.formats import RunHeader
+from stingcal.model import Body, Flexure, RigDynamics, frequency_response
+from stingcal.plan.decide import _Lin, _Side, samples_noncentrality, samples_power
+from stingcal.plan.hypotheses import channel_power, decided, nested_power, open_hypotheses
+from stingcal.simulator.records import Bridges, Effects, simulate_record
+
+
+def _proj_rss(X: np.ndarray, y: np.ndarray) -> float:
+    e = y - X @ np.linalg.lstsq(X, y, rcond=None)[0]
+    return float(e @ e)
+
+
+def test_nested_power_is_the_f_tests_rejection_rate():
+    """lambda = ||P0_perp mu1||^2 / sigma^2 of a regression with one added column: the F test at the level rejects
+    at the predicted rate (Monte Carlo, 4000 draws: +-0.02)."""
+    rng = np.random.default_rng(3)
+    n, level = 30, 0.01
+    X0 = np.column_stack([np.ones(n), np.linspace(-1, 1, n)])
+    x1 = np.cos(np.linspace(0, 3, n))
+    X1 = np.column_stack([X0, x1])
+    beta = math.sqrt(10.0 / _proj_rss(X0, x1))  # lambda = 10: a power in the middle, where a wrong convention shows
+    lam = _proj_rss(X0, beta * x1)  # sigma = 1
+    crit = scipy.stats.f.isf(level, 1, n - 3)
+    hits = 0
+    for _ in range(4000):
+        y = X1 @ np.array([0.3, -0.2, beta]) + rng.normal(size=n)
+        r0, r1 = _proj_rss(X0, y), _proj_rss(X1, y)
+        hits += (r0 - r1) / (r1 / (n - 3)) > crit
+    assert 0.2 < nested_power(lam, 1, n - 3, level) < 0.8
+    assert abs(hits / 4000 - nested_power(lam, 1, n - 3, level)) < 0.03
+
+
+def test_channel_power_is_the_rate_the_rival_falls_behind_by_the_margin():
+    """Two non-nested one-column models (the same effect on two channels): the rival's RSS exceeds the true one's by
+    4 at the rate Phi((lambda - 4) / (2 sqrt(lambda))) (Monte Carlo)."""
+    rng = np.random.default_rng(4)
+    n = 40
+    t = np.linspace(0, 1, n)
+    base = np.ones((n, 1))
+    xa, xb = np.sin(6 * t), np.sin(6 * t + 0.6)
+    for beta in (0.8, 1.6):
+        lam = _proj_rss(np.column_stack([base, xb]), beta * xa)
+        hits = 0
+        for _ in range(3000):
+            y = beta * xa + rng.normal(size=n)
+            hits += _proj_rss(np.column_stack([base, xb]), y) - _proj_rss(np.column_stack([base, xa]), y) > 4.0
+        assert abs(hits / 3000 - channel_power(lam)) < 0.05, (beta, lam)
+
+
+def test_a_pair_whose_predictions_coincide_has_the_level_as_power():
+    """Identical predictions: lambda 0, the nested power is the test's level and a channel is never decided."""
+    rng = np.random.default_rng(0)
+    r, J = rng.normal(size=12), rng.normal(size=(12, 3))
+    lin = _Lin(r, J, [np.array([2 * k, 2 * k + 1]) for k in range(5)], np.array([10, 11]))
+    side = _Side(lin, lin)
+    assert side.lam([0, 1, 2]) == 0.0
+    assert nested_power(side.lam([0, 1, 2]), 1, 20, 2e-4) == pytest.approx(2e-4)
+    assert channel_power(0.0) == 0.0
+    # the linearised RSS over the chosen records' rows is the least-squares residual of those rows
+    sel = np.r_[0:4, 10:12]
+    assert lin.rss([0, 1]) == pytest.approx(_proj_rss(J[sel], -r[sel]))
+
+
+def test_samples_noncentrality_of_a_beam_lag_is_the_sinusoids_closed_form():
+    """A lag tau on the beam channel of a forced record: the samples' difference is a sinusoid of amplitude
+    2 A_b sin(omega tau / 2), so lambda = N (2 A_b sin(omega tau / 2))^2 / (2 sigma^2) with
+    A_b = Mb_bar / K_b from the rig's frequency response; the power is noncentral chi2's."""
+    dyn = RigDynamics(body=Body(I_y=0.3, m=0.6, x_cg=0.3), flexure=Flexure(M_theta_f=-900.0, M_thetadot_f=-0.05))
+    br = Bridges(K_b=2.0, K_f=0.01, K_s=1.0)
+    omega = 1.1 * math.sqrt(900 / 0.3)
+    fs, dur, amp, tau, sigma = 1000.0, 2.0, math.radians(1.0), 2e-6, 2e-3
+    hdr = RunHeader(run_id="R-1", rig_id="X", technique="forced", condition="vacuum",
+                    recorded_at=datetime(2026, 12, 1, tzinfo=timezone.utc), sample_rate_hz=fs)
+    kw = dict(duration_s=dur, omega=omega, amplitude_rad=amp, steady=True, sting_gage=False)
+    r0, _ = simulate_record(dyn, br, hdr, **kw)
+    r1, _ = simulate_record(dyn, br, hdr, effects=Effects(channel_delay_s={"beam_V": tau}), **kw)
+    A_b = amp / abs(frequency_response(dyn, omega).theta_f) / br.K_b
+    n = int(round(dur * fs))
+    closed = n * (2 * A_b * math.sin(omega * tau / 2)) ** 2 / (2 * sigma**2)
+    lam = samples_noncentrality(r0, r1, sigma)
+    assert lam == pytest.approx(closed, rel=0.02)
+    assert 0.1 < samples_power(lam, 1, 1e-3) < 0.99
+    assert samples_power(lam, 1, 1e-3) == pytest.approx(
+        scipy.stats.ncx2.sf(scipy.stats.chi2.isf(1e-3, 1), 1, closed), abs=0.02)
+
+
+def _diag() -> dict:
+    return {
+        "findings": [{"effect": "channel_delay", "term": "channel_delay:beam_V", "p_value": 1e-9,
+                      "where": {"records": ["R-0001"], "sessions": [], "channel": "beam_V",
+                                "alternatives": [{"channel": "sting_V", "rss_excess": 1.5}]},
+                      "model": ["sting_motion", "channel_delay:beam_V"]}],
+        "unresolved": [{"effect": "dry_friction", "term": "dry_friction", "p_value": 1e-5, "status": "unresolved: x",
+                        "where": {"records": ["R-0002"], "sessions": []},
+                        "model": ["sting_motion", "channel_delay:beam_V", "dry_friction"]},
+                       {"effect": "hysteresis", "term": "hysteresis:beam", "where": {"sessions": ["S-1"]},
+                        "model": []}],
+        "candidates_tested": [
+            {"effect": "channel_delay", "channel": "beam_V", "step": 1, "p_value": 1e-9},
+            {"effect": "channel_delay", "channel": "sting_V", "step": 1, "p_value": 1e-8},
+            {"effect": "unbalance", "channel": None, "step": 1, "p_value": 0.3},
+            {"effect": "dry_friction", "channel": None, "step": 2, "p_value": 1e-5},
+            {"effect": "unbalance", "channel": None, "step": 2, "p_value": 0.2},
+            {"effect": "unbalance", "channel": None, "step": 3, "p_value": 0.004},
+            {"effect": "amplitude_damping", "channel": None, "step": 3, "p_value": 0.01, "rejected": "negative"},
+            {"effect": "gravity_pendulum", "channel": None, "step": 3, "p_value": 0.2},
+            {"effect": "sting_damping", "channel": None, "step": 3, "p_value": 1e-6 * 0.5},
+            {"effect": "bridge_nonlinearity", "channel": "beam_V", "p_value": 0.001}]}
+
+
+def test_open_hypotheses_reads_unresolved_channels_and_near_threshold_candidates():
+    hs = {h.kind + ":" + h.term: h for h in open_hypotheses(_diag(), 2e-3, ("sting_motion",))}
+    assert set(hs) == {"unresolved:dry_friction", "channel:channel_delay:beam_V", "near_threshold:unbalance"}
+    u = hs["unresolved:dry_friction"]
+    assert u.h0 == ("sting_motion", "channel_delay:beam_V") and u.h1[-1] == "dry_friction"
+    assert u.level == pytest.approx(2e-3 / 2)  # step 2 had two candidates
+    ch = hs["channel:channel_delay:beam_V"]
+    assert ch.rival == "channel_delay:sting_V" and ch.h0 == ("sting_motion", "channel_delay:sting_V")
+    nt = hs["near_threshold:unbalance"]
+    # the last step's three unrejected candidates; sting_damping passed its level (not open), the rejected one and
+    # the bench entry are no hypotheses; the final model is the unresolved finding's (it keeps its place)
+    assert nt.level == pytest.approx(2e-3 / 3)
+    assert nt.h0 == ("sting_motion", "channel_delay:beam_V", "dry_friction")
+
+
+def test_decided_reads_a_rerun():
+    hs = {h.kind: h for h in open_hypotheses(_diag(), 2e-3, ("sting_motion",))}
+    d = _diag()
+    assert decided(hs["unresolved"], d) == "open"
+    assert decided(hs["channel"], d) == "open"  # an alternative is still listed
+    assert decided(hs["near_threshold"], d) == "H0"
+    d2 = {"findings": [{"term": "dry_friction", "effect": "dry_friction", "where": {}},
+                       {"term": "channel_delay:sting_V", "effect": "channel_delay", "where": {}}], "unresolved": []}
+    assert decided(hs["unresolved"], d2) == "H1"
+    assert decided(hs["channel"], d2) == "H0"  # the rival channel decided
