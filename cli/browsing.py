@@ -9,8 +9,8 @@ from rich.table import Table
 
 from stingcal.errors import InputDataError, Problem
 
-from .common import DB_HELP, _catalog, _store, app, domain_errors, emit_json, err, out
-from .tables import _reduce_table
+from .common import DB_HELP, RIG_HELP, TEST_HELP, _catalog, _store, app, domain_errors, emit_json, err, out
+from .tables import _reduce_table, _run_cell
 
 # ---------------------------------------------------------------------------- reading the store
 show_app = typer.Typer(help="Show one run or version.", no_args_is_help=True, rich_markup_mode=None)
@@ -22,13 +22,16 @@ app.add_typer(list_app, name="list")
 @show_app.command("run")
 @domain_errors
 def show_run(run_id: str, db: str = typer.Option(None, "--db", help=DB_HELP),
-             as_json: bool = typer.Option(False, "--json")) -> None:
+             as_json: bool = typer.Option(False, "--json"), rig: str = typer.Option(None, "--rig", help=RIG_HELP),
+             test: str = typer.Option(None, "--test", help=TEST_HELP)) -> None:
     """A run, its record hash, the versions it is reduced with and why, and its latest result."""
-    d = _catalog(db).show_run(run_id)
+    d = _catalog(db).show_run(run_id, rig, test)
     if as_json:
         emit_json(d)
         return
-    out.print(f"run {d['run_id']} (rig {d['rig_id']}, {d['technique']} {d['condition']}), recorded {d['recorded_at']}")
+    entry = f", test entry {d['test_id']}" if d["test_id"] else ""
+    out.print(f"run {d['run_id']} (rig {d['rig_id']}{entry}, {d['technique']} {d['condition']}), recorded "
+              f"{d['recorded_at']}")
     out.print(f"record {d['source_path']}, sha256 {d['record_sha256']}")
     out.print(f"versions: {d['lookup']['calibration']} + {d['lookup']['tare']}")
     for line in d["lookup"]["explanation"]:
@@ -52,17 +55,19 @@ def show_version(version: str, db: str = typer.Option(None, "--db", help=DB_HELP
 @list_app.command("runs")
 @domain_errors
 def list_runs(db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
-    """Stored runs with how often each was reduced."""
+    """Stored runs with how often each was reduced (a run's test entry beside its id, where it has one)."""
     rows = _catalog(db).list_runs()
     if as_json:
         emit_json(rows)
         return
     t = Table(title="runs")
-    for c in ("run", "rig", "technique", "condition", "recorded (UTC)", "duration [s]", "reductions"):
+    entries = any(r["test_id"] for r in rows)
+    for c in ("run", "rig", *(("test entry",) if entries else ()), "technique", "condition", "recorded (UTC)",
+              "duration [s]", "reductions"):
         t.add_column(c)
     for r in rows:
-        t.add_row(r["run_id"], r["rig_id"], r["technique"], r["condition"], r["recorded_at"],
-                  f"{r['duration_s']:.3g}", str(r["reductions"]))
+        t.add_row(r["run_id"], r["rig_id"], *((r["test_id"],) if entries else ()), r["technique"], r["condition"],
+                  r["recorded_at"], "" if r["duration_s"] is None else f"{r['duration_s']:.3g}", str(r["reductions"]))
     out.print(t)
 
 
@@ -124,16 +129,20 @@ def diff(a: str, b: str, db: str = typer.Option(None, "--db", help=DB_HELP),
 
 @app.command()
 @domain_errors
-def audit(run_id: str, out_file: Path = typer.Option(None, "--out", help="HTML file (default audit_RUN.html)"),
-          db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json")) -> None:
-    """Write the self-contained HTML audit report of a reduced run (--json: the audit log entries)."""
+def audit(run_id: str, out_file: Path = typer.Option(None, "--out", help="HTML file (default audit_RUN.html, "
+                                                                       "audit_TEST_RUN.html in a test entry)"),
+          db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json"),
+          rig: str = typer.Option(None, "--rig", help=RIG_HELP),
+          test: str = typer.Option(None, "--test", help=TEST_HELP)) -> None:
+    """Write the self-contained HTML audit report of a reduced run (--json: the run's audit log entries)."""
     # deferred for start-up time: scipy
-    from stingcal.workflow import write_audit
+    from stingcal.workflow import audit_name, write_audit
 
     st = _store(db)
     if as_json:
-        emit_json(st.audit_log(run_id))
+        emit_json(st.run_log(run_id, rig, test))
         return
+    d = st.show_run(run_id, rig, test)
     with err.status("writing the audit report"):
-        p = write_audit(st, run_id, out_file or Path(f"audit_{run_id}.html"))
+        p = write_audit(st, run_id, out_file or Path(audit_name(d)), rig_id=d["rig_id"], test_id=d["test_id"])
     out.print(str(p))

@@ -34,6 +34,9 @@ if not out.is_terminal or out.width < 220:
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 
 DB_HELP = "SQLite file or SQLAlchemy URL (default: $STINGCAL_DB or stingcal.sqlite)"
+RIG_HELP = "the run's rig, where its id alone names runs of several rigs"
+TEST_HELP = ("the run's test entry (rig.json's test_id), where its id alone names runs of several; "
+             "--test '' is the runs of no test entry")
 
 
 def _db_default() -> str:

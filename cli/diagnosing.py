@@ -31,7 +31,10 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
              calibration: str = typer.Option(None, help="with --db: the calibration version to diagnose against"),
              tare: str = typer.Option(None, help="with --db: the tare version to diagnose against"),
              rig: str = typer.Option(None, "--rig", help="with --db: diagnose the rig's campaign as the store holds "
-                                     "it (no campaign folder needed)")) -> None:
+                                     "it (no campaign folder needed)"),
+             test: str = typer.Option(None, "--test", help="with --rig: the test entry whose runs to diagnose "
+                                      "(rig.json's test_id; '' for the runs of none; needed when the rig's runs "
+                                      "belong to several)")) -> None:
     """Find the physics a campaign's model leaves out: locate, name, model, refit, show the improvement."""
     # deferred for start-up time: statsmodels
     from stingcal.discrepancy import CATALOGUE, diagnose_campaign
@@ -61,7 +64,10 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
     if db and baseline:
         raise typer.BadParameter("with --db the baseline is the terms of the versions in effect; drop --baseline",
                                  param_hint="--baseline")
-    camp = _store(db).stored_campaign(rig) if rig else load_campaign(campaign)
+    if test is not None and not rig:
+        raise typer.BadParameter("--test needs --rig: it picks the test entry of the rig's stored runs",
+                                 param_hint="--test")
+    camp = _store(db).stored_campaign(rig, test) if rig else load_campaign(campaign)
     base = tuple(b.strip() for b in baseline.split(",") if b.strip())
     res = None
     with err.status("diagnosing"):

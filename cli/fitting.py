@@ -12,7 +12,7 @@ from rich.table import Table
 
 from stingcal.errors import InputDataError, Problem
 
-from .common import DB_HELP, _store, app, domain_errors, emit_json, err, out
+from .common import DB_HELP, TEST_HELP, _store, app, domain_errors, emit_json, err, out
 
 # ---------------------------------------------------------------------------- bench and tare
 bench_app = typer.Typer(help="Bench calibration: known-load sessions to constants.", no_args_is_help=True,
@@ -141,6 +141,8 @@ def tare_fit(campaign: Path = typer.Argument(None, help="campaign folder (folder
              rig: str = typer.Option(None, help="store mode: fit this rig's stored vacuum/bench runs"),
              calibration: str = typer.Option(None, help="store mode: calibration version (default: the newest)"),
              runs: list[str] = typer.Option([], "--run", help="store mode: only these run ids"),
+             test: str = typer.Option(None, "--test", help="store mode: only the runs of this test entry "
+                                      "(rig.json's test_id; '' for the runs of none)"),
              sting: str = typer.Option(None, help="sting motion: measured, calculated or none"),
              db: str = typer.Option(None, "--db", help=DB_HELP),
              as_json: bool = typer.Option(False, "--json"),
@@ -162,7 +164,7 @@ def tare_fit(campaign: Path = typer.Argument(None, help="campaign folder (folder
     label = None
     if rig:
         with err.status("fitting the tare"):
-            label, tf = _store(db).fit_tare(rig, calibration, runs or None, sting, terms=terms)
+            label, tf = _store(db).fit_tare(rig, calibration, runs or None, sting, terms=terms, test_id=test)
         err.print(f"stored tare {label} (draft): approve it with 'stingcal approve {label}'")
     elif campaign:
         camp = load_campaign(campaign)

@@ -10,8 +10,8 @@ import typer
 
 from stingcal.errors import InputDataError, Problem
 
-from .common import DB_HELP, WORKERS_HELP, _store, _workers, app, domain_errors, emit_json, err
-from .tables import _print_failures, _print_reduce_table, _print_warnings, _who
+from .common import DB_HELP, TEST_HELP, WORKERS_HELP, _store, _workers, app, domain_errors, emit_json, err
+from .tables import _print_failures, _print_reduce_table, _print_warnings, _run_cell, _who
 
 
 # ---------------------------------------------------------------------------- reduction
@@ -27,7 +27,9 @@ def _default_sting(rig: Any, record: Any) -> str:
 def reduce(target: str = typer.Argument(None, help="a run id in the store, or a record file runs/NAME.csv"),
            all_runs: bool = typer.Option(False, "--all", help="reduce every stored run"),
            constants: Path = typer.Option(None, "--constants", "-c", help="file mode: constants JSON"),
-           rig: Path = typer.Option(None, help="file mode: rig.json (default: the record's campaign folder)"),
+           rig: str = typer.Option(None, help="file mode: rig.json (default: the record's campaign folder); "
+                                   "store mode: the run's rig (with --all: only that rig's runs)"),
+           test: str = typer.Option(None, "--test", help=TEST_HELP + " (with --all: only that test entry's runs)"),
            calibration: str = typer.Option(None, help="pin a calibration version"),
            tare: str = typer.Option(None, help="pin a tare version"),
            sting: str = typer.Option(None, help="sting motion: measured, calculated or none "
@@ -49,18 +51,20 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
     failed: list[dict[str, Any]] = []
     skipped = 0
     if target and (Path(target).suffix.lower() in (".csv", ".parquet", ".tdms") or Path(target).is_file()):
-        rows = [_reduce_file(Path(target), constants, rig, sting)]
+        rows = [_reduce_file(Path(target), constants, None if rig is None else Path(rig), sting)]
     elif all_runs or target:
         st = _store(db)
-        ids = st.run_ids() if all_runs else [target]
+        ids = st.run_keys(rig, test) if all_runs else [target]
         with Progress(console=err, transient=True, disable=len(ids) < 2) as prog:
             task = prog.add_task("reducing", total=len(ids))
             results = st.reduce_many(ids, calibration, tare, sting, workers=_workers(workers),
                                      progress=lambda _rid: prog.advance(task), keep_going=all_runs,
-                                     force=force or not all_runs, reductions=False)
-        rows = [{**o.results, "calibration_version": o.lookup.calibration, "tare_version": o.lookup.tare,
+                                     force=force or not all_runs, reductions=False, rig_id=rig, test_id=test)
+        entry = lambda o: {"test_id": o.test_id} if o.test_id else {}  # noqa: E731
+        rows = [{**o.results, **entry(o), "calibration_version": o.lookup.calibration, "tare_version": o.lookup.tare,
                  "lookup": list(o.lookup.explanation), "status": o.status} for o in results if o.status != "failed"]
-        failed = [{"run_id": o.run_id, "status": "failed", "reason": o.reason} for o in results if o.status == "failed"]
+        failed = [{"run_id": o.run_id, **entry(o), "status": "failed", "reason": o.reason}
+                  for o in results if o.status == "failed"]
         skipped = sum(o.status == "skipped" for o in results)
     else:
         raise InputDataError(Problem("reduce", "arguments", "give a RUN_ID, a record file or --all"))
@@ -71,7 +75,7 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
         notes: dict[str, list[str]] = {}
         for r in rows:
             for n in r.get("notes", []):
-                notes.setdefault(n, []).append(r["run_id"])
+                notes.setdefault(n, []).append(_run_cell(r))
         for n, runs in notes.items():
             err.print(f"note ({_who(runs)}): {n}", markup=False)
         _print_warnings(rows)

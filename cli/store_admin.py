@@ -8,7 +8,8 @@ import typer
 
 from stingcal.errors import InputDataError, Problem
 
-from .common import DB_HELP, WORKERS_HELP, _db_default, _store, _workers, app, domain_errors, emit_json, err, out
+from .common import (DB_HELP, RIG_HELP, TEST_HELP, WORKERS_HELP, _db_default, _store, _workers, app, domain_errors,
+                     emit_json, err, out)
 
 # ============================================================================ the store
 db_app = typer.Typer(help="Database schema.", no_args_is_help=True, rich_markup_mode=None)
@@ -66,11 +67,13 @@ def db_backup(file: Path = typer.Argument(..., help="the backup file to write (n
 def export(run_ids: list[str] = typer.Argument(None, help="run ids (or --all)"),
            out_dir: Path = typer.Option(..., "--out", help="folder to write campaign folders into (OUT/RIG/...)"),
            all_runs: bool = typer.Option(False, "--all", help="every rig whole: rig.json, bench sessions, runs"),
-           db: str = typer.Option(None, "--db", help=DB_HELP)) -> None:
-    """Write records back from the store: the same columns and values as imported (base units, 17 digits)."""
+           db: str = typer.Option(None, "--db", help=DB_HELP), rig: str = typer.Option(None, "--rig", help=RIG_HELP),
+           test: str = typer.Option(None, "--test", help=TEST_HELP)) -> None:
+    """Write records back from the store: the same columns and values as imported (base units, 17 digits);
+    one campaign folder per rig and test entry (OUT/RIG, OUT/RIG@TEST)."""
     if not all_runs and not run_ids:
         raise InputDataError(Problem("export", "arguments", "give run ids or --all"))
-    written = _store(db).export(out_dir, None if all_runs else list(run_ids))
+    written = _store(db).export(out_dir, None if all_runs else list(run_ids), rig, test)
     err.print(f"{len(written)} file(s) written under {out_dir}")
 
 
@@ -108,7 +111,7 @@ def import_(campaign: Path = typer.Argument(..., help="campaign folder"),
         task = prog.add_task("importing", total=None)
         rep = st.import_campaign(campaign, progress=lambda label: prog.update(task, description=f"stored {label}"),
                                  workers=_workers(workers))
-    d = {"rig_id": rep.rig_id, "sessions_added": rep.sessions_added, "sessions_already_stored": rep.sessions_skipped,
+    d = {"rig_id": rep.rig_id, **({"test_id": rep.test_id} if rep.test_id else {}), "sessions_added": rep.sessions_added, "sessions_already_stored": rep.sessions_skipped,
          "runs_added": rep.runs_added, "runs_already_stored": rep.runs_skipped}
     if as_json:
         emit_json(d)

@@ -10,6 +10,11 @@ from rich.table import Table
 from .common import err, out
 
 
+def _run_cell(r: dict[str, Any]) -> str:
+    """A run as the tables show it: its id, with its test entry when it has one (``R-0001 (TF-2)``)."""
+    return f"{r['run_id']} ({r['test_id']})" if r.get("test_id") else r["run_id"]
+
+
 def _reduce_table(rows: list[dict[str, Any]]) -> Table:
     t = Table(title="reduction (sting-corrected | uncorrected); model: terms applied, ! = warnings below")
     for col in ("run", "tech", "cond", "sting", "Gamma [deg]", "D [ft-lb-s/rad]", "D uncorr",
@@ -28,7 +33,7 @@ def _reduce_table(rows: list[dict[str, Any]]) -> Table:
         u = r["uncorrected"]
         n_warn = len(r.get("warnings", []))
         model = f"{len(r.get('terms', []))} terms" + (f" !{n_warn}" if n_warn else "")
-        t.add_row(r["run_id"], r["technique"], r["condition"], r["sting"]["source"], f(r["sting"]["Gamma_deg"], ".3f"),
+        t.add_row(_run_cell(r), r["technique"], r["condition"], r["sting"]["source"], f(r["sting"]["Gamma_deg"], ".3f"),
                   pm(r["D_ftlbs_per_rad"]), f(u["D"]), pm(r["M_alpha_ftlb_per_rad"]), f(u["M_alpha"]),
                   pm(r[dk]), f(u.get(dk)), pm(r[sk]), f(u.get(sk)), model)
     return t
@@ -55,7 +60,7 @@ def _print_reduce_table(rows: list[dict[str, Any]]) -> None:
         def pm(v: Any) -> str:
             return "" if v is None else f"{v['value']:.5g} +- {v['stderr']:.2g}"
 
-        lines.append(f"{r['run_id']:<12} {r['technique']:<6} {r['condition']:<6} {r['sting']['source']:<10} "
+        lines.append(f"{_run_cell(r):<12} {r['technique']:<6} {r['condition']:<6} {r['sting']['source']:<10} "
                      f"{r['sting']['Gamma_deg']:>10.3f} {pm(r['D_ftlbs_per_rad']):>22} {pm(r.get(dk)):>22} "
                      f"{pm(r.get(sk)):>22} {model:>10}")
     sys.stdout.write("\n".join(lines) + "\n")
@@ -71,7 +76,7 @@ def _print_warnings(rows: list[dict[str, Any]]) -> None:
     seen: dict[str, list[str]] = {}
     for r in rows:
         for w in r.get("warnings", []):
-            seen.setdefault(w, []).append(r["run_id"])
+            seen.setdefault(w, []).append(_run_cell(r))
     for w, runs in seen.items():
         err.print(f"warning ({_who(runs)}): {w}", markup=False)
 
@@ -91,7 +96,7 @@ def _amended_table(rows: list[dict[str, Any]], truth: dict[str, dict[str, float]
             a, b = un.get(key), r.get(key)
             if not a or not b:
                 continue
-            cells = [r["run_id"], r["condition"], key, f"{a['value']:.5g} +- {a['stderr']:.2g}",
+            cells = [_run_cell(r), r["condition"], key, f"{a['value']:.5g} +- {a['stderr']:.2g}",
                      f"{b['value']:.5g} +- {b['stderr']:.2g}",
                      f"{(b['value'] - a['value']) / b['stderr']:.1f}" if b["stderr"] else ""]
             if truth:
@@ -106,7 +111,7 @@ def _amended_table(rows: list[dict[str, Any]], truth: dict[str, dict[str, float]
 def _print_failures(failed: list[dict[str, Any]]) -> None:
     """The runs that could not be reduced (stored as failed), one line each, and how many (stderr)."""
     for f in failed:
-        err.print(f"FAILED {f['run_id']}: {f['reason']}", markup=False)
+        err.print(f"FAILED {_run_cell(f)}: {f['reason']}", markup=False)
     if failed:
         err.print(f"{len(failed)} run(s) could not be reduced (stored as failed with the reason); the others were "
                   "reduced", markup=False)

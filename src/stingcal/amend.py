@@ -80,7 +80,7 @@ def versions_in_effect(store: Any, campaign: Campaign, calibration: str | None =
     ids = [r.header.run_id for r in campaign.runs]
     if not ids:
         raise StingcalError(f"{campaign.root}: no runs to diagnose against versions")
-    groups = store.versions_for_runs(ids)
+    groups = store.versions_for_runs(ids, rig_id=campaign.rig.rig_id, test_id=campaign.rig.test_id)
     if len(groups) > 1:
         listing = "; ".join(f"{c} + {t} for {', '.join(r[:4])}{'...' if len(r) > 4 else ''}"
                             for (c, t), r in groups.items())
@@ -172,7 +172,7 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
     sting = None if "sting_motion" in recs else ti["sting_source"]  # None: measured or calculated, by the rig
     given, given_cov = _given(d, recs)
     tare_terms = [t for t in ti["terms"] if not (t == "sting_motion" and "sting_motion:records" in recs)]
-    tare_new, tf = store.fit_tare(campaign.rig.rig_id, cal_new, ti["runs"], sting=sting,
+    tare_new, tf = store.fit_tare(campaign.rig.rig_id, cal_new, ti["run_keys"], sting=sting,
                                   effective_from=ti["effective_from"],
                                   terms=canonical_terms(tuple(tare_terms) + tuple(recs)),
                                   provenance=_provenance(rec, d, tv, new), supersedes=tv, reuse=True,

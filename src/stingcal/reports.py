@@ -246,8 +246,11 @@ def _audit_html(data: dict, demod, calset, tmp: Path, assets: Path | None = None
     res = red["results"]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>audit {html.escape(run['run_id'])}</title>"
              f"<style>{_CSS}</style></head><body>",
-             f"<h1>Audit of run {html.escape(run['run_id'])}</h1>",
-             _table(["field", "value"], [["rig", run["rig_id"]], ["technique", run["technique"]],
+             f"<h1>Audit of run {html.escape(run['run_id'])}"
+             + (f" (test entry {html.escape(run['test_id'])})" if run.get("test_id") else "") + "</h1>",
+             _table(["field", "value"], [["rig", run["rig_id"]],
+                                         *([["test entry", run["test_id"]]] if run.get("test_id") else []),
+                                         ["technique", run["technique"]],
                                          ["condition", run["condition"]], ["recorded at (UTC)", run["recorded_at"]],
                                          ["record file", run["source_path"]], ["record SHA-256", run["record_sha256"]],
                                          ["reduced at", red["created_at"]], ["reduced by", red["created_by"]],

@@ -21,6 +21,7 @@ from .formats import load_campaign, single_threaded_reading
 from .paths import output_path
 from .reports import audit_html, campaign_html
 from .store.queries import summary_values
+from .store.identity import RunKey
 from .store.repository import Store
 
 __all__ = ["process_campaign", "write_audit", "write_campaign_report", "constants_json", "MAX_AMEND_ROUNDS",
@@ -42,8 +43,10 @@ def constants_json(constants: dict[str, dict]) -> dict[str, dict]:
     return {names.get(k, k): {"value": v["value"], "stderr": v["stderr"]} for k, v in constants.items()}
 
 
-def write_audit(store: Store, run_id: str, path: str | Path, calset=None, assets: str | Path | None = None) -> Path:
-    """Write the HTML audit report of a reduced run.
+def write_audit(store: Store, run_id: str | RunKey, path: str | Path, calset=None, assets: str | Path | None = None,
+                rig_id: str | None = None, test_id: str | None = None) -> Path:
+    """Write the HTML audit report of a reduced run (``rig_id``/``test_id``: which run the id names when it
+    alone is ambiguous, as :meth:`Store.audit_data`).
 
     ``calset``: the calibration refitted from the stored sessions (refitted here when not given).
     ``assets``: a folder beside ``path`` shared by a campaign's audits (the versions' plots, made
@@ -52,7 +55,7 @@ def write_audit(store: Store, run_id: str, path: str | Path, calset=None, assets
     # deferred for start-up time: statsmodels
     from .calibration import calibrate
 
-    data = store.audit_data(run_id)
+    data = store.audit_data(run_id, rig_id, test_id)
     if calset is None:
         terms = tuple(t["term"] for t in data["calibration"]["terms"])
         calset = calibrate(data["bench_sessions"], terms=terms)
@@ -63,6 +66,11 @@ def write_audit(store: Store, run_id: str, path: str | Path, calset=None, assets
     href = None if assets is None else Path(assets).relative_to(path.parent).as_posix()
     path.write_text(audit_html(data, dm, calset, assets, href or "assets"), encoding="utf-8")
     return path
+
+
+def audit_name(row: dict) -> str:
+    """The file name of a run's audit page: ``audit_RUN.html``, ``audit_TEST_RUN.html`` in a test entry."""
+    return f"audit_{row['test_id']}_{row['run_id']}.html" if row.get("test_id") else f"audit_{row['run_id']}.html"
 
 
 def write_campaign_report(rows: list[dict], path: str | Path, title: str, failures: list[dict] | None = None) -> Path:
@@ -79,23 +87,25 @@ def flagged(row: dict) -> bool:
     return any(w not in shared for w in row.get("warnings", []))
 
 
-def _reduce_all(store: Store, runs: list[Any], say: Callable[[str], None], workers: int,
+def _reduce_all(store: Store, rig: Any, runs: list[Any], say: Callable[[str], None], workers: int,
                 failures: list[dict] | None = None) -> list[dict]:
-    """Reduce the runs (record summaries, in campaign order); rows for the JSON and the reports.
+    """Reduce the runs (record summaries of ``rig``'s campaign, in campaign order); rows for the JSON and the
+    reports (each with the test entry, ``test_id``, when the campaign names one).
 
     A run that cannot be reduced is stored as failed and listed in ``failures``; the others go on."""
-    results = store.reduce_many([r.header.run_id for r in runs], workers=workers, progress=say,
-                                prepared={r.header.run_id: r for r in runs}, keep_going=True,
+    results = store.reduce_many([RunKey(r.header.run_id, rig.rig_id, rig.test_id) for r in runs], workers=workers,
+                                progress=say, prepared={r.header.run_id: r for r in runs}, keep_going=True,
                                 force=False, reductions=False)
     rows = []
     for r, out in zip(runs, results):
         if out.status == "failed":
             if failures is not None:
-                failures.append({"run_id": out.run_id, "reason": out.reason})
+                failures.append({"run_id": out.run_id, **_entry(rig), "reason": out.reason})
             continue
         lk = out.lookup
         d = dict(out.results)
         flow = r.header.flow
+        d.update(_entry(rig))
         d.update(mach=flow.mach if flow else None, alpha_m_deg=math.degrees(flow.alpha_m_rad) if flow else None,
                  versions=f"{lk.calibration} + {lk.tare}", lookup=list(lk.explanation),
                  version_warnings=list(lk.version_warnings))
@@ -103,7 +113,12 @@ def _reduce_all(store: Store, runs: list[Any], say: Callable[[str], None], worke
     return rows
 
 
-def _audit_one(task: tuple[str, str, str | None]) -> str:
+def _entry(rig: Any) -> dict[str, str]:
+    """A campaign's test entry as its rows carry it (nothing when it names none)."""
+    return {"test_id": rig.test_id} if rig.test_id else {}
+
+
+def _audit_one(task: tuple[Any, str, str | None]) -> str:
     """Write one audit page in a worker, through the worker's own connection to the store."""
     ctx = context()
     run_id, path, cal_label = task
@@ -114,9 +129,10 @@ def _audit_one(task: tuple[str, str, str | None]) -> str:
     return str(write_audit(store, run_id, path, calset, assets=ctx["assets"]))
 
 
-def run_audits(tasks: Sequence[tuple[str, str, str | None]], calsets: dict[str, Any], assets: str | Path,
+def run_audits(tasks: Sequence[tuple[Any, str, str | None]], calsets: dict[str, Any], assets: str | Path,
                workers: int, db_url: str) -> Iterator[str]:
-    """Write audit pages ``(run_id, path, calibration label)`` in ``workers`` processes, each reading the
+    """Write audit pages ``(run, path, calibration label)`` (``run``: an id or a :class:`RunKey`) in ``workers``
+    processes, each reading the
     store through its own connection; the written paths, in the tasks' order.
 
     ``calsets``: the calibration fits behind the versions (for the plots), handed to each worker once;
@@ -128,19 +144,19 @@ def run_audits(tasks: Sequence[tuple[str, str, str | None]], calsets: dict[str, 
         yield from pmap(_audit_one, tasks)
 
 
-def _write_audits(store: Store, rows: list[dict], rep: Path, calsets: dict[str, Any], workers: int,
+def _write_audits(store: Store, rig_id: str, rows: list[dict], rep: Path, calsets: dict[str, Any], workers: int,
                   say: Callable[[str], None]) -> list[str]:
     """The audit pages of ``rows`` (run order kept), sharing ``rep/assets``.  The first audit of each version
     pair is written here (it makes that pair's plots in the shared folder); with more than a few left and
     ``workers`` > 1 the rest are written in worker processes."""
-    tasks = [(r["run_id"], str(output_path(rep, f"audit_{r['run_id']}.html")), r["versions"].split(" + ")[0])
-             for r in rows]
+    tasks = [(RunKey(r["run_id"], rig_id, r.get("test_id", "")), str(output_path(rep, audit_name(r))),
+              r["versions"].split(" + ")[0]) for r in rows]
     pairs = {r["versions"]: i for i, r in reversed(list(enumerate(rows)))}  # the first row of each pair
     written: dict[int, str] = {}
     for i in sorted(pairs.values()):
         rid, path, cal = tasks[i]
         written[i] = str(write_audit(store, rid, path, calsets.get(cal), assets=rep / "assets"))
-        say(f"report {rid}")
+        say(f"report {rid.run_id}")
     rest = [i for i in range(len(tasks)) if i not in written]
     many = workers > 1 and len(rest) >= _MIN_POOL_AUDITS * workers
     if many:
@@ -151,7 +167,7 @@ def _write_audits(store: Store, rows: list[dict], rep: Path, calsets: dict[str, 
                 for i in rest)
     for i, path in zip(rest, outs):
         written[i] = path
-        say(f"report {tasks[i][0]}")
+        say(f"report {tasks[i][0].run_id}")
     return [written[i] for i in range(len(tasks))]
 
 
@@ -212,17 +228,17 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
     say(f"bench fit {cal_label}")
     tare_runs = [r.header.run_id for r in camp.runs
                  if r.header.condition in ("vacuum", "bench") and str(r.source) not in bad]
-    tare_label, tf = store.fit_tare(rig_id, cal_label, tare_runs, reuse=True)
+    tare_label, tf = store.fit_tare(rig_id, cal_label, tare_runs, reuse=True, test_id=camp.rig.test_id)
     say(f"tare fit {tare_label}")
     for label in (cal_label, tare_label):
         if store.version_info(label)["state"] == "draft":
             store.approve(label, f"stingcal process {folder}")
     failures: list[dict] = []
-    rows = _reduce_all(store, camp.runs, say, workers, failures if not amend else None)
+    rows = _reduce_all(store, camp.rig, camp.runs, say, workers, failures if not amend else None)
     first = {"calibration": cal_label, "tare": tare_label}
     out: dict[str, Any] = {
         "campaign": str(folder),
-        "import": {"rig_id": imp.rig_id, "sessions_added": list(imp.sessions_added),
+        "import": {"rig_id": imp.rig_id, **_entry(camp.rig), "sessions_added": list(imp.sessions_added),
                    "sessions_already_stored": list(imp.sessions_skipped), "runs_added": list(imp.runs_added),
                    "runs_already_stored": list(imp.runs_skipped)},
         "calibration": {"version": cal_label, "constants": constants_json(cs.to_dict()["constants"]),
@@ -256,16 +272,17 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
                                       "warnings": list(res.calset.warnings), "terms": list(res.calset.terms)}
             out["tare"] = _tare_json(res.tare, res.tarefit)
         unamended = {r["run_id"]: summary_values(r) for r in rows}
-        rows = _reduce_all(store, camp.runs, say, workers, failures)
+        rows = _reduce_all(store, camp.rig, camp.runs, say, workers, failures)
         for r in rows:
             r["unamended"] = unamended.get(r["run_id"])
         out.update(runs=rows, amendments=amendments, diagnoses=rounds, unamended_versions=first)
     if reports is not None:
         rep = Path(reports)
-        files = [str(write_campaign_report(rows, rep / "campaign.html", f"campaign {folder} (rig {rig_id})",
+        files = [str(write_campaign_report(rows, rep / "campaign.html", f"campaign {folder} (rig {rig_id}"
+                                           + (f", test entry {camp.rig.test_id})" if camp.rig.test_id else ")"),
                                            failures))]
         chosen = [r for r in rows if audits == "all" or (audits == "flagged" and flagged(r))]
-        files += _write_audits(store, chosen, rep, calsets, workers, say)
+        files += _write_audits(store, rig_id, chosen, rep, calsets, workers, say)
         out["reports"] = files
     for row in rows:
         row.pop("version_warnings", None)

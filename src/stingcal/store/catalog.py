@@ -22,6 +22,7 @@ from ..errors import InputDataError, Problem, RecordNotFound
 from . import tables as t
 from .tables import parse_label, version_label  # noqa: F401  (re-exported: the label format lives with the tables)
 from .db import DEFAULT_DB, check_schema, make_engine
+from .identity import RunKey, resolve_runs
 from .versions import version_terms
 
 __all__ = ["Catalog", "Lookup", "lookup_versions", "parse_label", "version_label", "version_state"]
@@ -178,19 +179,22 @@ class Catalog:
         def work(c: Connection) -> list[dict[str, Any]]:
             red = t.reductions
             n_red = dict(c.execute(select(red.c.run_pk, func.count()).group_by(red.c.run_pk)).all())
-            return [{"run_id": r.run_id, "rig_id": r.rig_name, "technique": r.technique, "condition": r.condition,
+            return [{"run_id": r.run_id, "rig_id": r.rig_name, "test_id": r.test_id, "technique": r.technique,
+                     "condition": r.condition,
                      "recorded_at": r.recorded_at.isoformat(), "duration_s": r.duration_s,
                      "reductions": n_red.get(r.id, 0), "sha256": r.record_hash}
-                    for r in c.execute(_runs_with_rig().order_by(t.runs.c.recorded_at))]
+                    for r in c.execute(_runs_with_rig().order_by(t.runs.c.recorded_at, t.runs.c.id))]
 
         return self._read(work)
 
-    def show_run(self, run_id: str) -> dict[str, Any]:
-        """A run, its record hash, the versions it would use and why, and its latest stored reduction."""
+    def show_run(self, run_id: str | RunKey, rig_id: str | None = None, test_id: str | None = None
+                 ) -> dict[str, Any]:
+        """A run, its record hash, the versions it would use and why, and its latest stored reduction.
+
+        ``rig_id``/``test_id`` say which run the id names when it alone is ambiguous (``test_id`` ``""``:
+        the run of no test entry); :func:`~stingcal.store.identity.resolve_runs` raises otherwise."""
         def work(c: Connection) -> dict[str, Any]:
-            run = c.execute(_runs_with_rig().where(t.runs.c.run_id == run_id)).first()
-            if run is None:
-                raise RecordNotFound(f"no run {run_id!r} in the store: import its campaign first")
+            run = resolve_runs(c, [run_id], rig_id, test_id)[0]
             try:
                 lk = lookup_versions(c, run.run_id, run.rig_pk, run.rig_name, run.recorded_at)
                 lookup = {"calibration": lk.calibration, "tare": lk.tare, "explanation": list(lk.explanation)}
@@ -198,14 +202,27 @@ class Catalog:
                 lookup = {"calibration": None, "tare": None, "explanation": [str(exc)]}
             red = t.reductions
             last = c.execute(select(red).where(red.c.run_pk == run.id).order_by(red.c.id.desc()).limit(1)).first()
-            return {"run_id": run.run_id, "rig_id": run.rig_name, "technique": run.technique,
-                    "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
+            return {"run_id": run.run_id, "rig_id": run.rig_name, "test_id": run.test_id,
+                    "technique": run.technique, "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
                     "record_sha256": run.record_hash, "source_path": run.source_path, "duration_s": run.duration_s,
                     "lookup": lookup,
                     "latest_reduction": None if last is None else {
                         "calibration": version_label("CAL", last.calibration_pk),
                         "tare": version_label("TARE", last.tare_pk),
                         "created_at": last.created_at.isoformat(), "results": last.results}}
+
+        return self._read(work)
+
+    def run_keys(self, rig_id: str | None = None, test_id: str | None = None) -> list[RunKey]:
+        """Every stored run's identity (of one rig, one test entry), by recorded time: what ``reduce --all``
+        hands :meth:`~stingcal.store.repository.Store.reduce_many` (ids alone may name several runs)."""
+        def work(c: Connection) -> list[RunKey]:
+            q = _runs_with_rig().order_by(t.runs.c.recorded_at, t.runs.c.run_id, t.runs.c.id)
+            if rig_id is not None:
+                q = q.where(t.rigs.c.rig_id == rig_id)
+            if test_id is not None:
+                q = q.where(t.runs.c.test_id == test_id)
+            return [RunKey(r.run_id, r.rig_name, r.test_id) for r in c.execute(q)]
 
         return self._read(work)
 

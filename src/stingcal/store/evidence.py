@@ -16,12 +16,13 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from ..errors import RecordNotFound, StingcalError
-from ..formats import Campaign, ModelInfo
+from ..formats import Campaign, ModelInfo, RigPolicy
 from ..formats import Rig as RigInfo
 from ..hashing import content_hash, session_hash
 from ..paths import output_path
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, RecordBlob, ReductionRow, Rig,
                      RunRow, TareSource, TareVersion)
+from .identity import RunKey, entry_text, resolve_runs, run_label
 from .versions import calibration_constants, calibration_terms, tare_terms
 
 __all__ = ["EvidenceMixin"]
@@ -31,33 +32,65 @@ class EvidenceMixin:
     """Methods of :class:`~stingcal.store.repository.Store` that read the stored evidence as a whole."""
 
     # ------------------------------------------------------------------ a campaign from the store
-    def _formats_rig(self, row: Rig) -> Any:
+    def _formats_rig(self, row: Rig, test_id: str = "") -> Any:
+        """The stored rig as its ``rig.json`` said, in the campaign of test entry ``test_id``."""
         return RigInfo(rig_id=row.rig_id, plane=row.plane, model=ModelInfo(**row.model),
-                       sting_gage_instrumented=row.sting_gage_instrumented, description=row.description)
+                       sting_gage_instrumented=row.sting_gage_instrumented, description=row.description,
+                       test_id=test_id, policy=None if row.policy is None else RigPolicy(**row.policy))
 
-    def stored_campaign(self, rig_id: str) -> Any:
-        """The rig's campaign rebuilt from the store alone: rig, bench sessions, every run's record.
+    def test_entries(self, rig_id: str) -> list[str]:
+        """The test entries the rig's stored runs belong to, sorted (``""``: runs of no test entry)."""
+        def work(s: Session) -> list[str]:
+            rig = self._rig_row(s, rig_id)
+            return sorted(s.execute(select(RunRow.test_id).where(RunRow.rig_pk == rig.id).distinct()).scalars())
+
+        return self._tx(work)
+
+    def stored_campaign(self, rig_id: str, test_id: str | None = None) -> Any:
+        """The rig's campaign rebuilt from the store alone: rig, bench sessions, the records of one test entry.
 
         Records come from the store's raw records (checked against their hashes); a run stored before
-        revision 0004 is read from its file.  ``root`` is ``store:RIG``.
+        revision 0004 is read from its file.  ``root`` is ``store:RIG`` (``store:RIG/TEST`` for a test entry).
+
+        Parameters
+        ----------
+        test_id : the test entry whose runs it holds (``""``: the runs of none); None: the rig's one test
+            entry, refused when its runs belong to several (two test entries' ``R-0001`` are two runs, and a
+            campaign holds each run id once)
         """
         def work(s: Session) -> Any:
             rig = self._rig_row(s, rig_id)
+            entries = sorted(s.execute(select(RunRow.test_id).where(RunRow.rig_pk == rig.id).distinct()).scalars())
+            test = test_id
+            if test is None:
+                if len(entries) > 1:
+                    raise StingcalError(f"rig {rig_id}'s stored runs belong to {len(entries)} test entries ("
+                                        + ", ".join(repr(e) for e in entries) + "): say which with --test "
+                                        "(--test '' for the runs of no test entry)")
+                test = entries[0] if entries else ""
+            elif test not in entries:
+                raise RecordNotFound(f"rig {rig_id} has no runs of {entry_text(test)} in the store (its test "
+                                     "entries: " + (", ".join(repr(e) for e in entries) or "none") + ")")
             bench = [self._bench(r) for r in s.execute(select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)
                                                        .order_by(BenchSessionRow.started_at)).scalars()]
-            runs = [self._record(s, r) for r in s.execute(select(RunRow).where(RunRow.rig_pk == rig.id)
+            runs = [self._record(s, r) for r in s.execute(select(RunRow).where(RunRow.rig_pk == rig.id,
+                                                                               RunRow.test_id == test)
                                                           .order_by(RunRow.recorded_at, RunRow.run_id)).scalars()]
-            return Campaign(Path(f"store:{rig_id}"), self._formats_rig(rig), bench, runs)
+            root = f"store:{rig_id}" + (f"/{test}" if test else "")
+            return Campaign(Path(root), self._formats_rig(rig, test), bench, runs)
 
         return self._tx(work)
 
     # ------------------------------------------------------------------ export
-    def export(self, folder: str | Path, run_ids: list[str] | None = None) -> list[Path]:
-        """Write campaign folders back from the store: ``folder/RIG/{rig.json, bench/, runs/}``.
+    def export(self, folder: str | Path, run_ids: list[str | RunKey] | None = None, rig_id: str | None = None,
+               test_id: str | None = None) -> list[Path]:
+        """Write campaign folders back from the store: ``folder/RIG/{rig.json, bench/, runs/}``, one folder
+        per rig and test entry (``folder/RIG@TEST/``, whose ``rig.json`` names the test entry).
 
-        With ``run_ids`` only those runs (and their rigs' ``rig.json``); else every rig whole.
-        Values are base-unit float64 written with 17 significant digits, so a record read back has
-        the same columns, values and hash as the one imported.  Returns the data files written.
+        With ``run_ids`` only those runs (and their rigs' ``rig.json``; ``rig_id``/``test_id`` say which
+        run an id names, as :meth:`reduce_many`); else every rig whole.  Values are base-unit float64
+        written with 17 significant digits, so a record read back has the same columns, values and hash
+        as the one imported, and imports under the same identity.  Returns the data files written.
         """
         # deferred for start-up time: numpy
         from ..formats import write_bench, write_rig, write_run
@@ -67,24 +100,25 @@ class EvidenceMixin:
         def work(s: Session) -> list[Path]:
             q = select(RunRow).order_by(RunRow.recorded_at, RunRow.run_id)
             if run_ids is not None:
-                q = q.where(RunRow.run_id.in_(run_ids))
+                pks = [r.id for r in resolve_runs(s.connection(), run_ids, rig_id, test_id)]
+                q = q.where(RunRow.id.in_(pks))
             rows = list(s.execute(q).scalars())
-            if run_ids is not None:
-                missing = sorted(set(run_ids) - {r.run_id for r in rows})
-                if missing:
-                    raise RecordNotFound(f"not in the store: {', '.join(missing)}")
-            rigs = ({r.rig.rig_id: r.rig for r in rows} if run_ids is not None else
-                    {r.rig_id: r for r in s.execute(select(Rig)).scalars()})
+            rigs = {r.rig_id: r for r in s.execute(select(Rig)).scalars()}
+            # one campaign folder per rig and test entry (a rig without runs: its rig.json and sessions)
+            entries = {(r.rig.rig_id, r.test_id) for r in rows}
+            if run_ids is None:
+                entries |= {(rid, "") for rid, rig in rigs.items() if not any(e[0] == rid for e in entries)}
             written: list[Path] = []
-            for rig_id, rig in sorted(rigs.items()):
-                out = output_path(folder, rig_id)
-                write_rig(out / "rig.json", self._formats_rig(rig))
+            for rid, test in sorted(entries):
+                rig = rigs[rid]
+                out = output_path(folder, f"{rid}@{test}" if test else rid)
+                write_rig(out / "rig.json", self._formats_rig(rig, test))
                 if run_ids is None:
                     for b in s.execute(select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)).scalars():
                         output_path(out / "bench", f"{b.session_id}.csv")
                         written.append(write_bench(out / "bench", self._bench(b), float_format="%.17g"))
                 for r in rows:
-                    if r.rig_pk == rig.id:
+                    if r.rig_pk == rig.id and r.test_id == test:
                         output_path(out / "runs", f"{r.run_id}.csv")
                         written.append(write_run(out / "runs", self._record(s, r), float_format="%.17g"))
             return written
@@ -106,16 +140,16 @@ class EvidenceMixin:
         def work(s: Session) -> None:
             for b in s.execute(select(BenchSessionRow)).scalars():
                 if session_hash(self._bench(b)) != b.content_hash:
-                    problems.append(f"bench session {b.session_id}: stored points do not match their hash")
+                    problems.append(f"bench session {b.session_id} of rig {b.rig.rig_id}: stored points do not match their hash")
             blobs = set(s.execute(select(RecordBlob.sha256)).scalars())
             for r in s.execute(select(RunRow)).scalars():
                 try:
                     self._record(s, r)
                 except StingcalError as exc:
-                    problems.append(f"run {r.run_id}: {exc}")
+                    problems.append(f"run {_name(r)}: {exc}")
                     continue
                 if r.record_hash not in blobs:
-                    problems.append(f"run {r.run_id}: no raw record in the store (imported before revision 0004): "
+                    problems.append(f"run {_name(r)}: no raw record in the store (imported before revision 0004): "
                                     f"it lives only in {r.source_path}; import the campaign again to keep it")
                 if progress:
                     progress(r.run_id)
@@ -129,11 +163,11 @@ class EvidenceMixin:
             for red in s.execute(select(ReductionRow)).scalars():
                 run, cal, tv = red.run, red.calibration, red.tare
                 if tv.calibration_pk != cal.id:
-                    problems.append(f"reduction {red.id} of run {run.run_id}: {tv.label} was not fitted with "
+                    problems.append(f"reduction {red.id} of run {_name(run)}: {tv.label} was not fitted with "
                                     f"{cal.label}")
                 logged = reduce_log.get(run.run_id, set())
                 if run.record_hash not in logged:
-                    problems.append(f"reduction {red.id} of run {run.run_id}: the audit log does not name the "
+                    problems.append(f"reduction {red.id} of run {_name(run)}: the audit log does not name the "
                                     "record it was made from")
 
         self._tx(work)
@@ -213,3 +247,8 @@ class EvidenceMixin:
         finally:
             raw.close()
         return path
+
+
+def _name(run: RunRow) -> str:
+    """A run as verify's messages name it: its id, its test entry, its rig."""
+    return f"{run_label(run.run_id, run.test_id)} of rig {run.rig.rig_id}"

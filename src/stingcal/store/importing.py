@@ -3,10 +3,19 @@
 One transaction: records are read, checked, hashed and packed in worker processes and written as
 they come (a few at a time in memory); any format problem rolls everything back.  What is already
 stored (by content hash) is skipped; a run stored before the store kept records gets its record.
+
+Imports may run at once into one store.  On SQLite they take turns (each transaction holds the
+write lock); on PostgreSQL two imports that store the same row (a rig both campaigns describe, a
+session or record both hold) meet at its unique key: the second waits for the first to commit and
+is refused.  Its transaction is then rolled back whole, so it is simply made again, and this time
+finds the row stored (:data:`IMPORT_ATTEMPTS`); what still clashes after that is reported with the
+identity that clashed.
 """
 
 from __future__ import annotations
 
+import random
+import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -20,7 +29,10 @@ from ..hashing import content_hash, jsonable, session_hash
 from .db import checkpoint_in_background, defer_checkpoint, in_chunks
 from .schema import AuditEntry, BenchSessionRow, RecordBlob, Rig, RunRow, utcnow
 
-__all__ = ["ImportMixin", "ImportReport"]
+__all__ = ["ImportMixin", "ImportReport", "IMPORT_ATTEMPTS"]
+
+#: how often an import whose transaction met another writer's row at a unique key is made (see the module)
+IMPORT_ATTEMPTS = 4
 
 @dataclass(frozen=True)
 class ImportReport:
@@ -38,6 +50,9 @@ class ImportReport:
     #: with ``fit_bench``: the calibration version fitted (or reused) in the import's transaction and its fit;
     #: None when it was not made there (no records to read meanwhile, or the fit failed: fit it on its own)
     calibration: tuple[str, Any] | None = field(default=None, compare=False, repr=False)
+    #: the campaign's test entry (rig.json's ``test_id``; "" when it names none): its runs' identity is
+    #: (rig, test entry, run id)
+    test_id: str = ""
 
 
 class ImportMixin:
@@ -106,12 +121,16 @@ class ImportMixin:
                 raise InputDataError(blocking(probs))
             self._import_runs(s, rig_row, rig.test_id, pending, seen, radded, rskipped, progress)
             return ImportReport(rig.rig_id, tuple(added), tuple(skipped), tuple(radded), tuple(rskipped), camp,
-                                tuple(p for p in probs if p.kind == "signal"), fitted)
+                                tuple(p for p in probs if p.kind == "signal"), fitted, rig.test_id)
 
-        try:
-            report = self._tx(write)
-        except IntegrityError as exc:  # a concurrent import stored the same item first
-            raise StingcalError(f"import of {folder} collided with another writer; run it again: {exc.orig}") from exc
+        for attempt in range(IMPORT_ATTEMPTS):
+            try:
+                report = self._tx(write)
+                break
+            except IntegrityError as exc:  # a concurrent import stored one of its rows first: nothing is kept
+                if attempt == IMPORT_ATTEMPTS - 1:
+                    raise StingcalError(_clash(folder, rig, exc)) from exc
+                time.sleep(random.uniform(0.05, 0.25) * (attempt + 1))  # (apart, should a third writer be there)
         checkpoint_in_background(self.engine)
         return report
 
@@ -228,3 +247,26 @@ class ImportMixin:
 def _points_json(columns: dict[str, Any]) -> dict[str, list]:
     return {c: ([float(x) for x in v] if getattr(v, "dtype", None) is not None and v.dtype.kind in "fiub"
                 else [str(x) for x in v]) for c, v in columns.items()}
+
+
+#: a unique key of the store (its constraint name, or SQLite's ``table.column``) and what it identifies
+_IDENTITIES = (
+    (("uq_runs_rig_pk", "runs.rig_pk"), "run identity (rig, test entry, run id)"),
+    (("uq_runs_record_hash", "runs.record_hash"), "record content (a run's record hash)"),
+    (("uq_bench_sessions_rig_pk", "bench_sessions.rig_pk"), "bench session identity (rig, session id)"),
+    (("uq_bench_sessions_content_hash", "bench_sessions.content_hash"), "bench session content (its hash)"),
+    (("uq_rigs_rig_id", "rigs.rig_id"), "rig identity (rig id)"),
+    (("pk_records", "records.sha256"), "raw record (its hash)"),
+)
+
+
+def _clash(folder: str | Path, rig: Any, exc: IntegrityError) -> str:
+    """What an import that kept meeting another writer's rows says: the identity that clashed and with what."""
+    said = " ".join(str(exc.orig).split())
+    what = next((name for keys, name in _IDENTITIES if any(k in said for k in keys)), "row")
+    entry = f"test entry {rig.test_id!r}" if rig is not None and rig.test_id else "no test entry"
+    who = f"rig {rig.rig_id!r}, {entry}" if rig is not None else "its rig"
+    return (f"import of {folder} ({who}) met another writer's row with the same {what} in each of its "
+            f"{IMPORT_ATTEMPTS} attempts; nothing of it was stored.  Another import is storing the same "
+            f"identity: when it has finished, import again (what it stored is skipped, what differs is refused "
+            f"with the file to fix).  The database said: {said}")

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 
 from ..errors import RecordNotFound
 from .catalog import version_state
+from .identity import RunKey, run_label
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow,
                      ReductionRow, RunRow, TareSource, TareVersion)
 from .tables import version_label
@@ -50,6 +51,31 @@ class StoreQueries:
                 q = q.where(AuditEntry.entity_id == entity_id)
             return [{"at": e.at.isoformat(), "actor": e.actor, "action": e.action, "entity": e.entity,
                      "entity_id": e.entity_id, "detail": e.detail} for e in s.execute(q).scalars()]
+
+        return self._tx(work)
+
+    def run_log(self, run_id: str | RunKey, rig_id: str | None = None, test_id: str | None = None
+                ) -> list[dict[str, Any]]:
+        """The audit log of one run (``rig_id``/``test_id`` as :meth:`audit_data`): the entries that name
+        its id and its record (an entry logged before runs were identified per test entry names the
+        record's hash, so another rig's or test entry's run of the same id is never mixed in)."""
+        def work(s: Session) -> list[dict[str, Any]]:
+            run = self._run_row(s, run_id, rig_id, test_id)
+            q = (select(AuditEntry).where(AuditEntry.entity == "run", AuditEntry.entity_id == run.run_id)
+                 .order_by(AuditEntry.id))
+            shared = s.execute(select(RunRow.id).where(RunRow.run_id == run.run_id, RunRow.id != run.id)).first()
+            out = []
+            for e in s.execute(q).scalars():
+                d = e.detail or {}
+                h = d.get("record_sha256") or d.get("sha256")
+                if h is None:  # an old failure entry, which named no record: it is this run's if no other has the id
+                    if shared is not None:
+                        continue
+                elif h != run.record_hash:
+                    continue
+                out.append({"at": e.at.isoformat(), "actor": e.actor, "action": e.action, "entity": e.entity,
+                            "entity_id": e.entity_id, "detail": d})
+            return out
 
         return self._tx(work)
 
@@ -101,21 +127,25 @@ class StoreQueries:
         return {"terms": terms, "before": before,
                 "after": {"calibration": cal.label, "tare": tv.label, "values": summary_values(red.results)}}
 
-    def audit_data(self, run_id: str) -> dict[str, Any]:
+    def audit_data(self, run_id: str | RunKey, rig_id: str | None = None, test_id: str | None = None
+                   ) -> dict[str, Any]:
         """Everything an audit report of a run needs: the run, the versions and their sources, the model
         terms and where they came from, the reduction."""
         def work(s: Session) -> dict[str, Any]:
-            run = self._run_row(s, run_id)
+            run = self._run_row(s, run_id, rig_id, test_id)
             red = s.execute(select(ReductionRow).where(ReductionRow.run_pk == run.id)
                             .order_by(ReductionRow.id.desc()).limit(1)).scalar()
             if red is None:
-                raise RecordNotFound(f"run {run_id} has not been reduced: run 'stingcal reduce {run_id}' first")
+                how = f"{run.run_id} --rig {run.rig.rig_id}" + (f" --test {run.test_id}" if run.test_id else "")
+                raise RecordNotFound(f"run {run_label(run.run_id, run.test_id)} of rig {run.rig.rig_id} has not been "
+                                     f"reduced: run 'stingcal reduce {how}' first")
             cal, tv = red.calibration, red.tare
             cal_src = s.execute(select(BenchSessionRow).join(CalibrationSource)
                                 .where(CalibrationSource.calibration_pk == cal.id)).scalars().all()
             tare_src = s.execute(select(RunRow).join(TareSource).where(TareSource.tare_pk == tv.id)).scalars().all()
             return {
-                "run": {"run_id": run.run_id, "rig_id": run.rig.rig_id, "technique": run.technique,
+                "run": {"run_id": run.run_id, "rig_id": run.rig.rig_id, "test_id": run.test_id,
+                        "technique": run.technique,
                         "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
                         "record_sha256": run.record_hash, "source_path": run.source_path, "header": run.header},
                 "calibration": {"version": cal.label, "state": state_of(s, cal),
@@ -130,7 +160,8 @@ class StoreQueries:
                          "created_at": tv.created_at.isoformat(), "sha256": tv.content_hash,
                          "sting_source": tv.sting_source, "values": tv.values, "diagnostics": tv.diagnostics,
                          "terms": version_terms(tv), "provenance": tv.provenance or {"kind": "fit"},
-                         "sources": [{"run_id": r.run_id, "sha256": r.record_hash} for r in tare_src]},
+                         "sources": [{"run_id": r.run_id, "test_id": r.test_id, "sha256": r.record_hash}
+                                     for r in tare_src]},
                 "reduction": {"created_at": red.created_at.isoformat(), "created_by": red.created_by,
                               "software_version": red.software_version, "sting_source": red.sting_source,
                               "results": red.results, "lookup": red.lookup},

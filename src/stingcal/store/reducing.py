@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 from sqlalchemy import func, insert, select
 from sqlalchemy.orm import Session
@@ -20,6 +20,7 @@ from .. import __version__
 from ..errors import RecordNotFound, StingcalError
 from .catalog import Lookup, lookup_versions
 from .db import in_chunks
+from .identity import RunKey, resolve_runs
 from .schema import (AuditEntry, CalibrationVersion, DiagnosisRow, ReductionFailure, ReductionRow, RunRow, TareVersion,
                      utcnow)
 from .versions import calibration_terms, constants_of, tare_terms
@@ -46,6 +47,8 @@ class Reduced:
     status: str
     reason: str
     run_pk: int = field(default=0, compare=False, repr=False)
+    #: the run's test entry ("" when its campaign named none)
+    test_id: str = ""
 
 
 def _reason(exc: BaseException) -> str:
@@ -53,13 +56,23 @@ def _reason(exc: BaseException) -> str:
     return str(exc) if isinstance(exc, StingcalError) else f"{type(exc).__name__}: {exc}"
 
 
+def _identity(run: RunRow) -> dict[str, str]:
+    """What the audit log says of a run besides its id and record hash: its rig, and its test entry when it
+    has one."""
+    return {"record_sha256": run.record_hash, "rig_id": run.rig.rig_id,
+            **({"test_id": run.test_id} if run.test_id else {})}
+
+
 class ReductionMixin:
     """:class:`~stingcal.store.repository.Store`'s lookups and reductions."""
 
-    def lookup(self, run_id: str, calibration: str | None = None, tare: str | None = None) -> Lookup:
-        """The calibration and tare versions for a run: pinned, or approved and in effect at its recorded time."""
+    def lookup(self, run_id: str | RunKey, calibration: str | None = None, tare: str | None = None,
+               rig_id: str | None = None, test_id: str | None = None) -> Lookup:
+        """The calibration and tare versions for a run: pinned, or approved and in effect at its recorded time.
+        ``rig_id``/``test_id`` say which run an id names when it alone is ambiguous (``test_id`` ``""``: the
+        run of no test entry)."""
         def work(s: Session) -> Lookup:
-            run = self._run_row(s, run_id)
+            run = self._run_row(s, run_id, rig_id, test_id)
             return self._lookup(s, run, calibration, tare)
 
         return self._tx(work)
@@ -70,16 +83,19 @@ class ReductionMixin:
                                calibration, tare, cache)
 
     # ------------------------------------------------------------------ reduction
-    def reduce(self, run_id: str, calibration: str | None = None, tare: str | None = None,
-               sting: str | None = None) -> tuple[Reduction, Lookup]:
-        """Reduce one run with the versions in effect (or pinned) and store the result (errors raise)."""
-        out = self.reduce_many([run_id], calibration, tare, sting, force=True)[0]
+    def reduce(self, run_id: str | RunKey, calibration: str | None = None, tare: str | None = None,
+               sting: str | None = None, rig_id: str | None = None, test_id: str | None = None
+               ) -> tuple[Reduction, Lookup]:
+        """Reduce one run with the versions in effect (or pinned) and store the result (errors raise);
+        ``rig_id``/``test_id`` as :meth:`lookup`."""
+        out = self.reduce_many([run_id], calibration, tare, sting, force=True, rig_id=rig_id, test_id=test_id)[0]
         return out.reduction, out.lookup
 
-    def reduce_many(self, run_ids: list[str], calibration: str | None = None, tare: str | None = None,
+    def reduce_many(self, run_ids: Sequence[str | RunKey], calibration: str | None = None, tare: str | None = None,
                     sting: str | None = None, workers: int = 1, progress: Callable[[str], None] | None = None,
                     batch: int = 100, prepared: dict[str, Any] | None = None, force: bool = True,
-                    keep_going: bool = False, reductions: bool = True) -> list[Reduced]:
+                    keep_going: bool = False, reductions: bool = True, rig_id: str | None = None,
+                    test_id: str | None = None) -> list[Reduced]:
         """Reduce runs with the versions in effect at each one's time (or pinned ones) and store the results.
 
         The lookups are made in one transaction (version lists cached: they are immutable and
@@ -89,6 +105,9 @@ class ReductionMixin:
 
         Parameters
         ----------
+        run_ids : run ids or :class:`~stingcal.store.identity.RunKey` (an id must name one run: with
+            ``rig_id``/``test_id``, or alone when no other rig or test entry has it)
+        rig_id, test_id : the rig and test entry of plain run ids (None: any; ``test_id`` ``""``: none)
         prepared : run id -> :class:`~stingcal.store.workers.RecordSummary` with its demodulation, made from
             the very bytes whose hash the store holds (``process``: the import's read); such a run is
             reduced from it without reading its record again
@@ -111,18 +130,20 @@ class ReductionMixin:
 
         def plan(s: Session) -> tuple[list, dict, dict, dict, dict]:
             cache: dict = {}
-            rows = self._run_rows(s, run_ids)
+            rows = self._run_rows(s, run_ids, rig_id, test_id)
             tasks, lookups, constants, pairs, done = [], {}, {}, {}, {}
             holds: dict[tuple[str, str], str] = {}
-            latest = {} if force else self._latest_reductions(s, [r.id for r in rows.values()])
-            for rid in run_ids:
-                run = rows[rid]
+            latest = {} if force else self._latest_reductions(s, [r.id for r in rows])
+            for run in rows:
+                rid, key = run.run_id, run.id
+                if key in lookups or key in done:
+                    continue  # named twice
                 try:
                     lk = self._lookup(s, run, calibration, tare, cache)
                 except RecordNotFound as exc:
                     if not keep_going:
                         raise
-                    done[rid] = Reduced(rid, None, None, {}, "failed", str(exc), run.id)
+                    done[key] = Reduced(rid, None, None, {}, "failed", str(exc), run.id, run.test_id)
                     continue
                 pair = (lk.calibration, lk.tare)
                 if pair not in pairs:
@@ -133,12 +154,13 @@ class ReductionMixin:
                     constants[pair] = replace(constants_of(cal, tv), stderr_scale=factor, stderr_scale_source=why)
                     if unexplained:
                         holds[pair] = unexplained
-                lookups[rid] = (lk, run.id)
+                lookups[key] = (lk, run.id)
                 old = latest.get(run.id)
                 if old is not None and (old.calibration_pk, old.tare_pk) == pairs[pair][:2] and \
                         old.software_version == __version__ and (sting is None or old.sting_source == sting):
-                    done[rid] = Reduced(rid, None, replace(lk, version_warnings=tuple(pairs[pair][2])),
-                                        old.results, "skipped", "already reduced with these versions", run.id)
+                    done[key] = Reduced(rid, None, replace(lk, version_warnings=tuple(pairs[pair][2])),
+                                        old.results, "skipped", "already reduced with these versions", run.id,
+                                        run.test_id)
                     continue
                 rig = run.rig
                 pre = (prepared or {}).get(rid)
@@ -147,16 +169,17 @@ class ReductionMixin:
                                         pair, sting, rig.sting_gage_instrumented,
                                         pre.header if use and pre.demodulated is not None else None,
                                         pre.demodulated if use else None, run.header,
-                                        tuple(pre.signal) if use else ()))
+                                        tuple(pre.signal) if use else (), run.id, run.test_id))
             # while a pair's residual stays unexplained, no run's error bar may shrink below its earlier one's
-            held_runs = [rows[t.run_id].id for t in tasks if t.pair in holds]
+            held_runs = [t.run_pk for t in tasks if t.pair in holds]
             earlier = self._latest_reductions(s, held_runs) if held_runs else {}
-            previous = {t.run_id: (earlier[rows[t.run_id].id].results, holds[t.pair]) for t in tasks
-                        if t.pair in holds and rows[t.run_id].id in earlier}
-            return tasks, lookups, constants, pairs, done, previous
+            previous = {t.run_pk: (earlier[t.run_pk].results, holds[t.pair]) for t in tasks
+                        if t.pair in holds and t.run_pk in earlier}
+            idents = {r.id: _identity(r) for r in rows}
+            return tasks, lookups, constants, pairs, done, previous, [r.id for r in rows], idents
 
-        tasks, lookups, constants, pairs, done, previous = self._tx(plan)
-        results: dict[str, Reduced] = dict(done)
+        tasks, lookups, constants, pairs, done, previous, order, idents = self._tx(plan)
+        results: dict[int, Reduced] = dict(done)
         pending: list[Any] = []
 
         def failed(now: Any, run_pk: int, run_id: str, reason: str, lk: Lookup | None, pks: tuple = (None, None)
@@ -164,6 +187,7 @@ class ReductionMixin:
             """The failure row and its audit-log row of a run that could not be reduced."""
             detail = {"reason": reason} if lk is None else {"calibration": lk.calibration, "tare": lk.tare,
                                                            "reason": reason}
+            detail.update(idents[run_pk])
             return (dict(run_pk=run_pk, calibration_pk=pks[0], tare_pk=pks[1], reason=reason,
                          software_version=__version__, created_at=now, created_by=self.actor),
                     dict(at=now, actor=self.actor, action="reduce-failed", entity="run", entity_id=run_id,
@@ -186,7 +210,7 @@ class ReductionMixin:
             now, reductions, failures, log = utcnow(), [], [], []
             for out in pending:
                 task = out.task
-                lk, run_pk = lookups[task.run_id]
+                lk, run_pk = lookups[task.run_pk]
                 cal_pk, tare_pk, _ = pairs[task.pair]
                 if out.error is None:
                     reductions.append(dict(run_pk=run_pk, calibration_pk=cal_pk, tare_pk=tare_pk,
@@ -195,7 +219,7 @@ class ReductionMixin:
                                            software_version=__version__, created_at=now, created_by=self.actor))
                     log.append(dict(at=now, actor=self.actor, action="reduce", entity="run", entity_id=task.run_id,
                                     detail={"calibration": lk.calibration, "tare": lk.tare, "sting": out.sting,
-                                            "record_sha256": task.record_hash}))
+                                            "record_sha256": task.record_hash, **idents[run_pk]}))
                 else:
                     row, entry = failed(now, run_pk, task.run_id, _reason(out.error), lk, (cal_pk, tare_pk))
                     failures.append(row)
@@ -209,17 +233,18 @@ class ReductionMixin:
             for out in run_reductions(tasks, constants, warnings, workers, db_url, reductions):
                 if out.error is not None and not keep_going:
                     raise out.error
-                if out.error is None and out.task.run_id in previous:
+                if out.error is None and out.task.run_pk in previous:
                     # deferred for start-up time: the reduction module loads numpy and scipy
                     from ..reduction import hold_stderr
 
-                    prev, why = previous[out.task.run_id]
+                    prev, why = previous[out.task.run_pk]
                     out = replace(out, results_json=hold_stderr(out.results_json, prev, f"{why} stays unexplained"))
                 pending.append(out)
-                lk = replace(lookups[out.task.run_id][0], version_warnings=tuple(pairs[out.task.pair][2]))
-                rid = out.task.run_id
-                results[rid] = (Reduced(rid, out.reduction, lk, out.results_json, "reduced", "", 0)
-                                if out.error is None else Reduced(rid, None, lk, {}, "failed", _reason(out.error), 0))
+                lk = replace(lookups[out.task.run_pk][0], version_warnings=tuple(pairs[out.task.pair][2]))
+                rid, pk, test = out.task.run_id, out.task.run_pk, out.task.test_id
+                results[pk] = (Reduced(rid, out.reduction, lk, out.results_json, "reduced", "", pk, test)
+                               if out.error is None else Reduced(rid, None, lk, {}, "failed", _reason(out.error), pk,
+                                                                 test))
                 if len(pending) >= batch:
                     flush()
                 if progress:
@@ -227,13 +252,13 @@ class ReductionMixin:
         finally:
             flush()
         if done and progress:
-            for rid in done:
-                progress(rid)
+            for r in done.values():
+                progress(r.run_id)
         now = utcnow()
         early = [failed(now, r.run_pk, r.run_id, r.reason, None) for r in done.values() if r.status == "failed"]
         if early:  # runs with no version in effect: stored as failed like the others
             write([], [f for f, _ in early], [e for _, e in early])
-        return [results[rid] for rid in run_ids]
+        return [results[pk] for pk in order]
 
     def _latest_reductions(self, s: Session, run_pks: list[int]) -> dict[int, ReductionRow]:
         """Each run's newest stored reduction."""
@@ -245,17 +270,15 @@ class ReductionMixin:
                 out[row.run_pk] = row
         return out
 
-    def _run_rows(self, s: Session, run_ids: list[str]) -> dict[str, RunRow]:
-        """Stored runs by id, fetched in chunks; a missing one is :class:`RecordNotFound`."""
-        out: dict[str, RunRow] = {}
-        ids = list(dict.fromkeys(run_ids))
-        for chunk in in_chunks(ids):
-            for row in s.execute(select(RunRow).where(RunRow.run_id.in_(chunk))).scalars():
-                out[row.run_id] = row
-        for rid in ids:
-            if rid not in out:
-                raise RecordNotFound(f"no run {rid!r} in the store: import its campaign first")
-        return out
+    def _run_rows(self, s: Session, run_ids: Sequence[str | RunKey], rig_id: str | None = None,
+                  test_id: str | None = None) -> list[RunRow]:
+        """The stored runs ``run_ids`` name, in their order, fetched in chunks (:func:`resolve_runs`: a
+        missing one is :class:`RecordNotFound`, an ambiguous one :class:`AmbiguousRun`)."""
+        pks = [r.id for r in resolve_runs(s.connection(), run_ids, rig_id, test_id)]
+        got: dict[int, RunRow] = {}
+        for chunk in in_chunks(list(dict.fromkeys(pks))):
+            got.update((row.id, row) for row in s.execute(select(RunRow).where(RunRow.id.in_(chunk))).scalars())
+        return [got[pk] for pk in pks]
 
     def _latest_diagnosis(self, s: Session, cal: CalibrationVersion, tv: TareVersion) -> DiagnosisRow | None:
         """The latest diagnosis recorded against a version pair, if any."""
@@ -316,15 +339,16 @@ class ReductionMixin:
         factor, why = max(cands, key=lambda c: c[0])
         return factor, why, unexplained
 
-    def versions_for_runs(self, run_ids: list[str]) -> dict[tuple[str, str], list[str]]:
-        """The (calibration, tare) pair in effect for each run, grouped: ``{(cal, tare): [run ids]}``."""
+    def versions_for_runs(self, run_ids: Sequence[str | RunKey], rig_id: str | None = None,
+                          test_id: str | None = None) -> dict[tuple[str, str], list[str]]:
+        """The (calibration, tare) pair in effect for each run, grouped: ``{(cal, tare): [run ids]}``
+        (``rig_id``/``test_id``: the rig and test entry of the ids, as :meth:`reduce_many`)."""
         def work(s: Session) -> dict[tuple[str, str], list[str]]:
             out: dict[tuple[str, str], list[str]] = {}
             cache: dict = {}
-            rows = self._run_rows(s, run_ids)
-            for rid in run_ids:
-                lk = self._lookup(s, rows[rid], None, None, cache)
-                out.setdefault((lk.calibration, lk.tare), []).append(rid)
+            for run in self._run_rows(s, run_ids, rig_id, test_id):
+                lk = self._lookup(s, run, None, None, cache)
+                out.setdefault((lk.calibration, lk.tare), []).append(run.run_id)
             return out
 
         return self._tx(work)

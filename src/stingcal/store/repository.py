@@ -25,6 +25,7 @@ from .db import (DEFAULT_DB, HEAD_REVISION, check_schema, current_revision, make
                  session_scope, upgrade)
 from .catalog import Catalog, parse_label
 from .evidence import EvidenceMixin
+from .identity import RunKey, entry_text, resolve_runs
 from .importing import ImportMixin, ImportReport
 from .reducing import Lookup, Reduced, ReductionMixin
 from .queries import StoreQueries, state_of
@@ -89,11 +90,11 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
             raise RecordNotFound(f"no rig {rig_id!r} in the store: import its campaign first")
         return row
 
-    def _run_row(self, s: Session, run_id: str) -> RunRow:
-        row = s.execute(select(RunRow).where(RunRow.run_id == run_id)).scalar_one_or_none()
-        if row is None:
-            raise RecordNotFound(f"no run {run_id!r} in the store: import its campaign first")
-        return row
+    def _run_row(self, s: Session, run: str | RunKey, rig_id: str | None = None, test_id: str | None = None
+                 ) -> RunRow:
+        """The stored run ``run`` names (an id, with ``rig_id``/``test_id`` where it alone is ambiguous):
+        :func:`~stingcal.store.identity.resolve_runs`."""
+        return s.get(RunRow, resolve_runs(s.connection(), [run], rig_id, test_id)[0].id)
 
     @staticmethod
     def _bench(row: BenchSessionRow) -> BenchSession:
@@ -186,12 +187,16 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
                           terms=list(cs.terms), made_by=(provenance or {}).get("kind", "fit"))
         return v.label, cs
 
-    def fit_tare(self, rig_id: str, calibration: str | None = None, run_ids: list[str] | None = None,
+    def fit_tare(self, rig_id: str, calibration: str | None = None, run_ids: list[str | RunKey] | None = None,
                  sting: str | None = None, effective_from: datetime | None = None,
                  terms: tuple[str, ...] | None = None, provenance: dict | None = None,
                  supersedes: str | None = None, reuse: bool = False,
-                 given: dict[str, float] | None = None, given_cov: Any = None) -> tuple[str, TareFit]:
+                 given: dict[str, float] | None = None, given_cov: Any = None,
+                 test_id: str | None = None) -> tuple[str, TareFit]:
         """Fit a tare from the rig's vacuum and bench runs with a calibration version (default: the newest).
+
+        ``run_ids``: only these runs (ids of the rig, or :class:`~stingcal.store.identity.RunKey`); ``test_id``:
+        only the runs of that test entry (``""``: of none; None: of any, where an id names one run).
 
         ``terms``: the records terms it fits (default: :func:`stingcal.tare.default_tare_terms`);
         ``provenance``, ``supersedes`` and ``reuse`` as :meth:`fit_bench`; ``given``/``given_cov``: term
@@ -206,11 +211,15 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
             if cal is None:
                 raise RecordNotFound(f"no calibration version for rig {rig_id}: run 'stingcal bench fit' first")
             q = select(RunRow).where(RunRow.rig_pk == rig.id, RunRow.condition.in_(("vacuum", "bench")))
+            if test_id is not None:
+                q = q.where(RunRow.test_id == test_id)
             if run_ids:
-                q = q.where(RunRow.run_id.in_(run_ids))
-            rows = s.execute(q.order_by(RunRow.recorded_at)).scalars().all()
+                pks = [r.id for r in resolve_runs(s.connection(), run_ids, rig_id, test_id)]
+                q = q.where(RunRow.id.in_(pks))
+            rows = s.execute(q.order_by(RunRow.recorded_at, RunRow.id)).scalars().all()
             if not rows:
-                raise RecordNotFound(f"no vacuum or bench runs stored for rig {rig_id}")
+                where = "" if test_id is None else f", {entry_text(test_id)}"
+                raise RecordNotFound(f"no vacuum or bench runs stored for rig {rig_id}{where}")
             recs = [self._record(s, r) for r in rows]
             if sting is None:
                 srcs = {default_sting_source(rig.sting_gage_instrumented, r) for r in recs}
@@ -241,6 +250,8 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
                 supersedes_pk=prev.id if prev else None)
             self._add_version(s, v, [TareSource(run_pk=r.id) for r in rows], "tare", calibration=cal.label,
                               runs=[r.run_id for r in rows], one_I_y=d["one_I_y"], terms=list(tf.terms),
+                              **({"test_ids": sorted({r.test_id for r in rows})}
+                                 if any(r.test_id for r in rows) else {}),
                               made_by=(provenance or {}).get("kind", "fit"))
             return v.label, tf
 
@@ -311,8 +322,10 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
                                 .where(CalibrationSource.calibration_pk == v.id)).scalars().all()
                 out.update(terms=calibration_terms(v), sessions=list(src))
             else:
-                src = s.execute(select(RunRow.run_id).join(TareSource).where(TareSource.tare_pk == v.id)).scalars().all()
-                out.update(terms=tare_terms(v), runs=list(src), sting_source=v.sting_source,
+                src = s.execute(select(RunRow.run_id, RunRow.test_id).join(TareSource)
+                                .where(TareSource.tare_pk == v.id).order_by(RunRow.id)).all()
+                out.update(terms=tare_terms(v), runs=[r for r, _ in src],
+                           run_keys=[RunKey(r, v.rig.rig_id, test) for r, test in src], sting_source=v.sting_source,
                            calibration=v.calibration.label, one_I_y=v.diagnostics.get("one_I_y"))
             return out
 
@@ -348,11 +361,15 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
 
         return self._tx(work)
 
-    def run_ids(self, rig_id: str | None = None) -> list[str]:
+    def run_ids(self, rig_id: str | None = None, test_id: str | None = None) -> list[str]:
+        """The stored runs' ids (of one rig, one test entry), by recorded time.  Two rigs or test entries may
+        share an id: :meth:`run_keys` gives each run's identity."""
         def work(s: Session) -> list[str]:
             q = select(RunRow.run_id).order_by(RunRow.recorded_at, RunRow.run_id)
             if rig_id:
                 q = q.join(Rig).where(Rig.rig_id == rig_id)
+            if test_id is not None:
+                q = q.where(RunRow.test_id == test_id)
             return list(s.execute(q).scalars())
 
         return self._tx(work)

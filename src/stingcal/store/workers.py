@@ -209,6 +209,9 @@ class ReduceTask:
     demodulated: Demodulated | None = None
     header_json: dict | None = None
     signal: tuple[Problem, ...] = ()
+    #: the run's row in the store and its test entry (runs of several rigs or test entries share ids)
+    run_pk: int = 0
+    test_id: str = ""
 
 
 @dataclass(frozen=True)
