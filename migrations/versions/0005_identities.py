@@ -21,6 +21,7 @@ Create Date: 2026-12-17
 import sqlalchemy as sa
 from alembic import op
 
+from stingcal.errors import StingcalError
 from stingcal_migrations.immutable import protect, unprotect
 
 revision = "0005"
@@ -50,8 +51,32 @@ def upgrade() -> None:
         protect(table)
 
 
+def _shared_ids() -> list[str]:
+    """What keeps the store from store-wide ids: each session id of several rigs and each run id of several
+    rigs or test entries, with where it is (at most a few of each)."""
+    conn = op.get_bind()
+    out = []
+    for table, what, col, entry in (("bench_sessions", "session", "session_id", None),
+                                    ("runs", "run", "run_id", "test_id")):
+        ids = conn.execute(sa.text(f"SELECT {col} FROM {table} GROUP BY {col} HAVING COUNT(*) > 1 ORDER BY {col}")
+                           ).scalars().all()
+        for value in ids[:5]:
+            rows = conn.execute(sa.text(f"SELECT r.rig_id{', t.' + entry if entry else ''} FROM {table} t JOIN rigs r "
+                                        f"ON r.id = t.rig_pk WHERE t.{col} = :v ORDER BY r.rig_id"), {"v": value}).all()
+            where = ", ".join(f"rig {r[0]}" + (f" test entry {r[1]!r}" if entry and r[1] else "") for r in rows)
+            out.append(f"{what} {value} ({where})")
+        if len(ids) > 5:
+            out.append(f"and {len(ids) - 5} more {what} ids")
+    return out
+
+
 def downgrade() -> None:
-    """Back to store-wide ids: refused by the database when two rigs or test entries share an id."""
+    """Back to store-wide ids: refused, with nothing changed, when two rigs or test entries share an id."""
+    shared = _shared_ids()
+    if shared:
+        raise StingcalError("the store cannot go back to revision 0004, whose session and run ids are unique "
+                            "across the whole store: " + "; ".join(shared) + ". Nothing was changed; keep the "
+                            "store at this revision (or export the rigs and import them into separate stores)")
     for table in ("rigs", "bench_sessions", "runs"):
         unprotect(table)
     op.drop_index("ix_bench_sessions_session_id", table_name="bench_sessions")

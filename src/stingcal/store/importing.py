@@ -53,6 +53,8 @@ class ImportReport:
     #: the campaign's test entry (rig.json's ``test_id``; "" when it names none): its runs' identity is
     #: (rig, test entry, run id)
     test_id: str = ""
+    #: how many times its transaction was made (more than 1: it met another writer's row and was made again)
+    attempts: int = field(default=1, compare=False)
 
 
 class ImportMixin:
@@ -125,7 +127,7 @@ class ImportMixin:
 
         for attempt in range(IMPORT_ATTEMPTS):
             try:
-                report = self._tx(write)
+                report = replace(self._tx(write), attempts=attempt + 1)
                 break
             except IntegrityError as exc:  # a concurrent import stored one of its rows first: nothing is kept
                 if attempt == IMPORT_ATTEMPTS - 1:
