@@ -19,6 +19,7 @@ __all__ = [
     "FitError",
     "RankDeficientError",
     "RecordNotFound",
+    "AmbiguousRun",
     "ImmutableRecordError",
 ]
 
@@ -98,6 +99,11 @@ class RankDeficientError(FitError):
 
 class RecordNotFound(StingcalError, LookupError):
     """A run, session, rig or version that was asked for does not exist."""
+
+
+class AmbiguousRun(StingcalError, LookupError):
+    """A run id that names several stored runs (of several rigs or test entries); the message lists them
+    and says how to choose (``--rig``, ``--test``)."""
 
 
 class ImmutableRecordError(StingcalError, PermissionError):

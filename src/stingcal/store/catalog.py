@@ -22,7 +22,7 @@ from ..errors import InputDataError, Problem, RecordNotFound
 from . import tables as t
 from .tables import parse_label, version_label  # noqa: F401  (re-exported: the label format lives with the tables)
 from .db import DEFAULT_DB, check_schema, make_engine
-from .identity import RunKey, resolve_runs
+from .identity import RunKey, resolve_runs, run_label
 from .versions import version_terms
 
 __all__ = ["Catalog", "Lookup", "lookup_versions", "parse_label", "version_label", "version_state"]
@@ -111,12 +111,15 @@ def _pick(c: Connection, kind: str, run_id: str, rig_pk: int, recorded_at: datet
 
 
 def lookup_versions(c: Connection, run_id: str, rig_pk: int, rig_id: str, recorded_at: datetime,
-                    calibration: str | None = None, tare: str | None = None, cache: dict | None = None) -> Lookup:
+                    calibration: str | None = None, tare: str | None = None, cache: dict | None = None,
+                    test_id: str = "") -> Lookup:
     """The calibration and tare versions for a run: pinned (``calibration``/``tare`` labels), or the latest
     approved ones in effect at its recorded time, with the reasons for each version used or passed over.
 
-    ``cache``: a dict kept across the lookups of one transaction (the version lists are immutable)."""
-    why: list[str] = [f"run {run_id} of rig {rig_id} was recorded at {recorded_at.isoformat()}"]
+    ``cache``: a dict kept across the lookups of one transaction (the version lists are immutable);
+    ``test_id``: the run's test entry, for the explanation."""
+    label = run_label(run_id, test_id)
+    why: list[str] = [f"run {label} of rig {rig_id} was recorded at {recorded_at.isoformat()}"]
     if calibration or tare:
         cal = _version_row(c, calibration) if calibration else None
         tv = _version_row(c, tare) if tare else None
@@ -124,12 +127,12 @@ def lookup_versions(c: Connection, run_id: str, rig_pk: int, rig_id: str, record
             cal = ("CAL", c.execute(select(t.calibration_versions)
                                     .where(t.calibration_versions.c.id == tv[1].calibration_pk)).first())
         if cal is not None and tv is None:
-            tv = ("TARE", _pick(c, "TARE", run_id, rig_pk, recorded_at, why, cal[1].id, cache))
+            tv = ("TARE", _pick(c, "TARE", label, rig_pk, recorded_at, why, cal[1].id, cache))
         cal_label, tare_label = version_label(cal[0], cal[1].id), version_label(tv[0], tv[1].id)
         why.append(f"pinned: {cal_label} and {tare_label} as asked, whatever their state or effective time")
         return Lookup(run_id, cal_label, tare_label, True, tuple(why))
-    cal_row = _pick(c, "CAL", run_id, rig_pk, recorded_at, why, None, cache)
-    tv_row = _pick(c, "TARE", run_id, rig_pk, recorded_at, why, cal_row.id, cache)
+    cal_row = _pick(c, "CAL", label, rig_pk, recorded_at, why, None, cache)
+    tv_row = _pick(c, "TARE", label, rig_pk, recorded_at, why, cal_row.id, cache)
     return Lookup(run_id, version_label("CAL", cal_row.id), version_label("TARE", tv_row.id), False, tuple(why))
 
 
@@ -196,7 +199,7 @@ class Catalog:
         def work(c: Connection) -> dict[str, Any]:
             run = resolve_runs(c, [run_id], rig_id, test_id)[0]
             try:
-                lk = lookup_versions(c, run.run_id, run.rig_pk, run.rig_name, run.recorded_at)
+                lk = lookup_versions(c, run.run_id, run.rig_pk, run.rig_name, run.recorded_at, test_id=run.test_id)
                 lookup = {"calibration": lk.calibration, "tare": lk.tare, "explanation": list(lk.explanation)}
             except RecordNotFound as exc:
                 lookup = {"calibration": None, "tare": None, "explanation": [str(exc)]}

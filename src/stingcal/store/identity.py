@@ -14,7 +14,7 @@ from typing import Any, NamedTuple, Sequence
 
 from sqlalchemy import Connection, select
 
-from ..errors import RecordNotFound, StingcalError
+from ..errors import AmbiguousRun, RecordNotFound
 from . import tables as t
 from .db import in_chunks
 
@@ -28,10 +28,6 @@ class RunKey(NamedTuple):
     run_id: str
     rig_id: str | None = None
     test_id: str | None = None
-
-
-class AmbiguousRun(StingcalError, LookupError):
-    """A run id that names several stored runs (of several rigs or test entries)."""
 
 
 def run_key(run: str | RunKey, rig_id: str | None = None, test_id: str | None = None) -> RunKey:

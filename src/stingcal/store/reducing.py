@@ -80,7 +80,7 @@ class ReductionMixin:
     def _lookup(self, s: Session, run: RunRow, calibration: str | None, tare: str | None,
                 cache: dict | None = None) -> Lookup:
         return lookup_versions(s.connection(), run.run_id, run.rig_pk, run.rig.rig_id, run.recorded_at,
-                               calibration, tare, cache)
+                               calibration, tare, cache, run.test_id)
 
     # ------------------------------------------------------------------ reduction
     def reduce(self, run_id: str | RunKey, calibration: str | None = None, tare: str | None = None,
