@@ -37,13 +37,18 @@ runner = CliRunner()
 DATA = Path(__file__).parent / "data"
 
 
-def _campaign(folder: Path, seed: int, rig_id: str, test_id: str = "", bench_from: Path | None = None) -> Path:
+#: rig A's policy (rig.json): it is part of the rig's stored content, and an export must carry it
+POLICY = {"recalibrate_after_days": 180.0, "recalibrate_after_runs": 500, "check_tolerance_pct_fs": 0.3}
+
+
+def _campaign(folder: Path, seed: int, rig_id: str, test_id: str = "", bench_from: Path | None = None,
+              policy: dict | None = None) -> Path:
     """A short campaign (no wind runs) of ``rig_id`` in test entry ``test_id``; ``bench_from``: carry that
     campaign's bench sessions (the same files: the rig's sessions, stored once)."""
     small_campaign(folder, seed=seed, rig_id=rig_id, keep_wind=False, duration=1.0)
-    if test_id:
-        rig = json.loads((folder / "rig.json").read_text())
-        (folder / "rig.json").write_text(json.dumps({**rig, "test_id": test_id}, indent=1))
+    rig = json.loads((folder / "rig.json").read_text())
+    extra = {**({"test_id": test_id} if test_id else {}), **({"policy": policy} if policy else {})}
+    (folder / "rig.json").write_text(json.dumps({**rig, **extra}, indent=1))
     if bench_from is not None:
         shutil.rmtree(folder / "bench")
         shutil.copytree(bench_from / "bench", folder / "bench")
@@ -55,9 +60,9 @@ def camps(tmp_path_factory):
     """Rig A in test entry TF-1, rig B (no test entry), rig A in test entry TF-2 with TF-1's sessions: each
     has R-0001 to R-0006; A and B both have B-0001 to B-0004."""
     root = tmp_path_factory.mktemp("ids")
-    a1 = _campaign(root / "a1", 61, "RIG-A", "TF-1")
+    a1 = _campaign(root / "a1", 61, "RIG-A", "TF-1", policy=POLICY)
     b = _campaign(root / "b", 62, "RIG-B")
-    a2 = _campaign(root / "a2", 63, "RIG-A", "TF-2", bench_from=a1)
+    a2 = _campaign(root / "a2", 63, "RIG-A", "TF-2", bench_from=a1, policy=POLICY)
     return {"a1": a1, "b": b, "a2": a2}
 
 
@@ -264,7 +269,9 @@ def test_every_command_that_takes_a_run_id_finds_the_right_one_or_asks(db_url, c
     r = _cli(db_url, "export", "--all", "--out", str(tmp_path / "all"))
     assert r.exit_code == 0, r.output
     assert sorted(p.name for p in (tmp_path / "all").iterdir()) == ["RIG-A@TF-1", "RIG-A@TF-2", "RIG-B"]
-    again = st.import_campaign(tmp_path / "all" / "RIG-A@TF-2")
+    exported = json.loads((tmp_path / "all" / "RIG-A@TF-2" / "rig.json").read_text())
+    assert exported["test_id"] == "TF-2" and exported["policy"] == POLICY
+    again = st.import_campaign(tmp_path / "all" / "RIG-A@TF-2")  # the same rig content: nothing refused
     assert (again.test_id, again.runs_added, len(again.runs_skipped)) == ("TF-2", (), 6)
 
     # a tare of one test entry's runs; the id alone is refused
