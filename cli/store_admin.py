@@ -111,7 +111,8 @@ def import_(campaign: Path = typer.Argument(..., help="campaign folder"),
         task = prog.add_task("importing", total=None)
         rep = st.import_campaign(campaign, progress=lambda label: prog.update(task, description=f"stored {label}"),
                                  workers=_workers(workers))
-    d = {"rig_id": rep.rig_id, **({"test_id": rep.test_id} if rep.test_id else {}), "sessions_added": rep.sessions_added, "sessions_already_stored": rep.sessions_skipped,
+    d = {"rig_id": rep.rig_id, **({"test_id": rep.test_id} if rep.test_id else {}),
+         "sessions_added": rep.sessions_added, "sessions_already_stored": rep.sessions_skipped,
          "runs_added": rep.runs_added, "runs_already_stored": rep.runs_skipped}
     if as_json:
         emit_json(d)

@@ -316,9 +316,8 @@ def _audit_html(data: dict, demod, calset, tmp: Path, assets: Path | None = None
     one = tare["diagnostics"]["one_I_y"]
     parts.append(f"<p>records {'consistent' if one['consistent'] else '<b>not consistent</b>'} with one I_y: "
                  f"chi2 = {one['chi2']:.3g} on {one['dof']} dof, p = {one['p_value']:.3g}</p>")
-    parts.append("<h3>Source runs</h3>" + _table(["run", "SHA-256"], [[s["run_id"] + (f" ({s['test_id']})" if s.get("test_id")
-                                                                           else ""), s["sha256"]]
-                                                                 for s in tare["sources"]]))
+    sources = [[s["run_id"] + (f" ({s['test_id']})" if s.get("test_id") else ""), s["sha256"]] for s in tare["sources"]]
+    parts.append("<h3>Source runs</h3>" + _table(["run", "SHA-256"], sources))
     tare_plot = {**tv, **tare["diagnostics"], "sting_source": tare["sting_source"]}
     parts += _version_plots(tare["version"], lambda folder: [plot_tare(tare_plot, folder / "tare.png")], tmp, assets,
                             href)

@@ -140,7 +140,8 @@ class EvidenceMixin:
         def work(s: Session) -> None:
             for b in s.execute(select(BenchSessionRow)).scalars():
                 if session_hash(self._bench(b)) != b.content_hash:
-                    problems.append(f"bench session {b.session_id} of rig {b.rig.rig_id}: stored points do not match their hash")
+                    problems.append(f"bench session {b.session_id} of rig {b.rig.rig_id}: stored points do not "
+                                    "match their hash")
             blobs = set(s.execute(select(RecordBlob.sha256)).scalars())
             for r in s.execute(select(RunRow)).scalars():
                 try:
