@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from sqlalchemy import insert, select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from ..errors import InputDataError, Problem, StingcalError
@@ -129,7 +129,9 @@ class ImportMixin:
             try:
                 report = replace(self._tx(write), attempts=attempt + 1)
                 break
-            except IntegrityError as exc:  # a concurrent import stored one of its rows first: nothing is kept
+            except (IntegrityError, OperationalError) as exc:  # a concurrent import stored one of its rows first
+                if isinstance(exc, OperationalError) and "deadlock" not in str(exc):
+                    raise  # (two imports that each wait for the other's row: PostgreSQL ends one, made again here)
                 if attempt == IMPORT_ATTEMPTS - 1:
                     raise StingcalError(_clash(folder, rig, exc)) from exc
                 time.sleep(random.uniform(0.05, 0.25) * (attempt + 1))  # (apart, should a third writer be there)
@@ -262,7 +264,7 @@ _IDENTITIES = (
 )
 
 
-def _clash(folder: str | Path, rig: Any, exc: IntegrityError) -> str:
+def _clash(folder: str | Path, rig: Any, exc: IntegrityError | OperationalError) -> str:
     """What an import that kept meeting another writer's rows says: the identity that clashed and with what."""
     said = " ".join(str(exc.orig).split())
     what = next((name for keys, name in _IDENTITIES if any(k in said for k in keys)), "row")
