@@ -128,7 +128,7 @@ class ReductionMixin:
         # deferred for start-up time: numpy and the readers (opening the store needs neither)
         from .workers import ReduceTask, run_reductions
 
-        def plan(s: Session) -> tuple[list, dict, dict, dict, dict]:
+        def plan(s: Session) -> tuple[Any, ...]:
             cache: dict = {}
             rows = self._run_rows(s, run_ids, rig_id, test_id)
             tasks, lookups, constants, pairs, done = [], {}, {}, {}, {}
