@@ -246,8 +246,11 @@ def _audit_html(data: dict, demod, calset, tmp: Path, assets: Path | None = None
     res = red["results"]
     parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>audit {html.escape(run['run_id'])}</title>"
              f"<style>{_CSS}</style></head><body>",
-             f"<h1>Audit of run {html.escape(run['run_id'])}</h1>",
-             _table(["field", "value"], [["rig", run["rig_id"]], ["technique", run["technique"]],
+             f"<h1>Audit of run {html.escape(run['run_id'])}"
+             + (f" (test entry {html.escape(run['test_id'])})" if run.get("test_id") else "") + "</h1>",
+             _table(["field", "value"], [["rig", run["rig_id"]],
+                                         *([["test entry", run["test_id"]]] if run.get("test_id") else []),
+                                         ["technique", run["technique"]],
                                          ["condition", run["condition"]], ["recorded at (UTC)", run["recorded_at"]],
                                          ["record file", run["source_path"]], ["record SHA-256", run["record_sha256"]],
                                          ["reduced at", red["created_at"]], ["reduced by", red["created_by"]],
@@ -322,7 +325,8 @@ def _audit_html(data: dict, demod, calset, tmp: Path, assets: Path | None = None
     one = tare["diagnostics"]["one_I_y"]
     parts.append(f"<p>records {'consistent' if one['consistent'] else '<b>not consistent</b>'} with one I_y: "
                  f"chi2 = {one['chi2']:.3g} on {one['dof']} dof, p = {one['p_value']:.3g}</p>")
-    parts.append("<h3>Source runs</h3>" + _table(["run", "SHA-256"], [[s["run_id"], s["sha256"]] for s in tare["sources"]]))
+    sources = [[s["run_id"] + (f" ({s['test_id']})" if s.get("test_id") else ""), s["sha256"]] for s in tare["sources"]]
+    parts.append("<h3>Source runs</h3>" + _table(["run", "SHA-256"], sources))
     tare_plot = {**tv, **tare["diagnostics"], "sting_source": tare["sting_source"]}
     parts += _version_plots(tare["version"], lambda folder: [plot_tare(tare_plot, folder / "tare.png")], tmp, assets,
                             href)

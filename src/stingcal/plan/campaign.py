@@ -81,7 +81,7 @@ def plan_inputs(store: Store, rig_id: str, target: str | None = None, calibratio
     sessions = store.bench_sessions(rig_id, info["sessions"])
     cs = calibrate(sessions, None, tuple(info["terms"]))
     if run_id:
-        record, model, plane, gage = store.run_record(run_id)
+        record, model, plane, gage = store.run_record(run_id, rig_id)
         tg = run_target(cs, store.constants(cal, tare), record, model, name, plane=plane,
                         sting=default_sting_source(gage, record))
     else:
@@ -125,12 +125,12 @@ def wind_plan(store: Store, rig_id: str, target_stderr: float, key: str = "Cmq_p
     fits: dict[str, CalibrationSet] = {}
     targets = []
     for run_id in runs:
-        lk = store.lookup(run_id, calibration, tare)
+        lk = store.lookup(run_id, calibration, tare, rig_id=rig_id)
         if lk.calibration not in fits:
             info = store.version_info(lk.calibration)
             fits[lk.calibration] = calibrate(store.bench_sessions(rig_id, info["sessions"]), None,
                                              tuple(info["terms"]))
-        record, model, plane, gage = store.run_record(run_id)
+        record, model, plane, gage = store.run_record(run_id, rig_id)
         targets.append(run_target(fits[lk.calibration], store.constants(lk.calibration, lk.tare), record, model, key,
                                   plane=plane, sting=default_sting_source(gage, record)))
     return plan_wind(targets, target_stderr, key)
@@ -161,7 +161,7 @@ def records_plan(store: Store, rig_id: str, target: str | None = None, runs: int
                                      "(Cmq_plus_Cmalphadot@R-0008), I_y or M_thetadot_f"))
     info = store.version_info(tare)
     cal_label = info["calibration"]
-    read = [store.run_record(r) for r in info["runs"]]
+    read = [store.run_record(k.run_id, k.rig_id, k.test_id) for k in info["run_keys"]]
     recs, models = [r[0] for r in read], [r[1] for r in read]
     plane = read[0][2]
     cal, c = store.constants(cal_label), store.constants(cal_label, tare)

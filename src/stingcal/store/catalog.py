@@ -22,6 +22,7 @@ from ..errors import InputDataError, Problem, RecordNotFound
 from . import tables as t
 from .tables import parse_label, version_label  # noqa: F401  (re-exported: the label format lives with the tables)
 from .db import DEFAULT_DB, check_schema, make_engine
+from .identity import RunKey, resolve_runs, run_label
 from .versions import version_terms
 
 __all__ = ["Catalog", "Lookup", "lookup_versions", "parse_label", "version_label", "version_state", "approvals"]
@@ -124,12 +125,15 @@ def _pick(c: Connection, kind: str, run_id: str, rig_pk: int, recorded_at: datet
 
 
 def lookup_versions(c: Connection, run_id: str, rig_pk: int, rig_id: str, recorded_at: datetime,
-                    calibration: str | None = None, tare: str | None = None, cache: dict | None = None) -> Lookup:
+                    calibration: str | None = None, tare: str | None = None, cache: dict | None = None,
+                    test_id: str = "") -> Lookup:
     """The calibration and tare versions for a run: pinned (``calibration``/``tare`` labels), or the latest
     approved ones in effect at its recorded time, with the reasons for each version used or passed over.
 
-    ``cache``: a dict kept across the lookups of one transaction (the version lists are immutable)."""
-    why: list[str] = [f"run {run_id} of rig {rig_id} was recorded at {recorded_at.isoformat()}"]
+    ``cache``: a dict kept across the lookups of one transaction (the version lists are immutable);
+    ``test_id``: the run's test entry, for the explanation."""
+    label = run_label(run_id, test_id)
+    why: list[str] = [f"run {label} of rig {rig_id} was recorded at {recorded_at.isoformat()}"]
     if calibration or tare:
         cal = _version_row(c, calibration) if calibration else None
         tv = _version_row(c, tare) if tare else None
@@ -137,12 +141,12 @@ def lookup_versions(c: Connection, run_id: str, rig_pk: int, rig_id: str, record
             cal = ("CAL", c.execute(select(t.calibration_versions)
                                     .where(t.calibration_versions.c.id == tv[1].calibration_pk)).first())
         if cal is not None and tv is None:
-            tv = ("TARE", _pick(c, "TARE", run_id, rig_pk, recorded_at, why, cal[1].id, cache))
+            tv = ("TARE", _pick(c, "TARE", label, rig_pk, recorded_at, why, cal[1].id, cache))
         cal_label, tare_label = version_label(cal[0], cal[1].id), version_label(tv[0], tv[1].id)
         why.append(f"pinned: {cal_label} and {tare_label} as asked, whatever their state or effective time")
         return Lookup(run_id, cal_label, tare_label, True, tuple(why))
-    cal_row = _pick(c, "CAL", run_id, rig_pk, recorded_at, why, None, cache)
-    tv_row = _pick(c, "TARE", run_id, rig_pk, recorded_at, why, cal_row.id, cache)
+    cal_row = _pick(c, "CAL", label, rig_pk, recorded_at, why, None, cache)
+    tv_row = _pick(c, "TARE", label, rig_pk, recorded_at, why, cal_row.id, cache)
     return Lookup(run_id, version_label("CAL", cal_row.id), version_label("TARE", tv_row.id), False, tuple(why))
 
 
@@ -192,34 +196,50 @@ class Catalog:
         def work(c: Connection) -> list[dict[str, Any]]:
             red = t.reductions
             n_red = dict(c.execute(select(red.c.run_pk, func.count()).group_by(red.c.run_pk)).all())
-            return [{"run_id": r.run_id, "rig_id": r.rig_name, "technique": r.technique, "condition": r.condition,
+            return [{"run_id": r.run_id, "rig_id": r.rig_name, "test_id": r.test_id, "technique": r.technique,
+                     "condition": r.condition,
                      "recorded_at": r.recorded_at.isoformat(), "duration_s": r.duration_s,
                      "reductions": n_red.get(r.id, 0), "sha256": r.record_hash}
-                    for r in c.execute(_runs_with_rig().order_by(t.runs.c.recorded_at))]
+                    for r in c.execute(_runs_with_rig().order_by(t.runs.c.recorded_at, t.runs.c.id))]
 
         return self._read(work)
 
-    def show_run(self, run_id: str) -> dict[str, Any]:
-        """A run, its record hash, the versions it would use and why, and its latest stored reduction."""
+    def show_run(self, run_id: str | RunKey, rig_id: str | None = None, test_id: str | None = None
+                 ) -> dict[str, Any]:
+        """A run, its record hash, the versions it would use and why, and its latest stored reduction.
+
+        ``rig_id``/``test_id`` say which run the id names when it alone is ambiguous (``test_id`` ``""``:
+        the run of no test entry); :func:`~stingcal.store.identity.resolve_runs` raises otherwise."""
         def work(c: Connection) -> dict[str, Any]:
-            run = c.execute(_runs_with_rig().where(t.runs.c.run_id == run_id)).first()
-            if run is None:
-                raise RecordNotFound(f"no run {run_id!r} in the store: import its campaign first")
+            run = resolve_runs(c, [run_id], rig_id, test_id)[0]
             try:
-                lk = lookup_versions(c, run.run_id, run.rig_pk, run.rig_name, run.recorded_at)
+                lk = lookup_versions(c, run.run_id, run.rig_pk, run.rig_name, run.recorded_at, test_id=run.test_id)
                 lookup = {"calibration": lk.calibration, "tare": lk.tare, "explanation": list(lk.explanation)}
             except RecordNotFound as exc:
                 lookup = {"calibration": None, "tare": None, "explanation": [str(exc)]}
             red = t.reductions
             last = c.execute(select(red).where(red.c.run_pk == run.id).order_by(red.c.id.desc()).limit(1)).first()
-            return {"run_id": run.run_id, "rig_id": run.rig_name, "technique": run.technique,
-                    "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
+            return {"run_id": run.run_id, "rig_id": run.rig_name, "test_id": run.test_id,
+                    "technique": run.technique, "condition": run.condition, "recorded_at": run.recorded_at.isoformat(),
                     "record_sha256": run.record_hash, "source_path": run.source_path, "duration_s": run.duration_s,
                     "lookup": lookup,
                     "latest_reduction": None if last is None else {
                         "calibration": version_label("CAL", last.calibration_pk),
                         "tare": version_label("TARE", last.tare_pk),
                         "created_at": last.created_at.isoformat(), "results": last.results}}
+
+        return self._read(work)
+
+    def run_keys(self, rig_id: str | None = None, test_id: str | None = None) -> list[RunKey]:
+        """Every stored run's identity (of one rig, one test entry), by recorded time: what ``reduce --all``
+        hands :meth:`~stingcal.store.repository.Store.reduce_many` (ids alone may name several runs)."""
+        def work(c: Connection) -> list[RunKey]:
+            q = _runs_with_rig().order_by(t.runs.c.recorded_at, t.runs.c.run_id, t.runs.c.id)
+            if rig_id is not None:
+                q = q.where(t.rigs.c.rig_id == rig_id)
+            if test_id is not None:
+                q = q.where(t.runs.c.test_id == test_id)
+            return [RunKey(r.run_id, r.rig_name, r.test_id) for r in c.execute(q)]
 
         return self._read(work)
 
