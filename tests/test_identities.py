@@ -26,7 +26,7 @@ from typer.testing import CliRunner
 from stingcal.errors import RecordNotFound, StingcalError
 from stingcal.formats import read_run
 from stingcal.hashing import record_hash
-from stingcal.store.db import current_revision, downgrade, make_engine, upgrade
+from stingcal.store.db import HEAD_REVISION, current_revision, downgrade, make_engine, upgrade
 from stingcal.store.identity import AmbiguousRun, RunKey
 from stingcal.store.repository import Store
 from stingcal.workflow import process_campaign
@@ -337,12 +337,15 @@ def test_a_store_made_before_the_change_migrates_and_reads_the_same(db_url, tmp_
     st = Store(db_url)
     assert current_revision(st.engine) == old["revision"] == "0004"
     st.upgrade()
-    assert current_revision(st.engine) == "0005"
+    assert current_revision(st.engine) == HEAD_REVISION  # every migration since, 0005 (identities) first
 
     runs = _plain(st.list_runs())
     assert [r.pop("test_id") for r in runs] == [""] * len(old["list_runs"])
     assert runs == old["list_runs"]
-    assert _plain(st.list_versions()) == old["list_versions"]
+    # every field the old code showed reads the same; fields added since (a version's approval record) are new
+    versions = _plain(st.list_versions())
+    assert [{k: v[k] for k in was} for v, was in zip(versions, old["list_versions"])] == old["list_versions"]
+    assert {k for v in versions for k in v} - {k for v in old["list_versions"] for k in v} <= {"approval"}
     for rid in old["show_run"]:
         shown = _plain(st.show_run(rid))
         assert shown.pop("test_id") == ""
@@ -387,6 +390,6 @@ def test_a_store_made_before_the_change_migrates_and_reads_the_same(db_url, tmp_
     with pytest.raises(StingcalError, match=r"cannot go back to revision 0004.*session B-0001 \(rig VKF-NEW, rig "
                                             r"VKF-OLD\).*run R-0001 \(rig VKF-NEW, rig VKF-OLD\)"):
         downgrade(st.engine, "0004")
-    assert current_revision(st.engine) == "0005"
+    assert current_revision(st.engine) == HEAD_REVISION  # the refusal rolls back every step of the downgrade
     assert _plain(st.list_runs()) == before
     st.engine.dispose()
