@@ -28,10 +28,10 @@ from stingcal.errors import InputDataError, Problem, StingcalError  # noqa: E402
 
 app = typer.Typer(add_completion=False, rich_markup_mode=None, pretty_exceptions_show_locals=False,
                   no_args_is_help=True, help="Calibrate, tare and reduce dynamic-stability rig data.")
-out = Console(highlight=False, soft_wrap=True)
+out = Console(highlight=False, soft_wrap=True, markup=False)  # "[s]", "[deg]" are units, not styles
 if not out.is_terminal or out.width < 220:
-    out = Console(highlight=False, soft_wrap=True, width=220)  # wide tables stay readable when piped
-err = Console(stderr=True, highlight=False, soft_wrap=True)
+    out = Console(highlight=False, soft_wrap=True, width=220, markup=False)  # wide tables stay readable piped
+err = Console(stderr=True, highlight=False, soft_wrap=True, markup=False)
 
 DB_HELP = "SQLite file or SQLAlchemy URL (default: $STINGCAL_DB or stingcal.sqlite)"
 
@@ -92,6 +92,14 @@ def default_sample() -> Path:
     if here.is_dir():
         return here
     return Path(__file__).resolve().parents[1] / "sample_loads" / "paper_rig"
+
+
+def default_history() -> Path:
+    """The shipped year-long history: ./sample_loads/history_year, else the source checkout's."""
+    here = Path("sample_loads/history_year")
+    if here.is_dir():
+        return here
+    return Path(__file__).resolve().parents[1] / "sample_loads" / "history_year"
 
 
 WORKERS_HELP = "processes that read and reduce records (default: the machine's cores; 1: this process only)"

@@ -16,18 +16,24 @@ from .common import app, domain_errors, emit_json, err, out
 # ============================================================================ campaign files
 @app.command()
 @domain_errors
-def simulate(params: Path = typer.Argument(..., help="campaign parameter file (.toml or .json)"),
-             out_dir: Path = typer.Argument(..., help="campaign folder to write"),
+def simulate(params: Path = typer.Argument(..., help="campaign or history parameter file (.toml or .json)"),
+             out_dir: Path = typer.Argument(..., help="campaign folder to write (a history: the folder of its "
+                                            "campaign folders)"),
              seed: int = typer.Option(None, help="random seed (default: the file's 'seed')")) -> None:
-    """Write a simulated campaign in the facility format from a parameter file."""
-    # deferred for start-up time: pandas
-    from stingcal.simulator import load_spec, simulate_campaign
+    """Write a simulated campaign in the facility format from a parameter file.
 
-    spec = load_spec(params)
-    n = len(spec.bench) + len(spec.runs)
-    with err.status(f"simulating {n} sessions and runs") as status:
-        simulate_campaign(spec, out_dir, seed=seed, progress=lambda label: status.update(f"wrote {label}"))
-    err.print(f"wrote {out_dir} ({len(spec.bench)} bench sessions, {len(spec.runs)} runs)")
+    A history spec (a file with [[campaigns]], e.g. sample_loads/history_year.toml) writes one campaign
+    folder per calibration campaign or test entry under OUT_DIR, named so that they sort in time order
+    (import or process them in that order), and OUT_DIR/truth.json: the true constants at every session
+    and run, and each run's true derivatives.
+    """
+    # deferred for start-up time: pandas
+    from stingcal.simulator.history import simulate_file
+
+    with err.status("simulating") as status:
+        done = simulate_file(params, out_dir, seed=seed, progress=lambda label: status.update(f"wrote {label}"))
+    what = (f"{len(done['folders'])} campaign folders and truth.json, " if done["kind"] == "history" else "")
+    err.print(f"wrote {out_dir} ({what}{done['sessions']} bench sessions, {done['runs']} runs)")
 
 
 @app.command()

@@ -14,7 +14,7 @@ import sys
 import threading
 
 from .common import app, err  # first: it sets the BLAS threads before anything loads numpy
-from . import files, store_admin, fitting, reducing, browsing, diagnosing, workflow  # noqa: E402,F401,I001  (each registers its commands, in this order)
+from . import files, store_admin, fitting, reducing, browsing, diagnosing, managing, workflow  # noqa: E402,F401,I001  (each registers its commands, in this order)
 
 __all__ = ["app", "main"]
 

@@ -110,3 +110,33 @@ def _print_failures(failed: list[dict[str, Any]]) -> None:
     if failed:
         err.print(f"{len(failed)} run(s) could not be reduced (stored as failed with the reason); the others were "
                   "reduced", markup=False)
+
+
+def _print_status(rows: list[dict[str, Any]]) -> None:
+    """``stingcal status``: the versions in effect, their age against the policy, what is due and why."""
+    t = Table(title="status: the versions in effect and what is due")
+    for c in ("rig", "version", "state", "effective from (UTC)", "age [days]", "wind runs reduced",
+              "policy [days / runs]", "due"):
+        t.add_column(c)
+    for r in rows:
+        p = r["policy"] or {}
+        lim = (f"{p.get('recalibrate_after_days') or '-'} / {p.get('recalibrate_after_runs') or '-'}"
+               if r["policy"] else "no policy")
+        for key in ("calibration", "tare"):
+            v = r[key]
+            if v is None:
+                t.add_row(r["rig_id"], f"(no {key})", "", "", "", "", lim, "DUE" if r["due"] else "no")
+                continue
+            t.add_row(r["rig_id"], v["version"], v["state"], v["effective_from"], f"{v['age_days']:.1f}",
+                      str(v["runs_reduced"]), lim, "DUE" if r["due"] else "no")
+    out.print(t)
+    for r in rows:
+        chk = r["last_check"]
+        if chk:
+            out.print(f"{r['rig_id']}: last check {chk['session']} against {chk['version']}: {chk['verdict']} "
+                      f"(worst point {chk.get('worst_error_pct_fs', float('nan')):.3g} % FS, RMS "
+                      f"{chk.get('rms_pct_fs', float('nan')):.3g} % FS)", markup=False)
+        for why in r["reasons"]:
+            out.print(f"{r['rig_id']}: due: {why}", markup=False)
+        for note in r["notes"]:
+            out.print(f"{r['rig_id']}: {note}", markup=False)

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import typer
 from rich.table import Table
 
-from .common import DB_HELP, WORKERS_HELP, _store, _workers, app, default_sample, domain_errors, emit_json, err, out
-from .tables import _amended_table, _print_failures, _print_reduce_table, _print_warnings
+from .common import (DB_HELP, WORKERS_HELP, _store, _workers, app, default_history, default_sample, domain_errors,
+                     emit_json, err, out)
+from .tables import _amended_table, _print_failures, _print_reduce_table, _print_status, _print_warnings
 
 
 # ---------------------------------------------------------------------------- whole workflow
@@ -103,7 +105,9 @@ def demo(campaign: Path = typer.Option(None, help="campaign folder (default: the
          reports: Path = typer.Option(Path("stingcal-reports"), help="folder for the HTML reports"),
          as_json: bool = typer.Option(False, "--json")) -> None:
     """The main job on the shipped sample campaign: 'process --amend' into a fresh local SQLite store, then the
-    first-pass and amended numbers beside the sample's truth."""
+    first-pass and amended numbers beside the sample's truth; then the shipped year of another rig
+    (sample_loads/history_year: three calibrations, five test entries) processed campaign by campaign into
+    the same store, its wind runs beside their truth, 'status' and the constants' history."""
     # deferred for start-up time: pandas
     from stingcal.formats import check_campaign
     from stingcal.simulator import load_spec, run_truth
@@ -123,10 +127,81 @@ def demo(campaign: Path = typer.Option(None, help="campaign folder (default: the
     result = _process(st, folder, reports, amend=True, audits="all", workers=_workers(None))
     spec_file = Path(folder).with_suffix(".toml")
     truth = run_truth(load_spec(spec_file)) if spec_file.is_file() else None
+    history = _history(st, default_history(), reports / "history") if campaign is None else None
     if as_json:
-        emit_json({**result, **({"truth": truth} if truth else {})})
+        emit_json({**result, **({"truth": truth} if truth else {}), **({"history": history} if history else {})})
         return
     _print_process(result, truth)
     if truth:
         err.print(f"truth: {spec_file} (the simulator's parameters; sample_loads/README.md lists them)")
+    if history:
+        _print_history(history)
     err.print(f"store: {db}; open {reports}/campaign.html, or an audit such as {reports}/audit_R-0008.html")
+
+
+def _history(st: Any, root: Path, reports: Path) -> dict[str, Any] | None:
+    """The demo's second part: a year of one rig, each campaign processed in time order, then its status and
+    (where the library has it) its constants' history."""
+    # deferred for start-up time: scipy
+    from rich.progress import Progress
+
+    from stingcal.simulator.history import history_folders
+    from stingcal.workflow import process_history
+
+    if not root.is_dir():
+        err.print(f"{root}: not found; the year-long history is left out")
+        return None
+    folders = history_folders(root)
+    truth = json.loads((root / "truth.json").read_text(encoding="utf-8"))
+    with Progress(console=err, transient=True) as prog:
+        task = prog.add_task("history", total=None)
+        done = process_history(st, folders, reports, workers=_workers(None),
+                               progress=lambda label: prog.update(task, advance=1, description=label))
+    rig_id = truth["rig_id"]
+    out_h: dict[str, Any] = {"folder": str(root), "rig_id": rig_id, "truth": str(root / "truth.json"),
+                             "campaigns": [{k: v for k, v in c.items() if k != "result"} for c in done],
+                             "runs": [dict(r, campaign=c["campaign"]) for c in done for r in c["result"]["runs"]],
+                             "status": st.status(rig_id)}
+    try:  # the constants' history across versions (stingcal.history, where this build has it)
+        from stingcal.history import history_report, write_history_html
+    except ImportError:
+        out_h["history"] = None
+        out_h["history_note"] = "stingcal history is not in this build: the constants' history is left out"
+        return out_h
+    report = history_report(st, rig_id)
+    page = write_history_html(report, reports / "history.html")
+    out_h.update(history=report, history_html=str(page))
+    return out_h
+
+
+def _print_history(h: dict[str, Any]) -> None:
+    truth = json.loads(Path(h["truth"]).read_text(encoding="utf-8"))
+    true = {(c["test_id"], r["run_id"]): r["derivatives"] for c in truth["campaigns"] for r in c["runs"]}
+    out.print(f"a year of rig {h['rig_id']} ({h['folder']}): each campaign in time order")
+    for c in h["campaigns"]:
+        made = " + ".join(v for v in (c["calibration"], c["tare"]) if v) or "no new version"
+        out.print(f"  {c['campaign']}: {made}; {c['runs']} runs reduced"
+                  + (f", {c['warned']} with warnings" if c["warned"] else "")
+                  + (f", {len(c['failures'])} failed" if c["failures"] else ""), markup=False)
+    t = Table(title=f"rig {h['rig_id']}: wind runs beside their truth ({h['truth']})")
+    for col in ("test entry", "run", "recorded (UTC)", "versions", "Cmq+Cmalphadot", "truth", "- truth [se]",
+                "Cmalpha", "truth", "- truth [se]", "warnings"):
+        t.add_column(col)
+    for r in h["runs"]:
+        if r["condition"] != "wind":
+            continue
+        tv = true.get((r["test_id"], r["run_id"]), {})
+        cells = [r["test_id"], r["run_id"], r["recorded_at"], r["versions"]]
+        for key in ("Cmq_plus_Cmalphadot", "Cmalpha"):
+            v, x = r.get(key), tv.get(key)
+            cells += [f"{v['value']:.5g} +- {v['stderr']:.2g}" if v else "", "" if x is None else f"{x:.4g}",
+                      f"{(v['value'] - x) / v['stderr']:.1f}" if v and x is not None and v["stderr"] else ""]
+        cells.append(str(len(r.get("warnings", []))))
+        t.add_row(*cells)
+    out.print(t)
+    _print_warnings([dict(r, run_id=f"{r['test_id'] or r['campaign']}/{r['run_id']}") for r in h["runs"]])
+    _print_status(h["status"])
+    if h.get("history_html"):
+        out.print(f"history of {h['rig_id']}'s constants: {h['history_html']}")
+    elif h.get("history_note"):
+        err.print(h["history_note"])

@@ -23,8 +23,8 @@ from .reports import audit_html, campaign_html
 from .store.queries import summary_values
 from .store.repository import Store
 
-__all__ = ["process_campaign", "write_audit", "write_campaign_report", "constants_json", "MAX_AMEND_ROUNDS",
-           "AUDIT_CHOICES", "flagged"]
+__all__ = ["process_campaign", "process_history", "write_audit", "write_campaign_report", "constants_json",
+           "MAX_AMEND_ROUNDS", "AUDIT_CHOICES", "flagged"]
 
 #: ``--audits``: ``flagged`` writes an audit for each run whose result carries a warning of its own
 AUDIT_CHOICES = ("all", "flagged", "none")
@@ -80,13 +80,15 @@ def flagged(row: dict) -> bool:
 
 
 def _reduce_all(store: Store, runs: list[Any], say: Callable[[str], None], workers: int,
-                failures: list[dict] | None = None) -> list[dict]:
-    """Reduce the runs (record summaries, in campaign order); rows for the JSON and the reports.
+                failures: list[dict] | None = None, rig_id: str | None = None, test_id: str | None = None
+                ) -> list[dict]:
+    """Reduce the runs (record summaries, in campaign order; of rig ``rig_id`` and test entry ``test_id``);
+    rows for the JSON and the reports.
 
     A run that cannot be reduced is stored as failed and listed in ``failures``; the others go on."""
     results = store.reduce_many([r.header.run_id for r in runs], workers=workers, progress=say,
                                 prepared={r.header.run_id: r for r in runs}, keep_going=True,
-                                force=False, reductions=False)
+                                force=False, reductions=False, rig_id=rig_id, test_id=test_id)
     rows = []
     for r, out in zip(runs, results):
         if out.status == "failed":
@@ -96,7 +98,7 @@ def _reduce_all(store: Store, runs: list[Any], say: Callable[[str], None], worke
         lk = out.lookup
         d = dict(out.results)
         flow = r.header.flow
-        d.update(mach=flow.mach if flow else None, alpha_m_deg=math.degrees(flow.alpha_m_rad) if flow else None,
+        d.update(test_id=test_id or "", recorded_at=r.header.recorded_at.isoformat(), mach=flow.mach if flow else None, alpha_m_deg=math.degrees(flow.alpha_m_rad) if flow else None,
                  versions=f"{lk.calibration} + {lk.tare}", lookup=list(lk.explanation),
                  version_warnings=list(lk.version_warnings))
         rows.append(d)
@@ -204,35 +206,45 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
     imp = store.import_campaign(folder, workers=workers, demodulate=True, progress=on_record, fit_bench=True)
     camp = imp.index
     say("imported")
-    rig_id = camp.rig.rig_id
+    rig_id, test_id = camp.rig.rig_id, camp.rig.test_id
     bad = {p.file for p in imp.signal_problems}
-    # versions with the same content as stored ones are reused: a process run again (or after a kill) adds none
-    cal_label, cs = imp.calibration or store.fit_bench(rig_id, [s.header.session_id for s in camp.bench
-                                                                           if s.header.purpose != "check"], reuse=True)
-    say(f"bench fit {cal_label}")
+    # a campaign fits what it holds: bench sessions into a calibration, vacuum and bench runs into a tare (with
+    # the campaign's calibration, else the rig's newest); a test entry of wind runs is reduced with the
+    # versions in effect.  Versions with the same content as stored ones are reused: a process run again (or
+    # after a kill) adds none
+    sessions = [s.header.session_id for s in camp.bench if s.header.purpose != "check"]
+    cal_label, cs = (imp.calibration or store.fit_bench(rig_id, sessions, reuse=True)) if sessions else (None, None)
+    if cal_label:
+        say(f"bench fit {cal_label}")
     tare_runs = [r.header.run_id for r in camp.runs
                  if r.header.condition in ("vacuum", "bench") and str(r.source) not in bad]
-    tare_label, tf = store.fit_tare(rig_id, cal_label, tare_runs, reuse=True)
-    say(f"tare fit {tare_label}")
+    tare_label, tf = (store.fit_tare(rig_id, cal_label, tare_runs, reuse=True, test_id=test_id) if tare_runs
+                      else (None, None))
+    if tare_label:
+        say(f"tare fit {tare_label}")
     for label in (cal_label, tare_label):
-        if store.version_info(label)["state"] == "draft":
+        if label and store.version_info(label)["state"] == "draft":
             store.approve(label, f"stingcal process {folder}")
+    if amend and not (cal_label and tare_label):
+        raise InputDataError(Problem(str(folder), "", "--amend needs a campaign with bench sessions and vacuum "
+                                     "runs (it refits them); this one has " + ("no bench sessions" if not cal_label
+                                                                              else "no vacuum or bench runs")))
     failures: list[dict] = []
-    rows = _reduce_all(store, camp.runs, say, workers, failures if not amend else None)
+    rows = _reduce_all(store, camp.runs, say, workers, failures if not amend else None, rig_id, test_id)
     first = {"calibration": cal_label, "tare": tare_label}
     out: dict[str, Any] = {
         "campaign": str(folder),
-        "import": {"rig_id": imp.rig_id, "sessions_added": list(imp.sessions_added),
+        "import": {"rig_id": imp.rig_id, "test_id": test_id, "sessions_added": list(imp.sessions_added),
                    "sessions_already_stored": list(imp.sessions_skipped), "runs_added": list(imp.runs_added),
                    "runs_already_stored": list(imp.runs_skipped)},
-        "calibration": {"version": cal_label, "constants": constants_json(cs.to_dict()["constants"]),
-                        "reciprocity": cs.to_dict()["reciprocity"], "warnings": list(cs.warnings),
-                        "terms": list(cs.terms)},
-        "tare": _tare_json(tare_label, tf),
+        "calibration": None if cs is None else {
+            "version": cal_label, "constants": constants_json(cs.to_dict()["constants"]),
+            "reciprocity": cs.to_dict()["reciprocity"], "warnings": list(cs.warnings), "terms": list(cs.terms)},
+        "tare": None if tf is None else _tare_json(tare_label, tf),
         "runs": rows,
         "failures": failures,
     }
-    calsets = {cal_label: cs}  # the calibration fits behind the versions, for the audits' plots
+    calsets = {cal_label: cs} if cs is not None else {}  # the calibration fits behind the versions, for the plots
     if amend:
         # deferred for start-up time: statsmodels (the finder)
         from .amend import amend as amend_versions
@@ -256,7 +268,7 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
                                       "warnings": list(res.calset.warnings), "terms": list(res.calset.terms)}
             out["tare"] = _tare_json(res.tare, res.tarefit)
         unamended = {r["run_id"]: summary_values(r) for r in rows}
-        rows = _reduce_all(store, camp.runs, say, workers, failures)
+        rows = _reduce_all(store, camp.runs, say, workers, failures, rig_id, test_id)
         for r in rows:
             r["unamended"] = unamended.get(r["run_id"])
         out.update(runs=rows, amendments=amendments, diagnoses=rounds, unamended_versions=first)
@@ -269,6 +281,31 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         out["reports"] = files
     for row in rows:
         row.pop("version_warnings", None)
+    return out
+
+
+def process_history(store: Store, folders: Sequence[str | Path], reports: str | Path | None = None,
+                    progress: Callable[[str], None] | None = None, workers: int | None = None,
+                    audits: str = "none") -> list[dict[str, Any]]:
+    """Process a rig's campaign folders one after another, in the order given (time order: a history's
+    :func:`~stingcal.simulator.history.history_folders`): each calibration campaign's bench fit and tare as
+    it comes, approved, each test entry's runs reduced with the versions in effect at their times.
+
+    ``reports``: each campaign's ``campaign.html`` goes into ``reports/<folder name>/``.  Returns one
+    summary per campaign: ``{"campaign", "test_id", "calibration", "tare"`` (the versions it made, or None),
+    ``"runs"`` (reduced), ``"warned"`` (runs whose result carries a warning), ``"failures"``, ``"result"``
+    (the full :func:`process_campaign` result)}.
+    """
+    out = []
+    for folder in folders:
+        folder = Path(folder)
+        res = process_campaign(store, folder, None if reports is None else Path(reports) / folder.name,
+                               progress=progress, workers=workers, audits=audits)
+        out.append({"campaign": folder.name, "test_id": res["import"]["test_id"],
+                    "calibration": (res["calibration"] or {}).get("version"),
+                    "tare": (res["tare"] or {}).get("version"), "runs": len(res["runs"]),
+                    "warned": sum(bool(r.get("warnings")) for r in res["runs"]), "failures": res["failures"],
+                    "result": res})
     return out
 
 

@@ -56,6 +56,8 @@ class BenchPlan:
     theta_noise_rad: float = 1e-5
     operator: str = "sim"
     notes: str = ""
+    #: ``calibration`` (fitted) or ``check`` (a check-load session: predicted, never fitted)
+    purpose: str = "calibration"
 
 
 def _bench_grid(plan: BenchPlan) -> tuple[np.ndarray, list[str]]:
@@ -149,5 +151,5 @@ def simulate_bench(plan: BenchPlan, rig_id: str, bridges: Bridges, flexure: Flex
     if plan.unload:
         cols["direction"] = np.array(dirs)
     header = BenchHeader(session_id=plan.session_id, rig_id=rig_id, kind=plan.kind, started_at=plan.started_at,
-                         operator=plan.operator, notes=plan.notes)
+                         operator=plan.operator, notes=plan.notes, purpose=plan.purpose)
     return BenchSession(header=header, points=pd.DataFrame(cols))

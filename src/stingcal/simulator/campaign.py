@@ -9,7 +9,7 @@ import tomllib
 from dataclasses import dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -54,16 +54,19 @@ def _req(d: dict[str, Any], key: str, where: str, file: str) -> Any:
     return d[key]
 
 
-def load_spec(path: str | Path) -> CampaignSpec:
-    """Read a campaign parameter file (``.toml`` or ``.json``)."""
+def read_parameter_file(path: str | Path) -> dict[str, Any]:
+    """A parameter file's dictionary (``.toml``, else JSON); an unreadable file is an :class:`InputDataError`."""
     path = Path(path)
-    file = str(path)
     try:
         text = path.read_text(encoding="utf-8")
-        raw = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+        return tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
     except (OSError, tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise InputDataError(Problem(file, "", f"cannot read parameter file: {exc}")) from exc
-    return spec_from_dict(raw, file)
+        raise InputDataError(Problem(str(path), "", f"cannot read parameter file: {exc}")) from exc
+
+
+def load_spec(path: str | Path) -> CampaignSpec:
+    """Read a campaign parameter file (``.toml`` or ``.json``)."""
+    return spec_from_dict(read_parameter_file(path), str(path))
 
 
 def spec_from_dict(raw: dict[str, Any], file: str = "<spec>") -> CampaignSpec:
@@ -120,7 +123,8 @@ def spec_from_dict(raw: dict[str, Any], file: str = "<spec>") -> CampaignSpec:
             second_levels=tuple(b.get("second_levels", (0.0,))), third_levels=tuple(b.get("third_levels", (0.0,))),
             repeats=b.get("repeats", 1), unload=b.get("unload", False), read_interval_s=b.get("read_interval_s", 30.0),
             noise_V=b.get("noise_V", 1e-4), scatter=b.get("scatter", 0.0), z_noise_ft=b.get("z_noise_ft", 1e-5),
-            theta_noise_rad=b.get("theta_noise_rad", 1e-5), notes=b.get("notes", "")))
+            theta_noise_rad=b.get("theta_noise_rad", 1e-5), notes=b.get("notes", ""),
+            purpose=b.get("purpose", "calibration")))
     runs = list(raw.get("runs", []))
     for i, run in enumerate(runs):
         for key in ("run_id", "technique", "condition", "recorded_at"):
@@ -172,12 +176,16 @@ def run_dynamics(spec: CampaignSpec, run: dict[str, Any]) -> tuple[RigDynamics, 
 
 
 def simulate_campaign(spec: CampaignSpec, out: str | Path, seed: int | None = None,
-                      progress=None) -> Path:
+                      progress=None, spec_at: Callable[[datetime], CampaignSpec] | None = None) -> Path:
     """Write a whole campaign folder from a spec; the same spec and seed give the same files.
 
-    ``progress``, if given, is called with a label after each file pair is written.
+    ``progress``, if given, is called with a label after each file pair is written.  ``spec_at``, if
+    given, is the truth at a time (a history's drifting or stepped constants,
+    :mod:`stingcal.simulator.history`): each bench session is simulated with the truth at its start,
+    each record with the truth at its ``recorded_at``.
     """
     out = Path(out)
+    at = spec_at or (lambda _when: spec)
     rng = np.random.default_rng(spec.seed if seed is None else seed)
     out.mkdir(parents=True, exist_ok=True)
     write_rig(out / "rig.json", spec.rig)
@@ -186,14 +194,16 @@ def simulate_campaign(spec: CampaignSpec, out: str | Path, seed: int | None = No
         effects = replace(effects, clock_epoch=campaign_epoch([p.started_at for p in spec.bench],
                                                               [_t(r["recorded_at"]) for r in spec.runs]))
     for plan in spec.bench:
-        session = simulate_bench(plan, spec.rig.rig_id, spec.bridges, spec.flexure, spec.sting, effects, rng)
+        now = at(plan.started_at)
+        session = simulate_bench(plan, spec.rig.rig_id, now.bridges, now.flexure, now.sting, effects, rng)
         write_bench(out / "bench", session, units={"z_ft": "in"} if plan.kind == "sting" else None)
         if progress:
             progress(plan.session_id)
     for run in spec.runs:
-        dyn, header = run_dynamics(spec, run)
+        now = at(_t(run["recorded_at"]))
+        dyn, header = run_dynamics(now, run)
         omega = 2 * math.pi * run.get("frequency_hz", 0.0)
-        rec, _ = simulate_record(dyn, spec.bridges, header, duration_s=run.get("duration_s", 10.0), omega=omega,
+        rec, _ = simulate_record(dyn, now.bridges, header, duration_s=run.get("duration_s", 10.0), omega=omega,
                                  amplitude_rad=math.radians(run.get("amplitude_deg", 1.0)),
                                  steady=run.get("steady", False), sting_gage=spec.rig.sting_gage_instrumented,
                                  effects=effects, noise_V=run.get("noise_V", 0.0), adc_bits=run.get("adc_bits"),

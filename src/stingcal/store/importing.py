@@ -87,10 +87,10 @@ class ImportMixin:
             seen: set[str] = set()
             pending: list = []
             fitted = None
+            fitted_ids = [b.header.session_id for b in bench if b.header.purpose != "check"]
             for i, (summary, found, packed) in enumerate(stream_records(paths, workers, demodulate, pack=True)):
-                if i == 0 and fit_bench and rig_row is not None and bench and not blocking(probs):
-                    fitted = self._fit_bench_meanwhile(s, rig.rig_id, [b.header.session_id for b in bench
-                                                                         if b.header.purpose != "check"])
+                if i == 0 and fit_bench and rig_row is not None and fitted_ids and not blocking(probs):
+                    fitted = self._fit_bench_meanwhile(s, rig.rig_id, fitted_ids)
                 probs.extend(found)
                 if summary is None:
                     continue

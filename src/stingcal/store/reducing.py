@@ -22,6 +22,7 @@ from .catalog import Lookup, lookup_versions
 from .db import in_chunks
 from .schema import (AuditEntry, CalibrationVersion, DiagnosisRow, ReductionFailure, ReductionRow, RunRow, TareVersion,
                      utcnow)
+from .status import WindRunClock, overdue_reasons, overdue_warning, policy_from_json
 from .versions import calibration_terms, constants_of, tare_terms
 
 if TYPE_CHECKING:
@@ -79,7 +80,8 @@ class ReductionMixin:
     def reduce_many(self, run_ids: list[str], calibration: str | None = None, tare: str | None = None,
                     sting: str | None = None, workers: int = 1, progress: Callable[[str], None] | None = None,
                     batch: int = 100, prepared: dict[str, Any] | None = None, force: bool = True,
-                    keep_going: bool = False, reductions: bool = True) -> list[Reduced]:
+                    keep_going: bool = False, reductions: bool = True, rig_id: str | None = None,
+                    test_id: str | None = None) -> list[Reduced]:
         """Reduce runs with the versions in effect at each one's time (or pinned ones) and store the results.
 
         The lookups are made in one transaction (version lists cached: they are immutable and
@@ -101,6 +103,11 @@ class ReductionMixin:
         reductions : return each run's :class:`~stingcal.reduction.Reduction`; when False a reduced
             run's ``reduction`` is None and ``results`` (its JSON-ready form) says everything (the
             workers then send back only that: ``process`` and ``reduce --all`` need no more)
+        rig_id, test_id : the runs are those of this rig and test entry (``process`` of one campaign, whose
+            run numbers may repeat another test entry's)
+
+        A run reduced with a calibration or tare overdue at its time under the rig's policy (formats sheet,
+        "Rig policy"; :mod:`stingcal.store.status`) carries a warning saying so.
 
         Returns
         -------
@@ -111,8 +118,9 @@ class ReductionMixin:
 
         def plan(s: Session) -> tuple[list, dict, dict, dict, dict]:
             cache: dict = {}
-            rows = self._run_rows(s, run_ids)
+            rows = self._run_rows(s, run_ids, rig_id, test_id)
             tasks, lookups, constants, pairs, done = [], {}, {}, {}, {}
+            clocks: dict[int, WindRunClock] = {}
             holds: dict[tuple[str, str], str] = {}
             latest = {} if force else self._latest_reductions(s, [r.id for r in rows.values()])
             for rid in run_ids:
@@ -141,13 +149,14 @@ class ReductionMixin:
                                         old.results, "skipped", "already reduced with these versions", run.id)
                     continue
                 rig = run.rig
+                own = self._overdue(s, run, pair, clocks)
                 pre = (prepared or {}).get(rid)
                 use = pre is not None and pre.record_hash == run.record_hash
                 tasks.append(ReduceTask(rid, run.source_path, run.record_hash, self._model(rig, run), rig.plane,
                                         pair, sting, rig.sting_gage_instrumented,
                                         pre.header if use and pre.demodulated is not None else None,
                                         pre.demodulated if use else None, run.header,
-                                        tuple(pre.signal) if use else ()))
+                                        tuple(pre.signal) if use else (), own))
             # while a pair's residual stays unexplained, no run's error bar may shrink below its earlier one's
             held_runs = [rows[t.run_id].id for t in tasks if t.pair in holds]
             earlier = self._latest_reductions(s, held_runs) if held_runs else {}
@@ -245,12 +254,36 @@ class ReductionMixin:
                 out[row.run_pk] = row
         return out
 
-    def _run_rows(self, s: Session, run_ids: list[str]) -> dict[str, RunRow]:
-        """Stored runs by id, fetched in chunks; a missing one is :class:`RecordNotFound`."""
+    def _overdue(self, s: Session, run: RunRow, pair: tuple[str, str], clocks: dict[int, WindRunClock]
+                 ) -> tuple[str, ...]:
+        """The overdue warning of a run reduced with ``pair`` (empty when the rig has no policy or the versions
+        were not overdue at the run's time)."""
+        policy = policy_from_json(run.rig.policy)
+        if policy is None:
+            return ()
+        if run.rig_pk not in clocks:
+            clocks[run.rig_pk] = WindRunClock(s.connection(), run.rig_pk)
+        reasons = []
+        for label in pair:
+            v = self._version(s, label)
+            age = (run.recorded_at - v.effective_from).total_seconds() / 86400.0
+            reasons += overdue_reasons(policy, label, age, clocks[run.rig_pk].count(v.effective_from, run.recorded_at))
+        w = overdue_warning(reasons)
+        return () if w is None else (w,)
+
+    def _run_rows(self, s: Session, run_ids: list[str], rig_id: str | None = None,
+                  test_id: str | None = None) -> dict[str, RunRow]:
+        """Stored runs by id (of rig ``rig_id`` and test entry ``test_id`` when given), fetched in chunks; a
+        missing one is :class:`RecordNotFound`."""
         out: dict[str, RunRow] = {}
         ids = list(dict.fromkeys(run_ids))
+        scope = []
+        if rig_id is not None:
+            scope.append(RunRow.rig.has(rig_id=rig_id))
+        if test_id is not None:
+            scope.append(RunRow.test_id == test_id)
         for chunk in in_chunks(ids):
-            for row in s.execute(select(RunRow).where(RunRow.run_id.in_(chunk))).scalars():
+            for row in s.execute(select(RunRow).where(RunRow.run_id.in_(chunk), *scope)).scalars():
                 out[row.run_id] = row
         for rid in ids:
             if rid not in out:

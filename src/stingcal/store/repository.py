@@ -28,6 +28,8 @@ from .evidence import EvidenceMixin
 from .importing import ImportMixin, ImportReport
 from .reducing import Lookup, Reduced, ReductionMixin
 from .queries import StoreQueries, state_of
+from .results import ResultsMixin
+from .status import StatusMixin
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow, RecordBlob,
                      Rig, RunRow, TareSource, TareVersion, VersionState, utcnow)
 from .versions import calibration_constants, calibration_terms, constants_of, tare_terms, terms_json
@@ -45,7 +47,7 @@ __all__ = ["Store", "ImportReport", "Lookup", "Reduced"]
 _state = state_of
 
 
-class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
+class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, StatusMixin, ResultsMixin):
     """The calibration store at a SQLite path or SQLAlchemy URL.
 
     Parameters
@@ -190,12 +192,14 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
                  sting: str | None = None, effective_from: datetime | None = None,
                  terms: tuple[str, ...] | None = None, provenance: dict | None = None,
                  supersedes: str | None = None, reuse: bool = False,
-                 given: dict[str, float] | None = None, given_cov: Any = None) -> tuple[str, TareFit]:
+                 given: dict[str, float] | None = None, given_cov: Any = None,
+                 test_id: str | None = None) -> tuple[str, TareFit]:
         """Fit a tare from the rig's vacuum and bench runs with a calibration version (default: the newest).
 
         ``terms``: the records terms it fits (default: :func:`stingcal.tare.default_tare_terms`);
         ``provenance``, ``supersedes`` and ``reuse`` as :meth:`fit_bench`; ``given``/``given_cov``: term
-        parameters held at a diagnosis's estimates (:func:`stingcal.tare.fit_tare`).
+        parameters held at a diagnosis's estimates (:func:`stingcal.tare.fit_tare`); ``test_id``: the runs are
+        those of this test entry (run numbers may repeat across test entries).
         """
         # deferred for start-up time: scipy
         from ..tare import default_sting_source, tare_from_records
@@ -208,6 +212,8 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
             q = select(RunRow).where(RunRow.rig_pk == rig.id, RunRow.condition.in_(("vacuum", "bench")))
             if run_ids:
                 q = q.where(RunRow.run_id.in_(run_ids))
+            if test_id is not None:
+                q = q.where(RunRow.test_id == test_id)
             rows = s.execute(q.order_by(RunRow.recorded_at)).scalars().all()
             if not rows:
                 raise RecordNotFound(f"no vacuum or bench runs stored for rig {rig_id}")

@@ -209,6 +209,8 @@ class ReduceTask:
     demodulated: Demodulated | None = None
     header_json: dict | None = None
     signal: tuple[Problem, ...] = ()
+    #: warnings of this run's own about its versions (an overdue calibration at its time), after the pair's
+    warnings: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -245,7 +247,7 @@ def _reduce_one(task: ReduceTask) -> tuple["Reduction | None", dict | None, str,
                 raise InputDataError(signal)
             src = task.sting or default_sting_source(task.sting_gage_instrumented, rec)
             red = reduce_record(rec, task.model, constants, plane=task.plane, sting=src)
-        red = with_warnings(red, ctx["warnings"][task.pair])
+        red = with_warnings(red, list(ctx["warnings"][task.pair]) + list(task.warnings))
         results = to_plain(red.to_dict(), nonfinite="null")
         bad = [k for k in ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad") if results[k]["value"] is None]
         if bad:
