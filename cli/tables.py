@@ -12,8 +12,10 @@ from .common import err, out
 
 def _reduce_table(rows: list[dict[str, Any]]) -> Table:
     t = Table(title="reduction (sting-corrected | uncorrected); model: terms applied, ! = warnings below")
-    for col in ("run", "tech", "cond", "sting", "Gamma [deg]", "D [ft-lb-s/rad]", "D uncorr",
-                "M_alpha [ft-lb/rad]", "M_alpha uncorr", "Cmq+Cmalphadot", "uncorr", "Cmalpha", "uncorr", "model"):
+    # a coefficient's unit is 1 (dimensionless), said so in its column as every other number's unit is
+    for col in ("run", "tech", "cond", "sting", "Gamma [deg]", "D [ft-lb-s/rad]", "D uncorr [ft-lb-s/rad]",
+                "M_alpha [ft-lb/rad]", "M_alpha uncorr [ft-lb/rad]", "Cmq+Cmalphadot [1]", "uncorr [1]",
+                "Cmalpha [1]", "uncorr [1]", "model"):
         t.add_column(col)
 
     def f(v: Any, fmt: str = ".4g") -> str:
@@ -44,7 +46,7 @@ def _print_reduce_table(rows: list[dict[str, Any]]) -> None:
         out.print(_reduce_table(rows))
         return
     head = (f"{'run':<12} {'tech':<6} {'cond':<6} {'sting':<10} {'Gamma[deg]':>10} {'D[ft-lb-s/rad]':>22} "
-            f"{'damping coef':>22} {'stiffness coef':>22} {'model':>10}")
+            f"{'damping coef [1]':>22} {'stiffness coef [1]':>22} {'model':>10}")
     lines = ["reduction (sting-corrected, value +- stderr); model: terms applied, ! = warnings below", head]
     for r in rows:
         dk = "Cmq_plus_Cmalphadot" if "Cmq_plus_Cmalphadot" in r else "Cnr_minus_Cnbetadot_cos_alpha"

@@ -67,22 +67,13 @@ def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False,
 
 def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None = None) -> None:
     cal, tare = r["calibration"], r["tare"]
-    t = Table(title=f"calibration {cal['version']}")
-    for c in ("constant", "value", "stderr"):
-        t.add_column(c)
-    for k, v in cal["constants"].items():
-        t.add_row(k, f"{v['value']:.7g}", f"{v['stderr']:.2g}")
-    out.print(t)
-    out.print(f"tare {tare['version']} ({tare['sting_source']} sting): omega_nf = "
-              f"{tare['omega_nf_rad_per_s']['value']:.5g} +- {tare['omega_nf_rad_per_s']['stderr']:.2g} rad/s "
-              f"(rigid sting: {tare['rigid_sting_omega_nf_rad_per_s']:.5g}), I_y = {tare['I_y_slugft2']['value']:.6g} "
-              f"+- {tare['I_y_slugft2']['stderr']:.2g} slug-ft^2, M_thetadot_f = "
-              f"{tare['M_thetadot_f_ftlbs_per_rad']['value']:.4g} ft-lb-s/rad; records "
-              f"{'consistent' if tare['one_I_y']['consistent'] else 'NOT consistent'} with one I_y "
-              f"(p = {tare['one_I_y']['p_value']:.2g})")
-    if tare.get("parameters"):
-        out.print("  tare terms: " + "; ".join(f"{n} = {p['value']:.4g} +- {p['stderr']:.2g} {p['unit']} ({p['term']})"
-                                              for n, p in tare["parameters"].items()))
+    if cal is None and tare is None:
+        out.print(f"{r['campaign']}: no bench sessions or vacuum runs to fit; its runs were reduced with the "
+                  "versions in effect at their times (the 'versions' of each row)")
+    if cal is not None:
+        _print_calibration(cal)
+    if tare is not None:
+        _print_tare(tare)
     _print_reduce_table(r["runs"])
     if "amendments" in r:
         for d in r["diagnoses"]:
@@ -96,6 +87,28 @@ def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None 
         n_aud = len(r["reports"]) - 1
         err.print(f"reports: {Path(r['reports'][0]).parent}/ (campaign.html and {n_aud} audit page"
                   f"{'' if n_aud == 1 else 's'} audit_RUN.html; 'stingcal audit RUN' writes any other)")
+
+
+def _print_calibration(cal: dict[str, Any]) -> None:
+    t = Table(title=f"calibration {cal['version']}")
+    for c in ("constant", "value", "stderr"):
+        t.add_column(c)
+    for k, v in cal["constants"].items():
+        t.add_row(k, f"{v['value']:.7g}", f"{v['stderr']:.2g}")
+    out.print(t)
+
+
+def _print_tare(tare: dict[str, Any]) -> None:
+    out.print(f"tare {tare['version']} ({tare['sting_source']} sting): omega_nf = "
+              f"{tare['omega_nf_rad_per_s']['value']:.5g} +- {tare['omega_nf_rad_per_s']['stderr']:.2g} rad/s "
+              f"(rigid sting: {tare['rigid_sting_omega_nf_rad_per_s']:.5g}), I_y = {tare['I_y_slugft2']['value']:.6g} "
+              f"+- {tare['I_y_slugft2']['stderr']:.2g} slug-ft^2, M_thetadot_f = "
+              f"{tare['M_thetadot_f_ftlbs_per_rad']['value']:.4g} ft-lb-s/rad; records "
+              f"{'consistent' if tare['one_I_y']['consistent'] else 'NOT consistent'} with one I_y "
+              f"(p = {tare['one_I_y']['p_value']:.2g})")
+    if tare.get("parameters"):
+        out.print("  tare terms: " + "; ".join(f"{n} = {p['value']:.4g} +- {p['stderr']:.2g} {p['unit']} ({p['term']})"
+                                              for n, p in tare["parameters"].items()))
 
 
 @app.command()
@@ -184,8 +197,8 @@ def _print_history(h: dict[str, Any]) -> None:
                   + (f", {c['warned']} with warnings" if c["warned"] else "")
                   + (f", {len(c['failures'])} failed" if c["failures"] else ""), markup=False)
     t = Table(title=f"rig {h['rig_id']}: wind runs beside their truth ({h['truth']})")
-    for col in ("test entry", "run", "recorded (UTC)", "versions", "Cmq+Cmalphadot", "truth", "- truth [se]",
-                "Cmalpha", "truth", "- truth [se]", "warnings"):
+    for col in ("test entry", "run", "recorded (UTC)", "versions", "Cmq+Cmalphadot [1]", "truth [1]",
+                "- truth [se]", "Cmalpha [1]", "truth [1]", "- truth [se]", "warnings"):
         t.add_column(col)
     for r in h["runs"]:
         if r["condition"] != "wind":

@@ -78,7 +78,7 @@ def test_the_entry_point_keeps_exit_codes_output_and_a_clean_store(tmp_path):
 
 def test_every_command_has_help():
     for cmd in ["simulate", "check", "summary", "demo", "reduce", "bench", "tare", "init", "db", "import",
-                "approve", "retire", "show", "list", "diff", "audit", "process"]:
+                "approve", "retire", "show", "list", "diff", "audit", "process", "status", "results"]:
         r = runner.invoke(app, [cmd, "--help"])
         assert r.exit_code == 0 and "Usage" in r.output
 
@@ -112,8 +112,24 @@ def test_demo_processes_the_sample_into_a_fresh_store(tmp_path):
     assert abs(d["tare"]["omega_nf_rad_per_s"]["value"] - 53.92) < 0.05
     assert (tmp_path / "rep" / "campaign.html").exists()
     assert len(list((tmp_path / "rep").glob("audit_R-*.html"))) == 10
-    # run twice: the demo's store is recreated, not appended to
-    r2 = runner.invoke(app, ["demo", "--json", "--reports", str(tmp_path / "rep"), "--db", str(tmp_path / "d.sqlite")])
+    # then the year of rig VKF-2 (sample_loads/history_year), campaign by campaign, against its truth.json
+    h = d["history"]
+    assert [c["campaign"] for c in h["campaigns"]] == sorted(c["campaign"] for c in h["campaigns"])
+    assert [c["test_id"] for c in h["campaigns"] if c["test_id"]] == [f"TF-2026-0{i}" for i in range(1, 6)]
+    truth = json.loads(Path("sample_loads/history_year/truth.json").read_text())
+    true = {(c["test_id"], r["run_id"]): r["derivatives"]["Cmalpha"] for c in truth["campaigns"] for r in c["runs"]
+            if r["condition"] == "wind"}
+    for run in (x for x in h["runs"] if x["condition"] == "wind" and x["technique"] == "forced"):
+        z = (run["Cmalpha"]["value"] - true[(run["test_id"], run["run_id"])]) / run["Cmalpha"]["stderr"]
+        # after the flexure change (8 June) and before the recalibration (22 June) the stiffness is wrong
+        assert abs(z) > 10 if run["test_id"] == "TF-2026-03" else abs(z) < 3, (run["test_id"], run["run_id"], z)
+        assert any("overdue" in w for w in run["warnings"]) == (run["test_id"] in ("TF-2026-02", "TF-2026-03"))
+    assert h["status"][0]["rig_id"] == "VKF-2" and h["status"][0]["calibration"]["runs_reduced"] == 4
+    # run twice: the demo's store is recreated, not appended to (the paper rig alone, which an explicit
+    # --campaign asks for: the year is the default sample's second part)
+    r2 = runner.invoke(app, ["demo", "--json", "--reports", str(tmp_path / "rep"), "--db", str(tmp_path / "d.sqlite"),
+                             "--campaign", str(SAMPLE)])
+    assert "history" not in json.loads(r2.stdout)
     assert json.loads(r2.stdout)["calibration"]["version"] == "CAL-0001"
 
 

@@ -207,6 +207,10 @@ def test_status_overdue_and_results_on_the_sample(db_url, tmp_path):
 
     r = CliRunner().invoke(app, ["status", "--db", db_url, "--json", "--at", "2026-05-01"])
     assert r.exit_code == 0 and json.loads(r.stdout)["rigs"][0]["due"] is True
+    r = CliRunner().invoke(app, ["status", "--db", db_url, "--at", "2026-05-01"])
+    assert "age [days]" in r.stdout and "DUE" in r.stdout  # a unit in brackets is printed, not read as markup
+    r = CliRunner().invoke(app, ["list", "runs", "--db", db_url])
+    assert "duration [s]" in r.stdout
 
     # results --format csv, read back with pandas: the numbers process --json gave, run by run
     r = CliRunner().invoke(app, ["results", "--db", db_url, "--format", "csv", "--rig", "VKF-2"])
@@ -245,3 +249,24 @@ def test_status_overdue_and_results_on_the_sample(db_url, tmp_path):
     assert json.loads(pyarrow.parquet.read_schema(pq).metadata[b"stingcal:units"])["alpha_m_deg"] == "deg"
     bad = CliRunner().invoke(app, ["results", "--db", db_url, "--format", "parquet"])
     assert bad.exit_code == 1 and "--out" in bad.output
+
+
+def test_the_sample_check_after_the_flexure_change_fails_against_the_january_constants():
+    """Closed form, from the truth at the January calibration: each point of C-0002 (after the step) read
+    against the January flexure, its error as the moment it stands for in % of the calibration's full scale
+    (its largest applied moment, 20 ft-lb: the formats sheet's default) beyond the 0.25 % tolerance; the
+    same check against the new flexure (C-0003, after the recalibration) within it."""
+    truth = json.loads((SAMPLE / "truth.json").read_text())
+    jan = truth["campaigns"][0]["sessions"][0]["constants"]
+    june = truth["campaigns"][4]["sessions"][0]["constants"]
+
+    def worst_pct_fs(folder: str, session: str, c: dict) -> float:
+        b = pd.read_csv(SAMPLE / folder / "bench" / f"{session}.csv")
+        k = -(c["M_theta_f_ftlb_per_rad"] + c["dM_theta_f_dN_ftlb_per_rad_per_lb"] * b["normal_load_lb"]
+              + c["dM_theta_f_dA_ftlb_per_rad_per_lb"] * b.get("axial_load_lb", 0.0))
+        theta = c["K_f_rad_per_V"] * (b["flexure_V"] - c["zero_f_V"])
+        return float((k * theta - b["applied_moment_ftlb"]).abs().max() / 20.0 * 100)
+
+    assert worst_pct_fs("2026-06-15-TF-2026-03", "C-0002", jan) > 3 * 0.25  # 0.96 %: 1.3 % of 15 ft-lb
+    assert worst_pct_fs("2026-08-17-TF-2026-04", "C-0003", june) < 0.25
+    assert worst_pct_fs("2026-08-17-TF-2026-04", "C-0003", jan) > 3 * 0.25
