@@ -182,7 +182,9 @@ def _history(st: Any, root: Path, reports: Path) -> dict[str, Any] | None:
         out_h["history_note"] = "stingcal history is not in this build: the constants' history is left out"
         return out_h
     report = history_report(st, rig_id)
-    page = write_history_html(report, reports / "history.html")
+    page = reports / "history.html"
+    page.parent.mkdir(parents=True, exist_ok=True)
+    write_history_html(report, page)
     out_h.update(history=report, history_html=str(page))
     return out_h
 

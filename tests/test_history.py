@@ -212,6 +212,24 @@ def test_status_overdue_and_results_on_the_sample(db_url, tmp_path):
     r = CliRunner().invoke(app, ["list", "runs", "--db", db_url])
     assert "duration [s]" in r.stdout
 
+    # R-0001 is stored for two test entries: unscoped, it is refused, naming both; scoped, it is found
+    from stingcal.errors import RecordNotFound
+
+    with pytest.raises(RecordNotFound, match="TF-2026-01.*TF-2026-02|TF-2026-02.*TF-2026-01"):
+        st.reduce_many(["R-0001"])
+    again = st.reduce_many(["R-0001"], rig_id="VKF-2", test_id="TF-2026-02", force=False)
+    assert again[0].status == "skipped" and again[0].results == next(
+        {k: v for k, v in r.items() if k in again[0].results} for r in tf2["runs"] if r["run_id"] == "R-0001")
+    # a test entry processed again, as a table: it says it fitted nothing; --amend on it is refused up front
+    r = CliRunner().invoke(app, ["process", str(folders[1]), "--db", db_url, "--audits", "none",
+                                 "--reports", str(tmp_path / "rep2"), "--workers", "1"])
+    assert r.exit_code == 0 and "versions in effect" in r.stdout and "Cmalpha [1]" in r.stdout
+    n_versions = len(st.list_versions())
+    r = CliRunner().invoke(app, ["process", str(folders[2]), "--db", db_url, "--amend", "--reports",
+                                 str(tmp_path / "rep3")])
+    assert r.exit_code == 1 and "no calibration bench sessions" in r.output
+    assert len(st.list_versions()) == n_versions
+
     # results --format csv, read back with pandas: the numbers process --json gave, run by run
     r = CliRunner().invoke(app, ["results", "--db", db_url, "--format", "csv", "--rig", "VKF-2"])
     assert r.exit_code == 0, r.output

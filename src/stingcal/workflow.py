@@ -17,7 +17,7 @@ from .constants import CONSTANT_FIELDS
 from .demod import demod_record
 from .effects import parameter_file_keys
 from .errors import InputDataError, Problem
-from .formats import load_campaign, single_threaded_reading
+from .formats import load_campaign, read_rig_and_bench, single_threaded_reading
 from .paths import output_path
 from .reports import audit_html, campaign_html
 from .store.queries import summary_values
@@ -202,6 +202,12 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         raise InputDataError(Problem("process", "--audits", f"{audits!r} is not one of {', '.join(AUDIT_CHOICES)}"))
     say = progress or (lambda _label: None)
     workers = default_workers() if workers is None else max(1, int(workers))
+    if amend:  # it refits the campaign's bench sessions: refused before anything is written
+        _, bench = read_rig_and_bench(Path(folder), [])
+        if not [b for b in bench if b.header.purpose != "check"]:
+            raise InputDataError(Problem(str(folder), "bench", "--amend refits the campaign's bench sessions and "
+                                         "tare; this campaign has no calibration bench sessions (a test entry: "
+                                         "process it without --amend)"))
     # the bench fit runs in the import's transaction while the workers read the records
     imp = store.import_campaign(folder, workers=workers, demodulate=True, progress=on_record, fit_bench=True)
     camp = imp.index
@@ -225,10 +231,9 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
     for label in (cal_label, tare_label):
         if label and store.version_info(label)["state"] == "draft":
             store.approve(label, f"stingcal process {folder}")
-    if amend and not (cal_label and tare_label):
-        raise InputDataError(Problem(str(folder), "", "--amend needs a campaign with bench sessions and vacuum "
-                                     "runs (it refits them); this one has " + ("no bench sessions" if not cal_label
-                                                                              else "no vacuum or bench runs")))
+    if amend and not tare_label:
+        raise InputDataError(Problem(str(folder), "runs", "--amend refits the campaign's tare; this campaign has no "
+                                     "vacuum or bench runs (process it without --amend)"))
     failures: list[dict] = []
     rows = _reduce_all(store, camp.runs, say, workers, failures if not amend else None, rig_id, test_id)
     first = {"calibration": cal_label, "tare": tare_label}

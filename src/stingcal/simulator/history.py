@@ -255,7 +255,9 @@ def simulate_history(spec: HistorySpec, out: str | Path, seed: int | None = None
         temp = float(c.get("temperature_C", 20.0))
         camp = spec_from_dict(_campaign_dict(spec, c, counters), f"campaigns[{i}]")
         camp = replace(camp, rig=replace(camp.rig, test_id=c.get("test_id", "") if c["kind"] == "test" else "",
-                                         policy=spec.policy))
+                                         policy=spec.policy),
+                       # an effect that follows the clock counts from the history's start, not each campaign's
+                       effects=replace(camp.effects, clock_epoch=camp.effects.clock_epoch or spec.start))
 
         def spec_at(when: datetime, camp: CampaignSpec = camp, temp: float = temp) -> CampaignSpec:
             now = spec.truth_at(when, temp)

@@ -284,6 +284,12 @@ class ReductionMixin:
             scope.append(RunRow.test_id == test_id)
         for chunk in in_chunks(ids):
             for row in s.execute(select(RunRow).where(RunRow.run_id.in_(chunk), *scope)).scalars():
+                other = out.get(row.run_id)
+                if other is not None:  # never reduce one of two runs of the same id and call it done
+                    raise RecordNotFound(f"run id {row.run_id!r} is ambiguous in the store: it is stored for rig "
+                                         f"{other.rig.rig_id!r}, test entry {other.test_id!r} and rig "
+                                         f"{row.rig.rig_id!r}, test entry {row.test_id!r}; name the rig and "
+                                         "the test entry")
                 out[row.run_id] = row
         for rid in ids:
             if rid not in out:
