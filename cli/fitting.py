@@ -34,7 +34,8 @@ def _calset_table(cs: Any) -> Table:
 
 def _fits_table(cs: Any) -> Table:
     t = Table(title="fits and diagnostics")
-    for col in ("kind", "response", "n", "resid sd", "PRESS", "cond", "RESET p", "BP p", "outliers"):
+    for col in ("kind", "response", "n", "resid sd [response's unit]", "PRESS [response's unit^2]", "cond",
+                "RESET p", "BP p", "outliers"):
         t.add_column(col)
     for kind, fl in cs.fits.items():
         for f in fl:
@@ -202,8 +203,9 @@ def _tare_tables(tf: Any) -> None:
         t.add_row(name, f"{v:.6g} +- {se:.2g}", "" if r is None else f"{r:.6g}", unit)
     out.print(t)
     t = Table(title="records")
-    for col in ("run", "technique", "condition", "omega [rad/s]", "I_y corrected", "I_y rigid", "|eps|",
-                "Gamma [deg]", "damper known", "damper fitted"):
+    for col in ("run", "technique", "condition", "omega [rad/s]", "I_y corrected [slug-ft^2]",
+                "I_y rigid [slug-ft^2]", "|eps| [1]", "Gamma [deg]", "damper known [ft-lb-s/rad]",
+                "damper fitted [ft-lb-s/rad]"):
         t.add_column(col)
     for r, q in zip(tf.records, rg.records if rg else tf.records):
         t.add_row(r.run_id, r.technique, r.condition, f"{abs(r.s.imag):.4g}", f"{r.I_y:.6g} +- {r.I_y_se:.1g}",
