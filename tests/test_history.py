@@ -132,6 +132,17 @@ def test_temperature_change_follows_the_campaign():
     assert h.value_at("K_f_rad_per_V", t, 20.0) == pytest.approx(0.0070)
 
 
+def test_simulate_writes_a_history_from_a_json_spec(tmp_path):
+    spec = tmp_path / "h.json"
+    spec.write_text(json.dumps(_small_raw()))
+    r = CliRunner().invoke(app, ["simulate", str(spec), str(tmp_path / "out"), "--seed", "3"])
+    assert r.exit_code == 0, r.output
+    assert "5 campaign folders and truth.json, 6 bench sessions, 6 runs" in r.output  # 2x2 + 2 checks; 3x2
+    assert (tmp_path / "out" / "truth.json").is_file()
+    r = CliRunner().invoke(app, ["check", str(tmp_path / "out" / "2026-06-15-TF-2026-03")])
+    assert r.exit_code == 0, r.output  # each folder is a clean campaign
+
+
 def test_shipped_history_is_what_its_spec_generates(tmp_path):
     """sample_loads/history_year must be regenerated (scripts/make_sample_loads.py) when its spec or the
     simulator changes."""
@@ -200,6 +211,9 @@ def test_status_overdue_and_results_on_the_sample(db_url, tmp_path):
                  "checked_at": "2026-03-02T00:00:00+00:00", "session_started_at": "2026-02-28T08:00:00+00:00",
                  "worst_error_pct_fs": 1.2, "rms_pct_fs": 0.8}]
 
+    st.check_results = lambda rig: [dict(checks(rig)[0], version="CAL-9999")]  # against another version
+    other = st.status("VKF-2", datetime(2026, 3, 1, tzinfo=UTC))[0]
+    assert other["last_check"] is None and not other["due"] and any("none recorded" in n for n in other["notes"])
     st.check_results = checks
     failed = st.status("VKF-2", datetime(2026, 3, 1, tzinfo=UTC))[0]
     assert failed["due"] and failed["last_check"]["session"] == "C-0009"
