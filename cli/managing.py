@@ -45,6 +45,8 @@ def status(rig: str = typer.Option(None, "--rig", help="one rig (default: every 
     if as_json:
         emit_json({"rigs": rows})
         return
+    if not rows:
+        err.print("no rigs in the store: import a campaign first")
     _print_status(rows)
 
 
@@ -72,6 +74,9 @@ def results(rig: str = typer.Option(None, "--rig", help="one rig (default: every
     if fmt not in RESULT_FORMATS:
         raise typer.BadParameter(f"{fmt!r}: choose one of {', '.join(RESULT_FORMATS)}", param_hint="--format")
     table = _store(db).results_table(rig, _time(since, "--since"))
+    if not table["rows"]:
+        err.print("no reduced runs" + (f" of rig {rig}" if rig else "") + (f" recorded since {since}" if since else "")
+                  + " in the store ('stingcal reduce --all' or 'stingcal process' makes them)")
     text = write_results(table, fmt, out_file)
     if text is not None:
         sys.stdout.write(text)

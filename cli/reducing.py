@@ -52,12 +52,17 @@ def reduce(target: str = typer.Argument(None, help="a run id in the store, or a 
         rows = [_reduce_file(Path(target), constants, rig, sting)]
     elif all_runs or target:
         st = _store(db)
-        ids = st.run_ids() if all_runs else [target]
-        with Progress(console=err, transient=True, disable=len(ids) < 2) as prog:
-            task = prog.add_task("reducing", total=len(ids))
-            results = st.reduce_many(ids, calibration, tare, sting, workers=_workers(workers),
-                                     progress=lambda _rid: prog.advance(task), keep_going=all_runs,
-                                     force=force or not all_runs, reductions=False)
+        # --all: group by group (rig, test entry), where a run id names one run
+        groups = st.run_groups() if all_runs else {(None, None): [target]}
+        n = sum(len(ids) for ids in groups.values())
+        results = []
+        with Progress(console=err, transient=True, disable=n < 2) as prog:
+            task = prog.add_task("reducing", total=n)
+            for (rig_id, test_id), ids in groups.items():
+                results += st.reduce_many(ids, calibration, tare, sting, workers=_workers(workers),
+                                          progress=lambda _rid: prog.advance(task), keep_going=all_runs,
+                                          force=force or not all_runs, reductions=False, rig_id=rig_id,
+                                          test_id=test_id)
         rows = [{**o.results, "calibration_version": o.lookup.calibration, "tare_version": o.lookup.tare,
                  "lookup": list(o.lookup.explanation), "status": o.status} for o in results if o.status != "failed"]
         failed = [{"run_id": o.run_id, "status": "failed", "reason": o.reason} for o in results if o.status == "failed"]

@@ -234,6 +234,8 @@ def test_status_overdue_and_results_on_the_sample(db_url, tmp_path):
     again = st.reduce_many(["R-0001"], rig_id="VKF-2", test_id="TF-2026-02", force=False)
     assert again[0].status == "skipped" and again[0].results == next(
         {k: v for k, v in r.items() if k in again[0].results} for r in tf2["runs"] if r["run_id"] == "R-0001")
+    r = CliRunner().invoke(app, ["reduce", "--all", "--db", db_url, "--workers", "1"])  # test entry by test entry
+    assert r.exit_code == 0 and "12 run(s) already reduced" in r.output, r.output
     # a test entry processed again, as a table: it says it fitted nothing; --amend on it is refused up front
     r = CliRunner().invoke(app, ["process", str(folders[1]), "--db", db_url, "--audits", "none",
                                  "--reports", str(tmp_path / "rep2"), "--workers", "1"])

@@ -363,6 +363,21 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, S
 
         return self._tx(work)
 
+    def run_groups(self, rig_id: str | None = None) -> dict[tuple[str, str], list[str]]:
+        """The stored runs' ids by (rig, test entry), each group in time order: a run id is one run within
+        its group (``reduce --all`` reduces group by group, since run numbers restart per test entry)."""
+        def work(s: Session) -> dict[tuple[str, str], list[str]]:
+            q = select(Rig.rig_id, RunRow.test_id, RunRow.run_id).join(Rig).order_by(RunRow.recorded_at,
+                                                                                     RunRow.run_id)
+            if rig_id:
+                q = q.where(Rig.rig_id == rig_id)
+            out: dict[tuple[str, str], list[str]] = {}
+            for rig, test, run in s.execute(q):
+                out.setdefault((rig, test), []).append(run)
+            return out
+
+        return self._tx(work)
+
 
 def _points_arrays(points: dict[str, list]) -> dict[str, np.ndarray]:
     """A stored session's points as arrays (the inverse of the import's ``_points_json``): numbers as float64,
