@@ -17,8 +17,10 @@ def _run_cell(r: dict[str, Any]) -> str:
 
 def _reduce_table(rows: list[dict[str, Any]]) -> Table:
     t = Table(title="reduction (sting-corrected | uncorrected); model: terms applied, ! = warnings below")
-    for col in ("run", "tech", "cond", "sting", "Gamma [deg]", "D [ft-lb-s/rad]", "D uncorr",
-                "M_alpha [ft-lb/rad]", "M_alpha uncorr", "Cmq+Cmalphadot", "uncorr", "Cmalpha", "uncorr", "model"):
+    # a coefficient's unit is 1 (dimensionless), said so in its column as every other number's unit is
+    for col in ("run", "tech", "cond", "sting", "Gamma [deg]", "D [ft-lb-s/rad]", "D uncorr [ft-lb-s/rad]",
+                "M_alpha [ft-lb/rad]", "M_alpha uncorr [ft-lb/rad]", "Cmq+Cmalphadot [1]", "uncorr [1]",
+                "Cmalpha [1]", "uncorr [1]", "model"):
         t.add_column(col)
 
     def f(v: Any, fmt: str = ".4g") -> str:
@@ -49,7 +51,7 @@ def _print_reduce_table(rows: list[dict[str, Any]]) -> None:
         out.print(_reduce_table(rows))
         return
     head = (f"{'run':<12} {'tech':<6} {'cond':<6} {'sting':<10} {'Gamma[deg]':>10} {'D[ft-lb-s/rad]':>22} "
-            f"{'damping coef':>22} {'stiffness coef':>22} {'model':>10}")
+            f"{'damping coef [1]':>22} {'stiffness coef [1]':>22} {'model':>10}")
     lines = ["reduction (sting-corrected, value +- stderr); model: terms applied, ! = warnings below", head]
     for r in rows:
         dk = "Cmq_plus_Cmalphadot" if "Cmq_plus_Cmalphadot" in r else "Cnr_minus_Cnbetadot_cos_alpha"
@@ -144,3 +146,33 @@ def print_plan(d: dict[str, Any]) -> None:
                   f"(+- {100 * d['realised_rel_uncertainty']:.2g} % from the repeats' number)")
     for n in d["notes"]:
         err.print(f"note: {n}")
+
+
+def _print_status(rows: list[dict[str, Any]]) -> None:
+    """``stingcal status``: the versions in effect, their age against the policy, what is due and why."""
+    t = Table(title="status: the versions in effect and what is due")
+    for c in ("rig", "version", "state", "effective from (UTC)", "age [days]", "wind runs reduced",
+              "policy [days / runs]", "due"):
+        t.add_column(c)
+    for r in rows:
+        p = r["policy"] or {}
+        lim = (f"{p.get('recalibrate_after_days') or '-'} / {p.get('recalibrate_after_runs') or '-'}"
+               if r["policy"] else "no policy")
+        for key in ("calibration", "tare"):
+            v = r[key]
+            if v is None:
+                t.add_row(r["rig_id"], f"(no {key})", "", "", "", "", lim, "DUE" if r["due"] else "no")
+                continue
+            t.add_row(r["rig_id"], v["version"], v["state"], v["effective_from"], f"{v['age_days']:.1f}",
+                      str(v["runs_reduced"]), lim, "DUE" if r["due"] else "no")
+    out.print(t)
+    for r in rows:
+        chk = r["last_check"]
+        if chk:
+            out.print(f"{r['rig_id']}: last check {chk['session']} against {chk['version']}: {chk['verdict']} "
+                      f"(worst point {chk.get('worst_error_pct_fs', float('nan')):.3g} % FS, RMS "
+                      f"{chk.get('rms_pct_fs', float('nan')):.3g} % FS)", markup=False)
+        for why in r["reasons"]:
+            out.print(f"{r['rig_id']}: due: {why}", markup=False)
+        for note in r["notes"]:
+            out.print(f"{r['rig_id']}: {note}", markup=False)

@@ -17,15 +17,15 @@ from .constants import CONSTANT_FIELDS
 from .demod import demod_record
 from .effects import parameter_file_keys
 from .errors import InputDataError, Problem
-from .formats import load_campaign, single_threaded_reading
+from .formats import load_campaign, read_rig_and_bench, single_threaded_reading
 from .paths import output_path
 from .reports import audit_html, campaign_html
 from .store.queries import summary_values
 from .store.identity import RunKey
 from .store.repository import Store
 
-__all__ = ["process_campaign", "demo_plan", "write_audit", "write_campaign_report", "constants_json", "MAX_AMEND_ROUNDS",
-           "AUDIT_CHOICES", "flagged"]
+__all__ = ["process_campaign", "process_history", "demo_plan", "write_audit", "write_campaign_report",
+           "constants_json", "MAX_AMEND_ROUNDS", "AUDIT_CHOICES", "flagged"]
 
 #: ``--audits``: ``flagged`` writes an audit for each run whose result carries a warning of its own
 AUDIT_CHOICES = ("all", "flagged", "none")
@@ -106,7 +106,8 @@ def _reduce_all(store: Store, rig: Any, runs: list[Any], say: Callable[[str], No
         d = dict(out.results)
         flow = r.header.flow
         d.update(_entry(rig))
-        d.update(mach=flow.mach if flow else None, alpha_m_deg=math.degrees(flow.alpha_m_rad) if flow else None,
+        d.update(recorded_at=r.header.recorded_at.isoformat(), mach=flow.mach if flow else None,
+                 alpha_m_deg=math.degrees(flow.alpha_m_rad) if flow else None,
                  versions=f"{lk.calibration} + {lk.tare}", lookup=list(lk.explanation),
                  version_warnings=list(lk.version_warnings))
         rows.append(d)
@@ -216,23 +217,38 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         raise InputDataError(Problem("process", "--audits", f"{audits!r} is not one of {', '.join(AUDIT_CHOICES)}"))
     say = progress or (lambda _label: None)
     workers = default_workers() if workers is None else max(1, int(workers))
+    if amend:  # it refits the campaign's bench sessions: refused before anything is written
+        _, bench = read_rig_and_bench(Path(folder), [])
+        if not [b for b in bench if b.header.purpose != "check"]:
+            raise InputDataError(Problem(str(folder), "bench", "--amend refits the campaign's bench sessions and "
+                                         "tare; this campaign has no calibration bench sessions (a test entry: "
+                                         "process it without --amend)"))
     # the bench fit runs in the import's transaction while the workers read the records
     imp = store.import_campaign(folder, workers=workers, demodulate=True, progress=on_record, fit_bench=True)
     camp = imp.index
     say("imported")
-    rig_id = camp.rig.rig_id
+    rig_id, test_id = camp.rig.rig_id, camp.rig.test_id
     bad = {p.file for p in imp.signal_problems}
-    # versions with the same content as stored ones are reused: a process run again (or after a kill) adds none
-    cal_label, cs = imp.calibration or store.fit_bench(rig_id, [s.header.session_id for s in camp.bench
-                                                                           if s.header.purpose != "check"], reuse=True)
-    say(f"bench fit {cal_label}")
+    # a campaign fits what it holds: bench sessions into a calibration, vacuum and bench runs into a tare (with
+    # the campaign's calibration, else the rig's newest); a test entry of wind runs is reduced with the
+    # versions in effect.  Versions with the same content as stored ones are reused: a process run again (or
+    # after a kill) adds none
+    sessions = [s.header.session_id for s in camp.bench if s.header.purpose != "check"]
+    cal_label, cs = (imp.calibration or store.fit_bench(rig_id, sessions, reuse=True)) if sessions else (None, None)
+    if cal_label:
+        say(f"bench fit {cal_label}")
     tare_runs = [r.header.run_id for r in camp.runs
                  if r.header.condition in ("vacuum", "bench") and str(r.source) not in bad]
-    tare_label, tf = store.fit_tare(rig_id, cal_label, tare_runs, reuse=True, test_id=camp.rig.test_id)
-    say(f"tare fit {tare_label}")
+    tare_label, tf = (store.fit_tare(rig_id, cal_label, tare_runs, reuse=True, test_id=test_id) if tare_runs
+                      else (None, None))
+    if tare_label:
+        say(f"tare fit {tare_label}")
     for label in (cal_label, tare_label):
-        if store.version_info(label)["state"] == "draft":
+        if label and store.version_info(label)["state"] == "draft":
             store.approve(label, f"stingcal process {folder}")
+    if amend and not tare_label:
+        raise InputDataError(Problem(str(folder), "runs", "--amend refits the campaign's tare; this campaign has no "
+                                     "vacuum or bench runs (process it without --amend)"))
     failures: list[dict] = []
     rows = _reduce_all(store, camp.rig, camp.runs, say, workers, failures if not amend else None)
     first = {"calibration": cal_label, "tare": tare_label}
@@ -241,14 +257,14 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         "import": {"rig_id": imp.rig_id, **_entry(camp.rig), "sessions_added": list(imp.sessions_added),
                    "sessions_already_stored": list(imp.sessions_skipped), "runs_added": list(imp.runs_added),
                    "runs_already_stored": list(imp.runs_skipped)},
-        "calibration": {"version": cal_label, "constants": constants_json(cs.to_dict()["constants"]),
-                        "reciprocity": cs.to_dict()["reciprocity"], "warnings": list(cs.warnings),
-                        "terms": list(cs.terms)},
-        "tare": _tare_json(tare_label, tf),
+        "calibration": None if cs is None else {
+            "version": cal_label, "constants": constants_json(cs.to_dict()["constants"]),
+            "reciprocity": cs.to_dict()["reciprocity"], "warnings": list(cs.warnings), "terms": list(cs.terms)},
+        "tare": None if tf is None else _tare_json(tare_label, tf),
         "runs": rows,
         "failures": failures,
     }
-    calsets = {cal_label: cs}  # the calibration fits behind the versions, for the audits' plots
+    calsets = {cal_label: cs} if cs is not None else {}  # the calibration fits behind the versions, for the plots
     if amend:
         # deferred for start-up time: statsmodels (the finder)
         from .amend import amend as amend_versions
@@ -286,6 +302,31 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         out["reports"] = files
     for row in rows:
         row.pop("version_warnings", None)
+    return out
+
+
+def process_history(store: Store, folders: Sequence[str | Path], reports: str | Path | None = None,
+                    progress: Callable[[str], None] | None = None, workers: int | None = None,
+                    audits: str = "none") -> list[dict[str, Any]]:
+    """Process a rig's campaign folders one after another, in the order given (time order: a history's
+    :func:`~stingcal.simulator.history.history_folders`): each calibration campaign's bench fit and tare as
+    it comes, approved, each test entry's runs reduced with the versions in effect at their times.
+
+    ``reports``: each campaign's ``campaign.html`` goes into ``reports/<folder name>/``.  Returns one
+    summary per campaign: ``{"campaign", "test_id", "calibration", "tare"`` (the versions it made, or None),
+    ``"runs"`` (reduced), ``"warned"`` (runs whose result carries a warning), ``"failures"``, ``"result"``
+    (the full :func:`process_campaign` result)}.
+    """
+    out = []
+    for folder in folders:
+        folder = Path(folder)
+        res = process_campaign(store, folder, None if reports is None else Path(reports) / folder.name,
+                               progress=progress, workers=workers, audits=audits)
+        out.append({"campaign": folder.name, "test_id": res["import"].get("test_id", ""),
+                    "calibration": (res["calibration"] or {}).get("version"),
+                    "tare": (res["tare"] or {}).get("version"), "runs": len(res["runs"]),
+                    "warned": sum(bool(r.get("warnings")) for r in res["runs"]), "failures": res["failures"],
+                    "result": res})
     return out
 
 

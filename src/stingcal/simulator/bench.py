@@ -58,6 +58,7 @@ class BenchPlan:
     theta_noise_rad: float = 1e-5
     operator: str = "sim"
     notes: str = ""
+    #: ``calibration`` (fitted) or ``check`` (a check-load session: predicted, never fitted)
     purpose: str = "calibration"
     #: explicit points instead of the grid: rows of (primary, second, third) nominal loads in the units of
     #: ``levels`` (a planned design, :mod:`stingcal.plan`), each with its ``directions`` entry (default ``load``)

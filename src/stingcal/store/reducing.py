@@ -24,6 +24,7 @@ from .db import in_chunks
 from .identity import RunKey, resolve_runs
 from .schema import (AuditEntry, CalibrationVersion, DiagnosisRow, ReductionFailure, ReductionRow, RunRow, TareVersion,
                      utcnow)
+from .status import WindRunClock, overdue_reasons, overdue_warning, policy_from_json
 from .versions import calibration_terms, constants_of, tare_terms
 
 if TYPE_CHECKING:
@@ -121,6 +122,11 @@ class ReductionMixin:
         reductions : return each run's :class:`~stingcal.reduction.Reduction`; when False a reduced
             run's ``reduction`` is None and ``results`` (its JSON-ready form) says everything (the
             workers then send back only that: ``process`` and ``reduce --all`` need no more)
+        rig_id, test_id : the runs are those of this rig and test entry (``process`` of one campaign, whose
+            run numbers may repeat another test entry's)
+
+        A run reduced with a calibration or tare overdue at its time under the rig's policy (formats sheet,
+        "Rig policy"; :mod:`stingcal.store.status`) carries a warning saying so.
 
         Returns
         -------
@@ -135,6 +141,7 @@ class ReductionMixin:
             cache: dict = {}
             rows = self._run_rows(s, run_ids, rig_id, test_id)
             tasks, lookups, constants, pairs, done = [], {}, {}, {}, {}
+            clocks: dict[int, WindRunClock] = {}
             holds: dict[tuple[str, str], str] = {}
             checks: dict[tuple[str, str], list] = {}  # (from, warning) of the checks that doubt the calibration
             latest = {} if force else self._latest_reductions(s, [r.id for r in rows])
@@ -173,13 +180,14 @@ class ReductionMixin:
                                         run.test_id)
                     continue
                 rig = run.rig
+                own = self._overdue(s, run, pair, clocks)
                 pre = (prepared or {}).get(rid)
                 use = pre is not None and pre.record_hash == run.record_hash
                 tasks.append(ReduceTask(rid, run.source_path, run.record_hash, self._model(rig, run), rig.plane,
                                         pair, sting, rig.sting_gage_instrumented,
                                         pre.header if use and pre.demodulated is not None else None,
                                         pre.demodulated if use else None, run.header,
-                                        tuple(pre.signal) if use else (), run.id, run.test_id))
+                                        tuple(pre.signal) if use else (), run.id, run.test_id, own))
             # while a pair's residual stays unexplained, no run's error bar may shrink below its earlier one's
             held_runs = [t.run_pk for t in tasks if t.pair in holds]
             earlier = self._latest_reductions(s, held_runs) if held_runs else {}
@@ -284,6 +292,23 @@ class ReductionMixin:
             for row in s.execute(select(ReductionRow).join(newest, ReductionRow.id == newest.c.id)).scalars():
                 out[row.run_pk] = row
         return out
+
+    def _overdue(self, s: Session, run: RunRow, pair: tuple[str, str], clocks: dict[int, WindRunClock]
+                 ) -> tuple[str, ...]:
+        """The overdue warning of a run reduced with ``pair`` (empty when the rig has no policy or the versions
+        were not overdue at the run's time)."""
+        policy = policy_from_json(run.rig.policy)
+        if policy is None:
+            return ()
+        if run.rig_pk not in clocks:
+            clocks[run.rig_pk] = WindRunClock(s.connection(), run.rig_pk)
+        reasons = []
+        for label in pair:
+            v = self._version(s, label)
+            age = (run.recorded_at - v.effective_from).total_seconds() / 86400.0
+            reasons += overdue_reasons(policy, label, age, clocks[run.rig_pk].count(v.effective_from, run.recorded_at))
+        w = overdue_warning(reasons)
+        return () if w is None else (w,)
 
     def _run_rows(self, s: Session, run_ids: Sequence[str | RunKey], rig_id: str | None = None,
                   test_id: str | None = None) -> list[RunRow]:

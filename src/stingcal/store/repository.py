@@ -30,6 +30,8 @@ from .identity import RunKey, entry_text, resolve_runs
 from .importing import ImportMixin, ImportReport
 from .reducing import Lookup, Reduced, ReductionMixin
 from .queries import StoreQueries, state_of
+from .results import ResultsMixin
+from .status import StatusMixin
 from .schema import (AuditEntry, BenchSessionRow, CalibrationSource, CalibrationVersion, DiagnosisRow, RecordBlob,
                      Rig, RunRow, TareSource, TareVersion, VersionState, utcnow)
 from .tables import OVERRIDE_PREFIX
@@ -48,7 +50,7 @@ __all__ = ["Store", "ImportReport", "Lookup", "Reduced"]
 _state = state_of
 
 
-class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, CheckMixin):
+class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, CheckMixin, StatusMixin, ResultsMixin):
     """The calibration store at a SQLite path or SQLAlchemy URL.
 
     Parameters
@@ -202,7 +204,8 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, C
 
         ``terms``: the records terms it fits (default: :func:`stingcal.tare.default_tare_terms`);
         ``provenance``, ``supersedes`` and ``reuse`` as :meth:`fit_bench`; ``given``/``given_cov``: term
-        parameters held at a diagnosis's estimates (:func:`stingcal.tare.fit_tare`).
+        parameters held at a diagnosis's estimates (:func:`stingcal.tare.fit_tare`); ``test_id``: the runs are
+        those of this test entry (run numbers may repeat across test entries).
         """
         # deferred for start-up time: scipy
         from ..tare import default_sting_source, tare_from_records
@@ -445,6 +448,21 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, C
             if test_id is not None:
                 q = q.where(RunRow.test_id == test_id)
             return list(s.execute(q).scalars())
+
+        return self._tx(work)
+
+    def run_groups(self, rig_id: str | None = None) -> dict[tuple[str, str], list[str]]:
+        """The stored runs' ids by (rig, test entry), each group in time order: a run id is one run within
+        its group (``reduce --all`` reduces group by group, since run numbers restart per test entry)."""
+        def work(s: Session) -> dict[tuple[str, str], list[str]]:
+            q = select(Rig.rig_id, RunRow.test_id, RunRow.run_id).join(Rig).order_by(RunRow.recorded_at,
+                                                                                     RunRow.run_id)
+            if rig_id:
+                q = q.where(Rig.rig_id == rig_id)
+            out: dict[tuple[str, str], list[str]] = {}
+            for rig, test, run in s.execute(q):
+                out.setdefault((rig, test), []).append(run)
+            return out
 
         return self._tx(work)
 

@@ -212,6 +212,8 @@ class ReduceTask:
     #: the run's row in the store and its test entry (runs of several rigs or test entries share ids)
     run_pk: int = 0
     test_id: str = ""
+    #: warnings of this run's own about its versions (an overdue calibration at its time), after the pair's
+    warnings: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -248,7 +250,7 @@ def _reduce_one(task: ReduceTask) -> tuple["Reduction | None", dict | None, str,
                 raise InputDataError(signal)
             src = task.sting or default_sting_source(task.sting_gage_instrumented, rec)
             red = reduce_record(rec, task.model, constants, plane=task.plane, sting=src)
-        red = with_warnings(red, ctx["warnings"][task.pair])
+        red = with_warnings(red, list(ctx["warnings"][task.pair]) + list(task.warnings))
         results = to_plain(red.to_dict(), nonfinite="null")
         bad = [k for k in ("D_ftlbs_per_rad", "M_alpha_ftlb_per_rad") if results[k]["value"] is None]
         if bad:
