@@ -203,7 +203,9 @@ def test_status_overdue_and_results_on_the_sample(db_url, tmp_path):
     late = st.status("VKF-2", datetime(2026, 5, 1, tzinfo=UTC))[0]
     assert late["due"] and late["calibration"]["runs_reduced"] == 8
     assert any(cal["calibration"]["version"] in why and "90 days" in why for why in late["reasons"])
-    assert late["last_check"] is None
+    # the sample's check sessions before the flexure step (8 June) agree with the January calibration (only
+    # C-0002, after it, fails): the last one checked by then passed
+    assert late["last_check"]["verdict"] == "pass" and late["last_check"]["session"] != "C-0002"
 
     # a failed check against the calibration makes it due, whatever its age
     def checks(rig):
@@ -227,9 +229,9 @@ def test_status_overdue_and_results_on_the_sample(db_url, tmp_path):
     assert "duration [s]" in r.stdout
 
     # R-0001 is stored for two test entries: unscoped, it is refused, naming both; scoped, it is found
-    from stingcal.errors import RecordNotFound
+    from stingcal.errors import AmbiguousRun
 
-    with pytest.raises(RecordNotFound, match="TF-2026-01.*TF-2026-02|TF-2026-02.*TF-2026-01"):
+    with pytest.raises(AmbiguousRun, match="TF-2026-01.*TF-2026-02|TF-2026-02.*TF-2026-01"):
         st.reduce_many(["R-0001"])
     again = st.reduce_many(["R-0001"], rig_id="VKF-2", test_id="TF-2026-02", force=False)
     assert again[0].status == "skipped" and again[0].results == next(
@@ -255,7 +257,7 @@ def test_status_overdue_and_results_on_the_sample(db_url, tmp_path):
     n = 0
     for out in outs:
         for run in out["runs"]:
-            row = rows[(run["test_id"], run["run_id"])]
+            row = rows[(run.get("test_id", ""), run["run_id"])]  # a run of no test entry carries none
             for key, base, unit in (("D_ftlbs_per_rad", "D", "_ftlbs_per_rad"),
                                     ("M_alpha_ftlb_per_rad", "M_alpha", "_ftlb_per_rad"),
                                     ("Cmq_plus_Cmalphadot", "Cmq_plus_Cmalphadot", ""), ("Cmalpha", "Cmalpha", "")):
