@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from stingcal.errors import InputDataError, Problem
@@ -137,3 +138,48 @@ def audit(run_id: str, out_file: Path = typer.Option(None, "--out", help="HTML f
     with err.status("writing the audit report"):
         p = write_audit(st, run_id, out_file or Path(f"audit_{run_id}.html"))
     out.print(str(p))
+
+
+@app.command()
+@domain_errors
+def history(names: list[str] = typer.Argument(None, help="constants or term parameters (default: all of them)"),
+            rig: str = typer.Option(..., "--rig", help="the rig whose versions to follow"),
+            db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json"),
+            html_file: Path = typer.Option(None, "--html", help="also write the control charts to this HTML file")
+            ) -> None:
+    """Every constant across the rig's calibration and tare versions: the change test between consecutive
+    versions and the drift detector over the whole history (check sessions on the same time axis)."""
+    # deferred for start-up time: numpy, scipy (the detector)
+    from stingcal.history_page import write_history_html
+    from stingcal.store.history import history_report
+
+    rep = history_report(_store(db), rig, names or None)
+    if html_file:
+        err.print(f"history page: {write_history_html(rep, html_file)}")
+    if as_json:
+        emit_json(rep)
+        return
+    det = rep["detector"]
+    out.print(f"rig {rig}: {len(rep['versions'])} versions; drift detector false alarms <= "
+              f"{100 * det['false_alarm_per_history']:.3g} % per history over {det['constants']} constants; "
+              f"change test significant at {100 * det['change_level']:.3g} % per comparison")
+    for name, pts in rep["constants"].items():
+        unit = rep["units"].get(name, "")
+        t = Table(title=escape(f"{name} [{unit}]"))
+        for c in ("version", "effective from (UTC)", "state", f"value [{unit}]", f"stderr [{unit}]",
+                  f"95 % interval [{unit}]", "change z [se]", "significant"):
+            t.add_column(escape(c))
+        for p in pts:
+            t.add_row(p["version"], p["effective_from"], p["state"], f"{p['value']:.6g}", f"{p['stderr']:.3g}",
+                      f"{p['interval95'][0]:.6g} to {p['interval95'][1]:.6g}",
+                      "" if p["change_z"] is None else f"{p['change_z']:+.2f}", "yes" if p["significant"] else "")
+        out.print(t)
+        d = rep["drift"][name]
+        if d["flagged_at"]:
+            per = " per day" if d["kind"] == "drift" else ""
+            out.print(escape(f"  {name}: {d['kind']} flagged at {d['flagged_at']} (alarm at {d['alarm_at']}; "
+                      f"{d['statistic']:.2f} se > {d['threshold']:.2f} se; estimate {d['estimate']:.4g} {unit}{per})"))
+        else:
+            out.print(f"  {name}: no drift or step flagged")
+    for c in rep["checks"]:
+        out.print(f"check {c.get('session')}: {c.get('verdict')} against {c.get('version')} ({c.get('checked_at')})")

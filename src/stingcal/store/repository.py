@@ -25,6 +25,7 @@ from .db import (DEFAULT_DB, HEAD_REVISION, check_schema, current_revision, make
                  session_scope, upgrade)
 from .catalog import Catalog, parse_label
 from .evidence import EvidenceMixin
+from .history import HistoryMixin
 from .importing import ImportMixin, ImportReport
 from .reducing import Lookup, Reduced, ReductionMixin
 from .queries import StoreQueries, state_of
@@ -45,7 +46,7 @@ __all__ = ["Store", "ImportReport", "Lookup", "Reduced"]
 _state = state_of
 
 
-class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin):
+class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, HistoryMixin):
     """The calibration store at a SQLite path or SQLAlchemy URL.
 
     Parameters

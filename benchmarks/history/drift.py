@@ -1,0 +1,111 @@
+"""Does the history's drift detector flag a step at the right version and a drift in time, and stay quiet
+on stable histories?  Simulated calibration histories against the simulator's truth.
+
+Each history is 6-12 bench calibrations about 30 days apart, each fitted with
+:func:`stingcal.calibration.calibrate` from its own four simulated sessions (so the standard errors are
+the fits' own), analysed by :func:`stingcal.history.analyse` over all its constants together:
+
+* ``stable``: the true constants stay; any flag on any constant is a false alarm of that history;
+* ``step``: ``K_b`` (or ``M_theta_f``) steps by ``--step`` combined standard errors
+  (``sqrt(se_k^2 + se_{k-1}^2)``) at a version drawn from the third to the last but one; success: the
+  constant is flagged at exactly that version;
+* ``drift``: the constant drifts linearly from the first to the last calibration by ``--drift`` standard
+  errors of one calibration in total; success: flagged within two versions of the one at which the
+  drift has reached 4 standard errors.
+
+    nice -n 10 python benchmarks/history/drift.py --n 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+from history_sim import BR, FL, calibration_history  # noqa: E402
+
+from stingcal.history import analyse  # noqa: E402
+
+
+
+def typical_se(name: str, rng: np.random.Generator) -> float:
+    """The mean standard error of ``name`` over a few stable calibrations [its unit]."""
+    v, _ = calibration_history(6, rng)
+    return float(np.mean([x["values"][name]["stderr"] for x in v]))
+
+
+def one(kind: str, rng: np.random.Generator, name: str, se: float, size: float) -> tuple[bool, dict]:
+    n = int(rng.integers(6, 13))
+    info: dict = {"n": n}
+    if kind == "stable":
+        v, _ = calibration_history(n, rng)
+        rep = analyse(v)
+        flagged = [k for k, d in rep["drift"].items() if d["flagged_at"]]
+        info["flagged"] = flagged
+        return not flagged, info
+    if kind == "step":
+        k = int(rng.integers(2, n - 1))  # 0-based: at least two versions before it, one after
+        delta = size * math.sqrt(2.0) * se
+        v, _ = calibration_history(n, rng, name, lambda i: delta if i >= k else 0.0)
+        d = analyse(v)["drift"][name]
+        info.update(at=k + 1, flagged_at=d["flagged_at"], kind=d["kind"])
+        return d["flagged_at"] == f"CAL-{k + 1:04d}", info
+    beta = size * se / (n - 1)
+    v, _ = calibration_history(n, rng, name, lambda i: beta * i)
+    k4 = 1 + 4.0 / (size / (n - 1))  # 1-based version at which the drift has reached 4 se
+    d = analyse(v)["drift"][name]
+    got = int(d["flagged_at"].split("-")[1]) if d["flagged_at"] else None
+    info.update(k4=k4, flagged_at=d["flagged_at"], kind=d["kind"])
+    return got is not None and abs(got - k4) <= 2.0, info
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=200, help="histories per scenario")
+    ap.add_argument("--stable", type=int, default=400, help="stable histories")
+    ap.add_argument("--step", type=float, default=4.0, help="step size [combined standard errors]")
+    ap.add_argument("--drift", type=float, default=6.0, help="total drift [standard errors of one calibration]")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    rng = np.random.default_rng(args.seed)
+    t = time.time()
+    se = {name: typical_se(name, rng) for name in ("K_b", "M_theta_f")}
+    print(f"histories of 6-12 bench calibrations; typical standard errors: K_b {se['K_b']:.3g} ft-lb/V "
+          f"(true {BR.K_b}), M_theta_f {se['M_theta_f']:.3g} ft-lb/rad (true {FL.M_theta_f})")
+    for kind, size, count in (("step", args.step, args.n), ("drift", args.drift, args.n), ("stable", 0.0, args.stable)):
+        ok, infos = 0, []
+        for i in range(count):
+            name = ("K_b", "M_theta_f")[i % 2]
+            good, info = one(kind, rng, name, se[name], size)
+            ok += good
+            infos.append(info)
+        if kind == "stable":
+            alarms = count - ok
+            hi = _upper95(alarms, count)
+            print(f"  stable: {alarms}/{count} histories with any false alarm over all 11 constants = "
+                  f"{100 * alarms / count:.2f} % (95 % upper bound {100 * hi:.2f} %)")
+        else:
+            missed = sum(1 for x in infos if not x["flagged_at"])
+            as_other = sum(1 for x in infos if x["flagged_at"] and x["kind"] != kind)
+            print(f"  {kind} of {size:g} {'combined ' if kind == 'step' else ''}se: {ok}/{count} = "
+                  f"{100 * ok / count:.1f} % flagged {'at the right version' if kind == 'step' else 'within two versions of 4 se'}"
+                  f" ({missed} not flagged, {as_other} called a {'drift' if kind == 'step' else 'step'})")
+    print(f"  ({time.time() - t:.0f} s)")
+    return 0
+
+
+def _upper95(k: int, n: int) -> float:
+    """The one-sided 95 % Clopper-Pearson upper bound of a rate from ``k`` of ``n``."""
+    # deferred for start-up time: scipy
+    import scipy.stats
+
+    return 1.0 if k >= n else float(scipy.stats.beta.ppf(0.95, k + 1, n - k))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
