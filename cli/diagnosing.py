@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from .common import _store, app, domain_errors, emit_json, err, out
@@ -68,11 +69,14 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
         if db:
             # deferred for start-up time: statsmodels (the finder)
             from stingcal.amend import amend as amend_versions
+            from stingcal.store.history import history_report
 
+            # the rig's history across its versions: the finder reads no store, it is handed the history
+            hist = history_report(_store(db), camp.rig.rig_id) if camp.rig is not None else None
             res = (amend_versions(_store(db), camp, alpha, calibration, tare, approve=False,
-                                  accept_proposals=accept_proposals) if amend else None)
+                                  accept_proposals=accept_proposals, history=hist) if amend else None)
             if res is None:
-                res = _diagnose_only(_store(db), camp, alpha, calibration, tare)
+                res = _diagnose_only(_store(db), camp, alpha, calibration, tare, hist)
             d = res.diagnosis
             base = tuple(d.baseline)
         else:
@@ -95,6 +99,13 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
             err.print(f"amended: {a.term} ({pars}) -> {a.calibration} + {a.tare} (draft: approve both to use them)")
         if amend and not res.amendments:
             err.print("nothing to amend: the versions already include every accepted finding")
+    if d.history:
+        h = d.history
+        out.print(f"history ({h['versions']} versions, {len(h['constants_watched'])} constants watched, false alarms "
+                  f"<= {100 * (h['false_alarm_per_history'] or 0):.3g} % per history): "
+                  + ("constants that moved across the calibrations:" if h["moved"] else "no constant moved"))
+        for line in h["explanations"]:
+            out.print(escape(f"  MOVED: {line}"))
     if not d.mismatch_found:
         out.print(f"no mismatch beyond the noise: the model (baseline: {', '.join(base) or 'none'}) explains "
                   "the campaign")
@@ -135,12 +146,15 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
             out.print(f"    best generic term (not a catalogue effect): {prop['term']}: {pars}"
                       + (f" (+{more} more)" if more > 0 else "")
                       + f"; residual RMS {prop['rms_before']:.3g} -> {prop['rms_after']:.3g}")
+            for ev in prop.get("evidence", []):
+                out.print(escape(f"    evidence: {ev}"))
     if d.residuals:
         r = d.residuals
         out.print(f"records: residual RMS {r['rms_start']:.4g} -> {r['rms_end']:.4g} ({r['units']})")
 
 
-def _diagnose_only(st: Any, camp: Any, alpha: float, calibration: str | None, tare: str | None) -> Any:
+def _diagnose_only(st: Any, camp: Any, alpha: float, calibration: str | None, tare: str | None,
+                   history: dict | None = None) -> Any:
     """Diagnose against the versions in effect and store the diagnosis, amending nothing."""
     # deferred for start-up time: statsmodels
     from stingcal.amend import AmendResult, versions_in_effect
@@ -149,6 +163,6 @@ def _diagnose_only(st: Any, camp: Any, alpha: float, calibration: str | None, ta
 
     cal, tv = versions_in_effect(st, camp, calibration, tare)
     baseline = canonical_terms(tuple(st.version_info(cal)["terms"]) + tuple(st.version_info(tv)["terms"]))
-    d = diagnose_campaign(camp, baseline, alpha, constants=st.constants(cal))
+    d = diagnose_campaign(camp, baseline, alpha, constants=st.constants(cal), history=history)
     rec = st.record_diagnosis(camp.rig.rig_id, cal, tv, list(baseline), d.to_dict())
     return AmendResult(diagnosis=d, record=rec, against=(cal, tv), calibration=cal, tare=tv)

@@ -34,23 +34,28 @@ def plans(i: int, when: datetime) -> list[BenchPlan]:
     ]
 
 
-def truth(i: int, name: str, shift) -> tuple[Bridges, Flexure]:
+def truth(i: int, name: str, shift, br: Bridges = BR, fl: Flexure = FL) -> tuple[Bridges, Flexure]:
     """The bridges and flexure of calibration ``i`` when constant ``name`` (``K_b`` or ``M_theta_f``) is
     offset by ``shift(i)`` [its unit]."""
     if name == "K_b":
-        return replace(BR, K_b=BR.K_b + shift(i)), FL
-    return BR, replace(FL, M_theta_f=FL.M_theta_f + shift(i))
+        return replace(br, K_b=br.K_b + shift(i)), fl
+    return br, replace(fl, M_theta_f=fl.M_theta_f + shift(i))
 
 
 def calibration_history(n: int, rng: np.random.Generator, name: str = "K_b", shift=lambda i: 0.0,
-                        days: float = 30.0, rig: str = "VKF-1B") -> tuple[list[dict], list[list]]:
-    """``n`` calibrations ``days`` apart (jittered by up to a quarter), each fitted from its own four
-    sessions, as the versions :func:`stingcal.history.series` reads; also the sessions of each."""
+                        days: float = 30.0, rig: str = "VKF-1B", t0: datetime = T0,
+                        base: tuple[Bridges, Flexure, Sting] = (BR, FL, ST),
+                        kinds: tuple[str, ...] | None = None) -> tuple[list[dict], list[list]]:
+    """``n`` calibrations ``days`` apart from ``t0`` (jittered by up to a quarter), each fitted from its own
+    four sessions, as the versions :func:`stingcal.history.series` reads; also the sessions of each.
+    ``base``: the true bridges, flexure and sting the shift is added to; ``kinds``: only these session
+    kinds (default: all four)."""
     versions, sessions = [], []
     for i in range(n):
-        when = T0 + timedelta(days=days * i + float(rng.uniform(-0.25, 0.25)) * days)
-        br, fl = truth(i, name, shift)
-        ss = [simulate_bench(p, rig, br, fl, ST, None, rng) for p in plans(i + 1, when)]
+        when = t0 + timedelta(days=days * i + float(rng.uniform(-0.25, 0.25)) * days)
+        br, fl = truth(i, name, shift, base[0], base[1])
+        ss = [simulate_bench(p, rig, br, fl, base[2], None, rng) for p in plans(i + 1, when)
+              if kinds is None or p.kind in kinds]
         d = calibrate(ss).to_dict()
         values = {k: {kk: e[kk] for kk in ("value", "stderr", "unit", "dof")} for k, e in d["constants"].items()}
         versions.append({"version": f"CAL-{i + 1:04d}", "kind": "CAL", "effective_from": when, "state": "approved",

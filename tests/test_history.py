@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from stingcal.formats.campaign import write_bench, write_rig
-from stingcal.history import analyse, change_z, detect, series, source_correlation
+from stingcal.history import analyse, change_z, detect, moved_constants, series, source_correlation
 from stingcal.history_page import history_html, write_history_html
 from stingcal.simulator import load_spec
 from stingcal.store.repository import Store
@@ -189,3 +189,69 @@ def test_history_page_in_headless_chromium(tmp_path):
     subprocess.run(args + ["--hide-scrollbars", "--window-size=800,1400", f"--screenshot={shot}", page.as_uri()],
                    capture_output=True, timeout=120, check=True)
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 5000
+
+
+# ----------------------------------------------------------------- the diagnosis sees the history
+def test_finder_lists_the_constants_that_moved_and_joins_the_stiffness_trend():
+    from stingcal.discrepancy.finder import _join_history_evidence
+
+    rng = np.random.default_rng(9)
+    se = 0.0241  # M_theta_f's standard error with these plans [ft-lb/rad]
+    versions, sessions = calibration_history(6, rng, "M_theta_f", lambda i: 3.0 * se * i)  # 15 se in total
+    rep = analyse(versions)
+    moved = {m["constant"]: m for m in moved_constants(rep)}
+    assert set(moved) == {"M_theta_f"} and moved["M_theta_f"]["kind"] == "drift"
+    assert moved["M_theta_f"]["estimate"] == pytest.approx(3.0 * se / 30, rel=0.3)  # per day, truth 30 days apart
+    from stingcal.discrepancy import diagnose_campaign
+    from stingcal.formats import Campaign
+
+    camp = Campaign(root=None, rig=None, bench=sessions[-1][:1], runs=[])  # one beam session: fast
+    d = diagnose_campaign(camp, history=rep).to_dict()
+    assert [m["constant"] for m in d["history"]["moved"]] == ["M_theta_f"]
+    assert "M_theta_f drifts" in d["history"]["explanations"][0]
+    assert "history" not in diagnose_campaign(camp).to_dict()
+    un = [{"proposal": {"term": "stiffness trend with time of day", "parameters": {}}}]
+    _join_history_evidence(un, list(moved.values()))
+    assert "calibration history agrees" in un[0]["proposal"]["evidence"][0]
+
+
+def test_cli_diagnose_on_a_rig_with_history_says_which_constants_moved(db_url, tmp_path, monkeypatch):
+    """The CLI hands the store's history to the finder (stubbed here: its records fit takes a minute; the
+    finder's own use of the history is the test above) and prints and stores what moved."""
+    import stingcal.discrepancy as finder_pkg
+    from conftest import small_campaign
+    from stingcal.discrepancy.finder import _history_section
+    from stingcal.discrepancy.results import Diagnosis
+
+    def stub(camp, baseline=(), alpha=0.01, constants=None, history=None):
+        return Diagnosis([], [], [], tuple(baseline), [], history=_history_section(history, moved_constants(history)))
+
+    monkeypatch.setattr(finder_pkg, "diagnose_campaign", stub)
+
+    spec = load_spec("sample_loads/paper_rig.toml")
+    st = Store(db_url, actor="tester")
+    st.upgrade()
+    st.import_campaign(small_campaign(tmp_path / "camp", seed=3, keep_wind=False))
+    cal, _ = st.fit_bench(spec.rig.rig_id)
+    tare, _ = st.fit_tare(spec.rig.rig_id, cal)
+    st.approve(cal)
+    st.approve(tare)
+    # four later calibrations from their own sessions; K_b steps by about 10 combined se at the third
+    later = tmp_path / "later"
+    write_rig(later / "rig.json", spec.rig)
+    _, sessions = calibration_history(4, np.random.default_rng(4), "K_b", lambda i: 2.5e-4 if i >= 2 else 0.0,
+                                      rig=spec.rig.rig_id, t0=T0.replace(year=2027),
+                                      base=(spec.bridges, spec.flexure, spec.sting))
+    for ss in sessions:
+        for s in ss:
+            write_bench(later / "bench", s, units={"z_ft": "in"} if s.header.kind == "sting" else None)
+    st.import_campaign(later)
+    labels = [st.fit_bench(spec.rig.rig_id, [s.header.session_id for s in ss])[0] for ss in sessions]
+    r = runner.invoke(app, ["diagnose", "--rig", spec.rig.rig_id, "--db", db_url, "--json"])
+    assert r.exit_code == 0, r.output
+    h = json.loads(r.stdout)["history"]
+    assert [m["constant"] for m in h["moved"]] == ["K_b"]
+    assert h["moved"][0]["flagged_at"] == labels[2] and h["moved"][0]["kind"] == "step"
+    assert st.diagnoses()[-1]["history"]["moved"][0]["constant"] == "K_b"  # stored with the diagnosis
+    r = runner.invoke(app, ["diagnose", "--rig", spec.rig.rig_id, "--db", db_url])
+    assert "MOVED: K_b stepped" in r.stdout, r.stdout

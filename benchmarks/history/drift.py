@@ -5,13 +5,16 @@ Each history is 6-12 bench calibrations about 30 days apart, each fitted with
 :func:`stingcal.calibration.calibrate` from its own four simulated sessions (so the standard errors are
 the fits' own), analysed by :func:`stingcal.history.analyse` over all its constants together:
 
-* ``stable``: the true constants stay; any flag on any constant is a false alarm of that history;
+* ``stable``: the true constants stay; any flag on any of its 11 constants is a false alarm of that history;
 * ``step``: ``K_b`` (or ``M_theta_f``) steps by ``--step`` combined standard errors
   (``sqrt(se_k^2 + se_{k-1}^2)``) at a version drawn from the third to the last but one; success: the
   constant is flagged at exactly that version;
 * ``drift``: the constant drifts linearly from the first to the last calibration by ``--drift`` standard
   errors of one calibration in total; success: flagged within two versions of the one at which the
-  drift has reached 4 standard errors.
+  drift has reached 4 standard errors.  Only the sessions that determine the moving constant are simulated
+  (the beam session for ``K_b``; the flexure sessions for ``M_theta_f``), and it is tested at the level
+  a report over all 11 constants gives each (1 % / 11): the same test as in the whole report, at half
+  the cost; the other constants' false alarms are the ``stable`` histories' business.
 
     nice -n 10 python benchmarks/history/drift.py --n 200
 """
@@ -29,13 +32,18 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
 from history_sim import BR, FL, calibration_history  # noqa: E402
 
-from stingcal.history import analyse  # noqa: E402
+from stingcal.history import DRIFT_ALPHA, analyse, detect, series  # noqa: E402
+
+#: the constants of a whole bench calibration (what the stable histories are analysed over)
+CONSTANTS = 11
+#: the sessions that determine each moving constant
+KINDS = {"K_b": ("beam",), "M_theta_f": ("flexure_angle", "flexure_stiffness")}
 
 
 
 def typical_se(name: str, rng: np.random.Generator) -> float:
     """The mean standard error of ``name`` over a few stable calibrations [its unit]."""
-    v, _ = calibration_history(6, rng)
+    v, _ = calibration_history(6, rng, kinds=KINDS[name])
     return float(np.mean([x["values"][name]["stderr"] for x in v]))
 
 
@@ -45,20 +53,21 @@ def one(kind: str, rng: np.random.Generator, name: str, se: float, size: float) 
     if kind == "stable":
         v, _ = calibration_history(n, rng)
         rep = analyse(v)
+        assert len(rep["drift"]) == CONSTANTS, sorted(rep["drift"])
         flagged = [k for k, d in rep["drift"].items() if d["flagged_at"]]
         info["flagged"] = flagged
         return not flagged, info
     if kind == "step":
         k = int(rng.integers(2, n - 1))  # 0-based: at least two versions before it, one after
         delta = size * math.sqrt(2.0) * se
-        v, _ = calibration_history(n, rng, name, lambda i: delta if i >= k else 0.0)
-        d = analyse(v)["drift"][name]
+        v, _ = calibration_history(n, rng, name, lambda i: delta if i >= k else 0.0, kinds=KINDS[name])
+        d = detect(series(v, [name])[name], DRIFT_ALPHA / CONSTANTS)
         info.update(at=k + 1, flagged_at=d["flagged_at"], kind=d["kind"])
         return d["flagged_at"] == f"CAL-{k + 1:04d}", info
     beta = size * se / (n - 1)
-    v, _ = calibration_history(n, rng, name, lambda i: beta * i)
+    v, _ = calibration_history(n, rng, name, lambda i: beta * i, kinds=KINDS[name])
     k4 = 1 + 4.0 / (size / (n - 1))  # 1-based version at which the drift has reached 4 se
-    d = analyse(v)["drift"][name]
+    d = detect(series(v, [name])[name], DRIFT_ALPHA / CONSTANTS)
     got = int(d["flagged_at"].split("-")[1]) if d["flagged_at"] else None
     info.update(k4=k4, flagged_at=d["flagged_at"], kind=d["kind"])
     return got is not None and abs(got - k4) <= 2.0, info
@@ -67,7 +76,7 @@ def one(kind: str, rng: np.random.Generator, name: str, se: float, size: float) 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--n", type=int, default=200, help="histories per scenario")
-    ap.add_argument("--stable", type=int, default=400, help="stable histories")
+    ap.add_argument("--stable", type=int, default=200, help="stable histories")
     ap.add_argument("--step", type=float, default=4.0, help="step size [combined standard errors]")
     ap.add_argument("--drift", type=float, default=6.0, help="total drift [standard errors of one calibration]")
     ap.add_argument("--seed", type=int, default=1)

@@ -127,7 +127,7 @@ def _proposed_terms(d: Diagnosis, have: set[str]) -> dict[str, dict[str, Any]]:
 
 def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str | None = None,
           tare: str | None = None, approve: bool = False, reason: str = "",
-          accept_proposals: bool = False) -> AmendResult:
+          accept_proposals: bool = False, history: dict[str, Any] | None = None) -> AmendResult:
     """Diagnose ``campaign`` against the versions in effect and amend them with what is found.
 
     Parameters
@@ -139,13 +139,14 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
     accept_proposals : also apply the generic terms the diagnosis proposed for what it left unexplained
         (:mod:`stingcal.effects.generic`: a cubic flexure spring, a frequency-independent loss), as
         ``generic:NAME`` terms, "generic term, not a named effect"; without it nothing generic is applied
+    history : the rig's history report (:func:`stingcal.store.history.history_report`), handed to the finder
     """
     if campaign.rig is None:
         raise StingcalError(f"{campaign.root}: no rig.json")
     cal, tv = versions_in_effect(store, campaign, calibration, tare)
     ci, ti = store.version_info(cal), store.version_info(tv)
     baseline = canonical_terms(tuple(ci["terms"]) + tuple(ti["terms"]))
-    d = diagnose_campaign(campaign, baseline, alpha, constants=store.constants(cal))
+    d = diagnose_campaign(campaign, baseline, alpha, constants=store.constants(cal), history=history)
     rec = store.record_diagnosis(campaign.rig.rig_id, cal, tv, list(baseline), d.to_dict())
     result = AmendResult(diagnosis=d, record=rec, against=(cal, tv), calibration=cal, tare=tv)
     have = set(baseline)

@@ -14,6 +14,7 @@ from ..effects import EFFECTS, check_terms, moves
 from ..effects.bridges import KIND_RESPONSE
 from ..errors import FitError, RankDeficientError, StingcalError
 from ..formats import Campaign
+from ..history import moved_constants
 from ..session_fits import fit_regression
 from ..steady import unsteady_records
 from .bench import _baseline_terms, _bench_candidates, _bench_scope
@@ -25,7 +26,7 @@ from .results import CATALOGUE, Diagnosis, Finding, _records_refs
 
 # --------------------------------------------------------------------------- entry point
 def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha: float = 0.01,
-                      constants: Constants | None = None) -> Diagnosis:
+                      constants: Constants | None = None, history: dict[str, Any] | None = None) -> Diagnosis:
     """Find the physics a campaign's model leaves out.
 
     Parameters
@@ -39,12 +40,18 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
     constants : the calibration constants to fit the records with (a stored version's, with its
         terms); default: calibrate the campaign's bench sessions with the baseline's bench terms.
         Either way, bench terms this diagnosis finds are added before the records are fitted.
+    history : the rig's history across its versions (:func:`stingcal.history.analyse`, as the store's
+        ``history_report`` gives it; the caller passes it in, the finder reads no store).  The constants
+        its drift detector flagged are listed in the diagnosis (``history``); a flexure stiffness that
+        drifts across calibrations is evidence for a stiffness trend in time: the records' generic
+        proposal tries that term first and says what the history shows.
     """
     unknown = check_terms(list(baseline))
     if unknown:
         raise StingcalError(f"unknown baseline effect(s): {'; '.join(unknown)}")
     base = set(baseline)
     alpha = _route_level(campaign, alpha)
+    moved = moved_constants(history or {})
     unresolved, unexplained, tested, rejected = [], [], [], []
     f_r: list[Finding] = []
     f_h: list[Finding] = []
@@ -67,7 +74,7 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
                 src = _sting_source(campaign, c)
                 # a spring the bench stiffness session shows acts on the records too: their proposal tries it first
                 prefer = tuple(u["proposal"]["term"] for u in unexplained
-                               if (u.get("proposal") or {}).get("scope") == "bench")
+                               if (u.get("proposal") or {}).get("scope") == "bench") + _history_prefers(moved)
                 f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src, prefer)
                 if residuals:
                     residuals["bench_effects"] = sorted(bench_effects)
@@ -87,6 +94,7 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
             unexplained.append(_failed("record harmonics", exc, [r.header.run_id for r in campaign.runs]))
     # one list over the scopes: the most significant scope head first, each scope's acceptance order kept
     _join_spring_evidence(unexplained)
+    _join_history_evidence(unexplained, moved)
     # candidates that fitted significantly but were not physical (out of bounds, undetermined)
     rejected += [{"effect": t["effect"], "term": t["effect"] + (f":{t['channel']}" if t.get("channel") else ""),
                   "where": {"records": residuals.get("records", []), "step": t.get("step")},
@@ -95,7 +103,43 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
     return Diagnosis(findings=_merge_by_p([f_b, f_r, f_h]),
                      unresolved=unresolved, unexplained=unexplained, baseline=tuple(baseline),
                      candidates_tested=tested, residuals=residuals, rejected=rejected,
-                     signal_problems=signal_problems)
+                     signal_problems=signal_problems, history=_history_section(history, moved))
+
+
+#: the generic records term a drifting flexure stiffness points to (:func:`stingcal.unexplained.record_library`)
+_STIFFNESS_TREND = "stiffness trend with time of day"
+
+
+def _history_prefers(moved: list[dict[str, Any]]) -> tuple[str, ...]:
+    """The records' generic terms the history points to: a stiffness trend when ``M_theta_f`` moved."""
+    return (_STIFFNESS_TREND,) if any(m["constant"] == "M_theta_f" for m in moved) else ()
+
+
+def _moved_text(m: dict[str, Any]) -> str:
+    return (f"{m['constant']} {'stepped' if m['kind'] == 'step' else 'drifts'} across the calibrations "
+            f"(flagged at {m['flagged_at']}, alarm at {m['alarm_at']}: {m['statistic']:.1f} se over "
+            f"{m['threshold']:.1f}; {'step' if m['kind'] == 'step' else 'rate'} {m['estimate']:.4g} {m['unit']})")
+
+
+def _join_history_evidence(unexplained: list[dict[str, Any]], moved: list[dict[str, Any]]) -> None:
+    """A proposal of a stiffness trend in time says so when the flexure stiffness also moved across the rig's
+    calibrations (the same drift seen by the bench over months and by the records within the campaign)."""
+    stiff = [m for m in moved if m["constant"] == "M_theta_f"]
+    for u in unexplained:
+        prop = u.get("proposal") or {}
+        if stiff and _STIFFNESS_TREND in (prop.get("term") or ""):
+            prop.setdefault("evidence", []).append("the calibration history agrees: " + _moved_text(stiff[0]))
+
+
+def _history_section(history: dict[str, Any] | None, moved: list[dict[str, Any]]) -> dict[str, Any]:
+    """What the diagnosis says of the rig's history: the constants that moved, and what was watched."""
+    if not history:
+        return {}
+    det = history.get("detector", {})
+    return {"moved": moved, "explanations": [_moved_text(m) for m in moved],
+            "constants_watched": sorted(history.get("drift", {})),
+            "versions": len(history.get("versions", [])) or None,
+            "false_alarm_per_history": det.get("false_alarm_per_history")}
 
 
 def _join_spring_evidence(unexplained: list[dict[str, Any]]) -> None:

@@ -91,6 +91,9 @@ class Diagnosis:
     #: records the finder set aside as signal problems (a forced record that has not settled):
     #: ``{"record", "detail", ...}`` from :func:`stingcal.steady.steady_state`
     signal_problems: list[dict[str, Any]] = field(default_factory=list)
+    #: what the rig's history across its versions shows (``{"moved": [...], "explanations": [...], ...}``;
+    #: empty when the finder was given none): :func:`stingcal.history.moved_constants`
+    history: dict[str, Any] = field(default_factory=dict)
 
     @property
     def mismatch_found(self) -> bool:
@@ -101,4 +104,5 @@ class Diagnosis:
                 "findings": [f.to_dict() for f in self.findings],
                 "unresolved": [f.to_dict() for f in self.unresolved],
                 "unexplained": self.unexplained, "candidates_tested": self.candidates_tested,
-                "rejected": self.rejected, "signal_problems": self.signal_problems}
+                "rejected": self.rejected, "signal_problems": self.signal_problems,
+                **({"history": self.history} if self.history else {})}

@@ -72,7 +72,8 @@ class StoreQueries:
                                                     "rms_before", "rms_after")} for f in r.get("findings", [])],
                 "unresolved": [{k: f.get(k) for k in ("effect", "term", "status", "statistic", "p_value")}
                                for f in r.get("unresolved", [])],
-                "unexplained": r.get("unexplained", []), "residuals": r.get("residuals", {})}
+                "unexplained": r.get("unexplained", []), "residuals": r.get("residuals", {}),
+                "history": r.get("history", {})}
 
     def _model_section(self, s: Session, run: RunRow, red: ReductionRow) -> dict[str, Any]:
         """The audit's model: every term of the versions used, which diagnosis added it, and this run's
