@@ -178,7 +178,8 @@ def history(names: list[str] = typer.Argument(None, help="constants or term para
         if d["flagged_at"]:
             per = " per day" if d["kind"] == "drift" else ""
             out.print(escape(f"  {name}: {d['kind']} flagged at {d['flagged_at']} (alarm at {d['alarm_at']}; "
-                      f"{d['statistic']:.2f} se > {d['threshold']:.2f} se; estimate {d['estimate']:.4g} {unit}{per})"))
+                             f"{d['statistic']:.2f} times the threshold ({d['threshold']:.2f} se step scan, "
+                             f"{d['threshold_trend']:.2f} se trend); estimate {d['estimate']:.4g} {unit}{per})"))
         else:
             out.print(f"  {name}: no drift or step flagged")
     for c in rep["checks"]:

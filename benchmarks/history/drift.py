@@ -10,8 +10,10 @@ the fits' own), analysed by :func:`stingcal.history.analyse` over all its consta
   (``sqrt(se_k^2 + se_{k-1}^2)``) at a version drawn from the third to the last but one; success: the
   constant is flagged at exactly that version;
 * ``drift``: the constant drifts linearly from the first to the last calibration by ``--drift`` standard
-  errors of one calibration in total; success: flagged within two versions of the one at which the
-  drift has reached 4 standard errors.  Only the sessions that determine the moving constant are simulated
+  errors in total; success: flagged within two versions of the one at which the drift has reached 4
+  standard errors.  Two readings of "standard errors": *combined*, as for the step (the change from the
+  first calibration over ``sqrt(se_1^2 + se_k^2)``, i.e. ``sqrt(2) se``), and *single*, one
+  calibration's ``se`` (a drift ``sqrt(2)`` times smaller: the stricter reading).  Only the sessions that determine the moving constant are simulated
   (the beam session for ``K_b``; the flexure sessions for ``M_theta_f``), and it is tested at the level
   a report over all 11 constants gives each (1 % / 11): the same test as in the whole report, at half
   the cost; the other constants' false alarms are the ``stable`` histories' business.
@@ -64,7 +66,7 @@ def one(kind: str, rng: np.random.Generator, name: str, se: float, size: float) 
         d = detect(series(v, [name])[name], DRIFT_ALPHA / CONSTANTS)
         info.update(at=k + 1, flagged_at=d["flagged_at"], kind=d["kind"])
         return d["flagged_at"] == f"CAL-{k + 1:04d}", info
-    beta = size * se / (n - 1)
+    beta = size * se * (math.sqrt(2.0) if kind == "drift-combined" else 1.0) / (n - 1)
     v, _ = calibration_history(n, rng, name, lambda i: beta * i, kinds=KINDS[name])
     k4 = 1 + 4.0 / (size / (n - 1))  # 1-based version at which the drift has reached 4 se
     d = detect(series(v, [name])[name], DRIFT_ALPHA / CONSTANTS)
@@ -86,7 +88,8 @@ def main() -> int:
     se = {name: typical_se(name, rng) for name in ("K_b", "M_theta_f")}
     print(f"histories of 6-12 bench calibrations; typical standard errors: K_b {se['K_b']:.3g} ft-lb/V "
           f"(true {BR.K_b}), M_theta_f {se['M_theta_f']:.3g} ft-lb/rad (true {FL.M_theta_f})")
-    for kind, size, count in (("step", args.step, args.n), ("drift", args.drift, args.n), ("stable", 0.0, args.stable)):
+    for kind, size, count in (("step", args.step, args.n), ("drift-combined", args.drift, args.n),
+                              ("drift-single", args.drift, args.n), ("stable", 0.0, args.stable)):
         ok, infos = 0, []
         for i in range(count):
             name = ("K_b", "M_theta_f")[i % 2]
@@ -100,10 +103,12 @@ def main() -> int:
                   f"{100 * alarms / count:.2f} % (95 % upper bound {100 * hi:.2f} %)")
         else:
             missed = sum(1 for x in infos if not x["flagged_at"])
-            as_other = sum(1 for x in infos if x["flagged_at"] and x["kind"] != kind)
-            print(f"  {kind} of {size:g} {'combined ' if kind == 'step' else ''}se: {ok}/{count} = "
-                  f"{100 * ok / count:.1f} % flagged {'at the right version' if kind == 'step' else 'within two versions of 4 se'}"
-                  f" ({missed} not flagged, {as_other} called a {'drift' if kind == 'step' else 'step'})")
+            shape = kind.split("-")[0]
+            as_other = sum(1 for x in infos if x["flagged_at"] and x["kind"] != shape)
+            unit = "combined se" if kind != "drift-single" else "se of one calibration"
+            what = "at the right version" if shape == "step" else "within two versions of reaching 4"
+            print(f"  {shape} of {size:g} {unit}: {ok}/{count} = {100 * ok / count:.1f} % flagged {what}"
+                  f" ({missed} not flagged, {as_other} called a {'drift' if shape == 'step' else 'step'})")
     print(f"  ({time.time() - t:.0f} s)")
     return 0
 

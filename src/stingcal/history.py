@@ -16,10 +16,11 @@ Two tests, with their levels stated:
 * **Drift detector** over the whole history of one constant (:func:`detect`): after each version, the
   history so far is tested for a step (the standardised CUSUM of the deviations from the weighted
   mean: the largest two-sample ``z`` of the versions before and from a split) and for a linear trend
-  in time (the weighted slope's ``z``).  It alarms at the first version where either exceeds the
-  threshold ``h``; ``h`` is set by simulation of stable histories of the same length
-  (:func:`threshold`) so that a stable history raises an alarm on *any* of the constants analysed
-  together with probability at most ``alpha`` (default 1 %; Bonferroni over the constants).  The alarm
+  in time (the weighted slope's ``z``).  It alarms at the first version where either exceeds its
+  threshold; the two thresholds are set by simulation of stable histories of the same length and the
+  same degrees of freedom of the standard errors (:func:`threshold`, half the level each) so that a
+  stable history raises an alarm on *any* of the constants analysed together with probability at most
+  ``alpha`` (default 1 %; Bonferroni over the constants).  The alarm
   is attributed to a step (at the split that fits best: ``flagged_at`` is the first version after
   it) or to a drift (``flagged_at`` is the version whose arrival raised the alarm), whichever of the
   two two-parameter shapes fits the history so far better (weighted chi-square).
@@ -146,24 +147,26 @@ def _scan_trend(x: np.ndarray, w: np.ndarray, t: np.ndarray) -> tuple[np.ndarray
 
 
 @lru_cache(maxsize=256)
-def threshold(n: int, alpha: float, dof: int | None = None) -> float:
-    """The detector's threshold ``h`` [standard errors] for a history of ``n`` independent versions: a
-    stable history exceeds it anywhere with probability ``alpha``.
+def threshold(n: int, alpha: float, dof: int | None = None) -> tuple[float, float]:
+    """The detector's thresholds ``(h_step, h_trend)`` [standard errors] for a history of ``n`` independent
+    versions: a stable history exceeds ``h_step`` with its step scan, or ``h_trend`` with its trend test,
+    anywhere, each with probability ``alpha / 2`` (so either with at most ``alpha``).
 
     Set from :data:`_SIMULATED` simulated stable histories (fixed seed: the same ``h`` every time) with
     equally spaced versions whose standard errors are estimated with ``dof`` degrees of freedom each
     (the fits' own: a chi-square scatter about the true one, so the t tails are in ``h``; None: known)."""
     if n < 3:
-        return math.inf
+        return math.inf, math.inf
     rng = np.random.default_rng(20261217 + 1000 * n + (dof or 0))
     x = rng.standard_normal((_SIMULATED, n))
     w = dof / rng.chisquare(dof, (_SIMULATED, n)) if dof else np.ones((1, n))
     t = np.arange(n, dtype=float)
-    worst = np.zeros(_SIMULATED)
+    worst_scan, worst_trend = np.zeros(_SIMULATED), np.zeros(_SIMULATED)
     for k in range(3, n + 1):
         scan, trend = _scan_trend(x[:, :k], w[:, :k], t[:k])
-        worst = np.maximum(worst, np.maximum(scan.max(axis=1), trend))
-    return float(np.quantile(worst, 1.0 - alpha))
+        worst_scan = np.maximum(worst_scan, scan.max(axis=1))
+        worst_trend = np.maximum(worst_trend, trend)
+    return float(np.quantile(worst_scan, 1.0 - alpha / 2)), float(np.quantile(worst_trend, 1.0 - alpha / 2))
 
 
 def _independent(points: list[dict]) -> list[dict]:
@@ -183,15 +186,19 @@ def detect(points: list[dict], alpha: float = DRIFT_ALPHA) -> dict[str, Any]:
     per-constant false-alarm probability ``alpha``.
 
     Returns ``{"flagged_at": VERSION or None, "kind": "step" | "drift" | None, "alarm_at", "statistic",
-    "threshold", "versions_tested", "estimate"}``; ``statistic`` and ``threshold`` in standard errors;
-    ``estimate``: the step's size or the drift's rate per day [the constant's unit (per day)]."""
+    "threshold", "threshold_trend", "versions_tested", "estimate"}``: ``threshold`` and
+    ``threshold_trend`` [standard errors] of the step scan and the trend test, ``statistic`` the larger
+    of the two statistics in units of its own threshold (an alarm: above 1); ``estimate``: the step's
+    size or the drift's rate per day [the constant's unit (per day)]."""
     pts = [p for p in _independent(points) if p["stderr"] > 0]
     n = len(pts)
     dofs = [p.get("dof") for p in pts]
     dof = int(min(dofs)) if dofs and all(dofs) and min(dofs) < 1000 else None
-    h = threshold(n, alpha, dof)
+    h_step, h_trend = threshold(n, alpha, dof)
     res: dict[str, Any] = {"flagged_at": None, "kind": None, "alarm_at": None, "statistic": 0.0,
-                           "threshold": h if math.isfinite(h) else None, "versions_tested": n, "estimate": None}
+                           "threshold": h_step if math.isfinite(h_step) else None,
+                           "threshold_trend": h_trend if math.isfinite(h_trend) else None,
+                           "versions_tested": n, "estimate": None}
     if n < 3:
         return res
     x = np.array([p["value"] for p in pts])
@@ -203,9 +210,9 @@ def detect(points: list[dict], alpha: float = DRIFT_ALPHA) -> dict[str, Any]:
     best = 0.0
     for k in range(3, n + 1):
         scan, trend = _scan_trend(x[:k], w[:k], t[:k])
-        stat = max(float(scan.max()), float(trend))
+        stat = max(float(scan.max()) / h_step, float(trend) / h_trend)  # in units of its threshold
         best = max(best, stat)
-        if stat > h:
+        if stat > 1.0:
             # the shape, from the whole history (what came after the alarm tells a step from a drift)
             whole, _ = _scan_trend(x, w, t)
             j = int(np.argmax(whole)) + 1  # the first version after the split
@@ -254,12 +261,13 @@ def analyse(versions: Sequence[dict[str, Any]], names: Sequence[str] | None = No
 
 def moved_constants(report: dict[str, Any]) -> list[dict[str, Any]]:
     """The constants the drift detector flagged in a history report (:func:`analyse`): ``[{"constant",
-    "kind", "flagged_at", "alarm_at", "estimate", "unit"}]`` (``unit``: of the step, or per day for a drift)."""
+    "kind", "flagged_at", "alarm_at", "estimate", "unit", "statistic"}]`` (``unit``: of the step, or per
+    day for a drift; ``statistic``: in units of the detector's threshold)."""
     out = []
     for n, d in report.get("drift", {}).items():
         if d.get("flagged_at"):
             u = report.get("units", {}).get(n, "")
             out.append({"constant": n, "kind": d["kind"], "flagged_at": d["flagged_at"], "alarm_at": d["alarm_at"],
                         "estimate": d["estimate"], "unit": u if d["kind"] == "step" else f"{u} per day",
-                        "statistic": d["statistic"], "threshold": d["threshold"]})
+                        "statistic": d["statistic"]})
     return out

@@ -103,12 +103,14 @@ def _table(name: str, unit: str, pts: list[dict]) -> str:
 
 def _drift_line(name: str, d: dict, unit: str) -> str:
     if not d.get("flagged_at"):
-        return (f"<p>{html.escape(name)}: no drift or step flagged (largest statistic {d.get('statistic', 0):.2f} se,"
-                f" threshold {_fmt(d.get('threshold'), 3) or 'n/a'} se)</p>")
+        return (f"<p>{html.escape(name)}: no drift or step flagged (largest statistic {d.get('statistic', 0):.2f} "
+                f"times the threshold: {_fmt(d.get('threshold'), 3) or 'n/a'} se step scan, "
+                f"{_fmt(d.get('threshold_trend'), 3) or 'n/a'} se trend)</p>")
     per = f" {html.escape(unit)}" + (" per day" if d["kind"] == "drift" else "")
     return (f'<p class="moved"><b>{html.escape(name)}: {d["kind"]} flagged at {html.escape(d["flagged_at"])}</b> '
-            f'(alarm raised at {html.escape(d["alarm_at"])}; statistic {d["statistic"]:.2f} se over threshold '
-            f'{d["threshold"]:.2f} se; estimate {d["estimate"]:.4g}{per})</p>')
+            f'(alarm raised at {html.escape(d["alarm_at"])}; statistic {d["statistic"]:.2f} times the threshold: '
+            f'{d["threshold"]:.2f} se step scan, {d["threshold_trend"]:.2f} se trend; estimate '
+            f'{d["estimate"]:.4g}{per})</p>')
 
 
 def history_html(report: dict[str, Any]) -> str:

@@ -117,8 +117,8 @@ def _history_prefers(moved: list[dict[str, Any]]) -> tuple[str, ...]:
 
 def _moved_text(m: dict[str, Any]) -> str:
     return (f"{m['constant']} {'stepped' if m['kind'] == 'step' else 'drifts'} across the calibrations "
-            f"(flagged at {m['flagged_at']}, alarm at {m['alarm_at']}: {m['statistic']:.1f} se over "
-            f"{m['threshold']:.1f}; {'step' if m['kind'] == 'step' else 'rate'} {m['estimate']:.4g} {m['unit']})")
+            f"(flagged at {m['flagged_at']}, alarm at {m['alarm_at']}: {m['statistic']:.2f} times the detector's "
+            f"threshold; {'step' if m['kind'] == 'step' else 'rate'} {m['estimate']:.4g} {m['unit']})")
 
 
 def _join_history_evidence(unexplained: list[dict[str, Any]], moved: list[dict[str, Any]]) -> None:
