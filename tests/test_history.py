@@ -135,6 +135,12 @@ def test_history_json_shape_from_the_store(db_url, tmp_path):
     assert d["detector"]["false_alarm_per_history"] == 0.01
     r = runner.invoke(app, ["history", "K_b", "M_theta_f", "--rig", rig, "--db", db_url])
     assert r.exit_code == 0 and "K_b [ft-lb/V]" in r.stdout and "change z" in r.stdout, r.stdout
+    page = tmp_path / "h.html"
+    r = runner.invoke(app, ["history", "--rig", rig, "--db", db_url, "--html", str(page), "--json"])
+    assert r.exit_code == 0 and json.loads(r.stdout)["constants"].keys() == d["constants"].keys()
+    text = page.read_text()
+    assert text.count('<svg class="history-chart"') == len(d["constants"])
+    assert _count(text, "K_b", r'<circle class="version"') == 4
     r = runner.invoke(app, ["history", "nope", "--rig", rig, "--db", db_url])
     assert r.exit_code == 1 and "nope" in r.output
     st.check_results = lambda rig_id: CHECKS  # what the check loads' store will answer

@@ -47,6 +47,8 @@ CHANGE_LEVEL = 0.01
 DRIFT_ALPHA = 0.01
 #: stable histories simulated to set the detector's threshold (per history length)
 _SIMULATED = 40_000
+#: what a step (two means) must beat the straight line by in weighted chi-square to be called a step: its
+#: split is chosen as well, one parameter more (chosen on simulated histories: steps and drifts both >= 90 %)
 _SPLIT_PENALTY = 4.0
 
 #: the constants a history watches, in display order, with their units (term parameters are added after)
@@ -92,8 +94,9 @@ def series(versions: Sequence[dict[str, Any]], names: Sequence[str] | None = Non
     95 % interval (t with the fit's dof when known) and the change test against the previous point.
 
     Returns ``{NAME: [{"version", "kind", "effective_from" (ISO), "state", "value", "stderr", "unit",
-    "interval95", "sources", "change_z", "rho", "significant"}]}``; ``names``: only these (default: every
-    watched constant and term parameter found)."""
+    "interval95", "dof", "sources", "change_z", "rho", "significant"}]}`` (``change_z`` None for the first
+    version and for a refit of the very same sources); ``names``: only these (default: every watched
+    constant and term parameter found)."""
     order = sorted(versions, key=lambda v: (_time(v["effective_from"]), v["version"]))
     found: list[str] = []
     for v in order:
@@ -118,13 +121,14 @@ def series(versions: Sequence[dict[str, Any]], names: Sequence[str] | None = Non
                 continue
             x, s = float(e["value"]), float(e.get("stderr") or 0.0)
             p = {"version": v["version"], "kind": v["kind"], "effective_from": _time(v["effective_from"]).isoformat(),
-                 "state": v.get("state", "draft"), "value": x, "stderr": s, "unit": e.get("unit", WATCHED.get(n, "")),
+                 "state": v.get("state", "draft"), "value": x, "stderr": s, "unit": e.get("unit") or WATCHED.get(n, ""),
                  "interval95": _interval(x, s, e.get("dof")), "dof": e.get("dof"), "sources": sorted(v.get("sources", ())),
                  "change_z": None, "rho": None, "significant": False}
             if pts:
                 q = pts[-1]
                 rho = source_correlation(q["sources"], p["sources"])
-                z = change_z(x, s, q["value"], q["stderr"], rho)
+                # a refit of the very same sources (an amendment) changes the model, not the data: no test
+                z = None if rho > 1 - 1e-9 else change_z(x, s, q["value"], q["stderr"], rho)
                 p.update(change_z=z, rho=rho, significant=z is not None and abs(z) > z_crit)
             pts.append(p)
         out[n] = pts

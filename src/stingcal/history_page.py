@@ -93,7 +93,7 @@ def _table(name: str, unit: str, pts: list[dict]) -> str:
     head = ("version", "effective from (UTC)", "state", f"value [{unit}]", f"stderr [{unit}]",
             f"95 % interval [{unit}]", "change z [se]", "significant (1 %)")
     rows = "".join(
-        f'<tr><td>{e(p["version"])}</td><td>{e(p["effective_from"])}</td><td>{e(p["state"])}</td>'
+        f'<tr><td>{e(p["version"])}</td><td>{e(p["effective_from"][:16].replace("T", " "))}</td><td>{e(p["state"])}</td>'
         f'<td>{_fmt(p["value"])}</td><td>{_fmt(p["stderr"], 3)}</td>'
         f'<td>{_fmt(p["interval95"][0])} to {_fmt(p["interval95"][1])}</td><td>{_fmt(p["change_z"], 3)}</td>'
         f'<td>{"yes" if p["significant"] else ""}</td></tr>' for p in pts)
