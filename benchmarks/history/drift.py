@@ -90,6 +90,8 @@ def main() -> int:
           f"(true {BR.K_b}), M_theta_f {se['M_theta_f']:.3g} ft-lb/rad (true {FL.M_theta_f})")
     for kind, size, count in (("step", args.step, args.n), ("drift-combined", args.drift, args.n),
                               ("drift-single", args.drift, args.n), ("stable", 0.0, args.stable)):
+        if not count:
+            continue
         ok, infos = 0, []
         for i in range(count):
             name = ("K_b", "M_theta_f")[i % 2]

@@ -23,7 +23,8 @@ Two tests, with their levels stated:
   ``alpha`` (default 1 %; Bonferroni over the constants).  The alarm
   is attributed to a step (at the split that fits best: ``flagged_at`` is the first version after
   it) or to a drift (``flagged_at`` is the version whose arrival raised the alarm), whichever of the
-  two two-parameter shapes fits the history so far better (weighted chi-square).
+  two shapes fits the whole history better (weighted chi-square; the step's split counts as one
+  parameter more, the Bayesian information criterion's ``log n``).
 """
 
 from __future__ import annotations
@@ -47,9 +48,6 @@ CHANGE_LEVEL = 0.01
 DRIFT_ALPHA = 0.01
 #: stable histories simulated to set the detector's threshold (per history length)
 _SIMULATED = 40_000
-#: what a step (two means) must beat the straight line by in weighted chi-square to be called a step: its
-#: split is chosen as well, one parameter more (chosen on simulated histories: steps and drifts both >= 90 %)
-_SPLIT_PENALTY = 4.0
 
 #: the constants a history watches, in display order, with their units (term parameters are added after)
 WATCHED: dict[str, str] = {
@@ -222,7 +220,8 @@ def detect(points: list[dict], alpha: float = DRIFT_ALPHA) -> dict[str, Any]:
             j = int(np.argmax(whole)) + 1  # the first version after the split
             step_chi, step = _step_fit(x, w, j)
             trend_chi, slope = _trend_fit(x, w, t)
-            is_step = step_chi + _SPLIT_PENALTY <= trend_chi
+            # a step's split is chosen as well: one parameter more than the line (the BIC's log n)
+            is_step = step_chi + math.log(n) <= trend_chi
             res.update(flagged_at=pts[j]["version"] if is_step else pts[k - 1]["version"],
                        kind="step" if is_step else "drift", alarm_at=pts[k - 1]["version"], statistic=stat,
                        estimate=step if is_step else slope)

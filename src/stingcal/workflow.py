@@ -20,6 +20,7 @@ from .errors import InputDataError, Problem
 from .formats import load_campaign, single_threaded_reading
 from .paths import output_path
 from .reports import audit_html, campaign_html
+from .store.history import history_report
 from .store.queries import summary_values
 from .store.repository import Store
 
@@ -241,8 +242,10 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         full = load_campaign(folder)  # the diagnosis works on the records themselves
         for _ in range(MAX_AMEND_ROUNDS):
             say("diagnosing")
+            # the finder reads no store: it is handed the rig's history across its versions
+            hist = history_report(store, full.rig.rig_id) if full.rig is not None else None
             res = amend_versions(store, full, alpha, approve=True, reason=f"stingcal process --amend {folder}",
-                                 accept_proposals=accept_proposals)
+                                 accept_proposals=accept_proposals, history=hist)
             rounds.append(res.to_dict())
             amendments += [a.to_dict() for a in res.amendments]
             say(f"diagnosis {res.record['label']}")
