@@ -132,8 +132,9 @@ def _join_history_evidence(unexplained: list[dict[str, Any]], moved: list[dict[s
 
 
 def _history_section(history: dict[str, Any] | None, moved: list[dict[str, Any]]) -> dict[str, Any]:
-    """What the diagnosis says of the rig's history: the constants that moved, and what was watched."""
-    if not history:
+    """What the diagnosis says of the rig's history: the constants that moved, and what was watched (nothing
+    when no constant has the three independent versions the detector needs: a rig's first calibration)."""
+    if not history or not any(d.get("versions_tested", 0) >= 3 for d in history.get("drift", {}).values()):
         return {}
     det = history.get("detector", {})
     return {"moved": moved, "explanations": [_moved_text(m) for m in moved],
