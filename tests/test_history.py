@@ -253,6 +253,10 @@ def test_cli_diagnose_on_a_rig_with_history_says_which_constants_moved(db_url, t
             write_bench(later / "bench", s, units={"z_ft": "in"} if s.header.kind == "sting" else None)
     st.import_campaign(later)
     labels = [st.fit_bench(spec.rig.rig_id, [s.header.session_id for s in ss])[0] for ss in sessions]
+    rep = history_report(st, spec.rig.rig_id, ["I_y", "M_thetadot_f", "K_b"])  # tare values beside the bench's
+    assert [p["version"] for p in rep["constants"]["I_y"]] == [tare] and rep["units"]["I_y"] == "slug-ft^2"
+    assert rep["constants"]["M_thetadot_f"][0]["value"] < 0  # physics.md: the flexure's damping is negative
+    assert [p["version"] for p in rep["constants"]["K_b"]] == [cal] + labels
     r = runner.invoke(app, ["diagnose", "--rig", spec.rig.rig_id, "--db", db_url, "--json"])
     assert r.exit_code == 0, r.output
     h = json.loads(r.stdout)["history"]
