@@ -10,7 +10,7 @@ from rich.table import Table
 from stingcal.errors import InputDataError, Problem
 
 from .common import DB_HELP, RIG_HELP, TEST_HELP, _catalog, _store, app, domain_errors, emit_json, err, out
-from .tables import _reduce_table, _run_cell
+from .tables import _reduce_table, _run_cell, print_history
 
 # ---------------------------------------------------------------------------- reading the store
 show_app = typer.Typer(help="Show one run or version.", no_args_is_help=True, rich_markup_mode=None)
@@ -147,3 +147,25 @@ def audit(run_id: str, out_file: Path = typer.Option(None, "--out", help="HTML f
     with err.status("writing the audit report"):
         p = write_audit(st, run_id, out_file or Path(audit_name(d)), rig_id=d["rig_id"], test_id=d["test_id"])
     out.print(str(p))
+
+
+@app.command()
+@domain_errors
+def history(names: list[str] = typer.Argument(None, help="constants or term parameters (default: all of them)"),
+            rig: str = typer.Option(..., "--rig", help="the rig whose versions to follow"),
+            db: str = typer.Option(None, "--db", help=DB_HELP), as_json: bool = typer.Option(False, "--json"),
+            html_file: Path = typer.Option(None, "--html", help="also write the control charts to this HTML file")
+            ) -> None:
+    """Every constant across the rig's calibration and tare versions: the change test between consecutive
+    versions and the drift detector over the whole history (check sessions on the same time axis)."""
+    # deferred for start-up time: numpy, scipy (the detector)
+    from stingcal.history_page import write_history_html
+    from stingcal.store.history import history_report
+
+    rep = history_report(_store(db), rig, names or None)
+    if html_file:
+        err.print(f"history page: {write_history_html(rep, html_file)}")
+    if as_json:
+        emit_json(rep)
+        return
+    print_history(rep)

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from rich.markup import escape
 from rich.table import Table
 
 from stingcal.errors import InputDataError, Problem
@@ -233,7 +232,7 @@ def _check_table(c: dict[str, Any]) -> Table:
     for col in ("point", f"{c['load']} [{ld}]", f"reading {c['response']} [{r}]", f"prediction [{r}]",
                 f"95 % interval [{r}]", f"99.7 % interval [{r}]", "z [se]", f"error as load [{ld}]",
                 "error [% FS]", "verdict"):
-        t.add_column(escape(col))  # (the units' brackets are text, not markup)
+        t.add_column(col)  # (the consoles print without markup: the units' brackets are text)
     for p in c["points"]:
         lo, hi = p[f"pi95_{rs}"]
         wlo, whi = p[f"pi997_{rs}"]

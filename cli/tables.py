@@ -176,3 +176,36 @@ def _print_status(rows: list[dict[str, Any]]) -> None:
             out.print(f"{r['rig_id']}: due: {why}", markup=False)
         for note in r["notes"]:
             out.print(f"{r['rig_id']}: {note}", markup=False)
+
+def print_history(rep: dict[str, Any], moved_only: bool = False) -> None:
+    """``stingcal history`` (and the demo's year): a table per constant across the versions with the change
+    test, the drift detector's verdict, the check sessions.  ``moved_only``: the tables of the constants the
+    detector flagged (every constant's verdict is still printed)."""
+    rig = rep["rig"]
+    det = rep["detector"]
+    out.print(f"rig {rig}: {len(rep['versions'])} versions; drift detector false alarms <= "
+              f"{100 * det['false_alarm_per_history']:.3g} % per history over {det['constants']} constants; "
+              f"change test significant at {100 * det['change_level']:.3g} % per comparison")
+    for name, pts in rep["constants"].items():
+        unit = rep["units"].get(name, "")
+        if moved_only and not rep["drift"][name]["flagged_at"]:
+            continue
+        t = Table(title=f"{name} [{unit}]")
+        for c in ("version", "effective from (UTC)", "state", f"value [{unit}]", f"stderr [{unit}]",
+                  f"95 % interval [{unit}]", "change z [se]", "significant"):
+            t.add_column(c)
+        for p in pts:
+            t.add_row(p["version"], p["effective_from"], p["state"], f"{p['value']:.6g}", f"{p['stderr']:.3g}",
+                      f"{p['interval95'][0]:.6g} to {p['interval95'][1]:.6g}",
+                      "" if p["change_z"] is None else f"{p['change_z']:+.2f}", "yes" if p["significant"] else "")
+        out.print(t)
+        d = rep["drift"][name]
+        if d["flagged_at"]:
+            per = " per day" if d["kind"] == "drift" else ""
+            out.print(f"  {name}: {d['kind']} flagged at {d['flagged_at']} (alarm at {d['alarm_at']}; "
+                             f"{d['statistic']:.2f} times the threshold ({d['threshold']:.2f} se step scan, "
+                             f"{d['threshold_trend']:.2f} se trend); estimate {d['estimate']:.4g} {unit}{per})")
+        else:
+            out.print(f"  {name}: no drift or step flagged")
+    for c in rep["checks"]:
+        out.print(f"check {c.get('session')}: {c.get('verdict')} against {c.get('version')} ({c.get('checked_at')})")

@@ -11,7 +11,7 @@ from rich.table import Table
 
 from .common import (DB_HELP, WORKERS_HELP, _store, _workers, app, default_history, default_sample, domain_errors,
                      emit_json, err, out)
-from .tables import _amended_table, _print_failures, _print_reduce_table, _print_status, _print_warnings, print_plan
+from .tables import _amended_table, _print_failures, _print_reduce_table, _print_status, _print_warnings, print_history, print_plan
 
 
 # ---------------------------------------------------------------------------- whole workflow
@@ -181,12 +181,10 @@ def _history(st: Any, root: Path, reports: Path) -> dict[str, Any] | None:
                              "campaigns": [{k: v for k, v in c.items() if k != "result"} for c in done],
                              "runs": [dict(r, campaign=c["campaign"]) for c in done for r in c["result"]["runs"]],
                              "status": st.status(rig_id)}
-    try:  # the constants' history across versions (stingcal.history, where this build has it)
-        from stingcal.history import history_report, write_history_html
-    except ImportError:
-        out_h["history"] = None
-        out_h["history_note"] = "stingcal history is not in this build: the constants' history is left out"
-        return out_h
+    # the constants' history across versions, with the check sessions on its time axis (stingcal history)
+    from stingcal.history_page import write_history_html
+    from stingcal.store.history import history_report
+
     report = history_report(st, rig_id)
     page = reports / "history.html"
     page.parent.mkdir(parents=True, exist_ok=True)
@@ -223,7 +221,5 @@ def _print_history(h: dict[str, Any]) -> None:
     out.print(t)
     _print_warnings([dict(r, run_id=f"{entry(r) or r['campaign']}/{r['run_id']}") for r in h["runs"]])
     _print_status(h["status"])
-    if h.get("history_html"):
-        out.print(f"history of {h['rig_id']}'s constants: {h['history_html']}")
-    elif h.get("history_note"):
-        err.print(h["history_note"])
+    print_history(h["history"], moved_only=True)
+    out.print(f"history of {h['rig_id']}'s constants (every constant's control chart): {h['history_html']}")

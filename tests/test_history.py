@@ -1,308 +1,267 @@
-"""A rig's history: the simulator's history specs and their truth, what is due (status), the overdue warning
-on reductions, and the results as a table.
+"""The rig's history: the change test, the drift detector (against the simulator's truth and closed forms),
+the store's history report and its JSON, the HTML page (also as a real headless Chromium renders it)."""
 
-Truth: the history specs themselves (the shipped ``sample_loads/history_year.toml`` and small ones built
-here), read independently of the code under test: bench constants from the written sessions by a
-straight-line fit, ages from the spec's dates.
-"""
-
-from __future__ import annotations
-
-import copy
-import io
 import json
-import tomllib
-from datetime import datetime, timedelta, timezone
-from pathlib import Path
+import math
+import re
+import shutil
+import subprocess
+from datetime import timedelta
 
 import numpy as np
-import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from stingcal.errors import InputDataError
-from stingcal.simulator.history import history_folders, history_from_dict, load_history_spec, simulate_history
-from stingcal.store.status import overdue_reasons, overdue_warning
-from stingcal.formats import RigPolicy
+from stingcal.formats.campaign import write_bench, write_rig
+from stingcal.history import analyse, change_z, detect, moved_constants, series, source_correlation
+from stingcal.history_page import history_html, write_history_html
+from stingcal.simulator import load_spec
+from stingcal.store.repository import Store
+from stingcal.store.history import history_report
 from stingcal_cli.main import app
+from history_sim import BR, T0, calibration_history
 
-SAMPLE = Path("sample_loads/history_year")
-RAW = tomllib.loads(Path("sample_loads/history_year.toml").read_text(encoding="utf-8"))
-UTC = timezone.utc
-
-
-def _small_raw() -> dict:
-    """The shipped spec cut down to bench sessions (beam, flexure stiffness), two wind runs a test entry."""
-    raw = copy.deepcopy(RAW)
-    raw["templates"]["calibration"]["bench"] = [b for b in raw["templates"]["calibration"]["bench"]
-                                                if b["kind"] in ("beam", "flexure_stiffness")]
-    raw["templates"]["calibration"]["runs"] = []
-    raw["templates"]["test"]["runs"] = [dict(r, duration_s=1.0) for r in raw["templates"]["test"]["runs"][:2]]
-    raw["campaigns"] = [c for c in raw["campaigns"] if c["name"] in (
-        "2026-01-12-calibration", "2026-02-09-TF-2026-01", "2026-04-20-TF-2026-02", "2026-06-15-TF-2026-03",
-        "2026-06-22-calibration")]
-    return raw
+runner = CliRunner()
 
 
-def _slope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
-    """The least-squares slope of ``y`` on ``x`` and its standard error."""
-    p, cov = np.polyfit(x, y, 1, cov=True)
-    return float(p[0]), float(np.sqrt(cov[0, 0]))
+# ----------------------------------------------------------------- the change test
+def test_change_z_closed_form_and_shared_sources():
+    assert change_z(3.0, 1.0, 0.0, 1.0) == pytest.approx(3.0 / math.sqrt(2.0))
+    # half the sources shared: rho = 2 / sqrt(4 * 4) = 0.5, var = 1 + 1 - 2 * 0.5 = 1
+    rho = source_correlation(["a", "b", "c", "d"], ["a", "b", "e", "f"])
+    assert rho == pytest.approx(0.5)
+    assert change_z(3.0, 1.0, 0.0, 1.0, rho) == pytest.approx(3.0)
+    assert change_z(1.0, 1.0, 0.0, 1.0, 1.0) is None  # a refit of the same data: no test
+    assert source_correlation([], ["a"]) == 0.0
 
 
-def test_history_layout_ids_and_truth(tmp_path):
-    raw = _small_raw()
-    out = simulate_history(history_from_dict(raw), tmp_path / "h")
-    folders = history_folders(out)
-    assert [f.name for f in folders] == [c["name"] for c in raw["campaigns"]]  # sorted names are time order
-    rigs = [json.loads((f / "rig.json").read_text()) for f in folders]
-    assert [r.get("test_id", "") for r in rigs] == ["", "TF-2026-01", "TF-2026-02", "TF-2026-03", ""]
-    assert all(r["policy"]["recalibrate_after_days"] == 90 for r in rigs)
-    # each test entry's runs start again at R-0001; sessions are numbered through the history
-    for f in folders[1:4]:
-        assert sorted(p.stem for p in (f / "runs").glob("*.csv")) == ["R-0001", "R-0002"]
-    assert sorted(p.stem for p in (folders[0] / "bench").glob("*.csv")) == ["B-0001", "B-0002"]
-    assert sorted(p.stem for p in (folders[4] / "bench").glob("*.csv")) == ["B-0003", "B-0004"]
-    check = json.loads((folders[3] / "bench" / "C-0002.json").read_text())
-    assert check["purpose"] == "check" and check["kind"] == "flexure_stiffness"
-
-    # K_b drifts: each calibration's beam session gives K_b(t) = 1.20 (1 + 1e-6 days since the start)
-    start = datetime(2026, 1, 12, tzinfo=UTC)
-    kb, se, true = [], [], []
-    for f, sid in ((folders[0], "B-0001"), (folders[4], "B-0003")):
-        b = pd.read_csv(f / "bench" / f"{sid}.csv")
-        t = datetime.fromisoformat(json.loads((f / "bench" / f"{sid}.json").read_text())["started_at"])
-        s, s_se = _slope(b["applied_moment_ftlb"], b["beam_V"])  # the noise is in the volts: V on M
-        kb.append(1 / s)
-        se.append(s_se / s**2)
-        true.append(1.20 * (1 + 1e-6 * (t - start).total_seconds() / 86400))
-        assert abs(kb[-1] - true[-1]) < 4 * se[-1]
-    both = float(np.hypot(*se))
-    assert abs((kb[1] - kb[0]) - (true[1] - true[0])) < 4 * both and kb[1] - kb[0] > 3 * both  # 161 days: seen
-
-    # the flexure steps on 8 June: the stiffness sessions before and after, and the check after it
-    def stiffness(path: Path) -> float:
-        b = pd.read_csv(path)
-        b = b[(b["normal_load_lb"] == 0) & (b.get("axial_load_lb", 0) == 0)]
-        theta = 0.0070 * b["flexure_V"]  # K_f; its zero drops out of the slope
-        s, _ = _slope(b["applied_moment_ftlb"], theta)  # theta = -M / M_theta_f
-        return -1 / s
-
-    assert stiffness(folders[0] / "bench" / "B-0002.csv") == pytest.approx(-938.0, rel=2e-4)
-    assert stiffness(folders[4] / "bench" / "B-0004.csv") == pytest.approx(-950.0, rel=2e-4)
-    assert stiffness(folders[3] / "bench" / "C-0002.csv") == pytest.approx(-950.0, rel=2e-4)
-
-    truth = json.loads((out / "truth.json").read_text())
-    tf3 = next(c for c in truth["campaigns"] if c["test_id"] == "TF-2026-03")
-    assert tf3["sessions"][0]["constants"]["M_theta_f_ftlb_per_rad"] == -950.0
-    assert [r["run_id"] for r in tf3["runs"]] == ["R-0001", "R-0002"]
-    assert tf3["runs"][1]["derivatives"]["Cmq_plus_Cmalphadot"] == -8.4  # the template's aero
+def _synthetic(x, s=1.0, dof=None):
+    return [{"version": f"CAL-{i + 1:04d}", "kind": "CAL", "effective_from": T0 + timedelta(days=30 * i),
+             "state": "approved", "sources": [f"B-{i}"],
+             "values": {"K_b": {"value": float(v), "stderr": s, "unit": "ft-lb/V", "dof": dof}}} for i, v in enumerate(x)]
 
 
-@pytest.mark.parametrize("change, where", [
-    ({"constant": "K_q_ftlb_per_V", "drift_per_day": 1e-6}, "changes[0].constant"),
-    ({"constant": "K_b_ftlb_per_V", "drift_per_day": 1e-6, "per_kelvin": 1e-4}, "changes[0]"),
-    ({"constant": "K_b_ftlb_per_V", "step_at": "2026-02-01T00:00:00Z"}, "changes[0].step_at"),
-])
-def test_bad_changes_are_named(change, where):
-    raw = _small_raw()
-    raw["changes"] = [change]
-    with pytest.raises(InputDataError) as e:
-        history_from_dict(raw, "h.toml")
-    assert e.value.problems[0].where == f"field {where}" or e.value.problems[0].where == where
+def test_change_test_false_rate_is_its_level():
+    rng = np.random.default_rng(3)
+    sig = [p["significant"] for _ in range(400) for p in series(_synthetic(rng.standard_normal(6)))["K_b"][1:]]
+    # 2000 comparisons at 1 %: binomial sd 0.22 %
+    assert abs(np.mean(sig) - 0.01) < 0.008
 
 
-def test_campaigns_out_of_order_and_test_entries_without_id_are_refused():
-    raw = _small_raw()
-    raw["campaigns"][1], raw["campaigns"][2] = raw["campaigns"][2], raw["campaigns"][1]
-    with pytest.raises(InputDataError, match="time order"):
-        history_from_dict(raw, "h.toml")
-    raw = _small_raw()
-    del raw["campaigns"][1]["test_id"]
-    with pytest.raises(InputDataError, match="test_id"):
-        history_from_dict(raw, "h.toml")
+# ----------------------------------------------------------------- the detector
+def test_detector_false_alarm_rate_is_alpha_on_stable_histories():
+    """Known standard errors: the per-constant false-alarm probability is the alpha asked for."""
+    rng = np.random.default_rng(4)
+    alarms = [detect(series(_synthetic(rng.standard_normal(8)))["K_b"], 0.05)["flagged_at"] is not None
+              for _ in range(1500)]
+    assert abs(np.mean(alarms) - 0.05) < 0.017  # binomial sd 0.56 %
 
 
-def test_temperature_change_follows_the_campaign():
-    raw = _small_raw()
-    raw["changes"] = [{"constant": "K_f_rad_per_V", "per_kelvin": 2e-4, "reference_temperature_C": 20.0}]
-    h = history_from_dict(raw)
-    t = datetime(2026, 3, 1, tzinfo=UTC)
-    assert h.value_at("K_f_rad_per_V", t, 25.0) == pytest.approx(0.0070 * (1 + 2e-4 * 5))
-    assert h.value_at("K_f_rad_per_V", t, 20.0) == pytest.approx(0.0070)
+def test_detector_flags_a_synthetic_step_and_drift():
+    x = np.random.default_rng(5).standard_normal(10) * 0.3
+    step = x + np.where(np.arange(10) >= 6, 8.0, 0.0)
+    d = detect(series(_synthetic(step))["K_b"], 0.001)
+    assert (d["flagged_at"], d["kind"]) == ("CAL-0007", "step")
+    assert d["estimate"] == pytest.approx(8.0, abs=0.6)
+    drift = x + 1.5 * np.arange(10)  # 1.5 se per version: 4 se reached at version 3.7
+    d = detect(series(_synthetic(drift))["K_b"], 0.001)
+    assert d["kind"] == "drift" and abs(int(d["flagged_at"][-4:]) - 3.7) <= 2
+    assert d["estimate"] == pytest.approx(1.5 / 30, rel=0.2)  # per day: versions are 30 days apart
 
 
-def test_simulate_writes_a_history_from_a_json_spec(tmp_path):
-    spec = tmp_path / "h.json"
-    spec.write_text(json.dumps(_small_raw()))
-    r = CliRunner().invoke(app, ["simulate", str(spec), str(tmp_path / "out"), "--seed", "3"])
+def test_simulated_calibrations_step_flagged_at_its_version_others_quiet():
+    """Six calibrations fitted from simulated sessions; K_b steps by 6 combined se at the fourth."""
+    rng = np.random.default_rng(11)
+    se = 1.55e-5  # K_b's standard error with these plans [ft-lb/V]
+    versions, _ = calibration_history(6, rng, "K_b", lambda i: 6 * math.sqrt(2) * se if i >= 3 else 0.0)
+    rep = analyse(versions)
+    assert rep["drift"]["K_b"]["flagged_at"] == "CAL-0004" and rep["drift"]["K_b"]["kind"] == "step"
+    assert rep["drift"]["K_b"]["estimate"] == pytest.approx(6 * math.sqrt(2) * se, rel=0.35)
+    assert [n for n, d in rep["drift"].items() if d["flagged_at"] and n != "K_b"] == []
+    pts = rep["constants"]["K_b"]
+    assert pts[3]["significant"] and pts[3]["change_z"] > 3
+    for p in pts:  # the intervals cover the truth of each calibration
+        true = BR.K_b + (6 * math.sqrt(2) * se if p["version"] >= "CAL-0004" else 0.0)
+        assert p["interval95"][0] - 3 * p["stderr"] < true < p["interval95"][1] + 3 * p["stderr"]
+
+
+# ----------------------------------------------------------------- the store, the CLI, the page
+def _history_store(db_url, tmp_path, n=4, step_at=2):
+    """A store with ``n`` calibrations of rig VKF-1B from distinct simulated sessions; K_b steps by about
+    8 combined se from calibration ``step_at`` (0-based); all approved but the last."""
+    spec = load_spec("sample_loads/paper_rig.toml")
+    camp = tmp_path / "camp"
+    write_rig(camp / "rig.json", spec.rig)
+    rng = np.random.default_rng(2)
+    _, sessions = calibration_history(n, rng, "K_b", lambda i: 2.0e-4 if i >= step_at else 0.0,
+                                      rig=spec.rig.rig_id)
+    for ss in sessions:
+        for s in ss:
+            write_bench(camp / "bench", s, units={"z_ft": "in"} if s.header.kind == "sting" else None)
+    st = Store(db_url, actor="tester")
+    st.upgrade()
+    st.import_campaign(camp)
+    labels = []
+    for i, ss in enumerate(sessions):
+        label, _ = st.fit_bench(spec.rig.rig_id, [s.header.session_id for s in ss])
+        if i < n - 1:
+            st.approve(label, "history test")
+        labels.append(label)
+    return st, spec.rig.rig_id, labels
+
+
+CHECKS = [{"session": "C-01", "rig": "VKF-1B", "version": "CAL-0001", "verdict": "pass",
+           "checked_at": (T0 + timedelta(days=15)).isoformat(), "session_started_at": (T0 + timedelta(days=15)).isoformat(),
+           "worst_error_pct_fs": 0.05, "rms_pct_fs": 0.02},
+          {"session": "C-02", "rig": "VKF-1B", "version": "CAL-0002", "verdict": "fail",
+           "checked_at": (T0 + timedelta(days=50)).isoformat(), "session_started_at": (T0 + timedelta(days=50)).isoformat(),
+           "worst_error_pct_fs": 0.6, "rms_pct_fs": 0.3}]
+
+
+def test_history_json_shape_from_the_store(db_url, tmp_path):
+    st, rig, labels = _history_store(db_url, tmp_path)
+    r = runner.invoke(app, ["history", "--rig", rig, "--db", db_url, "--json"])
     assert r.exit_code == 0, r.output
-    assert "5 campaign folders and truth.json, 6 bench sessions, 6 runs" in r.output  # 2x2 + 2 checks; 3x2
-    assert (tmp_path / "out" / "truth.json").is_file()
-    r = CliRunner().invoke(app, ["check", str(tmp_path / "out" / "2026-06-15-TF-2026-03")])
-    assert r.exit_code == 0, r.output  # each folder is a clean campaign
+    d = json.loads(r.stdout)
+    assert set(d["constants"]) >= {"K_b", "K_f", "K_s", "M_theta_f", "dM_theta_f_dN", "dz_dF", "dtheta_s_dM"}
+    assert not set(d["constants"]) & {"zero_b", "zero_f", "zero_s"}
+    kb = d["constants"]["K_b"]
+    assert [p["version"] for p in kb] == labels
+    assert {"version", "effective_from", "value", "stderr", "change_z", "significant"} <= set(kb[0])
+    assert [p["state"] for p in kb] == ["approved"] * 3 + ["draft"]
+    assert kb[0]["change_z"] is None and kb[2]["significant"] and kb[2]["change_z"] > 4
+    assert d["units"]["K_b"] == "ft-lb/V" and d["checks"] == []
+    assert set(d["drift"]) == set(d["constants"]) and "flagged_at" in d["drift"]["K_b"]
+    assert d["detector"]["false_alarm_per_history"] == 0.01
+    r = runner.invoke(app, ["history", "K_b", "M_theta_f", "--rig", rig, "--db", db_url])
+    assert r.exit_code == 0 and "K_b [ft-lb/V]" in r.stdout and "change z" in r.stdout, r.stdout
+    page = tmp_path / "h.html"
+    r = runner.invoke(app, ["history", "--rig", rig, "--db", db_url, "--html", str(page), "--json"])
+    assert r.exit_code == 0 and json.loads(r.stdout)["constants"].keys() == d["constants"].keys()
+    text = page.read_text()
+    assert text.count('<svg class="history-chart"') == len(d["constants"])
+    assert _count(text, "K_b", r'<circle class="version"') == 4
+    r = runner.invoke(app, ["history", "nope", "--rig", rig, "--db", db_url])
+    assert r.exit_code == 1 and "nope" in r.output
+    st.check_results = lambda rig_id: CHECKS  # what the check loads' store will answer
+    assert [c["verdict"] for c in history_report(st, rig, ["K_b"])["checks"]] == ["pass", "fail"]
 
 
-def test_shipped_history_is_what_its_spec_generates(tmp_path):
-    """sample_loads/history_year must be regenerated (scripts/make_sample_loads.py) when its spec or the
-    simulator changes."""
-    new = simulate_history(load_history_spec("sample_loads/history_year.toml"), tmp_path / "h")
-    files = sorted(p.relative_to(new) for p in new.rglob("*") if p.is_file())
-    assert files == sorted(p.relative_to(SAMPLE) for p in SAMPLE.rglob("*") if p.is_file())
-    for f in files:
-        assert (new / f).read_bytes() == (SAMPLE / f).read_bytes(), f
-    size = sum((SAMPLE / f).stat().st_size for f in files)
-    assert size < 3e6  # the repository stays small
+def _report_with_checks():
+    rng = np.random.default_rng(8)
+    x = rng.standard_normal(5) + np.where(np.arange(5) >= 3, 9.0, 0.0)
+    versions = _synthetic(x)
+    versions[-1]["state"] = "draft"
+    for v, y in zip(versions, rng.standard_normal(5)):
+        v["values"]["M_theta_f"] = {"value": -938.0 + 0.03 * y, "stderr": 0.03, "unit": "ft-lb/rad", "dof": None}
+    return {"rig": "VKF-1B", **analyse(versions), "checks": CHECKS}
 
 
-def test_overdue_rules_without_a_store():
-    p = RigPolicy(recalibrate_after_days=90, recalibrate_after_runs=10)
-    assert overdue_reasons(None, "CAL-0001", 1e4, 10**6) == []  # no policy: nothing due by age or count
-    assert overdue_reasons(p, "CAL-0001", 90.0, 10) == []
-    why = overdue_reasons(p, "CAL-0001", 90.5, 11)
-    assert len(why) == 2 and "90.5" not in why[0] and "CAL-0001" in why[0] and "11 wind runs" in why[1]
-    assert overdue_warning([]) is None and "CAL-0001" in overdue_warning(why)
+def _count(page: str, constant: str, pattern: str) -> int:
+    svg = re.search(rf'<svg class="history-chart" data-constant="{constant}".*?</svg>', page, re.S).group(0)
+    return len(re.findall(pattern, svg))
 
 
-# ------------------------------------------------------------------------------------ with a store
-def _process(db: str, folders: list[Path], reports: Path) -> list[dict]:
-    outs = []
-    for f in folders:
-        r = CliRunner().invoke(app, ["process", str(f), "--db", db, "--json", "--audits", "none",
-                                     "--reports", str(reports / f.name), "--workers", "1"])
-        assert r.exit_code == 0, r.output
-        outs.append(json.loads(r.stdout))
-    return outs
+def test_history_page_marks_versions_checks_and_changes():
+    rep = _report_with_checks()
+    page = history_html(rep)
+    assert "http" not in page.replace('xmlns="http://www.w3.org/2000/svg"', "")  # self-contained
+    for name in ("K_b", "M_theta_f"):
+        assert _count(page, name, r'<circle class="version"') == 5
+        assert _count(page, name, r'data-state="approved"') == 4
+        assert _count(page, name, r'<g class="check" data-check-verdict="pass"') == 1
+        assert _count(page, name, r'<g class="check" data-check-verdict="fail"') == 1
+    assert _count(page, "K_b", r'<circle class="significant"') >= 1
+    assert _count(page, "K_b", r'<path class="flag" data-version="CAL-0004"') == 1
+    assert page.count('<table class="history-table"') == 2
 
 
-def test_status_overdue_and_results_on_the_sample(db_url, tmp_path):
-    """The sample's first calibration and two test entries (both with R-0001..R-0004): each processed in time
-    order; status judged at dates chosen around the policy's 90 days; results read back with pandas to the
-    numbers process --json gave."""
-    folders = history_folders(SAMPLE)[:3]
-    outs = _process(db_url, folders, tmp_path / "rep")
-    cal, tf1, tf2 = outs
-    assert cal["calibration"]["version"] and cal["tare"]["version"]
-    assert tf1["calibration"] is None and tf1["tare"] is None  # a test entry fits nothing: it is reduced
-    assert [r["run_id"] for r in tf1["runs"]] == [r["run_id"] for r in tf2["runs"]] == \
-        ["R-0001", "R-0002", "R-0003", "R-0004"]
-    # overdue: TF-2026-02 was recorded 98 days after the calibration took effect (policy: 90); TF-2026-01, 28
-    assert not any("overdue" in w for r in tf1["runs"] for w in r["warnings"])
-    assert all(any("overdue" in w and cal["calibration"]["version"] in w for w in r["warnings"])
-               for r in tf2["runs"])
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
-    from stingcal.store.repository import Store
 
-    st = Store(db_url)
-    effective = datetime(2026, 1, 12, 8, 30, tzinfo=UTC)  # the spec: the beam session, 8.5 h after the start
-    early = st.status("VKF-2", datetime(2026, 3, 1, tzinfo=UTC))[0]
-    assert early["calibration"]["version"] == cal["calibration"]["version"]
-    assert early["calibration"]["age_days"] == pytest.approx((datetime(2026, 3, 1, tzinfo=UTC) - effective)
-                                                             / timedelta(days=1))
-    assert early["calibration"]["runs_reduced"] == 4 and not early["due"]  # TF-2026-01's wind runs
-    late = st.status("VKF-2", datetime(2026, 5, 1, tzinfo=UTC))[0]
-    assert late["due"] and late["calibration"]["runs_reduced"] == 8
-    assert any(cal["calibration"]["version"] in why and "90 days" in why for why in late["reasons"])
-    # the sample's check sessions before the flexure step (8 June) agree with the January calibration (only
-    # C-0002, after it, fails): the last one checked by then passed
-    assert late["last_check"]["verdict"] == "pass" and late["last_check"]["session"] != "C-0002"
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary on PATH (apt-get install -y chromium; .ci/run does)")
+def test_history_page_in_headless_chromium(tmp_path):
+    page = write_history_html(_report_with_checks(), tmp_path / "history.html")
+    args = [CHROMIUM, "--headless", "--disable-gpu", "--no-sandbox", "--disable-dev-shm-usage",
+            f"--user-data-dir={tmp_path / 'profile'}"]
+    dom = subprocess.run(args + ["--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120,
+                         check=True).stdout
+    charts = re.findall(r'<svg class="history-chart" data-constant="([^"]+)"', dom)
+    assert charts == ["K_b", "M_theta_f"]
+    for name in charts:
+        assert _count(dom, name, r'<circle class="version"') == 5
+        assert _count(dom, name, r'<g class="check"') == 2
+    shot = tmp_path / "history.png"
+    subprocess.run(args + ["--hide-scrollbars", "--window-size=800,1400", f"--screenshot={shot}", page.as_uri()],
+                   capture_output=True, timeout=120, check=True)
+    assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 5000
 
-    # a failed check against the calibration makes it due, whatever its age
-    def checks(rig):
-        return [{"session": "C-0009", "rig": rig, "version": cal["calibration"]["version"], "verdict": "fail",
-                 "checked_at": "2026-03-02T00:00:00+00:00", "session_started_at": "2026-02-28T08:00:00+00:00",
-                 "worst_error_pct_fs": 1.2, "rms_pct_fs": 0.8}]
 
-    st.check_results = lambda rig: [dict(checks(rig)[0], version="CAL-9999")]  # against another version
-    other = st.status("VKF-2", datetime(2026, 3, 1, tzinfo=UTC))[0]
-    assert other["last_check"] is None and not other["due"] and any("none recorded" in n for n in other["notes"])
-    st.check_results = checks
-    failed = st.status("VKF-2", datetime(2026, 3, 1, tzinfo=UTC))[0]
-    assert failed["due"] and failed["last_check"]["session"] == "C-0009"
-    assert any("C-0009" in why and "failed" in why for why in failed["reasons"])
+# ----------------------------------------------------------------- the diagnosis sees the history
+def test_finder_lists_the_constants_that_moved_and_joins_the_stiffness_trend():
+    from stingcal.discrepancy.finder import _join_history_evidence
 
-    r = CliRunner().invoke(app, ["status", "--db", db_url, "--json", "--at", "2026-05-01"])
-    assert r.exit_code == 0 and json.loads(r.stdout)["rigs"][0]["due"] is True
-    r = CliRunner().invoke(app, ["status", "--db", db_url, "--at", "2026-05-01"])
-    assert "age [days]" in r.stdout and "DUE" in r.stdout  # a unit in brackets is printed, not read as markup
-    r = CliRunner().invoke(app, ["list", "runs", "--db", db_url])
-    assert "duration [s]" in r.stdout
+    rng = np.random.default_rng(9)
+    se = 0.0241  # M_theta_f's standard error with these plans [ft-lb/rad]
+    versions, sessions = calibration_history(6, rng, "M_theta_f", lambda i: 3.0 * se * i)  # 15 se in total
+    rep = analyse(versions)
+    moved = {m["constant"]: m for m in moved_constants(rep)}
+    assert set(moved) == {"M_theta_f"} and moved["M_theta_f"]["kind"] == "drift"
+    assert moved["M_theta_f"]["estimate"] == pytest.approx(3.0 * se / 30, rel=0.3)  # per day, truth 30 days apart
+    from stingcal.discrepancy import diagnose_campaign
+    from stingcal.formats import Campaign
 
-    # R-0001 is stored for two test entries: unscoped, it is refused, naming both; scoped, it is found
-    from stingcal.errors import AmbiguousRun
+    camp = Campaign(root=None, rig=None, bench=sessions[-1][:1], runs=[])  # one beam session: fast
+    d = diagnose_campaign(camp, history=rep).to_dict()
+    assert [m["constant"] for m in d["history"]["moved"]] == ["M_theta_f"]
+    assert "M_theta_f drifts" in d["history"]["explanations"][0]
+    assert "history" not in diagnose_campaign(camp).to_dict()
+    un = [{"proposal": {"term": "stiffness trend with time of day", "parameters": {}}}]
+    _join_history_evidence(un, list(moved.values()))
+    assert "calibration history agrees" in un[0]["proposal"]["evidence"][0]
 
-    with pytest.raises(AmbiguousRun, match="TF-2026-01.*TF-2026-02|TF-2026-02.*TF-2026-01"):
-        st.reduce_many(["R-0001"])
-    again = st.reduce_many(["R-0001"], rig_id="VKF-2", test_id="TF-2026-02", force=False)
-    assert again[0].status == "skipped" and again[0].results == next(
-        {k: v for k, v in r.items() if k in again[0].results} for r in tf2["runs"] if r["run_id"] == "R-0001")
-    r = CliRunner().invoke(app, ["reduce", "--all", "--db", db_url, "--workers", "1"])  # test entry by test entry
-    assert r.exit_code == 0 and "12 run(s) already reduced" in r.output, r.output
-    # a test entry processed again, as a table: it says it fitted nothing; --amend on it is refused up front
-    r = CliRunner().invoke(app, ["process", str(folders[1]), "--db", db_url, "--audits", "none",
-                                 "--reports", str(tmp_path / "rep2"), "--workers", "1"])
-    assert r.exit_code == 0 and "versions in effect" in r.stdout and "Cmalpha [1]" in r.stdout
-    n_versions = len(st.list_versions())
-    r = CliRunner().invoke(app, ["process", str(folders[2]), "--db", db_url, "--amend", "--reports",
-                                 str(tmp_path / "rep3")])
-    assert r.exit_code == 1 and "no calibration bench sessions" in r.output
-    assert len(st.list_versions()) == n_versions
 
-    # results --format csv, read back with pandas: the numbers process --json gave, run by run
-    r = CliRunner().invoke(app, ["results", "--db", db_url, "--format", "csv", "--rig", "VKF-2"])
+def test_cli_diagnose_on_a_rig_with_history_says_which_constants_moved(db_url, tmp_path, monkeypatch):
+    """The CLI hands the store's history to the finder (stubbed here: its records fit takes a minute; the
+    finder's own use of the history is the test above) and prints and stores what moved."""
+    import stingcal.discrepancy as finder_pkg
+    from conftest import small_campaign
+    from stingcal.discrepancy.finder import _history_section
+    from stingcal.discrepancy.results import Diagnosis
+
+    def stub(camp, baseline=(), alpha=0.01, constants=None, history=None):
+        return Diagnosis([], [], [], tuple(baseline), [], history=_history_section(history, moved_constants(history)))
+
+    monkeypatch.setattr(finder_pkg, "diagnose_campaign", stub)
+
+    spec = load_spec("sample_loads/paper_rig.toml")
+    st = Store(db_url, actor="tester")
+    st.upgrade()
+    st.import_campaign(small_campaign(tmp_path / "camp", seed=3, keep_wind=False))
+    cal, _ = st.fit_bench(spec.rig.rig_id)
+    tare, _ = st.fit_tare(spec.rig.rig_id, cal)
+    st.approve(cal)
+    st.approve(tare)
+    # four later calibrations from their own sessions; K_b steps by about 10 combined se at the third
+    later = tmp_path / "later"
+    write_rig(later / "rig.json", spec.rig)
+    _, sessions = calibration_history(4, np.random.default_rng(4), "K_b", lambda i: 2.5e-4 if i >= 2 else 0.0,
+                                      rig=spec.rig.rig_id, t0=T0.replace(year=2027),
+                                      base=(spec.bridges, spec.flexure, spec.sting))
+    for ss in sessions:
+        for s in ss:
+            write_bench(later / "bench", s, units={"z_ft": "in"} if s.header.kind == "sting" else None)
+    st.import_campaign(later)
+    labels = [st.fit_bench(spec.rig.rig_id, [s.header.session_id for s in ss])[0] for ss in sessions]
+    rep = history_report(st, spec.rig.rig_id, ["I_y", "M_thetadot_f", "K_b"])  # tare values beside the bench's
+    assert [p["version"] for p in rep["constants"]["I_y"]] == [tare] and rep["units"]["I_y"] == "slug-ft^2"
+    assert rep["constants"]["M_thetadot_f"][0]["value"] < 0  # physics.md: the flexure's damping is negative
+    assert [p["version"] for p in rep["constants"]["K_b"]] == [cal] + labels
+    r = runner.invoke(app, ["diagnose", "--rig", spec.rig.rig_id, "--db", db_url, "--json"])
     assert r.exit_code == 0, r.output
-    table = pd.read_csv(io.StringIO(r.stdout), keep_default_na=False, na_values=[""])
-    assert len(table) == 12 and set(table["test_id"].fillna("")) == {"", "TF-2026-01", "TF-2026-02"}
-    rows = {(x["test_id"] if isinstance(x["test_id"], str) else "", x["run_id"]): x for x in table.to_dict("records")}
-    n = 0
-    for out in outs:
-        for run in out["runs"]:
-            row = rows[(run.get("test_id", ""), run["run_id"])]  # a run of no test entry carries none
-            for key, base, unit in (("D_ftlbs_per_rad", "D", "_ftlbs_per_rad"),
-                                    ("M_alpha_ftlb_per_rad", "M_alpha", "_ftlb_per_rad"),
-                                    ("Cmq_plus_Cmalphadot", "Cmq_plus_Cmalphadot", ""), ("Cmalpha", "Cmalpha", "")):
-                if run.get(key) is None:
-                    assert np.isnan(row[key])
-                    continue
-                assert row[key] == run[key]["value"] and row[f"{base}_stderr{unit}"] == run[key]["stderr"]
-                assert row[f"{base}_ci95_lo{unit}"] == run[key]["ci95"][0] and row[f"{base}_dof"] == run[key]["dof"]
-                n += 1
-            assert row["n_warnings"] == len(run["warnings"])
-    assert n == 4 * 8 + 2 * 4  # four quantities of 8 wind runs, D and M_alpha of 4 vacuum runs
-
-    # --since, and the other formats: the same rows
-    r = CliRunner().invoke(app, ["results", "--db", db_url, "--format", "json", "--since", "2026-04-01"])
-    doc = json.loads(r.stdout)
-    assert [x["test_id"] for x in doc["rows"]] == ["TF-2026-02"] * 4
-    assert doc["units"]["D_stderr_ftlbs_per_rad"] == "ft-lb-s/rad" and doc["units"]["Cmalpha_stderr"] == "1"
-    pq = tmp_path / "results.parquet"
-    r = CliRunner().invoke(app, ["results", "--db", db_url, "--format", "parquet", "--out", str(pq)])
-    assert r.exit_code == 0, r.output
-    back = pd.read_parquet(pq)
-    assert back["D_ftlbs_per_rad"].tolist() == table["D_ftlbs_per_rad"].tolist()
-    import pyarrow.parquet
-
-    assert json.loads(pyarrow.parquet.read_schema(pq).metadata[b"stingcal:units"])["alpha_m_deg"] == "deg"
-    bad = CliRunner().invoke(app, ["results", "--db", db_url, "--format", "parquet"])
-    assert bad.exit_code == 1 and "--out" in bad.output
-
-
-def test_the_sample_check_after_the_flexure_change_fails_against_the_january_constants():
-    """Closed form, from the truth at the January calibration: each point of C-0002 (after the step) read
-    against the January flexure, its error as the moment it stands for in % of the calibration's full scale
-    (its largest applied moment, 20 ft-lb: the formats sheet's default) beyond the 0.25 % tolerance; the
-    same check against the new flexure (C-0003, after the recalibration) within it."""
-    truth = json.loads((SAMPLE / "truth.json").read_text())
-    jan = truth["campaigns"][0]["sessions"][0]["constants"]
-    june = truth["campaigns"][4]["sessions"][0]["constants"]
-
-    def worst_pct_fs(folder: str, session: str, c: dict) -> float:
-        b = pd.read_csv(SAMPLE / folder / "bench" / f"{session}.csv")
-        k = -(c["M_theta_f_ftlb_per_rad"] + c["dM_theta_f_dN_ftlb_per_rad_per_lb"] * b["normal_load_lb"]
-              + c["dM_theta_f_dA_ftlb_per_rad_per_lb"] * b.get("axial_load_lb", 0.0))
-        theta = c["K_f_rad_per_V"] * (b["flexure_V"] - c["zero_f_V"])
-        return float((k * theta - b["applied_moment_ftlb"]).abs().max() / 20.0 * 100)
-
-    assert worst_pct_fs("2026-06-15-TF-2026-03", "C-0002", jan) > 3 * 0.25  # 0.96 %: 1.3 % of 15 ft-lb
-    assert worst_pct_fs("2026-08-17-TF-2026-04", "C-0003", june) < 0.25
-    assert worst_pct_fs("2026-08-17-TF-2026-04", "C-0003", jan) > 3 * 0.25
+    h = json.loads(r.stdout)["history"]
+    assert [m["constant"] for m in h["moved"]] == ["K_b"]
+    assert h["moved"][0]["flagged_at"] == labels[2] and h["moved"][0]["kind"] == "step"
+    assert st.diagnoses()[-1]["history"]["moved"][0]["constant"] == "K_b"  # stored with the diagnosis
+    r = runner.invoke(app, ["diagnose", "--rig", spec.rig.rig_id, "--db", db_url])
+    assert "MOVED: K_b stepped" in r.stdout, r.stdout

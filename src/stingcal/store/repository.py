@@ -26,6 +26,7 @@ from .db import (DEFAULT_DB, HEAD_REVISION, check_schema, current_revision, make
 from .catalog import Catalog, parse_label
 from .checks import CheckMixin, describe_failure, failed_checks, judged_by
 from .evidence import EvidenceMixin
+from .history import HistoryMixin
 from .identity import RunKey, entry_text, resolve_runs
 from .importing import ImportMixin, ImportReport
 from .reducing import Lookup, Reduced, ReductionMixin
@@ -50,7 +51,8 @@ __all__ = ["Store", "ImportReport", "Lookup", "Reduced"]
 _state = state_of
 
 
-class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, CheckMixin, StatusMixin, ResultsMixin):
+class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, CheckMixin, StatusMixin, ResultsMixin,
+            HistoryMixin):
     """The calibration store at a SQLite path or SQLAlchemy URL.
 
     Parameters
