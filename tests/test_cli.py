@@ -132,6 +132,13 @@ def test_demo_processes_the_sample_into_a_fresh_store(tmp_path):
         assert abs(z) > 10 if run.get("test_id") == "TF-2026-03" else abs(z) < 3, (run.get("test_id"), run["run_id"], z)
         assert any("overdue" in w for w in run["warnings"]) == (run.get("test_id") in ("TF-2026-02", "TF-2026-03"))
     assert h["status"][0]["rig_id"] == "VKF-2" and h["status"][0]["calibration"]["runs_reduced"] == 4
+    # and the history says what the sample's spec hides (sample_loads/history_year.toml): M_theta_f steps between
+    # the first and the second calibration (the flexure change of 8 June), K_b drifts; the check after the step fails
+    cals = [c["calibration"] for c in h["campaigns"] if c["calibration"]]
+    drift = h["history"]["drift"]
+    assert drift["M_theta_f"]["kind"] == "step" and drift["M_theta_f"]["flagged_at"] == cals[1]
+    assert drift["K_b"]["kind"] == "drift" and drift["K_b"]["flagged_at"] in cals[1:]
+    assert {c["session"]: c["verdict"] for c in h["history"]["checks"]}["C-0002"] == "fail"
     # run twice: the demo's store is recreated, not appended to (the paper rig alone, which an explicit
     # --campaign asks for: the year is the default sample's second part)
     r2 = runner.invoke(app, ["demo", "--json", "--reports", str(tmp_path / "rep"), "--db", str(tmp_path / "d.sqlite"),
