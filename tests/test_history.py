@@ -2,6 +2,7 @@
 the store's history report and its JSON, the HTML page (also as a real headless Chromium renders it)."""
 
 import json
+import os
 import math
 import re
 import shutil
@@ -179,8 +180,11 @@ def test_history_page_marks_versions_checks_and_changes():
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary on PATH (apt-get install -y chromium; .ci/run does)")
 def test_history_page_in_headless_chromium(tmp_path):
+    if CHROMIUM is None:
+        if os.environ.get("STINGCAL_TEST_BROWSER") or os.environ.get("CI"):
+            pytest.fail("no chromium binary on PATH in CI: .ci/run must install it (apt-get install -y chromium)")
+        pytest.skip("no chromium binary on PATH (apt-get install -y chromium; .ci/run does)")
     page = write_history_html(_report_with_checks(), tmp_path / "history.html")
     args = [CHROMIUM, "--headless", "--disable-gpu", "--no-sandbox", "--disable-dev-shm-usage",
             f"--user-data-dir={tmp_path / 'profile'}"]
