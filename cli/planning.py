@@ -119,8 +119,9 @@ def plan_records(rig: str = typer.Option(..., help="the rig in the store"),
                                             "this stored diagnosis left open (unresolved findings, uncertain "
                                             "channels, effects just below threshold), by predicted power"),
                  alpha: float = typer.Option(0.01, help="--decide: the diagnosis's campaign-wide level"),
-                 simulate: bool = typer.Option(False, "--simulate", help="--decide: do the records on the simulator "
-                                               "at H1's estimates and rerun the finder with them"),
+                 simulate: bool = typer.Option(False, "--simulate", help="check the plan on the simulator at the "
+                                               "estimates: the tare refitted (a target), or the finder rerun "
+                                               "with the records added (--decide)"),
                  repeats: int = typer.Option(100, help="--simulate: how many times (each reruns the finder: "
                                              "seconds each)"),
                  seed: int = typer.Option(0, help="the candidates' simulated noise"),
@@ -139,11 +140,8 @@ def plan_records(rig: str = typer.Option(..., help="the rig in the store"),
         _plan_decide(decide_plan(_store(db), rig, decide, runs, seed, alpha, repeats if simulate else 0),
                      out_file, as_json)
         return
-    if simulate:
-        raise InputDataError(Problem("--simulate", "plan records", "is for --decide here (a tare target's plan "
-                                     "states its prediction from the refitted tare)"))
 
-    d = records_plan(_store(db), rig, target, runs, seed).to_dict()
+    d = records_plan(_store(db), rig, target, runs, seed, repeats if simulate else 0).to_dict()
     cols = ("run_id", "technique", "condition", "frequency_ratio", "frequency_hz", "amplitude_deg", "duration_s",
             "sample_rate_hz", "stderr_after_predicted")
     if out_file:
@@ -172,6 +170,10 @@ def plan_records(rig: str = typer.Option(..., help="the rig in the store"),
     out.print(f"{d['target']}: standard error {d['stderr_before']:.3g} {u} now, {d['stderr_after_predicted']:.3g} {u} "
               f"predicted; the tare records' share {sh['tare_records_before']:.3g} -> {sh['tare_records_after']:.3g} "
               f"{u}, what records cannot change {sh['fixed']:.3g} {u}")
+    if "stderr_after_realised" in d:
+        out.print(f"simulated {d['simulation']['repeats']} times: {d['stderr_after_realised']:.3g} {u} realised "
+                  f"(+-{100 * d['realised_rel_uncertainty']:.0f} %) beside {d['stderr_after_predicted']:.3g} {u} "
+                  "predicted")
     for n in d["notes"]:
         err.print(f"note: {n}")
 

@@ -146,3 +146,41 @@ def test_decided_reads_a_rerun():
                        {"term": "channel_delay:sting_V", "effect": "channel_delay", "where": {}}], "unresolved": []}
     assert decided(hs["unresolved"], d2) == "H1"
     assert decided(hs["channel"], d2) == "H0"  # the rival channel decided
+
+
+def test_a_tare_records_plan_done_on_the_simulator_scatters_as_predicted():
+    """A rigid-sting rig's vacuum records, the tare fitted, one record planned for M_thetadot_f; the plan done 25
+    times with fresh noise and refitted: the realised scatter within 3 of its stated relative uncertainty of the
+    linear-propagation prediction (the tare fit's covariance with the planned record)."""
+    from datetime import timedelta
+
+    from stingcal.constants import Constants
+    from stingcal.formats import ModelInfo
+    from stingcal.plan.records import plan_records, simulate_records_plan
+    from stingcal.tare import tare_from_records
+
+    dyn = RigDynamics(body=Body(I_y=0.3, m=0.6, x_cg=0.3), flexure=Flexure(M_theta_f=-900.0, M_thetadot_f=-0.05))
+    br = Bridges(K_b=2.0, K_f=0.01, K_s=1.0)
+    w = math.sqrt(900 / 0.3)
+    model = ModelInfo(name="m", mass_slug=0.6, x_cg_ft=0.3, ref_area_ft2=0.1, ref_chord_ft=0.3, ref_span_ft=0.3)
+    t0 = datetime(2026, 12, 1, 9, tzinfo=timezone.utc)
+    rng = np.random.default_rng(5)
+    recs = []
+    for i, (tech, ratio) in enumerate((("forced", 0.8), ("forced", 0.95), ("forced", 1.1), ("free", None))):
+        hdr = RunHeader(run_id=f"R-{i + 1:04d}", rig_id="X", technique=tech, condition="vacuum",
+                        recorded_at=t0 + timedelta(minutes=10 * i), sample_rate_hz=500.0)
+        recs.append(simulate_record(dyn, br, hdr, duration_s=1.5, omega=(ratio or 0) * w, amplitude_rad=math.radians(1),
+                                    steady=True, sting_gage=False, noise_V=2e-3, rng=rng)[0])
+    cal = Constants(K_b=br.K_b, K_f=br.K_f, M_theta_f=-900.0, I_y=0.0, M_thetadot_f=0.0)
+    models = [model] * len(recs)
+    tf = tare_from_records(recs, models, cal, sting="none", terms=())
+    c = Constants(K_b=br.K_b, K_f=br.K_f, M_theta_f=-900.0, I_y=tf.I_y, M_thetadot_f=tf.M_thetadot_f)
+    plan = plan_records(recs, models, cal, c, {"M_thetadot_f": 1.0}, 0.0, target="M_thetadot_f", unit="ft-lb-s/rad",
+                        value=tf.M_thetadot_f, runs=1, sting="none")
+    assert plan.stderr_records_after < plan.stderr_records_before
+    sim = simulate_records_plan(recs, models, cal, c, {"M_thetadot_f": 1.0}, 0.0, plan.records, repeats=25, seed=1,
+                                sting="none")
+    ratio = sim["stderr_after_realised"] / plan.stderr_after_predicted
+    # (the prediction's noise comes from each record's thousands of samples: its own uncertainty is small)
+    bound = 3 * sim["realised_rel_uncertainty"]
+    assert abs(ratio - 1) < bound, (ratio, bound)

@@ -84,7 +84,9 @@ def one_case(job: dict) -> dict:
         out.update(state=state, findings=list(found), unresolved=[f["term"] for f in d["unresolved"]])
         if state == "decided":
             return out
-        plan, planned, st = plan_decide(camp, d, base, runs=2, seed=job["seed"])
+        # only the pairs that hold the true term are planned (each pair's plan is its own: the others do not change
+        # it); the plan knows nothing else of the truth
+        plan, planned, st = plan_decide(camp, d, base, runs=2, seed=job["seed"], only={term})
         out["pairs"] = [{"label": p["hypotheses"]["label"], "kind": p["hypotheses"]["kind"],
                          "power_after": p["power_after"], "records": [r["power_if"] for r in p["records"]]}
                         for p in plan.pairs]
@@ -103,7 +105,6 @@ def one_case(job: dict) -> dict:
         out["decided"] = res["decided"]
         out["right_rate"] = res["decided"][side] / res["repeats"]
         # the other pairs (a wrong term as H1): how often the records make the finder accept it
-        out["other_pairs"] = [pp["hypotheses"]["label"] for pp in plan.pairs if pp is not p]
     except Exception as exc:  # noqa: BLE001 - a benchmark counts failures, it never stops at one
         out["traceback"] = "".join(traceback.format_exception(exc))[-2000:]
     finally:
@@ -159,6 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/plan/decide_seed1.jsonl"))
+    ap.add_argument("--start", type=int, default=0, help="begin at this case (appending to --out)")
     ap.add_argument("--summary", type=Path, default=None, help="only print the figures of this JSON-lines file")
     a = ap.parse_args(argv)
     if a.summary:
@@ -175,8 +177,8 @@ def main(argv: list[str] | None = None) -> int:
                      "seed": int(rng.integers(1, 2**31)), "k": int(rng.integers(1, 3)), "repeats": a.repeats,
                      "folder": str(root / f"case-{i:04d}")})
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    with open(a.out, "w") as fh, ProcessPoolExecutor(a.workers) as ex:
-        for r in ex.map(one_case, jobs):
+    with open(a.out, "a" if a.start else "w") as fh, ProcessPoolExecutor(a.workers) as ex:
+        for r in ex.map(one_case, jobs[a.start:]):
             fh.write(json.dumps(r, default=str) + "\n")
             fh.flush()
             print(r["case"], r["effect"], r.get("state"), r.get("predicted_power"), r.get("right_rate"),

@@ -21,7 +21,7 @@ from ..store.repository import Store
 from .decide import check_decide, plan_decide
 from .bench import BenchPlanResult, plan_bench, points_by_kind, simulate_plan, template_sessions
 from .target import Target, constant_target, run_target
-from .records import RecordsPlan, plan_records, records_share
+from .records import RecordsPlan, plan_records, records_share, simulate_records_plan
 from .wind import WindPlan, plan_wind
 
 __all__ = ["PlanInputs", "calibration_in_effect", "plan_inputs", "bench_plan", "write_templates", "wind_plan",
@@ -144,9 +144,11 @@ def _tare_in_effect(store: Store, rig_id: str) -> str:
     return (max(approved, key=lambda v: (v["effective_from"], v["version"])) if approved else tares[-1])["version"]
 
 
-def records_plan(store: Store, rig_id: str, target: str | None = None, runs: int = 2, seed: int = 0) -> RecordsPlan:
+def records_plan(store: Store, rig_id: str, target: str | None = None, runs: int = 2, seed: int = 0,
+                 simulate: int = 0) -> RecordsPlan:
     """Vacuum records that shrink the tare records' share of ``target`` most (:func:`stingcal.plan.records.
-    plan_records`): ``KEY@RUN`` (default: the first wind run's damping derivative), ``I_y`` or ``M_thetadot_f``."""
+    plan_records`): ``KEY@RUN`` (default: the first wind run's damping derivative), ``I_y`` or ``M_thetadot_f``;
+    checked by ``simulate`` repeats (:func:`stingcal.plan.records.simulate_records_plan`) when that is not 0."""
     target = target or _default_target(store, rig_id)
     name, _, run_id = target.partition("@")
     if run_id:
@@ -173,6 +175,10 @@ def records_plan(store: Store, rig_id: str, target: str | None = None, runs: int
     plan = plan_records(recs, models, cal, c, g_tare, fixed, target=target, unit=unit, value=value, runs=runs,
                         plane=plane, sting=info["sting_source"], terms=terms, seed=seed)
     plan.notes.append(f"tare {tare} (calibration {cal_label}) refitted with its {len(recs)} records and each candidate")
+    if simulate:
+        plan.simulation = simulate_records_plan(recs, models, cal, c, g_tare, plan.stderr_fixed ** 2, plan.records,
+                                                repeats=simulate, seed=seed, plane=plane, sting=info["sting_source"],
+                                                terms=terms)
     return plan
 
 

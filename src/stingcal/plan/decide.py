@@ -287,9 +287,12 @@ def _power(h: Hypothesis, lam: float, p: int, dof: int) -> float:
 
 
 def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, ...], *, constants: Constants | None = None,
-                alpha: float = 0.01, runs: int = 2, seed: int = 0, label: str = "", max_pairs: int = 4
+                alpha: float = 0.01, runs: int = 2, seed: int = 0, label: str = "", max_pairs: int = 4,
+                only: set[str] | None = None
                 ) -> tuple[DecidePlan, list[tuple[Hypothesis, list[dict[str, Any]]]], dict[str, Any]]:
-    """Plan ``runs`` records per open pair of a diagnosis (greedy for the largest power).
+    """Plan ``runs`` records per open pair of a diagnosis (greedy for the largest power; each pair on its own).
+
+    ``only``: plan just the pairs that hold one of these terms (a pair's plan does not depend on the others).
 
     Returns the plan, the pairs with their planned specs, and the state :func:`check_decide` needs.
     """
@@ -302,7 +305,8 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
         raise InputDataError(Problem(str(campaign.root), "bench sessions / rig.json", "a records plan needs the "
                                      "rig and its bench constants"))
     route = _route_level(campaign, alpha)
-    hyps = open_hypotheses(diag, route, tuple(baseline))[:max_pairs]
+    hyps = [h for h in open_hypotheses(diag, route, tuple(baseline))
+            if only is None or {h.term, h.rival} & set(only)][:max_pairs]
     items = _record_items(campaign, c)
     src = _sting_source(campaign, c)
     fits: dict[tuple[str, ...], Any] = {}
@@ -362,8 +366,9 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
              "records simulated at the other's estimates; records added in the linearisation at those fits",
              "candidates are vacuum records (forced at ratios of omega_nf, free) at 1x and 2x the existing "
              "amplitude and duration; damper records and the unbalance weight are not varied",
-             "lambda_samples: what the record's raw samples could tell the two estimates apart by with everything "
-             "else known (an upper bound; the finder fits the demodulated phasors with nuisance parameters)",
+             "lambda_samples: the record's raw samples between the two models at their estimates, nothing refitted: "
+             "an upper bound on what any fit of the record can see, not a prediction (the finder fits the "
+             "demodulated phasors with every nuisance parameter free)",
              "power of nested pairs ignores the finder's leave-one-out check (an unresolved effect must also "
              "improve held-out records)"]
     if not hyps:

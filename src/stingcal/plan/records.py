@@ -28,7 +28,8 @@ from ..model import Body, Flexure, RigDynamics, Sting
 from ..simulator.records import Bridges, simulate_record
 from ..tare import tare_from_records
 
-__all__ = ["RecordsPlan", "FREQUENCY_RATIOS", "records_share", "candidate_records", "plan_records"]
+__all__ = ["RecordsPlan", "FREQUENCY_RATIOS", "records_share", "candidate_records", "plan_records",
+           "simulate_records_plan"]
 
 #: forced records' candidate frequencies, as a ratio of the vacuum mode ``omega_nf``
 FREQUENCY_RATIOS = (0.6, 0.8, 0.9, 1.1, 1.25, 1.5)
@@ -54,9 +55,14 @@ class RecordsPlan:
     stderr_fixed: float
     records: list[dict[str, Any]]
     notes: list[str] = field(default_factory=list)
+    #: :func:`simulate_records_plan`'s result, when the plan was checked
+    simulation: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"target": self.target, "unit": self.unit, "value": self.value, "stderr_before": self.stderr_before,
+        sim = {} if self.simulation is None else {
+            "stderr_after_realised": self.simulation["stderr_after_realised"],
+            "realised_rel_uncertainty": self.simulation["realised_rel_uncertainty"], "simulation": self.simulation}
+        return {**sim, "target": self.target, "unit": self.unit, "value": self.value, "stderr_before": self.stderr_before,
                 "stderr_after_predicted": self.stderr_after_predicted,
                 "shares": {"tare_records_before": self.stderr_records_before,
                            "tare_records_after": self.stderr_records_after, "fixed": self.stderr_fixed,
@@ -172,3 +178,55 @@ def plan_records(records: list[RunRecord], models: list[ModelInfo], cal: Constan
              "weight is not varied (the model's mass properties are the rig's)"]
     return RecordsPlan(target, unit, value, math.sqrt(v0 + var_fixed), math.sqrt(v + var_fixed), math.sqrt(v0),
                        math.sqrt(v), math.sqrt(var_fixed), chosen, notes)
+
+
+def simulate_records_plan(records: list[RunRecord], models: list[ModelInfo], cal: Constants, c: Constants,
+                          g_tare: dict[str, float], var_fixed: float, planned: list[dict[str, Any]], *,
+                          repeats: int = 100, seed: int = 0, plane: str = "pitch", sting: str = "measured",
+                          terms: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Do the plan on the simulator at the estimates ``c``: the tare's records (each at its own technique,
+    frequency, amplitude, duration, damper and noise) and the ``planned`` ones, ``repeats`` times with fresh
+    noise; the tare refitted each time with the bench constants ``cal`` held exact.  The scatter of
+    ``g_tare . (tare quantities)`` is the records' realised share [unit]; ``stderr_after_realised`` adds the
+    share records cannot change (``var_fixed`` [unit^2]); ``realised_rel_uncertainty`` is that scatter's own
+    relative standard error, ``1 / sqrt(2 (repeats - 1))``.  The tare's terms other than the sting's motion
+    are not simulated (the rig at the estimates is linear)."""
+    if repeats < 2:
+        raise InputDataError(Problem("--repeats", str(repeats), "simulate a plan at least twice to see its scatter"))
+    exact = replace(c, cov=None, cov_names=(), dof={})
+    cal_exact = replace(cal, cov=None, cov_names=(), dof={})
+    bridges = Bridges(K_b=c.K_b, K_f=c.K_f, K_s=c.K_s)
+    specs = []
+    for r, m in zip(records, models):
+        dm = demod_record(r.t_s, r.channels, r.header.technique)
+        forced = isinstance(dm, ForcedDemod)
+        specs.append((r.header, m, dm.omega if forced else 0.0, abs(dm.phasors["flexure_V"]) * abs(c.K_f),
+                      float(r.t_s[-1] - r.t_s[0] + 1.0 / r.header.sample_rate_hz),
+                      float(np.median(list(dm.noise_V.values()))), "sting_V" in r.channels))
+    last = max(r.header.recorded_at for r in records)
+    for i, d in enumerate(planned):
+        hdr = RunHeader(run_id=d["run_id"], rig_id=records[0].header.rig_id, technique=d["technique"],
+                        condition="vacuum", recorded_at=last + timedelta(hours=1 + i),
+                        sample_rate_hz=d["sample_rate_hz"], notes="planned by stingcal plan records")
+        specs.append((hdr, models[0], 2 * math.pi * (d["frequency_hz"] or 0.0), math.radians(d["amplitude_deg"]),
+                      d["duration_s"], d["noise_V"], all("sting_V" in r.channels for r in records)))
+    names = None
+    vals = []
+    for k in range(repeats):
+        rng = np.random.default_rng([seed, 23, k])
+        recs, mods = [], []
+        for hdr, m, omega, amp, dur, noise, gage in specs:
+            dyn = replace(_dynamics(exact, m), C_mag=hdr.damper_ftlbs_per_rad or 0.0)
+            rec, _ = simulate_record(dyn, bridges, hdr, duration_s=dur, omega=omega, amplitude_rad=amp, steady=True,
+                                     sting_gage=gage, noise_V=noise, rng=rng)
+            recs.append(rec)
+            mods.append(m)
+        tf = tare_from_records(recs, mods, cal_exact, plane=plane, sting=sting, terms=terms)
+        names = list(tf.names)
+        vals.append(sum(g * float(tf.values[names.index(n)]) for n, g in g_tare.items() if n in names))
+    share = float(np.std(vals, ddof=1))
+    return {"repeats": repeats, "seed": seed, "stderr_records_realised": share,
+            "stderr_after_realised": math.sqrt(share**2 + var_fixed),
+            "realised_rel_uncertainty": 1.0 / math.sqrt(2.0 * (repeats - 1)),
+            "note": "the tare's records and the planned ones simulated at the estimates with fresh noise, the tare "
+                    "refitted with the bench constants held exact; the scatter of the target's tare part"}
