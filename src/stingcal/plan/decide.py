@@ -128,11 +128,13 @@ class _Truth:
 def _truth(c: Constants, effects: tuple[str, ...], params: dict[str, float]) -> _Truth:
     """Constants and simulator switches of a records model at its fitted parameters (the finder's names)."""
     kw = {n: params[f"cal:{n}"] for n in CONSTANT_FIELDS if f"cal:{n}" in params}
-    kw.update(I_y=params["I_y"], M_thetadot_f=params["M_thetadot_f"], J_t=params.get("J_t", c.J_t or 1e-4),
-              sting_beta=params.get("sting_beta", c.sting_beta))
+    # the tip mass and inertia as the records' model has them: its fitted m_t (a nuisance of the sting-pole rows)
+    # and its J_t (0 unless the sting_mode term fits it; the model floors it at 1e-6 slug-ft^2)
+    kw.update(I_y=params["I_y"], M_thetadot_f=params["M_thetadot_f"], J_t=max(params.get("J_t", 0.0), 1e-6),
+              m_t=params.get("m_t", c.m_t), sting_beta=params.get("sting_beta", 0.0))
     if "sting_G11" in params:  # a sting fitted from the records: Constants.G = [[-dz_dF, -dz_dM], [dth_dF, dth_dM]]
         kw.update(dz_dF=-params["sting_G11"], dz_dM=-params["sting_G12"], dtheta_s_dF=params["sting_G12"],
-                  dtheta_s_dM=params["sting_G22"], m_t=params.get("m_t", c.m_t))
+                  dtheta_s_dM=params["sting_G22"])
     eff = Effects(channel_delay_s={n[4:]: v for n, v in params.items() if n.startswith("tau_")},
                   crosstalk={"sting_V": {"beam_V": params["k_sting_V"]}} if "k_sting_V" in params else {},
                   coulomb_friction_ftlb=params.get("M_c", 0.0), quadratic_damping=params.get("c_2", 0.0))
