@@ -184,3 +184,32 @@ def test_a_tare_records_plan_done_on_the_simulator_scatters_as_predicted():
     # (the prediction's noise comes from each record's thousands of samples: its own uncertainty is small)
     bound = 3 * sim["realised_rel_uncertainty"]
     assert abs(ratio - 1) < bound, (ratio, bound)
+
+
+def test_the_twins_noncentrality_is_what_the_records_show(tmp_path):
+    """A concealed unbalance on a flexible gaged rig: the records model with it, at its estimates, reproduces its
+    own noise-free twin (misfit a few % of the noncentrality), and the noncentrality the twin gives the existing records is
+    the RSS difference the two models' fits to the real records show (within 4 sqrt(lambda), its scatter's 2 sd)."""
+    from stingcal.concealed import baseline_for, case_spec
+    from stingcal.discrepancy.records_fit import _constants, _record_items, _sting_source, _weighted_fit
+    from stingcal.effects import moves
+    from stingcal.formats import load_campaign
+    from stingcal.plan.decide import _side, candidate_specs
+    from stingcal.simulator import simulate_campaign, spec_from_dict
+
+    simulate_campaign(spec_from_dict(case_spec("unbalance", 0.006, 7, n_runs=8, duration_s=1.5)), tmp_path, seed=7)
+    camp = load_campaign(tmp_path)
+    base = baseline_for("unbalance")
+    c = _constants(camp, set(base))
+    items, src = _record_items(camp, c), _sting_source(camp, c)
+    h0, h1 = ("sting_motion",), ("sting_motion", "unbalance")
+    fits = {e: _weighted_fit(items, c, e, src, moves(e)) for e in (h0, h1)}
+    cands = candidate_specs(items, c, math.sqrt(-c.M_theta_f / fits[h1][0].params["I_y"]))[:2]
+    side = _side(camp, items, c, src, h1, h0, fits, cands, 0)
+    existing = list(range(len(items)))
+    lam = side.lam(existing)
+    assert side.own.rss(existing) < min(2.0, 0.05 * lam)
+    observed = fits[h0][0].rss - fits[h1][0].rss
+    assert lam > 20  # a size the test can tell
+    assert abs(observed - (lam + 1)) < 4 * math.sqrt(lam) + 2, (observed, lam)
+    assert side.lam(existing + [len(items)]) >= lam - 1e-6  # a record adds information
