@@ -213,3 +213,24 @@ def test_the_twins_noncentrality_is_what_the_records_show(tmp_path):
     assert lam > 20  # a size the test can tell
     assert abs(observed - (lam + 1)) < 4 * math.sqrt(lam) + 2, (observed, lam)
     assert side.lam(existing + [len(items)]) >= lam - 1e-6  # a record adds information
+
+
+def test_a_stored_diagnosis_is_read_back_whole_and_a_wrong_label_or_rig_is_refused(tmp_path):
+    from conftest import small_campaign
+    from stingcal.errors import InputDataError, RecordNotFound
+    from stingcal.plan.campaign import decide_plan
+    from stingcal.store.repository import Store
+
+    folder = small_campaign(tmp_path / "camp", keep_wind=False, duration=1.0)
+    st = Store(tmp_path / "s.sqlite")
+    st.upgrade()
+    st.import_campaign(folder)
+    rec = st.record_diagnosis("VKF-1B", None, None, ["sting_motion"], _diag())
+    back = st.diagnosis_result(rec["label"])
+    assert back["result"]["candidates_tested"] == _diag()["candidates_tested"]  # what the listing leaves out
+    assert back["result"]["unresolved"][0]["model"] == _diag()["unresolved"][0]["model"]
+    assert back["rig_id"] == "VKF-1B" and back["baseline"] == ["sting_motion"] and back["calibration"] is None
+    with pytest.raises(RecordNotFound, match=r"no diagnosis 'DIAG-0042'.*DIAG-0001.*diagnose --store"):
+        st.diagnosis_result("DIAG-0042")
+    with pytest.raises(InputDataError, match="is a diagnosis of rig VKF-1B, not XX"):
+        decide_plan(st, "XX", rec["label"])
