@@ -1,4 +1,4 @@
-"""What to measure next: ``plan bench`` (and ``plan wind``)."""
+"""What to measure next: ``plan bench``, ``plan wind`` and ``plan records`` (a tare target, or ``--decide DIAG``)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ from stingcal.errors import InputDataError, Problem
 from .common import DB_HELP, _store, app, domain_errors, emit_json, err, out
 from .tables import print_plan
 
-plan_app = typer.Typer(help="What to measure next: bench points, wind repeats.", no_args_is_help=True,
+plan_app = typer.Typer(help="What to measure next: bench points, wind repeats, records (for a tare target or to "
+                       "decide a diagnosis's open hypotheses).", no_args_is_help=True,
                        rich_markup_mode=None)
 app.add_typer(plan_app, name="plan")
 
