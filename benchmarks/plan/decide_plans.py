@@ -100,6 +100,7 @@ def one_case(job: dict) -> dict:
         out.update(scored=True, pair=h.label, kind=h.kind, true_side=side, k=k,
                    predicted_power=p["records"][k - 1]["power_if"][side],
                    lambda_true=p["records"][k - 1]["lambda"].get(side, p["records"][k - 1]["lambda"].get("H1")),
+                   lambda_scale=p.get("lambda_scale"), power_before=p["power_before"],
                    planned=[{kk: v for kk, v in s.items() if kk != "recorded_at"} for s in specs[:k]])
         res = check_decide(st, h, specs[:k], job["repeats"], seed=job["seed"], make=truth_maker(raw))
         out["decided"] = res["decided"]

@@ -328,28 +328,37 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
         p = max(f1.k - fits[h.h0][0].k, 1)
         n_ex = len(items)
 
+        # the existing records' noncentrality at the estimates is what they showed (the observed RSS difference),
+        # whose mean is lambda + p: an effect's squared estimate overstates its square by its variance, so every
+        # lambda of a nested pair is scaled by (lambda_E - p) / lambda_E (at most the level when lambda_E <= p)
+        shrink = {s: 1.0 if h.kind == "channel" else max(sd.lam(list(range(n_ex))) - p, 0.0)
+                  / max(sd.lam(list(range(n_ex))), 1e-300) for s, sd in sides.items()}
+
+        def lam_of(s: str, chosen: list[int]) -> float:
+            return shrink[s] * sides[s].lam(chosen)
+
         def powers(chosen: list[int]) -> dict[str, float]:
             extra = sum(len(sides["H1"].own.idx[k]) for k in chosen if k >= n_ex)
             dof = f1.n - f1.k + extra
-            out = {s: _power(h, side.lam(chosen), p, dof) for s, side in sides.items()}
+            out = {s: _power(h, lam_of(s, chosen), p, dof) for s in sides}
             if h.kind != "channel":
                 out["H0"] = 1.0 - h.level  # the finder's own level: H0 true, accepted with this probability
             out["min"] = min(out.values())
             return out
 
         chosen = list(range(n_ex))
-        before, lam0 = powers(chosen), {s: sd.lam(chosen) for s, sd in sides.items()}
+        before, lam0 = powers(chosen), {s: lam_of(s, chosen) for s in sides}
         recs = []
         for _ in range(runs):
             best = max(range(len(cands)), key=lambda k: (powers(chosen + [n_ex + k])["min"],
-                                                        min(sd.lam(chosen + [n_ex + k]) for sd in sides.values())))
+                                                        min(lam_of(s, chosen + [n_ex + k]) for s in sides)))
             chosen.append(n_ex + best)
             pw = powers(chosen)
             spec = dict(cands[best], run_id=f"PLAN-D{len(recs) + 1:02d}",
                         recorded_at=cands[best]["recorded_at"] + timedelta(minutes=30 * len(recs)))
             recs.append({**{k: v for k, v in spec.items() if k != "recorded_at"},
                          "recorded_at": spec["recorded_at"].isoformat(), "power": pw["min"], "power_if": pw,
-                         "lambda": {s: sd.lam(chosen) for s, sd in sides.items()}})
+                         "lambda": {s: lam_of(s, chosen) for s in sides}})
             planned_spec = spec
             recs[-1]["_spec"] = planned_spec
         after = powers(chosen)
@@ -361,11 +370,14 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
                                    None)[0] for t in (t0, t1))
             r["lambda_samples"] = samples_noncentrality(a, b, sp["noise_V"])
         pairs.append({"hypotheses": h.to_dict(), "power_before": before, "power_after": after,
-                      "lambda_before": lam0, "lambda_after": {s: sd.lam(chosen) for s, sd in sides.items()},
+                      "lambda_before": lam0, "lambda_after": {s: lam_of(s, chosen) for s in sides},
+                      "lambda_scale": shrink,
                       "numerator_dof": p, "records": recs})
         planned.append((h, [r.pop("_spec") for r in recs]))
     notes = ["lambda is the finder's whitened RSS (1 = the records' noise) the test model leaves of noise-free "
-             "records simulated at the other's estimates; records added in the linearisation at those fits",
+             "records simulated at the other's estimates; records added in the linearisation at those fits; for a "
+             "nested pair scaled by (lambda_E - p) / lambda_E (lambda_E the existing records': the estimate's "
+             "square overstates the effect's by its variance)",
              "candidates are vacuum records (forced at ratios of omega_nf, free) at 1x and 2x the existing "
              "amplitude and duration; damper records and the unbalance weight are not varied",
              "lambda_samples: the record's raw samples between the two models at their estimates, nothing refitted: "
