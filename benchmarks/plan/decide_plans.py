@@ -1,7 +1,7 @@
 """Records plans that decide a diagnosis's open hypotheses, checked on the truth (issue 23's second criterion).
 
-    nice -n 10 python benchmarks/plan/decide_plans.py --cases 90 --repeats 3 --workers 2 --seed 1 \
-        --out benchmarks/plan/decide_seed1.jsonl
+    nice -n 10 python benchmarks/plan/decide_plans.py --cases 120 --repeats 2 --workers 2 --seed 2 \
+        --out benchmarks/plan/decide_seed2.jsonl
 
 Each case is a concealed-benchmark rig (:func:`stingcal.concealed.case_spec`, a flexible gaged sting)
 with one records effect at 0.8 to 2 times the size the finder detects half the time (the
@@ -156,11 +156,11 @@ def summary(path: Path) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--cases", type=int, default=90)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--cases", type=int, default=120)
+    ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--out", type=Path, default=Path("benchmarks/plan/decide_seed1.jsonl"))
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/plan/decide_seed2.jsonl"))
     ap.add_argument("--start", type=int, default=0, help="begin at this case (appending to --out)")
     ap.add_argument("--summary", type=Path, default=None, help="only print the figures of this JSON-lines file")
     a = ap.parse_args(argv)
