@@ -146,3 +146,91 @@ def test_decided_reads_a_rerun():
                        {"term": "channel_delay:sting_V", "effect": "channel_delay", "where": {}}], "unresolved": []}
     assert decided(hs["unresolved"], d2) == "H1"
     assert decided(hs["channel"], d2) == "H0"  # the rival channel decided
+
+
+def test_a_tare_records_plan_done_on_the_simulator_scatters_as_predicted():
+    """A rigid-sting rig's vacuum records, the tare fitted, one record planned for M_thetadot_f; the plan done 25
+    times with fresh noise and refitted: the realised scatter within 3 of its stated relative uncertainty of the
+    linear-propagation prediction (the tare fit's covariance with the planned record)."""
+    from datetime import timedelta
+
+    from stingcal.constants import Constants
+    from stingcal.formats import ModelInfo
+    from stingcal.plan.records import plan_records, simulate_records_plan
+    from stingcal.tare import tare_from_records
+
+    dyn = RigDynamics(body=Body(I_y=0.3, m=0.6, x_cg=0.3), flexure=Flexure(M_theta_f=-900.0, M_thetadot_f=-0.05))
+    br = Bridges(K_b=2.0, K_f=0.01, K_s=1.0)
+    w = math.sqrt(900 / 0.3)
+    model = ModelInfo(name="m", mass_slug=0.6, x_cg_ft=0.3, ref_area_ft2=0.1, ref_chord_ft=0.3, ref_span_ft=0.3)
+    t0 = datetime(2026, 12, 1, 9, tzinfo=timezone.utc)
+    rng = np.random.default_rng(5)
+    recs = []
+    for i, (tech, ratio) in enumerate((("forced", 0.8), ("forced", 0.95), ("forced", 1.1), ("free", None))):
+        hdr = RunHeader(run_id=f"R-{i + 1:04d}", rig_id="X", technique=tech, condition="vacuum",
+                        recorded_at=t0 + timedelta(minutes=10 * i), sample_rate_hz=500.0)
+        recs.append(simulate_record(dyn, br, hdr, duration_s=1.5, omega=(ratio or 0) * w, amplitude_rad=math.radians(1),
+                                    steady=True, sting_gage=False, noise_V=2e-3, rng=rng)[0])
+    cal = Constants(K_b=br.K_b, K_f=br.K_f, M_theta_f=-900.0, I_y=0.0, M_thetadot_f=0.0)
+    models = [model] * len(recs)
+    tf = tare_from_records(recs, models, cal, sting="none", terms=())
+    c = Constants(K_b=br.K_b, K_f=br.K_f, M_theta_f=-900.0, I_y=tf.I_y, M_thetadot_f=tf.M_thetadot_f)
+    plan = plan_records(recs, models, cal, c, {"M_thetadot_f": 1.0}, 0.0, target="M_thetadot_f", unit="ft-lb-s/rad",
+                        value=tf.M_thetadot_f, runs=1, sting="none")
+    assert plan.stderr_records_after < plan.stderr_records_before
+    sim = simulate_records_plan(recs, models, cal, c, {"M_thetadot_f": 1.0}, 0.0, plan.records, repeats=25, seed=1,
+                                sting="none")
+    ratio = sim["stderr_after_realised"] / plan.stderr_after_predicted
+    # (the prediction's noise comes from each record's thousands of samples: its own uncertainty is small)
+    bound = 3 * sim["realised_rel_uncertainty"]
+    assert abs(ratio - 1) < bound, (ratio, bound)
+
+
+def test_the_twins_noncentrality_is_what_the_records_show(tmp_path):
+    """A concealed unbalance on a flexible gaged rig: the records model with it, at its estimates, reproduces its
+    own noise-free twin (misfit a few % of the noncentrality), and the noncentrality the twin gives the existing records is
+    the RSS difference the two models' fits to the real records show (within 4 sqrt(lambda), its scatter's 2 sd)."""
+    from stingcal.concealed import baseline_for, case_spec
+    from stingcal.discrepancy.records_fit import _constants, _record_items, _sting_source, _weighted_fit
+    from stingcal.effects import moves
+    from stingcal.formats import load_campaign
+    from stingcal.plan.decide import _side, candidate_specs
+    from stingcal.simulator import simulate_campaign, spec_from_dict
+
+    simulate_campaign(spec_from_dict(case_spec("unbalance", 0.006, 7, n_runs=8, duration_s=1.5)), tmp_path, seed=7)
+    camp = load_campaign(tmp_path)
+    base = baseline_for("unbalance")
+    c = _constants(camp, set(base))
+    items, src = _record_items(camp, c), _sting_source(camp, c)
+    h0, h1 = ("sting_motion",), ("sting_motion", "unbalance")
+    fits = {e: _weighted_fit(items, c, e, src, moves(e)) for e in (h0, h1)}
+    cands = candidate_specs(items, c, math.sqrt(-c.M_theta_f / fits[h1][0].params["I_y"]))[:2]
+    side = _side(camp, items, c, src, h1, h0, fits, cands, 0)
+    existing = list(range(len(items)))
+    lam = side.lam(existing)
+    assert side.own.rss(existing) < min(2.0, 0.05 * lam)
+    observed = fits[h0][0].rss - fits[h1][0].rss
+    assert lam > 20  # a size the test can tell
+    assert abs(observed - (lam + 1)) < 4 * math.sqrt(lam) + 2, (observed, lam)
+    assert side.lam(existing + [len(items)]) >= lam - 1e-6  # a record adds information
+
+
+def test_a_stored_diagnosis_is_read_back_whole_and_a_wrong_label_or_rig_is_refused(tmp_path):
+    from conftest import small_campaign
+    from stingcal.errors import InputDataError, RecordNotFound
+    from stingcal.plan.campaign import decide_plan
+    from stingcal.store.repository import Store
+
+    folder = small_campaign(tmp_path / "camp", keep_wind=False, duration=1.0)
+    st = Store(tmp_path / "s.sqlite")
+    st.upgrade()
+    st.import_campaign(folder)
+    rec = st.record_diagnosis("VKF-1B", None, None, ["sting_motion"], _diag())
+    back = st.diagnosis_result(rec["label"])
+    assert back["result"]["candidates_tested"] == _diag()["candidates_tested"]  # what the listing leaves out
+    assert back["result"]["unresolved"][0]["model"] == _diag()["unresolved"][0]["model"]
+    assert back["rig_id"] == "VKF-1B" and back["baseline"] == ["sting_motion"] and back["calibration"] is None
+    with pytest.raises(RecordNotFound, match=r"no diagnosis 'DIAG-0042'.*DIAG-0001.*diagnose --store"):
+        st.diagnosis_result("DIAG-0042")
+    with pytest.raises(InputDataError, match="is a diagnosis of rig VKF-1B, not XX"):
+        decide_plan(st, "XX", rec["label"])

@@ -128,11 +128,13 @@ class _Truth:
 def _truth(c: Constants, effects: tuple[str, ...], params: dict[str, float]) -> _Truth:
     """Constants and simulator switches of a records model at its fitted parameters (the finder's names)."""
     kw = {n: params[f"cal:{n}"] for n in CONSTANT_FIELDS if f"cal:{n}" in params}
-    kw.update(I_y=params["I_y"], M_thetadot_f=params["M_thetadot_f"], J_t=params.get("J_t", c.J_t or 1e-4),
-              sting_beta=params.get("sting_beta", c.sting_beta))
+    # the tip mass and inertia as the records' model has them: its fitted m_t (a nuisance of the sting-pole rows)
+    # and its J_t (0 unless the sting_mode term fits it; the model floors it at 1e-6 slug-ft^2)
+    kw.update(I_y=params["I_y"], M_thetadot_f=params["M_thetadot_f"], J_t=max(params.get("J_t", 0.0), 1e-6),
+              m_t=params.get("m_t", c.m_t), sting_beta=params.get("sting_beta", 0.0))
     if "sting_G11" in params:  # a sting fitted from the records: Constants.G = [[-dz_dF, -dz_dM], [dth_dF, dth_dM]]
         kw.update(dz_dF=-params["sting_G11"], dz_dM=-params["sting_G12"], dtheta_s_dF=params["sting_G12"],
-                  dtheta_s_dM=params["sting_G22"], m_t=params.get("m_t", c.m_t))
+                  dtheta_s_dM=params["sting_G22"])
     eff = Effects(channel_delay_s={n[4:]: v for n, v in params.items() if n.startswith("tau_")},
                   crosstalk={"sting_V": {"beam_V": params["k_sting_V"]}} if "k_sting_V" in params else {},
                   coulomb_friction_ftlb=params.get("M_c", 0.0), quadratic_damping=params.get("c_2", 0.0))
@@ -287,9 +289,12 @@ def _power(h: Hypothesis, lam: float, p: int, dof: int) -> float:
 
 
 def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, ...], *, constants: Constants | None = None,
-                alpha: float = 0.01, runs: int = 2, seed: int = 0, label: str = "", max_pairs: int = 4
+                alpha: float = 0.01, runs: int = 2, seed: int = 0, label: str = "", max_pairs: int = 4,
+                only: set[str] | None = None
                 ) -> tuple[DecidePlan, list[tuple[Hypothesis, list[dict[str, Any]]]], dict[str, Any]]:
-    """Plan ``runs`` records per open pair of a diagnosis (greedy for the largest power).
+    """Plan ``runs`` records per open pair of a diagnosis (greedy for the largest power; each pair on its own).
+
+    ``only``: plan just the pairs that hold one of these terms (a pair's plan does not depend on the others).
 
     Returns the plan, the pairs with their planned specs, and the state :func:`check_decide` needs.
     """
@@ -302,7 +307,8 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
         raise InputDataError(Problem(str(campaign.root), "bench sessions / rig.json", "a records plan needs the "
                                      "rig and its bench constants"))
     route = _route_level(campaign, alpha)
-    hyps = open_hypotheses(diag, route, tuple(baseline))[:max_pairs]
+    hyps = [h for h in open_hypotheses(diag, route, tuple(baseline))
+            if only is None or {h.term, h.rival} & set(only)][:max_pairs]
     items = _record_items(campaign, c)
     src = _sting_source(campaign, c)
     fits: dict[tuple[str, ...], Any] = {}
@@ -322,28 +328,37 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
         p = max(f1.k - fits[h.h0][0].k, 1)
         n_ex = len(items)
 
+        # the existing records' noncentrality at the estimates is what they showed (the observed RSS difference),
+        # whose mean is lambda + p: an effect's squared estimate overstates its square by its variance, so every
+        # lambda of a nested pair is scaled by (lambda_E - p) / lambda_E (at most the level when lambda_E <= p)
+        shrink = {s: 1.0 if h.kind == "channel" else max(sd.lam(list(range(n_ex))) - p, 0.0)
+                  / max(sd.lam(list(range(n_ex))), 1e-300) for s, sd in sides.items()}
+
+        def lam_of(s: str, chosen: list[int]) -> float:
+            return shrink[s] * sides[s].lam(chosen)
+
         def powers(chosen: list[int]) -> dict[str, float]:
             extra = sum(len(sides["H1"].own.idx[k]) for k in chosen if k >= n_ex)
             dof = f1.n - f1.k + extra
-            out = {s: _power(h, side.lam(chosen), p, dof) for s, side in sides.items()}
+            out = {s: _power(h, lam_of(s, chosen), p, dof) for s in sides}
             if h.kind != "channel":
                 out["H0"] = 1.0 - h.level  # the finder's own level: H0 true, accepted with this probability
             out["min"] = min(out.values())
             return out
 
         chosen = list(range(n_ex))
-        before, lam0 = powers(chosen), {s: sd.lam(chosen) for s, sd in sides.items()}
+        before, lam0 = powers(chosen), {s: lam_of(s, chosen) for s in sides}
         recs = []
         for _ in range(runs):
             best = max(range(len(cands)), key=lambda k: (powers(chosen + [n_ex + k])["min"],
-                                                        min(sd.lam(chosen + [n_ex + k]) for sd in sides.values())))
+                                                        min(lam_of(s, chosen + [n_ex + k]) for s in sides)))
             chosen.append(n_ex + best)
             pw = powers(chosen)
             spec = dict(cands[best], run_id=f"PLAN-D{len(recs) + 1:02d}",
                         recorded_at=cands[best]["recorded_at"] + timedelta(minutes=30 * len(recs)))
             recs.append({**{k: v for k, v in spec.items() if k != "recorded_at"},
                          "recorded_at": spec["recorded_at"].isoformat(), "power": pw["min"], "power_if": pw,
-                         "lambda": {s: sd.lam(chosen) for s, sd in sides.items()}})
+                         "lambda": {s: lam_of(s, chosen) for s in sides}})
             planned_spec = spec
             recs[-1]["_spec"] = planned_spec
         after = powers(chosen)
@@ -355,15 +370,19 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
                                    None)[0] for t in (t0, t1))
             r["lambda_samples"] = samples_noncentrality(a, b, sp["noise_V"])
         pairs.append({"hypotheses": h.to_dict(), "power_before": before, "power_after": after,
-                      "lambda_before": lam0, "lambda_after": {s: sd.lam(chosen) for s, sd in sides.items()},
+                      "lambda_before": lam0, "lambda_after": {s: lam_of(s, chosen) for s in sides},
+                      "lambda_scale": shrink,
                       "numerator_dof": p, "records": recs})
         planned.append((h, [r.pop("_spec") for r in recs]))
     notes = ["lambda is the finder's whitened RSS (1 = the records' noise) the test model leaves of noise-free "
-             "records simulated at the other's estimates; records added in the linearisation at those fits",
+             "records simulated at the other's estimates; records added in the linearisation at those fits; for a "
+             "nested pair scaled by (lambda_E - p) / lambda_E (lambda_E the existing records': the estimate's "
+             "square overstates the effect's by its variance)",
              "candidates are vacuum records (forced at ratios of omega_nf, free) at 1x and 2x the existing "
              "amplitude and duration; damper records and the unbalance weight are not varied",
-             "lambda_samples: what the record's raw samples could tell the two estimates apart by with everything "
-             "else known (an upper bound; the finder fits the demodulated phasors with nuisance parameters)",
+             "lambda_samples: the record's raw samples between the two models at their estimates, nothing refitted: "
+             "an upper bound on what any fit of the record can see, not a prediction (the finder fits the "
+             "demodulated phasors with every nuisance parameter free)",
              "power of nested pairs ignores the finder's leave-one-out check (an unresolved effect must also "
              "improve held-out records)"]
     if not hyps:
