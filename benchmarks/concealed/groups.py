@@ -132,9 +132,11 @@ def one_case(job: dict) -> dict:
         ungaged = job.get("uncalibrated") or job.get("variant") == "ungaged"
         base = tuple(b for b in ("sting_motion", "load_dependent_stiffness")
                      if b not in concealed and not (ungaged and b == "sting_motion"))
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         d = diagnose_campaign(camp, base)
+        # wall time, and this worker's own CPU time (the machine is shared: the wall time carries the others' load)
         out["diagnose_s"] = time.perf_counter() - t1
+        out["diagnose_cpu_s"] = time.process_time() - c1
         out["findings"] = [f.effect for f in d.findings]
         out["terms"] = [f.term for f in d.findings]
         out["unresolved"] = [f.effect for f in d.unresolved]
@@ -376,6 +378,16 @@ def _logistic_s50(sizes: np.ndarray, hit: np.ndarray) -> float:
     return float(math.exp(mu))
 
 
+def _timing(rs: list[dict]) -> str:
+    """Median and largest diagnosis time of a group's cases [s], wall and the worker's CPU."""
+    out = []
+    for key, what in (("diagnose_s", "wall"), ("diagnose_cpu_s", "CPU")):
+        v = [r[key] for r in rs if key in r]
+        if v:
+            out.append(f"{what} median {np.median(v):.1f} s, max {max(v):.1f} s")
+    return "diagnosis time: " + ("; ".join(out) if out else "not recorded")
+
+
 def summarise(results: list[dict], wall: float) -> tuple[str, dict]:
     lines = [f"{len(results)} cases, wall time {wall:.0f} s; tracebacks: "
              f"{sum('traceback' in r for r in results)}; failed finder steps: "
@@ -389,6 +401,7 @@ def summarise(results: list[dict], wall: float) -> tuple[str, dict]:
         hits = [r for r in strong if _right(r)]
         lines.append(f"{group}: right at >= 3x threshold {len(hits)}/{len(strong)} "
                      f"({100 * len(hits) / max(len(strong), 1):.0f} %); any size {sum(_right(r) for r in rs)}/{len(rs)}")
+        lines.append("  " + _timing(rs))
         for r in strong:
             if not _right(r):
                 what = r["effect"] + ("/" + r["shape"] if r.get("shape") else "") + "".join(f" + {a[0]}" for a in r.get("also", []))

@@ -17,7 +17,7 @@ from ..constants import CONSTANT_FIELDS, Constants
 from ..demod import FreeDemod, demod_forced, demod_free
 from ..effects import EFFECTS, effect, field_values, moves, record_parameters_of, split_ref
 from ..effects.base import RecordInfo
-from ..effects.records import evaluate, mechanics, record_info, tare_residual
+from ..effects.records import acting_terms, evaluate, mechanics, record_info, tare_residual
 from ..errors import FitError, RankDeficientError, StingcalError
 from ..formats import Campaign
 from ..numerics import jacobian
@@ -104,7 +104,9 @@ def _light(c: Any, cal: dict[str, float], **kw: float) -> Any:
     v.update({n: x for n, x in cal.items() if n in CONSTANT_FIELDS})
     v.update(kw)
     ns = SimpleNamespace(**v)
-    ns.G = np.array([[-v["dz_dF"], -v["dz_dM"]], [v["dtheta_s_dF"], v["dtheta_s_dM"]]])  # Constants.G (the sting pole)
+    g = (-v["dz_dF"], -v["dz_dM"], v["dtheta_s_dF"], v["dtheta_s_dM"])
+    # Constants.G, for the sting pole of one parameter vector (a matrix of them: _sting_pole_residual_many)
+    ns.G = np.array([[g[0], g[1]], [g[2], g[3]]]) if all(np.ndim(a) == 0 for a in g) else None
     return ns
 
 
@@ -112,7 +114,7 @@ def _state(x: np.ndarray, lay: list[tuple[str, str, Any]], c: Constants, effects
            ) -> tuple[dict[str, float], Any, tuple[str, ...], dict[str, float]]:
     """The fit's parameters by name, the constants they make, every term applied (the calibration's and
     the fit's) and the parameter values the terms read."""
-    p = {name: float(v) for (name, _, _), v in zip(lay, x)}
+    p = {name: (float(v) if np.ndim(v) == 0 else v) for (name, _, _), v in zip(lay, x)}
     cal = {n[4:]: v for n, v in p.items() if n.startswith("cal:")}
     own = {n: v for n, v in p.items() if not n.startswith(("cal:", "C_")) and n not in ("I_y", "M_thetadot_f")}
     fields, _ = field_values(own)
@@ -165,7 +167,9 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
                emit_sting: bool | None = None) -> np.ndarray:
     """Whitened tare-equation residuals of ``items`` (then sting-pole rows, then the calibration prior).
 
-    ``sting_rows`` sets the parameter layout (the tip-mass nuisance); ``emit_sting`` whether the sting-pole
+    ``x`` is one parameter vector, or a matrix whose columns are parameter vectors (the finite-difference
+    Jacobian's, :func:`_batch_jacobian`: only for terms that act through the constants alone); a matrix
+    gives a residual column per column.  ``sting_rows`` sets the parameter layout (the tip-mass nuisance); ``emit_sting`` whether the sting-pole
     rows are returned (default: as ``sting_rows``).
     """
     emit = sting_rows if emit_sting is None else emit_sting
@@ -189,9 +193,11 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
             if it.sting_pole is not None:
                 ck = cc if not (it.dK or it.dC) else _light(cc, {}, M_theta_f=cc.M_theta_f + it.dK,
                                                            M_thetadot_f=cc.M_thetadot_f + it.dC)
-                out.append(it.sting_L @ _sting_pole_residual(it, ck, p, terms, pp))
+                pole = _sting_pole_residual if np.ndim(x) == 1 else _sting_pole_residual_many
+                out.append(it.sting_L @ pole(it, ck, p, terms, pp))
     if with_prior and pr.names:
-        out.append(pr.L_inv @ (np.array([cal[n] for n in pr.names]) - pr.c0))
+        d = np.array([cal[n] for n in pr.names]) - (pr.c0 if np.ndim(x) == 1 else pr.c0[:, None])
+        out.append(pr.L_inv @ d)
     return np.concatenate(out)
 
 
@@ -242,6 +248,63 @@ def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float], terms: tuple[st
         if abs(step) < 1e-12 * abs(z):
             break
     return np.array([it.sting_pole.real - z.real, it.sting_pole.imag - z.imag])
+
+
+def _sting_pole_residual_many(it: _Rec, cc: Any, p: dict[str, Any], terms: tuple[str, ...] = (),
+                              pp: dict[str, Any] | None = None) -> np.ndarray:
+    """:func:`_sting_pole_residual` for arrays of constants and parameters (one entry per parameter vector),
+    each entry's Newton iteration stopping where the scalar one does; terms acting through the constants
+    alone (:func:`stingcal.effects.records.acting_terms` empty).  Returns a 2 x m array."""
+    g11, g12, g22 = (np.asarray(v, dtype=float) for v in (-cc.dz_dF, -0.5 * (cc.dz_dM - cc.dtheta_s_dF),
+                                                          cc.dtheta_s_dM))
+    # Constants.G = [[-dz_dF, -dz_dM], [dtheta_s_dF, dtheta_s_dM]]: its symmetric part, as the scalar form
+    det = g11 * g22 - g12 * g12
+    bad = det <= 0
+    det = np.where(bad, 1.0, det)
+    kww, ktt, kwt = g22 / det, g11 / det, -g12 / det
+    beta = cc.sting_beta
+    _, dM_s, Kg, ctx, dK = mechanics(terms, pp if pp is not None else p, it.info, it.ctx)
+    m = ctx.m
+    mx = m * ctx.x_cg
+    I, Jt = cc.I_y, np.maximum(cc.J_t, 1e-6)
+    mt = np.maximum(p.get("m_t", 0.3), 1e-6)
+    k_eff = cc.M_theta_f + dK + cc.dM_theta_f_dN * ctx.normal_load + cc.dM_theta_f_dA * ctx.axial_load
+    Md = cc.M_thetadot_f + dM_s
+    Cm = p.get(f"C_{it.run_id}", 0.0) if it.damper is not None else 0.0
+    n = max(np.size(v) for v in (g11, I, Jt, mt, k_eff, Md, Cm, beta))
+
+    def f(s: np.ndarray) -> np.ndarray:
+        s2 = s * s
+        return _det3([[s2 * I + s * (-Md - Cm) - k_eff + Kg, s2 * I - s * Cm + Kg, s2 * mx],
+                      [s * Md + k_eff, s2 * Jt + (1 + beta * s) * ktt, (1 + beta * s) * kwt],
+                      [s2 * mx, s2 * mx + (1 + beta * s) * kwt, s2 * (m + mt) + (1 + beta * s) * kww]])
+
+    z = np.full(n, complex(it.sting_pole))
+    active = np.ones(n, dtype=bool)
+    for _ in range(8):
+        h = 1e-7 * np.abs(z)
+        d = (f(z + h) - f(z - h)) / (2 * h)
+        active &= d != 0
+        step = np.where(active, f(z) / np.where(d == 0, 1.0, d), 0.0)
+        z = z - step
+        active &= ~(np.abs(step) < 1e-12 * np.abs(z))
+        if not active.any():
+            break
+    out = np.array([it.sting_pole.real - z.real, it.sting_pole.imag - z.imag])
+    out[:, np.broadcast_to(bad, (n,))] = 1e3
+    return out
+
+
+def _batch_jacobian(fun_many: Any, z: np.ndarray) -> np.ndarray:
+    """scipy's two-point Jacobian of ``fun_many`` at ``z`` (its steps, ``sqrt(eps) max(1, |z|)`` signed as
+    ``z``), every column from one call on the matrix of ``z`` and its ``len(z)`` steps."""
+    sign = np.where(z >= 0, 1.0, -1.0)
+    h = np.finfo(float).eps ** 0.5 * sign * np.maximum(1.0, np.abs(z))
+    h = (z + h) - z
+    Z = np.repeat(z[:, None], len(z) + 1, axis=1)
+    Z[np.arange(len(z)), np.arange(1, len(z) + 1)] += h
+    R = fun_many(Z)
+    return (R[:, 1:] - R[:, :1]) / h
 
 
 @dataclass
@@ -348,8 +411,14 @@ def _start_vector(lay: list[tuple[str, str, float]], c: Constants, start: dict[s
 
 def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
                  whiten: list[np.ndarray], sting_rows: bool = False, start: dict[str, float] | None = None,
-                 max_nfev: int = 1500) -> _RecFit:
+                 max_nfev: int = 1500, explore: bool = True) -> _RecFit:
     """Least-squares fit of the records' tare equations with ``effects``; ``start`` warm-starts named parameters.
+
+    A sting fitted from the records alone restarts at other compliances when the fit stays above the noise
+    (residual over 4 per degree of freedom) and, with ``explore``, when it ends where no sting is; callers
+    pass ``explore=False`` for fits warm-started from a model on the same rows whose own restarts found no
+    physical sting (an extension of it, or it on fewer records, searches the same valley from the same
+    starts: in the slowest case 52 of 52 such restarts ended unphysical, each up to its evaluation limit).
 
     The fit runs in units of each parameter's typical size (a calibration constant's: its bench
     standard deviation).  In raw units scipy's finite-difference step, absolute below 1, is 2 % of a
@@ -369,9 +438,15 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
     def fun(z: np.ndarray) -> np.ndarray:
         return _residuals(scale * z, items, c, effects, sting_src, whiten, sting_rows=sting_rows)
 
+    # terms that act through the constants alone take a matrix of parameter vectors: the Jacobian's columns
+    # in one evaluation (a fit with a term whose hooks take numbers differences one column at a time)
+    batch = not acting_terms(tuple(c.terms) + tuple(effects))
+    jac = (lambda z: _batch_jacobian(lambda Z: _residuals(scale[:, None] * Z, items, c, effects, sting_src,
+                                                          whiten, sting_rows=sting_rows), z)) if batch else "2-point"
+
     def solve(z0: np.ndarray):
-        return scipy.optimize.least_squares(fun, z0, x_scale="jac", method="lm", xtol=1e-12, ftol=1e-12,
-                                            max_nfev=max_nfev)
+        return scipy.optimize.least_squares(fun, z0, jac=jac, x_scale="jac", method="lm", xtol=1e-12,
+                                            ftol=1e-12, max_nfev=max_nfev)
 
     fit = solve(x0 / scale)
     dof = max(len(fit.fun) - len(x0), 1)
@@ -384,7 +459,7 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
         if float(fit2.fun @ fit2.fun) < float(fit.fun @ fit.fun):
             fit = fit2
     if "sting_motion:records" in effects and (float(fit.fun @ fit.fun) / dof > 4.0
-                                              or not _physical_sting(dict(zip(names, scale * fit.x)))):
+                                              or explore and not _physical_sting(dict(zip(names, scale * fit.x)))):
         # a sting fitted from the records alone: the tare equations leave a valley of (compliance, tip
         # mass, tip inertia) that the sting poles cut; from a point in the wrong part of it the fit stays
         # there (residual 400 times the noise), or ends where no sting is (a negative tip mass).  Start

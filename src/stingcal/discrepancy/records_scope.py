@@ -19,8 +19,8 @@ from ..formats import Campaign
 from ..model import G_ACCEL_FPS2
 from ..unexplained import (CATALOGUE_EQUIVALENT, RecordCovariates, group_of, harmonic_orders, is_saturated, propose,
                            record_library, records_signature)
-from .records_fit import (_fit_records, _layout, _needs_sting, _own, _prior_of, _Rec, _RecFit, _record_items,
-                          _redundant, _residuals, _sting_calibrated, _weighted_fit, _whitening)
+from .records_fit import (_fit_records, _layout, _needs_sting, _own, _physical_sting, _prior_of, _Rec, _RecFit,
+                          _record_items, _redundant, _residuals, _sting_calibrated, _weighted_fit, _whitening)
 from .results import _RECORD_EFFECTS, CATALOGUE, Finding, _covered, _records_refs
 
 
@@ -55,7 +55,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                 continue
             try:
                 f = _fit_records(items, c, cur.effects + (e,), sting_src, whiten, rows, cur.params,
-                                 max_nfev=_STEP_NFEV)
+                                 max_nfev=_STEP_NFEV, explore=_physical_sting(cur.params))
             except (np.linalg.LinAlgError, ArithmeticError, ValueError, StingcalError):
                 continue
             p_add = f.k - cur.k
@@ -407,9 +407,10 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
         try:
             # warm-started from the fit to every record, a fold's optimum is near: a capped fit reaches it (an
             # ill-conditioned sting-from-records fold crawled for 10 s toward digits the prediction never uses)
-            fb = _fit_records(rest, c, effects, sting_src, wrest, rows, start, max_nfev=_LOO_NFEV)
+            fb = _fit_records(rest, c, effects, sting_src, wrest, rows, start, max_nfev=_LOO_NFEV,
+                              explore=_physical_sting(start))
             fe = _fit_records(rest, c, effects + (e,), sting_src, wrest, rows, {**start, **(start_e or {})},
-                              max_nfev=_LOO_NFEV)
+                              max_nfev=_LOO_NFEV, explore=_physical_sting({**start, **(start_e or {})}))
         except (np.linalg.LinAlgError, ArithmeticError, ValueError, StingcalError):
             continue
         held = [items[k]]
