@@ -544,10 +544,13 @@ def main() -> int:
     ap.add_argument("--n-clean-variants", type=int, default=10, help="clean cases per outside rig variant")
     ap.add_argument("--n-curves", type=int, default=24)
     ap.add_argument("--curve-effects", default="", help="comma-separated effects (or effect/shape) for the curves")
+    ap.add_argument("--work", type=Path, default=None,
+                    help="folder for the simulated cases (default /tmp/stingcal-groups-SEED; two runs of one seed at once "
+                         "need two)")
     args = ap.parse_args()
     groups = [g for g in args.groups.split(",") if g]
     rng = np.random.default_rng(args.seed)
-    root = Path("/tmp") / f"stingcal-groups-{args.seed}"
+    root = args.work or Path("/tmp") / f"stingcal-groups-{args.seed}"
     n = {"uncalibrated": args.n_uncalibrated, "pairs": args.n_pairs, "shapes": args.n_shapes,
          "outside": args.n_outside, "outside_ungaged": args.n_outside_ungaged, "unsettled": args.n_unsettled,
          "friction": args.n_friction, "clean": args.n_clean, "clean_variants": args.n_clean_variants, "curves": args.n_curves,
