@@ -1,0 +1,80 @@
+"""The records' fit evaluated on a matrix of parameter vectors (issue 21, part 5): every column what the
+one-vector evaluation gives, and the two-point Jacobian from it scipy's.  Truth: the scalar code path, a
+closed-form Jacobian and scipy's own finite differences."""
+
+import numpy as np
+import pytest
+from scipy.optimize._numdiff import approx_derivative
+
+from stingcal.concealed import case_spec
+from stingcal.discrepancy import records_fit as rf
+from stingcal.formats import load_campaign
+from stingcal.simulator import simulate_campaign, spec_from_dict
+
+EFFECTS = ("load_dependent_stiffness", "sting_motion:records")
+
+
+@pytest.fixture(scope="module")
+def ungaged(tmp_path_factory):
+    """A rig with no sting gage and no sting bench session: its records' items, constants and a parameter
+    vector near the fit (the records-only sting's compliance, tip mass and inertia among them)."""
+    raw = case_spec(None, 0.0, 5, uncalibrated_sting=True)
+    camp = load_campaign(simulate_campaign(spec_from_dict(raw), tmp_path_factory.mktemp("c") / "c", seed=5))
+    c = rf._constants(camp, {"load_dependent_stiffness"})
+    items = rf._record_items(camp, c)
+    lay = rf._layout(EFFECTS, items, rf._prior_of(c).names, True)
+    x = rf._start_vector(lay, c, None)
+    names = [n for n, _, _ in lay]
+    x[names.index("m_t")] = rf._initial_tip_mass(items, c, x, names, EFFECTS)
+    return items, c, rf._sting_source(camp, c), x
+
+
+def test_batch_jacobian_is_the_closed_form_on_a_smooth_function():
+    a = np.array([[1.0, -2.0, 0.5], [0.3, 0.0, 4.0]])
+
+    def f(z):  # columns of z are points: f = A z + z0^2 (1, 1) + sin(z2)
+        return a @ z + (z[0] ** 2 + np.sin(z[2]))[None] * np.ones((2, 1))
+
+    z = np.array([0.7, -1.3, 2.0])
+    exact = a + np.outer(np.ones(2), [2 * z[0], 0.0, np.cos(z[2])])
+    J = rf._batch_jacobian(f, z)
+    np.testing.assert_allclose(J, exact, atol=3e-7)  # forward differences: O(h) with h = 1.5e-8 max(1, |z|)
+    ref = approx_derivative(lambda v: f(v[:, None])[:, 0], z, method="2-point")
+    np.testing.assert_allclose(J, ref, rtol=0, atol=1e-12)  # scipy's steps exactly
+
+
+@pytest.mark.parametrize("rows", [False, True])
+def test_every_column_of_a_parameter_matrix_is_its_own_evaluation(ungaged, rows):
+    """The tare rows to rounding; the free records' sting-pole rows to the precision of the pole's Newton
+    root (its determinant cancels to about 1e-11 of the pole: a few 1e-4 of the pole's standard error)."""
+    items, c, src, x = ungaged
+    W = [np.eye(2)] * len(items)
+    rng = np.random.default_rng(3)
+    X = x[:, None] * (1 + 0.05 * rng.standard_normal((len(x), 4)))
+    R = rf._residuals(X, items, c, EFFECTS, src, W, sting_rows=rows)
+    n_tare = 2 * len(items)
+    n_pole = 2 * sum(it.sting_pole is not None for it in items) if rows else 0
+    assert n_pole > 0 or not rows
+    for j in range(X.shape[1]):
+        r = rf._residuals(X[:, j], items, c, EFFECTS, src, W, sting_rows=rows)
+        assert r.shape == R[:, j].shape
+        np.testing.assert_allclose(R[:n_tare, j], r[:n_tare], rtol=1e-11, atol=1e-9 * np.max(np.abs(r[:n_tare])))
+        np.testing.assert_allclose(R[n_tare + n_pole:, j], r[n_tare + n_pole:], rtol=1e-12, atol=1e-12)  # prior
+        if rows:
+            np.testing.assert_allclose(R[n_tare:n_tare + n_pole, j], r[n_tare:n_tare + n_pole], rtol=0, atol=1e-2)
+
+
+def test_a_sting_with_no_positive_compliance_gets_the_scalar_penalty(ungaged):
+    items, c, src, x = ungaged
+    lay = rf._layout(EFFECTS, items, rf._prior_of(c).names, True)
+    names = [n for n, _, _ in lay]
+    bad = x.copy()
+    bad[names.index("sting_G11")] = -abs(bad[names.index("sting_G11")])
+    X = np.column_stack([x, bad])
+    p, cc, terms, pp = rf._state(X, lay, c, EFFECTS)
+    it = next(it for it in items if it.sting_pole is not None)
+    out = rf._sting_pole_residual_many(it, cc, p, terms, pp)
+    np.testing.assert_array_equal(out[:, 1], [1e3, 1e3])
+    p1, cc1, terms1, pp1 = rf._state(bad, lay, c, EFFECTS)
+    np.testing.assert_array_equal(rf._sting_pole_residual(it, cc1, p1, terms1, pp1), [1e3, 1e3])
+    assert np.all(np.abs(out[:, 0]) < 1e3)
