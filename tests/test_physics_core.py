@@ -1,0 +1,123 @@
+"""The physics core where the mutation run (benchmarks/mutation) found it untested: the paper's closed forms
+with static loads on both axes and without flow, the sting's equations with a damping other than the
+flexure's, a singular sting system, the locked-sting frequencies and the aerodynamic derivatives from
+coefficients.  Truth: the general phasor form, numpy's solve of the equations as physics.md states them,
+the 2-DOF characteristic polynomial and eq. 21 written out."""
+
+import math
+
+import numpy as np
+import pytest
+
+from stingcal.errors import FitError
+from stingcal.model import Aero, Body, Flexure, RigDynamics, Sting, locked_sting_frequencies
+from stingcal.phasor import paper_forced, paper_free, solve_general, sting_calculated
+from stingcal.reduction import Constants, RunContext
+
+LOADS = dict(normal_load=22.0, axial_load=-35.0)
+C = Constants(K_b=1, K_f=1, M_theta_f=-938.0, I_y=0.32, M_thetadot_f=-0.04, dM_theta_f_dN=-0.2, dM_theta_f_dA=0.15)
+
+
+@pytest.mark.parametrize("V", [1960.0, math.inf], ids=["wind", "vacuum"])
+def test_paper_forced_with_normal_and_axial_loads_is_the_general_form(V):
+    ctx = RunContext(m=0.6, x_cg=0.39, V=V, alpha_m=0.03, q=410.0 if math.isfinite(V) else 0.0, **LOADS)
+    omega, eps, W_r = 55.0, 0.08, 0.004
+    s = 1j * omega
+    D, Ma = (-0.6, -210.0) if math.isfinite(V) else (0.0, 0.0)
+    plunge = s * W_r / ctx.V_cos if math.isfinite(V) else 0.0
+    M_eff = C.M_theta_f + C.dM_theta_f_dN * LOADS["normal_load"] + C.dM_theta_f_dA * LOADS["axial_load"]
+    B = (s**2 * C.I_y * (1 + eps) + s**2 * 0.6 * 0.39 * W_r - M_eff - s * C.M_thetadot_f
+         - Ma * ((1 + eps) - plunge) - s * (1 + eps) * D)
+    ref = solve_general(s, eps, W_r, B, C, ctx)
+    assert ref == pytest.approx((D, Ma), abs=1e-9)
+    assert paper_forced(omega, abs(B), np.angle(B), eps, W_r, C, ctx) == pytest.approx(ref, rel=1e-12, abs=1e-9)
+
+
+@pytest.mark.parametrize("V", [1960.0, math.inf], ids=["wind", "vacuum"])
+def test_paper_free_with_normal_and_axial_loads_is_the_general_form(V):
+    ctx = RunContext(m=0.6, x_cg=0.39, V=V, q=410.0 if math.isfinite(V) else 0.0, **LOADS)
+    s, eps, W_r = complex(-0.8, 52.0), 0.1, 0.006
+    D, Ma = solve_general(s, eps, W_r, 0j, C, ctx)
+    assert paper_free(s.real, s.imag, eps, W_r, C, ctx) == pytest.approx((D, Ma), rel=1e-10)
+
+
+def _sting_constants(**kw) -> Constants:
+    base = dict(K_b=1, K_f=1, M_theta_f=-938.0, I_y=0.32, M_thetadot_f=-0.04, d=0.4, dz_dF=-1.2e-6,
+                dz_dM=-2.0e-6, dtheta_s_dF=2.0e-6, dtheta_s_dM=5.0e-6, J_t=2e-3, m_t=0.05, sting_beta=1.5e-4,
+                dM_theta_f_dN=-0.2, dM_theta_f_dA=0.15)
+    base.update(kw)
+    return Constants(**base)
+
+
+@pytest.mark.parametrize("Mtd", [None, -0.04 - 0.35], ids=["flexure damping", "added damping"])
+def test_sting_equations_take_the_damping_the_record_sees(Mtd):
+    """``M_p = -(M_theta_f_eff + s Mtd + B) - J_t s^2 eps``: with a term's equivalent damping the pivot
+    moment carries ``Mtd``, not ``M_thetadot_f``; numpy's solve of eqs. 15-20 written out."""
+    c = _sting_constants()
+    ctx = RunContext(m=0.6, x_cg=0.39, V=1960.0, alpha_m=0.03, q=410.0, F_N_alpha=640.0, **LOADS)
+    s, B = complex(-0.8, 57.0), complex(-120.0, 35.0)
+    eps, W_r = sting_calculated(s, B, c, ctx, Mtd)
+    md = c.M_thetadot_f if Mtd is None else Mtd
+    M_eff = c.M_theta_f + c.dM_theta_f_dN * LOADS["normal_load"] + c.dM_theta_f_dA * LOADS["axial_load"]
+    G = np.array([[-c.dz_dF, -c.dz_dM], [c.dtheta_s_dF, c.dtheta_s_dM]])
+
+    def residual(v):
+        w, e = v
+        F_p = (ctx.F_N_alpha * ((1 + e) - s * w / ctx.V_cos) - (ctx.m + c.m_t) * s**2 * w
+               - ctx.m * ctx.x_cg * s**2 * (1 + e))
+        M_p = -(M_eff + s * md + B) - c.J_t * s**2 * e
+        return (1 + c.sting_beta * s) * np.array([w, e]) - G @ np.array([F_p, M_p])
+
+    r0 = residual((0j, 0j))
+    A = np.column_stack([residual((1, 0)) - r0, residual((0, 1)) - r0])
+    w_ref, e_ref = np.linalg.solve(A, -r0)
+    assert abs(eps - e_ref) <= 1e-12 * abs(e_ref) and abs(W_r - w_ref) <= 1e-12 * abs(w_ref)
+
+
+def test_a_singular_sting_system_is_an_error_that_says_so():
+    """A rigid sting (G = 0) whose structural damping ``1 + beta s`` vanishes at ``s``: the 2x2 system of
+    eqs. 15-20 has determinant 0."""
+    s = complex(0.0, 50.0)
+    c = _sting_constants(dz_dF=0.0, dz_dM=0.0, dtheta_s_dF=0.0, dtheta_s_dM=0.0, sting_beta=-1 / s)
+    ctx = RunContext(m=0.6, x_cg=0.39)
+    with pytest.raises(FitError, match="the sting's equations of motion are singular at this frequency"):
+        sting_calculated(s, complex(1.0, 0.0), c, ctx)
+
+
+def _rig(x_cg: float = 0.39) -> RigDynamics:
+    return RigDynamics(Body(I_y=0.32, m=0.6, x_cg=x_cg), Flexure(M_theta_f=-938.0, M_thetadot_f=-0.04),
+                       Sting.cantilever(3.0, 6.0e5, m_t=0.05, J_t=2e-3, d=0.4))
+
+
+def test_locked_sting_frequencies_are_the_roots_of_the_two_dof_polynomial():
+    """``det(K - w^2 M) = 0`` with ``M = [[I_y + J_t, m x_cg], [m x_cg, m + m_t]]`` on ``[theta_s, w]`` and
+    ``K = G^-1`` in that order: a quadratic in ``w^2``."""
+    dyn = _rig()
+    st, bd = dyn.sting, dyn.body
+    L, EI = 3.0, 6.0e5  # the cantilever's compliance [w, theta_s] = G [F, M], inverted by hand
+    g11, g12, g22 = L**3 / (3 * EI), L**2 / (2 * EI), L / EI
+    det = g11 * g22 - g12**2
+    k_ww, k_tt, k_tw = g22 / det, g11 / det, -g12 / det
+    mx = bd.m * bd.x_cg
+    a_tt, a_ww = bd.I_y + st.J_t, bd.m + st.m_t
+    # (k_tt - x a_tt)(k_ww - x a_ww) - (k_tw - x mx)^2 = 0, x = w^2
+    a = a_tt * a_ww - mx**2
+    b = -(k_tt * a_ww + k_ww * a_tt - 2 * k_tw * mx)
+    cc = k_tt * k_ww - k_tw**2
+    x = np.sort(np.roots([a, b, cc]).real)
+    np.testing.assert_allclose(locked_sting_frequencies(dyn), np.sqrt(x), rtol=1e-9)
+
+
+def test_a_rig_without_a_sting_has_no_sting_frequency():
+    dyn = RigDynamics(Body(I_y=0.32, m=0.6, x_cg=0.39), Flexure(M_theta_f=-938.0, M_thetadot_f=-0.04))
+    out = locked_sting_frequencies(dyn)
+    assert out.shape == (1,) and math.isinf(out[0])
+
+
+def test_aero_from_coefficients_is_eq_21_with_the_damping_shared():
+    q, V, A, l = 410.0, 1960.0, 0.974, 0.866
+    a = Aero.from_coefficients(-0.62, -8.4, q, V, A, l, F_N_alpha=640.0, alphadot_share=0.3)
+    D = -8.4 * q * A * l**2 / (2 * V)
+    assert a.M_alpha == pytest.approx(-0.62 * q * A * l, rel=1e-14)
+    assert (a.M_q, a.M_alphadot) == pytest.approx((0.7 * D, 0.3 * D), rel=1e-14)
+    assert a.alpha_m == 0.0 and a.F_N_alpha == 640.0 and a.V == V
