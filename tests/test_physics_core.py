@@ -49,12 +49,14 @@ def _sting_constants(**kw) -> Constants:
     return Constants(**base)
 
 
-@pytest.mark.parametrize("Mtd", [None, -0.04 - 0.35], ids=["flexure damping", "added damping"])
-def test_sting_equations_take_the_damping_the_record_sees(Mtd):
+@pytest.mark.parametrize("Mtd, V", [(None, 1960.0), (-0.04 - 0.35, 1960.0), (None, math.inf)],
+                         ids=["flexure damping", "added damping", "no flow"])
+def test_sting_equations_take_the_damping_the_record_sees(Mtd, V):
     """``M_p = -(M_theta_f_eff + s Mtd + B) - J_t s^2 eps``: with a term's equivalent damping the pivot
-    moment carries ``Mtd``, not ``M_thetadot_f``; numpy's solve of eqs. 15-20 written out."""
+    moment carries ``Mtd``, not ``M_thetadot_f``; without flow ``alpha_hat = 1 + eps`` (no plunge) whatever
+    ``F_N_alpha`` the header holds; numpy's solve of eqs. 15-20 written out."""
     c = _sting_constants()
-    ctx = RunContext(m=0.6, x_cg=0.39, V=1960.0, alpha_m=0.03, q=410.0, F_N_alpha=640.0, **LOADS)
+    ctx = RunContext(m=0.6, x_cg=0.39, V=V, alpha_m=0.03, q=410.0, F_N_alpha=640.0, **LOADS)
     s, B = complex(-0.8, 57.0), complex(-120.0, 35.0)
     eps, W_r = sting_calculated(s, B, c, ctx, Mtd)
     md = c.M_thetadot_f if Mtd is None else Mtd
