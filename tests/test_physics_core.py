@@ -82,7 +82,7 @@ def test_a_singular_sting_system_is_an_error_that_says_so():
     s = complex(0.0, 50.0)
     c = _sting_constants(dz_dF=0.0, dz_dM=0.0, dtheta_s_dF=0.0, dtheta_s_dM=0.0, sting_beta=-1 / s)
     ctx = RunContext(m=0.6, x_cg=0.39)
-    with pytest.raises(FitError, match="the sting's equations of motion are singular at this frequency"):
+    with pytest.raises(FitError, match="^the sting.s equations of motion are singular at this frequency$"):
         sting_calculated(s, complex(1.0, 0.0), c, ctx)
 
 
