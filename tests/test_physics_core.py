@@ -123,3 +123,39 @@ def test_aero_from_coefficients_is_eq_21_with_the_damping_shared():
     assert a.M_alpha == pytest.approx(-0.62 * q * A * l, rel=1e-14)
     assert (a.M_q, a.M_alphadot) == pytest.approx((0.7 * D, 0.3 * D), rel=1e-14)
     assert a.alpha_m == 0.0 and a.F_N_alpha == 640.0 and a.V == V
+
+
+def test_general_form_takes_the_records_damping_and_a_stiffness_on_theta_m():
+    """``Mtd`` replaces ``M_thetadot_f`` and ``K_m (1 + eps)`` joins the right side (physics.md section 4):
+    ``B`` built from the equation with both, the 2x2 solve returns the ``D`` and ``M_alpha`` put in."""
+    ctx = RunContext(m=0.6, x_cg=0.39, V=1960.0, alpha_m=0.03, q=410.0, **LOADS)
+    s, eps, W_r, D, Ma, Mtd, K_m = complex(-0.8, 52.0), complex(0.1, 0.02), complex(0.006, -0.001), -0.6, -210.0, -0.3, 4.5
+    alpha_hat = (1 + eps) - s * W_r / ctx.V_cos
+    M_eff = C.M_theta_f + C.dM_theta_f_dN * LOADS["normal_load"] + C.dM_theta_f_dA * LOADS["axial_load"]
+    B = (s**2 * C.I_y * (1 + eps) + s**2 * 0.6 * 0.39 * W_r - M_eff - s * Mtd + K_m * (1 + eps)
+         - Ma * alpha_hat - s * (1 + eps) * D)
+    assert solve_general(s, eps, W_r, B, C, ctx, Mtd=Mtd, K_m=K_m) == pytest.approx((D, Ma), rel=1e-12)
+
+
+def test_a_record_without_oscillation_is_an_error_that_says_so():
+    ctx = RunContext(m=0.6, x_cg=0.39)
+    with pytest.raises(FitError, match=r"^the reduction's 2x2 system is singular \(no oscillation in the record\?\)$"):
+        solve_general(0j, 0j, 0j, complex(1.0, 0.0), C, ctx)
+
+
+@pytest.mark.parametrize("V, q", [(math.inf, 410.0), (1960.0, 0.0), (math.inf, 0.0)])
+def test_no_coefficients_without_flow(V, q):
+    from stingcal.phasor import coefficients
+
+    assert coefficients(-0.6, -210.0, RunContext(m=0.6, x_cg=0.39, V=V, q=q)) == (None, None)
+
+
+def test_coefficients_at_a_low_dynamic_pressure_are_eq_21():
+    """Eq. 21 at q = 0.5 psf (a low-density tunnel): ``(Cmq + Cmalphadot) = 2 V D / (q A l^2)``,
+    ``Cmalpha = M_alpha / (q A l)``."""
+    from stingcal.phasor import coefficients
+
+    q, V, A, l = 0.5, 300.0, 0.974, 0.866
+    ctx = RunContext(m=0.6, x_cg=0.39, V=V, q=q, area=A, length=l)
+    assert coefficients(-0.6, -210.0, ctx) == pytest.approx((-0.6 * 2 * V / (q * A * l**2), -210.0 / (q * A * l)),
+                                                           rel=1e-14)
