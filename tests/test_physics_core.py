@@ -159,3 +159,18 @@ def test_coefficients_at_a_low_dynamic_pressure_are_eq_21():
     ctx = RunContext(m=0.6, x_cg=0.39, V=V, q=q, area=A, length=l)
     assert coefficients(-0.6, -210.0, ctx) == pytest.approx((-0.6 * 2 * V / (q * A * l**2), -210.0 / (q * A * l)),
                                                            rel=1e-14)
+
+
+def test_an_overdamped_rig_has_no_oscillatory_mode():
+    """A rigid rig damped beyond critical (``|M_thetadot_f| > 2 sqrt(|M_theta_f| I_y)`` = 34.6 ft-lb-s/rad):
+    both roots are real, neither is a mode, and the model says so rather than report one."""
+    from stingcal.errors import ModelError
+    from stingcal.model import modes
+
+    dyn = RigDynamics(Body(I_y=0.32, m=0.6, x_cg=0.39), Flexure(M_theta_f=-938.0, M_thetadot_f=-50.0))
+    with pytest.raises(ModelError, match="no oscillatory mode"):
+        modes(dyn)
+    under = RigDynamics(Body(I_y=0.32, m=0.6, x_cg=0.39), Flexure(M_theta_f=-938.0, M_thetadot_f=-30.0))
+    (m,) = modes(under)  # below critical: one mode, at the closed form
+    assert m.omega_n == pytest.approx(math.sqrt(938.0 / 0.32), rel=1e-12)
+    assert m.zeta == pytest.approx(30.0 / (2 * math.sqrt(938.0 * 0.32)), rel=1e-12)
