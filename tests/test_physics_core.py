@@ -168,9 +168,38 @@ def test_an_overdamped_rig_has_no_oscillatory_mode():
     from stingcal.model import modes
 
     dyn = RigDynamics(Body(I_y=0.32, m=0.6, x_cg=0.39), Flexure(M_theta_f=-938.0, M_thetadot_f=-50.0))
-    with pytest.raises(ModelError, match="no oscillatory mode"):
+    with pytest.raises(ModelError, match=r"^the rig model has no oscillatory mode \(overdamped or statically unstable\)$"):
         modes(dyn)
     under = RigDynamics(Body(I_y=0.32, m=0.6, x_cg=0.39), Flexure(M_theta_f=-938.0, M_thetadot_f=-30.0))
     (m,) = modes(under)  # below critical: one mode, at the closed form
     assert m.omega_n == pytest.approx(math.sqrt(938.0 / 0.32), rel=1e-12)
     assert m.zeta == pytest.approx(30.0 / (2 * math.sqrt(938.0 * 0.32)), rel=1e-12)
+
+
+def test_a_mode_below_one_rad_per_s_is_a_mode():
+    """A soft flexure (0.1 ft-lb/rad on 0.32 slug-ft^2): one mode at ``sqrt(k / I_y)`` = 0.56 rad/s."""
+    from stingcal.model import modes
+
+    (m,) = modes(RigDynamics(Body(I_y=0.32, m=0.6), Flexure(M_theta_f=-0.1, M_thetadot_f=-1e-3)))
+    assert m.omega_n == pytest.approx(math.sqrt(0.1 / 0.32), rel=1e-12) and m.kind == "model"
+
+
+@pytest.mark.parametrize("ratio", [0.6, 2.5])
+def test_modes_are_named_by_their_flexure_share_and_scaled_to_their_largest_rotation(ratio):
+    """A sting whose locked frequency is ``ratio`` x ``omega_nf``: the mode labelled ``model`` is the one near
+    the flexure's own frequency whichever side the sting mode lies (below it at 0.6), and every shape has
+    its larger rotation (``theta_f`` or ``theta_s``) exactly 1 (Mode.shape)."""
+    from stingcal.model import modes
+    from stingcal.simulator import place_sting_mode
+
+    dyn = place_sting_mode(_rig(x_cg=0.05), ratio)
+    ms = modes(dyn)
+    model = [m for m in ms if m.kind == "model"]
+    assert len(model) == 1
+    w_nf = math.sqrt(938.0 / 0.32)
+    near = min(ms, key=lambda m: abs(m.omega_n - w_nf))
+    assert model[0] is near and abs(near.omega_n / w_nf - 1) < 0.2
+    for m in ms:
+        rot = np.abs(m.shape[:2])
+        k = int(np.argmax(rot))
+        assert m.shape[k] == pytest.approx(1.0, abs=1e-12) and rot[1 - k] <= 1.0
