@@ -203,3 +203,13 @@ def test_modes_are_named_by_their_flexure_share_and_scaled_to_their_largest_rota
         rot = np.abs(m.shape[:2])
         k = int(np.argmax(rot))
         assert m.shape[k] == pytest.approx(1.0, abs=1e-12) and rot[1 - k] <= 1.0
+
+
+def test_the_measured_sting_motion_needs_the_bridge_station():
+    from stingcal.errors import InputDataError
+    from stingcal.phasor import sting_measured
+
+    c = _sting_constants(d=0.0)
+    with pytest.raises(InputDataError, match="^sting gage distance d is zero: the measured sting motion needs the "
+                                             "bridge station$"):
+        sting_measured(complex(-0.8, 57.0), complex(-120.0, 35.0), complex(3.0, 1.0), c, RunContext(m=0.6, x_cg=0.39))
