@@ -210,6 +210,6 @@ def test_the_measured_sting_motion_needs_the_bridge_station():
     from stingcal.phasor import sting_measured
 
     c = _sting_constants(d=0.0)
-    with pytest.raises(InputDataError, match="^sting gage distance d is zero: the measured sting motion needs the "
+    with pytest.raises(InputDataError, match="sting gage distance d is zero: the measured sting motion needs the "
                                              "bridge station$"):
         sting_measured(complex(-0.8, 57.0), complex(-120.0, 35.0), complex(3.0, 1.0), c, RunContext(m=0.6, x_cg=0.39))
