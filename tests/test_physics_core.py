@@ -213,3 +213,29 @@ def test_the_measured_sting_motion_needs_the_bridge_station():
     with pytest.raises(InputDataError, match="sting gage distance d is zero: the measured sting motion needs the "
                                              "bridge station$"):
         sting_measured(complex(-0.8, 57.0), complex(-120.0, 35.0), complex(3.0, 1.0), c, RunContext(m=0.6, x_cg=0.39))
+
+
+@pytest.mark.parametrize("Mtd", [None, -0.04 - 0.35], ids=["flexure damping", "added damping"])
+def test_measured_sting_motion_takes_the_damping_the_record_sees(Mtd):
+    """Eqs. 13-14 written out and solved by numpy: ``M_el = (M_p - J_t s^2 eps) / (1 + beta s)`` with
+    ``M_p = -(M_theta_f_eff + s Mtd + B)``, ``F_el = (M_s - M_el) / d``, ``[W_r, eps] = G [F_el, M_el]``."""
+    from stingcal.phasor import sting_measured
+
+    c = _sting_constants()
+    ctx = RunContext(m=0.6, x_cg=0.39, V=1960.0, alpha_m=0.03, q=410.0, **LOADS)
+    s, B, Ms = complex(-0.8, 57.0), complex(-120.0, 35.0), complex(300.0, -40.0)
+    eps, W_r = sting_measured(s, B, Ms, c, ctx, Mtd)
+    md = c.M_thetadot_f if Mtd is None else Mtd
+    M_eff = c.M_theta_f + c.dM_theta_f_dN * LOADS["normal_load"] + c.dM_theta_f_dA * LOADS["axial_load"]
+    G = np.array([[-c.dz_dF, -c.dz_dM], [c.dtheta_s_dF, c.dtheta_s_dM]])
+
+    def residual(v):
+        w, e = v
+        M_el = (-(M_eff + s * md + B) - c.J_t * s**2 * e) / (1 + c.sting_beta * s)
+        F_el = (Ms - M_el) / c.d
+        return np.array([w, e]) - G @ np.array([F_el, M_el])
+
+    r0 = residual((0j, 0j))
+    A = np.column_stack([residual((1, 0)) - r0, residual((0, 1)) - r0])
+    w_ref, e_ref = np.linalg.solve(A, -r0)
+    assert abs(eps - e_ref) <= 1e-12 * abs(e_ref) and abs(W_r - w_ref) <= 1e-12 * abs(w_ref)
