@@ -239,3 +239,46 @@ def test_measured_sting_motion_takes_the_damping_the_record_sees(Mtd):
     A = np.column_stack([residual((1, 0)) - r0, residual((0, 1)) - r0])
     w_ref, e_ref = np.linalg.solve(A, -r0)
     assert abs(eps - e_ref) <= 1e-12 * abs(e_ref) and abs(W_r - w_ref) <= 1e-12 * abs(w_ref)
+
+
+def test_phasor_rhs_defaults_are_the_flexure_damping_and_no_stiffness_on_theta_m():
+    from stingcal.phasor import phasor_rhs
+
+    ctx = RunContext(m=0.6, x_cg=0.39, **LOADS)
+    s, eps, W_r, B = complex(-0.8, 52.0), complex(0.1, 0.02), complex(0.006, -0.001), complex(-120.0, 35.0)
+    M_eff = C.M_theta_f + C.dM_theta_f_dN * LOADS["normal_load"] + C.dM_theta_f_dA * LOADS["axial_load"]
+    want = s**2 * C.I_y * (1 + eps) + s**2 * 0.6 * 0.39 * W_r - M_eff - s * C.M_thetadot_f - B
+    assert phasor_rhs(s, eps, W_r, B, C, ctx) == pytest.approx(want, rel=1e-14)
+    assert phasor_rhs(s, eps, W_r, B, C, ctx, Mtd=-0.3, K_m=4.5) == pytest.approx(
+        want + s * (C.M_thetadot_f + 0.3) + 4.5 * (1 + eps), rel=1e-14)
+
+
+def test_a_zero_among_an_array_of_values_is_found():
+    """The phasor functions take equal-length arrays (the reduction's Jacobian): a singular entry anywhere is
+    a singular system."""
+    from stingcal.phasor import _any_zero
+
+    assert _any_zero(np.array([1.0, 0.0, 2.0])) and not _any_zero(np.array([1.0, 2.0]))
+    assert _any_zero(0.0) and not _any_zero(1.0)
+
+
+def test_the_sting_compliance_must_be_2x2_and_symmetric_to_rounding():
+    from stingcal.errors import ModelError
+
+    with pytest.raises(ModelError, match=r"^sting compliance G must be 2x2, found shape \(3,\)$"):
+        Sting(G=np.array([1e-6, 2e-6, 3e-6]), m_t=0.05, J_t=2e-3)
+    G = np.array([[1.2e-6, 2.0e-7], [2.0e-7 * (1 + 1e-8), 5.0e-6]])  # reciprocity broken by 1e-8 relative
+    with pytest.raises(ModelError, match=r"^sting compliance G must be symmetric \(reciprocity: "
+                                         r"dtheta_s/dF_p = -dz/dM_p\)$"):
+        Sting(G=G, m_t=0.05, J_t=2e-3)
+
+
+def test_a_cantilever_is_undamped_with_its_gage_at_the_pivot_unless_told():
+    """``G = [[L^3/3EI, L^2/2EI], [L^2/2EI, L/EI]]``, no structural damping and ``d = 0`` by default; a rigid
+    rig's sting-bridge row is the single zero of its one coordinate."""
+    st = Sting.cantilever(3.0, 6.0e5, m_t=0.05, J_t=2e-3)
+    np.testing.assert_allclose(st.G, [[27 / 1.8e6, 9 / 1.2e6], [9 / 1.2e6, 3 / 6.0e5]], rtol=1e-14)
+    assert st.beta == 0.0 and st.d == 0.0
+    rigid = RigDynamics(Body(I_y=0.32, m=0.6, x_cg=0.39), Flexure(M_theta_f=-938.0, M_thetadot_f=-0.04))
+    row = rigid.sting_bridge_row()
+    assert row.shape == (1,) and row[0] == 0.0
