@@ -282,3 +282,19 @@ def test_a_cantilever_is_undamped_with_its_gage_at_the_pivot_unless_told():
     rigid = RigDynamics(Body(I_y=0.32, m=0.6, x_cg=0.39), Flexure(M_theta_f=-938.0, M_thetadot_f=-0.04))
     row = rigid.sting_bridge_row()
     assert row.shape == (1,) and row[0] == 0.0
+
+
+def test_the_sting_compliance_must_be_positive_definite_and_the_tip_physical():
+    """A compliance with a zero eigenvalue (a mechanism), a tip with no rotary inertia, a negative tip mass:
+    each refused with what is wrong; a tip of no mass is a sting; G is kept as a float array."""
+    from stingcal.errors import ModelError
+
+    with pytest.raises(ModelError, match="^sting compliance G must be positive definite$"):
+        Sting(G=np.array([[1e-6, 1e-6], [1e-6, 1e-6]]), m_t=0.05, J_t=2e-3)
+    G = [[2, 1], [1, 3]]  # integers, as a spec file may give them
+    with pytest.raises(ModelError, match=r"^sting tip needs J_t > 0 and m_t >= 0, found J_t=0.0, m_t=0.05$"):
+        Sting(G=G, m_t=0.05, J_t=0.0)
+    with pytest.raises(ModelError, match=r"^sting tip needs J_t > 0 and m_t >= 0, found J_t=0.002, m_t=-0.01$"):
+        Sting(G=G, m_t=-0.01, J_t=2e-3)
+    st = Sting(G=G, m_t=0.0, J_t=2e-3)
+    assert isinstance(st.G, np.ndarray) and st.G.dtype == np.float64 and st.G[0, 1] == 1.0
