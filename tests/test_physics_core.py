@@ -298,3 +298,54 @@ def test_the_sting_compliance_must_be_positive_definite_and_the_tip_physical():
         Sting(G=G, m_t=-0.01, J_t=2e-3)
     st = Sting(G=G, m_t=0.0, J_t=2e-3)
     assert isinstance(st.G, np.ndarray) and st.G.dtype == np.float64 and st.G[0, 1] == 1.0
+
+
+def test_the_flexure_stiffness_change_is_linear_in_the_loads_and_zero_without_them():
+    f = Flexure(M_theta_f=-938.0, M_thetadot_f=-0.04, dM_theta_f_dN=-0.2, dM_theta_f_dA=0.15)
+    assert f.dM_theta_f() == 0.0 and f.dM_theta_f(axial_lb=-35.0) == pytest.approx(0.15 * -35.0, rel=1e-15)
+    assert f.dM_theta_f(22.0) == pytest.approx(-0.2 * 22.0, rel=1e-15)
+
+
+def test_a_gravity_pendulum_raises_the_rigid_rigs_frequency_by_m_g_z_cg():
+    """A rigid rig with the centre of gravity ``z_cg`` below the axis: ``omega^2 = (k + m g z_cg) / I_y``."""
+    from stingcal.model import G_ACCEL_FPS2, modes
+
+    dyn = RigDynamics(Body(I_y=0.32, m=0.6, z_cg=0.05), Flexure(M_theta_f=-938.0, M_thetadot_f=0.0))
+    (m,) = modes(dyn)
+    assert m.omega_n == pytest.approx(math.sqrt((938.0 + 0.6 * G_ACCEL_FPS2 * 0.05) / 0.32), rel=1e-12)
+
+
+def test_the_rigid_rigs_response_is_the_one_dof_closed_form():
+    """``theta_f / M_b = 1 / (k - omega^2 I_y + i omega c)`` (``M_theta_f = -k``, ``M_thetadot_f = -c``), the
+    sting's rotation, deflection and bridge moment zero, at the frequency asked."""
+    from stingcal.model import frequency_response
+
+    dyn = RigDynamics(Body(I_y=0.32, m=0.6, x_cg=0.39), Flexure(M_theta_f=-938.0, M_thetadot_f=-0.04))
+    r = frequency_response(dyn, 40.0)
+    assert r.omega == 40.0 and (r.theta_s, r.w, r.M_s) == (0j, 0j, 0j)
+    assert r.theta_f == pytest.approx(1 / (938.0 - 40.0**2 * 0.32 + 1j * 40.0 * 0.04), rel=1e-12)
+
+
+def test_the_flexible_rigs_bridge_moment_is_the_bridge_row_times_the_response():
+    """``M_s = (K u)_theta + d (K u)_w`` with ``u = [w, theta_s]`` of the response (the gage station's elastic
+    moment), at the frequency asked; a wind-off rig's damping is the flexure's alone."""
+    from stingcal.model import frequency_response
+
+    dyn = _rig()
+    r = frequency_response(dyn, 40.0)
+    K, d = np.linalg.inv(dyn.sting.G), dyn.sting.d
+    u = np.array([r.w, r.theta_s])
+    Ku = K @ u
+    assert r.omega == 40.0 and r.M_s == pytest.approx(Ku[1] + d * Ku[0], rel=1e-10)
+
+
+def test_the_aerodynamic_damping_is_the_sum_of_M_q_and_M_alphadot():
+    """Two rigid rigs in wind with the same ``M_q + M_alphadot`` split differently have one response."""
+    from stingcal.model import frequency_response
+
+    def rig(share):
+        aero = Aero.from_coefficients(-0.62, -8.4, 410.0, 1960.0, 0.974, 0.866, F_N_alpha=0.0, alphadot_share=share)
+        return RigDynamics(Body(I_y=0.32, m=0.6), Flexure(M_theta_f=-938.0, M_thetadot_f=-0.04), aero=aero)
+
+    assert frequency_response(rig(0.0), 40.0).theta_f == pytest.approx(frequency_response(rig(0.7), 40.0).theta_f,
+                                                                       rel=1e-12)
