@@ -10,7 +10,7 @@ from rich.table import Table
 
 from stingcal.errors import InputDataError, Problem
 
-from .common import DB_HELP, _store, app, domain_errors, emit_json, err, out
+from .common import DB_HELP, TEST_HELP, _store, app, domain_errors, emit_json, err, out
 from .tables import print_plan
 
 plan_app = typer.Typer(help="What to measure next: bench points, wind repeats, records (for a tare target or to "
@@ -51,6 +51,7 @@ def plan_bench(rig: str = typer.Option(..., help="the rig in the store"),
                repeats: int = typer.Option(100, help="--simulate: how many times"),
                seed: int = typer.Option(0, help="--simulate: the noise's seed"),
                out_dir: Path = typer.Option(None, "--out", help="write the planned sessions to fill in here"),
+               test: str = typer.Option(None, "--test", help=TEST_HELP),
                db: str = typer.Option(None, "--db", help=DB_HELP),
                as_json: bool = typer.Option(False, "--json")) -> None:
     """The bench points that shrink a target's standard error most, as sessions to fill in."""
@@ -60,7 +61,7 @@ def plan_bench(rig: str = typer.Option(..., help="the rig in the store"),
     st = _store(db)
     plan, inp = bench_plan(st, rig, target=target, points=points, criterion=criterion, calibration=calibration,
                            limits=_parse_limits(limits), levels=levels, kinds=kinds or None,
-                           simulate=repeats if simulate else 0, seed=seed)
+                           simulate=repeats if simulate else 0, seed=seed, test_id=test)
     d = plan.to_dict()
     d["calibration"], d["tare"] = inp.calibration, inp.tare
     if out_dir:
@@ -127,6 +128,7 @@ def plan_records(rig: str = typer.Option(..., help="the rig in the store"),
                                              "seconds each)"),
                  seed: int = typer.Option(0, help="the candidates' simulated noise"),
                  out_file: Path = typer.Option(None, "--out", help="write the run list here (CSV)"),
+                 test: str = typer.Option(None, "--test", help=TEST_HELP),
                  db: str = typer.Option(None, "--db", help=DB_HELP),
                  as_json: bool = typer.Option(False, "--json")) -> None:
     """Vacuum records that shrink the tare's share of a target's standard error most, with the predicted gain;
@@ -142,7 +144,7 @@ def plan_records(rig: str = typer.Option(..., help="the rig in the store"),
                      out_file, as_json)
         return
 
-    d = records_plan(_store(db), rig, target, runs, seed, repeats if simulate else 0).to_dict()
+    d = records_plan(_store(db), rig, target, runs, seed, repeats if simulate else 0, test_id=test).to_dict()
     cols = ("run_id", "technique", "condition", "frequency_ratio", "frequency_hz", "amplitude_deg", "duration_s",
             "sample_rate_hz", "stderr_after_predicted")
     if out_file:

@@ -233,6 +233,15 @@ def test_status_overdue_and_results_on_the_sample(db_url, tmp_path):
 
     with pytest.raises(AmbiguousRun, match="TF-2026-01.*TF-2026-02|TF-2026-02.*TF-2026-01"):
         st.reduce_many(["R-0001"])
+    # a plan reads each run by its identity too: a wind plan over both entries, a run target named with its entry
+    from stingcal.plan.campaign import plan_inputs, wind_plan
+
+    listed = [r for p in wind_plan(st, "VKF-2", 0.002).to_dict()["points"] for r in p["runs"]]
+    assert "R-0001 (TF-2026-01)" in listed and "R-0001 (TF-2026-02)" in listed
+    with pytest.raises(AmbiguousRun):
+        plan_inputs(st, "VKF-2", "Cmq_plus_Cmalphadot@R-0001")
+    one = plan_inputs(st, "VKF-2", "Cmq_plus_Cmalphadot@R-0001", test_id="TF-2026-02")
+    assert one.tare == next(r for r in tf2["runs"] if r["run_id"] == "R-0001")["versions"].split(" + ")[1]
     again = st.reduce_many(["R-0001"], rig_id="VKF-2", test_id="TF-2026-02", force=False)
     assert again[0].status == "skipped" and again[0].results == next(
         {k: v for k, v in r.items() if k in again[0].results} for r in tf2["runs"] if r["run_id"] == "R-0001")

@@ -9,7 +9,7 @@ sessions, the same fit), which gives the regressions the design needs.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -52,22 +52,27 @@ def calibration_in_effect(store: Store, rig_id: str) -> tuple[str, str]:
     return pick["version"], pick["state"]
 
 
-def _default_target(store: Store, rig_id: str) -> str:
-    """The damping derivative of the rig's first wind run, else ``M_theta_f``."""
+def _default_target(store: Store, rig_id: str, test_id: str | None = None) -> tuple[str, str | None]:
+    """The damping derivative of the rig's first wind run (of test entry ``test_id`` when given), with that
+    run's test entry; else ``M_theta_f``."""
     for run in store.list_runs():
-        if run.get("rig_id") == rig_id and run.get("condition") == "wind":
-            return f"Cmq_plus_Cmalphadot@{run['run_id']}"
-    return "M_theta_f"
+        if run.get("rig_id") == rig_id and run.get("condition") == "wind" and \
+                test_id in (None, run.get("test_id", "")):
+            return f"Cmq_plus_Cmalphadot@{run['run_id']}", run.get("test_id", "")
+    return "M_theta_f", test_id
 
 
-def plan_inputs(store: Store, rig_id: str, target: str | None = None, calibration: str | None = None) -> PlanInputs:
+def plan_inputs(store: Store, rig_id: str, target: str | None = None, calibration: str | None = None,
+                test_id: str | None = None) -> PlanInputs:
     """Read what a plan needs: ``target`` is a constant (``K_b``) or ``KEY@RUN`` (``Cmq_plus_Cmalphadot@R-0008``;
-    default: the first wind run's damping derivative, else ``M_theta_f``)."""
-    target = target or _default_target(store, rig_id)
+    default: the first wind run's damping derivative, else ``M_theta_f``); ``test_id``: the run's test entry
+    where its id alone names several of the rig's runs (``""``: the runs of none)."""
+    if not target:
+        target, test_id = _default_target(store, rig_id, test_id)
     name, _, run_id = target.partition("@")
     tare = None
     if run_id:
-        lk = store.lookup(run_id, calibration)
+        lk = store.lookup(run_id, calibration, rig_id=rig_id, test_id=test_id)
         cal, tare = lk.calibration, lk.tare
         state = next((v["state"] for v in store.list_versions() if v["version"] == cal), "draft")
     elif calibration:
@@ -81,7 +86,7 @@ def plan_inputs(store: Store, rig_id: str, target: str | None = None, calibratio
     sessions = store.bench_sessions(rig_id, info["sessions"])
     cs = calibrate(sessions, None, tuple(info["terms"]))
     if run_id:
-        record, model, plane, gage = store.run_record(run_id, rig_id)
+        record, model, plane, gage = store.run_record(run_id, rig_id, test_id)
         tg = run_target(cs, store.constants(cal, tare), record, model, name, plane=plane,
                         sting=default_sting_source(gage, record))
     else:
@@ -92,11 +97,11 @@ def plan_inputs(store: Store, rig_id: str, target: str | None = None, calibratio
 
 def bench_plan(store: Store, rig_id: str, *, target: str | None = None, points: int = 6, criterion: str = "A",
                calibration: str | None = None, limits: dict[str, float] | None = None, levels: int = 9,
-               kinds: list[str] | None = None, simulate: int = 0, seed: int = 0
+               kinds: list[str] | None = None, simulate: int = 0, seed: int = 0, test_id: str | None = None
                ) -> tuple[BenchPlanResult, PlanInputs]:
     """A bench plan for a rig in the store (:func:`stingcal.plan.bench.plan_bench`), checked by ``simulate``
-    repeats when that is not 0."""
-    inp = plan_inputs(store, rig_id, target, calibration)
+    repeats when that is not 0 (``test_id``: a ``KEY@RUN`` target's test entry, see :func:`plan_inputs`)."""
+    inp = plan_inputs(store, rig_id, target, calibration, test_id)
     plan = plan_bench(inp.cs, inp.sessions, inp.target, points, criterion=criterion, full_scale=inp.full_scale,
                       limits=limits, levels=levels, kinds=kinds)
     if inp.state != "approved":
@@ -119,20 +124,24 @@ def wind_plan(store: Store, rig_id: str, target_stderr: float, key: str = "Cmq_p
               calibration: str | None = None, tare: str | None = None) -> WindPlan:
     """Repeats per (alpha, Mach) for ``target_stderr`` [target unit] on ``key`` over the rig's wind runs, each
     run with the versions it is reduced with (:func:`stingcal.plan.wind.plan_wind`)."""
-    runs = [r["run_id"] for r in store.list_runs() if r.get("rig_id") == rig_id and r.get("condition") == "wind"]
+    # each run by its identity: the rig's test entries may number their runs alike
+    runs = [(r["run_id"], r.get("test_id", "")) for r in store.list_runs()
+            if r.get("rig_id") == rig_id and r.get("condition") == "wind"]
     if not runs:
         raise RecordNotFound(f"no wind runs stored for rig {rig_id!r}: import its campaign first")
     fits: dict[str, CalibrationSet] = {}
     targets = []
-    for run_id in runs:
-        lk = store.lookup(run_id, calibration, tare, rig_id=rig_id)
+    for run_id, test_id in runs:
+        lk = store.lookup(run_id, calibration, tare, rig_id=rig_id, test_id=test_id)
         if lk.calibration not in fits:
             info = store.version_info(lk.calibration)
             fits[lk.calibration] = calibrate(store.bench_sessions(rig_id, info["sessions"]), None,
                                              tuple(info["terms"]))
-        record, model, plane, gage = store.run_record(run_id, rig_id)
-        targets.append(run_target(fits[lk.calibration], store.constants(lk.calibration, lk.tare), record, model, key,
-                                  plane=plane, sting=default_sting_source(gage, record)))
+        record, model, plane, gage = store.run_record(run_id, rig_id, test_id)
+        tg = run_target(fits[lk.calibration], store.constants(lk.calibration, lk.tare), record, model, key,
+                        plane=plane, sting=default_sting_source(gage, record))
+        # the run as the tables show it: with its test entry when it has one (R-0001 (TF-2))
+        targets.append(replace(tg, run_id=f"{run_id} ({test_id})" if test_id else run_id))
     return plan_wind(targets, target_stderr, key)
 
 
@@ -145,14 +154,15 @@ def _tare_in_effect(store: Store, rig_id: str) -> str:
 
 
 def records_plan(store: Store, rig_id: str, target: str | None = None, runs: int = 2, seed: int = 0,
-                 simulate: int = 0) -> RecordsPlan:
+                 simulate: int = 0, test_id: str | None = None) -> RecordsPlan:
     """Vacuum records that shrink the tare records' share of ``target`` most (:func:`stingcal.plan.records.
     plan_records`): ``KEY@RUN`` (default: the first wind run's damping derivative), ``I_y`` or ``M_thetadot_f``;
     checked by ``simulate`` repeats (:func:`stingcal.plan.records.simulate_records_plan`) when that is not 0."""
-    target = target or _default_target(store, rig_id)
+    if not target:
+        target, test_id = _default_target(store, rig_id, test_id)
     name, _, run_id = target.partition("@")
     if run_id:
-        inp = plan_inputs(store, rig_id, target)
+        inp = plan_inputs(store, rig_id, target, test_id=test_id)
         tare, tg = inp.tare, inp.target
         g_tare, fixed, unit, value = dict(tg.g_tare), tg.var_bench + tg.var_run, tg.unit, tg.value
     elif name in ("I_y", "M_thetadot_f"):
