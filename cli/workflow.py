@@ -31,14 +31,17 @@ def process(campaign: Path = typer.Argument(..., help="campaign folder"),
             workers: int = typer.Option(None, "--workers", help=WORKERS_HELP),
             audits: str = typer.Option("flagged", "--audits", help="per-run HTML audits: all, flagged (runs whose "
                                        "result carries a warning of its own) or none; campaign.html is always "
-                                       "written")
+                                       "written"),
+            override: str = typer.Option(None, "--override", help="REASON: approve the campaign's calibration "
+                                         "although a check session fails against it (recorded in the approval "
+                                         "and shown on every reduction with it); without it, it is refused")
             ) -> None:
     """The whole workflow for one campaign: import, bench fit, tare fit, approve, reduce every run, reports."""
     st = _store(db)
     st.upgrade()
     if accept_proposals and not amend:
         raise typer.BadParameter("--accept-proposals needs --amend", param_hint="--accept-proposals")
-    result = _process(st, campaign, reports, amend, alpha, _workers(workers), audits, accept_proposals)
+    result = _process(st, campaign, reports, amend, alpha, _workers(workers), audits, accept_proposals, override)
     if as_json:
         emit_json(result)
     else:
@@ -49,7 +52,8 @@ def process(campaign: Path = typer.Argument(..., help="campaign folder"),
 
 
 def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False, alpha: float = 0.01,
-             workers: int = 1, audits: str = "flagged", accept_proposals: bool = False) -> dict[str, Any]:
+             workers: int = 1, audits: str = "flagged", accept_proposals: bool = False,
+             override: str | None = None) -> dict[str, Any]:
     # deferred for start-up time: scipy
     from rich.progress import Progress
 
@@ -62,7 +66,8 @@ def _process(st: Any, campaign: Path, reports: Path | None, amend: bool = False,
         task = prog.add_task("importing", total=4 + 2 * n + n_audits + ((2 * MAX_AMEND_ROUNDS + n) if amend else 0))
         step = lambda label: prog.update(task, advance=1, description=label)  # noqa: E731
         return process_campaign(st, campaign, reports, amend=amend, alpha=alpha, workers=workers, audits=audits,
-                                progress=step, on_record=step, accept_proposals=accept_proposals)
+                                progress=step, on_record=step, accept_proposals=accept_proposals,
+                                override=override)
 
 
 def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None = None) -> None:

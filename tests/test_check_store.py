@@ -149,3 +149,19 @@ def test_a_check_failed_after_approval_warns_every_reduction_from_its_time_on(st
     store.approve(tare2)
     again = {o.run_id: o.results for o in store.reduce_many(["R-0008"], reductions=False)}
     assert not any("C-0009" in w for w in again["R-0008"]["warnings"])
+
+
+def test_process_stops_at_a_failing_check_and_takes_override(store, bench_campaign, tmp_path):
+    """`process` approves the calibration it fits: a failing check session against it stops it there (nothing
+    approved, the versions left as drafts) until --override gives the reason, which the approval records."""
+    db = store.engine.url.render_as_string(hide_password=False)
+    r = runner.invoke(app, ["process", str(bench_campaign), "--db", db, "--reports", str(tmp_path / "r"),
+                            "--json"])
+    assert r.exit_code == 1 and "C-0002" in r.output and "--override" in r.output, r.output
+    assert {v["state"] for v in store.list_versions()} == {"draft"}
+    r = runner.invoke(app, ["process", str(bench_campaign), "--db", db, "--reports", str(tmp_path / "r"),
+                            "--json", "--override", "K_b re-bonded; recalibration booked"])
+    assert r.exit_code == 0, r.output
+    label = json.loads(r.stdout)["calibration"]["version"]
+    row = next(v for v in store.list_versions() if v["version"] == label)
+    assert row["state"] == "approved" and row["approval"]["override"].startswith("K_b re-bonded")

@@ -189,8 +189,8 @@ def _tare_json(label: str, tf: Any) -> dict[str, Any]:
 def process_campaign(store: Store, folder: str | Path, reports: str | Path | None = None,
                      progress: Callable[[str], None] | None = None, amend: bool = False,
                      alpha: float = 0.01, workers: int | None = None, audits: str = "flagged",
-                     on_record: Callable[[str], None] | None = None, accept_proposals: bool = False
-                     ) -> dict[str, Any]:
+                     on_record: Callable[[str], None] | None = None, accept_proposals: bool = False,
+                     override: str | None = None) -> dict[str, Any]:
     """Run the whole workflow on a campaign folder; returns the JSON-ready summary.
 
     Parameters
@@ -207,6 +207,9 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
     audits : ``all``, ``flagged`` (runs whose result carries a warning of its own; see :func:`flagged`)
         or ``none``; the campaign report is always written when ``reports`` is given
     on_record : called with each record's run id as the import stores it
+    override : the reason to approve the campaign's calibration although a check session fails against it
+        (:meth:`~stingcal.store.repository.Store.approve`; recorded, and shown on every reduction with it);
+        without it such a calibration is refused and the process stops there, its versions left as drafts
 
     Records are streamed: each is read, checked, hashed, packed for the store and demodulated
     in a worker, and only its summary kept, so memory does not grow with the campaign (``amend``
@@ -246,7 +249,7 @@ def process_campaign(store: Store, folder: str | Path, reports: str | Path | Non
         say(f"tare fit {tare_label}")
     for label in (cal_label, tare_label):
         if label and store.version_info(label)["state"] == "draft":
-            store.approve(label, f"stingcal process {folder}")
+            store.approve(label, f"stingcal process {folder}", override=override if label == cal_label else None)
     if amend and not tare_label:
         raise InputDataError(Problem(str(folder), "runs", "--amend refits the campaign's tare; this campaign has no "
                                      "vacuum or bench runs (process it without --amend)"))
