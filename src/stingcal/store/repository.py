@@ -154,10 +154,7 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, C
         """:meth:`fit_bench` inside the transaction ``s`` (the import's, when ``process`` fits the bench
         while the records are read)."""
         rig = self._rig_row(s, rig_id)
-        q = select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)
-        if session_ids:
-            q = q.where(BenchSessionRow.session_id.in_(session_ids))
-        rows = s.execute(q.order_by(BenchSessionRow.started_at)).scalars().all()
+        rows = self._session_rows(s, rig, session_ids or None)
         checks = [r.session_id for r in rows if r.purpose == "check"]
         if session_ids and checks:
             raise InputDataError(Problem(f"store:{rig_id}", "sessions", f"{', '.join(checks)}: check-load "
@@ -413,14 +410,16 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, C
     # ------------------------------------------------------------------ what a plan reads (stingcal.plan)
     def bench_sessions(self, rig_id: str, session_ids: list[str] | None = None) -> list[BenchSession]:
         """The rig's stored bench sessions (all, or ``session_ids``), by their start time."""
-        def work(s: Session) -> list[BenchSession]:
-            rig = self._rig_row(s, rig_id)
-            q = select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)
-            if session_ids is not None:
-                q = q.where(BenchSessionRow.session_id.in_(session_ids))
-            return [self._bench(r) for r in s.execute(q.order_by(BenchSessionRow.started_at)).scalars()]
+        return self._tx(lambda s: [self._bench(r) for r in self._session_rows(s, self._rig_row(s, rig_id),
+                                                                              session_ids)])
 
-        return self._tx(work)
+    @staticmethod
+    def _session_rows(s: Session, rig: Rig, session_ids: list[str] | None) -> list[BenchSessionRow]:
+        """The rig's stored bench sessions (all, or those of ``session_ids``), by their start time."""
+        q = select(BenchSessionRow).where(BenchSessionRow.rig_pk == rig.id)
+        if session_ids is not None:
+            q = q.where(BenchSessionRow.session_id.in_(session_ids))
+        return list(s.execute(q.order_by(BenchSessionRow.started_at)).scalars())
 
     def rig_policy(self, rig_id: str) -> RigPolicy | None:
         """The rig's :class:`~stingcal.formats.RigPolicy` as its rig.json gave it (None: no policy)."""
@@ -450,21 +449,6 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, C
             if test_id is not None:
                 q = q.where(RunRow.test_id == test_id)
             return list(s.execute(q).scalars())
-
-        return self._tx(work)
-
-    def run_groups(self, rig_id: str | None = None) -> dict[tuple[str, str], list[str]]:
-        """The stored runs' ids by (rig, test entry), each group in time order: a run id is one run within
-        its group (``reduce --all`` reduces group by group, since run numbers restart per test entry)."""
-        def work(s: Session) -> dict[tuple[str, str], list[str]]:
-            q = select(Rig.rig_id, RunRow.test_id, RunRow.run_id).join(Rig).order_by(RunRow.recorded_at,
-                                                                                     RunRow.run_id)
-            if rig_id:
-                q = q.where(Rig.rig_id == rig_id)
-            out: dict[tuple[str, str], list[str]] = {}
-            for rig, test, run in s.execute(q):
-                out.setdefault((rig, test), []).append(run)
-            return out
 
         return self._tx(work)
 
