@@ -42,14 +42,21 @@ class PlanInputs:
     full_scale: dict[str, float]
 
 
+def _in_effect(store: Store, rig_id: str, key: str) -> tuple[str, str]:
+    """``(label, state)`` of the rig's ``key`` (``calibration`` or ``tare``) in effect now, as ``stingcal
+    status`` defines it (:mod:`stingcal.store.status`: the latest approved one, else the latest; a tare fitted
+    with the calibration in effect)."""
+    row = store.status(rig_id)[0][key]
+    if row is None:
+        fit = "bench fit" if key == "calibration" else "tare fit"
+        raise RecordNotFound(f"no {key} version in effect for rig {rig_id!r}: run 'stingcal {fit} --rig {rig_id}' "
+                             "first")
+    return row["version"], row["state"]
+
+
 def calibration_in_effect(store: Store, rig_id: str) -> tuple[str, str]:
-    """``(label, state)`` of the rig's calibration in effect: its newest approved one, else its newest."""
-    cals = [v for v in store.list_versions() if v["rig_id"] == rig_id and v["version"].startswith("CAL")]
-    if not cals:
-        raise RecordNotFound(f"no calibration version for rig {rig_id!r}: run 'stingcal bench fit --rig {rig_id}' first")
-    approved = [v for v in cals if v["state"] == "approved"]
-    pick = max(approved, key=lambda v: (v["effective_from"], v["version"])) if approved else cals[-1]
-    return pick["version"], pick["state"]
+    """``(label, state)`` of the rig's calibration in effect (:func:`_in_effect`)."""
+    return _in_effect(store, rig_id, "calibration")
 
 
 def _default_target(store: Store, rig_id: str, test_id: str | None = None) -> tuple[str, str | None]:
@@ -145,14 +152,6 @@ def wind_plan(store: Store, rig_id: str, target_stderr: float, key: str = "Cmq_p
     return plan_wind(targets, target_stderr, key)
 
 
-def _tare_in_effect(store: Store, rig_id: str) -> str:
-    tares = [v for v in store.list_versions() if v["rig_id"] == rig_id and v["version"].startswith("TARE")]
-    if not tares:
-        raise RecordNotFound(f"no tare version for rig {rig_id!r}: run 'stingcal tare fit --rig {rig_id}' first")
-    approved = [v for v in tares if v["state"] == "approved"]
-    return (max(approved, key=lambda v: (v["effective_from"], v["version"])) if approved else tares[-1])["version"]
-
-
 def records_plan(store: Store, rig_id: str, target: str | None = None, runs: int = 2, seed: int = 0,
                  simulate: int = 0, test_id: str | None = None) -> RecordsPlan:
     """Vacuum records that shrink the tare records' share of ``target`` most (:func:`stingcal.plan.records.
@@ -166,7 +165,7 @@ def records_plan(store: Store, rig_id: str, target: str | None = None, runs: int
         tare, tg = inp.tare, inp.target
         g_tare, fixed, unit, value = dict(tg.g_tare), tg.var_bench + tg.var_run, tg.unit, tg.value
     elif name in ("I_y", "M_thetadot_f"):
-        tare, g_tare = _tare_in_effect(store, rig_id), {name: 1.0}
+        tare, g_tare = _in_effect(store, rig_id, "tare")[0], {name: 1.0}
         unit = {"I_y": "slug-ft^2", "M_thetadot_f": "ft-lb-s/rad"}[name]
     else:
         raise InputDataError(Problem("--target", repr(target), "a records plan's target is KEY@RUN "
