@@ -211,3 +211,20 @@ def test_a_generic_term_that_is_a_catalogue_effect_or_saturated_cannot_demote_it
     out = propose(r, J, {"stiffness k3 theta^3 (hardening spring)": (x, "ft-lb/rad^3"), **eye}, max_terms=1)
     assert out["term"] == "stiffness k3 theta^3 (hardening spring)"
     assert abs(out["parameters"][out["term"]]["value"] - 5.0) < 3 * out["parameters"][out["term"]]["stderr"]
+
+
+def test_a_lag_standing_in_for_a_frequency_independent_loss_is_demoted_by_the_loss(tmp_path):
+    """A hysteretic loss (loss per cycle independent of frequency) in forced and free records: a lag on the
+    beam channel is the catalogue's nearest look-alike and takes 88 % of its signal (found at p = 1e-10 with
+    tau = -1.1e-5 s).  Beside the generic "damping c / omega", which explains the records to their noise, the
+    lag adds nothing: the second look, which refits the model without the lag, must demote it.  Truth: no lag;
+    the loss c = eta |M_theta_f| = 2.605 ft-lb/rad (the simulator's parameters, case-0035 of issue 20's seed)."""
+    eta, seed = 0.0022019080406725654, 720623435
+    folder = write_case(tmp_path / "loss", "hysteretic_loss", eta, seed, sting_variant="flexible", flexure_unload=True)
+    d = diagnose_campaign(load_campaign(folder), ("sting_motion", "load_dependent_stiffness"))
+    assert "channel_delay" not in [f.effect for f in d.findings]
+    lag = next(f for f in d.unresolved if f.effect == "channel_delay")
+    assert "explains its signal as well" in lag.status
+    prop = d.unexplained[0]["proposal"]
+    c = prop["parameters"]["damping c / omega (frequency-independent loss)"]
+    assert abs(c["value"] - 2.604637919945995) < 3 * c["stderr"]

@@ -54,7 +54,7 @@ import numpy as np
 import scipy.optimize
 
 from stingcal.concealed import EFFECT_SHAPES, EFFECT_SIZES, OUTSIDE_EFFECTS, baseline_for, case_spec
-from stingcal.discrepancy import diagnose_campaign, oracle_strength
+from stingcal.discrepancy import diagnose_campaign, misfit_strength, oracle_strength
 from stingcal.formats import load_campaign
 from stingcal.simulator import simulate_campaign, spec_from_dict
 
@@ -82,9 +82,10 @@ SETTLE_S = (0.2, 1.0)
 FRICTION_STRONG = (2e-3, 3e-2)
 
 
-def job_spec(job: dict) -> dict:
-    """The simulator spec of one job's case (``stingcal.concealed.case_spec`` with the job's variants)."""
-    return case_spec(job.get("effect") or job.get("outside"), job.get("size", 0.0), job["seed"],
+def job_spec(job: dict, noise_scale: float = 1.0) -> dict:
+    """The simulator spec of one job's case (``stingcal.concealed.case_spec`` with the job's variants);
+    ``noise_scale=1e-6``: its noise-free twin."""
+    return case_spec(job.get("effect") or job.get("outside"), job.get("size", 0.0), job["seed"], noise_scale=noise_scale,
                      shape=job.get("shape", ""), also=tuple(tuple(a) for a in job.get("also", [])),
                      uncalibrated_sting=job.get("uncalibrated", False), sting_variant=job.get("variant", ""),
                      flexure_unload=job.get("flexure_unload", False),
@@ -154,6 +155,8 @@ def one_case(job: dict) -> dict:
                 if e:
                     st[e] = oracle_strength(camp, base, e, shape=ORACLE_SHAPE.get(sh, ""))
             out["strength"] = st
+        if job.get("outside"):
+            out["strength_outside"] = outside_strength(job, camp, base, folder)
         if job.get("settle_s") and job.get("oracle", True):
             # the oracle on unsettled records is blunted by the transient it does not model either: the size
             # against threshold is scored on the same rig with its records settled
@@ -164,6 +167,10 @@ def one_case(job: dict) -> dict:
                 out["strength_settled"] = {e: oracle_strength(load_campaign(tfold), base, e) for e in concealed}
             finally:
                 shutil.rmtree(tfold, ignore_errors=True)
+            # what the finder may use: the records that are steady (an unsteady one is set aside, rightly, as a
+            # signal problem); an effect is scored at >= 3x on that evidence
+            kept = kept_records(camp)
+            out["strength_kept"] = {e: oracle_strength(kept, base, e) for e in concealed}
         if job.get("effect") == "sting_motion":
             f = next((f for f in d.findings if f.effect == "sting_motion"), None)
             out["sting_determination"] = None if f is None else f.where.get("determination", {}).get("condition_number")
@@ -173,6 +180,33 @@ def one_case(job: dict) -> dict:
         shutil.rmtree(folder, ignore_errors=True)
     out["seconds"] = time.perf_counter() - t0
     return out
+
+
+def outside_strength(job: dict, camp, base: tuple[str, ...], folder: Path) -> dict[str, float]:
+    """An outside case's strength against threshold (``stingcal.discrepancy.misfit_strength``): what the
+    baseline cannot absorb of the case's noise-free twin, bench sessions and records together, on the
+    catalogue strengths' scale (1 = an oracle that knew the effect's form detects it half the time), less
+    what the baseline leaves of the same rig without the effect (its own physics the baseline lacks)."""
+    tfold, rfold = Path(str(folder) + "-noise-free"), Path(str(folder) + "-noise-free-without")
+    simulate_campaign(spec_from_dict(job_spec(job, noise_scale=1e-6)), tfold, seed=job["seed"])
+    simulate_campaign(spec_from_dict(job_spec({**job, "outside": None, "size": 0.0}, noise_scale=1e-6)), rfold,
+                      seed=job["seed"])
+    try:
+        return misfit_strength(camp, load_campaign(tfold), base, reference=load_campaign(rfold))
+    finally:
+        shutil.rmtree(tfold, ignore_errors=True)
+        shutil.rmtree(rfold, ignore_errors=True)
+
+
+def kept_records(camp):
+    """The campaign without its unsteady vacuum and bench records (``stingcal.steady``), as the finder sets
+    them aside."""
+    import dataclasses
+
+    from stingcal.steady import unsteady_records
+
+    bad = {p["record"] for _, p in unsteady_records(r for r in camp.runs if r.header.condition in ("vacuum", "bench"))}
+    return dataclasses.replace(camp, runs=[r for r in camp.runs if r.header.run_id not in bad])
 
 
 def _steady_flags(d) -> list[str]:
@@ -335,10 +369,29 @@ def outside_summary(rs: list[dict]) -> list[str]:
         return f"{a}/{b} ({100 * a / b:.0f} %)" if b else "0/0"
 
     t = row(rs)
-    lines = [f"outside the catalogue ({t['n']} cases): a catalogue effect named {pct(t['named'], t['n'])} (target <= 5 %); "
-             f"unexplained with a located signature {pct(t['located'], t['n'])} (target >= 90 %); anything reported "
-             f"{pct(t['seen'], t['n'])}; true-form proposal {pct(t['right'], t['form'])} (target >= 80 %), its "
+    lines = [f"outside the catalogue ({t['n']} cases, every size): a catalogue effect named {pct(t['named'], t['n'])} "
+             f"(target <= 5 %); unexplained with a located signature {pct(t['located'], t['n'])}; anything reported "
+             f"{pct(t['seen'], t['n'])}; true-form proposal {pct(t['right'], t['form'])}, its "
              f"coefficient within 3 standard errors {pct(t['z_ok'], t['form'])}"]
+    scored = [r for r in rs if "strength_outside" in r]
+    if scored:
+        # as the catalogue's effects are scored: on the cases an oracle that knew the form would see, >= 3x its
+        # threshold (misfit_strength); a catalogue effect named is counted over every case above
+        strong = [r for r in scored if r["strength_outside"]["strength"] >= 3]
+        s3 = row(strong)
+        lines.append(f"  at >= 3x threshold ({s3['n']} of {len(scored)} cases; strength = misfit_strength): named "
+                     f"{pct(s3['named'], s3['n'])}; unexplained with a located signature {pct(s3['located'], s3['n'])} "
+                     f"(target >= 90 %); true-form proposal {pct(s3['right'], s3['form'])} (target >= 80 %), its "
+                     f"coefficient within 3 standard errors {pct(s3['z_ok'], s3['form'])}")
+        weak = [r for r in scored if r["strength_outside"]["strength"] < 3]
+        lines.append("  below 3x: " + ", ".join(
+            f"{r['case']} {r['outside']} {r['strength_outside']['strength']:.2f}x"
+            + (" named " + "+".join(_misnamed(r)) if _misnamed(r) else "")
+            + (" located" if any(_located(u) for u in r.get("unexplained_entries", [])) else "") for r in weak))
+        misses = [r for r in strong if _misnamed(r) or not any(_located(u) for u in r.get("unexplained_entries", []))
+                  or (_true_param(r) and not _proposal_z(r)[0])]
+        lines += [f"  miss at >= 3x: {r['case']} {r['outside']} {r['variant']} {r['strength_outside']['strength']:.1f}x: "
+                  f"named {_misnamed(r)}, proposals {r['proposals']}" for r in misses]
     for kind in dict.fromkeys(r["outside"] for r in rs):
         for variant in dict.fromkeys(r["variant"] for r in rs if r["outside"] == kind):
             sub = [r for r in rs if r["outside"] == kind and r["variant"] == variant]
@@ -357,7 +410,7 @@ def outside_summary(rs: list[dict]) -> list[str]:
 
 
 def _strong(r: dict) -> bool:
-    st = r.get("strength_settled") or r.get("strength") or {}
+    st = r.get("strength_kept") or r.get("strength_settled") or r.get("strength") or {}
     return bool(st) and min(st.values()) >= 3
 
 
@@ -440,7 +493,9 @@ def summarise(results: list[dict], wall: float) -> tuple[str, dict]:
                              + f" -> {r['findings']} (unresolved {r['unresolved']}, unexplained {r['unexplained']}, "
                                f"proposals {r['proposals']}; strengths {', '.join(f'{k} {v:.1f}' for k, v in (r.get('strength') or {}).items())}"
                                + (f", settled twin {', '.join(f'{k} {v:.1f}' for k, v in r['strength_settled'].items())}"
-                                  if r.get("strength_settled") else "") + ")")
+                                  if r.get("strength_settled") else "")
+                               + (f", on the steady records kept {', '.join(f'{k} {v:.1f}' for k, v in r['strength_kept'].items())}"
+                                  if r.get("strength_kept") else "") + ")")
     for r in ok:
         if r["group"] == "clean_variants":
             r.setdefault("variant", "")
@@ -506,9 +561,15 @@ def plot_curves(curves: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def resummarise(out: Path) -> None:
-    """Score a finished run again from its results.json (after a change to the scoring only)."""
+def resummarise(out: Path, strengths: Path | None = None) -> None:
+    """Score a finished run again from its results.json (after a change to the scoring only); ``strengths``: a
+    JSON of ``{case: misfit_strength(...)}`` computed afterwards for its outside cases (``--strengths``)."""
     results = json.loads((out / "results.json").read_text())
+    if strengths is not None:
+        st = json.loads(strengths.read_text())
+        for r in results:
+            if r["case"] in st:
+                r["strength_outside"] = st[r["case"]]
     text, curves = summarise(results, sum(r.get("seconds", 0.0) for r in results) / 2)
     (out / "summary.txt").write_text(text + "\n")
     if curves:

@@ -24,8 +24,9 @@ it is largest: never a forced guess.
 """
 
 
-from .finder import diagnose_campaign, oracle_strength
+from .finder import diagnose_campaign, misfit_strength, oracle_strength
 from .records_fit import records_misfit
 from .results import CATALOGUE, Diagnosis, Finding
 
-__all__ = ["CATALOGUE", "Finding", "Diagnosis", "diagnose_campaign", "records_misfit", "oracle_strength"]
+__all__ = ["CATALOGUE", "Finding", "Diagnosis", "diagnose_campaign", "records_misfit", "oracle_strength",
+           "misfit_strength"]

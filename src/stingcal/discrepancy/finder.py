@@ -19,7 +19,8 @@ from ..session_fits import fit_regression
 from ..steady import unsteady_records
 from .bench import _baseline_terms, _bench_candidates, _bench_scope
 from .harmonics import _harmonic_scope
-from .records_fit import _constants, _fit_records, _record_items, _sting_calibrated, _sting_source, _weighted_fit
+from .records_fit import (_constants, _fit_records, _record_items, _sting_calibrated, _sting_source, _weighted_fit,
+                          records_misfit)
 from .records_scope import _records_scope
 from .results import CATALOGUE, Diagnosis, Finding, _records_refs
 
@@ -274,3 +275,57 @@ def oracle_strength(campaign: Campaign, baseline: tuple[str, ...], effect: str, 
     F = ((b.rss - e.rss) / p_add) / (e.rss / dof)
     crit = scipy.stats.f.isf(alpha / 8, p_add, dof)
     return math.sqrt(max(F, 0.0) / crit)
+
+
+def misfit_strength(campaign: Campaign, noise_free: Campaign, baseline: tuple[str, ...], alpha: float = 0.01,
+                    reference: Campaign | None = None) -> dict[str, float]:
+    """How strong an effect of *unknown* form is: what the baseline cannot absorb of the noise-free twin.
+
+    For physics the catalogue does not hold there is no true term to add (:func:`oracle_strength`);
+    an oracle that knew its form exactly would test the one direction of its signal left after the
+    baseline's parameters are fitted, with noncentrality ``lambda`` = the whitened residual of the
+    baseline on the noise-free twin (``noise_free``: the same rig and physics without noise).  The
+    records' part is :func:`records_misfit`'s ``rss_misfit`` (1 = the records' noise); each bench
+    session's part is its baseline regression's residual sum of squares on the twin over the noisy
+    session's noise variance, estimated model-free as ``(RSS_noisy - RSS_twin) / dof`` (its mean is the
+    noise variance whatever the misfit).  ``reference``: the noise-free twin *without* the effect; what
+    the baseline leaves of it (the rig's own physics the baseline does not hold, e.g. a sting mode above
+    the records' Nyquist frequency) is subtracted, part by part.  The strength is ``sqrt(lambda) / z``
+    with ``z`` the two-sided normal quantile at the level :func:`oracle_strength` tests a records
+    candidate at: 1 is where such an oracle detects the effect half the time, the scale of the
+    catalogue's strengths.  Used to score blind cases, never by :func:`diagnose_campaign`.
+    """
+    parts = _misfit_parts(campaign, noise_free, baseline)
+    if reference is not None:
+        ref = _misfit_parts(campaign, reference, baseline)
+        parts = {k: max(v - ref[k], 0.0) for k, v in parts.items()}
+        parts.update({f"{k}_reference": v for k, v in ref.items()})
+    z = float(scipy.stats.norm.isf(_route_level(campaign, alpha) / 8 / 2))
+    lam = parts["lambda_bench"] + parts["lambda_records"]
+    return {"strength": math.sqrt(lam) / z, "lambda": lam, "z": z, **parts}
+
+
+def _misfit_parts(campaign: Campaign, noise_free: Campaign, baseline: tuple[str, ...]) -> dict[str, float]:
+    """The baseline's whitened misfit of a noise-free twin: bench sessions and records (:func:`misfit_strength`)."""
+    base = set(baseline)
+    lam_bench = 0.0
+    twins = {s.header.session_id: s for s in noise_free.bench}
+    for s in campaign.bench:
+        t = twins.get(s.header.session_id)
+        if t is None:
+            continue
+        kind, response = s.header.kind, KIND_RESPONSE[s.header.kind]
+        terms = _baseline_terms(kind, response, base, s.points)
+        try:
+            noisy = fit_regression(kind, s.points, response, terms)
+            clean = fit_regression(kind, t.points, response, terms)
+        except (RankDeficientError, FitError):
+            continue
+        rss_n, rss_c = float(noisy.result.ssr), float(clean.result.ssr)
+        var = (rss_n - rss_c) / max(noisy.dof, 1)
+        if var > 0:
+            lam_bench += rss_c / var
+    lam_records = 0.0
+    if campaign.runs and campaign.rig is not None:
+        lam_records = float(records_misfit(campaign, noise_free, _records_refs(base), tuple(baseline))["rss_misfit"])
+    return {"lambda_bench": lam_bench, "lambda_records": lam_records}

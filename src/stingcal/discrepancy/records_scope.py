@@ -14,7 +14,7 @@ import scipy.stats
 from ..constants import Constants
 from ..effects import RigLimits, inadmissible, moves, record_parameters_of
 from ..effects.channel import DELAY_CHANNELS
-from ..errors import StingcalError
+from ..errors import FitError, RankDeficientError, StingcalError
 from ..formats import Campaign
 from ..model import G_ACCEL_FPS2
 from ..unexplained import (CATALOGUE_EQUIVALENT, RecordCovariates, group_of, harmonic_orders, is_saturated, propose,
@@ -127,7 +127,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
                                 "signature": sig, "proposal": prop, "chi2": float(cur.rss), "dof": int(dof),
                                 "birge_ratio": math.sqrt(max(cur.rss / dof, 1.0))})
             if prop is not None:
-                _second_look_against(prop, findings, unresolved, items, c, cur, lib, alpha)
+                _second_look_against(prop, findings, unresolved, items, c, cur, alpha, whiten, sting_src, t_ref)
     joint = _joint_parameters(cur, items, _prior_of(c).names, findings + unresolved)
     summary = {"rms_start": math.sqrt(start.rss / start.n), "rms_end": math.sqrt(cur.rss / cur.n),
                "rms_end_per_dof": math.sqrt(cur.rss / max(cur.n - cur.k, 1)), "dof_end": cur.n - cur.k,
@@ -241,11 +241,16 @@ def _evidence(sig: dict[str, Any]) -> list[str]:
 
 
 def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolved: list[Finding],
-                         items: list[_Rec], c: Constants, fit: _RecFit, lib: dict[str, tuple[np.ndarray, str]],
-                         alpha: float) -> None:
+                         items: list[_Rec], c: Constants, fit: _RecFit, alpha: float, whiten: list[np.ndarray],
+                         sting_src: str, t_ref: float | None) -> None:
     """Demote an accepted records finding that the best generic term explains as well: with the generic
-    term in the (linearised) model, dropping the finding's parameters must still worsen the fit
-    significantly, or the catalogue effect was only the nearest look-alike of physics it does not hold."""
+    term in the model, taking the finding out must still worsen the fit significantly, or the catalogue
+    effect was only the nearest look-alike of physics it does not hold.
+
+    Both models are fitted with the generic terms (:func:`_fit_beside`), the one without the finding from
+    its null: not the final fit with the finding's columns left out, which holds the finding's parameters
+    at their fitted values, its signal still in the model (a lag of -1.1e-5 s standing in for a loss
+    ``c / omega`` stayed "significant" beside the loss that explains the records to their noise)."""
     chosen = prop["term"].split(" + ")
     names = [nm for nm, _, _ in _layout(fit.effects, items, _prior_of(c).names, fit.sting_rows)]
     n = len(fit.r)
@@ -256,21 +261,80 @@ def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolv
         rivals = [g for g in chosen if CATALOGUE_EQUIVALENT.get(g) != f.effect and not is_saturated(g)]
         if not own or not rivals:
             continue
-        G = np.column_stack([np.asarray(col, dtype=float) for name, (col, _) in lib.items()
-                             if group_of(name) in rivals])
-        keep = [j for j in range(fit.jac.shape[1]) if j not in own]
-        A = np.column_stack([fit.jac, G])
-        B = np.column_stack([fit.jac[:, keep], G])
-        rA = fit.r - A @ np.linalg.lstsq(A, fit.r, rcond=None)[0]
-        rB = fit.r - B @ np.linalg.lstsq(B, fit.r, rcond=None)[0]
-        dof = max(n - A.shape[1], 1)
-        F = ((float(rB @ rB) - float(rA @ rA)) / len(own)) / max(float(rA @ rA) / dof, 1e-300)
+        try:
+            rssA, kA = _fit_beside(items, c, fit.effects, sting_src, whiten, fit.sting_rows, fit.params, rivals,
+                                   t_ref)
+            rssB, _ = _fit_beside(items, c, tuple(e for e in fit.effects if e != f.term), sting_src, whiten,
+                                  fit.sting_rows, fit.params, rivals, t_ref)
+        except (FitError, RankDeficientError, np.linalg.LinAlgError):
+            continue
+        dof = max(n - kA, 1)
+        F = ((rssB - rssA) / len(own)) / max(rssA / dof, 1e-300)
         p = float(scipy.stats.f.sf(F, len(own), dof))
         if p >= alpha:
             f.status = (f"unresolved: the generic term {' + '.join(rivals)} explains its signal as well "
                         f"(F = {F:.3g}, p = {p:.2g} for keeping it beside that term)")
             findings.remove(f)
             unresolved.append(f)
+
+
+def _fit_beside(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
+                whiten: list[np.ndarray], rows: bool, start: dict[str, float], terms: list[str],
+                t_ref: float | None, iterations: int = 3) -> tuple[float, int]:
+    """The records' fit with ``effects`` and the generic library's ``terms`` beside them: (RSS, parameters).
+
+    A generic term is a per-record stiffness and damping change (``record_library``) or the flexure
+    channel's lag; its coefficients are found by Gauss-Newton steps around the records' fit (each step
+    refits the model's own parameters with the generic change applied, then solves for the coefficients
+    with every column differentiated through that fit), so a generic term as large as the signal it
+    explains is fitted, not linearised at zero."""
+    cov = _covariates(items, c, whiten)
+    lib = {k: v for k, v in record_library(cov, t_ref).items() if k in terms}
+    lag = "lag of the flexure channel" in terms
+    g = np.zeros(len(lib))
+    tau = 0.0
+
+    def applied(gv: np.ndarray, tv: float) -> list[_Rec]:
+        out = []
+        for k, it in enumerate(items):
+            dK = sum(gj * K[k] for gj, (K, _, _) in zip(gv, lib.values()))
+            dC = sum(gj * C[k] for gj, (_, C, _) in zip(gv, lib.values()))
+            xd = it.xd
+            if tv:
+                s_ = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
+                xd = it.xd.copy()
+                a = complex(xd[2], xd[3]) * np.exp(s_ * tv)
+                xd[2], xd[3] = a.real, a.imag
+            out.append(replace(it, dK=it.dK + dK, dC=it.dC + dC, xd=xd))
+        return out
+
+    rss, k = math.inf, 0
+    for _ in range(iterations):
+        f = _fit_records(applied(g, tau), c, effects, sting_src, whiten, rows, start)
+        start = f.params
+        cols = []
+        for j, (K, C, _) in enumerate(lib.values()):
+            h = 1e-3 / max(float(np.max(np.abs(K))) / 10.0, float(np.max(np.abs(C))), 1e-300)
+            e = np.zeros(len(g))
+            e[j] = h
+            cols.append((_residuals(f.x, applied(g + e, tau), c, effects, sting_src, whiten, sting_rows=rows)
+                         - _residuals(f.x, applied(g - e, tau), c, effects, sting_src, whiten, sting_rows=rows))
+                        / (2 * h))
+        if lag:
+            cols.append((_residuals(f.x, applied(g, tau + 1e-6), c, effects, sting_src, whiten, sting_rows=rows)
+                         - _residuals(f.x, applied(g, tau - 1e-6), c, effects, sting_src, whiten, sting_rows=rows))
+                        / 2e-6)
+        if not cols:
+            return f.rss, f.k
+        A = np.column_stack([f.jac] + cols)
+        b = np.linalg.lstsq(A, f.r, rcond=None)[0]
+        r = f.r - A @ b
+        rss, k = float(r @ r), f.k + len(cols)
+        step = -b[f.jac.shape[1]:]
+        g = g + step[:len(g)]
+        if lag:
+            tau += float(step[-1])
+    return rss, k
 
 
 def _joint_parameters(fit: _RecFit, items: list[_Rec], cal_names: tuple[str, ...], found: list[Finding]
