@@ -145,3 +145,25 @@ def rigid_sting_readings(raw: dict) -> dict[str, float]:
             I_app = -(B.real + dyn.M_theta_f_eff) / omega**2
             out[run["run_id"]] = math.sqrt(-dyn.M_theta_f_eff / I_app)
     return out
+
+
+def moving_sting_record(s, c, ctx, D, Ma):
+    """``(W_r, eps, B)`` per unit ``theta_f`` of a record at ``s`` with derivatives ``D``, ``M_alpha`` and no
+    static loads: the moment equation (physics.md section 4) and the sting's eqs. 15-20 (section 6), three
+    complex equations linear in the three, solved by numpy."""
+    Vc = ctx.V * math.cos(ctx.alpha_m)
+    M_eff = c.M_theta_f
+
+    def residual(u):
+        W, e, B = u
+        a_hat = (1 + e) - s * W / Vc
+        mom = Ma * a_hat + s * (1 + e) * D - (s**2 * c.I_y * (1 + e) + s**2 * ctx.m * ctx.x_cg * W - M_eff
+                                              - s * c.M_thetadot_f - B)
+        F_p = ctx.F_N_alpha * a_hat - (ctx.m + c.m_t) * s**2 * W - ctx.m * ctx.x_cg * s**2 * (1 + e)
+        M_p = -(M_eff + s * c.M_thetadot_f + B) - c.J_t * s**2 * e
+        st = (1 + c.sting_beta * s) * np.array([W, e]) - c.G @ np.array([F_p, M_p])
+        return np.array([mom, *st])
+
+    r0 = residual((0j, 0j, 0j))
+    A = np.column_stack([residual(np.eye(3)[k]) - r0 for k in range(3)])
+    return np.linalg.solve(A, -r0)
