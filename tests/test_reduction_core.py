@@ -352,3 +352,64 @@ def test_the_default_sting_source_is_measured_only_with_a_recorded_instrumented_
     assert default_sting_source(False, ["flexure_V", "sting_V"]) == "calculated"
     assert default_sting_source(True, ["flexure_V", "beam_V"]) == "calculated"
     assert default_sting_source(True, SimpleNamespace(channels={"sting_V": None})) == "measured"
+
+
+def test_the_flexure_phasors_error_and_the_gage_constants_enter_as_their_partials_say():
+    """``B = K_b beam / (K_f flex)``: ``d Im(b/f) / d Im f = -Re(b) / F^2`` at ``Im f = 0`` (an input at zero
+    has its own finite-difference step) and ``K_f``'s 3 % error, the largest, enters through ``1 / K_f``:
+    each to the Jacobian's forward-difference accuracy (1e-7 relative)."""
+    omega = 55.0
+    B = rigid_B(omega)
+    dm = forced(omega, B)
+    sf = 2e-4
+    dm = ForcedDemod(**{**dm.__dict__, "phasor_cov": {**dm.phasor_cov, "flexure_V": sf**2 * np.eye(2)}})
+    c = consts(cov=np.array([[(0.03 * KF) ** 2]]), cov_names=("K_f",))
+    red = reduce_demod(dm, c, wind(), sting="none")
+    b = dm.phasors["beam_V"]
+    gD = np.array([B.imag / (KF * omega), -KB / (KF * F * omega), KB * b.imag / (KF * omega * F**2),
+                   KB * b.real / (KF * omega * F**2)])  # K_f, Im beam, Re flex, Im flex
+    gM = np.array([B.real / KF, -KB / (KF * F), KB * b.real / (KF * F**2), -KB * b.imag / (KF * F**2)])
+    var_in = np.array([(0.03 * KF) ** 2, SIG**2, sf**2, sf**2])
+    assert red.stderr["D"] == pytest.approx(math.sqrt(gD**2 @ var_in), rel=2e-6)
+    assert red.stderr["M_alpha"] == pytest.approx(math.sqrt(gM**2 @ var_in), rel=2e-6)
+    # term parameters that no term acts with: the point-by-point Jacobian, the same errors
+    held = reduce_demod(dm, consts(cov=c.cov, cov_names=c.cov_names, params={"generic_c_loss": 0.0}), wind(),
+                        sting="none")
+    assert held.stderr["D"] == pytest.approx(red.stderr["D"], rel=1e-9) and held.values == red.values
+
+
+def test_a_term_the_reduction_cannot_correct_is_warned_of_and_the_widening_shown_from_any_ratio_above_one():
+    omega = 55.0
+    ctx = RunContext(m=0.6, x_cg=0.39, V=V, q=Q, area=AREA, length=CHORD, F_N_alpha=640.0)
+    c = consts(terms=("bridge_crosstalk:beam",), stderr_scale=1.5, stderr_scale_source="the bench fit")
+    red = reduce_demod(forced(omega, rigid_B(omega)), c, ctx, sting="none")
+    assert red.warnings == (scale_warning(1.5, "the bench fit"),
+                            "not corrected: bridge_crosstalk:beam: the beam bridge's response to the oscillating "
+                            "normal force (F_Nalpha alpha) is not taken out of the record; only the bench constants "
+                            "carry it")
+    assert red.stderr_scale == (1.5, "the bench fit")
+    d = red.to_dict()
+    assert d["run_id"] == "" and d["warnings"] == list(red.warnings) and d["notes"] == []
+    # a reduction made without degrees of freedom (an older result): none in its dict
+    from dataclasses import replace
+    assert replace(red, dof={}, ci95={}).to_dict()["D_ftlbs_per_rad"] == {
+        "value": red.values["D"], "stderr": red.stderr["D"], "ci95": None, "dof": None}
+
+
+def test_a_nonlinear_beam_bridge_is_read_at_the_records_mean_load():
+    """``V K_b = x + q x^2``: a load ``x_0 + a cos(omega t)`` reads a mean ``x_0 + q (x_0^2 + a^2/2)`` and a
+    fundamental ``(1 + 2 q x_0) a``; the reduction takes the mean from the record (reduce_demodulated's
+    ``means_V``) and undoes the slope: the vacuum record's ``D = M_alpha = 0`` again."""
+    from datetime import datetime, timezone
+
+    omega, q, x0 = 55.0, 2e-3, 6.0
+    B = rigid_B(omega, D=0.0, Ma=0.0)
+    a = abs(B) * KF * F  # the beam load's amplitude [ft-lb]
+    dm = forced(omega, B * (1 + 2 * q * x0))
+    means = {"beam_V": (x0 + q * (x0**2 + a**2 / 2)) / KB, "flexure_V": 0.0}
+    c = consts(terms=("bridge_nonlinearity:beam",), params={"q_beam_V": q, "zero_beam_V": 0.0})
+    h = RunHeader("R-6", "VKF-1B", "forced", "vacuum", datetime(2026, 12, 3, tzinfo=timezone.utc), 1000.0,
+                  static_loads_given=True)
+    red = reduce_demodulated(h, dm, means, MODEL, c, sting="none")
+    assert abs(red.values["D"]) < 1e-9 and abs(red.values["M_alpha"]) < 1e-5
+    assert red.notes == () and red.terms == ("bridge_nonlinearity:beam",)

@@ -215,6 +215,7 @@ def test_a_rigid_tare_is_the_weighted_solution_of_its_equations_with_the_calibra
     assert tf.param_dof["M_thetadot_f"] == pytest.approx(nu[1], rel=1e-4)
     assert tf.param_dof["M_theta_f"] == 7.0 and tf.param_dof["K_b"] == math.inf
     assert (tf.sting_source, tf.rigid, tf.terms, tf.sources) == ("none", None, (), (("R-1", "abc"),))
+    assert tf.to_dict()["sources"] == [{"run_id": "R-1", "sha256": "abc"}]
 
 
 def test_each_records_own_I_y_and_their_chi_square_of_one_I_y():
@@ -348,6 +349,10 @@ def test_a_moving_sting_tare_gives_the_records_inertia_and_the_rigid_fit_beside_
     assert default_tare_terms(items, consts(**STING), "none") == ()
     assert default_tare_terms(items[:1] * 3, consts(**STING), "calculated") == ()  # one frequency
     assert default_tare_terms(items[:1], consts(**STING), "calculated") == ()
+    # two records, one a damper run: 4 equations for I_y, M_thetadot_f, J_t and the damping
+    damper = forced_item("R-9", 66.0, items[2].dm.phasors["beam_V"] * KB / (KF * F), damper=-0.35)
+    assert default_tare_terms([items[0], damper], consts(**STING), "calculated") == ()
+    assert default_tare_terms([items[0], items[2]], consts(**STING), "calculated") == ("sting_mode",)
     assert default_tare_terms(items, consts(), "calculated") == ()  # a sting the bench found rigid
     # asked to leave it out
     assert fit_tare(items, consts(**STING), sting="calculated", fit_J_t=False).terms == ("sting_motion",)
@@ -357,6 +362,8 @@ def test_a_negative_tip_inertia_is_left_out_with_a_note():
     items, _ = sting_items(-0.01)
     tf = fit_tare(items, consts(**STING), sting="calculated")
     assert tf.J_t is None and tf.terms == ("sting_motion",)
+    without = fit_tare(items, consts(**STING), sting="calculated", terms=())
+    assert tf.sting_source == "calculated" and tf.I_y == without.I_y and tf.I_y_se == without.I_y_se
     forced_fit = fit_tare(items, consts(**STING), sting="calculated", fit_J_t=True)
     J, se = forced_fit.params["J_t"], forced_fit.params_se["J_t"]
     assert J == pytest.approx(-0.01, rel=1e-6) and J < -2 * se
@@ -388,8 +395,12 @@ def test_a_tare_needs_records_enough_equations_and_tare_terms():
     with pytest.raises(InputDataError, match="bench-regression terms belong to the calibration"):
         fit_tare(rigid_items(), consts(), sting="none", terms=("generic:cubic_spring",))
     # a rigid sting drops what acts through the sting's motion
-    tf = fit_tare(rigid_items(), consts(**STING), sting="none", terms=("sting_mode",))
-    assert tf.terms == () and tf.J_t is None
+    tf = fit_tare(rigid_items(), consts(**STING), sting="none", terms=("sting_mode", "bridge_crosstalk:sting_V"))
+    assert tf.terms == () and tf.J_t is None and tf.params == {}
+    # without a sting bridge in the fit, a term of the sting bridge's reading cannot show
+    items, _ = sting_items(0.004)
+    tc = fit_tare(items, consts(J_t=0.004, **STING), sting="calculated", terms=("bridge_crosstalk:sting_V",))
+    assert tc.terms == ("sting_motion",) and tc.params == {}
 
 
 def _sim(run_id, technique, condition, omega=0.0, damper=None, sting_V=False, seed=0):
@@ -424,6 +435,11 @@ def test_a_tare_from_simulated_records_gives_the_simulated_rig():
     d = tf.records[2]
     assert d.damper_known == -0.35 and abs(d.damper_fit + 0.35) < 3 * d.damper_se
     assert [r.technique for r in tf.records] == ["forced", "forced", "forced", "free"]
+    assert [r.condition for r in tf.records] == ["vacuum", "vacuum", "bench", "vacuum"]
+    term = "generic:frequency_independent_loss"
+    tg = tare_from_records(recs, [MODEL] * 4, consts(), sting="none", terms=(term,), given={"generic_c_loss": 0.0},
+                           given_cov=np.array([[0.04]]))
+    assert tg.params == {"generic_c_loss": 0.0} and tg.params_se["generic_c_loss"] == pytest.approx(0.2)
     assert tf.sources == tuple((r.header.run_id, record_hash(r)) for r in recs)
     # a bench run whose header gives no damping is fitted as a damper of unknown damping, from 0
     nodamp = _sim("R-3", "forced", "bench", 52.0, seed=3)
@@ -453,8 +469,8 @@ def test_a_tare_campaign_takes_its_vacuum_and_bench_runs_and_the_sting_the_rig_r
 
 
 def calset(names=("K_b", "K_f", "M_theta_f", "d"), dof=(12, 9, 7, 5), terms=()):
-    values = {"K_b": KB, "K_f": KF, "M_theta_f": MTF, "d": 0.4}
-    cov = np.diag([1e-6, 4e-12, 4.0, 1e-4])[:len(names), :len(names)] + 1e-9 * (1 - np.eye(len(names)))
+    values = {"K_b": KB, "K_f": KF, "M_theta_f": MTF, "d": 0.4, "q_beam_V": 2e-3, "zero_beam_V": -0.5}
+    cov = np.diag([1e-6, 4e-12, 4.0, 1e-4, 1e-8])[:len(names), :len(names)] + 1e-9 * (1 - np.eye(len(names)))
     return CalibrationSet(names=names, values=np.array([values[n] for n in names]), cov=cov, fits={}, sources=[],
                           reciprocity=None, warnings=(), dof=dof, terms=terms)
 
@@ -466,6 +482,10 @@ def test_the_calibrations_constants_and_the_combined_constants_carry_every_field
     assert c.cov_names == ("K_b", "K_f", "M_theta_f", "d") and np.array_equal(c.cov, cs.cov)
     assert c.dof == {"K_b": 12.0, "K_f": 9.0, "M_theta_f": 7.0, "d": 5.0} and c.terms == () and c.params == {}
     assert calibration_constants(c) is c
+    nl = calset(names=("K_b", "K_f", "M_theta_f", "q_beam_V", "zero_beam_V"), dof=(), terms=("bridge_nonlinearity:beam",))
+    cn = calibration_constants(nl)
+    assert cn.terms == ("bridge_nonlinearity:beam",) and cn.params == {"q_beam_V": 2e-3, "zero_beam_V": -0.5}
+    assert cn.cov_names == nl.names and np.array_equal(cn.cov, nl.cov)
     assert calibration_constants(calset(dof=())).dof == {}
     for missing in ("K_b", "K_f", "M_theta_f"):
         with pytest.raises(FitError) as err:
@@ -485,3 +505,27 @@ def test_the_calibrations_constants_and_the_combined_constants_carry_every_field
     tj = fit_tare(sting_items(0.004)[0], consts(**STING), sting="calculated")
     assert combine_constants(consts(**STING), tj).J_t == tj.J_t and "sting_mode" in combine_constants(
         consts(**STING), tj).terms
+
+
+def test_a_nonlinear_beam_bridge_is_read_at_each_records_mean_load_in_the_tare():
+    """``V K_b = x + q x^2`` about the bridge's zero: a record whose beam reads a mean ``m`` (load units) has its
+    load's mean ``x_0`` from ``m = x_0 + q (x_0^2 + a^2/2)`` and its phasor read ``(1 + 2 q x_0)`` too large;
+    one record's tare (two equations, two unknowns) is the rigid equations' solution with ``B`` divided by it:
+    ``I_y = -(M_theta_f + Re B) / omega^2``, ``M_thetadot_f = -Im B / omega``."""
+    from stingcal.demod import demod_record
+
+    rec = _sim("R-1", "forced", "vacuum", 45.0, seed=1)
+    q, zero = 2e-3, -0.5
+    c = consts(terms=("bridge_nonlinearity:beam",), params={"q_beam_V": q, "zero_beam_V": zero})
+    tf = tare_from_records([rec], [MODEL], c, sting="none", terms=())
+    dm = demod_record(rec.t_s, rec.channels, "forced")
+    m = (float(np.mean(rec.channels["beam_V"])) - zero) * KB
+    A = abs(dm.phasors["beam_V"]) * KB  # the reading's amplitude [ft-lb]: a = A / (1 + 2 q x_0)
+    x0 = m
+    for _ in range(60):  # the fixed point of the two relations, to rounding
+        x0 = m - q * (x0**2 + (A / (1 + 2 * q * x0)) ** 2 / 2)
+    k = 1 + 2 * q * x0
+    assert abs(k - 1) > 2e-3
+    B = KB * dm.phasors["beam_V"] / (k * KF * dm.phasors["flexure_V"])
+    assert tf.I_y == pytest.approx(-(MTF + B.real) / dm.omega**2, rel=1e-9)
+    assert tf.M_thetadot_f == pytest.approx(-B.imag / dm.omega, rel=1e-7)
