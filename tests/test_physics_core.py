@@ -2,7 +2,9 @@
 with static loads on both axes and without flow, the sting's equations with a damping other than the
 flexure's, a singular sting system, the locked-sting frequencies and the aerodynamic derivatives from
 coefficients.  Truth: the general phasor form, numpy's solve of the equations as physics.md states them,
-the 2-DOF characteristic polynomial and eq. 21 written out."""
+the 2-DOF characteristic polynomial and eq. 21 written out.  Then the tare's survivors of the second run
+(reduction and tare): its messages, two dampers, the chi-square of one ``I_y`` with a fitted term, against
+the weighted least squares of the tare equations in ``test_tare_core``."""
 
 import math
 
@@ -349,3 +351,109 @@ def test_the_aerodynamic_damping_is_the_sum_of_M_q_and_M_alphadot():
 
     assert frequency_response(rig(0.0), 40.0).theta_f == pytest.approx(frequency_response(rig(0.7), 40.0).theta_f,
                                                                        rel=1e-12)
+
+
+# ---------------------------------------------------------------- the tare's messages (stingcal.tare.fit)
+def test_a_tare_of_damper_runs_only_cannot_part_the_flexure_damping_from_the_dampers():
+    """Every record a damper run: each one's imaginary equation holds ``M_thetadot_f + C_k`` only, so the
+    fit cannot part them; the null direction weighs ``M_thetadot_f`` most (it is in every record), and the
+    message names it and says no term was fitted."""
+    from stingcal.tare import fit_tare
+    from test_tare_core import consts, forced_item, rigid_B
+
+    items = [forced_item("R-1", 45.0, rigid_B(45.0, C=-0.35), damper=-0.35),
+             forced_item("R-2", 62.0, rigid_B(62.0, C=-0.20), damper=-0.20)]
+    with pytest.raises(FitError) as err:
+        fit_tare(items, consts(), sting="none")
+    assert str(err.value) == ("the tare records do not determine M_thetadot_f (terms none): record at more "
+                              "frequencies, or drop the term")
+
+
+def test_a_bench_regression_term_in_a_tare_is_refused_naming_it():
+    from stingcal.errors import InputDataError
+    from stingcal.tare import fit_tare
+
+    with pytest.raises(InputDataError) as err:
+        fit_tare([None], C, sting="none", terms=("generic:cubic_spring", "sting_mode"))
+    (p,) = err.value.problems
+    assert (p.file, p.where, p.what) == ("tare terms", "generic:cubic_spring", "bench-regression terms belong to the "
+                                         "calibration (stingcal bench fit --with ...), not to the tare")
+
+
+def test_two_damper_runs_each_take_their_own_damping_and_its_error():
+    from stingcal.tare import fit_tare
+    from test_tare_core import CAL_COV, closed_form, consts, d_closed_form, forced_item, rigid_B, rigid_items
+
+    items = rigid_items()[:3] + [forced_item("R-5", 45.0, rigid_B(45.0, C=-0.35) + 0.01, damper=-0.35),
+                                 forced_item("R-6", 66.0, rigid_B(66.0, C=-0.20) - 0.02j, damper=-0.20)]
+    tf = fit_tare(items, consts(), sting="none")
+    x, N, W = closed_form(items)
+    Jc = d_closed_form(items, lambda kb, kf, m: closed_form(items, kb, kf, m, weights=W)[0])
+    cov_x = np.linalg.inv(N) + Jc @ CAL_COV @ Jc.T
+    for r, j in zip(tf.records[3:], (2, 3)):
+        assert r.damper_fit == pytest.approx(x[j], rel=1e-8)
+        assert r.damper_se == pytest.approx(math.sqrt(cov_x[j, j]), rel=1e-5)
+    assert abs(math.sqrt(cov_x[2, 2]) / math.sqrt(cov_x[3, 3]) - 1) > 0.1  # the two errors differ
+
+
+def test_the_chi_square_of_one_I_y_carries_a_fitted_terms_covariance():
+    """As test_tare_core's chi-square, with ``generic:frequency_independent_loss`` fitted: its parameter is
+    among what the per-record ``I_y`` share (it enters through the record with an error on omega)."""
+    import scipy.stats
+
+    from stingcal.tare import fit_tare
+    from test_tare_core import closed_form, consts, d_closed_form, per_record_I_y, rigid_items
+
+    items = rigid_items(c_loss=-3.0)
+    tf = fit_tare(items, consts(), sting="none", terms=("generic:frequency_independent_loss",))
+    x, N, W = closed_form(items, c_loss="fit")
+    Is, Ise = per_record_I_y(items, W, x, c_loss="fit")
+
+    def shared_fn(kb, kf, m, mtd, c):
+        xh = np.array(x, dtype=float)
+        xh[1], xh[2] = mtd, c
+        return per_record_I_y(items, W, xh, kb, kf, m, c_loss="fit")[0]
+
+    Jr = d_closed_form(items, shared_fn, base=(1.2, 0.007, -938.0, x[1], x[2]))
+    idx = [tf.names.index(n) for n in ("K_b", "K_f", "M_theta_f", "M_thetadot_f", "generic_c_loss")]
+    S = np.diag(Ise**2) + Jr @ tf.cov[np.ix_(idx, idx)] @ Jr.T
+    Si = np.linalg.inv(S)
+    one = np.ones(len(Is))
+    dev = Is - (one @ Si @ Is) / (one @ Si @ one)
+    chi2 = dev @ Si @ dev
+    assert tf.chi2 == pytest.approx(chi2, rel=1e-4) and tf.p_one_I_y == pytest.approx(scipy.stats.chi2.sf(chi2, 3),
+                                                                                      rel=1e-3)
+
+
+def test_two_records_test_one_I_y_on_one_degree_of_freedom_and_one_record_on_none():
+    import scipy.stats
+
+    from stingcal.tare import fit_tare
+    from test_tare_core import consts, rigid_items
+
+    two = fit_tare(rigid_items()[:2], consts(), sting="none")
+    assert two.dof == 1 and two.chi2 > 0.05
+    assert two.p_one_I_y == pytest.approx(scipy.stats.chi2.sf(two.chi2, 1), rel=1e-12) and two.p_one_I_y < 0.9
+    one = fit_tare(rigid_items()[:1], consts(), sting="none")
+    assert one.dof == 0 and one.p_one_I_y == 1.0 and one.one_I_y
+
+
+def test_a_sign_physics_rules_out_is_warned_of_beyond_two_standard_errors():
+    """A loss that feeds energy (``c < 0``) fitted 2.5 standard errors below zero is warned of; 1.5 is not."""
+    from stingcal.tare import fit_tare
+    from test_tare_core import consts, rigid_items
+
+    term = ("generic:frequency_independent_loss",)
+    below = fit_tare(rigid_items(c_loss=-0.5, perturb=False), consts(), sting="none", terms=term)
+    c, se = below.params["generic_c_loss"], below.params_se["generic_c_loss"]
+    assert c == pytest.approx(-0.5, rel=1e-6) and 2.2 < -c / se < 2.8 and len(below.warnings) == 1
+    near = fit_tare(rigid_items(c_loss=-0.3, perturb=False), consts(), sting="none", terms=term)
+    assert 1.2 < -near.params["generic_c_loss"] / near.params_se["generic_c_loss"] < 1.8 and near.warnings == ()
+
+
+def test_a_sting_the_bench_found_rigid_does_not_move_in_a_calculated_tare():
+    from stingcal.tare import fit_tare
+    from test_tare_core import consts, rigid_items
+
+    tf = fit_tare(rigid_items(), consts(), sting="calculated", terms=())
+    assert tf.terms == () and tf.rigid is not None and tf.I_y == pytest.approx(tf.rigid.I_y, rel=1e-12)
