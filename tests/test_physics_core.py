@@ -457,3 +457,52 @@ def test_a_sting_the_bench_found_rigid_does_not_move_in_a_calculated_tare():
 
     tf = fit_tare(rigid_items(), consts(), sting="calculated", terms=())
     assert tf.terms == () and tf.rigid is not None and tf.I_y == pytest.approx(tf.rigid.I_y, rel=1e-12)
+
+
+def test_noise_free_records_still_whiten_and_give_the_tare_exactly(monkeypatch):
+    """Records whose demodulation covariance is zero (exact phasors): the whitening's ``1e-30`` keeps each
+    record's 2x2 covariance positive definite, and the tare is the records' own ``I_y`` and damping."""
+    import test_tare_core
+    from stingcal.tare import fit_tare
+
+    monkeypatch.setattr(test_tare_core, "SIG", 0.0)
+    items = test_tare_core.rigid_items(perturb=False)
+    tf = fit_tare(items, test_tare_core.consts(cov=None, cov_names=()), sting="none")
+    assert tf.I_y == pytest.approx(0.32, rel=1e-12) and tf.M_thetadot_f == pytest.approx(-0.04, rel=1e-9)
+
+
+def test_the_default_tip_inertia_is_kept_within_its_error_of_zero_and_the_refit_keeps_the_sources():
+    from stingcal.tare import fit_tare
+    from test_tare_core import STING, consts, sting_items
+
+    items, _ = sting_items(0.0)  # a sting tip without rotary inertia: J_t fitted at 0 (rounding) +- its error
+    tf = fit_tare(items, consts(**STING), sting="calculated", sources=(("R-1", "a"),))
+    assert tf.terms == ("sting_motion", "sting_mode") and abs(tf.J_t) < 1e-6 * tf.J_t_se and tf.notes == ()
+    assert tf.rigid is not None
+    assert fit_tare(items, consts(**STING), sting="calculated", with_rigid=False).rigid is None
+    neg, _ = sting_items(-0.01)
+    left = fit_tare(neg, consts(**STING), sting="calculated", sources=(("R-1", "a"),), with_rigid=False)
+    assert left.J_t is None and left.sources == (("R-1", "a"),) and left.rigid is None
+
+
+def test_a_record_is_reduced_by_default_with_the_sting_bridge_it_records():
+    """The simulator's rigid rig read by a sting bridge too (``G = 0``: no sting motion whatever it reads):
+    by default the measured sting motion, and the rig's ``D = M_alpha = 0`` within three errors."""
+    from datetime import datetime, timezone
+
+    from stingcal.demod import demod_record
+    from stingcal.formats import ModelInfo, RunHeader
+    from stingcal.reduction import channel_means, reduce_demodulated, reduce_record
+    from stingcal.simulator import Bridges, simulate_record
+
+    dyn = RigDynamics(body=Body(I_y=0.32, m=0.6, x_cg=0.39), flexure=Flexure(M_theta_f=-938.0, M_thetadot_f=-0.04))
+    h = RunHeader("R-2", "VKF-1B", "forced", "vacuum", datetime(2026, 12, 3, tzinfo=timezone.utc), 1000.0)
+    rec, _ = simulate_record(dyn, Bridges(K_b=1.2, K_f=0.007, K_s=8.0), h, duration_s=2.0, omega=50.0, steady=True,
+                             noise_V=2e-3, rng=np.random.default_rng(5))
+    model = ModelInfo("M", mass_slug=0.6, x_cg_ft=0.39, ref_area_ft2=0.974, ref_chord_ft=0.866, ref_span_ft=1.5)
+    c = Constants(K_b=1.2, K_f=0.007, K_s=8.0, d=0.4, M_theta_f=-938.0, I_y=0.32, M_thetadot_f=-0.04)
+    red = reduce_record(rec, model, c)
+    assert "sting_V" in rec.channels and red.sting_source == "measured"
+    assert abs(red.values["D"]) < 3 * red.stderr["D"] and abs(red.values["M_alpha"]) < 3 * red.stderr["M_alpha"]
+    dm = demod_record(rec.t_s, rec.channels, "forced")
+    assert reduce_demodulated(h, dm, channel_means(rec), model, c).sting_source == "measured"
