@@ -506,3 +506,22 @@ def test_a_record_is_reduced_by_default_with_the_sting_bridge_it_records():
     assert abs(red.values["D"]) < 3 * red.stderr["D"] and abs(red.values["M_alpha"]) < 3 * red.stderr["M_alpha"]
     dm = demod_record(rec.t_s, rec.channels, "forced")
     assert reduce_demodulated(h, dm, channel_means(rec), model, c).sting_source == "measured"
+
+
+def test_a_tare_takes_the_sting_bridge_by_default():
+    """Records of the simulator's rigid rig with a sting bridge (``G = 0``): the default is the measured
+    sting motion, and the tare the rig's ``I_y`` within three errors."""
+    from stingcal.demod import demod_record
+    from stingcal.reduction import channel_means
+    from stingcal.tare import fit_tare
+    from stingcal.tare.equations import _Item
+    from test_tare_core import I_Y, VAC, _sim, consts
+
+    items = []
+    for r in (_sim("R-1", "forced", "vacuum", 45.0, sting_V=True, seed=1),
+              _sim("R-2", "forced", "vacuum", 62.0, sting_V=True, seed=2)):
+        dm = demod_record(r.t_s, r.channels, "forced")
+        items.append(_Item(r.header.run_id, "forced", "vacuum", dm, VAC, ("flexure_V", "beam_V", "sting_V"), None,
+                           channel_means(r)))
+    tf = fit_tare(items, consts(d=0.4))
+    assert tf.sting_source == "measured" and abs(tf.I_y - I_Y) < 3 * tf.I_y_se
