@@ -374,10 +374,10 @@ def test_a_bench_regression_term_in_a_tare_is_refused_naming_it():
     from stingcal.tare import fit_tare
 
     with pytest.raises(InputDataError) as err:
-        fit_tare([None], C, sting="none", terms=("generic:cubic_spring", "sting_mode"))
+        fit_tare([None], C, sting="none", terms=("generic:cubic_spring", "sting_mode", "bridge_crosstalk:beam"))
     (p,) = err.value.problems
-    assert (p.file, p.where, p.what) == ("tare terms", "generic:cubic_spring", "bench-regression terms belong to the "
-                                         "calibration (stingcal bench fit --with ...), not to the tare")
+    assert (p.file, p.where) == ("tare terms", "generic:cubic_spring, bridge_crosstalk:beam")
+    assert p.what == "bench-regression terms belong to the calibration (stingcal bench fit --with ...), not to the tare"
 
 
 def test_two_damper_runs_each_take_their_own_damping_and_its_error():
