@@ -11,5 +11,6 @@ cd "$(dirname "$0")/../.."
 MUTMUT=${MUTMUT:-mutmut}
 PYTHON=${PYTHON:-python}
 nice -n 10 "$MUTMUT" run --max-children "${WORKERS:-1}" "$@" || true  # a survivor is not a failure of the run
-"$MUTMUT" results --all true > benchmarks/mutation/results.txt
-"$PYTHON" benchmarks/mutation/score.py benchmarks/mutation/results.txt "$@"
+RESULTS=${RESULTS:-benchmarks/mutation/results.txt}  # the reduction and tare sample: results-reduction-tare.txt
+"$MUTMUT" results --all true > "$RESULTS"
+"$PYTHON" benchmarks/mutation/score.py "$RESULTS" "$@"
