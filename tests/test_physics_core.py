@@ -2,7 +2,9 @@
 with static loads on both axes and without flow, the sting's equations with a damping other than the
 flexure's, a singular sting system, the locked-sting frequencies and the aerodynamic derivatives from
 coefficients.  Truth: the general phasor form, numpy's solve of the equations as physics.md states them,
-the 2-DOF characteristic polynomial and eq. 21 written out."""
+the 2-DOF characteristic polynomial and eq. 21 written out.  Then the tare's survivors of the second run
+(reduction and tare): its messages, two dampers, the chi-square of one ``I_y`` with a fitted term, against
+the weighted least squares of the tare equations in ``test_tare_core``."""
 
 import math
 
@@ -349,3 +351,177 @@ def test_the_aerodynamic_damping_is_the_sum_of_M_q_and_M_alphadot():
 
     assert frequency_response(rig(0.0), 40.0).theta_f == pytest.approx(frequency_response(rig(0.7), 40.0).theta_f,
                                                                        rel=1e-12)
+
+
+# ---------------------------------------------------------------- the tare's messages (stingcal.tare.fit)
+def test_a_tare_of_damper_runs_only_cannot_part_the_flexure_damping_from_the_dampers():
+    """Every record a damper run: each one's imaginary equation holds ``M_thetadot_f + C_k`` only, so the
+    fit cannot part them; the null direction weighs ``M_thetadot_f`` most (it is in every record), and the
+    message names it and says no term was fitted."""
+    from stingcal.tare import fit_tare
+    from test_tare_core import consts, forced_item, rigid_B
+
+    items = [forced_item("R-1", 45.0, rigid_B(45.0, C=-0.35), damper=-0.35),
+             forced_item("R-2", 62.0, rigid_B(62.0, C=-0.20), damper=-0.20)]
+    with pytest.raises(FitError) as err:
+        fit_tare(items, consts(), sting="none")
+    assert str(err.value) == ("the tare records do not determine M_thetadot_f (terms none): record at more "
+                              "frequencies, or drop the term")
+
+
+def test_a_bench_regression_term_in_a_tare_is_refused_naming_it():
+    from stingcal.errors import InputDataError
+    from stingcal.tare import fit_tare
+
+    with pytest.raises(InputDataError) as err:
+        fit_tare([None], C, sting="none", terms=("generic:cubic_spring", "sting_mode", "bridge_crosstalk:beam"))
+    (p,) = err.value.problems
+    assert (p.file, p.where) == ("tare terms", "generic:cubic_spring, bridge_crosstalk:beam")
+    assert p.what == "bench-regression terms belong to the calibration (stingcal bench fit --with ...), not to the tare"
+
+
+def test_two_damper_runs_each_take_their_own_damping_and_its_error():
+    from stingcal.tare import fit_tare
+    from test_tare_core import CAL_COV, closed_form, consts, d_closed_form, forced_item, rigid_B, rigid_items
+
+    items = rigid_items()[:3] + [forced_item("R-5", 45.0, rigid_B(45.0, C=-0.35) + 0.01, damper=-0.35),
+                                 forced_item("R-6", 66.0, rigid_B(66.0, C=-0.20) - 0.02j, damper=-0.20)]
+    tf = fit_tare(items, consts(), sting="none")
+    x, N, W = closed_form(items)
+    Jc = d_closed_form(items, lambda kb, kf, m: closed_form(items, kb, kf, m, weights=W)[0])
+    cov_x = np.linalg.inv(N) + Jc @ CAL_COV @ Jc.T
+    for r, j in zip(tf.records[3:], (2, 3)):
+        assert r.damper_fit == pytest.approx(x[j], rel=1e-8)
+        assert r.damper_se == pytest.approx(math.sqrt(cov_x[j, j]), rel=1e-5)
+    assert abs(math.sqrt(cov_x[2, 2]) / math.sqrt(cov_x[3, 3]) - 1) > 0.1  # the two errors differ
+
+
+def test_the_chi_square_of_one_I_y_carries_a_fitted_terms_covariance():
+    """As test_tare_core's chi-square, with ``generic:frequency_independent_loss`` fitted: its parameter is
+    among what the per-record ``I_y`` share (it enters through the record with an error on omega)."""
+    import scipy.stats
+
+    from stingcal.tare import fit_tare
+    from test_tare_core import closed_form, consts, d_closed_form, per_record_I_y, rigid_items
+
+    items = rigid_items(c_loss=-3.0)
+    tf = fit_tare(items, consts(), sting="none", terms=("generic:frequency_independent_loss",))
+    x, N, W = closed_form(items, c_loss="fit")
+    Is, Ise = per_record_I_y(items, W, x, c_loss="fit")
+
+    def shared_fn(kb, kf, m, mtd, c):
+        xh = np.array(x, dtype=float)
+        xh[1], xh[2] = mtd, c
+        return per_record_I_y(items, W, xh, kb, kf, m, c_loss="fit")[0]
+
+    Jr = d_closed_form(items, shared_fn, base=(1.2, 0.007, -938.0, x[1], x[2]))
+    idx = [tf.names.index(n) for n in ("K_b", "K_f", "M_theta_f", "M_thetadot_f", "generic_c_loss")]
+    S = np.diag(Ise**2) + Jr @ tf.cov[np.ix_(idx, idx)] @ Jr.T
+    Si = np.linalg.inv(S)
+    one = np.ones(len(Is))
+    dev = Is - (one @ Si @ Is) / (one @ Si @ one)
+    chi2 = dev @ Si @ dev
+    assert tf.chi2 == pytest.approx(chi2, rel=1e-4) and tf.p_one_I_y == pytest.approx(scipy.stats.chi2.sf(chi2, 3),
+                                                                                      rel=1e-3)
+
+
+def test_two_records_test_one_I_y_on_one_degree_of_freedom_and_one_record_on_none():
+    import scipy.stats
+
+    from stingcal.tare import fit_tare
+    from test_tare_core import consts, rigid_items
+
+    two = fit_tare(rigid_items()[:2], consts(), sting="none")
+    assert two.dof == 1 and two.chi2 > 0.05
+    assert two.p_one_I_y == pytest.approx(scipy.stats.chi2.sf(two.chi2, 1), rel=1e-12) and two.p_one_I_y < 0.9
+    one = fit_tare(rigid_items()[:1], consts(), sting="none")
+    assert one.dof == 0 and one.p_one_I_y == 1.0 and one.one_I_y
+
+
+def test_a_sign_physics_rules_out_is_warned_of_beyond_two_standard_errors():
+    """A loss that feeds energy (``c < 0``) fitted 2.5 standard errors below zero is warned of; 1.5 is not."""
+    from stingcal.tare import fit_tare
+    from test_tare_core import consts, rigid_items
+
+    term = ("generic:frequency_independent_loss",)
+    below = fit_tare(rigid_items(c_loss=-0.5, perturb=False), consts(), sting="none", terms=term)
+    c, se = below.params["generic_c_loss"], below.params_se["generic_c_loss"]
+    assert c == pytest.approx(-0.5, rel=1e-6) and 2.2 < -c / se < 2.8 and len(below.warnings) == 1
+    near = fit_tare(rigid_items(c_loss=-0.3, perturb=False), consts(), sting="none", terms=term)
+    assert 1.2 < -near.params["generic_c_loss"] / near.params_se["generic_c_loss"] < 1.8 and near.warnings == ()
+
+
+def test_a_sting_the_bench_found_rigid_does_not_move_in_a_calculated_tare():
+    from stingcal.tare import fit_tare
+    from test_tare_core import consts, rigid_items
+
+    tf = fit_tare(rigid_items(), consts(), sting="calculated", terms=())
+    assert tf.terms == () and tf.rigid is not None and tf.I_y == pytest.approx(tf.rigid.I_y, rel=1e-12)
+
+
+def test_noise_free_records_still_whiten_and_give_the_tare_exactly(monkeypatch):
+    """Records whose demodulation covariance is zero (exact phasors): the whitening's ``1e-30`` keeps each
+    record's 2x2 covariance positive definite, and the tare is the records' own ``I_y`` and damping."""
+    import test_tare_core
+    from stingcal.tare import fit_tare
+
+    monkeypatch.setattr(test_tare_core, "SIG", 0.0)
+    items = test_tare_core.rigid_items(perturb=False)
+    tf = fit_tare(items, test_tare_core.consts(cov=None, cov_names=()), sting="none")
+    assert tf.I_y == pytest.approx(0.32, rel=1e-12) and tf.M_thetadot_f == pytest.approx(-0.04, rel=1e-9)
+
+
+def test_the_default_tip_inertia_is_kept_within_its_error_of_zero_and_the_refit_keeps_the_sources():
+    from stingcal.tare import fit_tare
+    from test_tare_core import STING, consts, sting_items
+
+    items, _ = sting_items(0.0)  # a sting tip without rotary inertia: J_t fitted at 0 (rounding) +- its error
+    tf = fit_tare(items, consts(**STING), sting="calculated", sources=(("R-1", "a"),))
+    assert tf.terms == ("sting_motion", "sting_mode") and abs(tf.J_t) < 1e-6 * tf.J_t_se and tf.notes == ()
+    assert tf.rigid is not None
+    assert fit_tare(items, consts(**STING), sting="calculated", with_rigid=False).rigid is None
+    neg, _ = sting_items(-0.01)
+    left = fit_tare(neg, consts(**STING), sting="calculated", sources=(("R-1", "a"),), with_rigid=False)
+    assert left.J_t is None and left.sources == (("R-1", "a"),) and left.rigid is None
+
+
+def test_a_record_is_reduced_by_default_with_the_sting_bridge_it_records():
+    """The simulator's rigid rig read by a sting bridge too (``G = 0``: no sting motion whatever it reads):
+    by default the measured sting motion, and the rig's ``D = M_alpha = 0`` within three errors."""
+    from datetime import datetime, timezone
+
+    from stingcal.demod import demod_record
+    from stingcal.formats import ModelInfo, RunHeader
+    from stingcal.reduction import channel_means, reduce_demodulated, reduce_record
+    from stingcal.simulator import Bridges, simulate_record
+
+    dyn = RigDynamics(body=Body(I_y=0.32, m=0.6, x_cg=0.39), flexure=Flexure(M_theta_f=-938.0, M_thetadot_f=-0.04))
+    h = RunHeader("R-2", "VKF-1B", "forced", "vacuum", datetime(2026, 12, 3, tzinfo=timezone.utc), 1000.0)
+    rec, _ = simulate_record(dyn, Bridges(K_b=1.2, K_f=0.007, K_s=8.0), h, duration_s=2.0, omega=50.0, steady=True,
+                             noise_V=2e-3, rng=np.random.default_rng(5))
+    model = ModelInfo("M", mass_slug=0.6, x_cg_ft=0.39, ref_area_ft2=0.974, ref_chord_ft=0.866, ref_span_ft=1.5)
+    c = Constants(K_b=1.2, K_f=0.007, K_s=8.0, d=0.4, M_theta_f=-938.0, I_y=0.32, M_thetadot_f=-0.04)
+    red = reduce_record(rec, model, c)
+    assert "sting_V" in rec.channels and red.sting_source == "measured"
+    assert abs(red.values["D"]) < 3 * red.stderr["D"] and abs(red.values["M_alpha"]) < 3 * red.stderr["M_alpha"]
+    dm = demod_record(rec.t_s, rec.channels, "forced")
+    assert reduce_demodulated(h, dm, channel_means(rec), model, c).sting_source == "measured"
+
+
+def test_a_tare_takes_the_sting_bridge_by_default():
+    """Records of the simulator's rigid rig with a sting bridge (``G = 0``): the default is the measured
+    sting motion, and the tare the rig's ``I_y`` within three errors."""
+    from stingcal.demod import demod_record
+    from stingcal.reduction import channel_means
+    from stingcal.tare import fit_tare
+    from stingcal.tare.equations import _Item
+    from test_tare_core import I_Y, VAC, _sim, consts
+
+    items = []
+    for r in (_sim("R-1", "forced", "vacuum", 45.0, sting_V=True, seed=1),
+              _sim("R-2", "forced", "vacuum", 62.0, sting_V=True, seed=2)):
+        dm = demod_record(r.t_s, r.channels, "forced")
+        items.append(_Item(r.header.run_id, "forced", "vacuum", dm, VAC, ("flexure_V", "beam_V", "sting_V"), None,
+                           channel_means(r)))
+    tf = fit_tare(items, consts(d=0.4))
+    assert tf.sting_source == "measured" and abs(tf.I_y - I_Y) < 3 * tf.I_y_se
