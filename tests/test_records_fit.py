@@ -78,3 +78,27 @@ def test_a_sting_with_no_positive_compliance_gets_the_scalar_penalty(ungaged):
     p1, cc1, terms1, pp1 = rf._state(bad, lay, c, EFFECTS)
     np.testing.assert_array_equal(rf._sting_pole_residual(it, cc1, p1, terms1, pp1), [1e3, 1e3])
     assert np.all(np.abs(out[:, 0]) < 1e3)
+
+
+def test_records_evaluated_together_give_each_record_alone_to_the_digit(ungaged):
+    """The tare rows of a parameter matrix for every record at once (one array, a record per row) and the
+    free records' sting poles stacked in one Newton iteration: each record's rows bit for bit what it gives
+    evaluated alone (the same elementwise operations), so the stacking changes no fit."""
+    items, c, src, x = ungaged
+    rng = np.random.default_rng(11)
+    W = [np.eye(2) + 0.1 * rng.standard_normal((2, 2)) for _ in items]
+    X = x[:, None] * (1 + 0.05 * rng.standard_normal((len(x), 5)))
+    R = rf._residuals(X, items, c, EFFECTS, src, W, with_prior=False, sting_rows=True, emit_sting=False)
+    lay = rf._layout(EFFECTS, items, rf._prior_of(c).names, True)
+    names = [n for n, _, _ in lay]
+    for k, it in enumerate(items):
+        keep = [i for i, n in enumerate(names) if not n.startswith("C_") or n == f"C_{it.run_id}"]
+        alone = rf._residuals(X[keep], [it], c, EFFECTS, src, [W[k]], with_prior=False, sting_rows=True,
+                              emit_sting=False)
+        np.testing.assert_array_equal(R[2 * k:2 * k + 2], alone)
+    p, cc, terms, pp = rf._state(X, lay, c, EFFECTS)
+    free = [it for it in items if it.sting_pole is not None]
+    assert len(free) >= 2
+    together = rf._sting_poles_many([(it, cc) for it in free], p, terms, pp)
+    for it, rows in zip(free, together):
+        np.testing.assert_array_equal(rows, rf._sting_pole_residual_many(it, cc, p, terms, pp))

@@ -3,6 +3,7 @@ each record's demodulation covariance, with the parameters a hypothesis adds, an
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 from types import SimpleNamespace
@@ -17,13 +18,14 @@ from ..constants import CONSTANT_FIELDS, Constants
 from ..demod import FreeDemod, demod_forced, demod_free
 from ..effects import EFFECTS, effect, field_values, moves, record_parameters_of, split_ref
 from ..effects.base import RecordInfo
-from ..effects.records import acting_terms, evaluate, mechanics, record_info, tare_residual
+from ..effects.records import acting_terms, evaluate, record_info, takes_arrays, tare_residual
 from ..errors import FitError, RankDeficientError, StingcalError
 from ..formats import Campaign
 from ..numerics import jacobian
 from ..reduction import RunContext, channel_means, demod_vector
 from ..tare import calibration_constants
 from .results import _bench_refs
+from .sting_pole import _sting_pole_residual, _sting_pole_residual_many, _sting_poles_many  # noqa: F401 - the tests
 
 
 # --------------------------------------------------------------------------- records scope
@@ -98,15 +100,32 @@ def _layout(effects: tuple[str, ...], items: list[_Rec], cal: tuple[str, ...] = 
     return lay
 
 
+#: each constants set's fields as a dict, by identity (the set is kept, so its id is not reused)
+_FIELDS: dict[int, tuple[Constants, dict[str, Any]]] = {}
+
+
+def _fields_of(c: Any) -> dict[str, Any]:
+    """``{field: getattr(c, field)}`` over the constants' fields, cached for a :class:`Constants`."""
+    if not isinstance(c, Constants):
+        return {n: getattr(c, n) for n in CONSTANT_FIELDS}
+    hit = _FIELDS.get(id(c))
+    if hit is None or hit[0] is not c:
+        if len(_FIELDS) > 64:
+            _FIELDS.clear()
+        hit = _FIELDS[id(c)] = (c, {n: getattr(c, n) for n in CONSTANT_FIELDS})
+    return hit[1]
+
+
 def _light(c: Any, cal: dict[str, float], **kw: float) -> Any:
     """A cheap stand-in for ``dataclasses.replace(constants, ...)`` in the fit's inner loop."""
-    v = {n: getattr(c, n) for n in CONSTANT_FIELDS}
+    v = dict(_fields_of(c))
     v.update({n: x for n, x in cal.items() if n in CONSTANT_FIELDS})
     v.update(kw)
     ns = SimpleNamespace(**v)
     g = (-v["dz_dF"], -v["dz_dM"], v["dtheta_s_dF"], v["dtheta_s_dM"])
     # Constants.G, for the sting pole of one parameter vector (a matrix of them: _sting_pole_residual_many)
-    ns.G = np.array([[g[0], g[1]], [g[2], g[3]]]) if all(np.ndim(a) == 0 for a in g) else None
+    ns.G = (np.array([[g[0], g[1]], [g[2], g[3]]])
+            if all(not isinstance(a, np.ndarray) or a.ndim == 0 for a in g) else None)
     return ns
 
 
@@ -114,7 +133,9 @@ def _state(x: np.ndarray, lay: list[tuple[str, str, Any]], c: Constants, effects
            ) -> tuple[dict[str, float], Any, tuple[str, ...], dict[str, float]]:
     """The fit's parameters by name, the constants they make, every term applied (the calibration's and
     the fit's) and the parameter values the terms read."""
-    p = {name: (float(v) if np.ndim(v) == 0 else v) for (name, _, _), v in zip(lay, x)}
+    # one vector: its entries as Python floats; a matrix: its rows, one array per parameter
+    vals = np.asarray(x, dtype=float).tolist() if np.ndim(x) == 1 else list(x)
+    p = dict(zip([name for name, _, _ in lay], vals))
     cal = {n[4:]: v for n, v in p.items() if n.startswith("cal:")}
     own = {n: v for n, v in p.items() if not n.startswith(("cal:", "C_")) and n not in ("I_y", "M_thetadot_f")}
     fields, _ = field_values(own)
@@ -168,8 +189,9 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
     """Whitened tare-equation residuals of ``items`` (then sting-pole rows, then the calibration prior).
 
     ``x`` is one parameter vector, or a matrix whose columns are parameter vectors (the finite-difference
-    Jacobian's, :func:`_batch_jacobian`: only for terms that act through the constants alone); a matrix
-    gives a residual column per column.  ``sting_rows`` sets the parameter layout (the tip-mass nuisance); ``emit_sting`` whether the sting-pole
+    Jacobian's, :func:`_batch_jacobian`: only for terms whose hooks take arrays,
+    :func:`stingcal.effects.records.takes_arrays`); a matrix gives a residual column per column.
+    ``sting_rows`` sets the parameter layout (the tip-mass nuisance); ``emit_sting`` whether the sting-pole
     rows are returned (default: as ``sting_rows``).
     """
     emit = sting_rows if emit_sting is None else emit_sting
@@ -178,10 +200,13 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
     p, cc, terms, pp = _state(x, lay, c, effects)
     cal = {n: p[f"cal:{n}"] for n in pr.names}
     src = _source(sting_src, effects)
-    out = []
-    for k, it in enumerate(items):
-        s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
-        ph = {ch: complex(it.xd[2 + 2 * i], it.xd[3 + 2 * i]) for i, ch in enumerate(it.channels)}
+    # the terms whose hooks act (the others' hooks add nothing: leaving them out changes no digit)
+    terms = _acting(terms)
+    out: list[np.ndarray] = []
+    if np.ndim(x) == 2 and not terms and not any(it.dK or it.dC for it in items):
+        out += _tare_rows_stacked(items, cc, terms, pp, p, src, whiten, np.shape(x)[1])
+    for k, it in enumerate(items if not out else ()):
+        s, ph = _phasors(it)
         ck = cc if not (it.dK or it.dC) else _light(cc, {}, M_theta_f=cc.M_theta_f + it.dK,
                                                    M_thetadot_f=cc.M_thetadot_f + it.dC)
         ev = evaluate(s, ph, ck, it.ctx, terms, pp, it.info, src)
@@ -189,110 +214,73 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
         r = np.array([e.real, e.imag])
         out.append(whiten[k] @ r if whiten is not None else r)
     if emit:
-        for it in items:
-            if it.sting_pole is not None:
-                ck = cc if not (it.dK or it.dC) else _light(cc, {}, M_theta_f=cc.M_theta_f + it.dK,
-                                                           M_thetadot_f=cc.M_thetadot_f + it.dC)
-                pole = _sting_pole_residual if np.ndim(x) == 1 else _sting_pole_residual_many
-                out.append(it.sting_L @ pole(it, ck, p, terms, pp))
+        pairs = [(it, cc if not (it.dK or it.dC) else _light(cc, {}, M_theta_f=cc.M_theta_f + it.dK,
+                                                              M_thetadot_f=cc.M_thetadot_f + it.dC))
+                 for it in items if it.sting_pole is not None]
+        if np.ndim(x) == 1:
+            out += [it.sting_L @ _sting_pole_residual(it, ck, p, terms, pp) for it, ck in pairs]
+        elif pairs:  # every free record's Newton root at once
+            out += [it.sting_L @ r for (it, _), r in zip(pairs, _sting_poles_many(pairs, p, terms, pp))]
     if with_prior and pr.names:
         d = np.array([cal[n] for n in pr.names]) - (pr.c0 if np.ndim(x) == 1 else pr.c0[:, None])
         out.append(pr.L_inv @ d)
     return np.concatenate(out)
 
 
-def _det3(Z: list[list[complex]]) -> complex:
-    return (Z[0][0] * (Z[1][1] * Z[2][2] - Z[1][2] * Z[2][1]) - Z[0][1] * (Z[1][0] * Z[2][2] - Z[1][2] * Z[2][0])
-            + Z[0][2] * (Z[1][0] * Z[2][1] - Z[1][1] * Z[2][0]))
+@functools.lru_cache(maxsize=256)
+def _acting(terms: tuple[str, ...]) -> tuple[str, ...]:
+    return acting_terms(terms)
 
 
-def _sting_pole_residual(it: _Rec, cc: Any, p: dict[str, float], terms: tuple[str, ...] = (),
-                         pp: dict[str, float] | None = None) -> np.ndarray:
-    """Measured minus modelled sting-mode pole of a free record [1/s, rad/s].
-
-    The modelled pole is the root of det(s^2 M + s C + K) of the 3-DOF model (physics.md section 3) nearest
-    the measured one, found by Newton's method from it (the matrices are written out as in
-    :meth:`stingcal.model.RigDynamics.matrices`, without aerodynamics).
-    """
-    G = cc.G
-    g12 = 0.5 * (G[0][1] + G[1][0])
-    det = G[0][0] * G[1][1] - g12 * g12
-    if det <= 0:
-        return np.array([1e3, 1e3])
-    kww, ktt, kwt = G[1][1] / det, G[0][0] / det, -g12 / det  # K = G^-1, [w, theta_s] order
-    beta = cc.sting_beta
-    # the terms' mechanics as the sting mode sees them (dry friction: for a small sting mode riding on the
-    # model mode's motion, the relay's mean incremental gain)
-    _, dM_s, Kg, ctx, dK = mechanics(terms, pp if pp is not None else p, it.info, it.ctx)
-    m = ctx.m
-    mx = m * ctx.x_cg
-    I, Jt, mt = cc.I_y, max(cc.J_t, 1e-6), max(p.get("m_t", 0.3), 1e-6)
-    k_eff = cc.M_theta_f + dK + cc.dM_theta_f_dN * ctx.normal_load + cc.dM_theta_f_dA * ctx.axial_load
-    Md = cc.M_thetadot_f + dM_s
-    Cm = p.get(f"C_{it.run_id}", 0.0) if it.damper is not None else 0.0
-
-    def f(s: complex) -> complex:
-        s2 = s * s
-        return _det3([[s2 * I + s * (-Md - Cm) - k_eff + Kg, s2 * I - s * Cm + Kg, s2 * mx],
-                      [s * Md + k_eff, s2 * Jt + (1 + beta * s) * ktt, (1 + beta * s) * kwt],
-                      [s2 * mx, s2 * mx + (1 + beta * s) * kwt, s2 * (m + mt) + (1 + beta * s) * kww]])
-
-    z = complex(it.sting_pole)
-    for _ in range(8):
-        h = 1e-7 * abs(z)
-        d = (f(z + h) - f(z - h)) / (2 * h)
-        if d == 0:
-            break
-        step = f(z) / d
-        z -= step
-        if abs(step) < 1e-12 * abs(z):
-            break
-    return np.array([it.sting_pole.real - z.real, it.sting_pole.imag - z.imag])
+#: each record's ``s`` and channel phasors, by identity (the record is kept, so its id is not reused)
+_PHASORS: dict[int, tuple[_Rec, complex, dict[str, complex]]] = {}
 
 
-def _sting_pole_residual_many(it: _Rec, cc: Any, p: dict[str, Any], terms: tuple[str, ...] = (),
-                              pp: dict[str, Any] | None = None) -> np.ndarray:
-    """:func:`_sting_pole_residual` for arrays of constants and parameters (one entry per parameter vector),
-    each entry's Newton iteration stopping where the scalar one does; terms acting through the constants
-    alone (:func:`stingcal.effects.records.acting_terms` empty).  Returns a 2 x m array."""
-    g11, g12, g22 = (np.asarray(v, dtype=float) for v in (-cc.dz_dF, -0.5 * (cc.dz_dM - cc.dtheta_s_dF),
-                                                          cc.dtheta_s_dM))
-    # Constants.G = [[-dz_dF, -dz_dM], [dtheta_s_dF, dtheta_s_dM]]: its symmetric part, as the scalar form
-    det = g11 * g22 - g12 * g12
-    bad = det <= 0
-    det = np.where(bad, 1.0, det)
-    kww, ktt, kwt = g22 / det, g11 / det, -g12 / det
-    beta = cc.sting_beta
-    _, dM_s, Kg, ctx, dK = mechanics(terms, pp if pp is not None else p, it.info, it.ctx)
-    m = ctx.m
-    mx = m * ctx.x_cg
-    I, Jt = cc.I_y, np.maximum(cc.J_t, 1e-6)
-    mt = np.maximum(p.get("m_t", 0.3), 1e-6)
-    k_eff = cc.M_theta_f + dK + cc.dM_theta_f_dN * ctx.normal_load + cc.dM_theta_f_dA * ctx.axial_load
-    Md = cc.M_thetadot_f + dM_s
-    Cm = p.get(f"C_{it.run_id}", 0.0) if it.damper is not None else 0.0
-    n = max(np.size(v) for v in (g11, I, Jt, mt, k_eff, Md, Cm, beta))
+def _phasors(it: _Rec) -> tuple[complex, dict[str, complex]]:
+    """A record's ``s`` [1/s] and channel phasors [V] from its demodulation vector (``evaluate`` copies the
+    dict before a term changes it)."""
+    hit = _PHASORS.get(id(it))
+    if hit is None or hit[0] is not it:
+        if len(_PHASORS) > 4096:
+            _PHASORS.clear()
+        s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
+        ph = {ch: complex(it.xd[2 + 2 * i], it.xd[3 + 2 * i]) for i, ch in enumerate(it.channels)}
+        hit = _PHASORS[id(it)] = (it, s, ph)
+    return hit[1], hit[2]
 
-    def f(s: np.ndarray) -> np.ndarray:
-        s2 = s * s
-        return _det3([[s2 * I + s * (-Md - Cm) - k_eff + Kg, s2 * I - s * Cm + Kg, s2 * mx],
-                      [s * Md + k_eff, s2 * Jt + (1 + beta * s) * ktt, (1 + beta * s) * kwt],
-                      [s2 * mx, s2 * mx + (1 + beta * s) * kwt, s2 * (m + mt) + (1 + beta * s) * kww]])
 
-    z = np.full(n, complex(it.sting_pole))
-    active = np.ones(n, dtype=bool)
-    for _ in range(8):
-        h = 1e-7 * np.abs(z)
-        d = (f(z + h) - f(z - h)) / (2 * h)
-        active &= d != 0
-        step = np.where(active, f(z) / np.where(d == 0, 1.0, d), 0.0)
-        z = z - step
-        active &= ~(np.abs(step) < 1e-12 * np.abs(z))
-        if not active.any():
-            break
-    out = np.array([it.sting_pole.real - z.real, it.sting_pole.imag - z.imag])
-    out[:, np.broadcast_to(bad, (n,))] = 1e3
-    return out
+#: the run context's fields that may differ between records evaluated together (:func:`_tare_rows_stacked`)
+_CTX_ARRAYS = ("m", "x_cg", "q", "area", "length", "normal_load", "axial_load", "F_N_alpha")
+
+
+def _tare_rows_stacked(items: list[_Rec], cc: Any, terms: tuple[str, ...], pp: dict[str, Any], p: dict[str, Any],
+                       src: str, whiten: list[np.ndarray] | None, n: int) -> list[np.ndarray]:
+    """The tare rows of :func:`_residuals` for a matrix of parameter vectors (``n`` of them) and terms that
+    act through the constants alone: the records of one technique, channels and flow evaluated as one array
+    (a record per row, a parameter vector per column), each entry by the same elementwise operations as the
+    record alone.  Returns each record's whitened 2 x n rows, in the records' order."""
+    groups: dict[tuple, list[int]] = {}
+    for k, it in enumerate(items):
+        groups.setdefault((it.technique, it.channels, it.ctx.V, it.ctx.alpha_m, it.ctx.plane), []).append(k)
+    rows: list[np.ndarray] = [np.empty(0)] * len(items)
+    for ks in groups.values():
+        its = [items[k] for k in ks]
+        col = lambda v: np.array(v)[:, None]  # noqa: E731 - one value per record, a column
+        s = col([complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1]) for it in its])
+        ph = {ch: col([complex(it.xd[2 + 2 * i], it.xd[3 + 2 * i]) for it in its])
+              for i, ch in enumerate(its[0].channels)}
+        ctx = replace(its[0].ctx, **{f: col([getattr(it.ctx, f) for it in its]) for f in _CTX_ARRAYS})
+        C_k = np.zeros((len(its), n))
+        for j, it in enumerate(its):
+            if it.damper is not None:
+                C_k[j] = p[f"C_{it.run_id}"]
+        e = np.broadcast_to(tare_residual(evaluate(s, ph, cc, ctx, terms, pp, None, src), cc, C_k), (len(its), n))
+        r = np.stack([e.real, e.imag], axis=1)  # records x 2 x n
+        if whiten is not None:
+            r = np.stack([whiten[k] for k in ks]) @ r
+        for j, k in enumerate(ks):
+            rows[k] = r[j]
+    return rows
 
 
 def _batch_jacobian(fun_many: Any, z: np.ndarray) -> np.ndarray:
@@ -438,8 +426,8 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
     def fun(z: np.ndarray) -> np.ndarray:
         return _residuals(scale * z, items, c, effects, sting_src, whiten, sting_rows=sting_rows)
 
-    # terms that act through the constants alone take a matrix of parameter vectors: the Jacobian's columns
-    # in one evaluation (a fit with a term whose hooks take numbers differences one column at a time)
+    # terms whose hooks take arrays take a matrix of parameter vectors: the Jacobian's columns in one
+    # evaluation (a fit with a term whose hooks take numbers differences one column at a time)
     batch = not acting_terms(tuple(c.terms) + tuple(effects))
     jac = (lambda z: _batch_jacobian(lambda Z: _residuals(scale[:, None] * Z, items, c, effects, sting_src,
                                                           whiten, sting_rows=sting_rows), z)) if batch else "2-point"

@@ -22,7 +22,7 @@ import functools
 import math
 
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 __all__ = ["Parameter", "RigLimits", "inadmissible", "RecordInfo", "Effect", "split_ref"]
 
@@ -239,6 +239,10 @@ class Effect:
     def uncorrected(self, where: str, ctx: Any) -> str | None:
         """What the reduction of a record with context ``ctx`` does not correct for (None: all of it)."""
         return None
+
+    #: whether the records' hooks take arrays of parameter values (an entry per parameter vector, for the
+    #: fit's Jacobian in one evaluation) as well as numbers; an effect whose hooks need numbers says False
+    array_hooks: ClassVar[bool] = True
 
     @property
     def acts_on_records(self) -> bool:

@@ -133,6 +133,8 @@ class BridgeNonlinearity(_BenchBridgeTerm):
     """``V - zero = b_1 (x + q x^2)`` (quadratic, the default) or ``b_1 (x + q3 x^3)`` (cubic): a nonlinear
     bridge curve in its load ``x``."""
 
+    array_hooks = False  # the local slope's fixed point takes numbers (math.sqrt, a branch on q)
+
     def parameters(self, where: str = "") -> tuple[Parameter, ...]:
         return super().parameters(where) + self.record_parameters(where)
 

@@ -12,6 +12,8 @@ import cmath
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+import numpy as np
+
 from .base import Effect, Parameter, RecordInfo
 
 __all__ = ["DELAY_CHANNELS", "ChannelDelay", "EFFECTS"]
@@ -34,7 +36,9 @@ class ChannelDelay(Effect):
     def phasors(self, where: str, p: Mapping[str, float], s: complex, ph: dict[str, complex], info: RecordInfo,
                 c: Any) -> None:
         if where in ph:
-            ph[where] = ph[where] * cmath.exp(s * p[f"tau_{where}"])
+            tau = p[f"tau_{where}"]
+            # numbers by cmath (as ever); an array of lags, one per parameter vector, by numpy
+            ph[where] = ph[where] * (cmath.exp(s * tau) if np.ndim(tau) == 0 else np.exp(s * np.asarray(tau)))
 
 
 EFFECTS = [

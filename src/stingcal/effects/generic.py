@@ -50,6 +50,8 @@ class GenericTerm(Effect):
     """``generic:NAME``: a term of the generic library applied like a catalogue term: a calibration term when
     the bench sees it (:data:`BENCH_FORMS`), else a tare term."""
 
+    array_hooks = False  # a flexure stiffness the evaluation branches on (records.evaluate: ``if dK``)
+
     def version_for(self, where: str = "") -> str:
         return "calibration" if where in BENCH_FORMS else "tare"
 

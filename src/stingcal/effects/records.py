@@ -21,7 +21,7 @@ from .base import RecordInfo, split_ref
 from .structural import record_gains
 
 __all__ = ["Evaluated", "evaluate", "mechanics", "tare_residual", "derivatives", "record_info", "needs_gains",
-           "acting_terms"]
+           "acting_terms", "takes_arrays"]
 
 _GAIN_EFFECTS = ("dry_friction", "amplitude_damping")
 
@@ -35,6 +35,12 @@ def acting_terms(refs: tuple[str, ...] | list[str]) -> tuple[str, ...]:
     """The terms whose hooks change a record's evaluation (``sting_motion`` or ``load_dependent_stiffness``,
     say, act through the constants alone); :func:`evaluate` with none of them takes arrays of values."""
     return tuple(r for r in refs if effect(r).acts_on_records)
+
+
+def takes_arrays(refs: tuple[str, ...] | list[str]) -> bool:
+    """Whether :func:`evaluate` and :func:`mechanics` with these terms take arrays of parameter values (an
+    entry per parameter vector): every acting term's hooks do (``Effect.array_hooks``)."""
+    return all(effect(r).array_hooks for r in acting_terms(refs))
 
 
 def record_info(dm: Any, K_f: float, means_V: Mapping[str, float] | None = None, gains: bool = True) -> RecordInfo:
