@@ -102,3 +102,51 @@ def test_records_evaluated_together_give_each_record_alone_to_the_digit(ungaged)
     together = rf._sting_poles_many([(it, cc) for it in free], p, terms, pp)
     for it, rows in zip(free, together):
         np.testing.assert_array_equal(rows, rf._sting_pole_residual_many(it, cc, p, terms, pp))
+
+
+@pytest.fixture(scope="module")
+def gaged(tmp_path_factory):
+    """A rig with a sting gage (its records carry sting_V) whose sting bench session measured the sting."""
+    raw = case_spec(None, 0.0, 6)
+    camp = load_campaign(simulate_campaign(spec_from_dict(raw), tmp_path_factory.mktemp("g") / "g", seed=6))
+    c = rf._constants(camp, {"load_dependent_stiffness"})
+    return rf._record_items(camp, c), c, rf._sting_source(camp, c)
+
+
+@pytest.mark.parametrize("rig, term", [("ungaged", t) for t in ("unbalance", "gravity_pendulum", "dry_friction",
+                                                               "amplitude_damping", "channel_delay:beam_V")]
+                         + [("gaged", "channel_delay:sting_V"), ("gaged", "bridge_crosstalk:sting_V")])
+def test_terms_acting_on_the_records_take_a_parameter_matrix(request, rig, term):
+    """A term whose hooks change the records' evaluation (an unbalance's context, a pendulum's stiffness,
+    the describing functions' damping, a lag, crosstalk) evaluated on a matrix of parameter vectors: every
+    column what the one-vector evaluation gives (tare rows to rounding, the sting-pole rows to their Newton
+    root's precision), the term's parameter away from zero so that each hook acts."""
+    items, c, src = request.getfixturevalue(rig)[:3]
+    effects = (EFFECTS if rig == "ungaged" else ("load_dependent_stiffness", "sting_motion")) + (term,)
+    assert rf.takes_arrays(effects) and rf.acting_terms((term,))
+    lay = rf._layout(effects, items, rf._prior_of(c).names, True)
+    names = [n for n, _, _ in lay]
+    x = rf._start_vector(lay, c, None)
+    x[names.index("m_t")] = rf._initial_tip_mass(items, c, x, names, effects)
+    own = names.index(rf._own(term)[0][0])
+    x[own] = x[own] or rf._typical(names[own])
+    W = [np.eye(2)] * len(items)
+    rng = np.random.default_rng(5)
+    X = x[:, None] * (1 + 0.05 * rng.standard_normal((len(x), 4)))
+    R = rf._residuals(X, items, c, effects, src, W, sting_rows=True)
+    n_tare, n_pole = 2 * len(items), 2 * sum(it.sting_pole is not None for it in items)
+    moved = False
+    for j in range(X.shape[1]):
+        r = rf._residuals(X[:, j], items, c, effects, src, W, sting_rows=True)
+        np.testing.assert_allclose(R[:n_tare, j], r[:n_tare], rtol=1e-11, atol=1e-9 * np.max(np.abs(r[:n_tare])))
+        np.testing.assert_allclose(R[n_tare:n_tare + n_pole, j], r[n_tare:n_tare + n_pole], rtol=0, atol=1e-2)
+        x0 = X[:, j].copy()
+        x0[own] = 0.0
+        moved |= not np.allclose(rf._residuals(x0, items, c, effects, src, W, sting_rows=True)[:n_tare], r[:n_tare])
+    assert moved  # the term acts: its parameter changes the records' rows
+
+
+def test_a_bridge_nonlinearity_is_differenced_one_column_at_a_time():
+    """Its local slope's fixed point takes numbers: the records' fit must not hand it a parameter matrix."""
+    assert not rf.takes_arrays(EFFECTS + ("bridge_nonlinearity:beam",))
+    assert not rf.takes_arrays(EFFECTS + ("generic:cubic_spring",))

@@ -428,7 +428,7 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
 
     # terms whose hooks take arrays take a matrix of parameter vectors: the Jacobian's columns in one
     # evaluation (a fit with a term whose hooks take numbers differences one column at a time)
-    batch = not acting_terms(tuple(c.terms) + tuple(effects))
+    batch = takes_arrays(tuple(c.terms) + tuple(effects))
     jac = (lambda z: _batch_jacobian(lambda Z: _residuals(scale[:, None] * Z, items, c, effects, sting_src,
                                                           whiten, sting_rows=sting_rows), z)) if batch else "2-point"
 
