@@ -232,21 +232,22 @@ def _acting(terms: tuple[str, ...]) -> tuple[str, ...]:
     return acting_terms(terms)
 
 
-#: each record's ``s`` and channel phasors, by identity (the record is kept, so its id is not reused)
-_PHASORS: dict[int, tuple[_Rec, complex, dict[str, complex]]] = {}
+#: each record's ``s`` and channel phasors, by its demodulation vector's identity (the vector, small, is
+#: kept so that its id is not reused; the record and its samples are not)
+_PHASORS: dict[int, tuple[np.ndarray, str, tuple[str, ...], complex, dict[str, complex]]] = {}
 
 
 def _phasors(it: _Rec) -> tuple[complex, dict[str, complex]]:
     """A record's ``s`` [1/s] and channel phasors [V] from its demodulation vector (``evaluate`` copies the
     dict before a term changes it)."""
-    hit = _PHASORS.get(id(it))
-    if hit is None or hit[0] is not it:
+    hit = _PHASORS.get(id(it.xd))
+    if hit is None or hit[0] is not it.xd or hit[1] != it.technique or hit[2] != it.channels:
         if len(_PHASORS) > 4096:
             _PHASORS.clear()
         s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
         ph = {ch: complex(it.xd[2 + 2 * i], it.xd[3 + 2 * i]) for i, ch in enumerate(it.channels)}
-        hit = _PHASORS[id(it)] = (it, s, ph)
-    return hit[1], hit[2]
+        hit = _PHASORS[id(it.xd)] = (it.xd, it.technique, it.channels, s, ph)
+    return hit[3], hit[4]
 
 
 #: the run context's fields that may differ between records evaluated together (:func:`_tare_rows_stacked`)
