@@ -76,6 +76,11 @@ OUTSIDE_UNGAGED = ("cubic_spring", "stiffness_drift", "hysteretic_loss")
 #: the finder's generic terms that are the true form of an outside effect, and the parameter they carry
 TRUE_FORM = {"cubic_spring": "stiffness k3 theta^3", "softening_spring": "stiffness k3 theta^3",
              "stiffness_drift": "stiffness trend with time of day", "hysteretic_loss": "damping c / omega"}
+#: the curves group's sizes where the blind-case range would miss the threshold
+CURVE_RANGES = {"sting_damping": (3e-9, 3e-6)}
+#: the shapes group's sizes: from near each shape's threshold up (their blind-case ranges start far below)
+SHAPE_RANGES = {("hysteresis", "loop"): (3e-4, 2e-2), ("bridge_nonlinearity", "cubic"): (1e-5, 1e-3),
+                ("zero_drift", "warmup"): (5e-4, 3e-2)}
 #: unsettled forced records: the record starts this long after the drive was switched on from rest [s]
 SETTLE_S = (0.2, 1.0)
 #: dry friction sizes of the unsettled and friction groups: from about 3x its threshold up [ft-lb]
