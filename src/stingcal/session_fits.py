@@ -183,6 +183,22 @@ def check_design(kind: str, df: pd.DataFrame, terms: tuple[str, ...], file: str 
 
 
 # --------------------------------------------------------------------------- one regression
+def _studentized_external(resid: np.ndarray, h: np.ndarray, dof: int) -> np.ndarray | None:
+    """Externally studentized residuals [-]: each residual over the standard error that the fit without
+    its point gives it, ``e_i / (s_(i) sqrt(1 - h_i))`` with ``s_(i)^2 = (SSE - e_i^2 / (1 - h_i)) / (dof - 1)``
+    (the leave-one-out identity, Belsley, Kuh and Welsch 1980, eq. 2.13).  The numbers statsmodels'
+    ``resid_studentized_external`` gets by refitting without each point in turn, without the ``n``
+    refits; ``None`` where the identity does not hold numerically (a leverage of 1, ``dof < 2``), for
+    the caller to refit."""
+    one_minus_h = 1.0 - h
+    if dof < 2 or np.any(one_minus_h <= 1e-10):
+        return None
+    s2 = (float(resid @ resid) - resid**2 / one_minus_h) / (dof - 1)
+    if np.any(s2 <= 0):
+        return None
+    return resid / np.sqrt(s2 * one_minus_h)
+
+
 def fit_regression(kind: str, df: pd.DataFrame, response: str, terms: tuple[str, ...], file: str = ""
                    ) -> RegressionFit:
     """OLS of ``response`` on ``terms`` with statsmodels, after :func:`check_design`."""
@@ -192,11 +208,13 @@ def fit_regression(kind: str, df: pd.DataFrame, response: str, terms: tuple[str,
     res = OLS(y, X, missing="raise").fit()
     n, p = X.shape
     infl = OLSInfluence(res)
+    h = np.asarray(infl.hat_matrix_diag)
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        stud = np.asarray(infl.resid_studentized_external)
+        stud = _studentized_external(np.asarray(res.resid), h, int(res.df_resid))
+        if stud is None:  # a point the fit passes through (leverage 1), or no residual degree of freedom left
+            stud = np.asarray(infl.resid_studentized_external)
         cooks = np.asarray(infl.cooks_distance[0])
-    h = np.asarray(infl.hat_matrix_diag)
     points = df["point"].to_numpy() if "point" in df else np.arange(1, n + 1)
     crit = scipy.stats.t.isf(0.025 / n, max(res.df_resid - 1, 1))
     outliers = [int(points[i]) for i in np.nonzero(np.abs(stud) > crit)[0]]
