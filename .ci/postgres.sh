@@ -16,4 +16,8 @@ for _ in $(seq 1 30); do
 done
 # the admin role over the local socket (peer authentication), then a password role for the tests over TCP
 su postgres -c "psql -q -c \"DO \\\$\\\$ BEGIN IF NOT EXISTS (SELECT FROM pg_roles WHERE rolname = 'stingcal') THEN CREATE ROLE stingcal LOGIN CREATEDB PASSWORD 'stingcal'; END IF; END \\\$\\\$;\"" >&2
+# DROP DATABASE ... WITH (FORCE) in the tests' teardown (tests/conftest.py) must end whatever still holds the test
+# database, an autovacuum worker included; that takes this role (else "must be a member of the role whose process
+# is being terminated or member of pg_signal_backend", now and then)
+su postgres -c "psql -q -c 'GRANT pg_signal_backend TO stingcal;'" >&2
 echo "postgresql+psycopg://stingcal:stingcal@127.0.0.1:5432/postgres"
