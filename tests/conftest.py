@@ -2,23 +2,63 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from datetime import datetime, timezone
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from stingcal.model import Body, Flexure, RigDynamics, Sting
 
+DURATIONS = Path(__file__).with_name("durations.json")  # seconds per test, measured: the order's only input
+
+
 @pytest.hookimpl(tryfirst=True)  # before pytest-xdist reads the groups (``--dist loadgroup``, pyproject.toml)
 def pytest_collection_modifyitems(config, items):
     """The tests of a module that share one of its module-scoped fixtures (a campaign, a processed store) run
-    in one worker, which builds it once; every other test goes to whichever worker is free."""
+    in one worker, which builds it once; every other test goes to whichever worker is free.
+
+    Then the longest work first (the longest-processing-time rule): each group, or test outside a group,
+    ordered by its measured seconds (``tests/durations.json``; a test not listed counts 1 s), the tests
+    of a group kept together in their module's order.  pytest-xdist hands the units out in this order
+    (``--no-loadscope-reorder``, pyproject.toml), so no worker starts a two-minute test while the other
+    finishes the last short ones.  The order changes when a test runs, never what it checks; refresh the
+    file with ``STINGCAL_RECORD_DURATIONS=1 python -m pytest``."""
     for item in items:
         info = getattr(item, "_fixtureinfo", None)
         defs = info.name2fixturedefs.values() if info is not None else ()
         if any(d[-1].scope == "module" for d in defs if d):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    seconds = json.loads(DURATIONS.read_text()) if DURATIONS.is_file() else {}
+
+    def unit(item):
+        mark = item.get_closest_marker("xdist_group")
+        return mark.args[0] if mark else item.nodeid
+
+    cost: dict[str, float] = {}
+    first: dict[str, int] = {}
+    for i, item in enumerate(items):
+        cost[unit(item)] = cost.get(unit(item), 0.0) + seconds.get(item.nodeid, 1.0)
+        first.setdefault(unit(item), i)
+    items.sort(key=lambda item: (-cost[unit(item)], first[unit(item)]))  # stable: a group keeps its order
+
+
+_measured: dict[str, float] = {}
+
+
+def pytest_runtest_logreport(report):
+    """With ``STINGCAL_RECORD_DURATIONS`` set, each test's setup, call and teardown seconds, summed."""
+    if os.environ.get("STINGCAL_RECORD_DURATIONS"):
+        _measured[report.nodeid] = _measured.get(report.nodeid, 0.0) + report.duration
+
+
+def pytest_sessionfinish(session):
+    """... written to ``tests/durations.json`` by the process that saw every test (xdist's controller)."""
+    if _measured and not hasattr(session.config, "workerinput"):
+        DURATIONS.write_text(json.dumps({k: round(v, 1) for k, v in sorted(_measured.items())}, indent=0) + "\n")
 
 
 PAPER_I_Y = 938.0 / 53.92**2  # slug-ft^2, from the paper's corrected omega_nf
@@ -60,10 +100,8 @@ def fit_sine(t: np.ndarray, y: np.ndarray, omega: float) -> complex:
 
 # ----------------------------------------------------------------- store backends
 import copy
-import os
 import tomllib
 import uuid
-from pathlib import Path
 
 SAMPLE_SPEC = tomllib.loads(Path("sample_loads/paper_rig.toml").read_text())
 
