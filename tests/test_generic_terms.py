@@ -92,3 +92,23 @@ def test_accept_proposals_models_the_spring_and_nothing_generic_without_it(tmp_p
                                  env={"COLUMNS": "400"})
     text = " ".join(listing.output.replace("│", " ").split())  # the table wraps the cell
     assert listing.exit_code == 0 and "generic:cubic_spring (generic" in text and "not a named effect)" in text
+
+
+def test_the_generic_spring_fits_a_damped_release_at_the_amplitude_its_fit_sees(tmp_path):
+    """A hardening spring k3 = 178.38 ft-lb/rad^3 on a rigid gaged sting (issue 20's case-0000): its free
+    records decay (a damper release loses most of its amplitude over the span), so the stiffness the one-pole
+    fit sees is the envelope-weighted mean of 0.75 k3 A(t)^2, not 0.75 k3 A(t_ref)^2.  Fitted to the
+    noise-free twin with the noisy campaign's weights, the generic spring must leave the residual within 10 %
+    of the noise floor, the benchmark's standard for a right model (1.054 measured; 1.79 with the amplitude at
+    t_ref, where the damper release alone left a misfit of 21 noise variances)."""
+    from stingcal.concealed import write_case
+    from stingcal.discrepancy import records_misfit
+
+    k3, seed = 178.38272247046817, 130359352
+    kw = {"sting_variant": "rigid", "flexure_unload": True}
+    camp = load_campaign(write_case(tmp_path / "n", "cubic_spring", k3, seed, **kw))
+    twin = load_campaign(write_case(tmp_path / "t", "cubic_spring", k3, seed, noise_scale=1e-6, **kw))
+    base = ("sting_motion", "load_dependent_stiffness")
+    m = records_misfit(camp, twin, ("sting_motion", "generic:cubic_spring"), base)
+    assert m["expected_ratio"] < 1.1
+    assert records_misfit(camp, twin, ("sting_motion",), base)["expected_ratio"] > 10  # the spring is there

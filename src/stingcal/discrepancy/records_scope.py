@@ -14,6 +14,7 @@ import scipy.stats
 from ..constants import Constants
 from ..effects import RigLimits, inadmissible, moves, record_parameters_of
 from ..effects.channel import DELAY_CHANNELS
+from ..effects.structural import fitted_amplitude
 from ..errors import FitError, RankDeficientError, StingcalError
 from ..formats import Campaign
 from ..model import G_ACCEL_FPS2
@@ -158,7 +159,7 @@ def _covariates(items: list[_Rec], c: Constants, whiten: list[np.ndarray]) -> li
     out = []
     for it, W in zip(items, whiten):
         s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
-        amp = abs(c.K_f * it.dm.phasors["flexure_V"])
+        amp = fitted_amplitude(it.dm, c.K_f)  # a free record's amplitude as its fit sees it, not at t_ref
         out.append(RecordCovariates(it.run_id, s, amp, it.t_rec, it.ctx.normal_load, W))
     return out
 

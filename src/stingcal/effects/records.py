@@ -18,7 +18,7 @@ from ..quantities import RunContext
 from ..phasor import phasor_rhs, solve_general, sting_calculated, sting_measured
 from . import effect
 from .base import RecordInfo, split_ref
-from .structural import record_gains
+from .structural import fitted_amplitude, record_gains
 
 __all__ = ["Evaluated", "evaluate", "mechanics", "tare_residual", "derivatives", "record_info", "needs_gains",
            "acting_terms", "takes_arrays"]
@@ -47,7 +47,7 @@ def record_info(dm: Any, K_f: float, means_V: Mapping[str, float] | None = None,
     """A record's :class:`RecordInfo` from its demodulation, ``K_f`` [rad/V] and channel means [V]."""
     relay, square = record_gains(dm, K_f) if gains else ((0.0, 0.0), (0.0, 0.0))
     omega = abs(getattr(dm, "omega", None) or getattr(dm, "omega_d", 0.0) or 0.0)
-    amp = abs(K_f * dm.phasors["flexure_V"]) if "flexure_V" in dm.phasors else 0.0
+    amp = fitted_amplitude(dm, K_f)
     return RecordInfo(relay_gains=relay, square_gains=square, means_V=dict(means_V or {}), amplitude_rad=amp,
                       omega_rad_per_s=omega)
 
