@@ -312,6 +312,8 @@ def _fit_beside(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting
     rss, k = math.inf, 0
     for _ in range(iterations):
         f = _fit_records(applied(g, tau), c, effects, sting_src, whiten, rows, start)
+        if f.jac is None or f.r is None:  # no residual to solve against: the fit as it stands
+            return f.rss, f.k
         start = f.params
         cols = []
         for j, (K, C, _) in enumerate(lib.values()):
