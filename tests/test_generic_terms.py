@@ -112,3 +112,22 @@ def test_the_generic_spring_fits_a_damped_release_at_the_amplitude_its_fit_sees(
     m = records_misfit(camp, twin, ("sting_motion", "generic:cubic_spring"), base)
     assert m["expected_ratio"] < 1.1
     assert records_misfit(camp, twin, ("sting_motion",), base)["expected_ratio"] > 10  # the spring is there
+
+
+def test_a_spring_the_bench_confirms_is_proposed_over_a_records_only_look_alike(tmp_path):
+    """A hardening spring k3 = 157.26 ft-lb/rad^3 on a rigid gaged sting (issue 20's case-0002): in the records
+    `k theta thetadot^2` mimics it (the two differ by omega^2 / 3 per record) and these noisy records favour it
+    by 4.7 in chi-square; the flexure-stiffness session shows the spring's curve at 2.3 standard errors, which
+    the look-alike (no rate on the bench) cannot give.  Judged on both, the proposal must be the spring, its k3
+    within 3 standard errors of the simulator's."""
+    from stingcal.concealed import write_case
+    from stingcal.discrepancy import diagnose_campaign
+
+    k3, seed = 157.26455184117953, 930941422
+    folder = write_case(tmp_path / "s", "cubic_spring", k3, seed, sting_variant="rigid", flexure_unload=True)
+    d = diagnose_campaign(load_campaign(folder), ("sting_motion", "load_dependent_stiffness"))
+    prop = next(u["proposal"] for u in d.unexplained if (u.get("proposal") or {}).get("scope") == "records")
+    assert prop["term"].startswith("stiffness k3 theta^3")
+    par = prop["parameters"]["stiffness k3 theta^3 (hardening spring)"]
+    assert abs(par["value"] - k3) < 3 * par["stderr"]
+    assert any("bench flexure-stiffness session" in e for e in prop["evidence"])

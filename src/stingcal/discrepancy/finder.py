@@ -76,7 +76,10 @@ def diagnose_campaign(campaign: Campaign, baseline: tuple[str, ...] = (), alpha:
                 # a spring the bench stiffness session shows acts on the records too: their proposal tries it first
                 prefer = tuple(u["proposal"]["term"] for u in unexplained
                                if (u.get("proposal") or {}).get("scope") == "bench") + _history_prefers(moved)
-                f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src, prefer)
+                stiff = next((s for s in campaign.bench if s.header.kind == "flexure_stiffness"), None)
+                stiff_terms = () if stiff is None else _baseline_terms(
+                    "flexure_stiffness", KIND_RESPONSE["flexure_stiffness"], bench_effects, stiff.points)
+                f_r, u_r, t_r, x_r, residuals = _records_scope(campaign, c, base, alpha, src, prefer, stiff_terms)
                 if residuals:
                     residuals["bench_effects"] = sorted(bench_effects)
                 unresolved += u_r

@@ -14,19 +14,22 @@ import scipy.stats
 from ..constants import Constants
 from ..effects import RigLimits, inadmissible, moves, record_parameters_of
 from ..effects.channel import DELAY_CHANNELS
-from ..effects.structural import fitted_amplitude
 from ..errors import FitError, RankDeficientError, StingcalError
 from ..formats import Campaign
 from ..model import G_ACCEL_FPS2
-from ..unexplained import (CATALOGUE_EQUIVALENT, RecordCovariates, group_of, harmonic_orders, is_saturated, propose,
+from ..unexplained import (CATALOGUE_EQUIVALENT, harmonic_orders, is_saturated, propose,
                            record_library, records_signature)
+from .generic_fit import SPRING, _covariates, _fit_beside, _spring_by_bench_and_records
 from .records_fit import (_fit_records, _layout, _needs_sting, _own, _physical_sting, _prior_of, _Rec, _RecFit,
                           _record_items, _redundant, _residuals, _sting_calibrated, _weighted_fit, _whitening)
 from .results import _RECORD_EFFECTS, CATALOGUE, Finding, _covered, _records_refs
 
 
 def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: float, sting_src: str,
-                   prefer: tuple[str, ...] = ()) -> tuple[list[Finding], list[Finding], list[dict], list[dict], dict]:
+                   prefer: tuple[str, ...] = (), stiffness_terms: tuple[str, ...] = ()
+                   ) -> tuple[list[Finding], list[Finding], list[dict], list[dict], dict]:
+    """The records' scope; ``stiffness_terms``: the flexure-stiffness session's baseline regression terms (a
+    generic spring is judged on that session's curve as well as the records)."""
     items = _record_items(campaign, c)
     if len(items) < 3:
         return [], [], [], [], {}
@@ -118,6 +121,12 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
             # the generic library differentiated through the final fit, once: the proposal and the second look
             lib = _generic_columns(items, c, cur, whiten, sting_src, t_ref)
             sig, prop = _describe_records(items, c, cur, whiten, lib, prefer)
+            spring = None if prefer else _spring_by_bench_and_records(campaign, c, stiffness_terms, prop, items, cur,
+                                                                      whiten, sting_src, t_ref)
+            if spring is not None:
+                sig, prop = _describe_records(items, c, cur, whiten, lib, (SPRING,))
+                if prop is not None and prop["term"].startswith(SPRING):
+                    prop["evidence"] = [e for e in prop["evidence"] if not e.startswith(SPRING)] + [spring]
             unexplained.append({"where": {"records": sig.get("records", [worst]), "sessions": [],
                                           "channel": sig.get("channel", ""),
                                           "detail": f"tare-equation residual chi2 = {cur.rss:.3g} on {dof} dof "
@@ -155,14 +164,6 @@ def _second_look(unresolved: list[Finding], findings: list[Finding], items: list
             findings.append(f)
 
 
-def _covariates(items: list[_Rec], c: Constants, whiten: list[np.ndarray]) -> list[RecordCovariates]:
-    out = []
-    for it, W in zip(items, whiten):
-        s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
-        amp = fitted_amplitude(it.dm, c.K_f)  # a free record's amplitude as its fit sees it, not at t_ref
-        out.append(RecordCovariates(it.run_id, s, amp, it.t_rec, it.ctx.normal_load, W))
-    return out
-
 
 def _generic_columns(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray], sting_src: str,
                      t_ref: float | None = None) -> dict[str, tuple[np.ndarray, str]]:
@@ -194,6 +195,7 @@ def _generic_columns(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list
 
     cols["lag of the flexure channel"] = ((resid(shifted(1e-6)) - resid(shifted(-1e-6))) / 2e-6, "s")
     return cols
+
 
 
 def _describe_records(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list[np.ndarray],
@@ -263,9 +265,9 @@ def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolv
         if not own or not rivals:
             continue
         try:
-            rssA, kA = _fit_beside(items, c, fit.effects, sting_src, whiten, fit.sting_rows, fit.params, rivals,
-                                   t_ref)
-            rssB, _ = _fit_beside(items, c, tuple(e for e in fit.effects if e != f.term), sting_src, whiten,
+            rssA, kA, _, _ = _fit_beside(items, c, fit.effects, sting_src, whiten, fit.sting_rows, fit.params,
+                                         rivals, t_ref)
+            rssB, _, _, _ = _fit_beside(items, c, tuple(e for e in fit.effects if e != f.term), sting_src, whiten,
                                   fit.sting_rows, fit.params, rivals, t_ref)
         except (FitError, RankDeficientError, np.linalg.LinAlgError):
             continue
@@ -278,66 +280,6 @@ def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolv
             findings.remove(f)
             unresolved.append(f)
 
-
-def _fit_beside(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
-                whiten: list[np.ndarray], rows: bool, start: dict[str, float], terms: list[str],
-                t_ref: float | None, iterations: int = 3) -> tuple[float, int]:
-    """The records' fit with ``effects`` and the generic library's ``terms`` beside them: (RSS, parameters).
-
-    A generic term is a per-record stiffness and damping change (``record_library``) or the flexure
-    channel's lag; its coefficients are found by Gauss-Newton steps around the records' fit (each step
-    refits the model's own parameters with the generic change applied, then solves for the coefficients
-    with every column differentiated through that fit), so a generic term as large as the signal it
-    explains is fitted, not linearised at zero."""
-    cov = _covariates(items, c, whiten)
-    lib = {k: v for k, v in record_library(cov, t_ref).items() if k in terms}
-    lag = "lag of the flexure channel" in terms
-    g = np.zeros(len(lib))
-    tau = 0.0
-
-    def applied(gv: np.ndarray, tv: float) -> list[_Rec]:
-        out = []
-        for k, it in enumerate(items):
-            dK = sum(gj * K[k] for gj, (K, _, _) in zip(gv, lib.values()))
-            dC = sum(gj * C[k] for gj, (_, C, _) in zip(gv, lib.values()))
-            xd = it.xd
-            if tv:
-                s_ = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
-                xd = it.xd.copy()
-                a = complex(xd[2], xd[3]) * np.exp(s_ * tv)
-                xd[2], xd[3] = a.real, a.imag
-            out.append(replace(it, dK=it.dK + dK, dC=it.dC + dC, xd=xd))
-        return out
-
-    rss, k = math.inf, 0
-    for _ in range(iterations):
-        f = _fit_records(applied(g, tau), c, effects, sting_src, whiten, rows, start)
-        if f.jac is None or f.r is None:  # no residual to solve against: the fit as it stands
-            return f.rss, f.k
-        start = f.params
-        cols = []
-        for j, (K, C, _) in enumerate(lib.values()):
-            h = 1e-3 / max(float(np.max(np.abs(K))) / 10.0, float(np.max(np.abs(C))), 1e-300)
-            e = np.zeros(len(g))
-            e[j] = h
-            cols.append((_residuals(f.x, applied(g + e, tau), c, effects, sting_src, whiten, sting_rows=rows)
-                         - _residuals(f.x, applied(g - e, tau), c, effects, sting_src, whiten, sting_rows=rows))
-                        / (2 * h))
-        if lag:
-            cols.append((_residuals(f.x, applied(g, tau + 1e-6), c, effects, sting_src, whiten, sting_rows=rows)
-                         - _residuals(f.x, applied(g, tau - 1e-6), c, effects, sting_src, whiten, sting_rows=rows))
-                        / 2e-6)
-        if not cols:
-            return f.rss, f.k
-        A = np.column_stack([f.jac] + cols)
-        b = np.linalg.lstsq(A, f.r, rcond=None)[0]
-        r = f.r - A @ b
-        rss, k = float(r @ r), f.k + len(cols)
-        step = -b[f.jac.shape[1]:]
-        g = g + step[:len(g)]
-        if lag:
-            tau += float(step[-1])
-    return rss, k
 
 
 def _joint_parameters(fit: _RecFit, items: list[_Rec], cal_names: tuple[str, ...], found: list[Finding]
