@@ -25,10 +25,30 @@ from .records_fit import _fit_records, _Rec, _RecFit, _residuals
 __all__: list[str] = []
 
 
+def _record_s(it: _Rec) -> complex:
+    """A record's own ``s`` [1/s]: ``lambda + i omega_d`` (free) or ``i omega`` (forced)."""
+    return complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
+
+
+def _flexure_lagged(it: _Rec, tau: float) -> _Rec:
+    """The record with its flexure channel's phasor lagged by ``tau`` [s] (the generic "lag of the flexure
+    channel": the catalogue lags only the beam and sting channels against it)."""
+    xd = it.xd.copy()
+    a = complex(xd[2], xd[3]) * np.exp(_record_s(it) * tau)
+    xd[2], xd[3] = a.real, a.imag
+    return replace(it, xd=xd)
+
+
+def _library_step(K: np.ndarray, C: np.ndarray) -> float:
+    """The finite-difference step of a library term's coefficient: a stiffness of ~1e-2 ft-lb/rad, a damping
+    of ~1e-3 ft-lb-s/rad per record."""
+    return 1e-3 / max(float(np.max(np.abs(K))) / 10.0, float(np.max(np.abs(C))), 1e-300)
+
+
 def _covariates(items: list[_Rec], c: Constants, whiten: list[np.ndarray]) -> list[RecordCovariates]:
     out = []
     for it, W in zip(items, whiten):
-        s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
+        s = _record_s(it)
         amp = fitted_amplitude(it.dm, c.K_f)  # a free record's amplitude as its fit sees it, not at t_ref
         out.append(RecordCovariates(it.run_id, s, amp, it.t_rec, it.ctx.normal_load, W))
     return out
@@ -56,13 +76,7 @@ def _fit_beside(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting
         for k, it in enumerate(items):
             dK = sum(gj * K[k] for gj, (K, _, _) in zip(gv, lib.values()))
             dC = sum(gj * C[k] for gj, (_, C, _) in zip(gv, lib.values()))
-            xd = it.xd
-            if tv:
-                s_ = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
-                xd = it.xd.copy()
-                a = complex(xd[2], xd[3]) * np.exp(s_ * tv)
-                xd[2], xd[3] = a.real, a.imag
-            out.append(replace(it, dK=it.dK + dK, dC=it.dC + dC, xd=xd))
+            out.append(replace(_flexure_lagged(it, tv) if tv else it, dK=it.dK + dK, dC=it.dC + dC))
         return out
 
     rss, k, se = math.inf, 0, np.full(len(g), math.inf)
@@ -73,7 +87,7 @@ def _fit_beside(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting
         start = f.params
         cols = []
         for j, (K, C, _) in enumerate(lib.values()):
-            h = 1e-3 / max(float(np.max(np.abs(K))) / 10.0, float(np.max(np.abs(C))), 1e-300)
+            h = _library_step(K, C)
             e = np.zeros(len(g))
             e[j] = h
             cols.append((_residuals(f.x, applied(g + e, tau), c, effects, sting_src, whiten, sting_rows=rows)

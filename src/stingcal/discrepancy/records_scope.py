@@ -19,7 +19,8 @@ from ..formats import Campaign
 from ..model import G_ACCEL_FPS2
 from ..unexplained import (CATALOGUE_EQUIVALENT, harmonic_orders, is_saturated, propose,
                            record_library, records_signature)
-from .generic_fit import SPRING, _covariates, _fit_beside, _spring_by_bench_and_records
+from .generic_fit import (SPRING, _covariates, _fit_beside, _flexure_lagged, _library_step,
+                          _spring_by_bench_and_records)
 from .records_fit import (_fit_records, _layout, _needs_sting, _own, _physical_sting, _prior_of, _Rec, _RecFit,
                           _record_items, _redundant, _residuals, _sting_calibrated, _weighted_fit, _whitening)
 from .results import _RECORD_EFFECTS, CATALOGUE, Finding, _covered, _records_refs
@@ -177,21 +178,13 @@ def _generic_columns(items: list[_Rec], c: Constants, fit: _RecFit, whiten: list
 
     cols: dict[str, tuple[np.ndarray, str]] = {}
     for name, (K, C, unit) in record_library(cov, t_ref).items():
-        scale = max(float(np.max(np.abs(K))) / 10.0, float(np.max(np.abs(C))), 1e-300)
-        h = 1e-3 / scale  # a stiffness of ~1e-2 ft-lb/rad, a damping of ~1e-3 ft-lb-s/rad
+        h = _library_step(K, C)
         plus = [replace(it, dK=h * K[k], dC=h * C[k]) for k, it in enumerate(items)]
         minus = [replace(it, dK=-h * K[k], dC=-h * C[k]) for k, it in enumerate(items)]
         cols[name] = ((resid(plus) - resid(minus)) / (2 * h), unit)
 
     def shifted(tau: float) -> list[_Rec]:
-        out = []
-        for it in items:
-            s = complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1])
-            xd = it.xd.copy()
-            a = complex(xd[2], xd[3]) * np.exp(s * tau)
-            xd[2], xd[3] = a.real, a.imag
-            out.append(replace(it, xd=xd))
-        return out
+        return [_flexure_lagged(it, tau) for it in items]
 
     cols["lag of the flexure channel"] = ((resid(shifted(1e-6)) - resid(shifted(-1e-6))) / 2e-6, "s")
     return cols
