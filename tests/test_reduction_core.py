@@ -20,7 +20,7 @@ from stingcal.demod import ForcedDemod, FreeDemod, demod_record
 from stingcal.errors import InputDataError
 from stingcal.formats import ModelInfo, RunHeader, StaticLoads
 from stingcal.model import Body, Flexure, RigDynamics
-from stingcal.reduction import (Constants, RunContext, _effective_dof, channel_means, default_sting_source,
+from stingcal.reduction import (Constants, RunContext, channel_means, default_sting_source,
                                 demod_vector, hold_stderr, reduce_demod, reduce_demodulated, reduce_record,
                                 scale_warning)
 from stingcal.simulator import Bridges, simulate_record
@@ -85,7 +85,10 @@ def test_a_rigid_sting_forced_record_is_the_moment_equation_with_its_errors_and_
     for (key, coef, k), g in zip((("D", "Cmq_plus_Cmalphadot", kd), ("M_alpha", "Cmalpha", ks)),
                                  rigid_partials(omega, B)):
         var = g @ full @ g
-        nu = var**2 / sum((g[i] ** 2 * full[i, i]) ** 2 / in_dof[i] for i in range(8) if math.isfinite(in_dof[i]))
+        # Welch-Satterthwaite over independent sources: K_b alone; M_theta_f and I_y correlated (0.6), one
+        # source known as well as the worse of the two (6 dof), its share with the correlation
+        u_mi = g[2:4] @ full[2:4, 2:4] @ g[2:4]
+        nu = var**2 / ((g[0] ** 2 * full[0, 0]) ** 2 / in_dof[0] + u_mi**2 / 6.0)
         t = scipy.stats.t.ppf(0.975, nu)
         for name, scale in ((key, 1.0), (coef, k)):
             assert red.stderr[name] == pytest.approx(math.sqrt(var) * scale, rel=1e-5), name
@@ -270,19 +273,6 @@ def test_demod_vector_lays_out_s_then_each_channels_phasor_with_a_block_covarian
     x, cov = demod_vector(free, ["flexure_V"])
     assert x.tolist() == [-0.8, 52.0, 1.0, 2.0]
     assert cov.tolist() == [[1.0, 0.5, 0, 0], [0.5, 2.0, 0, 0], [0, 0, 3.0, 0], [0, 0, 0, 5.0]]
-
-
-def test_effective_dof_is_welch_satterthwaite_over_the_finite_inputs():
-    J = np.array([[1.0, 2.0, 3.0], [0.5, 0.0, -1.0]])
-    cov = np.array([[4.0, 1.0, 0.0], [1.0, 9.0, 0.0], [0.0, 0.0, 0.25]])
-    var = np.diag(J @ cov @ J.T)
-    nu = _effective_dof(J, cov, var, np.array([5.0, 8.0, math.inf]))
-    assert nu[0] == pytest.approx(var[0] ** 2 / ((1 * 4.0) ** 2 / 5 + (4 * 9.0) ** 2 / 8), rel=1e-12)
-    assert nu[1] == pytest.approx(var[1] ** 2 / ((0.25 * 4.0) ** 2 / 5), rel=1e-12)
-    # no finite input (or one with zero dof): infinite
-    assert _effective_dof(J, cov, var, np.array([math.inf, 0.0, math.inf])).tolist() == [math.inf, math.inf]
-    assert _effective_dof(J, cov, var, np.array([math.inf, math.inf, 3.0]))[1] == pytest.approx(
-        var[1] ** 2 / ((1.0 * 0.25) ** 2 / 3), rel=1e-12)
 
 
 def test_hold_stderr_keeps_no_error_below_the_earlier_reductions():

@@ -81,6 +81,8 @@ class Estimate:
     unit: str
     #: residual degrees of freedom of the regression(s) behind it (the fewest): how well its stderr is known
     dof: float = math.inf
+    #: the regressions behind it (``KIND:RESPONSE``): constants of one regression share its residual variance
+    regressions: tuple[str, ...] = ()
 
 
 # --------------------------------------------------------------------------- the calibration set
@@ -119,6 +121,8 @@ class CalibrationSet:
     reciprocity: Estimate | None
     warnings: tuple[str, ...]
     dof: tuple[int, ...] = ()
+    #: the regressions behind each constant (``KIND:RESPONSE``), in ``names`` order
+    regressions: tuple[tuple[str, ...], ...] = ()
     #: the bench terms the calibration includes, and the regressions it fitted
     terms: tuple[str, ...] = ()
     models: dict[str, list[tuple[str, tuple[str, ...]]]] = field(default_factory=dict)
@@ -129,7 +133,8 @@ class CalibrationSet:
         v, se = float(self.values[i]), float(np.sqrt(self.cov[i, i]))
         q = float(scipy.stats.t.ppf(0.975, self.dof[i])) if self.dof else 1.96
         return Estimate(name, v, se, (v - q * se, v + q * se), _unit(name),
-                        float(self.dof[i]) if self.dof else math.inf)
+                        float(self.dof[i]) if self.dof else math.inf,
+                        self.regressions[i] if self.regressions else ())
 
     @property
     def estimates(self) -> dict[str, Estimate]:
@@ -154,7 +159,7 @@ class CalibrationSet:
         """JSON-ready form: constants with stderr, 95 % interval and unit; each fit's statistics."""
         def est(e: Estimate) -> dict:
             return {"value": e.value, "stderr": e.stderr, "ci95": list(e.ci95), "unit": e.unit,
-                    "dof": e.dof if math.isfinite(e.dof) else None}
+                    "dof": e.dof if math.isfinite(e.dof) else None, "regressions": list(e.regressions)}
 
         fits = []
         for kind, fl in self.fits.items():
@@ -348,6 +353,7 @@ def calibrate(sessions: list[BenchSession],
     sources = [(s.header.session_id, s.header.kind, session_hash(s)) for s in sessions]
     return CalibrationSet(names=names, values=values, cov=cov, fits=fits, sources=sources,
                           reciprocity=reciprocity, warnings=tuple(warns), dof=dof, terms=refs,
+                          regressions=tuple(tuple(source_of[n]) for n in names),
                           models={k: [(r, tuple(t)) for r, t in regs] for k, regs in models.items() if k in fits})
 
 

@@ -54,6 +54,8 @@ class Constants:
         Covariance over ``cov_names`` (fields and ``params``; the others are exact).
     dof : mapping
         Degrees of freedom of the standard errors (Welch-Satterthwaite inputs of the reduction's intervals).
+    regressions : mapping
+        The bench regressions behind each constant (one source of the Welch-Satterthwaite sum each).
     """
 
     K_b: float
@@ -79,6 +81,9 @@ class Constants:
     #: degrees of freedom of each constant's standard error (the regressions' residual dof; absent:
     #: known as well as the demodulation noise, i.e. infinite); sets the reduction's t intervals
     dof: Mapping[str, float] = field(default_factory=dict, compare=False)
+    #: the bench regressions behind each constant (``KIND:RESPONSE``): constants of one regression share its
+    #: residual variance, so the intervals' effective dof counts them as one source
+    regressions: Mapping[str, tuple[str, ...]] = field(default_factory=dict, compare=False)
     #: how much every standard error reduced with these constants is widened (>= 1) because a fit behind
     #: them failed its consistency test (the Birge ratio ``sqrt(chi2 / dof)``), and which fit that is
     stderr_scale: float = field(default=1.0, compare=False)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["jacobian"]
+__all__ = ["effective_dof", "jacobian"]
 
 
 def jacobian(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray, *, rel: float = 1e-6, floor: float = 1e-12,
@@ -55,3 +55,78 @@ def jacobian(fn: Callable[[np.ndarray], np.ndarray], x: np.ndarray, *, rel: floa
         else:
             J[:, i] = (fn(xp) - base) / h
     return J
+
+
+def effective_dof(J: np.ndarray, cov: np.ndarray, nu: np.ndarray, var: np.ndarray | None = None,
+                  sources: Sequence[Sequence[str]] | None = None, negligible: float = 1e-6) -> np.ndarray:
+    """Welch-Satterthwaite effective degrees of freedom of ``y = J x``, with correlated inputs.
+
+    The formula ``nu_eff = u^4 / sum_g u_g^4 / nu_g`` holds for *independent* sources ``g`` of
+    estimated variance.  Inputs that share a source (the constants of one regression share its residual
+    variance, correlated or not) or are correlated with one another (a tare's parameters and the bench
+    constants it was fitted with) are one source here: the connected groups of the inputs linked by a
+    shared label of ``sources`` or by a correlation, each contributing ``u_g^2 = J_g C_g J_g^T`` (its
+    correlations included, so a cancellation inside a group shrinks its share, never the dof), with the
+    smallest dof of the members that contribute to it (a group pooling several regressions is known as
+    well as its worst one: a lower bound).  Uncorrelated inputs of separate sources are groups of one,
+    where this is the classical formula; the constants of one regression give exactly its dof, whatever
+    ``J``.
+
+    Parameters
+    ----------
+    J : (m, n) sensitivities of the ``m`` outputs to the ``n`` inputs
+    cov : (n, n) the inputs' covariance
+    nu : (n,) each input's dof (``inf`` or ``<= 0``: known exactly as far as its dof goes; adds nothing)
+    var : (m,) the outputs' whole variance (default ``diag(J cov J^T)``); a part from exactly known
+        sources (records' noise) belongs here and not in ``cov``
+    sources : per input, the labels of the regressions behind it (inputs sharing one are one source)
+    negligible : a member whose own share ``J_i^2 C_ii`` is below this fraction of its group's largest
+        does not set the group's dof
+
+    Returns
+    -------
+    (m,) effective dof (``inf`` when no finite-dof input contributes)
+    """
+    J = np.atleast_2d(np.asarray(J, dtype=float))
+    cov = np.asarray(cov, dtype=float)
+    nu = np.asarray(nu, dtype=float)
+    if var is None:
+        var = np.einsum("ij,jk,ik->i", J, cov, J)
+    var = np.maximum(np.asarray(var, dtype=float), 0.0)
+    denom = np.zeros(J.shape[0])
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    idx = np.nonzero(np.isfinite(nu) & (nu > 0) & (sd > 0))[0]
+    if len(idx):
+        linked = np.abs(cov[np.ix_(idx, idx)] / np.outer(sd[idx], sd[idx])) > 1e-12
+        if sources is not None:
+            labels = [set(sources[i]) for i in idx.tolist()]
+            linked |= np.array([[bool(a & b) for b in labels] for a in labels], dtype=bool)
+        group = _connected_groups(linked)
+        for g in np.unique(group):
+            members = idx[group == g]
+            Jg = J[:, members]
+            u2 = np.maximum(np.einsum("ij,jk,ik->i", Jg, cov[np.ix_(members, members)], Jg), 0.0)
+            own = Jg**2 * (sd[members] ** 2)[None, :]
+            big = (own > 0) & (own >= negligible * own.max(axis=1, keepdims=True))
+            nu_g = np.where(big, nu[members][None, :], np.inf).min(axis=1)
+            ok = np.isfinite(nu_g) & (u2 > 0)
+            denom += np.where(ok, u2**2 / np.where(ok, nu_g, 1.0), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(denom > 0, var**2 / np.where(denom > 0, denom, 1.0), np.inf)
+
+
+def _connected_groups(linked: np.ndarray) -> np.ndarray:
+    """Label of each node's connected group in a symmetric boolean adjacency matrix."""
+    n = linked.shape[0]
+    label = np.full(n, -1)
+    for start in range(n):
+        if label[start] >= 0:
+            continue
+        stack = [start]
+        label[start] = start
+        while stack:
+            i = stack.pop()
+            for j in np.nonzero(linked[i] & (label < 0))[0].tolist():
+                label[j] = start
+                stack.append(j)
+    return label

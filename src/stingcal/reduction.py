@@ -35,7 +35,7 @@ from .effects.base import RecordInfo
 from .effects.records import acting_terms, derivatives, evaluate, needs_gains, record_info
 from .errors import InputDataError
 from .formats import ModelInfo, RunRecord
-from .numerics import jacobian
+from .numerics import effective_dof, jacobian
 from .phasor import (coefficients, paper_forced, paper_free, solve_general, sting_calculated,
                      sting_measured)
 
@@ -185,16 +185,6 @@ def demod_vector(dm: ForcedDemod | FreeDemod, channels: list[str]) -> tuple[np.n
 _demod_vector = demod_vector  # the name the fits used before it was public
 
 
-def _effective_dof(J: np.ndarray, cov: np.ndarray, var: np.ndarray, nu_in: np.ndarray) -> np.ndarray:
-    """Welch-Satterthwaite: ``nu = u^4 / sum_i (J_i^2 s_i^2)^2 / nu_i`` per output, over the inputs'
-    own variances ``s_i^2`` (correlations enter ``u^2`` only); an input with infinite dof adds nothing."""
-    parts = J**2 * np.diag(cov)[None, :]
-    finite = np.isfinite(nu_in) & (nu_in > 0)
-    denom = (parts[:, finite] ** 2 / nu_in[finite][None, :]).sum(axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(denom > 0, var**2 / np.where(denom > 0, denom, 1.0), math.inf)
-
-
 def channel_means(record: RunRecord) -> dict[str, float]:
     """Mean reading of each channel [V] (a nonlinear bridge's local slope depends on it)."""
     return {ch: float(np.mean(v)) for ch, v in record.channels.items()}
@@ -278,8 +268,10 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
     # a version whose fit failed its consistency test widens every interval by its Birge ratio
     scale = max(float(constants.stderr_scale), 1.0)
     se = np.sqrt(var) * scale
-    nu = (_effective_dof(J, cov, var, np.array([constants.dof.get(n, math.inf) for n in constants.names()]
-                                               + [math.inf] * len(xd)))
+    # Welch-Satterthwaite over the constants' correlated groups (the records' noise: known, infinite dof)
+    nu = (effective_dof(J, cov, np.array([constants.dof.get(n, math.inf) for n in constants.names()]
+                                         + [math.inf] * len(xd)), var,
+                        [constants.regressions.get(n, ()) for n in constants.names()] + [()] * len(xd))
           if constants.dof else np.full(len(var), math.inf))
     raw = out_fn(x, "none")
     has_coef = coefficients(vals[0], vals[1], ctx)[0] is not None

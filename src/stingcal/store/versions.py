@@ -88,7 +88,10 @@ def calibration_constants(cal: CalibrationVersion) -> Constants:
     fields = {n: cal.constants[n]["value"] for n in keep if n in CONSTANT_FIELDS}
     params = {n: cal.constants[n]["value"] for n in keep if n not in CONSTANT_FIELDS}
     dof = {n: float(cal.constants[n]["dof"]) for n in keep if cal.constants[n].get("dof")}
-    return Constants(I_y=0.0, **fields, terms=terms, params=params, cov=cov, cov_names=tuple(keep), dof=dof)
+    # versions stored before the regressions were kept have none: their constants are grouped by correlation
+    regs = {n: tuple(cal.constants[n]["regressions"]) for n in keep if cal.constants[n].get("regressions")}
+    return Constants(I_y=0.0, **fields, terms=terms, params=params, cov=cov, cov_names=tuple(keep), dof=dof,
+                     regressions=regs)
 
 
 def constants_of(cal: CalibrationVersion, tv: TareVersion) -> Constants:

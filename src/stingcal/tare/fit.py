@@ -14,6 +14,7 @@ import scipy.stats
 from ..constants import Constants
 from ..effects import canonical_terms, moves, record_parameters_of, version_for
 from ..errors import FitError, InputDataError, Problem
+from ..numerics import effective_dof
 from ..quantities import CONSTANT_FIELDS
 from .equations import _Item, _needs_sting, _nudged, _Problem, default_tare_terms
 from .results import TareFit, TareRecord
@@ -130,11 +131,10 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
     cov_x = cov_d + (Jc @ C_cc @ Jc.T if idx else 0.0)
     # effective degrees of freedom of each fitted quantity (Welch-Satterthwaite): the records' noise part
     # is known as well as the demodulation makes it, each bench constant's part as well as its regression
+    # (over the constants' correlated groups: numerics.effective_dof)
     nu_c = np.array([c.dof.get(n, math.inf) for n in cal_names])
-    parts = (Jc**2) * np.diag(C_cc)[None, :] if idx else np.zeros((len(x), 0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        denom = (parts**2 / nu_c[None, :]).sum(axis=1) if idx else np.zeros(len(x))
-        nu_x = np.where(denom > 0, np.diag(cov_x) ** 2 / np.where(denom > 0, denom, 1.0), math.inf)
+    nu_x = (effective_dof(Jc, C_cc, nu_c, np.diag(cov_x), [c.regressions.get(n, ()) for n in cal_names])
+            if idx else np.full(len(x), math.inf))
     I_y, Mtd = float(x[0]), float(x[1])
     C = lay.dampers(x, items)
     cx, pfit = lay.constants(x, c)
