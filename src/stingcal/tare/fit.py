@@ -46,6 +46,45 @@ def _fit_default_tip_inertia(items: list[_Item], c: Constants, sting: str, sourc
     return replace(tf, notes=tf.notes + (note,))
 
 
+def _record_solve(fun, z0: np.ndarray, max_iter: int = 40) -> tuple[np.ndarray, np.ndarray]:
+    """One record's ``I_y`` (and damper damping) by Gauss-Newton steps from ``z0``: 1 or 2 unknowns in the
+    record's two whitened equations, from a start near the solution (the joint fit's values, or this record's
+    own solution with one constant nudged by 1e-6 of itself).  Returns the solution and the Jacobian there
+    (central differences).  A step that does not lower the misfit is halved; after six halvings the solve
+    falls back on ``scipy.optimize.least_squares`` (Levenberg-Marquardt), whose overhead the homogeneity
+    test's calls (a few dozen per record) cannot afford every time.  Its Jacobian by central differences
+    also makes the per-record derivatives steadier (the one-I_y chi2 of a clean campaign the same to 2e-6
+    for nudges of 1e-6 to 1e-4; 1.4e-3 apart with Levenberg-Marquardt's forward differences)."""
+    z = np.asarray(z0, dtype=float).copy()
+    r = fun(z)
+
+    def jac_at(z: np.ndarray) -> np.ndarray:
+        h = 1e-7 * np.maximum(np.abs(z), 1e-8)
+        cols = []
+        for i in range(len(z)):
+            e = np.zeros(len(z))
+            e[i] = h[i]
+            cols.append((fun(z + e) - fun(z - e)) / (2 * h[i]))
+        return np.column_stack(cols)
+
+    for _ in range(max_iter):
+        J = jac_at(z)
+        step = np.linalg.lstsq(J, -r, rcond=None)[0]
+        for _ in range(6):  # halve a step that does not lower the misfit
+            z_new = z + step
+            r_new = fun(z_new)
+            if r_new @ r_new <= r @ r * (1 + 1e-12) + 1e-300:
+                break
+            step = 0.5 * step
+        else:
+            break
+        z, r = z_new, r_new
+        if np.all(np.abs(step) <= 1e-12 * np.maximum(np.abs(z), 1e-300)):
+            return z, J  # the Jacobian a step of 1e-12 of z before: the same to that order
+    f = scipy.optimize.least_squares(fun, z, method="lm", xtol=1e-14, ftol=1e-14)
+    return f.x, f.jac
+
+
 def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured",
              sources: tuple[tuple[str, str], ...] = (), with_rigid: bool = True,
              fit_J_t: bool | None = None, terms: tuple[str, ...] | None = None,
@@ -152,21 +191,23 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
 
     # per-record I_y with M_thetadot_f and the terms held at the joint values: homogeneity, with the
     # calibration covariance (a constant's error moves every record's I_y, differently at each frequency)
-    def per_record(cc: Constants, pp: dict[str, float]) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    def per_record(cc: Constants, pp: dict[str, float], start: list[np.ndarray] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
         Is, Ise, zs = [], [], []
         for r_i, it in enumerate(items):
             has_d = it.damper_known is not None
-            z0 = np.array([I_y] + ([C[r_i]] if has_d else []))
+            # from the joint values, or (a constant nudged) from the record's own solution
+            z0 = np.array([I_y] + ([C[r_i]] if has_d else [])) if start is None else start[r_i]
 
             def fun(z: np.ndarray, r_i=r_i, has_d=has_d) -> np.ndarray:
                 e, _ = pb.residual(r_i, pb.xds[r_i], replace(cc, I_y=float(z[0])), pp, z[1] if has_d else 0.0)
                 return pb.L_inv[r_i] @ np.array([e.real, e.imag])
 
-            f = scipy.optimize.least_squares(fun, z0, method="lm", xtol=1e-14, ftol=1e-14)
-            cz = np.linalg.inv(f.jac.T @ f.jac)
-            Is.append(f.x[0])
+            z, jac = _record_solve(fun, z0)
+            cz = np.linalg.inv(jac.T @ jac)
+            Is.append(z[0])
             Ise.append(math.sqrt(cz[0, 0]))
-            zs.append(f.x)
+            zs.append(z)
         return np.array(Is), np.array(Ise), zs
 
     Is, Ise, zs = per_record(cx, pfit)
@@ -200,9 +241,9 @@ def fit_tare(items: list[_Item], constants: Constants, *, sting: str = "measured
         for sgn in (1, -1):
             if name in pfit:
                 pp = {**pfit, name: base + sgn * h}
-                outs.append(per_record(cx.with_values({name: base + sgn * h}), pp)[0])
+                outs.append(per_record(cx.with_values({name: base + sgn * h}), pp, zs)[0])
             else:
-                outs.append(per_record(_nudged(cx, name, base + sgn * h), pfit)[0])
+                outs.append(per_record(_nudged(cx, name, base + sgn * h), pfit, zs)[0])
         Jr[:, j] = (outs[0] - outs[1]) / (2 * h)
     S = np.diag(Ise**2) + Jr @ shared_cov @ Jr.T
     Si = np.linalg.inv(S)
