@@ -208,3 +208,20 @@ def test_a_store_plan_keeps_to_the_rig_policy_full_scale(tmp_path):
     (path,) = write_templates(plan, inp, tmp_path / "plan")
     with pytest.raises(InputDataError, match="empty value"):
         read_bench(path)
+
+
+def test_records_candidates_are_made_when_the_tare_put_the_tip_inertia_just_below_zero():
+    # a tare keeps a J_t fitted below zero by less than its standard error (tare.fit): the candidates' rig needs a
+    # positive one (it raised "sting tip needs J_t > 0" on 1 of the first 12 random rigs of records_plans.py)
+    from dataclasses import replace
+
+    from stingcal.constants import Constants
+    from stingcal.formats import ModelInfo
+    from stingcal.plan.records import _dynamics
+
+    c = Constants(K_b=1.0, K_f=0.008, M_theta_f=-1000.0, I_y=0.3, M_thetadot_f=-0.03, dz_dF=-1e-4, dz_dM=-6e-5,
+                  dtheta_s_dF=6e-5, dtheta_s_dM=5e-5, d=0.5, J_t=-0.0041)
+    model = ModelInfo("m", 0.5, 0.0, 0.1, 0.3, 0.3)
+    dyn = _dynamics(c, model)
+    assert dyn.sting is not None and dyn.sting.J_t == 1e-3 and dyn.sting.m_t == 0.0
+    assert _dynamics(replace(c, J_t=0.02), model).sting.J_t == 0.02

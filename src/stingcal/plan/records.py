@@ -86,22 +86,26 @@ def records_share(records: list[RunRecord], models: list[ModelInfo], cal: Consta
 
 
 def _dynamics(c: Constants, model: ModelInfo) -> RigDynamics:
-    """The rig at the current estimates (the sting's compliance made symmetric)."""
+    """The rig at the current estimates (the sting's compliance made symmetric; a tip inertia the tare did not
+    fit, or fitted at or below zero within its error, taken as 1e-3 slug-ft^2: the simulator needs one)."""
     sting = None
     if c.dz_dF or c.dtheta_s_dM:
         off = 0.5 * (-c.dz_dM + c.dtheta_s_dF)
-        sting = Sting(G=np.array([[-c.dz_dF, off], [off, c.dtheta_s_dM]]), m_t=c.m_t, J_t=c.J_t or 1e-3,
+        sting = Sting(G=np.array([[-c.dz_dF, off], [off, c.dtheta_s_dM]]), m_t=max(c.m_t, 0.0),
+                      J_t=c.J_t if c.J_t > 0 else 1e-3,
                       beta=c.sting_beta, d=c.d)
     return RigDynamics(body=Body(I_y=c.I_y, m=model.mass_slug, x_cg=model.x_cg_ft),
                        flexure=Flexure(M_theta_f=c.M_theta_f, M_thetadot_f=c.M_thetadot_f,
                                        dM_theta_f_dN=c.dM_theta_f_dN, dM_theta_f_dA=c.dM_theta_f_dA), sting=sting)
 
 
-def candidate_records(records: list[RunRecord], model: ModelInfo, c: Constants, seed: int = 0
+def candidate_records(records: list[RunRecord], model: ModelInfo, c: Constants, seed: int = 0,
+                      ratios: tuple[float, ...] = FREQUENCY_RATIOS, free: bool = True
                       ) -> list[tuple[dict[str, Any], RunRecord]]:
     """Vacuum records one could take next, simulated on the estimates ``c`` (calibration and tare): forced at
-    each of :data:`FREQUENCY_RATIOS` of ``omega_nf``, and free; the existing vacuum records' median amplitude,
-    duration, sample rate and bridge noise; one fixed seed per candidate (deterministic)."""
+    each of ``ratios`` of ``omega_nf`` (default :data:`FREQUENCY_RATIOS`), and free (``free``); the existing
+    vacuum records' median amplitude, duration, sample rate and bridge noise; one fixed seed per candidate
+    (deterministic)."""
     vac = [r for r in records if r.header.condition == "vacuum"]
     if not vac:
         raise InputDataError(Problem("plan records", "tare records", "the tare has no vacuum records to take the "
@@ -118,7 +122,7 @@ def candidate_records(records: list[RunRecord], model: ModelInfo, c: Constants, 
     bridges = Bridges(K_b=c.K_b, K_f=c.K_f, K_s=c.K_s)
     w_nf = c.omega_nf
     out = []
-    specs = [("forced", r) for r in FREQUENCY_RATIOS] + [("free", None)]
+    specs = [("forced", r) for r in ratios] + ([("free", None)] if free else [])
     for i, (tech, ratio) in enumerate(specs):
         rid = f"PLAN-V{i + 1:02d}"
         hdr = RunHeader(run_id=rid, rig_id=vac[0].header.rig_id, technique=tech, condition="vacuum",
