@@ -50,11 +50,12 @@ def one_case(args: tuple) -> dict:
     folder, effect, size, seed = args[:4]
     variant = args[4] if len(args) > 4 else ""  # issue 20's outside cases: the rig variant
     accept = bool(args[5]) if len(args) > 5 else False  # process --amend --accept-proposals
+    noise_seed = args[6] if len(args) > 6 else seed  # --repeat-flagged: the same rig with fresh noise
     t0 = time.perf_counter()
     shutil.rmtree(folder, ignore_errors=True)  # a fresh case and a fresh store
     outside = effect in OUTSIDE_EFFECTS
     spec = spec_from_dict(case_spec(effect, size, seed, n_wind=N_WIND, sting_variant=variant, flexure_unload=outside))
-    simulate_campaign(spec, folder, seed=seed)
+    simulate_campaign(spec, folder, seed=noise_seed)
     truth = run_truth(spec)
     store = Store(str(Path(folder) / "store.sqlite"), actor="benchmark")
     store.upgrade()
@@ -83,7 +84,9 @@ def one_case(args: tuple) -> dict:
                     # standard errors and states it more certain than the first pass did
                     "worse_and_narrower": (abs(a["value"] - t[k]) > abs(u["value"] - t[k]) + a["stderr"]
                                            and a["stderr"] < u["stderr"]),
-                    "scale_amended": (r.get("stderr_scale") or {}).get("factor", 1.0)}
+                    "scale_amended": (r.get("stderr_scale") or {}).get("factor", 1.0),
+                    # the first pass's error in the amended pass's standard errors, before its Birge widening
+                    "unamended_in_amended_se": (u["value"] - t[k]) / a["stderr"]}
         runs.append({"run_id": r["run_id"], "technique": r["technique"], "z": z, "warnings": len(r["warnings"])})
     shutil.rmtree(folder, ignore_errors=True)
     return {"case": Path(folder).name, "effect": effect, "size": size, "seed": seed, "variant": variant,
@@ -159,6 +162,26 @@ def summarise(results: list[dict], wall: float) -> str:
     return "\n".join(lines)
 
 
+def summarise_repeats(flagged: list[tuple[dict, tuple]], again: list[dict]) -> str:
+    """Each flagged case rerun with fresh noise: how often a run is flagged, and the amended and first-pass
+    errors' means in the amended standard errors (a systematic move shows as a mean, noise as a scatter)."""
+    lines = ["flagged cases rerun with fresh noise on the same rig (--repeat-flagged): per derivative, the "
+             "runs flagged worse-and-narrower, and the mean (sd) over the repeats' runs of the amended error and "
+             "of the first pass's, both in the amended standard error"]
+    for r, _ in flagged:
+        reps = [a for a in again if "error" not in a and a["case"].startswith(r["case"] + "-rep")]
+        for k in KEYS:
+            if not any(w["z"][k].get("worse_and_narrower") for w in r["runs"]):
+                continue
+            za = np.array([w["z"][k]["amended"] for a in reps for w in a["runs"]])
+            zu = np.array([w["z"][k]["unamended_in_amended_se"] for a in reps for w in a["runs"]])
+            fired = sum(w["z"][k]["worse_and_narrower"] for a in reps for w in a["runs"])
+            lines.append(f"  {r['case']} ({r['effect']}) {k}: {len(reps)} repeats, flagged {fired}/{len(za)} runs; "
+                         f"amended {za.mean():+.2f} ({za.std(ddof=1):.2f}), first pass {zu.mean():+.2f} "
+                         f"({zu.std(ddof=1):.2f}); |mean amended| {abs(za.mean()):.2f} vs first pass {abs(zu.mean()):.2f}")
+    return "\n".join(lines)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--per-effect", type=int, default=5)
@@ -171,6 +194,9 @@ def main() -> int:
                     help="cases per outside effect (issue 20; stingcal.concealed.OUTSIDE_EFFECTS) and rig variant")
     ap.add_argument("--outside-effects", default="", help="comma-separated subset of the outside effects")
     ap.add_argument("--variants", default="rigid,flexible", help="rig variants of the outside cases")
+    ap.add_argument("--repeat-flagged", type=int, default=0,
+                    help="rerun each case with a worse-and-narrower run N times with fresh noise (the same rig): "
+                         "is the amendment's move systematic, or the noise of an honest error bar?")
     ap.add_argument("--accept-proposals", action="store_true",
                     help="process --amend --accept-proposals: apply the generic terms the diagnoses propose")
     args = ap.parse_args()
@@ -205,6 +231,15 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(results, indent=1, default=str))
     text = summarise(results, wall)
+    flagged = [(r, j) for r in results if "error" not in r for j in jobs if Path(j[0]).name == r["case"]
+               and any(w["z"][k].get("worse_and_narrower") for w in r["runs"] for k in KEYS)]
+    if args.repeat_flagged and flagged:
+        reps = [(j[0] + f"-rep{i}", *j[1:4], j[4] if len(j) > 4 else "", j[5] if len(j) > 5 else False,
+                 int(rng.integers(1, 2**31))) for r, j in flagged for i in range(args.repeat_flagged)]
+        with ProcessPoolExecutor(args.workers) as ex:
+            again = list(ex.map(one_case, reps))
+        (args.out / "repeats.json").write_text(json.dumps(again, indent=1, default=str))
+        text += "\n\n" + summarise_repeats(flagged, again)
     (args.out / "summary.txt").write_text(text + "\n")
     print(text)
     return 0
