@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
+import io
 import json
 import math
 import os
+import pickle
 from datetime import datetime, timezone
-from pathlib import Path
+from pathlib import Path, PurePath
 
 import numpy as np
 import pytest
@@ -205,3 +209,98 @@ def moving_sting_record(s, c, ctx, D, Ma):
     r0 = residual((0j, 0j, 0j))
     A = np.column_stack([residual(np.eye(3)[k]) - r0 for k in range(3)])
     return np.linalg.solve(A, -r0)
+
+
+# ----------------------------------------------------------------- work shared across tests and workers
+
+
+@pytest.fixture(scope="session")
+def shared_dir(tmp_path_factory) -> Path:
+    """A folder every process of this pytest run shares and no other run sees: the pytest-xdist workers'
+    base folders' parent (``pytest-N``), or the base folder itself without xdist."""
+    base = tmp_path_factory.getbasetemp()
+    folder = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "shared"
+    folder.mkdir(exist_ok=True)
+    return folder
+
+
+def computed_once(folder: Path, key: str, compute):
+    """``compute()`` made once per ``key`` in this run, by whichever worker asks first, and a fresh copy of
+    it (unpickled) for every caller, the first included: the others wait on the key's lock while it is made,
+    so two workers never make it at once, and a result is either complete on disk or absent (written to a
+    temporary name, then renamed).  A ``compute`` that raises leaves nothing: the next caller tries again."""
+    path = folder / f"{key}.pickle"
+    with open(folder / f"{key}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if this process dies
+        if path.exists():
+            blob = path.read_bytes()
+        else:
+            blob = pickle.dumps(compute())
+            part = path.with_name(f"{path.name}.{os.getpid()}.part")
+            part.write_bytes(blob)
+            os.replace(part, path)
+    return pickle.loads(blob)
+
+
+class _PathsAsText(pickle.Pickler):
+    """Pickles every path as its text (a path pickles as its parts, which hides a folder's name)."""
+
+    def reducer_override(self, obj):
+        return (str, (str(obj),)) if isinstance(obj, PurePath) else NotImplemented
+
+
+def flat_pickle(obj) -> bytes:
+    """``obj`` pickled with its paths as text: to hash, or to search for a folder's name; never unpickled."""
+    buf = io.BytesIO()
+    _PathsAsText(buf, protocol=4).dump(obj)
+    return buf.getvalue()
+
+
+def diagnosis_key(campaign, baseline=(), alpha=0.01, constants=None, history=None) -> str:
+    """What :func:`stingcal.discrepancy.diagnose_campaign` is a function of: the loaded campaign (its
+    records, bench points, headers), the baseline, the level, the constants and the history, every copy of
+    the campaign's folder name replaced by one placeholder, so that the same campaign simulated into two
+    tests' folders is one key (a diagnosis that quotes the folder is not shared: :func:`share_diagnoses`)."""
+    root = str(campaign.root).encode()
+    h = hashlib.sha256(flat_pickle((campaign, tuple(baseline), float(alpha), constants)).replace(root, b"<root>"))
+    h.update(json.dumps(history, sort_keys=True, default=str).encode().replace(root, b"<root>"))
+    return "diagnosis-" + h.hexdigest()[:32]
+
+
+def share_diagnoses(folder: Path, setattr_, *also) -> None:
+    """Make each distinct diagnosis once in this run: ``diagnose_campaign``, wherever the library and the CLI
+    call it, made by the finder the first time its inputs (:func:`diagnosis_key`) are seen in any worker and
+    read back from ``folder`` after that.  The finder is deterministic, so a test sees the very diagnosis it
+    would have made; only tests whose check is not the equality of two diagnoses take this (the same
+    campaign diagnosed again in another test, another backend, a second ``process --amend`` of the demo).
+    ``setattr_``: a :class:`pytest.MonkeyPatch`'s ``setattr``, which undoes it after the test or module;
+    ``also``: modules that imported the name themselves (a test module)."""
+    import stingcal.amend
+    import stingcal.discrepancy
+    import stingcal.discrepancy.finder
+    import stingcal.plan.decide
+
+    finder = stingcal.discrepancy.finder.diagnose_campaign
+    finder = getattr(finder, "finder", finder)
+
+    def diagnose_campaign(campaign, *args, **kwargs):
+        try:
+            key = diagnosis_key(campaign, *args, **kwargs)
+        except (pickle.PicklingError, TypeError, AttributeError):  # inputs that do not pickle: not shared
+            return finder(campaign, *args, **kwargs)
+        own = str(campaign.root)
+        tagged = computed_once(folder, key, lambda: (own, finder(campaign, *args, **kwargs)))
+        if own != tagged[0] and tagged[0].encode() in flat_pickle(tagged[1]):
+            return finder(campaign, *args, **kwargs)  # it names the other test's folder: made here again
+        return tagged[1]
+
+    diagnose_campaign.finder = finder  # applied twice (a module's and a test's), it still calls the finder
+    for module in (stingcal.discrepancy, stingcal.discrepancy.finder, stingcal.amend, stingcal.plan.decide, *also):
+        if hasattr(module, "diagnose_campaign"):
+            setattr_(module, "diagnose_campaign", diagnose_campaign)
+
+
+@pytest.fixture
+def shared_diagnoses(request, shared_dir, monkeypatch) -> None:
+    """:func:`share_diagnoses` for one test (its module's own ``diagnose_campaign`` included)."""
+    share_diagnoses(shared_dir, monkeypatch.setattr, request.module)

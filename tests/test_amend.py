@@ -24,6 +24,7 @@ from stingcal.simulator import load_spec, run_truth, simulate_campaign, spec_fro
 from stingcal.store.repository import Store
 from stingcal.workflow import process_campaign
 from stingcal_cli.main import app
+from conftest import share_diagnoses
 
 SAMPLE = Path("sample_loads/paper_rig")
 TRUTH = run_truth(load_spec("sample_loads/paper_rig.toml"))
@@ -31,11 +32,13 @@ VERSION_TABLES = ("calibration_versions", "tare_versions", "calibration_sources"
 
 
 @pytest.fixture(scope="module")
-def amended(tmp_path_factory):
-    """``process --amend`` on the shipped sample into a fresh store."""
+def amended(tmp_path_factory, shared_dir):
+    """``process --amend`` on the shipped sample into a fresh store (its diagnoses, the demo's: shared)."""
     st = Store(str(tmp_path_factory.mktemp("amend") / "s.sqlite"), actor="tester")
     st.upgrade()
-    return st, process_campaign(st, SAMPLE, None, amend=True)
+    with pytest.MonkeyPatch.context() as mp:
+        share_diagnoses(shared_dir, mp.setattr)
+        return st, process_campaign(st, SAMPLE, None, amend=True)
 
 
 def _z(v, truth):
@@ -174,7 +177,7 @@ def test_yaw_campaign_amended_gives_the_pitch_numbers(amended, tmp_path):
             assert r["Cnbeta_cos_alpha"]["value"] == pytest.approx(-q["Cmalpha"]["value"], rel=1e-9)
 
 
-def test_cli_diagnose_amend_makes_drafts_and_bench_and_tare_fit_take_terms(tmp_path):
+def test_cli_diagnose_amend_makes_drafts_and_bench_and_tare_fit_take_terms(tmp_path, shared_diagnoses):
     db = str(tmp_path / "cli.sqlite")
     r = CliRunner().invoke(app, ["process", str(SAMPLE), "--db", db, "--reports", str(tmp_path / "rep"), "--json"])
     assert r.exit_code == 0, r.output

@@ -102,7 +102,7 @@ def test_reduce_bad_constants_names_the_field(tmp_path):
     assert "field constants.K_x" in r.output and "K_f_rad_per_V" in r.output
 
 
-def test_demo_processes_the_sample_into_a_fresh_store(tmp_path):
+def test_demo_processes_the_sample_into_a_fresh_store(tmp_path, shared_diagnoses):
     r = runner.invoke(app, ["demo", "--json", "--reports", str(tmp_path / "rep"), "--db", str(tmp_path / "d.sqlite")])
     assert r.exit_code == 0, r.output
     d = json.loads(r.stdout)

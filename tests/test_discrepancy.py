@@ -51,7 +51,7 @@ CASES = [
 
 
 @pytest.mark.parametrize("effect, look_alike, frac, seed", CASES, ids=[c[0] for c in CASES])
-def test_concealed_effect_is_found_and_not_confused(tmp_path, effect, look_alike, frac, seed):
+def test_concealed_effect_is_found_and_not_confused(tmp_path, effect, look_alike, frac, seed, shared_diagnoses):
     d = diagnose_case(tmp_path, effect, frac, seed)
     assert d.findings, (effect, d.to_dict())
     top = d.findings[0]
@@ -69,7 +69,7 @@ def test_clean_campaign_comes_out_clean(tmp_path, seed):
     assert d.residuals["rms_end"] < 1.5  # at the noise floor (whitened units)
 
 
-def test_sting_damping_size_is_recovered(tmp_path):
+def test_sting_damping_size_is_recovered(tmp_path, shared_diagnoses):  # the sting_damping case above
     beta = size_at("sting_damping", 0.7)
     d = diagnose_case(tmp_path, "sting_damping", 0.7, 22)
     par = next(f for f in d.findings if f.effect == "sting_damping").parameters["sting_beta"]

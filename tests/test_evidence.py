@@ -326,7 +326,7 @@ print("finished", flush=True)
 """
 
 
-def test_killed_process_amend_resumes_with_no_duplicate(db_url, tmp_path):
+def test_killed_process_amend_resumes_with_no_duplicate(db_url, tmp_path, shared_diagnoses):
     folder = small_campaign(tmp_path / "am", seed=71, rig_id="RIG-M", prefix="M")
     st = Store(db_url)
     st.upgrade()

@@ -57,7 +57,7 @@ def test_a_generic_spring_in_the_calibration_gives_k3_and_an_unbiased_stiffness(
     assert abs(cs.values[j] - raw["truth"]["flexure"]["M_theta_f_ftlb_per_rad"]) < 3 * math.sqrt(cs.cov[j, j])
 
 
-def test_accept_proposals_models_the_spring_and_nothing_generic_without_it(tmp_path):
+def test_accept_proposals_models_the_spring_and_nothing_generic_without_it(tmp_path, shared_diagnoses):
     """process --amend on a rig with a hardening spring and wind runs: without --accept-proposals nothing
     generic is applied; with it the spring the diagnosis proposed joins the versions as a generic term,
     k3 within 3 standard errors of the truth, and every wind run's interval covers the truth."""
