@@ -128,7 +128,7 @@ def unsettled_case(tmp_path_factory):
     return simulate_campaign(spec_from_dict(raw), tmp_path_factory.mktemp("uns") / "c", seed=5)
 
 
-def test_unsettled_friction_records_are_flagged_and_the_friction_still_named(unsettled_case):
+def test_unsettled_friction_records_are_flagged_and_the_friction_still_named(unsettled_case, shared_diagnoses):
     """The records whose amplitude still grows are named as signal problems and set aside; the friction is
     named from the rest, within three of its standard errors of the simulator's M_c."""
     M_c = M_C
@@ -139,7 +139,7 @@ def test_unsettled_friction_records_are_flagged_and_the_friction_still_named(uns
     assert abs(f.parameters["M_c"]["value"] - M_c) < 3 * f.parameters["M_c"]["stderr"], f.parameters
 
 
-def test_check_and_the_reduction_name_an_unsettled_record(unsettled_case):
+def test_check_and_the_reduction_name_an_unsettled_record(unsettled_case, shared_diagnoses):
     """`check --steady` names every forced record the finder sets aside, and reducing one puts the signal
     problem first among its warnings; a steady record gets no such warning."""
     import json
