@@ -99,6 +99,7 @@ def one_case(job: dict) -> dict:
         k = job["k"]
         out.update(scored=True, pair=h.label, kind=h.kind, true_side=side, k=k,
                    predicted_power=p["records"][k - 1]["power_if"][side],
+                   predicted_power_f_test=p["records"][k - 1].get("power_f_test", {}).get(side),
                    lambda_true=p["records"][k - 1]["lambda"].get(side, p["records"][k - 1]["lambda"].get("H1")),
                    lambda_scale=p.get("lambda_scale"), power_before=p["power_before"],
                    planned=[{kk: v for kk, v in s.items() if kk != "recorded_at"} for s in specs[:k]])

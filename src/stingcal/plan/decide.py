@@ -33,12 +33,13 @@ from ..discrepancy import diagnose_campaign
 from ..discrepancy.finder import _route_level
 from ..discrepancy.records_fit import (_fit_records, _layout, _prior_of, _record_items, _residuals, _sting_source,
                                        _typical, _weighted_fit, _whitening)
-from ..effects import moves
-from ..errors import InputDataError, Problem
+from ..effects import moves, record_parameters_of
+from ..errors import InputDataError, Problem, StingcalError
 from ..formats import Campaign, ModelInfo, RunHeader, RunRecord
 from ..model import G_ACCEL_FPS2, Body
 from ..simulator.records import Bridges, Effects, simulate_record
-from .hypotheses import Hypothesis, channel_power, decided, nested_power, open_hypotheses
+from .decision import StepModel, step_power
+from .hypotheses import Hypothesis, _step_of, channel_power, decided, nested_power, open_hypotheses
 from .records import _dynamics
 
 __all__ = ["RATIOS", "DecidePlan", "record_specs", "candidate_specs", "simulate_specs", "samples_noncentrality",
@@ -217,10 +218,16 @@ class _Lin:
 def _linearise(items: list[Any], c: Constants, effects: tuple[str, ...], src: str, W: list[np.ndarray],
                rows: bool, n_existing: int, start: dict[str, float]) -> _Lin:
     fit = _fit_records(items[:n_existing], c, effects, src, W[:n_existing], rows, start)
+    return _lin_at(items, c, effects, src, W, rows, fit.params)
+
+
+def _lin_at(items: list[Any], c: Constants, effects: tuple[str, ...], src: str, W: list[np.ndarray], rows: bool,
+            params: dict[str, float]) -> _Lin:
+    """The records model ``effects`` linearised at ``params`` over ``items`` (central differences)."""
     pr = _prior_of(c)
     lay = _layout(effects, items, pr.names, rows)
     names = [n for n, _, _ in lay]
-    x = np.array([fit.params[n] for n in names])
+    x = np.array([params.get(n, 0.0) for n in names])
     sd = dict(zip(pr.names, pr.sd))
     scale = np.array([sd[n[4:]] if n.startswith("cal:") and sd.get(n[4:], 0) > 0 else max(abs(v), _typical(n))
                       for n, v in zip(names, x)])
@@ -239,6 +246,29 @@ def _linearise(items: list[Any], c: Constants, effects: tuple[str, ...], src: st
     idx = _rows(items, rows)
     n_rec = max(int(i.max()) for i in idx) + 1 if idx else 0
     return _Lin(r, J, idx, np.arange(n_rec, len(r)))
+
+
+#: candidate twins already simulated, by truth (a plan simulates each side's candidates once)
+_TWINS: dict[tuple, tuple[list[Any], list[Any]]] = {}
+
+
+def _cand_twins(campaign: Campaign, c: Constants, truth: _Truth, cands: list[dict[str, Any]], seed: int,
+                model: ModelInfo) -> tuple[list[Any], list[Any]]:
+    """The candidate records simulated on ``truth``: once with noise (their demodulation covariance) and noise-free
+    (each with its noisy twin's covariance)."""
+    key = (id(campaign), repr(truth), tuple(s["run_id"] for s in cands), seed)
+    if key not in _TWINS:
+        gage = bool(campaign.rig.sting_gage_instrumented) if campaign.rig else True
+        rig_id = campaign.rig.rig_id if campaign.rig else ""
+        noisy = _record_items(replace(campaign, runs=simulate_specs(truth, cands, model, rig_id, gage,
+                                                                    np.random.default_rng([seed, 7]))), c)
+        clean = _record_items(replace(campaign, runs=simulate_specs(truth, cands, model, rig_id, gage, None)), c,
+                              like=noisy)
+        clean = [replace(b, cov=a.cov, sting_pole=b.sting_pole if a.sting_pole is not None else None, sting_L=a.sting_L)
+                 for a, b in zip(noisy, clean)]
+        _TWINS.clear()  # keep one plan's twins only
+        _TWINS[key] = (noisy, clean)
+    return _TWINS[key]
 
 
 @dataclass
@@ -262,14 +292,11 @@ def _side(campaign: Campaign, items: list[Any], c: Constants, src: str, true_eff
     gage = bool(campaign.rig.sting_gage_instrumented) if campaign.rig else True
     rig_id = campaign.rig.rig_id if campaign.rig else ""
     twin_runs = simulate_specs(truth, record_specs(items, c), model, rig_id, gage, None)
-    noisy_c = simulate_specs(truth, cands, model, rig_id, gage, np.random.default_rng([seed, 7]))
-    clean_c = simulate_specs(truth, cands, model, rig_id, gage, None)
-    cand_noisy = _record_items(replace(campaign, runs=noisy_c), c)
-    cand_clean = _record_items(replace(campaign, runs=clean_c), c, like=cand_noisy)
+    cand_noisy, cand_clean = _cand_twins(campaign, c, truth, cands, seed, model)
     twin = _record_items(replace(campaign, runs=twin_runs), c, like=items)
     noisy_all = list(items) + cand_noisy
     clean_all = [replace(b, cov=a.cov, sting_pole=b.sting_pole if a.sting_pole is not None else None, sting_L=a.sting_L)
-                 for a, b in zip(noisy_all, twin + cand_clean)]
+                 for a, b in zip(list(items), twin)] + cand_clean
     out = []
     for eff, fit in ((test_eff, f_test), (true_eff, f_true)):
         rows = moves(eff)
@@ -281,6 +308,89 @@ def _side(campaign: Campaign, items: list[Any], c: Constants, src: str, true_eff
 def _x_for(fit: Any, effects: tuple[str, ...], items: list[Any], c: Constants, rows: bool) -> np.ndarray:
     names = [n for n, _, _ in _layout(effects, items, _prior_of(c).names, rows)]
     return np.array([fit.params.get(n, 0.0) for n in names])
+
+
+# --------------------------------------------------------------------------- the finder's step, drawn
+#: draws of the finder's step decision per power (its Monte Carlo error at 0.8: 0.02)
+N_DRAWS = 400
+#: rivals of a pair's term drawn beside it: the step's other candidates of smallest p value
+N_RIVALS = 3
+
+
+def _rivals(diag: dict[str, Any], h: Hypothesis) -> list[str]:
+    """The other candidates of the term's step (smallest p first, at most :data:`N_RIVALS`; a channel pair's
+    rival channel always), as the finder names them."""
+    tested = list(diag.get("candidates_tested") or [])
+    step, _ = _step_of(tested, h.term)
+    here = sorted((t for t in tested if t.get("step") == step), key=lambda t: t.get("p_value", 1.0))
+    out = [h.rival] if h.rival else []
+    for t in here:
+        term = t["effect"] + (f":{t['channel']}" if t.get("channel") else "")
+        if term not in out and term != h.term and len(out) < N_RIVALS + bool(h.rival):
+            out.append(term)
+    return out
+
+
+@dataclass
+class _Step:
+    """A pair's step of the finder, linearised per true side (:func:`stingcal.plan.decision.step_power`)."""
+
+    sides: dict[str, tuple[StepModel, list[StepModel], StepModel, np.ndarray, list[np.ndarray], int,
+                           dict[str, np.ndarray]]]
+    z_x: np.ndarray
+    z_e: list[np.ndarray]
+
+    def power(self, side: str, h: Hypothesis, chosen: list[int]) -> float:
+        base, cands, truth, fixed, idx, n_prior, est = self.sides[side]
+        mine, other = (h.term, h.rival) if side == "H1" else (h.rival, h.term)
+        return step_power(base, cands, truth, fixed, idx, chosen, n_prior, h.level, mine,
+                          other if h.kind == "channel" else "", z_x=self.z_x, z_e=self.z_e, estimates=est)
+
+
+def _step(campaign: Campaign, items: list[Any], c: Constants, src: str, h: Hypothesis, diag: dict[str, Any],
+          fits: dict, cands: list[dict[str, Any]], sides: tuple[str, ...], seed: int) -> _Step:
+    """Fit the step's base, the pair's term and its rivals to the existing records with the base's whitening (the
+    finder's step), simulate the candidates on each true side at its estimates and linearise every model there."""
+    base = tuple(e for e in h.h1 if e != h.term)
+    if base not in fits:
+        fits[base] = _weighted_fit(items, c, base, src, moves(base))
+    f_base, W_E = fits[base]
+    rows = moves(base)
+    terms = [h.term] + [t for t in _rivals(diag, h) if t not in base]
+    step_fits = {}
+    for t in terms:
+        try:
+            step_fits[t] = _fit_records(items, c, base + (t,), src, W_E, rows, f_base.params, max_nfev=500)
+        except (np.linalg.LinAlgError, ArithmeticError, ValueError, StingcalError):
+            if t in (h.term, h.rival):
+                raise
+    pr = _prior_of(c)
+    out = {}
+    for side in sides:
+        t_true = h.term if side == "H1" else h.rival
+        # the true side's twins at its estimates (the same as the noncentrality's, simulated once)
+        eff_true = h.h1 if side == "H1" else h.h0
+        noisy, clean = _cand_twins(campaign, c, _truth(c, eff_true, fits[eff_true][0].params), cands, seed,
+                                   campaign.model_for(items[0].record))
+        W = list(W_E) + _whitening(noisy, c, base, src, _x_for(f_base, base, noisy, c, rows), rows)
+        every = list(items) + clean
+        models: dict[str, StepModel] = {}
+        for t, fit in [("", f_base)] + list(step_fits.items()):
+            eff = base + ((t,) if t else ())
+            lin = _lin_at(every, c, eff, src, W, rows, fit.params)
+            names = [n for n, _, _ in _layout(eff, every, pr.names, rows)]
+            signs = [(names.index(p.name), p.sign) for p in record_parameters_of(t) if t and p.sign] if t else []
+            models[t] = StepModel(t, lin.r, lin.J, fit.k, signs)
+        n_ex = len(items)
+        fixed = np.concatenate([lin.idx[k] for k in range(n_ex)] + [lin.prior]).astype(int)
+        est = {t: np.array([fit.params[p.name] for p in record_parameters_of(t) if p.sign])
+               for t, fit in step_fits.items()}
+        out[side] = (models[""], [models[t] for t in step_fits], models[t_true], fixed, lin.idx[n_ex:],
+                     len(lin.prior), est)
+    rng = np.random.default_rng([seed, 13])
+    n_par = max(m.J.shape[1] for s in out.values() for m in [s[2]])
+    z_e = [rng.standard_normal((len(i), N_DRAWS)) for i in next(iter(out.values()))[4]]
+    return _Step(out, rng.standard_normal((n_par, N_DRAWS)), z_e)
 
 
 # --------------------------------------------------------------------------- the plan
@@ -337,12 +447,24 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
         def lam_of(s: str, chosen: list[int]) -> float:
             return shrink[s] * sides[s].lam(chosen)
 
-        def powers(chosen: list[int]) -> dict[str, float]:
+        step = _step(campaign, items, c, src, h, diag, fits, cands, tuple(sides), seed)
+
+        def f_test(chosen: list[int]) -> dict[str, float]:
             extra = sum(len(sides["H1"].own.idx[k]) for k in chosen if k >= n_ex)
             dof = f1.n - f1.k + extra
             out = {s: _power(h, lam_of(s, chosen), p, dof) for s in sides}
             if h.kind != "channel":
-                out["H0"] = 1.0 - h.level  # the finder's own level: H0 true, accepted with this probability
+                out["H0"] = 1.0 - h.level
+            out["min"] = min(out.values())
+            return out
+
+        def powers(chosen: list[int]) -> dict[str, float]:
+            # the finder's step drawn (decision.step_power): its winner, its sign check, its channel margin, the
+            # existing records as they are; H0 of a nested pair: accepted at the finder's own level
+            new = [k - n_ex for k in chosen if k >= n_ex]
+            out = {s: step.power(s, h, new) for s in sides}
+            if h.kind != "channel":
+                out["H0"] = 1.0 - h.level
             out["min"] = min(out.values())
             return out
 
@@ -358,6 +480,7 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
                         recorded_at=cands[best]["recorded_at"] + timedelta(minutes=30 * len(recs)))
             recs.append({**{k: v for k, v in spec.items() if k != "recorded_at"},
                          "recorded_at": spec["recorded_at"].isoformat(), "power": pw["min"], "power_if": pw,
+                         "power_f_test": f_test(chosen),
                          "lambda": {s: lam_of(s, chosen) for s in sides}})
             planned_spec = spec
             recs[-1]["_spec"] = planned_spec
@@ -370,6 +493,7 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
                                    None)[0] for t in (t0, t1))
             r["lambda_samples"] = samples_noncentrality(a, b, sp["noise_V"])
         pairs.append({"hypotheses": h.to_dict(), "power_before": before, "power_after": after,
+                      "power_f_test_before": f_test(list(range(n_ex))), "power_f_test_after": f_test(chosen),
                       "lambda_before": lam0, "lambda_after": {s: lam_of(s, chosen) for s in sides},
                       "lambda_scale": shrink,
                       "numerator_dof": p, "records": recs})
