@@ -234,3 +234,145 @@ def test_a_stored_diagnosis_is_read_back_whole_and_a_wrong_label_or_rig_is_refus
         st.diagnosis_result("DIAG-0042")
     with pytest.raises(InputDataError, match="is a diagnosis of rig VKF-1B, not XX"):
         decide_plan(st, "XX", rec["label"])
+
+
+# --------------------------------------------------------------------------- the finder's step, drawn
+def _brute_step(X_E, y_E, X_new_by_rec, chosen, cols, level, decide, rival, signs, n_draw, rng, margin=4.0):
+    """The finder's step done by refitting, draw by draw, in a linear Gaussian model: the true side (the model of
+    ``decide``) has its coefficients drawn from their posterior given the existing rows (the finder's covariance,
+    inv(X'X) times the residual variance when above 1), the chosen records simulated on them with unit noise, every
+    model refitted by least squares on the existing and new rows; the candidate of smallest p wins (its own
+    coefficient's sign checked at 2 standard errors); decided when it is ``decide`` at p < level and (channel) the
+    rival's RSS is at least ``margin`` above."""
+    Xs = {t: X_E[:, c] for t, c in cols.items()}
+    Xt = Xs[decide]
+    bt = np.linalg.lstsq(Xt, y_E, rcond=None)[0]
+    e = y_E - Xt @ bt
+    dof_t = len(y_E) - Xt.shape[1]
+    C = np.linalg.inv(Xt.T @ Xt) * max(e @ e / dof_t, 1.0)
+    Lc = np.linalg.cholesky(C)
+    Xn_all = np.vstack([X_new_by_rec[k] for k in chosen]) if chosen else np.zeros((0, X_E.shape[1]))
+    hits = 0
+    for _ in range(n_draw):
+        beta = bt + Lc @ rng.standard_normal(len(bt))
+        y_new = Xn_all[:, cols[decide]] @ beta + rng.standard_normal(len(Xn_all))
+        y = np.concatenate([y_E, y_new])
+        X = np.vstack([X_E, Xn_all])
+        rss, est, se = {}, {}, {}
+        for t, c in cols.items():
+            A = X[:, c]
+            b = np.linalg.lstsq(A, y, rcond=None)[0]
+            r = y - A @ b
+            rss[t] = float(r @ r)
+            cov = np.linalg.inv(A.T @ A) * max(rss[t] / (len(y) - len(c)), 1.0)
+            est[t], se[t] = b[-1], math.sqrt(cov[-1, -1])
+        best = None
+        for t, c in cols.items():
+            if t == "":
+                continue
+            if t in signs and signs[t] * est[t] < -2 * se[t]:
+                continue
+            p_add, dof = len(c) - len(cols[""]), len(y) - len(c)
+            F = ((rss[""] - rss[t]) / p_add) / (rss[t] / dof)
+            p = scipy.stats.f.sf(F, p_add, dof)
+            if best is None or p < best[0]:
+                best = (p, t)
+        ok = best is not None and best[1] == decide and best[0] < level
+        if ok and rival:
+            ok = not ((rival not in signs or signs[rival] * est[rival] >= -2 * se[rival])
+                      and rss[rival] - rss[decide] < margin)
+        hits += ok
+    return hits / n_draw
+
+
+def _step_models(X_E, y_E, X_new_by_rec, cols, decide, signs):
+    """The same step as :class:`StepModel` s: each model's residual at its fit to the existing rows, over the
+    existing rows (as they are) and the candidates' rows (noise-free, simulated on ``decide``'s estimates)."""
+    from stingcal.plan.decision import StepModel
+
+    X_all = np.vstack([X_E] + X_new_by_rec)
+    bt = np.linalg.lstsq(X_E[:, cols[decide]], y_E, rcond=None)[0]
+    y_twin = np.concatenate([y_E] + [Xn[:, cols[decide]] @ bt for Xn in X_new_by_rec])
+    models, est = {}, {}
+    for t, c in cols.items():
+        b = np.linalg.lstsq(X_E[:, c], y_E, rcond=None)[0]
+        full = np.zeros(X_E.shape[1])
+        full[c] = b
+        models[t] = StepModel(t, y_twin - X_all @ full, -np.where(np.isin(np.arange(X_E.shape[1]), c), X_all, 0.0),
+                              len(c), [(c[-1], signs[t])] if t in signs else [])
+        est[t] = np.array([b[-1]]) if t in signs else np.zeros(0)
+    n_E, sizes = len(y_E), [len(x) for x in X_new_by_rec]
+    idx, j = [], n_E
+    for s in sizes:
+        idx.append(np.arange(j, j + s))
+        j += s
+    return models, est, np.arange(n_E), idx
+
+
+@pytest.mark.parametrize("case", ["rival", "sign", "channel"])
+def test_the_drawn_step_is_the_finder_refitted_draw_by_draw(case):
+    """step_power (linearised projections, one set of draws) against refitting every model on every draw in a
+    linear Gaussian model with the existing rows held as they are: a look-alike rival that steals the step, a
+    term whose sign the check reads, and a channel pair whose rival must fall behind by the margin of 4."""
+    from stingcal.plan.decision import step_power
+
+    rng = np.random.default_rng(5)
+    n_E = 30
+    t = np.linspace(0, 1, n_E)
+    base = np.column_stack([np.ones(n_E), t])
+    a = np.sin(3 * t)
+    b = a + 0.15 * np.cos(7 * t)  # the look-alike: nearly the same column on the existing rows
+    X_E = np.column_stack([base, a, b])
+    y_E = X_E[:, :3] @ np.array([0.2, -0.5, 0.9]) + rng.standard_normal(n_E)
+    # two candidate records: 4 rows each, where a and b part
+    X_new = [np.column_stack([np.ones(4), np.full(4, 0.5), np.full(4, 1.0), np.full(4, -0.6)]),
+             np.column_stack([np.ones(4), np.full(4, 0.2), np.full(4, 0.3), np.full(4, 0.3)])]
+    cols = {"": [0, 1], "a": [0, 1, 2], "b": [0, 1, 3]}
+    signs = {"sign": {"a": 1, "b": -1}}.get(case, {})
+    rival = "b" if case == "channel" else ""
+    models, est, fixed, idx = _step_models(X_E, y_E, X_new, cols, "a", signs)
+    n = 4000
+    zx = np.random.default_rng(1).standard_normal((3, n))
+    ze = [np.random.default_rng(2 + k).standard_normal((4, n)) for k in range(2)]
+    level = 0.01
+    for chosen in ([], [0], [0, 0], [0, 1]):
+        got = step_power(models[""], [models["a"], models["b"]], models["a"], fixed, idx, chosen, 0, level, "a",
+                         rival, z_x=zx, z_e=ze, estimates=est)
+        want = _brute_step(X_E, y_E, X_new + [X_new[0]], [0, 2] if chosen == [0, 0] else chosen, cols, level, "a",
+                           rival, signs, 800, np.random.default_rng(3))
+        se = math.sqrt(max(want * (1 - want), 0.01) * (1 / 800 + 1 / n))
+        assert abs(got - want) < 4 * se + 0.01, (case, chosen, got, want)
+
+
+def test_a_look_alike_rival_caps_the_drawn_power_below_the_f_tests():
+    """Where the same term on another channel fits the existing records nearly as well, the F test against the
+    base alone promises more than the finder delivers (it takes the rival half the time); the drawn step says
+    so, and a record where the two part restores the power."""
+    from stingcal.plan.decision import step_power
+
+    rng = np.random.default_rng(11)
+    n_E = 40
+    t = np.linspace(0, 1, n_E)
+    a = np.sin(4 * np.pi * t)
+    noise = rng.standard_normal(n_E)
+    y_E = 1.5 * a + noise  # the truth: a (noncentrality 45 over these rows)
+    # the rival: indistinguishable on these rows, and a shade closer to their noise (it wins the step there)
+    X_E = np.column_stack([np.ones(n_E), a, a + 0.02 * noise])
+    X_new = [np.column_stack([np.ones(6), np.full(6, 1.0), np.full(6, -1.0)])]
+    cols = {"": [0], "a": [0, 1], "b": [0, 2]}
+    models, est, fixed, idx = _step_models(X_E, y_E, X_new, cols, "a", {})
+    zx = np.random.default_rng(1).standard_normal((2, 2000))
+    ze = [np.random.default_rng(2).standard_normal((6, 2000))]
+    alone = step_power(models[""], [models["a"]], models["a"], fixed, idx, [], 0, 0.01, "a", z_x=zx, z_e=ze)
+    both = step_power(models[""], [models["a"], models["b"]], models["a"], fixed, idx, [], 0, 0.01, "a", z_x=zx,
+                      z_e=ze)
+    after = step_power(models[""], [models["a"], models["b"]], models["a"], fixed, idx, [0], 0, 0.01, "a", z_x=zx,
+                       z_e=ze)
+    # no new record: the existing records' own decision, significant, and the F test's power at it high ...
+    assert alone == 1.0
+    lam = _proj_rss(X_E[:, :1], y_E) - _proj_rss(X_E[:, :2], y_E) - 1.0
+    assert nested_power(lam, 1, n_E - 2, 0.01) > 0.8
+    # ... but the rival wins the step
+    assert both == 0.0
+    # a record where a and b part (2 per row over 6 rows of unit noise): a wins
+    assert after > 0.8

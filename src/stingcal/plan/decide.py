@@ -11,8 +11,12 @@ whitening (each record's demodulation covariance; a candidate's from one noisy s
 the whitened residual sum of squares ``M`` leaves minus what ``T`` leaves of its own twin is the
 noncentrality ``lambda`` of the finder's test.  Adding records is done in the linearisation at the
 twin fits (Gauss-Newton: ``min ||r + J d||^2`` over the rows of the chosen records), so the greedy
-choice costs no refit.  The power is :func:`~stingcal.plan.hypotheses.nested_power` or
-:func:`~stingcal.plan.hypotheses.channel_power`.
+choice costs no refit.  That noncentrality's power, :func:`~stingcal.plan.hypotheses.nested_power` or
+:func:`~stingcal.plan.hypotheses.channel_power`, is reported as ``power_f_test``; the plan's power (and its
+greedy choice) is the finder's step drawn (:func:`~stingcal.plan.decision.step_power`: the pair's term
+against its step's rivals, fitted to the records taken with the step's whitening, linearised over the
+candidates simulated on the true side), since the F test alone promised 0.99 where the finder decided
+right 0.68 of the time (``benchmarks/plan/README.md``).
 
 The finder never sees the simulator; this module (orchestration) uses both.
 """
@@ -507,8 +511,11 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
              "lambda_samples: the record's raw samples between the two models at their estimates, nothing refitted: "
              "an upper bound on what any fit of the record can see, not a prediction (the finder fits the "
              "demodulated phasors with every nuisance parameter free)",
-             "power of nested pairs ignores the finder's leave-one-out check (an unresolved effect must also "
-             "improve held-out records)"]
+             "power: the finder's step drawn N_DRAWS times in the linearisation at each model's fit to the records "
+             "taken (decision.step_power): the new records' noise and the true side's parameters' scatter about "
+             "their estimates; the candidate of smallest p wins (the term against its step's rivals), its sign "
+             "checked, a channel named when the rival falls behind by 4; power_f_test is the F test alone at the "
+             "scaled lambda. Not drawn: the leave-one-out check (held-out records improved, sizes stable)"]
     if not hyps:
         notes.append("the diagnosis leaves no records-scope pair open (no unresolved finding, no uncertain "
                      "channel, no candidate just below threshold): nothing to plan")

@@ -54,12 +54,13 @@ def _basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return U[:, keep], s[keep], Vt[keep]
 
 
-def _draws(models: list[StepModel], sel: np.ndarray, new: np.ndarray, B_noise: np.ndarray, n_fixed: int,
+def _draws(models: list[StepModel], sel: np.ndarray, n_old: int, B_noise: np.ndarray, n_fixed: int,
            ) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
-    """Per model the RSS of each draw (columns of ``B_noise``, the perturbation of the new rows), and per model
-    the own parameters' estimates and standard errors (rows: its ``signs``)."""
+    """Per model the RSS of each draw (columns of ``B_noise``, the perturbation of the rows of ``sel`` after its
+    first ``n_old``), and per model the own parameters' steps and standard errors (rows: its ``signs``);
+    ``n_fixed`` rows (the prior's) do not count in the degrees of freedom."""
     rss, vals, ses = [], [], []
-    pos = np.searchsorted(sel, new)
+    pos = np.arange(n_old, len(sel))
     for m in models:
         A = m.J[sel]
         b = np.repeat(m.r[sel][:, None], B_noise.shape[1], axis=1)
@@ -110,9 +111,14 @@ def step_power(base: StepModel, cands: list[StepModel], truth: StepModel, fixed:
     -------
     float : the fraction of draws decided for ``decide``
     """
-    new = np.concatenate([idx[k] for k in chosen]) if chosen else np.zeros(0, int)
-    sel = np.sort(np.concatenate([fixed, new])).astype(int)
+    new = np.concatenate([idx[k] for k in chosen]).astype(int) if chosen else np.zeros(0, int)
+    sel = np.concatenate([fixed, new]).astype(int)  # a record chosen twice: its rows twice, its noise drawn anew
     n_draw = z_x.shape[1]
+    noise = []
+    for j, k in enumerate(chosen):
+        again = chosen[:j].count(k)
+        # a repeat of a record: the same draws paired with other columns (independent of the first copy's)
+        noise.append(np.roll(z_e[k], 7919 * again % max(n_draw, 1) + again, axis=1) if again else z_e[k])
     if new.size:
         Q, s, Vt = _basis(truth.J[fixed])
         dof_t = max(len(fixed) - n_prior - truth.k, 1)
@@ -120,11 +126,11 @@ def step_power(base: StepModel, cands: list[StepModel], truth: StepModel, fixed:
         # the true side's parameters scatter about their estimates with the existing records' covariance
         # (the finder's: inv(J'J) times the residual variance when above 1), seen through the new rows
         L = truth.J[new] @ (Vt.T / s) * math.sqrt(max(rss_t / dof_t, 1.0))
-        B = L @ z_x[: L.shape[1]] + np.concatenate([z_e[k] for k in chosen])
+        B = L @ z_x[: L.shape[1]] + np.concatenate(noise)
     else:
         B = np.zeros((0, n_draw))
     models = [base] + cands
-    rss, vals, ses = _draws(models, sel, new, B, n_prior, )
+    rss, vals, ses = _draws(models, sel, len(fixed), B, n_prior)
     n = len(sel) - n_prior
     p_vals, ok = [], []
     for j, m in enumerate(cands, start=1):
