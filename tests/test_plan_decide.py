@@ -136,6 +136,22 @@ def test_open_hypotheses_reads_unresolved_channels_and_near_threshold_candidates
     assert nt.h0 == ("sting_motion", "channel_delay:beam_V", "dry_friction")
 
 
+def test_why_not_names_the_gate_a_term_stopped_at():
+    from stingcal.plan.hypotheses import why_not
+
+    d = _diag()
+    assert why_not("channel_delay:beam_V", d) == "accepted, channel uncertain"
+    assert why_not("dry_friction", d) == "unresolved: x"  # the leave-one-out check
+    assert why_not("unbalance", d) == "lost its step to sting_damping"  # step 3: sting_damping's p is smaller
+    assert why_not("channel_delay:sting_V", d) == "lost its step to channel_delay:beam_V"
+    assert why_not("amplitude_damping", d) == "rejected: negative"
+    assert why_not("bridge_crosstalk:sting_V", d) == "not tested"
+    alone = {"findings": [], "unresolved": [],
+             "candidates_tested": [{"effect": "unbalance", "step": 1, "p_value": 0.004},
+                                   {"effect": "dry_friction", "step": 1, "p_value": 0.001, "rejected": "M_c = -1"}]}
+    assert why_not("unbalance", alone) == "not significant"  # the rejected candidate does not take the step
+
+
 def test_decided_reads_a_rerun():
     hs = {h.kind: h for h in open_hypotheses(_diag(), 2e-3, ("sting_motion",))}
     d = _diag()

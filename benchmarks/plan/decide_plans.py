@@ -105,6 +105,7 @@ def one_case(job: dict) -> dict:
                    planned=[{kk: v for kk, v in s.items() if kk != "recorded_at"} for s in specs[:k]])
         res = check_decide(st, h, specs[:k], job["repeats"], seed=job["seed"], make=truth_maker(raw))
         out["decided"] = res["decided"]
+        out["gates"] = res["gates"]  # where each term of the pair stopped in the reruns (hypotheses.why_not)
         out["right_rate"] = res["decided"][side] / res["repeats"]
         # the other pairs (a wrong term as H1): how often the records make the finder accept it
     except Exception as exc:  # noqa: BLE001 - a benchmark counts failures, it never stops at one
@@ -115,8 +116,12 @@ def one_case(job: dict) -> dict:
     return out
 
 
-def summary(path: Path) -> str:
-    rs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+def summary(path: Path, key: str = "predicted_power") -> str:
+    """The figures of one or more JSON-lines files (``path`` may be a list); ``key`` the prediction scored
+    (``predicted_power_f_test``: the F test alone, for the same records)."""
+    paths = path if isinstance(path, list) else [path]
+    rs = [json.loads(line) for p in paths for line in p.read_text().splitlines() if line.strip()]
+    rs = [dict(r, predicted_power=r[key]) if r.get("scored") and r.get(key) is not None else r for r in rs]
     lines = [f"cases run: {len(rs)}; tracebacks: {sum('traceback' in r for r in rs)}"]
     states: dict[str, int] = {}
     for r in rs:
@@ -163,10 +168,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", type=Path, default=Path("benchmarks/plan/decide_seed2.jsonl"))
     ap.add_argument("--start", type=int, default=0, help="begin at this case (appending to --out)")
-    ap.add_argument("--summary", type=Path, default=None, help="only print the figures of this JSON-lines file")
+    ap.add_argument("--summary", type=Path, nargs="+", default=None,
+                    help="only print the figures of these JSON-lines files (together)")
+    ap.add_argument("--key", default="predicted_power", help="the prediction the summary scores "
+                    "(predicted_power_f_test: the F test alone)")
     a = ap.parse_args(argv)
     if a.summary:
-        print(summary(a.summary))
+        print(summary(a.summary, a.key))
         return 0
     rng = np.random.default_rng(a.seed)
     effects = sorted(S50)

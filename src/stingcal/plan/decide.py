@@ -43,7 +43,7 @@ from ..formats import Campaign, ModelInfo, RunHeader, RunRecord
 from ..model import G_ACCEL_FPS2, Body
 from ..simulator.records import Bridges, Effects, simulate_record
 from .decision import StepModel, step_power
-from .hypotheses import Hypothesis, _step_of, channel_power, decided, nested_power, open_hypotheses
+from .hypotheses import Hypothesis, _step_of, channel_power, decided, nested_power, open_hypotheses, why_not
 from .records import _dynamics
 
 __all__ = ["RATIOS", "DecidePlan", "record_specs", "candidate_specs", "simulate_specs", "samples_noncentrality",
@@ -541,9 +541,15 @@ def check_decide(state: dict[str, Any], h: Hypothesis, specs: list[dict[str, Any
             return simulate_specs(truth, sp, model, camp.rig.rig_id, camp.rig.sting_gage_instrumented, rng)
 
     counts = {"H1": 0, "H0": 0, "open": 0}
+    gates: dict[str, dict[str, int]] = {}
     for i in range(repeats):
         new = make(specs, np.random.default_rng([seed, 11, i]))
         d = diagnose_campaign(replace(camp, runs=list(camp.runs) + new), state["baseline"], state["alpha"],
-                              constants=state["constants"])
-        counts[decided(h, d.to_dict())] += 1
-    return {"repeats": repeats, "decided": counts, "decided_H1_rate": counts["H1"] / max(repeats, 1)}
+                              constants=state["constants"]).to_dict()
+        counts[decided(h, d)] += 1
+        for t in filter(None, (h.term, h.rival)):
+            g = gates.setdefault(t, {})
+            w = why_not(t, d)
+            g[w] = g.get(w, 0) + 1
+    return {"repeats": repeats, "decided": counts, "decided_H1_rate": counts["H1"] / max(repeats, 1),
+            "gates": gates}

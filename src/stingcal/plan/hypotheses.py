@@ -34,7 +34,7 @@ import scipy.stats
 from ..discrepancy.results import _records_refs
 
 __all__ = ["Hypothesis", "NEAR_P", "CHANNEL_MARGIN", "open_hypotheses", "nested_power", "channel_power",
-           "decided"]
+           "decided", "why_not"]
 
 #: a failed-step candidate with a p value below this is "just below threshold"
 NEAR_P = 0.05
@@ -190,3 +190,31 @@ def decided(h: Hypothesis, diag: dict[str, Any]) -> str:
         if f is not None and not (f.get("where") or {}).get("alternatives"):
             return side
     return "open"
+
+
+def why_not(term: str, diag: dict[str, Any]) -> str:
+    """Which of the finder's gates ``term`` stopped at in a diagnosis (``to_dict`` form): ``"accepted"``,
+    ``"accepted, channel uncertain"``, ``"unresolved: ..."`` (the leave-one-out check), ``"rejected: ..."`` (the
+    sign or size check), ``"lost its step to X"`` (another admissible candidate had the smaller p),
+    ``"not significant"`` (the smallest p of its last step, yet not taken: above the step's level) or
+    ``"not tested"``."""
+    found = {f.get("term") or f["effect"]: f for f in diag.get("findings") or []}
+    if term in found:
+        return "accepted" + (", channel uncertain" if (found[term].get("where") or {}).get("alternatives") else "")
+    for f in diag.get("unresolved") or []:
+        if (f.get("term") or f["effect"]) == term:
+            return str(f.get("status") or "unresolved")
+    tested = list(diag.get("candidates_tested") or [])
+    eff, _, ch = term.partition(":")
+    mine = [t for t in tested if t.get("effect") == eff and (t.get("channel") or "") == ch and t.get("step")]
+    if not mine:
+        return "not tested"
+    last = max(mine, key=lambda t: t["step"])
+    if last.get("rejected"):
+        return "rejected: " + str(last["rejected"]).split(":")[0]
+    rivals = [t for t in tested if t.get("step") == last["step"] and not t.get("rejected")
+              and t.get("p_value", 1.0) < last.get("p_value", 1.0)]
+    if rivals:
+        best = min(rivals, key=lambda t: t["p_value"])
+        return "lost its step to " + best["effect"] + (f":{best['channel']}" if best.get("channel") else "")
+    return "not significant"
