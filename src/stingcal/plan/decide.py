@@ -252,16 +252,13 @@ def _lin_at(items: list[Any], c: Constants, effects: tuple[str, ...], src: str, 
     return _Lin(r, J, idx, np.arange(n_rec, len(r)))
 
 
-#: candidate twins already simulated, by truth (a plan simulates each side's candidates once)
-_TWINS: dict[tuple, tuple[list[Any], list[Any]]] = {}
-
-
 def _cand_twins(campaign: Campaign, c: Constants, truth: _Truth, cands: list[dict[str, Any]], seed: int,
-                model: ModelInfo) -> tuple[list[Any], list[Any]]:
+                model: ModelInfo, cache: dict | None = None) -> tuple[list[Any], list[Any]]:
     """The candidate records simulated on ``truth``: once with noise (their demodulation covariance) and noise-free
-    (each with its noisy twin's covariance)."""
-    key = (id(campaign), repr(truth), tuple(s["run_id"] for s in cands), seed)
-    if key not in _TWINS:
+    (each with its noisy twin's covariance).  ``cache``: one plan's twins by truth (each simulated once)."""
+    cache = {} if cache is None else cache
+    key = repr(truth)
+    if key not in cache:
         gage = bool(campaign.rig.sting_gage_instrumented) if campaign.rig else True
         rig_id = campaign.rig.rig_id if campaign.rig else ""
         noisy = _record_items(replace(campaign, runs=simulate_specs(truth, cands, model, rig_id, gage,
@@ -270,9 +267,8 @@ def _cand_twins(campaign: Campaign, c: Constants, truth: _Truth, cands: list[dic
                               like=noisy)
         clean = [replace(b, cov=a.cov, sting_pole=b.sting_pole if a.sting_pole is not None else None, sting_L=a.sting_L)
                  for a, b in zip(noisy, clean)]
-        _TWINS.clear()  # keep one plan's twins only
-        _TWINS[key] = (noisy, clean)
-    return _TWINS[key]
+        cache[key] = (noisy, clean)
+    return cache[key]
 
 
 @dataclass
@@ -287,7 +283,8 @@ class _Side:
 
 
 def _side(campaign: Campaign, items: list[Any], c: Constants, src: str, true_eff: tuple[str, ...],
-          test_eff: tuple[str, ...], fits: dict, cands: list[dict[str, Any]], seed: int) -> _Side:
+          test_eff: tuple[str, ...], fits: dict, cands: list[dict[str, Any]], seed: int,
+          cache: dict | None = None) -> _Side:
     """Simulate the twin of ``true_eff`` at its estimates and linearise both models over it."""
     f_true, _ = fits[true_eff]
     f_test, W_test = fits[test_eff]
@@ -296,7 +293,7 @@ def _side(campaign: Campaign, items: list[Any], c: Constants, src: str, true_eff
     gage = bool(campaign.rig.sting_gage_instrumented) if campaign.rig else True
     rig_id = campaign.rig.rig_id if campaign.rig else ""
     twin_runs = simulate_specs(truth, record_specs(items, c), model, rig_id, gage, None)
-    cand_noisy, cand_clean = _cand_twins(campaign, c, truth, cands, seed, model)
+    cand_noisy, cand_clean = _cand_twins(campaign, c, truth, cands, seed, model, cache)
     twin = _record_items(replace(campaign, runs=twin_runs), c, like=items)
     noisy_all = list(items) + cand_noisy
     clean_all = [replace(b, cov=a.cov, sting_pole=b.sting_pole if a.sting_pole is not None else None, sting_L=a.sting_L)
@@ -352,7 +349,8 @@ class _Step:
 
 
 def _step(campaign: Campaign, items: list[Any], c: Constants, src: str, h: Hypothesis, diag: dict[str, Any],
-          fits: dict, cands: list[dict[str, Any]], sides: tuple[str, ...], seed: int) -> _Step:
+          fits: dict, cands: list[dict[str, Any]], sides: tuple[str, ...], seed: int, cache: dict | None = None
+          ) -> _Step:
     """Fit the step's base, the pair's term and its rivals to the existing records with the base's whitening (the
     finder's step), simulate the candidates on each true side at its estimates and linearise every model there."""
     base = tuple(e for e in h.h1 if e != h.term)
@@ -375,7 +373,7 @@ def _step(campaign: Campaign, items: list[Any], c: Constants, src: str, h: Hypot
         # the true side's twins at its estimates (the same as the noncentrality's, simulated once)
         eff_true = h.h1 if side == "H1" else h.h0
         noisy, clean = _cand_twins(campaign, c, _truth(c, eff_true, fits[eff_true][0].params), cands, seed,
-                                   campaign.model_for(items[0].record))
+                                   campaign.model_for(items[0].record), cache)
         W = list(W_E) + _whitening(noisy, c, base, src, _x_for(f_base, base, noisy, c, rows), rows)
         every = list(items) + clean
         models: dict[str, StepModel] = {}
@@ -427,6 +425,7 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
     src = _sting_source(campaign, c)
     fits: dict[tuple[str, ...], Any] = {}
     cands: list[dict[str, Any]] = []
+    twins: dict = {}  # the candidates simulated per truth, once per plan
     pairs, planned = [], []
     for h in hyps:
         for eff in (h.h0, h.h1):
@@ -435,9 +434,9 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
         if not cands:
             p1 = fits[h.h1][0].params
             cands = candidate_specs(items, c, math.sqrt(-p1.get("cal:M_theta_f", c.M_theta_f) / p1["I_y"]))
-        sides = {"H1": _side(campaign, items, c, src, h.h1, h.h0, fits, cands, seed)}
+        sides = {"H1": _side(campaign, items, c, src, h.h1, h.h0, fits, cands, seed, twins)}
         if h.kind == "channel":
-            sides["H0"] = _side(campaign, items, c, src, h.h0, h.h1, fits, cands, seed)
+            sides["H0"] = _side(campaign, items, c, src, h.h0, h.h1, fits, cands, seed, twins)
         f1 = fits[h.h1][0]
         p = max(f1.k - fits[h.h0][0].k, 1)
         n_ex = len(items)
@@ -451,7 +450,7 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
         def lam_of(s: str, chosen: list[int]) -> float:
             return shrink[s] * sides[s].lam(chosen)
 
-        step = _step(campaign, items, c, src, h, diag, fits, cands, tuple(sides), seed)
+        step = _step(campaign, items, c, src, h, diag, fits, cands, tuple(sides), seed, twins)
 
         def f_test(chosen: list[int]) -> dict[str, float]:
             extra = sum(len(sides["H1"].own.idx[k]) for k in chosen if k >= n_ex)
