@@ -225,3 +225,21 @@ def test_records_candidates_are_made_when_the_tare_put_the_tip_inertia_just_belo
     dyn = _dynamics(c, model)
     assert dyn.sting is not None and dyn.sting.J_t == 1e-3 and dyn.sting.m_t == 0.0
     assert _dynamics(replace(c, J_t=0.02), model).sting.J_t == 0.02
+
+
+def test_a_records_plan_above_omega_nf_says_when_the_tare_cannot_see_the_stings_second_mode():
+    # two of 50 random rigs scattered 4.5 times the prediction: I_y plans at 1.25 and 1.5 omega_nf on tares
+    # without sting_mode (benchmarks/plan/records_plans.py); the plan must say so beside its number
+    from dataclasses import replace
+
+    from stingcal.constants import Constants
+    from stingcal.plan.records import unseen_sting_mode
+
+    c = Constants(K_b=1.0, K_f=0.008, M_theta_f=-1000.0, I_y=0.3, dz_dF=-1e-4, dtheta_s_dM=5e-5)
+    above, below = [{"run_id": "PLAN-V05", "frequency_ratio": 1.5}], [{"run_id": "PLAN-V01", "frequency_ratio": 0.8}]
+    (msg,) = unseen_sting_mode(above, c, ())
+    assert "PLAN-V05" in msg and "sting_mode" in msg
+    assert unseen_sting_mode(below, c, ()) == []
+    assert unseen_sting_mode(above + [{"run_id": "PLAN-V07", "frequency_ratio": None}], c, ("sting_mode",)) == []
+    assert unseen_sting_mode(above, replace(c, J_t=0.01), ()) == []
+    assert unseen_sting_mode(above, replace(c, dz_dF=0.0, dtheta_s_dM=0.0), ()) == []  # a rigid sting has none

@@ -29,7 +29,7 @@ from ..simulator.records import Bridges, simulate_record
 from ..tare import tare_from_records
 
 __all__ = ["RecordsPlan", "FREQUENCY_RATIOS", "records_share", "candidate_records", "plan_records",
-           "simulate_records_plan"]
+           "simulate_records_plan", "unseen_sting_mode"]
 
 #: forced records' candidate frequencies, as a ratio of the vacuum mode ``omega_nf``
 FREQUENCY_RATIOS = (0.6, 0.8, 0.9, 1.1, 1.25, 1.5)
@@ -180,8 +180,23 @@ def plan_records(records: list[RunRecord], models: list[ModelInfo], cal: Constan
             ({**desc, "run_id": desc["run_id"] + "b"}, replace(rec, header=replace(rec.header, run_id=rec.header.run_id + "b")))]
     notes = ["candidates are vacuum records at the existing records' amplitude, duration and noise; the unbalance "
              "weight is not varied (the model's mass properties are the rig's)"]
+    notes += unseen_sting_mode(chosen, c, terms)
     return RecordsPlan(target, unit, value, math.sqrt(v0 + var_fixed), math.sqrt(v + var_fixed), math.sqrt(v0),
                        math.sqrt(v), math.sqrt(var_fixed), chosen, notes)
+
+
+def unseen_sting_mode(chosen: list[dict[str, Any]], c: Constants, terms: tuple[str, ...]) -> list[str]:
+    """A warning when forced records above ``omega_nf`` are planned on a moving sting whose tip inertia the tare
+    did not fit: the sting's second mode is not in the model the prediction is made with, and a record near it
+    scatters more than predicted (4.5 times on two of 50 random rigs, ``benchmarks/plan/records_plans.py``)."""
+    above = [d["run_id"] for d in chosen if d.get("frequency_ratio") and d["frequency_ratio"] > 1.0]
+    moving = bool(c.dz_dF or c.dtheta_s_dM)
+    if not above or not moving or "sting_mode" in terms or c.J_t > 0:
+        return []
+    return [f"{', '.join(above)} above omega_nf on a sting whose tip inertia the tare did not determine (no "
+            "sting_mode): the sting's second mode is outside the model these predictions use, and a record near "
+            "it can scatter several times more than predicted; prefer records below omega_nf, or fit sting_mode "
+            "first"]
 
 
 def simulate_records_plan(records: list[RunRecord], models: list[ModelInfo], cal: Constants, c: Constants,
