@@ -254,31 +254,54 @@ def _phasors(it: _Rec) -> tuple[complex, dict[str, complex]]:
 _CTX_ARRAYS = ("m", "x_cg", "q", "area", "length", "normal_load", "axial_load", "F_N_alpha")
 
 
-def _tare_rows_stacked(items: list[_Rec], cc: Any, terms: tuple[str, ...], pp: dict[str, Any], p: dict[str, Any],
-                       src: str, whiten: list[np.ndarray] | None, n: int) -> list[np.ndarray]:
-    """The tare rows of :func:`_residuals` for a matrix of parameter vectors (``n`` of them) and terms that
-    act through the constants alone: the records of one technique, channels and flow evaluated as one array
-    (a record per row, a parameter vector per column), each entry by the same elementwise operations as the
-    record alone.  Returns each record's whitened 2 x n rows, in the records' order."""
-    groups: dict[tuple, list[int]] = {}
+#: :func:`_tare_rows_stacked`'s groups of records and their arrays, by the records' and weights' identities
+#: (both kept, so that their ids are not reused)
+_GROUPS: dict[tuple, tuple[list[Any], list[tuple]]] = {}
+
+
+def _groups(items: list[_Rec], whiten: list[np.ndarray] | None) -> list[tuple]:
+    """The records of one technique, channels and flow: their indices, ``s``, phasors, run context with a
+    record per row, damper runs and stacked weights (what :func:`_tare_rows_stacked` evaluates as one)."""
+    keep = list(items) + list(whiten or [])
+    key = (tuple(map(id, items)), tuple(map(id, whiten)) if whiten is not None else None)
+    hit = _GROUPS.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit[0], keep)):
+        return hit[1]
+    by: dict[tuple, list[int]] = {}
     for k, it in enumerate(items):
-        groups.setdefault((it.technique, it.channels, it.ctx.V, it.ctx.alpha_m, it.ctx.plane), []).append(k)
-    rows: list[np.ndarray] = [np.empty(0)] * len(items)
-    for ks in groups.values():
+        by.setdefault((it.technique, it.channels, it.ctx.V, it.ctx.alpha_m, it.ctx.plane), []).append(k)
+    out = []
+    for ks in by.values():
         its = [items[k] for k in ks]
         col = lambda v: np.array(v)[:, None]  # noqa: E731 - one value per record, a column
         s = col([complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1]) for it in its])
         ph = {ch: col([complex(it.xd[2 + 2 * i], it.xd[3 + 2 * i]) for it in its])
               for i, ch in enumerate(its[0].channels)}
         ctx = replace(its[0].ctx, **{f: col([getattr(it.ctx, f) for it in its]) for f in _CTX_ARRAYS})
-        C_k = np.zeros((len(its), n))
-        for j, it in enumerate(its):
-            if it.damper is not None:
-                C_k[j] = p[f"C_{it.run_id}"]
-        e = np.broadcast_to(tare_residual(evaluate(s, ph, cc, ctx, terms, pp, None, src), cc, C_k), (len(its), n))
+        damped = [(j, f"C_{it.run_id}") for j, it in enumerate(its) if it.damper is not None]
+        W = np.stack([whiten[k] for k in ks]) if whiten is not None else None
+        out.append((ks, s, ph, ctx, damped, W))
+    if len(_GROUPS) > 256:
+        _GROUPS.clear()
+    _GROUPS[key] = (keep, out)
+    return out
+
+
+def _tare_rows_stacked(items: list[_Rec], cc: Any, terms: tuple[str, ...], pp: dict[str, Any], p: dict[str, Any],
+                       src: str, whiten: list[np.ndarray] | None, n: int) -> list[np.ndarray]:
+    """The tare rows of :func:`_residuals` for a matrix of parameter vectors (``n`` of them) and terms that
+    act through the constants alone: the records of one technique, channels and flow evaluated as one array
+    (a record per row, a parameter vector per column), each entry by the same elementwise operations as the
+    record alone.  Returns each record's whitened 2 x n rows, in the records' order."""
+    rows: list[np.ndarray] = [np.empty(0)] * len(items)
+    for ks, s, ph, ctx, damped, W in _groups(items, whiten):
+        C_k = np.zeros((len(ks), n))
+        for j, name in damped:
+            C_k[j] = p[name]
+        e = np.broadcast_to(tare_residual(evaluate(s, ph, cc, ctx, terms, pp, None, src), cc, C_k), (len(ks), n))
         r = np.stack([e.real, e.imag], axis=1)  # records x 2 x n
-        if whiten is not None:
-            r = np.stack([whiten[k] for k in ks]) @ r
+        if W is not None:
+            r = W @ r
         for j, k in enumerate(ks):
             rows[k] = r[j]
     return rows
