@@ -188,3 +188,27 @@ def test_drift_term_confounded_with_load_order_is_refused():
     from stingcal.calibration import extend_models
     with pytest.raises(RankDeficientError, match=r"cannot separate .*almost a linear combination.*randomised"):
         calibrate(ss, extend_models({"flexure_stiffness": ["time_s"]}))
+
+
+def test_each_constant_names_the_regressions_it_comes_from_and_the_stored_version_keeps_them():
+    # the intervals' effective dof counts one regression's constants as one source (numerics.effective_dof):
+    # which session measures what is the bench procedure's (physics.md: the beam session gives K_b, the
+    # flexure-angle session K_f, the stiffness session M_theta_f in volts, hence with K_f; the dial gage and
+    # inclinometer the deflection constants)
+    from stingcal.store.versions import calibration_constants
+
+    cs = calibrate(sessions(np.random.default_rng(3)))
+    want = {"K_b": ("beam:beam_V",), "K_f": ("flexure_angle:flexure_V",), "K_s": ("sting:sting_V",),
+            "dz_dF": ("sting:z_ft",), "dtheta_s_dM": ("sting:theta_s_rad",),
+            "M_theta_f": ("flexure_stiffness:applied_moment_ftlb", "flexure_angle:flexure_V")}
+    for name, regs in want.items():
+        assert cs.estimate(name).regressions == regs, name
+    d = cs.to_dict()["constants"]
+
+    class Version:  # what the store keeps of a calibration version: its constants' JSON and covariance
+        constants = d
+        covariance = {"names": list(cs.names), "matrix": cs.cov.tolist()}
+        terms = None
+
+    c = calibration_constants(Version())
+    assert c.regressions["dz_dF"] == ("sting:z_ft",) and c.regressions["M_theta_f"] == want["M_theta_f"]
