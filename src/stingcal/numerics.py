@@ -99,8 +99,14 @@ def effective_dof(J: np.ndarray, cov: np.ndarray, nu: np.ndarray, var: np.ndarra
     if len(idx):
         linked = np.abs(cov[np.ix_(idx, idx)] / np.outer(sd[idx], sd[idx])) > 1e-12
         if sources is not None:
-            labels = [set(sources[i]) for i in idx.tolist()]
-            linked |= np.array([[bool(a & b) for b in labels] for a in labels], dtype=bool)
+            names = sorted({lab for i in idx.tolist() for lab in sources[i]})
+            if names:
+                col = {lab: j for j, lab in enumerate(names)}
+                M = np.zeros((len(idx), len(names)))  # input x regression incidence
+                for row, i in enumerate(idx.tolist()):
+                    for lab in sources[i]:
+                        M[row, col[lab]] = 1.0
+                linked |= (M @ M.T) > 0
         group = _connected_groups(linked)
         for g in np.unique(group):
             members = idx[group == g]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from typing import Mapping
+from typing import Callable, Mapping
 
 import numpy as np
 import scipy.optimize
@@ -46,7 +46,8 @@ def _fit_default_tip_inertia(items: list[_Item], c: Constants, sting: str, sourc
     return replace(tf, notes=tf.notes + (note,))
 
 
-def _record_solve(fun, z0: np.ndarray, max_iter: int = 40) -> tuple[np.ndarray, np.ndarray]:
+def _record_solve(fun: Callable[[np.ndarray], np.ndarray], z0: np.ndarray, max_iter: int = 40
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """One record's ``I_y`` (and damper damping) by Gauss-Newton steps from ``z0``: 1 or 2 unknowns in the
     record's two whitened equations, from a start near the solution (the joint fit's values, or this record's
     own solution with one constant nudged by 1e-6 of itself).  Returns the solution and the Jacobian there
