@@ -87,6 +87,9 @@ def effective_dof(J: np.ndarray, cov: np.ndarray, nu: np.ndarray, var: np.ndarra
     -------
     (m,) effective dof (``inf`` when no finite-dof input contributes)
     """
+    # deferred for start-up time: scipy.sparse, which no other helper here needs (0.6 s to import)
+    from scipy.sparse.csgraph import connected_components
+
     J = np.atleast_2d(np.asarray(J, dtype=float))
     cov = np.asarray(cov, dtype=float)
     nu = np.asarray(nu, dtype=float)
@@ -107,7 +110,7 @@ def effective_dof(J: np.ndarray, cov: np.ndarray, nu: np.ndarray, var: np.ndarra
                     for lab in sources[i]:
                         M[row, col[lab]] = 1.0
                 linked |= (M @ M.T) > 0
-        group = _connected_groups(linked)
+        _, group = connected_components(linked, directed=False)
         for g in np.unique(group):
             members = idx[group == g]
             Jg = J[:, members]
@@ -119,20 +122,3 @@ def effective_dof(J: np.ndarray, cov: np.ndarray, nu: np.ndarray, var: np.ndarra
             denom += np.where(ok, u2**2 / np.where(ok, nu_g, 1.0), 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(denom > 0, var**2 / np.where(denom > 0, denom, 1.0), np.inf)
-
-
-def _connected_groups(linked: np.ndarray) -> np.ndarray:
-    """Label of each node's connected group in a symmetric boolean adjacency matrix."""
-    n = linked.shape[0]
-    label = np.full(n, -1)
-    for start in range(n):
-        if label[start] >= 0:
-            continue
-        stack = [start]
-        label[start] = start
-        while stack:
-            i = stack.pop()
-            for j in np.nonzero(linked[i] & (label < 0))[0].tolist():
-                label[j] = start
-                stack.append(j)
-    return label

@@ -305,6 +305,10 @@ def _joint_parameters(fit: _RecFit, items: list[_Rec], cal_names: tuple[str, ...
     return {"names": [n for _, n in own], "values": [float(fit.x[i]) for i in idx], "covariance": cov.tolist()}
 
 
+#: whitened RSS margin by which the same effect on two channels must differ for the finder to name one
+CHANNEL_MARGIN = 4.0
+
+
 def _note_rival_channels(finding: Finding, e: str, f: _RecFit, rivals: list[tuple]) -> None:
     """Say so in ``finding.where`` when the same effect on another channel fits nearly as well.
 
@@ -316,7 +320,7 @@ def _note_rival_channels(finding: Finding, e: str, f: _RecFit, rivals: list[tupl
     if not ch:
         return
     close = [{"channel": r[2].partition(":")[2], "rss_excess": float(r[3].rss - f.rss)} for r in rivals
-             if r[2].partition(":")[0] == eff and r[2] != e and r[3].rss - f.rss < 4.0]
+             if r[2].partition(":")[0] == eff and r[2] != e and r[3].rss - f.rss < CHANNEL_MARGIN]
     if close:
         finding.where["alternatives"] = close
         finding.where["detail"] += ("; the same effect on " + ", ".join(c["channel"] for c in close)

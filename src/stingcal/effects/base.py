@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Mapping
 
-__all__ = ["Parameter", "RigLimits", "inadmissible", "RecordInfo", "Effect", "split_ref"]
+__all__ = ["Parameter", "RigLimits", "SIGN_SIGMAS", "inadmissible", "RecordInfo", "Effect", "split_ref"]
 
 
 @dataclass(frozen=True)
@@ -85,8 +85,13 @@ class RigLimits:
     pendulum_stiffness_ftlb_per_rad: float = math.inf
 
 
+#: standard errors by which a fitted parameter may stray to the sign physics rules out (or beyond its rig
+#: limit) before its term is inadmissible
+SIGN_SIGMAS = 2.0
+
+
 def inadmissible(params: tuple[Parameter, ...], values: Mapping[str, float], stderrs: Mapping[str, float],
-                 limits: RigLimits, sign_sigmas: float = 2.0) -> list[str]:
+                 limits: RigLimits, sign_sigmas: float = SIGN_SIGMAS) -> list[str]:
     """Why a fitted term is not physical, one reason per parameter (empty: admissible).
 
     A parameter is rejected when its standard error is infinite or undefined (the data do not determine

@@ -27,6 +27,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.stats
 
+from ..discrepancy.records_scope import CHANNEL_MARGIN
+from ..effects.base import SIGN_SIGMAS
+
 __all__ = ["StepModel", "step_power"]
 
 
@@ -87,7 +90,7 @@ def _draws(models: list[StepModel], sel: np.ndarray, n_old: int, B_noise: np.nda
 
 def step_power(base: StepModel, cands: list[StepModel], truth: StepModel, fixed: np.ndarray, idx: list[np.ndarray],
                chosen: list[int], n_prior: int, level: float, decide: str, rival: str = "",
-               margin: float = 4.0, z_x: np.ndarray | None = None, z_e: list[np.ndarray] | None = None,
+               margin: float = CHANNEL_MARGIN, z_x: np.ndarray | None = None, z_e: list[np.ndarray] | None = None,
                estimates: dict[str, np.ndarray] | None = None) -> float:
     """The fraction of draws in which the finder's step, with the records ``chosen`` added, decides ``decide``.
 
@@ -142,7 +145,7 @@ def step_power(base: StepModel, cands: list[StepModel], truth: StepModel, fixed:
         est = (estimates or {}).get(m.term)
         for i, (_, sign) in enumerate(m.signs):
             v = (est[i] if est is not None else 0.0) + vals[j][i]
-            good &= ~(sign * v < -2.0 * ses[j][i])
+            good &= ~(sign * v < -SIGN_SIGMAS * ses[j][i])  # effects.base.inadmissible's sign rule
         ok.append(good)
     P = np.where(np.array(ok), np.array(p_vals), np.inf)
     win = np.argmin(P, axis=0)

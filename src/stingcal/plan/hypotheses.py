@@ -31,6 +31,7 @@ from typing import Any
 
 import scipy.stats
 
+from ..discrepancy.records_scope import CHANNEL_MARGIN
 from ..discrepancy.results import _records_refs
 
 __all__ = ["Hypothesis", "NEAR_P", "CHANNEL_MARGIN", "open_hypotheses", "nested_power", "channel_power",
@@ -38,8 +39,6 @@ __all__ = ["Hypothesis", "NEAR_P", "CHANNEL_MARGIN", "open_hypotheses", "nested_
 
 #: a failed-step candidate with a p value below this is "just below threshold"
 NEAR_P = 0.05
-#: whitened RSS margin by which the finder tells two channels apart (records_scope._note_rival_channels)
-CHANNEL_MARGIN = 4.0
 
 
 @dataclass

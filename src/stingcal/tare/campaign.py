@@ -38,8 +38,7 @@ def calibration_constants(calset: CalibrationSet | Constants) -> Constants:
             raise FitError(f"the calibration has no {need}: a tare needs beam, flexure_angle and "
                            "flexure_stiffness sessions")
     dof = {n: float(calset.dof[calset.names.index(n)]) for n in keep} if calset.dof else {}
-    regs = ({n: tuple(calset.regressions[calset.names.index(n)]) for n in keep}
-            if getattr(calset, "regressions", ()) else {})
+    regs = {n: tuple(calset.regressions[calset.names.index(n)]) for n in keep} if calset.regressions else {}
     return Constants(I_y=0.0, **kw, terms=terms, params={n: calset.value(n) for n in rec_params},
                      cov=calset.cov[np.ix_(idx, idx)], cov_names=tuple(keep), dof=dof, regressions=regs)
 
