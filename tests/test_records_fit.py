@@ -150,3 +150,23 @@ def test_a_bridge_nonlinearity_is_differenced_one_column_at_a_time():
     """Its local slope's fixed point takes numbers: the records' fit must not hand it a parameter matrix."""
     assert not rf.takes_arrays(EFFECTS + ("bridge_nonlinearity:beam",))
     assert not rf.takes_arrays(EFFECTS + ("generic:cubic_spring",))
+
+
+def test_a_fold_fit_without_restarts_solves_once_from_its_start(ungaged, monkeypatch):
+    """``restarts=False`` (the leave-one-out folds, warm-started from the fit to every record): one solve from
+    the start, where the same fit with restarts also tries the cold start and four other compliances once
+    it stays above 4 per degree of freedom (here: 3 evaluations from a start far from the optimum)."""
+    items, c, src, x = ungaged
+    W = [np.eye(2)] * len(items)
+    lay = rf._layout(EFFECTS, items, rf._prior_of(c).names, False)
+    start = {n: v for (n, _, _), v in zip(lay, rf._start_vector(lay, c, None))}
+    start["sting_G11"] *= 50.0
+    calls = []
+    solve = rf.scipy.optimize.least_squares
+    monkeypatch.setattr(rf.scipy.optimize, "least_squares", lambda *a, **k: calls.append(1) or solve(*a, **k))
+    fit = rf._fit_records(items, c, EFFECTS, src, W, False, start, max_nfev=3, restarts=False)
+    assert len(calls) == 1
+    assert fit.rss / max(fit.n - fit.k, 1) > 4.0  # the restarts' condition holds: only the flag stops them
+    calls.clear()
+    rf._fit_records(items, c, EFFECTS, src, W, False, start, max_nfev=3)
+    assert len(calls) == 6  # warm, cold and four compliances

@@ -203,7 +203,8 @@ def _residuals(x: np.ndarray, items: list[_Rec], c: Constants, effects: tuple[st
     # the terms whose hooks act (the others' hooks add nothing: leaving them out changes no digit)
     terms = _acting(terms)
     out: list[np.ndarray] = []
-    if np.ndim(x) == 2 and not terms and not any(it.dK or it.dC for it in items):
+    if np.ndim(x) == 2 and not any(it.dK or it.dC for it in items):
+        # a matrix reaches here only with terms whose hooks take arrays (takes_arrays): stack the records
         out += _tare_rows_stacked(items, cc, terms, pp, p, src, whiten, np.shape(x)[1])
     for k, it in enumerate(items if not out else ()):
         s, ph = _phasors(it)
@@ -269,7 +270,9 @@ def _groups(items: list[_Rec], whiten: list[np.ndarray] | None) -> list[tuple]:
         return hit[1]
     by: dict[tuple, list[int]] = {}
     for k, it in enumerate(items):
-        by.setdefault((it.technique, it.channels, it.ctx.V, it.ctx.alpha_m, it.ctx.plane), []).append(k)
+        # the channels whose means the record carries are part of the group (a term's hook asks for them)
+        means = tuple(sorted(it.info.means_V)) if it.info is not None else ()
+        by.setdefault((it.technique, it.channels, it.ctx.V, it.ctx.alpha_m, it.ctx.plane, means), []).append(k)
     out = []
     for ks in by.values():
         its = [items[k] for k in ks]
@@ -280,25 +283,37 @@ def _groups(items: list[_Rec], whiten: list[np.ndarray] | None) -> list[tuple]:
         ctx = replace(its[0].ctx, **{f: col([getattr(it.ctx, f) for it in its]) for f in _CTX_ARRAYS})
         damped = [(j, f"C_{it.run_id}") for j, it in enumerate(its) if it.damper is not None]
         W = np.stack([whiten[k] for k in ks]) if whiten is not None else None
-        out.append((ks, s, ph, ctx, damped, W))
+        out.append((ks, s, ph, ctx, damped, W, _stacked_info([it.info or RecordInfo() for it in its])))
     if len(_GROUPS) > 256:
         _GROUPS.clear()
     _GROUPS[key] = (keep, out)
     return out
 
 
+def _stacked_info(infos: list[RecordInfo]) -> RecordInfo:
+    """The records' :class:`RecordInfo` as one, each field a column with a record per row (the terms' hooks
+    broadcast it against a parameter vector per column, as they do a record's number)."""
+    col = lambda v: np.array(v, dtype=float)[:, None]  # noqa: E731 - one value per record, a column
+    return RecordInfo(relay_gains=(col([i.relay_gains[0] for i in infos]), col([i.relay_gains[1] for i in infos])),
+                      square_gains=(col([i.square_gains[0] for i in infos]),
+                                    col([i.square_gains[1] for i in infos])),
+                      means_V={ch: col([i.means_V[ch] for i in infos]) for ch in infos[0].means_V},
+                      amplitude_rad=col([i.amplitude_rad for i in infos]),
+                      omega_rad_per_s=col([i.omega_rad_per_s for i in infos]))
+
+
 def _tare_rows_stacked(items: list[_Rec], cc: Any, terms: tuple[str, ...], pp: dict[str, Any], p: dict[str, Any],
                        src: str, whiten: list[np.ndarray] | None, n: int) -> list[np.ndarray]:
-    """The tare rows of :func:`_residuals` for a matrix of parameter vectors (``n`` of them) and terms that
-    act through the constants alone: the records of one technique, channels and flow evaluated as one array
-    (a record per row, a parameter vector per column), each entry by the same elementwise operations as the
-    record alone.  Returns each record's whitened 2 x n rows, in the records' order."""
+    """The tare rows of :func:`_residuals` for a matrix of parameter vectors (``n`` of them) and terms whose
+    hooks take arrays: the records of one technique, channels and flow evaluated as one array (a record per
+    row, a parameter vector per column; their :class:`RecordInfo` stacked the same way), each entry by the
+    same elementwise operations as the record alone.  Returns each record's whitened 2 x n rows, in the records' order."""
     rows: list[np.ndarray] = [np.empty(0)] * len(items)
-    for ks, s, ph, ctx, damped, W in _groups(items, whiten):
+    for ks, s, ph, ctx, damped, W, info in _groups(items, whiten):
         C_k = np.zeros((len(ks), n))
         for j, name in damped:
             C_k[j] = p[name]
-        e = np.broadcast_to(tare_residual(evaluate(s, ph, cc, ctx, terms, pp, None, src), cc, C_k), (len(ks), n))
+        e = np.broadcast_to(tare_residual(evaluate(s, ph, cc, ctx, terms, pp, info, src), cc, C_k), (len(ks), n))
         r = np.stack([e.real, e.imag], axis=1)  # records x 2 x n
         if W is not None:
             r = W @ r
@@ -423,7 +438,7 @@ def _start_vector(lay: list[tuple[str, str, float]], c: Constants, start: dict[s
 
 def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
                  whiten: list[np.ndarray], sting_rows: bool = False, start: dict[str, float] | None = None,
-                 max_nfev: int = 1500, explore: bool = True) -> _RecFit:
+                 max_nfev: int = 1500, explore: bool = True, restarts: bool = True) -> _RecFit:
     """Least-squares fit of the records' tare equations with ``effects``; ``start`` warm-starts named parameters.
 
     A sting fitted from the records alone restarts at other compliances when the fit stays above the noise
@@ -431,6 +446,10 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
     pass ``explore=False`` for fits warm-started from a model on the same rows whose own restarts found no
     physical sting (an extension of it, or it on fewer records, searches the same valley from the same
     starts: in the slowest case 52 of 52 such restarts ended unphysical, each up to its evaluation limit).
+    ``restarts=False`` keeps the fit from ``start`` alone: the leave-one-out folds, warm-started from the fit
+    to every record whose own restarts chose the valley's basin (a fold's restarts from the same cold starts
+    search that valley again, each to its evaluation limit, when the model lacks an effect and its residual
+    stays above 4 per degree of freedom for that reason).
 
     The fit runs in units of each parameter's typical size (a calibration constant's: its bench
     standard deviation).  In raw units scipy's finite-difference step, absolute below 1, is 2 % of a
@@ -462,7 +481,7 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
 
     fit = solve(x0 / scale)
     dof = max(len(fit.fun) - len(x0), 1)
-    if start and float(fit.fun @ fit.fun) / dof > 4.0:
+    if restarts and start and float(fit.fun @ fit.fun) / dof > 4.0:
         # a warm start can sit in a local minimum: try the cold start too and keep the better fit
         cold = _start_vector(lay, c, None)
         if sting_rows:
@@ -470,7 +489,7 @@ def _fit_records(items: list[_Rec], c: Constants, effects: tuple[str, ...], stin
         fit2 = solve(cold / scale)
         if float(fit2.fun @ fit2.fun) < float(fit.fun @ fit.fun):
             fit = fit2
-    if "sting_motion:records" in effects and (float(fit.fun @ fit.fun) / dof > 4.0
+    if restarts and "sting_motion:records" in effects and (float(fit.fun @ fit.fun) / dof > 4.0
                                               or explore and not _physical_sting(dict(zip(names, scale * fit.x)))):
         # a sting fitted from the records alone: the tare equations leave a valley of (compliance, tip
         # mass, tip inertia) that the sting poles cut; from a point in the wrong part of it the fit stays

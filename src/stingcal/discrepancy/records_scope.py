@@ -414,9 +414,10 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
             # warm-started from the fit to every record, a fold's optimum is near: a capped fit reaches it (an
             # ill-conditioned sting-from-records fold crawled for 10 s toward digits the prediction never uses)
             fb = _fit_records(rest, c, effects, sting_src, wrest, rows, start, max_nfev=_LOO_NFEV,
-                              explore=_physical_sting(start))
-            fe = _fit_records(rest, c, effects + (e,), sting_src, wrest, rows, {**start, **(start_e or {})},
-                              max_nfev=_LOO_NFEV, explore=_physical_sting({**start, **(start_e or {})}))
+                              explore=_physical_sting(start), restarts=not _physical_sting(start))
+            se = {**start, **(start_e or {})}
+            fe = _fit_records(rest, c, effects + (e,), sting_src, wrest, rows, se, max_nfev=_LOO_NFEV,
+                              explore=_physical_sting(se), restarts=not _physical_sting(se))
         except (np.linalg.LinAlgError, ArithmeticError, ValueError, StingcalError):
             continue
         held = [items[k]]
