@@ -160,6 +160,26 @@ def test_strong_velocity_squared_damping_stays_stable_on_a_stiff_sting(t0):
     assert env[0] <= math.radians(2.0) * 1.001 and env[-1] < env[0]
 
 
+def test_quadratic_damping_beside_a_sting_mode_above_the_substeps_stays_bounded():
+    """A sting rotation mode at 4.4 kHz (tip inertia 1.2e-4 slug-ft^2) on a 1 kHz free record: with 8 substeps a
+    substep is half its period, the flexure rate's response to a held moment turns negative and the implicit
+    velocity-squared damping fed the motion (the record overflowed to inf). The substeps are refined until that
+    response is positive; truth: the same record sampled at 8 kHz (8 substeps resolve the mode there), to 0.5 %
+    of the release angle at every common sample (measured 0.32 %)."""
+    from stingcal.model import Body, RigDynamics, Sting
+    from conftest import PAPER_I_Y
+
+    EI = 29e6 * 144 * math.pi * (1.5 / 12) ** 4 / 64
+    dyn = RigDynamics(body=Body(I_y=PAPER_I_Y, m=0.6, x_cg=0.233 / 0.6), flexure=Flexure(-938.0, -0.04),
+                      sting=Sting.cantilever(2.4, EI, m_t=0.30, J_t=1.2e-4, d=0.5))
+    assert max(m.omega_n for m in modes(dyn)) / (2 * math.pi) > 4000.0
+    eff = Effects(quadratic_damping=0.02)
+    coarse = simulate_motion(dyn, np.arange(0, 2.0, 1e-3), "free", theta_0=0.05, effects=eff)
+    fine = simulate_motion(dyn, np.arange(0, 2.0, 1.25e-4), "free", theta_0=0.05, effects=eff)
+    assert np.all(np.isfinite(coarse.q))
+    assert np.max(np.abs(coarse.q[0] - fine.q[0][::8])) < 0.005 * 0.05
+
+
 def test_quadratic_damping_decays_faster_at_large_amplitude(paper_dyn, t0):
     rigid = paper_dyn.with_(sting=None, flexure=Flexure(-938.0, 0.0))
     _, mo = simulate_record(rigid, BR, header(t0, "free"), duration_s=4.0, amplitude_rad=0.05,
