@@ -228,3 +228,36 @@ def test_a_lag_standing_in_for_a_frequency_independent_loss_is_demoted_by_the_lo
     prop = d.unexplained[0]["proposal"]
     c = prop["parameters"]["damping c / omega (frequency-independent loss)"]
     assert abs(c["value"] - 2.604637919945995) < 3 * c["stderr"]
+
+
+def test_a_winner_whose_own_size_is_zero_within_its_errors_is_not_named():
+    """The Wald test of a step winner's own parameters (records_scope._size_unresolved): one parameter at
+    0.5 of its standard error is zero within its errors (the F test's fall was the other parameters moving);
+    at 3 standard errors it is a size. Two parameters each under 2 standard errors but jointly far from zero
+    (strongly correlated) are a size too: the joint test, not each parameter alone. A sting fitted from the
+    records is judged by its held-out records instead."""
+    from stingcal.discrepancy.records_fit import _RecFit
+    from stingcal.discrepancy.records_scope import _size_unresolved
+    from stingcal.effects import record_parameters_of
+
+    def fit(effects, x, cov):
+        return _RecFit(effects, np.array(x, float), np.array(cov, float), 0.0, 10, len(x), np.zeros(0))
+
+    base = [0.3, -0.04]
+    cov1 = np.diag([1e-6, 1e-6, 1e-4])  # M_c's standard error 0.01 ft-lb
+    note = _size_unresolved(fit(("dry_friction",), base + [0.005], cov1), "dry_friction", [], ())
+    assert note is not None and "M_c = 0.005 +- 0.01" in note and "zero within its errors" in note
+    assert _size_unresolved(fit(("dry_friction",), base + [0.03], cov1), "dry_friction", [], ()) is None
+    # bridge_nonlinearity:beam's records parameters: q_beam_V and zero_beam_V, correlation 0.995
+    assert len(record_parameters_of("bridge_nonlinearity:beam")) == 2
+    s1, s2, rho = 1.0, 1.0, 0.995
+    cov2 = np.zeros((4, 4))
+    cov2[:2, :2] = np.diag([1e-6, 1e-6])
+    cov2[2:, 2:] = [[s1 * s1, rho * s1 * s2], [rho * s1 * s2, s2 * s2]]
+    # each 1.5 se from zero, but along the direction the correlation leaves narrow: Wald chi2 about 450
+    x2 = base + [1.5, -1.5]
+    assert _size_unresolved(fit(("bridge_nonlinearity:beam",), x2, cov2), "bridge_nonlinearity:beam", [], ()) is None
+    x3 = base + [1.5, 1.5]  # along the wide direction: chi2 2.26 on 2 dof, zero within its errors
+    assert _size_unresolved(fit(("bridge_nonlinearity:beam",), x3, cov2), "bridge_nonlinearity:beam", [], ())
+    assert _size_unresolved(fit(("sting_motion:records",), base + [1e-9] * 5, np.eye(7)), "sting_motion:records",
+                            [], ()) is None

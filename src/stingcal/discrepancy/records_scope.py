@@ -84,7 +84,10 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         p, F, e, f = step[0]
         if p >= alpha / len(step):
             break
-        loo = _leave_one_out(items, c, cur.effects, e, sting_src, whiten, rows, cur.params, f.params)
+        size_note = _size_unresolved(f, e, items, _prior_of(c).names)
+        # a size zero within its errors is not named whatever the held-out records say: their check is not run
+        loo = ({"held_out_improved": False, "stable": True} if size_note else
+               _leave_one_out(items, c, cur.effects, e, sting_src, whiten, rows, cur.params, f.params))
         if moves((e,)):
             # the sting's motion is judged by what it predicts of held-out records, not by the stability of
             # five correlated parameters the tare equations leave in a valley until the sting poles join
@@ -106,12 +109,12 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         whiten = _whitening(items, c, f.effects, sting_src, f.x, new_rows)
         cur = _fit_records(items, c, f.effects, sting_src, whiten, new_rows, f.params)
         # rms_before/rms_after stay those of this step's fits (same rows, same weights): comparable
-        if loo["held_out_improved"] and loo["stable"]:
+        if loo["held_out_improved"] and loo["stable"] and not size_note:
             findings.append(finding)
             _second_look(unresolved, findings, items, c, cur, whiten, sting_src, finding.term)
         else:
-            finding.status = "unresolved: " + ("not stable across records" if not loo["stable"]
-                                               else "does not improve the held-out records")
+            finding.status = "unresolved: " + (size_note or ("not stable across records" if not loo["stable"]
+                                                             else "does not improve the held-out records"))
             unresolved.append(finding)
     unexplained = []
     dof = cur.n - cur.k
@@ -157,6 +160,8 @@ def _second_look(unresolved: list[Finding], findings: list[Finding], items: list
     now improve.  Promoted effects keep their place in the model (they were never taken out of it)."""
     for f in [u for u in unresolved if u.term in cur.effects and not u.where.get("sessions")]:
         base = tuple(e for e in cur.effects if e != f.term)
+        if _size_unresolved(cur, f.term, items, _prior_of(c).names):
+            continue
         loo = _leave_one_out(items, c, base, f.term, sting_src, whiten, cur.sting_rows, cur.params, cur.params)
         if loo["held_out_improved"] and loo["stable"]:
             f.status = f"accepted on a second look, after {after}"
@@ -398,11 +403,53 @@ _LOO_NFEV = 300
 _STEP_NFEV = 500
 
 
+#: the level of the Wald test of a step winner's own parameters (its size told apart from zero)
+SIZE_LEVEL = 0.05
+
+
+def _size_unresolved(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str, ...]) -> str | None:
+    """Why the size of ``e`` in the fit ``f`` is not told apart from zero, or None.
+
+    The step's F test compares residuals; the Wald test of the term's own parameters, ``v' C^-1 v`` on
+    their covariance, compares their values with their standard errors.  For a model linear in them the two
+    agree (``F = t^2`` for one parameter).  Where the F test passes and the Wald test does not, the
+    residual fell because the model's other parameters moved to another point (a sting fitted from the
+    records has a valley of them), and the effect's size is zero within its errors: no effect is named on
+    that.  A sting fitted from the records is judged by its held-out records instead (its five parameters
+    are correlated by that valley until the sting poles join).
+    """
+    if moves((e,)):
+        return None
+    names = [n for n, _, _ in _layout(f.effects, items, cal_names, f.sting_rows)]
+    idx = [names.index(n) for n, _ in _own(e) if n in names]
+    if not idx:
+        return None
+    v = f.x[idx]
+    C = f.cov[np.ix_(idx, idx)]
+    try:
+        W = float(v @ np.linalg.solve(C, v))
+    except np.linalg.LinAlgError:
+        return None
+    if not math.isfinite(W) or W >= scipy.stats.chi2.isf(SIZE_LEVEL, len(idx)):
+        return None
+    z = ", ".join(f"{names[i]} = {f.x[i]:.3g} +- {math.sqrt(max(f.cov[i, i], 0.0)):.2g}" for i in idx)
+    return (f"its size is zero within its errors ({z}; Wald chi2 {W:.2f} on {len(idx)} dof): the residual's "
+            "fall is the model's other parameters moving, not this effect")
+
+
 def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e: str, sting_src: str,
                    whiten: list[np.ndarray], rows: bool = False, start: dict[str, float] | None = None,
                    start_e: dict[str, float] | None = None) -> dict[str, Any]:
-    """Fit without each record in turn; predict it with and without the effect; sizes of the effect."""
+    """Fit without each record in turn; predict it with and without the effect; sizes of the effect.
+
+    A fold's fits start from the fits to every record and, where that start is a physical sting, do not
+    restart (each restart searches the sting's valley again to its evaluation limit).  A base model that lacks
+    a real effect stays above the noise, and a fold fit that crawls is then under-converged, which favours the
+    extension.  So before the held-out records count as improved, the base's folds are refitted with the
+    restarts (the extension's stay as they are: an under-converged extension can only count against it).
+    """
     gain_base, gain_ext, sizes, ses = 0.0, 0.0, [], []
+    used: list[tuple[int, list[_Rec], list[np.ndarray], float]] = []
     folds = np.unique(np.linspace(0, len(items) - 1, min(len(items), 6)).round().astype(int))
     start = start or {}
     for k in folds:
@@ -422,7 +469,9 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
             continue
         held = [items[k]]
         # predict the held-out record: its own damper damping is refitted (a nuisance), everything else fixed
-        gain_base += _predict(held, c, effects, sting_src, [whiten[k]], fb, rest)
+        pb = _predict(held, c, effects, sting_src, [whiten[k]], fb, rest)
+        used.append((k, rest, wrest, pb))
+        gain_base += pb
         gain_ext += _predict(held, c, effects + (e,), sting_src, [whiten[k]], fe, rest)
         lay = _layout(effects + (e,), rest, _prior_of(c).names, rows)
         names = [n for n, _, _ in lay]
@@ -430,6 +479,16 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
             i = names.index(n)
             sizes.append(fe.x[i])
             ses.append(math.sqrt(max(fe.cov[i, i], 1e-300)))
+    if gain_ext < gain_base and _physical_sting(start):
+        gain_base = 0.0
+        for k, rest, wrest, pb in used:
+            try:
+                fb = _fit_records(rest, c, effects, sting_src, wrest, rows, start, max_nfev=_LOO_NFEV,
+                                  explore=True)
+                pb = _predict([items[k]], c, effects, sting_src, [whiten[k]], fb, rest)
+            except (np.linalg.LinAlgError, ArithmeticError, ValueError, StingcalError):
+                pass
+            gain_base += pb
     stable = True
     if len(sizes) >= 2:
         sz, se = np.array(sizes), np.array(ses)
