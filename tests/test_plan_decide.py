@@ -253,7 +253,40 @@ def test_a_stored_diagnosis_is_read_back_whole_and_a_wrong_label_or_rig_is_refus
 
 
 # --------------------------------------------------------------------------- the finder's step, drawn
-def _brute_step(X_E, y_E, X_new_by_rec, chosen, cols, level, decide, rival, signs, n_draw, rng, margin=4.0):
+def _brute_loo(X, y, recs, cols, decide, stable_always=False):
+    """records_scope._leave_one_out by refitting: up to six records held out in turn (spread over them), the base
+    and ``decide`` fitted to the rest by least squares, the held-out rows predicted with the columns only they
+    read refitted; accepted when ``decide`` predicts them better and its last coefficient agrees over the folds."""
+    folds = np.unique(np.linspace(0, len(recs) - 1, min(len(recs), 6)).round().astype(int))
+    gain, sizes, ses = {"": 0.0, decide: 0.0}, [], []
+    for k in folds:
+        out = np.zeros(len(y), bool)
+        out[recs[k]] = True
+        for t in ("", decide):
+            A = X[:, cols[t]]
+            b = np.linalg.lstsq(A[~out], y[~out], rcond=None)[0]
+            e = y[out] - A[out] @ b
+            only = [i for i in range(A.shape[1]) if np.any(A[out, i]) and not np.any(A[~out, i])]
+            if only:
+                e = e - A[out][:, only] @ np.linalg.lstsq(A[out][:, only], e, rcond=None)[0]
+            gain[t] += float(e @ e)
+            if t == decide:
+                r = y[~out] - A[~out] @ b
+                keep = [i for i in range(A.shape[1]) if np.any(A[~out, i])]
+                cov = np.linalg.inv(A[~out][:, keep].T @ A[~out][:, keep]) * max(r @ r / (len(r) - len(cols[t])), 1.0)
+                sizes.append(b[-1])
+                ses.append(math.sqrt(cov[-1, -1]))
+    ok = gain[decide] < gain[""]
+    if not stable_always and len(sizes) >= 2:
+        sz, se = np.array(sizes), np.array(ses)
+        w = 1 / se ** 2
+        mean = float(np.sum(w * sz) / np.sum(w))
+        ok &= bool(np.all(np.abs(sz - mean) < 5 * se + 0.2 * abs(mean)))
+    return ok
+
+
+def _brute_step(X_E, y_E, X_new_by_rec, chosen, cols, level, decide, rival, signs, n_draw, rng, margin=4.0,
+                loo_records=None):
     """The finder's step done by refitting, draw by draw, in a linear Gaussian model: the true side (the model of
     ``decide``) has its coefficients drawn from their posterior given the existing rows (the finder's covariance,
     inv(X'X) times the residual variance when above 1), the chosen records simulated on them with unit noise, every
@@ -297,6 +330,12 @@ def _brute_step(X_E, y_E, X_new_by_rec, chosen, cols, level, decide, rival, sign
         if ok and rival:
             ok = not ((rival not in signs or signs[rival] * est[rival] >= -2 * se[rival])
                       and rss[rival] - rss[decide] < margin)
+        if ok and loo_records is not None:
+            recs, j = list(loo_records), len(y_E)
+            for k in chosen:
+                recs.append(np.arange(j, j + len(X_new_by_rec[k])))
+                j += len(X_new_by_rec[k])
+            ok = _brute_loo(X, y, recs, cols, decide)
         hits += ok
     return hits / n_draw
 
@@ -392,3 +431,48 @@ def test_a_look_alike_rival_caps_the_drawn_power_below_the_f_tests():
     assert both == 0.0
     # a record where a and b part (2 per row over 6 rows of unit noise): a wins
     assert after > 0.8
+
+
+def test_the_drawn_leave_one_out_is_the_finder_refitted_draw_by_draw():
+    """step_power with the existing records' rows given draws the finder's leave-one-out check of the winner
+    (held-out RSS with and without the term, its sizes' agreement over the folds, a damper's own damping
+    refitted for its held-out record), against refitting it draw by draw in a linear Gaussian model. The
+    existing records carry the term through one record alone (the others lean the other way): the step is
+    significant, the held-out records are not better predicted with it, and a planned record settles it."""
+    from stingcal.plan.decision import step_power
+
+    rng = np.random.default_rng(9)
+    n_E = 30
+    t = np.linspace(0, 1, n_E)
+    damper = np.zeros(n_E)
+    damper[6:9] = 1.0  # a column only record 2 reads (a damper run's damping)
+    a = 0.6 * np.sin(5 * t)
+    a[12:15] = [1.5, 2.0, 1.5]  # record 4 shows the term large
+    X_E = np.column_stack([np.ones(n_E), t, damper, a])
+    lean = np.full(n_E, -0.3)
+    lean[12:15] = 2.0
+    y_E = X_E[:, :3] @ np.array([0.2, -0.5, 0.3]) + lean * a + rng.standard_normal(n_E)
+    X_new = [np.column_stack([np.ones(3), np.full(3, 0.5), np.zeros(3), np.full(3, 1.2)])]
+    cols = {"": [0, 1, 2], "a": [0, 1, 2, 3]}
+    models, est, fixed, idx = _step_models(X_E, y_E, X_new, cols, "a", {})
+    b = np.linalg.lstsq(X_E, y_E, rcond=None)[0]
+    models["a"].own, models["a"].own_values = [3], np.array([b[3]])
+    held = [np.arange(3 * k, 3 * k + 3) for k in range(10)]
+    n = 3000
+    zx = np.random.default_rng(1).standard_normal((4, n))
+    ze = [np.random.default_rng(2).standard_normal((3, n))]
+    level = 0.01
+    seen = {}
+    for chosen in ([], [0], [0, 0]):
+        without = step_power(models[""], [models["a"]], models["a"], fixed, idx, chosen, 0, level, "a", z_x=zx,
+                             z_e=ze)
+        got = step_power(models[""], [models["a"]], models["a"], fixed, idx, chosen, 0, level, "a", z_x=zx, z_e=ze,
+                         held=held)
+        want = _brute_step(X_E, y_E, X_new + [X_new[0]], [0, 1] if chosen == [0, 0] else chosen, cols, level, "a",
+                           "", {}, 800, np.random.default_rng(3), loo_records=held)
+        se = math.sqrt(max(want * (1 - want), 0.01) * (1 / 800 + 1 / n))
+        assert abs(got - want) < 4 * se + 0.01, (chosen, got, want, without)
+        assert got <= without  # the check can only take decisions away
+        seen[len(chosen)] = (without, got)
+    assert seen[0] == (1.0, 0.0)  # significant on the existing records, not confirmed by their held-out ones
+    assert seen[1][1] > 0.9  # the planned record, simulated on the term, confirms it

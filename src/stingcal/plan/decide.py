@@ -337,15 +337,16 @@ class _Step:
     """A pair's step of the finder, linearised per true side (:func:`stingcal.plan.decision.step_power`)."""
 
     sides: dict[str, tuple[StepModel, list[StepModel], StepModel, np.ndarray, list[np.ndarray], int,
-                           dict[str, np.ndarray]]]
+                           dict[str, np.ndarray], list[np.ndarray]]]
     z_x: np.ndarray
     z_e: list[np.ndarray]
 
     def power(self, side: str, h: Hypothesis, chosen: list[int]) -> float:
-        base, cands, truth, fixed, idx, n_prior, est = self.sides[side]
+        base, cands, truth, fixed, idx, n_prior, est, held = self.sides[side]
         mine, other = (h.term, h.rival) if side == "H1" else (h.rival, h.term)
         return step_power(base, cands, truth, fixed, idx, chosen, n_prior, h.level, mine,
-                          other if h.kind == "channel" else "", z_x=self.z_x, z_e=self.z_e, estimates=est)
+                          other if h.kind == "channel" else "", z_x=self.z_x, z_e=self.z_e, estimates=est,
+                          held=held, stable_always=moves((mine,)))
 
 
 def _step(campaign: Campaign, items: list[Any], c: Constants, src: str, h: Hypothesis, diag: dict[str, Any],
@@ -382,13 +383,15 @@ def _step(campaign: Campaign, items: list[Any], c: Constants, src: str, h: Hypot
             lin = _lin_at(every, c, eff, src, W, rows, fit.params)
             names = [n for n, _, _ in _layout(eff, every, pr.names, rows)]
             signs = [(names.index(p.name), p.sign) for p in record_parameters_of(t) if t and p.sign] if t else []
-            models[t] = StepModel(t, lin.r, lin.J, fit.k, signs)
+            own = [p.name for p in record_parameters_of(t)] if t else []
+            models[t] = StepModel(t, lin.r, lin.J, fit.k, signs, [names.index(n) for n in own],
+                                  np.array([fit.params[n] for n in own]))
         n_ex = len(items)
         fixed = np.concatenate([lin.idx[k] for k in range(n_ex)] + [lin.prior]).astype(int)
         est = {t: np.array([fit.params[p.name] for p in record_parameters_of(t) if p.sign])
                for t, fit in step_fits.items()}
         out[side] = (models[""], [models[t] for t in step_fits], models[t_true], fixed, lin.idx[n_ex:],
-                     len(lin.prior), est)
+                     len(lin.prior), est, lin.idx[:n_ex])
     rng = np.random.default_rng([seed, 13])
     n_par = max(m.J.shape[1] for s in out.values() for m in [s[2]])
     z_e = [rng.standard_normal((len(i), N_DRAWS)) for i in next(iter(out.values()))[4]]

@@ -15,8 +15,11 @@ simulated on the true side at its estimates; ``J`` its Jacobian).  A planned rec
 white noise plus the scatter of the true side's parameters about their estimates (their covariance from
 the existing records), pushed through the true side's Jacobian: the predictive distribution of the new
 record given the existing ones.  Each model's RSS is then a projection, the F test and its p value
-those of the finder, and the decision that of the finder's step.  Not drawn: the leave-one-out check of
-an accepted effect (held-out records improved, sizes stable) and the steps before and after.
+those of the finder, and the decision that of the finder's step.  With the existing records' rows given
+(``held``), the finder's leave-one-out check of the step's winner is drawn too (:func:`_held_out`: up to six
+records held out in turn, the base and the term refitted on the rest, the held-out record predicted with
+its own damper refitted; accepted when the term predicts the held-out records better and its sizes agree
+across the folds).  Not drawn: the steps before and after.
 """
 
 from __future__ import annotations
@@ -48,6 +51,9 @@ class StepModel:
     J: np.ndarray
     k: int
     signs: list[tuple[int, int]] = field(default_factory=list)
+    #: column index of each own parameter of the term, and its value at the fit (the leave-one-out check's sizes)
+    own: list[int] = field(default_factory=list)
+    own_values: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def _basis(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -88,10 +94,69 @@ def _draws(models: list[StepModel], sel: np.ndarray, n_old: int, B_noise: np.nda
     return np.array(rss), vals, ses
 
 
+#: records the finder's leave-one-out check holds out in turn (records_scope._leave_one_out's folds)
+LOO_FOLDS = 6
+
+
+def _held_out(base: StepModel, term: StepModel, sel: np.ndarray, n_fixed: int, B: np.ndarray, recs: list[np.ndarray],
+              n_prior: int, stable_always: bool) -> np.ndarray:
+    """Per draw, whether the finder's leave-one-out check accepts ``term`` over ``base``.
+
+    ``recs``: each record's positions in ``sel`` (the existing records in order, then the new ones); ``B`` the
+    draws' perturbation of the rows after the first ``n_fixed``.  As ``records_scope._leave_one_out``: the folds
+    spread over the records; per fold both models fitted to the other rows, the held-out record's rows
+    predicted with the columns only it reads (its damper's damping) refitted; accepted when the term's summed
+    held-out RSS is the smaller and (unless ``stable_always``, an effect that moves the sting) its own
+    parameters' fold values agree within 5 of their standard errors plus 20 % of their weighted mean.
+    """
+    n_draw = B.shape[1]
+    folds = np.unique(np.linspace(0, len(recs) - 1, min(len(recs), LOO_FOLDS)).round().astype(int))
+    gain = {}
+    sizes, ses = [], []
+    for m in (base, term):
+        A = m.J[sel]
+        b = np.repeat(m.r[sel][:, None], n_draw, axis=1)
+        b[n_fixed:] += B
+        total = np.zeros(n_draw)
+        for k in folds:
+            if len(recs) - 1 < 2:
+                continue
+            out = np.zeros(len(sel), bool)
+            out[recs[k]] = True
+            Q, s, Vt = _basis(A[~out])
+            P = Vt.T / s
+            coef = -(P @ (Q.T @ b[~out]))
+            e = b[out] + A[out] @ coef
+            only = np.flatnonzero(np.any(A[out] != 0, axis=0) & ~np.any(A[~out] != 0, axis=0))
+            if only.size:  # the held-out record's own nuisance (a damper's damping) refitted, the rest fixed
+                Qn = _basis(A[out][:, only])[0]
+                e = e - Qn @ (Qn.T @ e)
+            total += (e * e).sum(axis=0)
+            if m is term and m.own and not stable_always:
+                rest = b[~out] + A[~out] @ coef
+                dof = max(int((~out).sum()) - n_prior - m.k, 1)
+                scale = np.maximum((rest * rest).sum(axis=0) / dof, 1.0)
+                sizes.append(m.own_values[:, None] + coef[m.own])
+                ses.append(np.sqrt((P[m.own] ** 2).sum(axis=1)[:, None] * scale[None, :]))
+        gain[m is term] = total
+    ok = gain[True] < gain[False]
+    if sizes:
+        sz, se = np.concatenate(sizes), np.concatenate(ses)
+        good = np.isfinite(sz) & np.isfinite(se) & (se > 0)
+        w = np.where(good, 1.0 / np.where(good, se, 1.0) ** 2, 0.0)
+        mean = (w * np.where(good, sz, 0.0)).sum(axis=0) / np.maximum(w.sum(axis=0), 1e-300)
+        stable = np.all(~good | (np.abs(sz - mean) < 5 * se + 0.2 * np.abs(mean)), axis=0)
+        if sz.shape[0] >= 2:
+            stable &= good.sum(axis=0) >= 2
+        ok &= stable
+    return ok
+
+
 def step_power(base: StepModel, cands: list[StepModel], truth: StepModel, fixed: np.ndarray, idx: list[np.ndarray],
                chosen: list[int], n_prior: int, level: float, decide: str, rival: str = "",
                margin: float = CHANNEL_MARGIN, z_x: np.ndarray | None = None, z_e: list[np.ndarray] | None = None,
-               estimates: dict[str, np.ndarray] | None = None) -> float:
+               estimates: dict[str, np.ndarray] | None = None, held: list[np.ndarray] | None = None,
+               stable_always: bool = False) -> float:
     """The fraction of draws in which the finder's step, with the records ``chosen`` added, decides ``decide``.
 
     Parameters
@@ -109,6 +174,9 @@ def step_power(base: StepModel, cands: list[StepModel], truth: StepModel, fixed:
         for every choice so that choices compare without Monte Carlo noise between them
     estimates : per candidate term, the own parameters' values at the fit to the existing records (same order as
         its ``signs``); the draw's estimate is this plus the linearised step
+    held : the existing records' rows (each a subset of ``fixed``, in the records' order): the finder's
+        leave-one-out check of ``decide`` drawn as well (None: not drawn); ``stable_always`` skips its size
+        agreement (the finder does, for an effect that moves the sting)
 
     Returns
     -------
@@ -160,4 +228,12 @@ def step_power(base: StepModel, cands: list[StepModel], truth: StepModel, fixed:
             # the finder lists a rival channel (the channel then uncertain) when it is admissible and within
             # the margin
             hit &= ~(np.array(ok)[j] & (rss[j + 1] - rss[d + 1] < margin))
+    if held is not None and hit.any():
+        pos = {int(r): i for i, r in enumerate(fixed)}
+        recs = [np.array([pos[int(r)] for r in rows]) for rows in held]
+        j = len(fixed)
+        for k in chosen:
+            recs.append(np.arange(j, j + len(idx[k])))
+            j += len(idx[k])
+        hit &= _held_out(base, cands[d], sel, len(fixed), B, recs, n_prior, stable_always)
     return float(hit.mean())
