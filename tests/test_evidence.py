@@ -234,7 +234,8 @@ def test_records_that_read_but_cannot_be_reduced_fail_alone_with_their_reason(tm
 
 
 @pytest.mark.parametrize("content", [bytes(range(256)) * 20, "t_s,flexure_V\n0,1\n".encode("utf-16"),
-                                     b"t_s,flexure_V,beam_V\n0,1,2\n\x00\x00\x00"])
+                                     b"t_s,flexure_V,beam_V\n0,1,2\n\x00\x00\x00"],
+                         ids=["every-byte", "utf-16", "trailing-nuls"])
 def test_undecodable_records_are_messages_and_the_store_is_unchanged(tmp_path, camp, content):
     bad = tmp_path / "bad"
     shutil.copytree(camp, bad)
