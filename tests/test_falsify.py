@@ -261,3 +261,21 @@ def test_a_winner_whose_own_size_is_zero_within_its_errors_is_not_named():
     assert _size_unresolved(fit(("bridge_nonlinearity:beam",), x3, cov2), "bridge_nonlinearity:beam", [], ())
     assert _size_unresolved(fit(("sting_motion:records",), base + [1e-9] * 5, np.eye(7)), "sting_motion:records",
                             [], ()) is None
+
+
+@pytest.mark.parametrize("seed", [1, 3, 6])
+def test_a_nearly_rigid_stings_unreachable_pole_is_left_out_from_the_first_fit(tmp_path, seed):
+    """A clean rig whose sting is nearly rigid (EI 3e7 to 7e7 lb-ft^2: its plunge mode near or above the 1 kHz
+    records' Nyquist frequency): the free records' second pole is not one the model can reach. Its rows were
+    kept from the first fit whenever the baseline had the sting moving, and the fit then asked for a tip
+    inertia of 8 slug-ft^2 or reported the clean rig unexplained (chi2 1.45e6). Now they are left out, as they
+    already were when the sting joined at a later step: nothing concealed, nothing reported."""
+    from stingcal.concealed import case_spec
+    from stingcal.simulator import simulate_campaign, spec_from_dict
+
+    raw = case_spec(None, 0.0, seed, sting_variant="rigid", flexure_unload=True)
+    assert raw["truth"]["sting"]["EI_lbft2"] > 3e7
+    camp = load_campaign(simulate_campaign(spec_from_dict(raw), tmp_path / "c", seed=seed))
+    d = diagnose_campaign(camp, ("sting_motion", "load_dependent_stiffness"))
+    assert [f.term for f in d.findings] == [] and d.unexplained == []
+    assert d.residuals["sting_poles_used"] is False

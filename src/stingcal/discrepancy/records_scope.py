@@ -46,11 +46,18 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         cand_names.append("bridge_crosstalk:sting_V")
     # whiten with the baseline fit (a fixed weighting for every candidate: comparable RSS)
     cur, whiten = _weighted_fit(items, c, effects, sting_src, moves(effects))
+    rigid = _rigid_sting(c)
+    poles_unusable = False
+    if cur.sting_rows and rigid:
+        # the bench shows the sting rigid: its modes lie above the band, and a second pole the model cannot
+        # reach is left out from the first fit (for a sting the bench sees bend, the poles carry evidence of
+        # the missing physics too: a friction's on the sting mode)
+        without, w_without = _weighted_fit(items, c, effects, sting_src, False)
+        if _poles_unusable(cur, without):
+            cur, whiten, poles_unusable = without, w_without, True
     start = cur
     t_ref = _stiffness_session_time(campaign)
     limits = _rig_limits(items, c)
-    rigid = _rigid_sting(c)
-    poles_unusable = False
     findings, unresolved, tested = [], [], []
     while True:
         step = []
@@ -100,9 +107,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         new_rows = moves(f.effects) and not poles_unusable
         if new_rows != rows:
             with_rows = _fit_records(items, c, f.effects, sting_src, whiten, new_rows, f.params)
-            if with_rows.rss / max(with_rows.n - with_rows.k, 1) > 10 and f.rss / max(f.n - f.k, 1) < 4:
-                # the free records' second pole is not a sting mode the model can reproduce (e.g. a
-                # nearly rigid sting whose mode lies far above the band): leave the pole rows out
+            if _poles_unusable(with_rows, f):
                 poles_unusable, new_rows = True, False
             else:
                 f = with_rows
@@ -401,6 +406,16 @@ _LOO_NFEV = 300
 #: evaluations a step's candidate fit, warm-started from the current model, may take (a candidate beside a
 #: sting fitted from the records crawled 13 s along the tip inertia's flat valley)
 _STEP_NFEV = 500
+
+
+def _poles_unusable(with_rows: _RecFit, without: _RecFit) -> bool:
+    """Whether the free records' second pole is not a sting mode the model can reproduce: with its rows the
+    fit is far above the noise (10 per degree of freedom), without them near it (4).  A nearly rigid sting's
+    modes lie far above the band (a 3.6e7 lb-ft^2 sting's plunge mode at 516 Hz in 1 kHz records): the pole
+    the demodulation finds there is not one the model can reach, and from the first fit on it would have
+    asked for a tip inertia of 8 slug-ft^2 (a clean rig reported unexplained at chi2 1.45e6)."""
+    return (with_rows.rss / max(with_rows.n - with_rows.k, 1) > 10
+            and without.rss / max(without.n - without.k, 1) < 4)
 
 
 #: the level of the Wald test of a step winner's own parameters (its size told apart from zero)
