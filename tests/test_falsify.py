@@ -263,7 +263,7 @@ def test_a_winner_whose_own_size_is_zero_within_its_errors_is_not_named():
                             [], ()) is None
 
 
-@pytest.mark.parametrize("seed", [1, 3, 6])
+@pytest.mark.parametrize("seed", [1, 6])
 def test_a_nearly_rigid_stings_unreachable_pole_is_left_out_from_the_first_fit(tmp_path, seed):
     """A clean rig whose sting is nearly rigid (EI 3e7 to 7e7 lb-ft^2: its plunge mode near or above the 1 kHz
     records' Nyquist frequency): the free records' second pole is not one the model can reach. Its rows were

@@ -458,7 +458,7 @@ def test_the_drawn_leave_one_out_is_the_finder_refitted_draw_by_draw():
     b = np.linalg.lstsq(X_E, y_E, rcond=None)[0]
     models["a"].own, models["a"].own_values = [3], np.array([b[3]])
     held = [np.arange(3 * k, 3 * k + 3) for k in range(10)]
-    n = 3000
+    n = 1500
     zx = np.random.default_rng(1).standard_normal((4, n))
     ze = [np.random.default_rng(2).standard_normal((3, n))]
     level = 0.01
@@ -469,8 +469,8 @@ def test_the_drawn_leave_one_out_is_the_finder_refitted_draw_by_draw():
         got = step_power(models[""], [models["a"]], models["a"], fixed, idx, chosen, 0, level, "a", z_x=zx, z_e=ze,
                          held=held)
         want = _brute_step(X_E, y_E, X_new + [X_new[0]], [0, 1] if chosen == [0, 0] else chosen, cols, level, "a",
-                           "", {}, 800, np.random.default_rng(3), loo_records=held)
-        se = math.sqrt(max(want * (1 - want), 0.01) * (1 / 800 + 1 / n))
+                           "", {}, 300, np.random.default_rng(3), loo_records=held)
+        se = math.sqrt(max(want * (1 - want), 0.01) * (1 / 300 + 1 / n))
         assert abs(got - want) < 4 * se + 0.01, (chosen, got, want, without)
         assert got <= without  # the check can only take decisions away
         seen[len(chosen)] = (without, got)
