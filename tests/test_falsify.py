@@ -248,6 +248,9 @@ def test_a_winner_whose_own_size_is_zero_within_its_errors_is_not_named():
     note = _size_unresolved(fit(("dry_friction",), base + [0.005], cov1), "dry_friction", [], ())
     assert note is not None and "M_c = 0.005 +- 0.01" in note and "zero within its errors" in note
     assert _size_unresolved(fit(("dry_friction",), base + [0.03], cov1), "dry_friction", [], ()) is None
+    # an undetermined size (an infinite covariance: the bounds reject it) gets no verdict from this rule
+    assert _size_unresolved(fit(("dry_friction",), base + [0.005], np.full((3, 3), np.inf)), "dry_friction",
+                            [], ()) is None
     # bridge_nonlinearity:beam's records parameters: q_beam_V and zero_beam_V, correlation 0.995
     assert len(record_parameters_of("bridge_nonlinearity:beam")) == 2
     s1, s2, rho = 1.0, 1.0, 0.995

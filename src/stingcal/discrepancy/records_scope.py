@@ -441,15 +441,24 @@ def _size_unresolved(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str
         return None
     v = f.x[idx]
     C = f.cov[np.ix_(idx, idx)]
+    if not np.all(np.isfinite(C)):
+        return None  # an undetermined size is the bounds' to reject (effects.inadmissible), not this rule's
     try:
-        W = float(v @ np.linalg.solve(C, v))
+        L = np.linalg.cholesky(C)  # not positive definite (a covariance inverted past its precision): no verdict
     except np.linalg.LinAlgError:
         return None
+    u = np.linalg.solve(L, v)
+    W = float(u @ u)
     if not math.isfinite(W) or W >= scipy.stats.chi2.isf(SIZE_LEVEL, len(idx)):
         return None
     z = ", ".join(f"{names[i]} = {f.x[i]:.3g} +- {math.sqrt(max(f.cov[i, i], 0.0)):.2g}" for i in idx)
     return (f"its size is zero within its errors ({z}; Wald chi2 {W:.2f} on {len(idx)} dof): the residual's "
             "fall is the model's other parameters moving, not this effect")
+
+
+def _records_sting(p: dict[str, float]) -> bool:
+    """Whether ``p`` holds a physical sting fitted from the records (the folds' start that needs no restarts)."""
+    return "sting_G11" in p and _physical_sting(p)
 
 
 def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e: str, sting_src: str,
@@ -476,10 +485,10 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
             # warm-started from the fit to every record, a fold's optimum is near: a capped fit reaches it (an
             # ill-conditioned sting-from-records fold crawled for 10 s toward digits the prediction never uses)
             fb = _fit_records(rest, c, effects, sting_src, wrest, rows, start, max_nfev=_LOO_NFEV,
-                              explore=_physical_sting(start), restarts=not _physical_sting(start))
+                              explore=_physical_sting(start), restarts=not _records_sting(start))
             se = {**start, **(start_e or {})}
             fe = _fit_records(rest, c, effects + (e,), sting_src, wrest, rows, se, max_nfev=_LOO_NFEV,
-                              explore=_physical_sting(se), restarts=not _physical_sting(se))
+                              explore=_physical_sting(se), restarts=not _records_sting(se))
         except (np.linalg.LinAlgError, ArithmeticError, ValueError, StingcalError):
             continue
         held = [items[k]]
@@ -494,7 +503,7 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
             i = names.index(n)
             sizes.append(fe.x[i])
             ses.append(math.sqrt(max(fe.cov[i, i], 1e-300)))
-    if gain_ext < gain_base and _physical_sting(start):
+    if gain_ext < gain_base and _records_sting(start):
         gain_base = 0.0
         for k, rest, wrest, pb in used:
             try:

@@ -19,7 +19,11 @@ those of the finder, and the decision that of the finder's step.  With the exist
 (``held``), the finder's leave-one-out check of the step's winner is drawn too (:func:`_held_out`: up to six
 records held out in turn, the base and the term refitted on the rest, the held-out record predicted with
 its own damper refitted; accepted when the term predicts the held-out records better and its sizes agree
-across the folds).  Not drawn: the steps before and after.
+across the folds).  Not drawn: the steps before and after, and the finder's Wald test of the winner's own
+size (``records_scope._size_unresolved``; in this linearisation the F test and the Wald test agree, so it
+only acts where the records' model is far from linear).  The held-out records are taken in the order the
+finder will see them on the assumption that planned records are appended after the existing ones, and
+every column only the held-out record reads is refitted (the finder refits its damper's damping).
 """
 
 from __future__ import annotations
