@@ -139,6 +139,25 @@ def test_unsettled_friction_records_are_flagged_and_the_friction_still_named(uns
     assert abs(f.parameters["M_c"]["value"] - M_c) < 3 * f.parameters["M_c"]["stderr"], f.parameters
 
 
+def test_a_failed_fit_beside_the_generic_terms_does_not_demote_a_finding(tmp_path):
+    """Dry friction in forced records that start from rest (the unsettled group's case-0091 of seed 2029).
+    The second look fits the model with the friction and with the best generic damping terms beside it;
+    that fit nests the one without the friction, yet its Gauss-Newton steps left the valley (RSS 1.5e6
+    against 1291, F = -20) and the friction was demoted as "explained as well".  A nesting model fitted
+    worse than the model it nests is no evidence: the friction stays named, within three of its standard
+    errors of the simulator's M_c."""
+    from stingcal.concealed import case_spec
+    from stingcal.simulator import simulate_campaign, spec_from_dict
+
+    M_c, seed = 0.008315822498830594, 233402684
+    folder = simulate_campaign(spec_from_dict(case_spec("dry_friction", M_c, seed, settle_s=(0.2, 1.0))),
+                               tmp_path / "c", seed=seed)
+    d = diagnose_campaign(load_campaign(folder), ("sting_motion", "load_dependent_stiffness"))
+    assert "dry_friction" not in [f.effect for f in d.unresolved]
+    f = next(f for f in d.findings if f.effect == "dry_friction")
+    assert abs(f.parameters["M_c"]["value"] - M_c) < 3 * f.parameters["M_c"]["stderr"], f.parameters
+
+
 def test_check_and_the_reduction_name_an_unsettled_record(unsettled_case, shared_diagnoses):
     """`check --steady` names every forced record the finder sets aside, and reducing one puts the signal
     problem first among its warnings; a steady record gets no such warning."""

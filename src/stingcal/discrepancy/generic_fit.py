@@ -56,7 +56,8 @@ def _covariates(items: list[_Rec], c: Constants, whiten: list[np.ndarray]) -> li
 
 def _fit_beside(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src: str,
                 whiten: list[np.ndarray], rows: bool, start: dict[str, float], terms: list[str],
-                t_ref: float | None, iterations: int = 3) -> tuple[float, int, np.ndarray, np.ndarray]:
+                t_ref: float | None, iterations: int = 3, g0: np.ndarray | None = None,
+                ) -> tuple[float, int, np.ndarray, np.ndarray]:
     """The records' fit with ``effects`` and the generic library's ``terms`` beside them: (RSS, parameters,
     the stiffness/damping terms' coefficients and their standard errors, in the library's units).
 
@@ -64,11 +65,12 @@ def _fit_beside(items: list[_Rec], c: Constants, effects: tuple[str, ...], sting
     channel's lag; its coefficients are found by Gauss-Newton steps around the records' fit (each step
     refits the model's own parameters with the generic change applied, then solves for the coefficients
     with every column differentiated through that fit), so a generic term as large as the signal it
-    explains is fitted, not linearised at zero."""
+    explains is fitted, not linearised at zero.  ``g0``: the coefficients to start from (default zero), in
+    the order of ``terms`` as the library holds them (the third value this function returns)."""
     cov = _covariates(items, c, whiten)
     lib = {k: v for k, v in record_library(cov, t_ref).items() if k in terms}
     lag = "lag of the flexure channel" in terms
-    g = np.zeros(len(lib))
+    g = np.zeros(len(lib)) if g0 is None else np.array(g0, float)
     tau = 0.0
 
     def applied(gv: np.ndarray, tv: float) -> list[_Rec]:

@@ -270,10 +270,18 @@ def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolv
         try:
             rssA, kA, _, _ = _fit_beside(items, c, fit.effects, sting_src, whiten, fit.sting_rows, fit.params,
                                          rivals, t_ref)
-            rssB, _, _, _ = _fit_beside(items, c, tuple(e for e in fit.effects if e != f.term), sting_src, whiten,
-                                  fit.sting_rows, fit.params, rivals, t_ref)
+            rssB, _, gB, _ = _fit_beside(items, c, tuple(e for e in fit.effects if e != f.term), sting_src, whiten,
+                                         fit.sting_rows, fit.params, rivals, t_ref)
+            if rssA > rssB:
+                # the model with the finding nests the one without it: fitting worse, its Gauss-Newton steps left
+                # the valley (seen: 1.5e6 against 1291), so it starts again from the generic terms' fit without
+                # it (in that case still 1.3e5: the rule below decides)
+                rssA, kA, _, _ = _fit_beside(items, c, fit.effects, sting_src, whiten, fit.sting_rows, fit.params,
+                                             rivals, t_ref, g0=gB)
         except (FitError, RankDeficientError, np.linalg.LinAlgError):
             continue
+        if rssA > rssB * (1.0 + 1e-6):
+            continue  # a failed fit of the nesting model is no evidence either way: the finding stands
         dof = max(n - kA, 1)
         F = ((rssB - rssA) / len(own)) / max(rssA / dof, 1e-300)
         p = float(scipy.stats.f.sf(F, len(own), dof))
