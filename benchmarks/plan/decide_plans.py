@@ -102,6 +102,8 @@ def one_case(job: dict) -> dict:
                    predicted_power_f_test=p["records"][k - 1].get("power_f_test", {}).get(side),
                    lambda_true=p["records"][k - 1]["lambda"].get(side, p["records"][k - 1]["lambda"].get("H1")),
                    lambda_scale=p.get("lambda_scale"), power_before=p["power_before"],
+                   # H1's own parameters at the existing records (what the powers are computed at), against the truth
+                   estimates=p.get("estimates"),
                    planned=[{kk: v for kk, v in s.items() if kk != "recorded_at"} for s in specs[:k]])
         res = check_decide(st, h, specs[:k], job["repeats"], seed=job["seed"], make=truth_maker(raw))
         out["decided"] = res["decided"]
@@ -114,6 +116,24 @@ def one_case(job: dict) -> dict:
         shutil.rmtree(folder, ignore_errors=True)
         out["seconds"] = time.perf_counter() - t0
     return out
+
+
+def _estimate_text(b: list[dict]) -> str:
+    """Where the true side is H1 and the plan stored its estimates: the true term's first own parameter at the
+    existing records against the simulated size (median ratio, mean z = (estimate - truth) / stderr)."""
+    ratios, zs = [], []
+    for r in b:
+        est = r.get("estimates") or {}
+        if r.get("true_side") != "H1" or not est:
+            continue
+        q = next(iter(est.values()))
+        ratios.append(q["value"] / r["size"])
+        if q["stderr"] > 0:
+            zs.append((q["value"] - r["size"]) / q["stderr"])
+    if not ratios:
+        return ""
+    return (f"; estimate / truth median {np.median(ratios):.2f} ({len(ratios)} cases), "
+            f"z mean {np.mean(zs):+.2f}" if zs else "")
 
 
 def summary(path: Path, key: str = "predicted_power") -> str:
@@ -148,7 +168,7 @@ def summary(path: Path, key: str = "predicted_power") -> str:
         mp = float(np.mean([r["predicted_power"] for r in b]))
         se = math.sqrt(max(right / n * (1 - right / n), 0.25 / n) / n)
         lines.append(f"  [{lo:.2f}, {min(hi_, 1):.2f}): {len(b)} cases, {mp:.2f}, {right}/{n} = {right / n:.2f} "
-                     f"(+-{se:.2f}), {abs(right / n - mp):.2f}")
+                     f"(+-{se:.2f}), {abs(right / n - mp):.2f}" + _estimate_text(b))
     by_kind: dict[str, list] = {}
     for r in sc:
         by_kind.setdefault(f"{r['kind']} ({r['effect']})", []).append(r)

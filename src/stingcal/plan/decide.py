@@ -168,6 +168,20 @@ def simulate_specs(truth: _Truth, specs: list[dict[str, Any]], model: ModelInfo,
     return out
 
 
+def _own_estimates(fit: Any, items: list[Any], c: Constants, h: Hypothesis) -> dict[str, dict[str, float]]:
+    """H1's own parameters (the terms H1 adds to H0) at their fit to the existing records: value and standard
+    error in the parameters' units, the estimates every power of the pair is computed at."""
+    names = [n for n, _, _ in _layout(fit.effects, items, _prior_of(c).names, fit.sting_rows)]
+    out = {}
+    for e in set(h.h1) - set(h.h0):
+        for q in record_parameters_of(e):
+            if q.name in names:
+                i = names.index(q.name)
+                out[q.name] = {"value": float(fit.x[i]), "stderr": math.sqrt(max(float(fit.cov[i, i]), 0.0)),
+                               "unit": q.unit}
+    return out
+
+
 # --------------------------------------------------------------------------- noncentrality
 def samples_noncentrality(rec0: RunRecord, rec1: RunRecord, noise_V: float) -> float:
     """``||mu1 - mu0||^2 / sigma^2`` over every sample of every channel of two noise-free records of the same
@@ -502,7 +516,7 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
                       "power_f_test_before": f_test(list(range(n_ex))), "power_f_test_after": f_test(chosen),
                       "lambda_before": lam0, "lambda_after": {s: lam_of(s, chosen) for s in sides},
                       "lambda_scale": shrink,
-                      "numerator_dof": p, "records": recs})
+                      "numerator_dof": p, "records": recs, "estimates": _own_estimates(f1, items, c, h)})
         planned.append((h, [r.pop("_spec") for r in recs]))
     notes = ["lambda is the finder's whitened RSS (1 = the records' noise) the test model leaves of noise-free "
              "records simulated at the other's estimates; records added in the linearisation at those fits; for a "
