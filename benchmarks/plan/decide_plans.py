@@ -132,8 +132,8 @@ def _estimate_text(b: list[dict]) -> str:
             zs.append((q["value"] - r["size"]) / q["stderr"])
     if not ratios:
         return ""
-    return (f"; estimate / truth median {np.median(ratios):.2f} ({len(ratios)} cases), "
-            f"z mean {np.mean(zs):+.2f}" if zs else "")
+    text = f"; estimate / truth median {np.median(ratios):.2f} ({len(ratios)} cases)"
+    return text + (f", z mean {np.mean(zs):+.2f}" if zs else "")
 
 
 def summary(path: Path, key: str = "predicted_power") -> str:

@@ -57,6 +57,18 @@ def _own(e: str) -> list[tuple[str, str]]:
     return [(p.name, p.unit) for p in record_parameters_of(e)]
 
 
+def _own_columns(fit: Any, e: str, items: list[Any], cal_names: tuple[str, ...]) -> list[tuple[int, str, str]]:
+    """(column in ``fit``'s parameter vector, name, unit) of each parameter of the term ``e`` that ``fit`` holds."""
+    names = [n for n, _, _ in _layout(fit.effects, items, cal_names, fit.sting_rows)]
+    return [(names.index(n), n, u) for n, u in _own(e) if n in names]
+
+
+def _own_values(fit: Any, e: str, items: list[Any], cal_names: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """The term ``e``'s parameters in ``fit``: value and standard error in the parameter's unit, and the unit."""
+    return {n: {"value": float(fit.x[i]), "stderr": float(math.sqrt(max(fit.cov[i, i], 0.0))), "unit": u}
+            for i, n, u in _own_columns(fit, e, items, cal_names)}
+
+
 def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = None) -> list[_Rec]:
     """The vacuum and bench records as tare-equation items; ``like`` (items of a twin campaign) fixes
     each record's fitted span to the twin's."""

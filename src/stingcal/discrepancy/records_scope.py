@@ -21,8 +21,9 @@ from ..unexplained import (CATALOGUE_EQUIVALENT, harmonic_orders, is_saturated, 
                            record_library, records_signature)
 from .generic_fit import (SPRING, _covariates, _fit_beside, _flexure_lagged, _library_step,
                           _spring_by_bench_and_records)
-from .records_fit import (_fit_records, _layout, _needs_sting, _own, _physical_sting, _prior_of, _Rec, _RecFit,
-                          _record_items, _redundant, _residuals, _sting_calibrated, _weighted_fit, _whitening)
+from .records_fit import (_fit_records, _layout, _needs_sting, _own, _own_columns, _own_values, _physical_sting,
+                          _prior_of, _Rec, _RecFit, _record_items, _redundant, _residuals, _sting_calibrated,
+                          _weighted_fit, _whitening)
 from .results import _RECORD_EFFECTS, CATALOGUE, Finding, _covered, _records_refs
 
 
@@ -258,10 +259,9 @@ def _second_look_against(prop: dict[str, Any], findings: list[Finding], unresolv
     at their fitted values, its signal still in the model (a lag of -1.1e-5 s standing in for a loss
     ``c / omega`` stayed "significant" beside the loss that explains the records to their noise)."""
     chosen = prop["term"].split(" + ")
-    names = [nm for nm, _, _ in _layout(fit.effects, items, _prior_of(c).names, fit.sting_rows)]
     n = len(fit.r)
     for f in [f for f in findings if f.term in fit.effects and not f.where.get("sessions")]:
-        own = [names.index(nm) for nm, _ in _own(f.term) if nm in names]
+        own = _own_columns(fit, f.term, items, _prior_of(c).names)
         # fair rivals only: a generic term that is this effect under another name is the effect itself, and a
         # saturated one (a parameter per record) fits any per-record pattern: neither can demote it
         rivals = [g for g in chosen if CATALOGUE_EQUIVALENT.get(g) != f.effect and not is_saturated(g)]
@@ -443,10 +443,10 @@ def _size_unresolved(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str
     """
     if moves((e,)):
         return None
-    names = [n for n, _, _ in _layout(f.effects, items, cal_names, f.sting_rows)]
-    idx = [names.index(n) for n, _ in _own(e) if n in names]
-    if not idx:
+    cols = _own_columns(f, e, items, cal_names)
+    if not cols:
         return None
+    idx = [i for i, _, _ in cols]
     v = f.x[idx]
     C = f.cov[np.ix_(idx, idx)]
     if not np.all(np.isfinite(C)):
@@ -459,9 +459,19 @@ def _size_unresolved(f: _RecFit, e: str, items: list[_Rec], cal_names: tuple[str
     W = float(u @ u)
     if not math.isfinite(W) or W >= scipy.stats.chi2.isf(SIZE_LEVEL, len(idx)):
         return None
-    z = ", ".join(f"{names[i]} = {f.x[i]:.3g} +- {math.sqrt(max(f.cov[i, i], 0.0)):.2g}" for i in idx)
+    z = ", ".join(f"{n} = {f.x[i]:.3g} +- {math.sqrt(max(f.cov[i, i], 0.0)):.2g}" for i, n, _ in cols)
     return (f"its size is zero within its errors ({z}; Wald chi2 {W:.2f} on {len(idx)} dof): the residual's "
             "fall is the model's other parameters moving, not this effect")
+
+
+#: how many records the leave-one-out check holds out in turn (spread over the records)
+LOO_FOLDS = 6
+
+
+def loo_folds(n: int) -> np.ndarray:
+    """The records (indices of ``n``) the leave-one-out check holds out in turn: up to :data:`LOO_FOLDS`,
+    spread evenly from the first to the last."""
+    return np.unique(np.linspace(0, n - 1, min(n, LOO_FOLDS)).round().astype(int))
 
 
 def _records_sting(p: dict[str, float]) -> bool:
@@ -474,15 +484,16 @@ def _leave_one_out(items: list[_Rec], c: Constants, effects: tuple[str, ...], e:
                    start_e: dict[str, float] | None = None) -> dict[str, Any]:
     """Fit without each record in turn; predict it with and without the effect; sizes of the effect.
 
-    A fold's fits start from the fits to every record and, where that start is a physical sting, do not
-    restart (each restart searches the sting's valley again to its evaluation limit).  A base model that lacks
+    A fold's fits start from the fits to every record and, where that start holds a physical sting fitted
+    from the records (:func:`_records_sting`), do not restart (each restart searches the sting's valley again
+    to its evaluation limit).  A base model that lacks
     a real effect stays above the noise, and a fold fit that crawls is then under-converged, which favours the
     extension.  So before the held-out records count as improved, the base's folds are refitted with the
     restarts (the extension's stay as they are: an under-converged extension can only count against it).
     """
     gain_base, gain_ext, sizes, ses = 0.0, 0.0, [], []
     used: list[tuple[int, list[_Rec], list[np.ndarray], float]] = []
-    folds = np.unique(np.linspace(0, len(items) - 1, min(len(items), 6)).round().astype(int))
+    folds = loo_folds(len(items))
     start = start or {}
     for k in folds:
         rest = [it for j, it in enumerate(items) if j != k]
@@ -558,12 +569,7 @@ def _predict(held: list[_Rec], c: Constants, effects: tuple[str, ...], sting_src
 def _record_finding(e: str, before: _RecFit, after: _RecFit, items: list[_Rec], F: float, p: float,
                     loo: dict[str, Any], cal_names: tuple[str, ...]) -> Finding:
     eff, _, ch = e.partition(":")
-    lay = _layout(after.effects, items, cal_names, after.sting_rows)
-    names = [n for n, _, _ in lay]
-    params = {}
-    for n, u in _own(e):
-        i = names.index(n)
-        params[n] = {"value": float(after.x[i]), "stderr": float(math.sqrt(max(after.cov[i, i], 0.0))), "unit": u}
+    params = _own_values(after, e, items, cal_names)
     drop = before.per_record - after.per_record
     worst = [items[i].run_id for i in np.argsort(drop)[::-1][:3] if drop[i] > 0]
     bias = {"I_y_relative_bias_if_omitted": float((before.x[0] - after.x[0]) / after.x[0]),

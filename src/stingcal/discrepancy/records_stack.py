@@ -6,6 +6,7 @@ no digit of a fit.  The items are :mod:`~stingcal.discrepancy.records_fit`'s (``
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 from typing import Any
 
@@ -35,6 +36,11 @@ def _phasors(it: Any) -> tuple[complex, dict[str, complex]]:
     return hit[3], hit[4]
 
 
+def _column(values: list[Any], dtype: Any = None) -> np.ndarray:
+    """One value per record as a column (a record per row), to broadcast against a parameter vector per column."""
+    return np.array(values, dtype=dtype)[:, None]
+
+
 #: the run context's fields that may differ between records evaluated together (:func:`_tare_rows_stacked`)
 _CTX_ARRAYS = ("m", "x_cg", "q", "area", "length", "normal_load", "axial_load", "F_N_alpha")
 
@@ -60,11 +66,10 @@ def _groups(items: list[Any], whiten: list[np.ndarray] | None) -> list[tuple]:
     out = []
     for ks in by.values():
         its = [items[k] for k in ks]
-        col = lambda v: np.array(v)[:, None]  # noqa: E731 - one value per record, a column
-        s = col([complex(it.xd[0], it.xd[1]) if it.technique == "free" else complex(0.0, it.xd[1]) for it in its])
-        ph = {ch: col([complex(it.xd[2 + 2 * i], it.xd[3 + 2 * i]) for it in its])
-              for i, ch in enumerate(its[0].channels)}
-        ctx = replace(its[0].ctx, **{f: col([getattr(it.ctx, f) for it in its]) for f in _CTX_ARRAYS})
+        one = [_phasors(it) for it in its]
+        s = _column([sk for sk, _ in one])
+        ph = {ch: _column([phk[ch] for _, phk in one]) for ch in its[0].channels}
+        ctx = replace(its[0].ctx, **{f: _column([getattr(it.ctx, f) for it in its]) for f in _CTX_ARRAYS})
         damped = [(j, f"C_{it.run_id}") for j, it in enumerate(its) if it.damper is not None]
         W = np.stack([whiten[k] for k in ks]) if whiten is not None else None
         out.append((ks, s, ph, ctx, damped, W, _stacked_info([it.info or RecordInfo() for it in its])))
@@ -77,7 +82,7 @@ def _groups(items: list[Any], whiten: list[np.ndarray] | None) -> list[tuple]:
 def _stacked_info(infos: list[RecordInfo]) -> RecordInfo:
     """The records' :class:`RecordInfo` as one, each field a column with a record per row (the terms' hooks
     broadcast it against a parameter vector per column, as they do a record's number)."""
-    col = lambda v: np.array(v, dtype=float)[:, None]  # noqa: E731 - one value per record, a column
+    col = functools.partial(_column, dtype=float)
     return RecordInfo(relay_gains=(col([i.relay_gains[0] for i in infos]), col([i.relay_gains[1] for i in infos])),
                       square_gains=(col([i.square_gains[0] for i in infos]),
                                     col([i.square_gains[1] for i in infos])),

@@ -35,8 +35,8 @@ from ..constants import CONSTANT_FIELDS, Constants
 from ..demod import ForcedDemod
 from ..discrepancy import diagnose_campaign
 from ..discrepancy.finder import _route_level
-from ..discrepancy.records_fit import (_fit_records, _layout, _prior_of, _record_items, _residuals, _sting_source,
-                                       _typical, _weighted_fit, _whitening)
+from ..discrepancy.records_fit import (_fit_records, _layout, _own_values, _prior_of, _record_items, _residuals,
+                                       _sting_source, _typical, _weighted_fit, _whitening)
 from ..effects import moves, record_parameters_of
 from ..errors import InputDataError, Problem, StingcalError
 from ..formats import Campaign, ModelInfo, RunHeader, RunRecord
@@ -168,18 +168,10 @@ def simulate_specs(truth: _Truth, specs: list[dict[str, Any]], model: ModelInfo,
     return out
 
 
-def _own_estimates(fit: Any, items: list[Any], c: Constants, h: Hypothesis) -> dict[str, dict[str, float]]:
+def _own_estimates(fit: Any, items: list[Any], c: Constants, h: Hypothesis) -> dict[str, dict[str, Any]]:
     """H1's own parameters (the terms H1 adds to H0) at their fit to the existing records: value and standard
     error in the parameters' units, the estimates every power of the pair is computed at."""
-    names = [n for n, _, _ in _layout(fit.effects, items, _prior_of(c).names, fit.sting_rows)]
-    out = {}
-    for e in set(h.h1) - set(h.h0):
-        for q in record_parameters_of(e):
-            if q.name in names:
-                i = names.index(q.name)
-                out[q.name] = {"value": float(fit.x[i]), "stderr": math.sqrt(max(float(fit.cov[i, i]), 0.0)),
-                               "unit": q.unit}
-    return out
+    return {n: v for e in set(h.h1) - set(h.h0) for n, v in _own_values(fit, e, items, _prior_of(c).names).items()}
 
 
 # --------------------------------------------------------------------------- noncentrality

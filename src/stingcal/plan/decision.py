@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.stats
 
-from ..discrepancy.records_scope import CHANNEL_MARGIN
+from ..discrepancy.records_scope import CHANNEL_MARGIN, loo_folds
 from ..effects.base import SIGN_SIGMAS
 
 __all__ = ["StepModel", "step_power"]
@@ -98,10 +98,6 @@ def _draws(models: list[StepModel], sel: np.ndarray, n_old: int, B_noise: np.nda
     return np.array(rss), vals, ses
 
 
-#: records the finder's leave-one-out check holds out in turn (records_scope._leave_one_out's folds)
-LOO_FOLDS = 6
-
-
 def _held_out(base: StepModel, term: StepModel, sel: np.ndarray, n_fixed: int, B: np.ndarray, recs: list[np.ndarray],
               n_prior: int, stable_always: bool) -> np.ndarray:
     """Per draw, whether the finder's leave-one-out check accepts ``term`` over ``base``.
@@ -114,7 +110,9 @@ def _held_out(base: StepModel, term: StepModel, sel: np.ndarray, n_fixed: int, B
     parameters' fold values agree within 5 of their standard errors plus 20 % of their weighted mean.
     """
     n_draw = B.shape[1]
-    folds = np.unique(np.linspace(0, len(recs) - 1, min(len(recs), LOO_FOLDS)).round().astype(int))
+    if len(recs) < 3:  # a fold needs two records to fit on: no fold, no held-out record improved
+        return np.zeros(n_draw, bool)
+    folds = loo_folds(len(recs))
     gain = {}
     sizes, ses = [], []
     for m in (base, term):
@@ -123,8 +121,6 @@ def _held_out(base: StepModel, term: StepModel, sel: np.ndarray, n_fixed: int, B
         b[n_fixed:] += B
         total = np.zeros(n_draw)
         for k in folds:
-            if len(recs) - 1 < 2:
-                continue
             out = np.zeros(len(sel), bool)
             out[recs[k]] = True
             Q, s, Vt = _basis(A[~out])

@@ -311,24 +311,26 @@ def _substeps(x: np.ndarray, Phi: np.ndarray, Gam: np.ndarray, k: int, n: int, e
     return x
 
 
-def _stable_count(dyn: RigDynamics, Aa: np.ndarray, span: float, k: int, eff: Effects) -> int:
-    """Substeps over ``span`` [s]: ``k``, doubled while the flexure rate's response to a moment held over a
-    substep is not positive.
+def _stable_substeps(dyn: RigDynamics, Aa: np.ndarray, span: float, k: int, eff: Effects
+                     ) -> tuple[int, np.ndarray, np.ndarray]:
+    """Substeps over ``span`` [s] and their transition ``Phi, Gam`` (:func:`_friction_transition`): ``k``,
+    doubled while the flexure rate's response to a moment held over a substep is not positive.
 
     The velocity-squared damping is implicit in the substep's end rate through that response (``_substeps``'s
     ``g``); a stiff sting mode that turns within the substep (a small tip inertia: 4 kHz against 8 substeps of
     a 1 kHz record) makes it negative, the damping then feeds the motion and the record grows without bound.
     """
-    while eff.quadratic_damping and k < 4096 and _friction_transition(dyn, Aa, span / k)[1][dyn.n_dof] <= 0:
+    Phi, Gam = _friction_transition(dyn, Aa, span / k)
+    while eff.quadratic_damping and k < 4096 and Gam[dyn.n_dof] <= 0:
         k *= 2
-    return k
+        Phi, Gam = _friction_transition(dyn, Aa, span / k)
+    return k, Phi, Gam
 
 
 def _propagate_nonlinear(dyn: RigDynamics, Aa: np.ndarray, x0: np.ndarray, n_steps: int, dt: float,
                          eff: Effects) -> np.ndarray:
     """Substepped exact transition with the friction moment held over each substep."""
-    k_sub = _stable_count(dyn, Aa, dt, eff.substeps, eff)
-    Phi, Gam = _friction_transition(dyn, Aa, dt / k_sub)
+    k_sub, Phi, Gam = _stable_substeps(dyn, Aa, dt, eff.substeps, eff)
     out = np.empty((n_steps, len(x0)))
     x = x0.copy()
     for k in range(n_steps):
@@ -351,8 +353,7 @@ def _periodic_start(dyn: RigDynamics, Aa: np.ndarray, x0: np.ndarray, omega: flo
     """
     n2 = 2 * dyn.n_dof
     T = 2 * math.pi / omega
-    k = _stable_count(dyn, Aa, T, max(int(math.ceil(T / (dt / eff.substeps))), 1), eff)
-    Phi, Gam = _friction_transition(dyn, Aa, T / k)
+    k, Phi, Gam = _stable_substeps(dyn, Aa, T, max(int(math.ceil(T / (dt / eff.substeps))), 1), eff)
     step = np.linalg.inv(np.eye(n2) - scipy.linalg.expm(Aa * T)[:n2, :n2])
     x = x0.copy()
     scale = max(float(np.max(np.abs(x0[:n2]))), 1e-300)
