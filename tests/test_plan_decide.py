@@ -5,6 +5,7 @@ diagnosis and what a rerun decided."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from datetime import datetime, timezone
 
 import numpy as np
@@ -476,3 +477,47 @@ def test_the_drawn_leave_one_out_is_the_finder_refitted_draw_by_draw():
         seen[len(chosen)] = (without, got)
     assert seen[0] == (1.0, 0.0)  # significant on the existing records, not confirmed by their held-out ones
     assert seen[1][1] > 0.9  # the planned record, simulated on the term, confirms it
+
+
+def test_the_drawn_steps_candidate_rows_are_the_models_difference_whatever_the_twin(tmp_path):
+    """The drawn step reads a candidate record through each model's residual minus the true side's
+    (``decide._consistent_twins``), which holds only if a residual is the model minus the data, linear in the
+    data.  Then the base's corrected rows cannot depend on which record of the candidate is used: a noise-free
+    twin, or one with the noise of a real record, give the same rows; and the true side's rows are zero.  Without
+    the correction the two twins' rows differ by the noise (a few units of it)."""
+    from stingcal.concealed import baseline_for, case_spec
+    from stingcal.discrepancy.records_fit import _constants, _record_items, _sting_source, _weighted_fit
+    from stingcal.effects import moves
+    from stingcal.formats import load_campaign
+    from stingcal.plan.decide import _consistent_twins, _lin_at, _truth, candidate_specs, simulate_specs
+    from stingcal.plan.decision import StepModel
+    from stingcal.simulator import simulate_campaign, spec_from_dict
+
+    simulate_campaign(spec_from_dict(case_spec("unbalance", 0.006, 7, n_runs=8, duration_s=1.5)), tmp_path, seed=7)
+    camp = load_campaign(tmp_path)
+    c = _constants(camp, set(baseline_for("unbalance")))
+    items, src = _record_items(camp, c), _sting_source(camp, c)
+    h0, h1 = ("sting_motion",), ("sting_motion", "unbalance")
+    fits = {e: _weighted_fit(items, c, e, src, moves(e)) for e in (h0, h1)}
+    cands = candidate_specs(items, c, math.sqrt(-c.M_theta_f / fits[h1][0].params["I_y"]))[:2]
+    truth = _truth(c, h1, fits[h1][0].params)
+    model = camp.model_for(items[0].record)
+    rows_of_new = None
+    corrected, raw = [], []
+    for rng in (None, np.random.default_rng(3)):
+        runs = simulate_specs(truth, cands, model, camp.rig.rig_id, camp.rig.sting_gage_instrumented, rng)
+        twins = _record_items(replace(camp, runs=runs), c, like=items[: len(cands)])
+        twins = [replace(t, cov=items[0].cov, sting_pole=None) for t in twins]  # one whitening for both twins
+        every = list(items) + twins
+        W = list(fits[h0][1]) + [fits[h0][1][0]] * len(twins)
+        models = {}
+        for t, eff in (("", h0), ("unbalance", h1)):
+            lin = _lin_at(every, c, eff, src, W, False, fits[eff][0].params)
+            models[t] = StepModel(t, lin.r, lin.J, fits[eff][0].k)
+        rows_of_new = np.concatenate(lin.idx[len(items):]).astype(int)
+        raw.append(models[""].r[rows_of_new].copy())
+        _consistent_twins(models, "unbalance", rows_of_new)
+        assert np.allclose(models["unbalance"].r[rows_of_new], 0.0)
+        corrected.append(models[""].r[rows_of_new])
+    assert np.max(np.abs(raw[0] - raw[1])) > 0.5  # the noise moves the uncorrected rows ...
+    assert np.allclose(corrected[0], corrected[1], atol=0.05 * np.max(np.abs(raw[0] - raw[1])))  # ... not these

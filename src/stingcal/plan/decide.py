@@ -355,6 +355,23 @@ class _Step:
                           held=held, stable_always=moves((mine,)))
 
 
+def _consistent_twins(models: dict[str, StepModel], t_true: str, rows: np.ndarray) -> None:
+    """Make the candidates' rows those of records the true side's model reproduces at its estimates.
+
+    The twins are simulated, and the simulator is not the records' model: it needs a reciprocal sting compliance
+    (the bench's ``dz/dM`` and ``dtheta_s/dF`` differ by their noise, and the records' model uses both), a tip
+    inertia above zero, quantised samples.  On a precise rig that difference alone can leave the true side ten
+    noise units from its own twin, which the drawn step would read as evidence against the truth (it halved the
+    drawn power of planned records whose rerun decided right).  So the true side's residual on the candidates'
+    rows, its own misfit of its own twin, is taken off every model's residual there (each residual is
+    model minus data, linear in the data at the fits); the existing records' rows are left as they are.
+    """
+    offset = models[t_true].r[rows].copy()
+    for m in models.values():
+        m.r = m.r.copy()
+        m.r[rows] -= offset
+
+
 def _step(campaign: Campaign, items: list[Any], c: Constants, src: str, h: Hypothesis, diag: dict[str, Any],
           fits: dict, cands: list[dict[str, Any]], sides: tuple[str, ...], seed: int, cache: dict | None = None
           ) -> _Step:
@@ -393,6 +410,7 @@ def _step(campaign: Campaign, items: list[Any], c: Constants, src: str, h: Hypot
             models[t] = StepModel(t, lin.r, lin.J, fit.k, signs, [names.index(n) for n in own],
                                   np.array([fit.params[n] for n in own]))
         n_ex = len(items)
+        _consistent_twins(models, t_true, np.concatenate(lin.idx[n_ex:]).astype(int))
         fixed = np.concatenate([lin.idx[k] for k in range(n_ex)] + [lin.prior]).astype(int)
         est = {t: np.array([fit.params[p.name] for p in record_parameters_of(t) if p.sign])
                for t, fit in step_fits.items()}
@@ -523,7 +541,8 @@ def plan_decide(campaign: Campaign, diag: dict[str, Any], baseline: tuple[str, .
              "taken (decision.step_power): the new records' noise and the true side's parameters' scatter about "
              "their estimates; the candidate of smallest p wins (the term against its step's rivals), its sign "
              "checked, a channel named when the rival falls behind by 4; power_f_test is the F test alone at the "
-             "scaled lambda. Not drawn: the leave-one-out check (held-out records improved, sizes stable)"]
+             "scaled lambda. The leave-one-out check of the winner is drawn too (held-out records improved, sizes "
+             "stable); not drawn: the steps before and after the pair's and the Wald test of the winner's size"]
     if not hyps:
         notes.append("the diagnosis leaves no records-scope pair open (no unresolved finding, no uncertain "
                      "channel, no candidate just below threshold): nothing to plan")
