@@ -162,17 +162,27 @@ def summarise(results: list[dict], wall: float) -> str:
     return "\n".join(lines)
 
 
-def summarise_repeats(flagged: list[tuple[dict, tuple]], again: list[dict]) -> str:
+def summarise_repeats(flagged: list[tuple[dict, tuple]], again: list[dict], every_key: bool = False) -> str:
     """Each flagged case rerun with fresh noise: how often a run is flagged, and the amended and first-pass
-    errors' means in the amended standard errors (a systematic move shows as a mean, noise as a scatter)."""
-    lines = ["flagged cases rerun with fresh noise on the same rig (--repeat-flagged): per derivative, the "
-             "runs flagged worse-and-narrower, and the mean (sd) over the repeats' runs of the amended error and "
-             "of the first pass's, both in the amended standard error"]
+    errors' means in the amended standard errors (a systematic move shows as a mean, noise as a scatter).
+    ``every_key``: every derivative of each case (``--repeat-cases``), flagged or not, and the amended
+    intervals' coverage over the repeats."""
+    lines = ["cases rerun with fresh noise on the same rig: per derivative, the runs flagged worse-and-narrower, "
+             "and the mean (sd) over the repeats' runs of the amended error and of the first pass's, both in the "
+             "amended standard error"]
     for r, _ in flagged:
         reps = [a for a in again if "error" not in a and a["case"].startswith(r["case"] + "-rep")]
         for k in KEYS:
-            if not any(w["z"][k].get("worse_and_narrower") for w in r["runs"]):
+            if not every_key and not any(w["z"][k].get("worse_and_narrower") for w in r["runs"]):
                 continue
+            if every_key:
+                cov = [w["z"][k]["in_ci_amended"] for a in reps for w in a["runs"]]
+                lines.append(f"  {r['case']} ({r['effect']}) {k}: amended 95 % intervals cover {sum(cov)}/{len(cov)}; "
+                             "per run, amended z mean (sd): " + ", ".join(
+                                 f"{w['run_id']} {w['technique']} "
+                                 f"{np.mean([a['runs'][i]['z'][k]['amended'] for a in reps]):+.2f} "
+                                 f"({np.std([a['runs'][i]['z'][k]['amended'] for a in reps], ddof=1):.2f})"
+                                 for i, w in enumerate(reps[0]["runs"])) if reps else "")
             za = np.array([w["z"][k]["amended"] for a in reps for w in a["runs"]])
             zu = np.array([w["z"][k]["unamended_in_amended_se"] for a in reps for w in a["runs"]])
             fired = sum(w["z"][k]["worse_and_narrower"] for a in reps for w in a["runs"])
@@ -180,6 +190,31 @@ def summarise_repeats(flagged: list[tuple[dict, tuple]], again: list[dict]) -> s
                          f"amended {za.mean():+.2f} ({za.std(ddof=1):.2f}), first pass {zu.mean():+.2f} "
                          f"({zu.std(ddof=1):.2f}); |mean amended| {abs(za.mean()):.2f} vs first pass {abs(zu.mean()):.2f}")
     return "\n".join(lines)
+
+
+def _repeats_of(j: tuple, n: int, rng: np.random.Generator) -> list[tuple]:
+    """``n`` reruns of job ``j`` on the same rig with fresh noise (one_case's args)."""
+    return [(j[0] + f"-rep{i}", *j[1:4], j[4] if len(j) > 4 else "", j[5] if len(j) > 5 else False,
+             int(rng.integers(1, 2**31))) for i in range(n)]
+
+
+def repeat_cases(jobs: list[tuple], names: list[str], n: int, rng: np.random.Generator, workers: int,
+                 out: Path) -> int:
+    """``--repeat-cases``: the named cases alone, each rerun ``n`` times with fresh noise (is a miss systematic?)."""
+    chosen = [j for j in jobs if Path(j[0]).name in names]
+    missing = sorted(set(names) - {Path(j[0]).name for j in chosen})
+    if missing:
+        raise SystemExit(f"--repeat-cases: no such case in this draw (seed, --per-effect, --clean): {missing}")
+    reps = [r for j in chosen for r in _repeats_of(j, n, rng)]
+    with ProcessPoolExecutor(workers) as ex:
+        again = list(ex.map(one_case, reps))
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "repeats.json").write_text(json.dumps(again, indent=1, default=str))
+    flagged = [({"case": Path(j[0]).name, "effect": j[1]}, j) for j in chosen]
+    text = summarise_repeats(flagged, again, every_key=True)
+    (out / "summary_repeats.txt").write_text(text + "\n")
+    print(text)
+    return 0
 
 
 def main() -> int:
@@ -197,6 +232,9 @@ def main() -> int:
     ap.add_argument("--repeat-flagged", type=int, default=0,
                     help="rerun each case with a worse-and-narrower run N times with fresh noise (the same rig): "
                          "is the amendment's move systematic, or the noise of an honest error bar?")
+    ap.add_argument("--repeat-cases", default="",
+                    help="comma-separated case names (case-059,...): rerun only these, --repeat-flagged times (8 if "
+                         "not given) with fresh noise, and report every derivative's scatter (the main run skipped)")
     ap.add_argument("--accept-proposals", action="store_true",
                     help="process --amend --accept-proposals: apply the generic terms the diagnoses propose")
     args = ap.parse_args()
@@ -224,6 +262,9 @@ def main() -> int:
                 if not only_out or eff in only_out:
                     jobs.append((str(cases_dir / f"case-{k:03d}"), eff, size, seed, variant, args.accept_proposals))
                 k += 1
+    if args.repeat_cases:
+        return repeat_cases(jobs, [c for c in args.repeat_cases.split(",") if c], args.repeat_flagged or 8, rng,
+                            args.workers, args.out)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as ex:
         results = list(ex.map(one_case, jobs))
@@ -234,8 +275,7 @@ def main() -> int:
     flagged = [(r, j) for r in results if "error" not in r for j in jobs if Path(j[0]).name == r["case"]
                and any(w["z"][k].get("worse_and_narrower") for w in r["runs"] for k in KEYS)]
     if args.repeat_flagged and flagged:
-        reps = [(j[0] + f"-rep{i}", *j[1:4], j[4] if len(j) > 4 else "", j[5] if len(j) > 5 else False,
-                 int(rng.integers(1, 2**31))) for r, j in flagged for i in range(args.repeat_flagged)]
+        reps = [x for r, j in flagged for x in _repeats_of(j, args.repeat_flagged, rng)]
         with ProcessPoolExecutor(args.workers) as ex:
             again = list(ex.map(one_case, reps))
         (args.out / "repeats.json").write_text(json.dumps(again, indent=1, default=str))
