@@ -131,3 +131,34 @@ def test_a_spring_the_bench_confirms_is_proposed_over_a_records_only_look_alike(
     par = prop["parameters"]["stiffness k3 theta^3 (hardening spring)"]
     assert abs(par["value"] - k3) < 3 * par["stderr"]
     assert any("bench flexure-stiffness session" in e for e in prop["evidence"])
+
+
+def test_a_stiffness_trend_is_fitted_by_the_tare_from_the_bench_time(tmp_path):
+    """A flexure stiffness drifting as ``M_theta_f (1 + r t)`` through the campaign, bench included (the
+    simulator's clock): the bench measures it at its session's time and the vacuum records a day later see it
+    changed.  The tare with ``generic:stiffness_trend`` recovers ``dK/dt = M_theta_f r`` [ft-lb/rad per h]
+    within 3 of its standard errors and gives one ``I_y``; without it the records do not."""
+    r = 3e-4
+    raw = case_spec("stiffness_drift", r, 11, flexure_unload=True)
+    camp = _campaign(tmp_path, raw, 11)
+    cs = calibrate(camp.bench)
+    assert cs.t_stiffness_s is not None
+    truth = raw["truth"]["flexure"]["M_theta_f_ftlb_per_rad"] * r
+    plain = tare_campaign(camp, cs)
+    tf = tare_campaign(camp, cs, terms=("sting_motion", "generic:stiffness_trend"))
+    k = tf.parameters()["generic_dK_dt"]
+    assert abs(k["value"] - truth) < 3 * k["stderr"], (k, truth)
+    assert k["stderr"] < 0.2 * abs(truth)  # a size the test can tell from zero
+    assert tf.one_I_y and not plain.one_I_y
+
+
+def test_a_stiffness_trend_needs_the_time_the_bench_measured_the_stiffness(tmp_path):
+    from dataclasses import replace
+
+    from stingcal.errors import FitError
+
+    raw = case_spec("stiffness_drift", 3e-4, 11, flexure_unload=True)
+    camp = _campaign(tmp_path, raw, 11)
+    cs = replace(calibrate(camp.bench), t_stiffness_s=None)
+    with pytest.raises(FitError, match="refit the calibration"):
+        tare_campaign(camp, cs, terms=("generic:stiffness_trend",))

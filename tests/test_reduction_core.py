@@ -403,3 +403,26 @@ def test_a_nonlinear_beam_bridge_is_read_at_the_records_mean_load():
     red = reduce_demodulated(h, dm, means, MODEL, c, sting="none")
     assert abs(red.values["D"]) < 1e-9 and abs(red.values["M_alpha"]) < 1e-5
     assert red.notes == () and red.terms == ("bridge_nonlinearity:beam",)
+
+
+def test_a_stiffness_trend_is_applied_at_the_records_own_time():
+    """``generic:stiffness_trend``: the flexure stiffness at a record ``t`` hours after the bench measured it is
+    ``M_theta_f + r t``.  A rigid-sting record made with that stiffness reduces to the true ``M_alpha`` when its
+    time is given; without the term the whole change ``r t`` is read as aerodynamic stiffness (the closed
+    form of the rigid equation, ``B = -omega^2 I_y - M_theta_f - i omega (M_thetadot_f + D) - M_alpha``)."""
+    omega, r, hours, t0 = 55.0, -0.3, 26.5, 1.8e9
+    B = -omega**2 * I_Y - (MTF + r * hours) - 1j * omega * (MTD + D_TRUE) - MA_TRUE
+    c = consts(terms=("generic:stiffness_trend",), params={"generic_dK_dt": r}, cov=np.array([[1e-4]]),
+               cov_names=("generic_dK_dt",), t_stiffness_s=t0)
+    red = reduce_demod(forced(omega, B), c, wind(), sting="none", t_record_s=t0 + hours * 3600.0)
+    assert red.values["M_alpha"] == pytest.approx(MA_TRUE, rel=1e-9)
+    assert red.values["D"] == pytest.approx(D_TRUE, rel=1e-9)
+    # the trend's own uncertainty reaches M_alpha through t: d M_alpha / d r = -t
+    plain = reduce_demod(forced(omega, B), consts(), wind(), sting="none")
+    assert plain.values["M_alpha"] == pytest.approx(MA_TRUE + r * hours, rel=1e-9)
+    assert red.stderr["M_alpha"] ** 2 == pytest.approx(plain.stderr["M_alpha"] ** 2 + hours**2 * 1e-4, rel=1e-6)
+    # no time, no trend: a record without its time is reduced as at the bench's
+    untimed = reduce_demod(forced(omega, B), c, wind(), sting="none")
+    assert untimed.values["M_alpha"] == pytest.approx(MA_TRUE + r * hours, rel=1e-9)
+    assert any("not corrected: generic:stiffness_trend" in w and "the record has none" in w for w in untimed.warnings)
+    assert not any("stiffness_trend" in w for w in red.warnings)

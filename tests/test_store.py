@@ -488,3 +488,16 @@ def test_process_killed_during_import_leaves_a_consistent_database(db_url, tmp_p
     rep = st.import_campaign(folder)  # and the same import now goes through
     assert len(rep.runs_added) == 10
     st.engine.dispose()
+
+
+def test_a_calibration_version_keeps_when_the_bench_measured_the_flexure_stiffness(store, camp):
+    """A stiffness trend is counted from the flexure-stiffness session's mean read time: the stored version
+    gives it back (the session's start plus its points' mean time), and so do the constants read from it."""
+    from stingcal.formats import load_campaign
+
+    store.import_campaign(camp)
+    label, cs = store.fit_bench("VKF-1B")
+    stiff = next(s for s in load_campaign(camp).bench if s.header.kind == "flexure_stiffness")
+    expected = stiff.header.started_at.timestamp() + float(stiff.points["time_s"].mean())
+    assert cs.t_stiffness_s == pytest.approx(expected, abs=1e-3)
+    assert store.constants(label).t_stiffness_s == pytest.approx(expected, abs=1e-3)

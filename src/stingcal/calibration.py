@@ -67,6 +67,7 @@ __all__ = [
     "compare_models",
     "extend_models",
     "compare_extensions",
+    "stiffness_time",
 ]
 
 
@@ -126,6 +127,9 @@ class CalibrationSet:
     #: the bench terms the calibration includes, and the regressions it fitted
     terms: tuple[str, ...] = ()
     models: dict[str, list[tuple[str, tuple[str, ...]]]] = field(default_factory=dict)
+    #: when the flexure stiffness was measured [POSIX s]: the flexure-stiffness session's mean read time
+    #: (None without one); a stiffness that changes with time is counted from it
+    t_stiffness_s: float | None = None
 
     def estimate(self, name: str) -> Estimate:
         """The constant with its 95 % interval from the t distribution of its regression's residual dof."""
@@ -354,7 +358,18 @@ def calibrate(sessions: list[BenchSession],
     return CalibrationSet(names=names, values=values, cov=cov, fits=fits, sources=sources,
                           reciprocity=reciprocity, warnings=tuple(warns), dof=dof, terms=refs,
                           regressions=tuple(tuple(source_of[n]) for n in names),
-                          models={k: [(r, tuple(t)) for r, t in regs] for k, regs in models.items() if k in fits})
+                          models={k: [(r, tuple(t)) for r, t in regs] for k, regs in models.items() if k in fits},
+                          t_stiffness_s=stiffness_time(sessions))
+
+
+def stiffness_time(sessions: list[BenchSession]) -> float | None:
+    """The mean read time [POSIX s] of the flexure-stiffness session (the first, if several): when the bench
+    measured ``M_theta_f``, the time a stiffness trend is counted from; None without such a session."""
+    for s in sessions:
+        if s.header.kind == "flexure_stiffness" and s.header.started_at is not None:
+            t0 = s.header.started_at.timestamp()
+            return t0 + (float(s.points["time_s"].mean()) if "time_s" in s.points else 0.0)
+    return None
 
 
 def models_for_terms(refs: tuple[str, ...], columns: dict[str, set[str]] | None = None

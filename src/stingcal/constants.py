@@ -88,6 +88,9 @@ class Constants:
     #: them failed its consistency test (the Birge ratio ``sqrt(chi2 / dof)``), and which fit that is
     stderr_scale: float = field(default=1.0, compare=False)
     stderr_scale_source: str = field(default="", compare=False)
+    #: when the bench measured ``M_theta_f`` [POSIX s] (the flexure-stiffness session's mean read time; None:
+    #: not known): a stiffness that changes with time (``generic:stiffness_trend``) is counted from it
+    t_stiffness_s: float | None = field(default=None, compare=False)
 
     @property
     def G(self) -> np.ndarray:

@@ -225,7 +225,7 @@ def _outputs(y: np.ndarray, ctx: RunContext) -> np.ndarray:
 
 def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunContext, *, sting: str = "measured",
                  run_id: str = "", technique: str | None = None, condition: str = "wind",
-                 means_V: Mapping[str, float] | None = None) -> Reduction:
+                 means_V: Mapping[str, float] | None = None, t_record_s: float | None = None) -> Reduction:
     """Reduce a demodulated record to derivatives and coefficients with uncertainty.
 
     Parameters
@@ -235,6 +235,7 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
     ctx : RunContext
     sting : ``"measured"``, ``"calculated"`` or ``"none"``
     means_V : mean reading of each channel [V] (used by a nonlinear bridge's local slope)
+    t_record_s : the record's time [POSIX s] (a stiffness trend, counted from ``constants.t_stiffness_s``)
     """
     technique = technique or ("forced" if isinstance(dm, ForcedDemod) else "free")
     if sting not in ("measured", "calculated", "none"):
@@ -245,7 +246,8 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
             raise InputDataError(f"run {run_id}: sting motion 'measured' needs a sting_V channel; "
                                  "use sting='calculated' (static force data) or 'none'")
         channels.append("sting_V")
-    info = record_info(dm, constants.K_f, means_V, gains=needs_gains(constants.terms))
+    info = record_info(dm, constants.K_f, means_V, gains=needs_gains(constants.terms), t_record_s=t_record_s,
+                       t_stiffness_s=constants.t_stiffness_s)
     xd, cov_d = demod_vector(dm, channels)
     xc, cov_c = constants.vector(), constants.full_cov()
     nc = len(xc)
@@ -309,6 +311,11 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
         msg = effect(ref).uncorrected(split_ref(ref)[1], ctx)
         if msg:
             warnings.append(f"not corrected: {msg}")
+    if "generic:stiffness_trend" in constants.terms and (t_record_s is None or constants.t_stiffness_s is None):
+        warnings.append("not corrected: generic:stiffness_trend needs the record's time and the time the bench "
+                        "measured the flexure stiffness; "
+                        + ("the record has none" if t_record_s is None else "the calibration has none")
+                        + ", so the stiffness is taken as at the bench")
     return Reduction(run_id=run_id, technique=technique, condition=condition, sting_source=sting, s=s,
                      values=values, stderr=stderr, eps=eps, W_r=W_r, uncorrected=unc, correction=corr, demod=dm,
                      notes=tuple(notes), terms=tuple(constants.terms), warnings=tuple(warnings), dof=dof, ci95=ci95,
@@ -347,7 +354,8 @@ def reduce_demodulated(header: Any, dm: ForcedDemod | FreeDemod, means_V: Mappin
     h = header
     ctx = RunContext.from_header(h, model, plane)
     red = reduce_demod(dm, constants, ctx, sting=sting, run_id=h.run_id, technique=h.technique,
-                       condition=h.condition, means_V=means_V if constants.terms else None)
+                       condition=h.condition, means_V=means_V if constants.terms else None,
+                       t_record_s=h.recorded_at.timestamp() if h.recorded_at is not None else None)
     if not h.static_loads_given:
         red = replace(red, notes=red.notes + ("no static_loads in the header: dM_theta_f and F_Nalpha taken as zero",))
     if steadiness is not None and not steadiness.steady:

@@ -93,8 +93,9 @@ def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = No
             L = np.linalg.inv(np.linalg.cholesky(dm.sting_cov + np.eye(2) * 1e-30))
         items.append(_Rec(h.run_id, h.technique, dm, RunContext.from_record(r, campaign.model_for(r),
                                                                             campaign.rig.plane),
-                          chans, xd, cov, damper, record_info(dm, c.K_f, channel_means(r)), pole, L,
-                          h.recorded_at.timestamp(), r))
+                          chans, xd, cov, damper,
+                          record_info(dm, c.K_f, channel_means(r), t_record_s=h.recorded_at.timestamp(),
+                                      t_stiffness_s=c.t_stiffness_s), pole, L, h.recorded_at.timestamp(), r))
     return items
 
 

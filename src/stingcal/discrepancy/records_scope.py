@@ -11,6 +11,7 @@ import numpy as np
 import scipy.optimize
 import scipy.stats
 
+from ..calibration import stiffness_time
 from ..constants import Constants
 from ..effects import RigLimits, inadmissible, moves, record_parameters_of
 from ..effects.channel import DELAY_CHANNELS
@@ -57,7 +58,7 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         if _poles_unusable(cur, without):
             cur, whiten, poles_unusable = without, w_without, True
     start = cur
-    t_ref = _stiffness_session_time(campaign)
+    t_ref = stiffness_time(campaign.bench)
     limits = _rig_limits(items, c)
     findings, unresolved, tested = [], [], []
     while True:
@@ -343,16 +344,6 @@ def _note_rival_channels(finding: Finding, e: str, f: _RecFit, rivals: list[tupl
         finding.where["alternatives"] = close
         finding.where["detail"] += ("; the same effect on " + ", ".join(c["channel"] for c in close)
                                     + " fits nearly as well (RSS within 4): the channel is not certain")
-
-
-def _stiffness_session_time(campaign: Campaign) -> float | None:
-    """The mean read time [POSIX s] of the flexure-stiffness session: where the bench measured the
-    ``M_theta_f`` the records' fit starts from, so the time a stiffness trend is counted from."""
-    for s in campaign.bench:
-        if s.header.kind == "flexure_stiffness" and s.header.started_at is not None:
-            t0 = s.header.started_at.timestamp()
-            return t0 + (float(s.points["time_s"].mean()) if "time_s" in s.points else 0.0)
-    return None
 
 
 #: standard errors within which a bench compliance counts as zero (the bench cannot tell it from rigid)

@@ -88,7 +88,8 @@ def _stacked_info(infos: list[RecordInfo]) -> RecordInfo:
                                     col([i.square_gains[1] for i in infos])),
                       means_V={ch: col([i.means_V[ch] for i in infos]) for ch in infos[0].means_V},
                       amplitude_rad=col([i.amplitude_rad for i in infos]),
-                      omega_rad_per_s=col([i.omega_rad_per_s for i in infos]))
+                      omega_rad_per_s=col([i.omega_rad_per_s for i in infos]),
+                      hours_since_stiffness=col([i.hours_since_stiffness for i in infos]))
 
 
 def _tare_rows_stacked(items: list[Any], cc: Any, terms: tuple[str, ...], pp: dict[str, Any], p: dict[str, Any],

@@ -134,6 +134,8 @@ class RecordInfo:
         Mean reading of each channel (a nonlinear bridge's local slope depends on it).
     amplitude_rad : float [rad], omega_rad_per_s : float [rad/s]
         The flexure amplitude ``|K_f a_flexure|`` and ``omega`` (forced) or ``omega_d`` (free).
+    hours_since_stiffness : float [h]
+        The record's time less the time the bench measured ``M_theta_f`` (a stiffness trend's clock).
     """
 
     relay_gains: tuple[float, float] = (0.0, 0.0)
@@ -142,6 +144,8 @@ class RecordInfo:
     #: the flexure's amplitude [rad] and the record's frequency [rad/s] (a generic term's describing function)
     amplitude_rad: float = 0.0
     omega_rad_per_s: float = 0.0
+    #: hours from the bench's flexure-stiffness session to the record [h] (0 when either time is unknown)
+    hours_since_stiffness: float = 0.0
 
 
 @functools.lru_cache(maxsize=4096)

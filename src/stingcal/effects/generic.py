@@ -12,7 +12,12 @@ Each term is a describing function of a moment of the flexure, at the record's f
 * ``generic:cubic_spring``: a spring moment ``-k3 theta_f^3`` (``k3 > 0`` hardening) adds ``-0.75 k3 A^2``
   to ``M_theta_f``;
 * ``generic:frequency_independent_loss``: a loss per cycle independent of frequency (hysteretic
-  damping ``eta |M_theta_f|``) adds ``-c / omega`` to ``M_thetadot_f`` (``c > 0`` dissipates).
+  damping ``eta |M_theta_f|``) adds ``-c / omega`` to ``M_thetadot_f`` (``c > 0`` dissipates);
+* ``generic:stiffness_trend``: a flexure stiffness that changes steadily with time adds ``r t`` to
+  ``M_theta_f``, ``t`` [h] from the bench's flexure-stiffness session to the record
+  (:attr:`~stingcal.effects.base.RecordInfo.hours_since_stiffness`): the bench measured the stiffness at
+  ``t = 0``, so the bench regression carries the trend's zero and needs no term of its own, and every
+  record, vacuum or wind, is corrected at its own time.
 
 The names are the proposals' (:data:`PROPOSAL_TERMS`), so a proposal maps to its term one to one.
 """
@@ -33,10 +38,14 @@ GENERIC_TERMS: dict[str, tuple[Parameter, str]] = {
     "frequency_independent_loss": (Parameter("generic_c_loss", "ft-lb/rad", "generic_c_loss_ftlb_per_rad", 1.0,
                                              sign=1),
                                    "a loss per cycle independent of frequency: damping -c / omega"),
+    "stiffness_trend": (Parameter("generic_dK_dt", "ft-lb/rad per hour", "generic_dK_dt_ftlb_per_rad_per_h", 0.1),
+                        "a flexure stiffness changing steadily with time: M_theta_f + r t, t [h] since the bench "
+                        "measured it"),
 }
 #: the finder's proposal (a library term's name) -> the generic term that models it
 PROPOSAL_TERMS = {"stiffness k3 theta^3 (hardening spring)": "cubic_spring",
-                  "damping c / omega (frequency-independent loss)": "frequency_independent_loss"}
+                  "damping c / omega (frequency-independent loss)": "frequency_independent_loss",
+                  "stiffness trend with time of day": "stiffness_trend"}
 
 
 #: generic terms the bench sees too, with the session kind and regression term that carry them: a spring
@@ -75,6 +84,8 @@ class GenericTerm(Effect):
     def flexure_stiffness(self, where: str, p: Mapping[str, float], info: RecordInfo) -> float:
         if where == "cubic_spring":
             return -0.75 * p["generic_k3"] * info.amplitude_rad ** 2
+        if where == "stiffness_trend":
+            return p["generic_dK_dt"] * info.hours_since_stiffness
         return 0.0
 
     def damping(self, where: str, p: Mapping[str, float], info: RecordInfo) -> tuple[float, float]:
@@ -91,7 +102,8 @@ EFFECTS = [
         "for a residual no catalogue effect explains, applied once accepted (--accept-proposals or --with "
         "generic:NAME). It models what the data showed; what causes it is not known.",
         "a describing-function stiffness or damping of the flexure per record (cubic spring: -0.75 k3 A^2; "
-        "frequency-independent loss: -c / omega)",
+        "frequency-independent loss: -c / omega; stiffness trend: r t, t the hours since the bench measured "
+        "M_theta_f)",
         "the finder's proposal for an unexplained residual (harmonic orders, amplitude or frequency dependence)",
         "the tare fits its parameter jointly with the constants; the reduction applies it to every record",
         where="generic term", wheres=tuple(GENERIC_TERMS)),

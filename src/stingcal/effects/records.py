@@ -43,13 +43,17 @@ def takes_arrays(refs: tuple[str, ...] | list[str]) -> bool:
     return all(effect(r).array_hooks for r in acting_terms(refs))
 
 
-def record_info(dm: Any, K_f: float, means_V: Mapping[str, float] | None = None, gains: bool = True) -> RecordInfo:
-    """A record's :class:`RecordInfo` from its demodulation, ``K_f`` [rad/V] and channel means [V]."""
+def record_info(dm: Any, K_f: float, means_V: Mapping[str, float] | None = None, gains: bool = True,
+                t_record_s: float | None = None, t_stiffness_s: float | None = None) -> RecordInfo:
+    """A record's :class:`RecordInfo` from its demodulation, ``K_f`` [rad/V] and channel means [V]; its
+    recorded time and the bench's flexure-stiffness time [POSIX s] (``Constants.t_stiffness_s``) give the
+    hours a stiffness trend has run (0 when either is unknown)."""
     relay, square = record_gains(dm, K_f) if gains else ((0.0, 0.0), (0.0, 0.0))
     omega = abs(getattr(dm, "omega", None) or getattr(dm, "omega_d", 0.0) or 0.0)
     amp = fitted_amplitude(dm, K_f)
+    hours = (t_record_s - t_stiffness_s) / 3600.0 if t_record_s is not None and t_stiffness_s is not None else 0.0
     return RecordInfo(relay_gains=relay, square_gains=square, means_V=dict(means_V or {}), amplitude_rad=amp,
-                      omega_rad_per_s=omega)
+                      omega_rad_per_s=omega, hours_since_stiffness=hours)
 
 
 @dataclass(slots=True)

@@ -179,7 +179,8 @@ class Store(Catalog, ImportMixin, ReductionMixin, StoreQueries, EvidenceMixin, C
         prev = self._version(s, supersedes) if supersedes else self._latest(s, CalibrationVersion, rig)
         v = CalibrationVersion(
             rig_pk=rig.id, constants=d["constants"], covariance=d["covariance"],
-            diagnostics={"fits": d["fits"], "reciprocity": d["reciprocity"], "warnings": d["warnings"]},
+            diagnostics={"fits": d["fits"], "reciprocity": d["reciprocity"], "warnings": d["warnings"],
+                         "t_stiffness_s": cs.t_stiffness_s},
             fit_model={k: [[r, list(t)] for r, t in regs] for k, regs in cs.models.items()},
             terms=jsonable(d["terms"]), provenance=jsonable(provenance or {"kind": "fit"}),
             content_hash=h, software_version=__version__, created_at=utcnow(),

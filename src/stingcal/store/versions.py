@@ -91,7 +91,7 @@ def calibration_constants(cal: CalibrationVersion) -> Constants:
     # versions stored before the regressions were kept have none: their constants are grouped by correlation
     regs = {n: tuple(cal.constants[n]["regressions"]) for n in keep if cal.constants[n].get("regressions")}
     return Constants(I_y=0.0, **fields, terms=terms, params=params, cov=cov, cov_names=tuple(keep), dof=dof,
-                     regressions=regs)
+                     regressions=regs, t_stiffness_s=(getattr(cal, "diagnostics", None) or {}).get("t_stiffness_s"))
 
 
 def constants_of(cal: CalibrationVersion, tv: TareVersion) -> Constants:

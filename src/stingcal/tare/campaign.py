@@ -40,7 +40,8 @@ def calibration_constants(calset: CalibrationSet | Constants) -> Constants:
     dof = {n: float(calset.dof[calset.names.index(n)]) for n in keep} if calset.dof else {}
     regs = {n: tuple(calset.regressions[calset.names.index(n)]) for n in keep} if calset.regressions else {}
     return Constants(I_y=0.0, **kw, terms=terms, params={n: calset.value(n) for n in rec_params},
-                     cov=calset.cov[np.ix_(idx, idx)], cov_names=tuple(keep), dof=dof, regressions=regs)
+                     cov=calset.cov[np.ix_(idx, idx)], cov_names=tuple(keep), dof=dof, regressions=regs,
+                     t_stiffness_s=getattr(calset, "t_stiffness_s", None))
 
 
 def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset: CalibrationSet | Constants, *,
@@ -57,6 +58,10 @@ def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset:
     terms : records terms to fit (default :func:`default_tare_terms`)
     """
     c = calibration_constants(calset)
+    if "generic:stiffness_trend" in (terms or ()) + tuple(c.terms) and c.t_stiffness_s is None:
+        raise FitError("generic:stiffness_trend is counted from the time the bench measured the flexure stiffness, "
+                       "and this calibration has none (no flexure_stiffness session with a start time, or a version "
+                       "stored before the time was kept): refit the calibration from its sessions")
     items = []
     for rec, model in zip(records, models):
         h = rec.header
@@ -71,7 +76,8 @@ def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset:
         damper = h.damper_ftlbs_per_rad if h.condition == "bench" else None
         if h.condition == "bench" and damper is None:
             damper = 0.0
-        items.append(_Item(h.run_id, h.technique, h.condition, dm, ctx, chans, damper, channel_means(rec)))
+        items.append(_Item(h.run_id, h.technique, h.condition, dm, ctx, chans, damper, channel_means(rec),
+                           h.recorded_at.timestamp() if h.recorded_at is not None else None))
     sources = tuple((r.header.run_id, record_hash(r)) for r in records)
     return fit_tare(items, c, sting=sting, sources=sources, terms=terms, given=given, given_cov=given_cov)
 

@@ -35,6 +35,7 @@ class _Item:
     channels: tuple[str, ...]
     damper_known: float | None
     means_V: dict[str, float] = field(default_factory=dict)
+    t_record_s: float | None = None  # recorded time [POSIX s] (a stiffness trend's clock)
 
 
 @dataclass(frozen=True)
@@ -84,7 +85,7 @@ class _Problem:
             xd, cv = demod_vector(it.dm, list(it.channels))
             self.xds.append(xd)
             self.covs.append(cv)
-            self.infos.append(record_info(it.dm, c.K_f, it.means_V, gains))
+            self.infos.append(record_info(it.dm, c.K_f, it.means_V, gains, it.t_record_s, c.t_stiffness_s))
         self.L_inv: list[np.ndarray] | None = None
 
     def residual(self, k: int, xd: np.ndarray, cx: Constants, p: dict[str, float], C_k: float) -> tuple[complex, complex]:
