@@ -102,6 +102,8 @@ def diagnose(campaign: Path = typer.Argument(None, help="campaign folder (not ne
             pars = "; ".join(f"{k} = {v['value']:.4g} +- {v['stderr']:.2g} {v.get('unit', '')}"
                              for k, v in a.parameters.items())
             err.print(f"amended: {a.term} ({pars}) -> {a.calibration} + {a.tare} (draft: approve both to use them)")
+        for n in res.not_applied:
+            err.print(f"not applied: {n.get('term') or n['effect']}: {n['why']}")
         if amend and not res.amendments:
             err.print("nothing to amend: the versions already include every accepted finding")
     if d.history:

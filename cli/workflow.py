@@ -86,6 +86,8 @@ def _print_process(r: dict[str, Any], truth: dict[str, dict[str, float]] | None 
             out.print(f"{d['diagnosis']} against {d['against']['calibration']} + {d['against']['tare']}: {what}"
                       + (f" -> {d['calibration']} + {d['tare']}" if d["amendments"] else "")
                       + (f"; {len(d['unexplained'])} unexplained" if d["unexplained"] else ""))
+            for n in d.get("not_applied") or []:
+                out.print(f"  not applied: {n.get('term') or n['effect']}: {n['why']}")
         out.print(_amended_table(r["runs"], truth))
     _print_warnings(r["runs"])
     if r.get("reports"):

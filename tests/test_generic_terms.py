@@ -162,3 +162,40 @@ def test_a_stiffness_trend_needs_the_time_the_bench_measured_the_stiffness(tmp_p
     cs = replace(calibrate(camp.bench), t_stiffness_s=None)
     with pytest.raises(FitError, match="refit the calibration"):
         tare_campaign(camp, cs, terms=("generic:stiffness_trend",))
+
+
+def test_a_stiffness_trend_is_applied_only_where_the_residual_follows_the_records_times():
+    """The signatures of two diagnoses of the closed loop (seed 2031): a drifting flexure (case-007, the residual
+    follows time of day) and a softening spring (case-002, it follows amplitude; the proposal there was
+    "k3 theta^3 + stiffness trend", and applying the trend extrapolated the bench-to-records offset to the wind
+    runs: Cmalpha 2.3 standard errors off on all four).  The trend is applied to the first only."""
+    from stingcal.effects.generic import not_followed
+
+    drift = {"depends_on": [{"on": "time of day", "spearman_rho": -0.70, "p_value": 0.025},
+                            {"on": "frequency", "spearman_rho": -0.27, "p_value": 0.45},
+                            {"on": "amplitude", "spearman_rho": -0.24, "p_value": 0.51}]}
+    spring = {"depends_on": [{"on": "amplitude", "spearman_rho": 0.92, "p_value": 0.0002},
+                             {"on": "time of day", "spearman_rho": 0.33, "p_value": 0.35},
+                             {"on": "frequency", "spearman_rho": 0.03, "p_value": 0.93}]}
+    both = {"depends_on": [{"on": "amplitude", "spearman_rho": 0.9, "p_value": 0.001},
+                           {"on": "time of day", "spearman_rho": 0.8, "p_value": 0.01}]}
+    assert not_followed("stiffness_trend", drift) is None
+    assert "p = 0.35" in not_followed("stiffness_trend", spring)
+    assert "follows amplitude" in not_followed("stiffness_trend", both)
+    assert "not tested" in not_followed("stiffness_trend", {})
+    assert not_followed("cubic_spring", spring) is None  # a term that asks for no covariate
+
+
+def test_a_refused_proposal_is_said_not_applied_with_its_reason():
+    from types import SimpleNamespace
+
+    from stingcal.amend import _proposed_terms
+
+    spring = {"depends_on": [{"on": "amplitude", "spearman_rho": 0.92, "p_value": 0.0002},
+                             {"on": "time of day", "spearman_rho": 0.33, "p_value": 0.35}]}
+    u = {"where": {"records": ["R-0001"]}, "signature": spring,
+         "proposal": {"term": "stiffness k3 theta^3 (hardening spring) + stiffness trend with time of day"}}
+    out, refused = _proposed_terms(SimpleNamespace(unexplained=[u]), set())
+    assert list(out) == ["generic:cubic_spring"]
+    assert [r["term"] for r in refused] == ["generic:stiffness_trend"]
+    assert "follows time of day" in refused[0]["why"] and refused[0]["where"] == {"records": ["R-0001"]}

@@ -108,21 +108,28 @@ def _given(d: Diagnosis, terms: list[str]) -> tuple[dict[str, float] | None, Any
     return {n: f.parameters[n]["value"] for n in det["names"]}, np.array(det["covariance"])
 
 
-def _proposed_terms(d: Diagnosis, have: set[str]) -> dict[str, dict[str, Any]]:
+def _proposed_terms(d: Diagnosis, have: set[str]) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
     """The generic terms (``generic:NAME``) the diagnosis's unexplained entries propose, each with the entry,
     less those the versions already carry: only proposals of a physical generic term
-    (:data:`stingcal.effects.generic.PROPOSAL_TERMS`), never per-record changes."""
-    from .effects.generic import PROPOSAL_TERMS
+    (:data:`stingcal.effects.generic.PROPOSAL_TERMS`), never per-record changes; and those refused, with why
+    (a term whose residual does not follow what it must, :func:`stingcal.effects.generic.not_followed`)."""
+    from .effects.generic import PROPOSAL_TERMS, not_followed
 
     out: dict[str, dict[str, Any]] = {}
+    refused: list[dict[str, Any]] = []
     for u in d.unexplained:
         prop = u.get("proposal") or {}
         for name in (prop.get("term") or "").split(" + "):
             if name in PROPOSAL_TERMS:
                 ref = f"generic:{PROPOSAL_TERMS[name]}"
-                if ref not in have:
-                    out.setdefault(ref, u)
-    return out
+                if ref in have or ref in out:
+                    continue
+                why = not_followed(PROPOSAL_TERMS[name], u.get("signature"))
+                if why is None:
+                    out[ref] = u
+                elif not any(r["term"] == ref for r in refused):
+                    refused.append({"effect": "generic", "term": ref, "where": u.get("where"), "why": why})
+    return out, [r for r in refused if r["term"] not in out]
 
 
 def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str | None = None,
@@ -157,7 +164,8 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
                                        "why": "no version can carry it (no bench session of its bridge)"})
         elif f.term not in have and f.term not in new:
             new.append(f.term)
-    proposed = _proposed_terms(d, have | set(new)) if accept_proposals else {}
+    proposed, refused = _proposed_terms(d, have | set(new)) if accept_proposals else ({}, [])
+    result.not_applied += refused
     new += [t for t in proposed if t not in new]
     if not new:
         return result

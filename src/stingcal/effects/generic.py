@@ -48,6 +48,31 @@ PROPOSAL_TERMS = {"stiffness k3 theta^3 (hardening spring)": "cubic_spring",
                   "stiffness trend with time of day": "stiffness_trend"}
 
 
+#: generic terms whose proposal is applied only where the unexplained residual follows a covariate of the
+#: records: its signature's rank correlation with it significant (p < 0.05) and the strongest of them.  A trend
+#: in time that the records' own times do not show rests on the offset between the bench and the records alone,
+#: which any stiffness the bench and the records see differently gives (a spring's amplitude dependence, say);
+#: applied, it would extrapolate that offset to every later run as a drift
+MUST_FOLLOW = {"stiffness_trend": "time of day"}
+
+
+def not_followed(name: str, signature: dict[str, Any] | None) -> str | None:
+    """Why the proposal of generic term ``name`` is not applied (its :data:`MUST_FOLLOW` covariate is not
+    what the residual follows), or None when it is (or the term asks for no covariate)."""
+    need = MUST_FOLLOW.get(name)
+    if need is None:
+        return None
+    deps = sorted((signature or {}).get("depends_on") or [], key=lambda d: d["p_value"])
+    mine = next((d for d in deps if d["on"] == need), None)
+    if mine is None or mine["p_value"] >= 0.05:
+        return (f"generic:{name} is applied only when the records' residual follows {need} (p < 0.05); "
+                + ("it was not tested" if mine is None else f"Spearman p = {mine['p_value']:.2g}"))
+    if deps[0]["on"] != need:
+        return (f"generic:{name} is applied only when the records' residual follows {need} more than anything "
+                f"else; it follows {deps[0]['on']} (p = {deps[0]['p_value']:.2g}) more")
+    return None
+
+
 #: generic terms the bench sees too, with the session kind and regression term that carry them: a spring
 #: moment bends the flexure-stiffness session (``M = -M_theta_f theta_f + k3 theta_f^3``, ``theta_f = K_f V``),
 #: so the calibration carries it and its ``k3 = b3 / K_f^3`` (the records read it from there)
