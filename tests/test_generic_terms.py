@@ -92,6 +92,14 @@ def test_accept_proposals_models_the_spring_and_nothing_generic_without_it(tmp_p
                                  env={"COLUMNS": "400"})
     text = " ".join(listing.output.replace("│", " ").split())  # the table wraps the cell
     assert listing.exit_code == 0 and "generic:cubic_spring (generic" in text and "not a named effect)" in text
+    # the audit says who added it: the diagnosis's proposal, accepted, not a finding's F test
+    wind = next(r["run_id"] for r in outs[True]["runs"] if r["condition"] == "wind")
+    page = tmp_path / "audit.html"
+    res = CliRunner().invoke(app, ["audit", wind, "--db", str(tmp_path / "sTrue.sqlite"), "--out", str(page)])
+    assert res.exit_code == 0, res.output
+    body = " ".join(page.read_text().split())
+    assert "proposed for an unexplained residual (stiffness k3 theta^3 (hardening spring)" in body
+    assert "accepted with --accept-proposals" in body
 
 
 def test_the_generic_spring_fits_a_damped_release_at_the_amplitude_its_fit_sees(tmp_path):

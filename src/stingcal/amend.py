@@ -89,12 +89,19 @@ def versions_in_effect(store: Any, campaign: Campaign, calibration: str | None =
     return next(iter(groups))
 
 
-def _provenance(record: dict[str, Any], d: Diagnosis, against: str, terms: list[str]) -> dict[str, Any]:
+def _provenance(record: dict[str, Any], d: Diagnosis, against: str, terms: list[str],
+                proposed: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """What made an amended version: the diagnosis, the findings it added, and the generic terms it added
+    because the diagnosis proposed them for an unexplained residual (``--accept-proposals``)."""
     return {"kind": "amendment", "supersedes": against,
             "diagnosis": {"label": record["label"], "sha256": record["sha256"], "created_at": record["created_at"]},
             "findings": [{"term": f.term, "effect": f.effect, "statistic": f.statistic, "p_value": f.p_value,
                           "rms_before": f.rms_before, "rms_after": f.rms_after, "where": f.where}
                          for f in d.findings if f.term in terms],
+            "proposals": [{"term": ref, "proposal": (u.get("proposal") or {}).get("term"),
+                           "rms_before": (u.get("proposal") or {}).get("rms_before"),
+                           "rms_after": (u.get("proposal") or {}).get("rms_after"), "where": u.get("where")}
+                          for ref, u in (proposed or {}).items() if ref in terms],
             "unexplained": len(d.unexplained), "unresolved": [f.term or f.effect for f in d.unresolved]}
 
 
@@ -177,14 +184,14 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
     if bench:
         cal_new, cs = store.fit_bench(campaign.rig.rig_id, ci["sessions"], effective_from=ci["effective_from"],
                                       terms=canonical_terms(tuple(ci["terms"]) + tuple(bench)),
-                                      provenance=_provenance(rec, d, cal, bench), supersedes=cal, reuse=True)
+                                      provenance=_provenance(rec, d, cal, bench, proposed), supersedes=cal, reuse=True)
     sting = None if "sting_motion" in recs else ti["sting_source"]  # None: measured or calculated, by the rig
     given, given_cov = _given(d, recs)
     tare_terms = [t for t in ti["terms"] if not (t == "sting_motion" and "sting_motion:records" in recs)]
     tare_new, tf = store.fit_tare(campaign.rig.rig_id, cal_new, ti["run_keys"], sting=sting,
                                   effective_from=ti["effective_from"],
                                   terms=canonical_terms(tuple(tare_terms) + tuple(recs)),
-                                  provenance=_provenance(rec, d, tv, new), supersedes=tv, reuse=True,
+                                  provenance=_provenance(rec, d, tv, new, proposed), supersedes=tv, reuse=True,
                                   given=given, given_cov=given_cov)
     result.calibration, result.tare = cal_new, tare_new
     result.calset, result.tarefit = cs, tf

@@ -353,6 +353,16 @@ def _pars(pars: dict[str, Any]) -> str:
                      for n, p in (pars or {}).items())
 
 
+def _found_by(f: dict[str, Any]) -> str:
+    """Who added a term: a diagnosis's finding (its F test) or its proposal for an unexplained residual."""
+    head = f"{f['label']} (sha256 {f['sha256'][:12]}…, {f['created_at']}): "
+    rms = (f" residual RMS {f['rms_before']:.3g} → {f['rms_after']:.3g}"
+           if f.get("rms_before") is not None and f.get("rms_after") is not None else "")
+    if "proposal" in f:
+        return head + f"proposed for an unexplained residual ({f['proposal']}), accepted with --accept-proposals;" + rms
+    return head + f"F = {f['statistic']:.3g}, p = {f['p_value']:.2g}," + rms
+
+
 def _model_html(model: dict | None, res: dict) -> str:
     """The audit's model section: every term applied, who found it, this run's numbers before and after."""
     if not model:
@@ -360,9 +370,7 @@ def _model_html(model: dict | None, res: dict) -> str:
     rows = []
     for t in model["terms"]:
         f = t.get("found_by")
-        found = "" if f is None else (f"{f['label']} (sha256 {f['sha256'][:12]}…, {f['created_at']}): "
-                                      f"F = {f['statistic']:.3g}, p = {f['p_value']:.2g}, residual RMS "
-                                      f"{f['rms_before']:.3g} → {f['rms_after']:.3g}")
+        found = "" if f is None else _found_by(f)
         pars = _pars(t["parameters"]) or ("(the sting correction itself)" if t["term"] == "sting_motion" else "")
         term = t["term"] + (" (generic term, not a named effect)" if t["term"].startswith("generic:") else "")
         rows.append([term, t["version"], pars, found or "plain fit (default term)"])

@@ -126,7 +126,7 @@ class StoreQueries:
         terms = []
         for v in (cal, tv):
             prov = v.provenance or {"kind": "fit"}
-            added = {f["term"]: f for f in prov.get("findings", [])}
+            added = {f["term"]: f for f in prov.get("proposals", []) + prov.get("findings", [])}
             for t in version_terms(v):
                 f = added.get(t["term"])
                 terms.append({"term": t["term"], "effect": split_ref(t["term"])[0], "version": v.label,
