@@ -207,3 +207,49 @@ def test_a_refused_proposal_is_said_not_applied_with_its_reason():
     assert list(out) == ["generic:cubic_spring"]
     assert [r["term"] for r in refused] == ["generic:stiffness_trend"]
     assert "follows time of day" in refused[0]["why"] and refused[0]["where"] == {"records": ["R-0001"]}
+
+
+def test_a_constants_file_keeps_the_stiffness_trends_zero(tmp_path):
+    """``tare fit --out c.json`` then ``reduce --constants c.json``: the file carries the time the bench measured
+    the stiffness (else a trend in it would be reduced as at the bench, silently but for a warning)."""
+    from stingcal.constants import Constants, load_constants, write_constants
+
+    c = Constants(K_b=1.0, K_f=0.006, M_theta_f=-700.0, I_y=0.3, terms=("generic:stiffness_trend",),
+                  params={"generic_dK_dt": -0.2}, t_stiffness_s=1796119995.5)
+    back = load_constants(write_constants(tmp_path / "c.json", c))
+    assert back.t_stiffness_s == pytest.approx(1796119995.5, abs=1e-3)
+    assert back.params["generic_dK_dt"] == -0.2 and back.terms == ("generic:stiffness_trend",)
+    assert load_constants(write_constants(tmp_path / "d.json", Constants(K_b=1.0, K_f=0.006, M_theta_f=-700.0,
+                                                                         I_y=0.3))).t_stiffness_s is None
+
+
+def test_a_trend_is_not_amended_in_where_the_calibration_does_not_know_the_stiffness_time():
+    from types import SimpleNamespace
+
+    from stingcal.amend import _proposed_terms
+
+    drift = {"depends_on": [{"on": "time of day", "spearman_rho": -0.7, "p_value": 0.01}]}
+    u = {"where": {}, "signature": drift, "proposal": {"term": "stiffness trend with time of day"}}
+    out, refused = _proposed_terms(SimpleNamespace(unexplained=[u]), set(), t_stiffness_s=None)
+    assert not out and "refit the calibration" in refused[0]["why"]
+    out, _ = _proposed_terms(SimpleNamespace(unexplained=[u]), set(), t_stiffness_s=1.8e9)
+    assert list(out) == ["generic:stiffness_trend"]
+
+
+def test_the_stiffness_trends_zero_is_the_mean_time_of_every_stiffness_point(tmp_path):
+    """Two flexure-stiffness sessions a day apart pool into one regression: its ``M_theta_f`` belongs to their
+    points' mean time, not to the first session's."""
+    from dataclasses import replace as rp
+    from datetime import timedelta
+
+    from stingcal.calibration import stiffness_time
+    from stingcal.formats.types import BenchSession
+
+    raw = case_spec("stiffness_drift", 3e-4, 11, flexure_unload=True)
+    camp = _campaign(tmp_path, raw, 11)
+    (s1,) = [s for s in camp.bench if s.header.kind == "flexure_stiffness"]
+    s2 = BenchSession(rp(s1.header, session_id="B-0099", started_at=s1.header.started_at + timedelta(days=1)),
+                      s1.points)
+    t1 = s1.header.started_at.timestamp() + float(s1.points["time_s"].mean())
+    assert stiffness_time([s1]) == pytest.approx(t1)
+    assert stiffness_time([s2, s1]) == pytest.approx(t1 + 43200.0)  # equal sizes: half a day later, any order

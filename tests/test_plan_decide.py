@@ -516,7 +516,10 @@ def test_the_drawn_steps_candidate_rows_are_the_models_difference_whatever_the_t
             models[t] = StepModel(t, lin.r, lin.J, fits[eff][0].k)
         rows_of_new = np.concatenate(lin.idx[len(items):]).astype(int)
         raw.append(models[""].r[rows_of_new].copy())
+        before = models[""].r.copy()
         _consistent_twins(models, "unbalance", rows_of_new)
+        kept = np.setdiff1d(np.arange(len(before)), rows_of_new)
+        assert np.array_equal(models[""].r[kept], before[kept])  # the existing records' and prior rows as they were
         assert np.allclose(models["unbalance"].r[rows_of_new], 0.0)
         corrected.append(models[""].r[rows_of_new])
     assert np.max(np.abs(raw[0] - raw[1])) > 0.5  # the noise moves the uncorrected rows ...

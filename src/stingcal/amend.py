@@ -98,11 +98,23 @@ def _provenance(record: dict[str, Any], d: Diagnosis, against: str, terms: list[
             "findings": [{"term": f.term, "effect": f.effect, "statistic": f.statistic, "p_value": f.p_value,
                           "rms_before": f.rms_before, "rms_after": f.rms_after, "where": f.where}
                          for f in d.findings if f.term in terms],
-            "proposals": [{"term": ref, "proposal": (u.get("proposal") or {}).get("term"),
-                           "rms_before": (u.get("proposal") or {}).get("rms_before"),
-                           "rms_after": (u.get("proposal") or {}).get("rms_after"), "where": u.get("where")}
-                          for ref, u in (proposed or {}).items() if ref in terms],
+            "proposals": [_applied_proposal(ref, u, proposed or {}) for ref, u in (proposed or {}).items()
+                          if ref in terms],
             "unexplained": len(d.unexplained), "unresolved": [f.term or f.effect for f in d.unresolved]}
+
+
+def _applied_proposal(ref: str, u: dict[str, Any], proposed: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """A generic term's record in the provenance: the proposal it came from and where; the proposal's residual
+    RMS before and after only when every term of it was applied (else that RMS is not this term's)."""
+    from .effects.generic import PROPOSAL_TERMS
+
+    prop = u.get("proposal") or {}
+    parts = (prop.get("term") or "").split(" + ")
+    whole = all(f"generic:{PROPOSAL_TERMS[n]}" in proposed for n in parts if n in PROPOSAL_TERMS) and all(
+        n in PROPOSAL_TERMS for n in parts)
+    return {"term": ref, "proposal": prop.get("term"), "where": u.get("where"),
+            "rms_before": prop.get("rms_before") if whole else None,
+            "rms_after": prop.get("rms_after") if whole else None}
 
 
 def _given(d: Diagnosis, terms: list[str]) -> tuple[dict[str, float] | None, Any]:
@@ -115,11 +127,14 @@ def _given(d: Diagnosis, terms: list[str]) -> tuple[dict[str, float] | None, Any
     return {n: f.parameters[n]["value"] for n in det["names"]}, np.array(det["covariance"])
 
 
-def _proposed_terms(d: Diagnosis, have: set[str]) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
+def _proposed_terms(d: Diagnosis, have: set[str], t_stiffness_s: float | None = 0.0
+                    ) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]]]:
     """The generic terms (``generic:NAME``) the diagnosis's unexplained entries propose, each with the entry,
     less those the versions already carry: only proposals of a physical generic term
     (:data:`stingcal.effects.generic.PROPOSAL_TERMS`), never per-record changes; and those refused, with why
-    (a term whose residual does not follow what it must, :func:`stingcal.effects.generic.not_followed`)."""
+    (a term whose residual does not follow what it must, :func:`stingcal.effects.generic.not_followed`; a
+    stiffness trend where the calibration does not know when the bench measured the stiffness,
+    ``t_stiffness_s`` None: a version stored before it was kept)."""
     from .effects.generic import PROPOSAL_TERMS, not_followed
 
     out: dict[str, dict[str, Any]] = {}
@@ -132,6 +147,10 @@ def _proposed_terms(d: Diagnosis, have: set[str]) -> tuple[dict[str, dict[str, A
                 if ref in have or ref in out:
                     continue
                 why = not_followed(PROPOSAL_TERMS[name], u.get("signature"))
+                if why is None and PROPOSAL_TERMS[name] == "stiffness_trend" and t_stiffness_s is None:
+                    why = ("generic:stiffness_trend is counted from the time the bench measured the flexure "
+                           "stiffness, which this calibration version does not hold (stored before it was kept): "
+                           "refit the calibration from its sessions to apply it")
                 if why is None:
                     out[ref] = u
                 elif not any(r["term"] == ref for r in refused):
@@ -151,7 +170,8 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
     calibration, tare : pin the pair to diagnose against (default: the pair in effect for the runs)
     approve : approve the new versions (``process --amend``); otherwise they stay drafts
     accept_proposals : also apply the generic terms the diagnosis proposed for what it left unexplained
-        (:mod:`stingcal.effects.generic`: a cubic flexure spring, a frequency-independent loss), as
+        (:mod:`stingcal.effects.generic`: a cubic flexure spring, a frequency-independent loss, a stiffness
+        trend where the residual follows the records' times), as
         ``generic:NAME`` terms, "generic term, not a named effect"; without it nothing generic is applied
     history : the rig's history report (:func:`stingcal.store.history.history_report`), handed to the finder
     """
@@ -160,7 +180,8 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
     cal, tv = versions_in_effect(store, campaign, calibration, tare)
     ci, ti = store.version_info(cal), store.version_info(tv)
     baseline = canonical_terms(tuple(ci["terms"]) + tuple(ti["terms"]))
-    d = diagnose_campaign(campaign, baseline, alpha, constants=store.constants(cal), history=history)
+    c_cal = store.constants(cal)
+    d = diagnose_campaign(campaign, baseline, alpha, constants=c_cal, history=history)
     rec = store.record_diagnosis(campaign.rig.rig_id, cal, tv, list(baseline), d.to_dict())
     result = AmendResult(diagnosis=d, record=rec, against=(cal, tv), calibration=cal, tare=tv)
     have = set(baseline)
@@ -171,7 +192,8 @@ def amend(store: Any, campaign: Campaign, alpha: float = 0.01, calibration: str 
                                        "why": "no version can carry it (no bench session of its bridge)"})
         elif f.term not in have and f.term not in new:
             new.append(f.term)
-    proposed, refused = _proposed_terms(d, have | set(new)) if accept_proposals else ({}, [])
+    proposed, refused = (_proposed_terms(d, have | set(new), c_cal.t_stiffness_s) if accept_proposals
+                         else ({}, []))
     result.not_applied += refused
     new += [t for t in proposed if t not in new]
     if not new:

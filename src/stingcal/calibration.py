@@ -363,13 +363,16 @@ def calibrate(sessions: list[BenchSession],
 
 
 def stiffness_time(sessions: list[BenchSession]) -> float | None:
-    """The mean read time [POSIX s] of the flexure-stiffness session (the first, if several): when the bench
-    measured ``M_theta_f``, the time a stiffness trend is counted from; None without such a session."""
+    """The mean read time [POSIX s] of the flexure-stiffness points: when the bench measured ``M_theta_f``, the
+    time a stiffness trend is counted from (the stiffness regression pools every flexure-stiffness session, so
+    its ``M_theta_f`` belongs to their points' mean time); None without such a session with a start time."""
+    times: list[float] = []
     for s in sessions:
         if s.header.kind == "flexure_stiffness" and s.header.started_at is not None:
             t0 = s.header.started_at.timestamp()
-            return t0 + (float(s.points["time_s"].mean()) if "time_s" in s.points else 0.0)
-    return None
+            rel = s.points["time_s"].to_numpy(dtype=float) if "time_s" in s.points else np.zeros(len(s.points))
+            times += list(t0 + rel)
+    return float(np.mean(times)) if times else None
 
 
 def models_for_terms(refs: tuple[str, ...], columns: dict[str, set[str]] | None = None

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field, replace
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -212,8 +213,9 @@ def _param_file_keys() -> dict[str, str]:
 
 def load_constants(path: str | Path) -> Constants:
     """Read constants from JSON: ``{"constants": {"K_b_ftlb_per_V": {"value": v, "stderr": s}, ...},
-    "terms": [...], "parameters": {...}, "covariance": {"names": [...], "matrix": [[...]]}}`` (a bare
-    number is exact)."""
+    "terms": [...], "parameters": {...}, "covariance": {"names": [...], "matrix": [[...]]},
+    "flexure_stiffness_measured_at": "2026-12-01T10:15:00Z"}`` (a bare number is exact; the time, optional, is
+    a stiffness trend's zero)."""
     path = Path(path)
     try:
         raw = json.loads(path.read_text(encoding="utf-8"))
@@ -252,6 +254,16 @@ def load_constants(path: str | Path) -> Constants:
         terms = []
     else:
         problems += [Problem(str(path), "field terms", msg) for msg in effects.check_terms(terms)]
+    t_stiff = None
+    if raw.get("flexure_stiffness_measured_at") is not None:
+        try:
+            when = datetime.fromisoformat(str(raw["flexure_stiffness_measured_at"]).replace("Z", "+00:00"))
+            if when.tzinfo is None:
+                raise ValueError("no time zone")
+            t_stiff = when.timestamp()
+        except ValueError as exc:
+            problems.append(Problem(str(path), "field flexure_stiffness_measured_at",
+                                    f"expected an ISO 8601 time with its zone (2026-12-01T10:15:00Z): {exc}"))
     if problems:
         raise InputDataError(problems)
     cov_names: tuple[str, ...] = ()
@@ -263,7 +275,7 @@ def load_constants(path: str | Path) -> Constants:
     elif se:
         cov_names = tuple(se)
         cov = np.diag([se[n] ** 2 for n in cov_names])
-    return Constants(**vals, terms=tuple(terms), params=params, cov=cov, cov_names=cov_names)
+    return Constants(**vals, terms=tuple(terms), params=params, cov=cov, cov_names=cov_names, t_stiffness_s=t_stiff)
 
 
 def write_constants(path: str | Path, constants: Constants, note: str = "") -> Path:
@@ -280,5 +292,8 @@ def write_constants(path: str | Path, constants: Constants, note: str = "") -> P
     if constants.cov is not None:
         body["covariance"] = {"names": [CONSTANT_FIELDS.get(n) or keys.get(n, n) for n in constants.cov_names],
                               "matrix": np.asarray(constants.cov).tolist()}
+    if constants.t_stiffness_s is not None:  # a stiffness trend's zero (UTC, ISO 8601)
+        body["flexure_stiffness_measured_at"] = (datetime.fromtimestamp(constants.t_stiffness_s, timezone.utc)
+                                                 .isoformat().replace("+00:00", "Z"))
     path.write_text(json.dumps(body, indent=2) + "\n", encoding="utf-8")
     return path

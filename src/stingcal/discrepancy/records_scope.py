@@ -58,7 +58,8 @@ def _records_scope(campaign: Campaign, c: Constants, baseline: set[str], alpha: 
         if _poles_unusable(cur, without):
             cur, whiten, poles_unusable = without, w_without, True
     start = cur
-    t_ref = stiffness_time(campaign.bench)
+    # the trend's zero as the records' model counts it (the calibration's), else the campaign's own bench
+    t_ref = c.t_stiffness_s if c.t_stiffness_s is not None else stiffness_time(campaign.bench)
     limits = _rig_limits(items, c)
     findings, unresolved, tested = [], [], []
     while True:

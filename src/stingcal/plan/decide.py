@@ -363,8 +363,11 @@ def _consistent_twins(models: dict[str, StepModel], t_true: str, rows: np.ndarra
     inertia above zero, quantised samples.  On a precise rig that difference alone can leave the true side ten
     noise units from its own twin, which the drawn step would read as evidence against the truth (it halved the
     drawn power of planned records whose rerun decided right).  So the true side's residual on the candidates'
-    rows, its own misfit of its own twin, is taken off every model's residual there (each residual is
-    model minus data, linear in the data at the fits); the existing records' rows are left as they are.
+    rows, its own misfit of its own twin, is taken off every model's residual there; the existing records' rows
+    are left as they are.  This holds to first order in the data: the sting-pole rows are linear in the
+    measured pole, the tare rows (``phasor_rhs``) only locally, through a data Jacobian that depends a little on
+    each model's parameters (on an unbalance case a data shift of ten times the noise moved the corrected rows
+    by 0.013, against a model difference of 3.4).
     """
     offset = models[t_true].r[rows].copy()
     for m in models.values():
