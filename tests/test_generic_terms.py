@@ -192,6 +192,8 @@ def test_a_stiffness_trend_is_applied_only_where_the_residual_follows_the_record
     assert "follows amplitude" in not_followed("stiffness_trend", both)
     assert "not tested" in not_followed("stiffness_trend", {})
     assert not_followed("cubic_spring", spring) is None  # a term that asks for no covariate
+    assert not_followed("stiffness_trend", {**drift, "part": "stiffness-like (in phase with theta_f)"}) is None
+    assert "damping-like" in not_followed("stiffness_trend", {**drift, "part": "damping-like (in quadrature)"})
 
 
 def test_a_refused_proposal_is_said_not_applied_with_its_reason():

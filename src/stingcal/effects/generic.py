@@ -49,11 +49,13 @@ PROPOSAL_TERMS = {"stiffness k3 theta^3 (hardening spring)": "cubic_spring",
 
 
 #: generic terms whose proposal is applied only where the unexplained residual follows a covariate of the
-#: records: its signature's rank correlation with it significant (p < 0.05) and the strongest of them.  A trend
+#: records: its signature's rank correlation with it significant (p < 0.05) and the strongest of them, and the
+#: residual of the term's kind (a stiffness in phase with theta_f, :data:`MUST_BE`).  A trend
 #: in time that the records' own times do not show rests on the offset between the bench and the records alone,
 #: which any stiffness the bench and the records see differently gives (a spring's amplitude dependence, say);
 #: applied, it would extrapolate that offset to every later run as a drift
 MUST_FOLLOW = {"stiffness_trend": "time of day"}
+MUST_BE = {"stiffness_trend": "stiffness-like"}
 
 
 def not_followed(name: str, signature: dict[str, Any] | None) -> str | None:
@@ -62,6 +64,9 @@ def not_followed(name: str, signature: dict[str, Any] | None) -> str | None:
     need = MUST_FOLLOW.get(name)
     if need is None:
         return None
+    part = (signature or {}).get("part") or ""
+    if name in MUST_BE and part and not part.startswith(MUST_BE[name]):
+        return f"generic:{name} models a {MUST_BE[name]} residual; this one is {part}"
     deps = sorted((signature or {}).get("depends_on") or [], key=lambda d: d["p_value"])
     mine = next((d for d in deps if d["on"] == need), None)
     if mine is None or mine["p_value"] >= 0.05:
