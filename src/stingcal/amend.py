@@ -20,6 +20,7 @@ import numpy as np
 
 from .discrepancy import Diagnosis, diagnose_campaign
 from .effects import canonical_terms, version_for
+from .effects.generic import NO_STIFFNESS_TIME, PROPOSAL_TERMS, STIFFNESS_TREND, not_followed
 from .errors import StingcalError
 from .formats import Campaign
 
@@ -106,12 +107,9 @@ def _provenance(record: dict[str, Any], d: Diagnosis, against: str, terms: list[
 def _applied_proposal(ref: str, u: dict[str, Any], proposed: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """A generic term's record in the provenance: the proposal it came from and where; the proposal's residual
     RMS before and after only when every term of it was applied (else that RMS is not this term's)."""
-    from .effects.generic import PROPOSAL_TERMS
-
     prop = u.get("proposal") or {}
     parts = (prop.get("term") or "").split(" + ")
-    whole = all(f"generic:{PROPOSAL_TERMS[n]}" in proposed for n in parts if n in PROPOSAL_TERMS) and all(
-        n in PROPOSAL_TERMS for n in parts)
+    whole = all(n in PROPOSAL_TERMS and f"generic:{PROPOSAL_TERMS[n]}" in proposed for n in parts)
     return {"term": ref, "proposal": prop.get("term"), "where": u.get("where"),
             "rms_before": prop.get("rms_before") if whole else None,
             "rms_after": prop.get("rms_after") if whole else None}
@@ -135,8 +133,6 @@ def _proposed_terms(d: Diagnosis, have: set[str], t_stiffness_s: float | None = 
     (a term whose residual does not follow what it must, :func:`stingcal.effects.generic.not_followed`; a
     stiffness trend where the calibration does not know when the bench measured the stiffness,
     ``t_stiffness_s`` None: a version stored before it was kept)."""
-    from .effects.generic import PROPOSAL_TERMS, not_followed
-
     out: dict[str, dict[str, Any]] = {}
     refused: list[dict[str, Any]] = []
     for u in d.unexplained:
@@ -147,10 +143,8 @@ def _proposed_terms(d: Diagnosis, have: set[str], t_stiffness_s: float | None = 
                 if ref in have or ref in out:
                     continue
                 why = not_followed(PROPOSAL_TERMS[name], u.get("signature"))
-                if why is None and PROPOSAL_TERMS[name] == "stiffness_trend" and t_stiffness_s is None:
-                    why = ("generic:stiffness_trend is counted from the time the bench measured the flexure "
-                           "stiffness, which this calibration version does not hold (stored before it was kept): "
-                           "refit the calibration from its sessions to apply it")
+                if why is None and ref == STIFFNESS_TREND and t_stiffness_s is None:
+                    why = f"{NO_STIFFNESS_TIME}: refit the calibration from its sessions to apply it"
                 if why is None:
                     out[ref] = u
                 elif not any(r["term"] == ref for r in refused):

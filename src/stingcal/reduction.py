@@ -32,6 +32,7 @@ from .quantities import CONSTANT_FIELDS, DERIVATIVE_KEYS, RunContext
 from .demod import ForcedDemod, FreeDemod, demod_record
 from .effects import effect, split_ref
 from .effects.base import RecordInfo
+from .effects.generic import STIFFNESS_TREND
 from .effects.records import acting_terms, derivatives, evaluate, needs_gains, record_info
 from .errors import InputDataError
 from .formats import ModelInfo, RunRecord
@@ -311,8 +312,8 @@ def reduce_demod(dm: ForcedDemod | FreeDemod, constants: Constants, ctx: RunCont
         msg = effect(ref).uncorrected(split_ref(ref)[1], ctx)
         if msg:
             warnings.append(f"not corrected: {msg}")
-    if "generic:stiffness_trend" in constants.terms and (t_record_s is None or constants.t_stiffness_s is None):
-        warnings.append("not corrected: generic:stiffness_trend needs the record's time and the time the bench "
+    if STIFFNESS_TREND in constants.terms and (t_record_s is None or constants.t_stiffness_s is None):
+        warnings.append(f"not corrected: {STIFFNESS_TREND} needs the record's time and the time the bench "
                         "measured the flexure stiffness; "
                         + ("the record has none" if t_record_s is None else "the calibration has none")
                         + ", so the stiffness is taken as at the bench")
@@ -355,7 +356,7 @@ def reduce_demodulated(header: Any, dm: ForcedDemod | FreeDemod, means_V: Mappin
     ctx = RunContext.from_header(h, model, plane)
     red = reduce_demod(dm, constants, ctx, sting=sting, run_id=h.run_id, technique=h.technique,
                        condition=h.condition, means_V=means_V if constants.terms else None,
-                       t_record_s=h.recorded_at.timestamp() if h.recorded_at is not None else None)
+                       t_record_s=h.recorded_at.timestamp())
     if not h.static_loads_given:
         red = replace(red, notes=red.notes + ("no static_loads in the header: dM_theta_f and F_Nalpha taken as zero",))
     if steadiness is not None and not steadiness.steady:

@@ -91,11 +91,11 @@ def _record_items(campaign: Campaign, c: Constants, like: list[_Rec] | None = No
         if isinstance(dm, FreeDemod) and dm.sting_mode is not None and dm.sting_cov is not None:
             pole = complex(*dm.sting_mode)
             L = np.linalg.inv(np.linalg.cholesky(dm.sting_cov + np.eye(2) * 1e-30))
+        t_rec = h.recorded_at.timestamp()
+        info = record_info(dm, c.K_f, channel_means(r), t_record_s=t_rec, t_stiffness_s=c.t_stiffness_s)
         items.append(_Rec(h.run_id, h.technique, dm, RunContext.from_record(r, campaign.model_for(r),
                                                                             campaign.rig.plane),
-                          chans, xd, cov, damper,
-                          record_info(dm, c.K_f, channel_means(r), t_record_s=h.recorded_at.timestamp(),
-                                      t_stiffness_s=c.t_stiffness_s), pole, L, h.recorded_at.timestamp(), r))
+                          chans, xd, cov, damper, info, pole, L, t_rec, r))
     return items
 
 

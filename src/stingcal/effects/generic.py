@@ -48,6 +48,14 @@ PROPOSAL_TERMS = {"stiffness k3 theta^3 (hardening spring)": "cubic_spring",
                   "stiffness trend with time of day": "stiffness_trend"}
 
 
+#: the term whose clock starts when the bench measured the flexure stiffness (``Constants.t_stiffness_s``)
+STIFFNESS_TREND = "generic:stiffness_trend"
+#: why it cannot be fitted or applied without that time
+NO_STIFFNESS_TIME = ("generic:stiffness_trend is counted from the time the bench measured the flexure stiffness, "
+                     "and this calibration has none (no flexure_stiffness session with a start time, or a version "
+                     "stored before the time was kept)")
+
+
 #: generic terms whose proposal is applied only where the unexplained residual follows a covariate of the
 #: records: its signature's rank correlation with it significant (p < 0.05) and the strongest of them, and the
 #: residual of the term's kind (a stiffness in phase with theta_f, :data:`MUST_BE`).  A trend

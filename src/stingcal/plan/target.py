@@ -98,7 +98,7 @@ def run_target(cs: CalibrationSet, constants: Constants, record: RunRecord, mode
     def reduce(c: Constants):
         return reduce_demod(dm, c, ctx, sting=sting, run_id=h.run_id, technique=h.technique,
                             condition=h.condition, means_V=means,
-                            t_record_s=h.recorded_at.timestamp() if h.recorded_at is not None else None)
+                            t_record_s=h.recorded_at.timestamp())
 
     red = reduce(c1)
     if red.values.get(key) is None:

@@ -11,6 +11,7 @@ from ..calibration import CalibrationSet
 from ..constants import Constants
 from ..demod import demod_record
 from ..effects import canonical_terms, record_parameters_of
+from ..effects.generic import NO_STIFFNESS_TIME, STIFFNESS_TREND
 from ..errors import FitError
 from ..formats import ModelInfo, RunRecord
 from ..hashing import record_hash
@@ -58,10 +59,8 @@ def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset:
     terms : records terms to fit (default :func:`default_tare_terms`)
     """
     c = calibration_constants(calset)
-    if "generic:stiffness_trend" in (terms or ()) + tuple(c.terms) and c.t_stiffness_s is None:
-        raise FitError("generic:stiffness_trend is counted from the time the bench measured the flexure stiffness, "
-                       "and this calibration has none (no flexure_stiffness session with a start time, or a version "
-                       "stored before the time was kept): refit the calibration from its sessions")
+    if STIFFNESS_TREND in (terms or ()) + tuple(c.terms) and c.t_stiffness_s is None:
+        raise FitError(f"{NO_STIFFNESS_TIME}: refit the calibration from its sessions")
     items = []
     for rec, model in zip(records, models):
         h = rec.header
@@ -77,7 +76,7 @@ def tare_from_records(records: list[RunRecord], models: list[ModelInfo], calset:
         if h.condition == "bench" and damper is None:
             damper = 0.0
         items.append(_Item(h.run_id, h.technique, h.condition, dm, ctx, chans, damper, channel_means(rec),
-                           h.recorded_at.timestamp() if h.recorded_at is not None else None))
+                           h.recorded_at.timestamp()))
     sources = tuple((r.header.run_id, record_hash(r)) for r in records)
     return fit_tare(items, c, sting=sting, sources=sources, terms=terms, given=given, given_cov=given_cov)
 
